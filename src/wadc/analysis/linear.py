@@ -1,0 +1,232 @@
+"""Small-signal analysis: linearisation, eigenvalues, participation factors, mode shapes, B and C.
+
+The DAE ``dx/dt = f(x, y, u), 0 = g(x, y, u)`` is linearised at the operating point by central
+differences (step 1e-6 scaled to each variable; the truncation error is O(1e-12) on these smooth models)
+and reduced to ``A = fx - fy gy^-1 gx``, ``B = fu - fy gy^-1 gu``; outputs ``c(x, y, u)`` give
+``C = cx - cy gy^-1 gx`` and ``D = cu - cy gy^-1 gu``. States without dynamics (zero time constants) are
+left out of A.
+
+Participation factors follow Kundur (Sec. 12.3): p_ki = phi_ki psi_ik with right and left eigenvectors
+Phi, Psi = Phi^-1, normalised so that the factors of each mode sum to 1 in magnitude.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from wadc.sim.system import System
+
+
+@dataclass
+class Mode:
+    eigenvalue: complex
+    participation: dict[str, float]   # state -> normalised |p|, largest first
+    shape: dict[str, complex] = field(default_factory=dict)  # right eigenvector, normalised
+
+    @property
+    def frequency_hz(self) -> float:
+        return abs(self.eigenvalue.imag) / (2 * math.pi)
+
+    @property
+    def damping_ratio(self) -> float:
+        s = self.eigenvalue
+        mag = abs(s)
+        return -s.real / mag if mag > 0 else 1.0
+
+    def dominant(self, n: int = 5) -> list[tuple[str, float]]:
+        return list(self.participation.items())[:n]
+
+    def to_dict(self, n_dominant: int = 5) -> dict:
+        return {"real": self.eigenvalue.real, "imag": self.eigenvalue.imag,
+                "frequency_hz": self.frequency_hz, "damping_ratio": self.damping_ratio,
+                "dominant_states": [{"state": k, "participation": v} for k, v in self.dominant(n_dominant)]}
+
+
+@dataclass
+class LinearModel:
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    states: list[str]
+    inputs: list[str]
+    outputs: list[str]
+
+    def eigenvalues(self) -> np.ndarray:
+        return np.linalg.eigvals(self.A)
+
+    def modes(self) -> list[Mode]:
+        return modes_of(self.A, self.states)
+
+    def transfer(self, s: complex | np.ndarray, out: int = 0, inp: int = 0):
+        """G(s) = C (sI - A)^-1 B + D for one output/input pair."""
+        s_arr = np.atleast_1d(np.asarray(s, dtype=complex))
+        n = self.A.shape[0]
+        g = np.array([self.C[out] @ np.linalg.solve(sk * np.eye(n) - self.A, self.B[:, inp]) + self.D[out, inp]
+                      for sk in s_arr])
+        return g if np.ndim(s) else g[0]
+
+    def residues(self, out: int = 0, inp: int = 0) -> list[tuple[complex, complex]]:
+        """(eigenvalue, residue) pairs of the transfer function from input ``inp`` to output ``out``."""
+        lam, R = np.linalg.eig(self.A)
+        L = np.linalg.inv(R)
+        res = (self.C[out] @ R) * (L @ self.B[:, inp])
+        return list(zip(lam, res))
+
+
+def _steps(v: np.ndarray) -> np.ndarray:
+    return 1e-6 * np.maximum(1.0, np.abs(v))
+
+
+def dae_jacobian(system: System, z: np.ndarray | None = None, w: np.ndarray | None = None,
+                 Y: np.ndarray | None = None) -> np.ndarray:
+    """Central-difference Jacobian of [f; g] with respect to z = [x, Re V, Im V]."""
+    z = system.z0() if z is None else z.copy()
+    w = system.w0.copy() if w is None else w.copy()
+    Y = system.ybus() if Y is None else Y
+    n = z.size
+    J = np.empty((n, n))
+    d = _steps(z)
+    for j in range(n):
+        zp = z.copy()
+        zp[j] += d[j]
+        zm = z.copy()
+        zm[j] -= d[j]
+        J[:, j] = (system.rhs(zp, w.copy(), Y) - system.rhs(zm, w.copy(), Y)) / (2 * d[j])
+    return J
+
+
+def _output_fn(system: System, spec: str):
+    """A function (z, w) -> value for an output name.
+
+    Names: a state ('G1.omega' as state), a signal ('G1.Pe'), 'bus<ID>.v', 'bus<ID>.angle' (rad),
+    'branch:<name>.p' / '.q' (from-end flow, pu system base); 'A - B' for differences.
+    """
+    if " - " in spec:
+        a, b = spec.split(" - ", 1)
+        fa, fb = _output_fn(system, a.strip()), _output_fn(system, b.strip())
+        return lambda z, w: fa(z, w) - fb(z, w)
+    nx, nb = system.nx, system.nb
+    if spec in system.state_names:
+        i = system.state_names.index(spec)
+        return lambda z, w: z[i]
+    if spec in system.signal_names:
+        i = system.signal_names.index(spec)
+        return lambda z, w: w[i]
+    if spec.startswith("bus") and "." in spec:
+        ident, kind = spec[3:].split(".", 1)
+        k = system.bus_position(int(ident))
+        if kind == "v":
+            return lambda z, w: math.hypot(z[nx + k], z[nx + nb + k])
+        if kind == "angle":
+            return lambda z, w: math.atan2(z[nx + nb + k], z[nx + k])
+    if spec.startswith("branch:"):
+        name, kind = spec[len("branch:"):].rsplit(".", 1)
+        br = system.branches
+        k = br.index(name)
+
+        def flow(z, w):
+            V = z[nx:nx + nb] + 1j * z[nx + nb:]
+            sf, _ = br.flows(V)
+            return sf[k].real if kind == "p" else sf[k].imag
+        return flow
+    raise KeyError(f"unknown output '{spec}': use a state, a signal, bus<ID>.v, bus<ID>.angle or "
+                   f"branch:<name>.p/.q (differences as 'A - B')")
+
+
+def linearize(system: System, inputs: list[str] = (), outputs: list[str] = (),
+              z: np.ndarray | None = None, w: np.ndarray | None = None) -> LinearModel:
+    """Linear model at (z, w), by default the initial operating point."""
+    z = system.z0() if z is None else z
+    w = system.w0.copy() if w is None else w
+    Y = system.ybus()
+    nx = system.nx
+    J = dae_jacobian(system, z, w, Y)
+    active = np.setdiff1d(np.arange(nx), system.inactive)
+    fx, fy = J[:nx, :nx], J[:nx, nx:]
+    gx, gy = J[nx:, :nx], J[nx:, nx:]
+
+    for name in inputs:
+        if name not in system.input_slots:
+            raise KeyError(f"unknown input '{name}'; settable inputs: {', '.join(system.input_slots)}")
+    slots = [system.input_slots[name] for name in inputs]
+    fu = np.zeros((nx, len(slots)))
+    gu = np.zeros((system.n - nx, len(slots)))
+    for j, slot in enumerate(slots):
+        d = 1e-6 * max(1.0, abs(w[slot]))
+        wp, wm = w.copy(), w.copy()
+        wp[slot] += d
+        wm[slot] -= d
+        col = (system.rhs(z, wp, Y) - system.rhs(z, wm, Y)) / (2 * d)
+        fu[:, j], gu[:, j] = col[:nx], col[nx:]
+
+    gy_inv_gx = np.linalg.solve(gy, gx)
+    gy_inv_gu = np.linalg.solve(gy, gu) if slots else gu
+    A = fx - fy @ gy_inv_gx
+    B = fu - fy @ gy_inv_gu
+
+    fns = [_output_fn(system, o) for o in outputs]
+    C = np.zeros((len(fns), system.n))
+    Du = np.zeros((len(fns), len(slots)))
+    dz = _steps(z)
+    for i, fn in enumerate(fns):
+        for j in range(system.n):
+            zp, zm = z.copy(), z.copy()
+            zp[j] += dz[j]
+            zm[j] -= dz[j]
+            wp, wm = w.copy(), w.copy()
+            system.rhs(zp, wp, Y)
+            system.rhs(zm, wm, Y)
+            C[i, j] = (fn(zp, wp) - fn(zm, wm)) / (2 * dz[j])
+        for j, slot in enumerate(slots):
+            d = 1e-6 * max(1.0, abs(w[slot]))
+            wp, wm = w.copy(), w.copy()
+            wp[slot] += d
+            wm[slot] -= d
+            system.rhs(z, wp, Y)
+            system.rhs(z, wm, Y)
+            Du[i, j] = (fn(z, wp) - fn(z, wm)) / (2 * d)
+    cx, cy = C[:, :nx], C[:, nx:]
+    Cr = cx - cy @ gy_inv_gx
+    Dr = Du - cy @ gy_inv_gu
+
+    return LinearModel(A=A[np.ix_(active, active)], B=B[active], C=Cr[:, active], D=Dr,
+                       states=[system.state_names[i] for i in active], inputs=list(inputs),
+                       outputs=list(outputs))
+
+
+def modes_of(A: np.ndarray, states: list[str]) -> list[Mode]:
+    """All modes of A (one per complex pair, upper half-plane kept), sorted by frequency."""
+    lam, R = np.linalg.eig(A)
+    L = np.linalg.inv(R)
+    out = []
+    for k, s in enumerate(lam):
+        if s.imag < 0:
+            continue
+        p = R[:, k] * L[k, :]
+        mag = np.abs(p)
+        mag = mag / mag.sum() if mag.sum() > 0 else mag
+        order = np.argsort(-mag)
+        part = {states[i]: float(mag[i]) for i in order}
+        v = R[:, k]
+        ref = v[np.argmax(np.abs(v))]
+        shape = {states[i]: complex(v[i] / ref) for i in order}
+        out.append(Mode(complex(s), part, shape))
+    out.sort(key=lambda m: (m.frequency_hz, m.eigenvalue.real))
+    return out
+
+
+def electromechanical_modes(modes: list[Mode], fmin: float = 0.1, fmax: float = 3.0,
+                            threshold: float = 0.2) -> list[Mode]:
+    """Oscillatory modes in the electromechanical band whose participation is mostly rotor speed/angle."""
+    out = []
+    for m in modes:
+        if not fmin <= m.frequency_hz <= fmax:
+            continue
+        mech = sum(v for k, v in m.participation.items() if k.endswith((".omega", ".delta")))
+        if mech >= threshold:
+            out.append(m)
+    return out

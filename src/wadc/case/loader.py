@@ -1,0 +1,233 @@
+"""Loading, checking and selecting variants of cases.
+
+``load_case("kundur-textbook", variant="st1a-pss")`` returns a validated :class:`Case`; any problem is a
+:class:`~wadc.errors.CaseError` whose lines name the file, the component and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections import Counter
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from wadc.case.schema import Case, Generator
+from wadc.errors import CaseError
+
+_BUNDLED_DIR = "data"
+
+
+def bundled_cases() -> list[str]:
+    """Names of the cases shipped with wadc."""
+    root = resources.files("wadc.case") / _BUNDLED_DIR
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def _resolve(name_or_path: str | Path) -> tuple[str, str]:
+    """Return (text, source label) for a bundled case name or a file path."""
+    path = Path(name_or_path)
+    if path.suffix and path.exists():
+        return path.read_text(encoding="utf-8"), str(path)
+    name = str(name_or_path)
+    root = resources.files("wadc.case") / _BUNDLED_DIR
+    candidate = root / f"{name}.toml"
+    if candidate.is_file():
+        return candidate.read_text(encoding="utf-8"), f"{name} (bundled)"
+    if path.suffix:
+        raise CaseError(str(path), ["file not found"])
+    raise CaseError(name, [f"no such file and no bundled case of that name; bundled cases: "
+                           f"{', '.join(bundled_cases())}"])
+
+
+def _parse(text: str, source: str) -> dict[str, Any]:
+    try:
+        if source.endswith(".json"):
+            return json.loads(text)
+        return tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise CaseError(source, [f"not valid {'JSON' if source.endswith('.json') else 'TOML'}: {exc}"]) from None
+
+
+def _component_label(raw: dict[str, Any], loc: tuple) -> str:
+    """'line #3 (5-6)' style label for a pydantic error location."""
+    if not loc:
+        return "case"
+    section = loc[0]
+    if len(loc) >= 2 and isinstance(loc[1], int) and isinstance(raw.get(section), list):
+        k = loc[1]
+        items = raw[section]
+        item = items[k] if k < len(items) and isinstance(items[k], dict) else {}
+        ident = item.get("id")
+        if ident is None and "from" in item and "to" in item:
+            ident = f"{item['from']}-{item['to']}"
+        if ident is None and "bus" in item:
+            ident = f"at bus {item['bus']}"
+        label = f"{section} #{k + 1}" + (f" ({ident})" if ident is not None else "")
+        rest = loc[2:]
+    else:
+        label = str(section)
+        rest = loc[1:]
+    if rest:
+        label += f", field '{'.'.join(str(r) for r in rest)}'"
+    return label
+
+
+def _pydantic_problems(raw: dict[str, Any], exc: ValidationError) -> list[str]:
+    problems = []
+    for err in exc.errors():
+        loc = tuple(err["loc"])
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown field"
+        elif err["type"] == "missing":
+            msg = "required field is missing"
+        elif "input" in err and err["type"] not in ("missing",):
+            msg = f"{msg} (got {err['input']!r})"
+        problems.append(f"{_component_label(raw, loc)}: {msg}")
+    return problems
+
+
+def check_topology(case: Case) -> list[str]:
+    """Cross-reference checks the schema cannot do field by field."""
+    problems: list[str] = []
+    counts = Counter(b.id for b in case.bus)
+    for bus_id, n in counts.items():
+        if n > 1:
+            problems.append(f"bus {bus_id}: duplicate bus id ({n} buses share it)")
+    ids = set(counts)
+
+    def ref(label: str, field: str, bus_id: int) -> None:
+        if bus_id not in ids:
+            problems.append(f"{label}, field '{field}': unknown bus {bus_id}")
+
+    for k, ln in enumerate(case.line):
+        label = f"line #{k + 1} ({ln.id or f'{ln.from_bus}-{ln.to_bus}'})"
+        ref(label, "from", ln.from_bus)
+        ref(label, "to", ln.to_bus)
+        if ln.from_bus == ln.to_bus:
+            problems.append(f"{label}: connects bus {ln.from_bus} to itself")
+    for k, tr in enumerate(case.transformer):
+        label = f"transformer #{k + 1} ({tr.id or f'{tr.from_bus}-{tr.to_bus}'})"
+        ref(label, "from", tr.from_bus)
+        ref(label, "to", tr.to_bus)
+    for k, sh in enumerate(case.shunt):
+        ref(f"shunt #{k + 1}", "bus", sh.bus)
+    for k, ld in enumerate(case.load):
+        ref(f"load #{k + 1} ({ld.id or f'at bus {ld.bus}'})", "bus", ld.bus)
+
+    gen_ids = Counter(g.id for g in case.generator)
+    for gid, n in gen_ids.items():
+        if n > 1:
+            problems.append(f"generator {gid}: duplicate generator id")
+    for g in case.generator:
+        ref(f"generator {g.id}", "bus", g.bus)
+        if g.q_min_mvar is not None and g.q_max_mvar is not None and g.q_min_mvar > g.q_max_mvar:
+            problems.append(f"generator {g.id}, field 'q_min_mvar': {g.q_min_mvar} is above q_max_mvar "
+                            f"{g.q_max_mvar}")
+    slacks = [g for g in case.generator if g.slack]
+    if not slacks:
+        problems.append("generator: no swing (slack) generator; set slack = true on one generator")
+    elif len(slacks) > 1:
+        problems.append(f"generator: more than one slack generator ({', '.join(g.id for g in slacks)})")
+
+    if problems:
+        return problems
+
+    # islands: every bus must reach the slack bus through in-service branches
+    adj: dict[int, set[int]] = {b: set() for b in ids}
+    for br in [*case.line, *case.transformer]:
+        if br.in_service:
+            adj[br.from_bus].add(br.to_bus)
+            adj[br.to_bus].add(br.from_bus)
+    start = slacks[0].bus
+    seen = {start}
+    stack = [start]
+    while stack:
+        for nb in adj[stack.pop()]:
+            if nb not in seen:
+                seen.add(nb)
+                stack.append(nb)
+    for b in case.bus:
+        if b.id not in seen:
+            problems.append(f"bus {b.id}: islanded (no in-service path to the slack bus {start})")
+    return problems
+
+
+def _apply_variant(raw: dict[str, Any], variant_expr: str, source: str) -> dict[str, Any]:
+    variants = raw.get("variants", {})
+    raw = json.loads(json.dumps(raw))  # deep copy of plain data
+    for name in variant_expr.split("+"):
+        name = name.strip()
+        if name not in variants:
+            raise CaseError(source, [f"variant '{name}': not defined; defined variants: "
+                                     f"{', '.join(sorted(variants)) or '(none)'}"])
+        var = variants[name]
+        for device in ("exciter", "pss", "governor"):
+            if device in var and var[device] is not None:
+                for gen in raw.get("generator", []):
+                    if var[device] == "none":
+                        gen.pop(device, None)
+                    else:
+                        gen[device] = dict(var[device])
+        for key, field in (("load_p_zip", "p_zip"), ("load_q_zip", "q_zip")):
+            if key in var:
+                for ld in raw.get("load", []):
+                    ld[field] = dict(var[key])
+    return raw
+
+
+def case_from_dict(raw: dict[str, Any], source: str = "<memory>", variant: str | None = None) -> Case:
+    """Validate plain data (as read from TOML/JSON) into a :class:`Case`."""
+    if not isinstance(raw, dict):
+        raise CaseError(source, ["top level must be a table"])
+    bad = _non_finite(raw)
+    if bad:
+        raise CaseError(source, [f"{p}: value is not a finite number" for p in bad])
+    if variant:
+        raw = _apply_variant(raw, variant, source)
+    try:
+        case = Case.model_validate(raw)
+    except ValidationError as exc:
+        raise CaseError(source, _pydantic_problems(raw, exc)) from None
+    case.source = source
+    case.variant = variant
+    problems = check_topology(case)
+    if problems:
+        raise CaseError(source, problems)
+    return case
+
+
+def _non_finite(obj: Any, path: str = "") -> list[str]:
+    out = []
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            out += _non_finite(v, f"{path}.{k}" if path else str(k))
+    elif isinstance(obj, list):
+        for k, v in enumerate(obj):
+            ident = v.get("id", k + 1) if isinstance(v, dict) else k + 1
+            out += _non_finite(v, f"{path} #{k + 1}" + (f" ({ident})" if ident != k + 1 else ""))
+    elif isinstance(obj, float) and not math.isfinite(obj):
+        out.append(path)
+    return out
+
+
+def load_case(name_or_path: str | Path, variant: str | None = None) -> Case:
+    """Load a bundled case by name or a case file (.toml or .json), optionally with a variant."""
+    text, source = _resolve(name_or_path)
+    raw = _parse(text, source)
+    return case_from_dict(raw, source, variant)
+
+
+def generator_devices(gen: Generator) -> dict[str, dict[str, Any]]:
+    """The dynamic-device tables of a generator, by role."""
+    out = {"machine": gen.machine}
+    for role in ("exciter", "pss", "governor"):
+        table = getattr(gen, role)
+        if table is not None:
+            out[role] = table
+    return out

@@ -1,0 +1,59 @@
+"""Errors wadc raises on purpose.
+
+Every error a user can cause by their input names *where* (file, component, field) and *why*;
+the CLI prints these messages without a traceback.
+"""
+
+from __future__ import annotations
+
+
+class WadcError(Exception):
+    """Base class of every error wadc raises deliberately."""
+
+
+class CaseError(WadcError):
+    """A case file (or case data built in code) is invalid.
+
+    ``problems`` lists one human-readable line per problem, each naming the component and field.
+    """
+
+    def __init__(self, source: str, problems: list[str]):
+        self.source = source
+        self.problems = list(problems)
+        lines = "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(f"invalid case {source}:\n{lines}")
+
+
+class PowerFlowError(WadcError):
+    """Newton-Raphson power flow did not converge."""
+
+    def __init__(self, message: str, iterations: int, worst_mismatch: float, where: str):
+        self.iterations = iterations
+        self.worst_mismatch = worst_mismatch
+        self.where = where
+        super().__init__(
+            f"{message}: after {iterations} iterations the worst mismatch is "
+            f"{worst_mismatch:.3e} pu at {where}"
+        )
+
+
+class InitializationError(WadcError):
+    """A device cannot be initialised from the power-flow operating point."""
+
+
+class SimulationDiverged(WadcError):
+    """The integrator could not converge; the results computed so far are kept on ``results``."""
+
+    def __init__(self, time: float, equation: str, residual: float, results=None):
+        self.time = time
+        self.equation = equation
+        self.residual = residual
+        self.results = results
+        super().__init__(
+            f"simulation diverged at t = {time:.6f} s: worst residual {residual:.3e} in {equation} "
+            f"(results up to the last converged step are kept)"
+        )
+
+
+class WeightsError(WadcError):
+    """A saved controller-weights file is malformed."""

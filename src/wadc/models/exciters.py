@@ -1,0 +1,290 @@
+"""Excitation systems: IEEE DC1A, EXDC2 (as ANDES defines it) and IEEE ST1A.
+
+Per unit on the machine base. Every exciter's summing junction is
+
+    Verr = Vref - Vm + Vs + Vaux
+
+where Vm is the measured terminal voltage (transducer lag TR), Vs the local stabiliser (PSS) output and
+Vaux the wide-area input (the paper's dVt_wac, eq. 14); Vref is set at initialisation so that the
+machine's field voltage is in steady state. A zero time constant (TR, TB, TA) removes that block.
+
+DC1A and EXDC2 share one kernel (IEEE 421.5 DC1A structure):
+
+    TR dVm/dt  = Vt - Vm
+    Vi         = Verr - VF,     VF = KF s/(1 + s TF) Efd      (rate feedback)
+    (1 + s TC)/(1 + s TB) lead-lag on Vi, then TA dVR/dt = KA VLL - VR with a non-windup limit
+    TE dEfd/dt = VR - (KE Efd + SE(Efd))
+    DC1A:  SE(Efd) = AEX exp(BEX Efd) Efd                  (Kundur's Example 12.6 form)
+    EXDC2: SE(Efd) = B (Efd - A)^2 for Efd > A, A and B through (E1, SE1), (E2, SE2); output omega*Efd
+
+ST1A (static exciter, Kundur's thyristor exciter; rate feedback taken from VA, so KF > 0 needs TA > 0):
+
+    Verr clipped to [VIMIN, VIMAX]; lead-lag (TC, TB); VA = KA/(1 + s TA) within [VAMIN, VAMAX]
+    Efd = clip(VA, Vt VRMIN, Vt VRMAX - KC XadIfd)
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import njit
+
+from wadc.errors import InitializationError
+from wadc.models.base import COL_BUS, COL_IN, COL_OUT, COL_STATE, ModelType, Param, antiwindup_rhs, clip, leadlag_out
+from wadc.models.machines import quad_saturation
+
+_DC_LAYOUT = ("TR", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF",
+              "sat_kind", "sat1", "sat2", "omega_mult")
+SAT_NONE, SAT_EXP, SAT_QUAD = 0.0, 1.0, 2.0
+
+
+class _DCExciter(ModelType):
+    role = "exciter"
+    table = "DCEXC"
+    layout = _DC_LAYOUT
+    states = ("vm", "xll", "vr", "efd", "xf")
+    outputs = ("efd", "vr", "vi", "vll", "vm")
+    inputs = ("vref", "vs", "vaux", "omega")
+    wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "omega": ("machine", "omega")}
+    limited_states = {"vr": ("VRMIN", "VRMAX")}
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("VRMIN", "VRMAX"))
+
+    @staticmethod
+    def saturation(c: dict[str, float], efd: float) -> float:
+        kind, s1, s2 = c["sat_kind"], c["sat1"], c["sat2"]
+        if kind == SAT_EXP:
+            return s1 * math.exp(s2 * efd) * efd
+        if kind == SAT_QUAD and s2 > 0 and efd > s1:
+            return s2 * (efd - s1) ** 2
+        return 0.0
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        c = dict(zip(cls.columns(), row))
+        efd0 = w[inst.output("efd")]
+        sefd = cls.saturation(c, efd0)
+        vr0 = c["KE"] * efd0 + sefd
+        if not c["VRMIN"] <= vr0 <= c["VRMAX"]:
+            raise InitializationError(f"{inst.name}: {inst.model.name} regulator output VR = {vr0:.4f} needed "
+                                      f"for Efd = {efd0:.4f} is outside [VRMIN, VRMAX] = "
+                                      f"[{c['VRMIN']:g}, {c['VRMAX']:g}]")
+        if c["KA"] <= 0:
+            raise InitializationError(f"{inst.name}: KA must be > 0 to hold Efd = {efd0:.4f}")
+        vll0 = vr0 / c["KA"]
+        vm0 = abs(V)
+        s = inst.state0
+        x[s:s + 5] = (vm0, vll0, vr0, efd0, efd0)
+        w[inst.inputs["vref"]] = vll0 + vm0 - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
+        inactive = set()
+        for name, tc in (("vm", "TR"), ("xll", "TB"), ("vr", "TA"), ("xf", "KF")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+class DC1A(_DCExciter):
+    name = "DC1A"
+    params = {
+        "TR": Param(0.0, "voltage transducer time constant", "s", nonnegative=True),
+        "KA": Param(None, "regulator gain", "pu", positive=True),
+        "TA": Param(0.0, "regulator time constant", "s", nonnegative=True),
+        "TB": Param(0.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "TC": Param(0.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "VRMAX": Param(None, "regulator maximum output", "pu"),
+        "VRMIN": Param(None, "regulator minimum output", "pu"),
+        "KE": Param(1.0, "exciter field constant", "pu"),
+        "TE": Param(None, "exciter time constant", "s", positive=True),
+        "KF": Param(0.0, "rate feedback gain", "pu", nonnegative=True),
+        "TF": Param(1.0, "rate feedback time constant", "s", positive=True),
+        "AEX": Param(0.0, "saturation: SE = AEX exp(BEX Efd)", "pu", nonnegative=True),
+        "BEX": Param(0.0, "saturation exponent", "1/pu", nonnegative=True),
+    }
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        return {**v, "sat_kind": SAT_EXP if v["AEX"] > 0 else SAT_NONE, "sat1": v["AEX"], "sat2": v["BEX"],
+                "omega_mult": 0.0}
+
+
+class EXDC2(_DCExciter):
+    name = "EXDC2"
+    params = {
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "TA": Param(0.04, "regulator time constant", "s", nonnegative=True),
+        "TC": Param(1.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "TB": Param(1.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "TE": Param(0.8, "exciter time constant", "s", positive=True),
+        "TF1": Param(1.0, "rate feedback time constant", "s", positive=True),
+        "KF1": Param(0.03, "rate feedback gain", "pu", nonnegative=True),
+        "KA": Param(40.0, "regulator gain", "pu", positive=True),
+        "KE": Param(1.0, "exciter field constant", "pu"),
+        "VRMAX": Param(7.3, "regulator maximum output", "pu"),
+        "VRMIN": Param(-7.3, "regulator minimum output", "pu"),
+        "E1": Param(0.0, "first saturation point", "pu", nonnegative=True),
+        "SE1": Param(0.0, "saturation at E1", "pu", nonnegative=True),
+        "E2": Param(1.0, "second saturation point", "pu", nonnegative=True),
+        "SE2": Param(1.0, "saturation at E2", "pu", nonnegative=True),
+    }
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        A, B = quad_saturation(v["E1"], v["SE1"], v["E2"], v["SE2"])
+        return {**v, "TF": v["TF1"], "KF": v["KF1"], "sat_kind": SAT_QUAD if B > 0 else SAT_NONE,
+                "sat1": A, "sat2": B, "omega_mult": 1.0}
+
+
+(D_TR, D_TC, D_TB, D_KA, D_TA, D_VRMAX, D_VRMIN, D_KE, D_TE, D_KF, D_TF, D_SATK, D_SAT1, D_SAT2,
+ D_OMEGA) = range(len(_DC_LAYOUT))
+
+
+@njit(cache=True)
+def dcexc_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vref, vs, vaux, omega = w[I[k, COL_IN]], w[I[k, COL_IN + 1]], w[I[k, COL_IN + 2]], w[I[k, COL_IN + 3]]
+        vm = x[s] if P[k, D_TR] > 0.0 else abs(V[I[k, COL_BUS]])
+        efd = x[s + 3]
+        vf = P[k, D_KF] / P[k, D_TF] * (efd - x[s + 4]) if P[k, D_KF] > 0.0 else 0.0
+        vi = vref - vm + vs + vaux - vf
+        vll = leadlag_out(vi, x[s + 1], P[k, D_TC], P[k, D_TB])
+        if P[k, D_TA] > 0.0:
+            vr = x[s + 2]
+        else:
+            vr = clip(P[k, D_KA] * vll, P[k, D_VRMIN], P[k, D_VRMAX])
+        w[o] = efd * omega if P[k, D_OMEGA] > 0.0 else efd
+        w[o + 1] = vr
+        w[o + 2] = vi
+        w[o + 3] = vll
+        w[o + 4] = vm
+
+
+@njit(cache=True)
+def dcexc_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vr, vi, vll = w[o + 1], w[o + 2], w[o + 3]
+        efd = x[s + 3]
+        if P[k, D_TR] > 0.0:
+            dx[s] = (abs(V[I[k, COL_BUS]]) - x[s]) / P[k, D_TR]
+        if P[k, D_TB] > 0.0:
+            dx[s + 1] = (vi - x[s + 1]) / P[k, D_TB]
+        if P[k, D_TA] > 0.0:
+            dx[s + 2] = antiwindup_rhs((P[k, D_KA] * vll - vr) / P[k, D_TA], vr, P[k, D_VRMIN], P[k, D_VRMAX])
+        kind = P[k, D_SATK]
+        if kind == 1.0:
+            se = P[k, D_SAT1] * math.exp(P[k, D_SAT2] * efd) * efd
+        elif kind == 2.0 and efd > P[k, D_SAT1]:
+            se = P[k, D_SAT2] * (efd - P[k, D_SAT1]) ** 2
+        else:
+            se = 0.0
+        dx[s + 3] = (vr - P[k, D_KE] * efd - se) / P[k, D_TE]
+        if P[k, D_KF] > 0.0:
+            dx[s + 4] = (efd - x[s + 4]) / P[k, D_TF]
+
+
+_DCExciter.output_kernel = dcexc_output
+_DCExciter.deriv_kernel = dcexc_deriv
+
+
+class ST1A(ModelType):
+    name = "ST1A"
+    role = "exciter"
+    table = "ST1A"
+    params = {
+        "TR": Param(0.0, "voltage transducer time constant", "s", nonnegative=True),
+        "VIMAX": Param(99.0, "maximum error signal", "pu"),
+        "VIMIN": Param(-99.0, "minimum error signal", "pu"),
+        "TC": Param(0.0, "lead-lag lead time constant (transient gain reduction)", "s", nonnegative=True),
+        "TB": Param(0.0, "lead-lag lag time constant (transient gain reduction)", "s", nonnegative=True),
+        "KA": Param(None, "regulator gain", "pu", positive=True),
+        "TA": Param(0.0, "regulator time constant", "s", nonnegative=True),
+        "VAMAX": Param(99.0, "regulator maximum output", "pu"),
+        "VAMIN": Param(-99.0, "regulator minimum output", "pu"),
+        "VRMAX": Param(None, "maximum field voltage per unit terminal voltage", "pu"),
+        "VRMIN": Param(None, "minimum field voltage per unit terminal voltage", "pu"),
+        "KC": Param(0.0, "rectifier loading factor", "pu", nonnegative=True),
+        "KF": Param(0.0, "rate feedback gain", "pu", nonnegative=True),
+        "TF": Param(1.0, "rate feedback time constant", "s", positive=True),
+    }
+    states = ("vm", "xll", "va", "xf")
+    outputs = ("efd", "va", "verr", "vll", "vm")
+    inputs = ("vref", "vs", "vaux", "ifd")
+    wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "ifd": ("machine", "XadIfd")}
+    limited_states = {"va": ("VAMIN", "VAMAX")}
+
+    @classmethod
+    def check(cls, v, where):
+        p = cls.limits_ordered(v, where, ("VIMIN", "VIMAX"), ("VAMIN", "VAMAX"), ("VRMIN", "VRMAX"))
+        if v["KF"] > 0 and v["TA"] <= 0:
+            p.append(f"{where}, field 'TA': rate feedback (KF > 0) is taken from VA and needs TA > 0")
+        return p
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        c = dict(zip(cls.columns(), row))
+        efd0 = w[inst.output("efd")]
+        vt = abs(V)
+        hi = vt * c["VRMAX"] - c["KC"] * w[inst.inputs["ifd"]]
+        lo = vt * c["VRMIN"]
+        lim_lo, lim_hi = (lo, hi) if c["TA"] <= 0 else (max(lo, c["VAMIN"]), min(hi, c["VAMAX"]))
+        if not (lim_lo <= efd0 <= lim_hi and c["VAMIN"] <= efd0 <= c["VAMAX"]):
+            raise InitializationError(f"{inst.name}: ST1A cannot hold Efd = {efd0:.4f} within its limits "
+                                      f"[{max(lo, c['VAMIN']):.4f}, {min(hi, c['VAMAX']):.4f}]")
+        vll0 = efd0 / c["KA"]
+        if not c["VIMIN"] <= vll0 <= c["VIMAX"]:
+            raise InitializationError(f"{inst.name}: ST1A error signal {vll0:.4f} is outside [VIMIN, VIMAX]")
+        s = inst.state0
+        x[s:s + 4] = (vt, vll0, efd0, efd0)
+        w[inst.inputs["vref"]] = vll0 + vt - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
+        inactive = set()
+        for name, tc in (("vm", "TR"), ("xll", "TB"), ("va", "TA"), ("xf", "KF")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+(S_TR, S_VIMAX, S_VIMIN, S_TC, S_TB, S_KA, S_TA, S_VAMAX, S_VAMIN, S_VRMAX, S_VRMIN, S_KC, S_KF,
+ S_TF) = range(len(ST1A.params))
+
+
+@njit(cache=True)
+def st1a_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vref, vs, vaux, ifd = w[I[k, COL_IN]], w[I[k, COL_IN + 1]], w[I[k, COL_IN + 2]], w[I[k, COL_IN + 3]]
+        vt = abs(V[I[k, COL_BUS]])
+        vm = x[s] if P[k, S_TR] > 0.0 else vt
+        vf = P[k, S_KF] / P[k, S_TF] * (x[s + 2] - x[s + 3]) if P[k, S_KF] > 0.0 else 0.0
+        verr = clip(vref - vm + vs + vaux - vf, P[k, S_VIMIN], P[k, S_VIMAX])
+        vll = leadlag_out(verr, x[s + 1], P[k, S_TC], P[k, S_TB])
+        if P[k, S_TA] > 0.0:
+            va = x[s + 2]
+        else:
+            va = clip(P[k, S_KA] * vll, P[k, S_VAMIN], P[k, S_VAMAX])
+        w[o] = clip(va, vt * P[k, S_VRMIN], vt * P[k, S_VRMAX] - P[k, S_KC] * ifd)
+        w[o + 1] = va
+        w[o + 2] = verr
+        w[o + 3] = vll
+        w[o + 4] = vm
+
+
+@njit(cache=True)
+def st1a_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        va, verr, vll = w[o + 1], w[o + 2], w[o + 3]
+        if P[k, S_TR] > 0.0:
+            dx[s] = (abs(V[I[k, COL_BUS]]) - x[s]) / P[k, S_TR]
+        if P[k, S_TB] > 0.0:
+            dx[s + 1] = (verr - x[s + 1]) / P[k, S_TB]
+        if P[k, S_TA] > 0.0:
+            dx[s + 2] = antiwindup_rhs((P[k, S_KA] * vll - va) / P[k, S_TA], va, P[k, S_VAMIN], P[k, S_VAMAX])
+        if P[k, S_KF] > 0.0:
+            dx[s + 3] = (va - x[s + 3]) / P[k, S_TF]
+
+
+ST1A.output_kernel = st1a_output
+ST1A.deriv_kernel = st1a_deriv

@@ -1,0 +1,49 @@
+"""The device models wadc knows, by the name used in case files, and the fixed kernel order.
+
+Kernel tables run in ``TABLES`` order in every evaluation: machines publish speed, power and terminal
+quantities; stabilisers read them; exciters and governors read stabiliser outputs; loads last.
+"""
+
+from __future__ import annotations
+
+from wadc.models.base import ModelType
+from wadc.models.exciters import DC1A, EXDC2, ST1A
+from wadc.models.governors import TGOV1, TGREHEAT
+from wadc.models.loads import ZIPLOAD
+from wadc.models.machines import GENCLS, GENROU
+from wadc.models.pss import IEEEST
+
+GENROU.table = "GENROU"
+GENCLS.table = "GENCLS"
+
+#: table name -> the model class whose kernels serve it
+TABLES: dict[str, type[ModelType]] = {
+    "GENROU": GENROU,
+    "GENCLS": GENCLS,
+    "IEEEST": IEEEST,
+    "DCEXC": DC1A,
+    "ST1A": ST1A,
+    "TGOV1": TGOV1,
+    "TGREHEAT": TGREHEAT,
+    "ZIPLOAD": ZIPLOAD,
+}
+
+#: model name in a case file -> model class, by role
+MODELS: dict[str, dict[str, type[ModelType]]] = {
+    "machine": {"GENROU": GENROU, "GENCLS": GENCLS},
+    "exciter": {"DC1A": DC1A, "ESDC1A": DC1A, "IEEEX1": DC1A, "EXDC2": EXDC2, "ST1A": ST1A},
+    "pss": {"IEEEST": IEEEST},
+    "governor": {"TGOV1": TGOV1, "TGREHEAT": TGREHEAT},
+}
+
+
+def lookup(role: str, table: dict, where: str) -> tuple[type[ModelType] | None, list[str]]:
+    """The model class named by a device table, or a problem message."""
+    name = table.get("model")
+    if not isinstance(name, str):
+        return None, [f"{where}, field 'model': missing model name (one of {', '.join(MODELS[role])})"]
+    cls = MODELS[role].get(name.upper())
+    if cls is None:
+        return None, [f"{where}, field 'model': unknown {role} model '{name}' "
+                      f"(supported: {', '.join(MODELS[role])})"]
+    return cls, []

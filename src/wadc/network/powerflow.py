@@ -1,0 +1,163 @@
+"""Newton-Raphson power flow in polar coordinates (slack, PV and PQ buses, optional reactive limits).
+
+Loads are constant power here; their voltage dependence only matters in dynamics, where each load is
+converted to its ZIP form at the solved voltage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from wadc.case.schema import Case
+from wadc.errors import CaseError, PowerFlowError
+from wadc.network.ybus import build_branches, build_ybus
+
+SLACK, PV, PQ = 0, 1, 2
+
+
+@dataclass
+class PowerFlowResult:
+    V: np.ndarray              # complex bus voltages, pu
+    bus_ids: list[int]
+    bus_type: np.ndarray       # SLACK / PV / PQ after any Q-limit switching
+    gen_p: np.ndarray          # generator P, pu on system base, in case.generator order
+    gen_q: np.ndarray
+    load_p: np.ndarray         # load P and Q at the solution, pu system base
+    load_q: np.ndarray
+    iterations: int
+    max_mismatch: float
+    base_mva: float
+
+    @property
+    def vm(self) -> np.ndarray:
+        return np.abs(self.V)
+
+    @property
+    def va_deg(self) -> np.ndarray:
+        return np.rad2deg(np.angle(self.V))
+
+    def bus_table(self):
+        import pandas as pd
+        return pd.DataFrame({"bus": self.bus_ids, "v_pu": self.vm, "angle_deg": self.va_deg}).set_index("bus")
+
+
+def _jacobian(Y: np.ndarray, V: np.ndarray):
+    """dS/dVa and dS/dVm (MATPOWER's dSbus_dV)."""
+    Ibus = Y @ V
+    diagV = np.diag(V)
+    diagI = np.diag(Ibus)
+    diagVn = np.diag(V / np.abs(V))
+    dS_dVa = 1j * diagV @ np.conj(diagI - Y @ diagV)
+    dS_dVm = diagV @ np.conj(Y @ diagVn) + np.conj(diagI) @ diagVn
+    return dS_dVa, dS_dVm
+
+
+def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
+                     enforce_q_limits: bool = True) -> PowerFlowResult:
+    """Solve the case's power flow; raises :class:`PowerFlowError` on non-convergence."""
+    bidx = case.bus_index()
+    nb = len(case.bus)
+    sbase = case.system.base_mva
+    Y = build_ybus(case)
+
+    btype = np.full(nb, PQ)
+    vset = np.array([b.v0 for b in case.bus])
+    Pg = np.zeros(nb)
+    gens_at: dict[int, list[int]] = {}
+    for g_i, g in enumerate(case.generator):
+        k = bidx[g.bus]
+        gens_at.setdefault(k, []).append(g_i)
+        if btype[k] != PQ and not np.isclose(vset[k], g.v_set):
+            raise CaseError(case.source, [f"generator {g.id}, field 'v_set': {g.v_set} disagrees with "
+                                          f"another generator on bus {g.bus} ({vset[k]})"])
+        vset[k] = g.v_set
+        btype[k] = SLACK if g.slack else (btype[k] if btype[k] == SLACK else PV)
+        if not g.slack:
+            Pg[k] += g.p_mw / sbase
+    Pd = np.zeros(nb)
+    Qd = np.zeros(nb)
+    for ld in case.load:
+        Pd[bidx[ld.bus]] += ld.p_mw / sbase
+        Qd[bidx[ld.bus]] += ld.q_mvar / sbase
+
+    qmin = np.full(nb, -np.inf)
+    qmax = np.full(nb, np.inf)
+    for k, gl in gens_at.items():
+        if all(case.generator[g].q_min_mvar is not None for g in gl):
+            qmin[k] = sum(case.generator[g].q_min_mvar for g in gl) / sbase
+        if all(case.generator[g].q_max_mvar is not None for g in gl):
+            qmax[k] = sum(case.generator[g].q_max_mvar for g in gl) / sbase
+
+    va0 = np.deg2rad([b.angle0_deg for b in case.bus])
+    V = vset * np.exp(1j * va0)
+    Qspec = -Qd.copy()
+    total_iter = 0
+    for _outer in range(nb + 1):
+        V, it, worst, worst_k = _newton(Y, V, btype, Pg - Pd, Qspec, tol, max_iter)
+        total_iter += it
+        if worst > tol:
+            raise PowerFlowError("power flow did not converge", total_iter, worst,
+                                 f"bus {case.bus[worst_k].id}")
+        if not enforce_q_limits:
+            break
+        S = V * np.conj(Y @ V)
+        Qg = S.imag + Qd
+        switched = False
+        for k in np.flatnonzero(btype == PV):
+            if Qg[k] > qmax[k] + 1e-9 or Qg[k] < qmin[k] - 1e-9:
+                btype[k] = PQ
+                Qspec[k] = (qmax[k] if Qg[k] > qmax[k] else qmin[k]) - Qd[k]
+                switched = True
+        if not switched:
+            break
+
+    S = V * np.conj(Y @ V)
+    Sg_bus = S + Pd + 1j * Qd
+    gen_p = np.zeros(len(case.generator))
+    gen_q = np.zeros(len(case.generator))
+    for k, gl in gens_at.items():
+        share = np.array([case.generator[g].mva_base for g in gl])
+        share = share / share.sum()
+        for g, s in zip(gl, share):
+            gen = case.generator[g]
+            gen_p[g] = Sg_bus[k].real * s if btype[k] == SLACK else gen.p_mw / sbase
+            gen_q[g] = Sg_bus[k].imag * s
+    return PowerFlowResult(V=V, bus_ids=[b.id for b in case.bus], bus_type=btype, gen_p=gen_p, gen_q=gen_q,
+                           load_p=Pd, load_q=Qd, iterations=total_iter,
+                           max_mismatch=float(np.max(np.abs(_mismatch(Y, V, btype, Pg - Pd, Qspec)), initial=0.0)),
+                           base_mva=sbase)
+
+
+def _mismatch(Y, V, btype, Pspec, Qspec):
+    S = V * np.conj(Y @ V)
+    pv_pq = np.flatnonzero(btype != SLACK)
+    pq = np.flatnonzero(btype == PQ)
+    return np.concatenate([S.real[pv_pq] - Pspec[pv_pq], S.imag[pq] - Qspec[pq]])
+
+
+def _newton(Y, V, btype, Pspec, Qspec, tol, max_iter):
+    pv_pq = np.flatnonzero(btype != SLACK)
+    pq = np.flatnonzero(btype == PQ)
+    va = np.angle(V)
+    vm = np.abs(V)
+    rows = np.concatenate([pv_pq, pq])
+    it = 0
+    for it in range(max_iter + 1):
+        F = _mismatch(Y, V, btype, Pspec, Qspec)
+        worst_i = int(np.argmax(np.abs(F))) if F.size else 0
+        worst = float(abs(F[worst_i])) if F.size else 0.0
+        if worst < tol or it == max_iter or not np.isfinite(worst):
+            return V, it, worst, int(rows[worst_i]) if F.size else 0
+        dVa, dVm = _jacobian(Y, V)
+        J = np.block([[dVa.real[np.ix_(pv_pq, pv_pq)], dVm.real[np.ix_(pv_pq, pq)]],
+                      [dVa.imag[np.ix_(pq, pv_pq)], dVm.imag[np.ix_(pq, pq)]]])
+        try:
+            dx = np.linalg.solve(J, -F)
+        except np.linalg.LinAlgError:
+            return V, it, worst, int(rows[worst_i])
+        va[pv_pq] += dx[:pv_pq.size]
+        vm[pq] += dx[pv_pq.size:]
+        V = vm * np.exp(1j * va)
+    return V, it, worst, int(rows[worst_i])

@@ -1,0 +1,101 @@
+"""Bus admittance matrix and branch stamps, in per unit on the system base.
+
+Branches use the standard pi model: a line's charging ``b`` is split half to each end, a transformer with
+complex ratio ``t = ratio * exp(j phase)`` on the from side has Y_ff = y/|t|^2, Y_ft = -y/conj(t),
+Y_tf = -y/t, Y_tt = y (MATPOWER's convention).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from wadc.case.schema import Case
+
+
+@dataclass
+class Branches:
+    """Two-port admittances of every branch (lines first, then transformers), for stamping and flows."""
+
+    names: list[str]
+    f: np.ndarray  # from-bus index
+    t: np.ndarray  # to-bus index
+    yff: np.ndarray
+    yft: np.ndarray
+    ytf: np.ndarray
+    ytt: np.ndarray
+    in_service: np.ndarray  # bool
+
+    def stamp(self, nbus: int) -> np.ndarray:
+        Y = np.zeros((nbus, nbus), dtype=complex)
+        for k in np.flatnonzero(self.in_service):
+            i, j = self.f[k], self.t[k]
+            Y[i, i] += self.yff[k]
+            Y[i, j] += self.yft[k]
+            Y[j, i] += self.ytf[k]
+            Y[j, j] += self.ytt[k]
+        return Y
+
+    def flows(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Complex power leaving each end, S_from and S_to (pu, system base); V may be (nbus,) or (nt, nbus)."""
+        Vf = V[..., self.f]
+        Vt = V[..., self.t]
+        If = self.yff * Vf + self.yft * Vt
+        It = self.ytf * Vf + self.ytt * Vt
+        on = self.in_service
+        return Vf * np.conj(If) * on, Vt * np.conj(It) * on
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no branch named '{name}'; branches: {', '.join(self.names)}") from None
+
+
+def build_branches(case: Case) -> Branches:
+    bidx = case.bus_index()
+    names, f, t, yff, yft, ytf, ytt, on = [], [], [], [], [], [], [], []
+    for k, ln in enumerate(case.line):
+        y = ln.circuits / complex(ln.r, ln.x)
+        bc = 0.5j * ln.b * ln.circuits
+        names.append(ln.id or f"line{k + 1}:{ln.from_bus}-{ln.to_bus}")
+        f.append(bidx[ln.from_bus])
+        t.append(bidx[ln.to_bus])
+        yff.append(y + bc)
+        yft.append(-y)
+        ytf.append(-y)
+        ytt.append(y + bc)
+        on.append(ln.in_service)
+    sbase = case.system.base_mva
+    for k, tr in enumerate(case.transformer):
+        scale = sbase / (tr.mva_base or sbase)
+        y = 1.0 / (complex(tr.r, tr.x) * scale)
+        tap = tr.ratio * np.exp(1j * np.deg2rad(tr.phase_deg))
+        names.append(tr.id or f"xfmr{k + 1}:{tr.from_bus}-{tr.to_bus}")
+        f.append(bidx[tr.from_bus])
+        t.append(bidx[tr.to_bus])
+        yff.append(y / abs(tap) ** 2)
+        yft.append(-y / np.conj(tap))
+        ytf.append(-y / tap)
+        ytt.append(y)
+        on.append(tr.in_service)
+    return Branches(names, np.array(f, dtype=np.int64), np.array(t, dtype=np.int64),
+                    np.array(yff, dtype=complex), np.array(yft, dtype=complex),
+                    np.array(ytf, dtype=complex), np.array(ytt, dtype=complex), np.array(on, dtype=bool))
+
+
+def shunt_admittance(case: Case) -> np.ndarray:
+    """Fixed shunts as admittances at each bus (pu, system base)."""
+    bidx = case.bus_index()
+    ysh = np.zeros(len(case.bus), dtype=complex)
+    for sh in case.shunt:
+        ysh[bidx[sh.bus]] += complex(sh.g_mw, sh.b_mvar) / case.system.base_mva
+    return ysh
+
+
+def build_ybus(case: Case) -> np.ndarray:
+    """Network admittance matrix: branches and fixed shunts (loads and machines excluded)."""
+    Y = build_branches(case).stamp(len(case.bus))
+    Y[np.diag_indices_from(Y)] += shunt_admittance(case)
+    return Y

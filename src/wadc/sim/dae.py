@@ -1,0 +1,306 @@
+"""The compiled core: DAE residual, trapezoidal integration with Newton, dense LU.
+
+The unknowns are ``z = [x, Re V, Im V]``: device states, then bus voltages (pu, system base). The DAE is
+
+    dx/dt = f(x, V, w)          (device kernels)
+    0     = Y V - I(x, V, w)    (network: admittance matrix with machine Nortons and impedance loads)
+
+Each step solves the trapezoidal rule
+
+    x1 - x0 - h/2 (f(z1) + f(z0)) = 0,   g(z1) = 0
+
+by Newton's method with a Jacobian (finite differences, rebuilt only after events, on a change of step
+size, or when convergence slows), so a step usually costs one or two residual evaluations and LU solves.
+The trapezoidal rule is A-stable and has no numerical damping, so the damping of electromechanical modes
+in a simulation is the model's own.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from wadc.models.exciters import dcexc_deriv, dcexc_output, st1a_deriv, st1a_output
+from wadc.models.governors import tgov1_deriv, tgov1_output, tgreheat_deriv, tgreheat_output
+from wadc.models.loads import zipload_deriv, zipload_output
+from wadc.models.machines import gencls_deriv, gencls_output, genrou_deriv, genrou_output
+from wadc.models.pss import ieeest_deriv, ieeest_output
+
+# Order of the device tables in ``tabs``; must match wadc.models.registry.TABLES.
+TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD")
+
+# info vector layout returned by `integrate`
+INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER = range(7)
+OK, DIVERGED = 0, 1
+
+
+@njit(cache=True)
+def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
+    """Device outputs (into w), derivatives (dx) and the network mismatch Y V - I (mis)."""
+    dx[:] = 0.0
+    Iinj[:] = 0.0
+    genrou_output(tabs[0][0], tabs[0][1], x, V, w, Iinj)
+    gencls_output(tabs[1][0], tabs[1][1], x, V, w, Iinj)
+    ieeest_output(tabs[2][0], tabs[2][1], x, V, w, Iinj)
+    dcexc_output(tabs[3][0], tabs[3][1], x, V, w, Iinj)
+    st1a_output(tabs[4][0], tabs[4][1], x, V, w, Iinj)
+    tgov1_output(tabs[5][0], tabs[5][1], x, V, w, Iinj)
+    tgreheat_output(tabs[6][0], tabs[6][1], x, V, w, Iinj)
+    zipload_output(tabs[7][0], tabs[7][1], x, V, w, Iinj)
+    genrou_deriv(tabs[0][0], tabs[0][1], x, V, w, dx)
+    gencls_deriv(tabs[1][0], tabs[1][1], x, V, w, dx)
+    ieeest_deriv(tabs[2][0], tabs[2][1], x, V, w, dx)
+    dcexc_deriv(tabs[3][0], tabs[3][1], x, V, w, dx)
+    st1a_deriv(tabs[4][0], tabs[4][1], x, V, w, dx)
+    tgov1_deriv(tabs[5][0], tabs[5][1], x, V, w, dx)
+    tgreheat_deriv(tabs[6][0], tabs[6][1], x, V, w, dx)
+    zipload_deriv(tabs[7][0], tabs[7][1], x, V, w, dx)
+    nb = V.shape[0]
+    for i in range(nb):
+        acc = 0j
+        for j in range(nb):
+            acc += Y[i, j] * V[j]
+        mis[i] = acc - Iinj[i]
+
+
+@njit(cache=True)
+def dae_rhs(z, nx, w, tabs, Y, out, Vc, dx, Iinj, mis):
+    """out = [f(z); Re g(z); Im g(z)]."""
+    nb = Y.shape[0]
+    for i in range(nb):
+        Vc[i] = complex(z[nx + i], z[nx + nb + i])
+    evaluate(z[:nx], Vc, w, tabs, Y, dx, Iinj, mis)
+    out[:nx] = dx
+    for i in range(nb):
+        out[nx + i] = mis[i].real
+        out[nx + nb + i] = mis[i].imag
+
+
+@njit(cache=True)
+def lu_factor(A, piv):
+    """In-place LU with partial pivoting; returns False if singular."""
+    n = A.shape[0]
+    for k in range(n):
+        p = k
+        amax = abs(A[k, k])
+        for i in range(k + 1, n):
+            if abs(A[i, k]) > amax:
+                amax = abs(A[i, k])
+                p = i
+        piv[k] = p
+        if amax == 0.0:
+            return False
+        if p != k:
+            for j in range(n):
+                tmp = A[k, j]
+                A[k, j] = A[p, j]
+                A[p, j] = tmp
+        inv = 1.0 / A[k, k]
+        for i in range(k + 1, n):
+            A[i, k] *= inv
+            lik = A[i, k]
+            if lik != 0.0:
+                for j in range(k + 1, n):
+                    A[i, j] -= lik * A[k, j]
+    return True
+
+
+@njit(cache=True)
+def lu_solve(LU, piv, b):
+    """Solve in place: b <- A^-1 b."""
+    n = LU.shape[0]
+    for k in range(n):
+        p = piv[k]
+        if p != k:
+            tmp = b[k]
+            b[k] = b[p]
+            b[p] = tmp
+    for i in range(n):
+        acc = b[i]
+        for j in range(i):
+            acc -= LU[i, j] * b[j]
+        b[i] = acc
+    for i in range(n - 1, -1, -1):
+        acc = b[i]
+        for j in range(i + 1, n):
+            acc -= LU[i, j] * b[j]
+        b[i] = acc / LU[i, i]
+
+
+@njit(cache=True)
+def rhs_jacobian(z, nx, w, tabs, Y, J, work):
+    """Forward-difference Jacobian of [f; g] with respect to z (J is n x n)."""
+    n = z.shape[0]
+    nb = Y.shape[0]
+    Vc = np.empty(nb, dtype=np.complex128)
+    dx = np.empty(nx)
+    Iinj = np.empty(nb, dtype=np.complex128)
+    mis = np.empty(nb, dtype=np.complex128)
+    f0 = np.empty(n)
+    dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
+    for j in range(n):
+        zj = z[j]
+        d = 1e-7 * max(1.0, abs(zj))
+        z[j] = zj + d
+        dae_rhs(z, nx, w, tabs, Y, work, Vc, dx, Iinj, mis)
+        z[j] = zj
+        for i in range(n):
+            J[i, j] = (work[i] - f0[i]) / d
+    dae_rhs(z, nx, w, tabs, Y, work, Vc, dx, Iinj, mis)  # leave w consistent with z
+
+
+@njit(cache=True)
+def _iteration_matrix(z, nx, h, w, tabs, Y, J, piv, work):
+    """J <- LU of [[I - h/2 fx, -h/2 fy], [gx, gy]]; h = 0 gives the algebraic-only matrix."""
+    rhs_jacobian(z, nx, w, tabs, Y, J, work)
+    n = z.shape[0]
+    for i in range(nx):
+        for j in range(n):
+            J[i, j] *= -0.5 * h
+        J[i, i] += 1.0
+    if h == 0.0:
+        # algebraic re-solve with states frozen: rows of x become identity
+        for i in range(nx):
+            for j in range(n):
+                J[i, j] = 0.0
+            J[i, i] = 1.0
+    return lu_factor(J, piv)
+
+
+@njit(cache=True)
+def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
+    """Re-solve the network with states frozen (after an event); returns the final max mismatch.
+
+    ``f_out`` receives [f; g] at the solution, i.e. the derivative the next step starts from.
+    """
+    n = z.shape[0]
+    nb = Y.shape[0]
+    work = np.empty(n)
+    Vc = np.empty(nb, dtype=np.complex128)
+    dx = np.empty(nx)
+    Iinj = np.empty(nb, dtype=np.complex128)
+    mis = np.empty(nb, dtype=np.complex128)
+    err = np.inf
+    for it in range(max_iter):
+        dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
+        err = 0.0
+        for i in range(nx, n):
+            err = max(err, abs(f_out[i]))
+        if err < tol:
+            return err
+        if it == 0 or it % 4 == 0:
+            if not _iteration_matrix(z, nx, 0.0, w, tabs, Y, J, piv, work):
+                return np.inf
+        for i in range(nx):
+            work[i] = 0.0
+        for i in range(nx, n):
+            work[i] = -f_out[i]
+        lu_solve(J, piv, work)
+        for i in range(nx, n):
+            z[i] += work[i]
+    dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
+    err = 0.0
+    for i in range(nx, n):
+        err = max(err, abs(f_out[i]))
+    return err
+
+
+@njit(cache=True)
+def integrate(t, t_end, h, z, f0, nx, w, tabs, Y, J, piv, jac_state, clamp_idx, clamp_lo, clamp_hi,
+              tol, max_iter, rec_t, rec_z, rec_w, rec_pos, info):
+    """Advance z from t to t_end with steps of at most h; record every step.
+
+    ``f0`` holds [f; g] at the current point and is updated. ``jac_state`` = [valid (0/1), h used]:
+    the factorised iteration matrix is reused across calls while the step size does not change.
+    Returns the time reached; ``info`` reports status, failure time, worst equation and its residual,
+    and counts of steps, Jacobian builds and Newton iterations.
+    """
+    n = z.shape[0]
+    nb = Y.shape[0]
+    F = np.empty(n)
+    g = np.empty(n)
+    work = np.empty(n)
+    z0 = np.empty(n)
+    Vc = np.empty(nb, dtype=np.complex128)
+    dx = np.empty(nx)
+    Iinj = np.empty(nb, dtype=np.complex128)
+    mis = np.empty(nb, dtype=np.complex128)
+    info[INFO_STATUS] = OK
+    while t < t_end - 1e-12:
+        hs = h
+        if t + hs > t_end - 1e-9 * h:
+            hs = t_end - t
+        if jac_state[0] == 0.0 or abs(hs - jac_state[1]) > 0.25 * jac_state[1]:
+            if not _iteration_matrix(z, nx, hs, w, tabs, Y, J, piv, work):
+                info[INFO_STATUS] = DIVERGED
+                info[INFO_T] = t
+                info[INFO_WORST] = -1
+                info[INFO_RES] = np.inf
+                return t
+            jac_state[0] = 1.0
+            jac_state[1] = hs
+            info[INFO_JAC] += 1
+        z0[:] = z
+        converged = False
+        for attempt in range(2):
+            last = np.inf
+            for it in range(max_iter):
+                dae_rhs(z, nx, w, tabs, Y, g, Vc, dx, Iinj, mis)
+                err = 0.0
+                worst = 0
+                for i in range(n):
+                    if i < nx:
+                        F[i] = z[i] - z0[i] - 0.5 * hs * (g[i] + f0[i])
+                    else:
+                        F[i] = g[i]
+                    a = abs(F[i])
+                    if not a <= err:      # also catches NaN
+                        err = a
+                        worst = i
+                info[INFO_ITER] += 1
+                if err < tol:
+                    converged = True
+                    break
+                if not np.isfinite(err) or (it > 3 and err > 0.5 * last):
+                    break
+                last = err
+                for i in range(n):
+                    work[i] = -F[i]
+                lu_solve(J, piv, work)
+                for i in range(n):
+                    z[i] += work[i]
+            if converged:
+                break
+            # slow or failed: rebuild the iteration matrix at the step start and try once more
+            z[:] = z0
+            if attempt == 0:
+                if not _iteration_matrix(z, nx, hs, w, tabs, Y, J, piv, work):
+                    break
+                jac_state[0] = 1.0
+                jac_state[1] = hs
+                info[INFO_JAC] += 1
+        if not converged:
+            info[INFO_STATUS] = DIVERGED
+            info[INFO_T] = t + hs
+            info[INFO_WORST] = worst
+            info[INFO_RES] = err
+            dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
+            return t
+        for k in range(clamp_idx.shape[0]):
+            i = clamp_idx[k]
+            if z[i] > clamp_hi[k]:
+                z[i] = clamp_hi[k]
+            elif z[i] < clamp_lo[k]:
+                z[i] = clamp_lo[k]
+        f0[:] = g
+        t = t + hs
+        if t_end - t < 1e-9 * h:
+            t = t_end
+        p = rec_pos[0]
+        if p < rec_t.shape[0]:
+            rec_t[p] = t
+            rec_z[p, :] = z
+            rec_w[p, :] = w
+            rec_pos[0] = p + 1
+        info[INFO_STEPS] += 1
+    return t

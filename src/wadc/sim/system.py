@@ -1,0 +1,244 @@
+"""Building a simulatable system from a case: device tables, signal wiring, admittances, initial point.
+
+:func:`build_system` validates every device table, lays out states and signals, solves the power flow
+and initialises every device so that all derivatives vanish at t = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from wadc.case.schema import Case
+from wadc.errors import CaseError, InitializationError
+from wadc.models.base import COL_IN, Instance, ModelType
+from wadc.models.loads import ZIPLOAD
+from wadc.models.registry import TABLES, lookup
+from wadc.network.powerflow import PowerFlowResult, solve_power_flow
+from wadc.network.ybus import Branches, build_branches, shunt_admittance
+from wadc.sim import dae
+
+ROLE_ORDER = ("machine", "pss", "exciter", "governor")
+ROLE_SUFFIX = {"machine": "", "pss": ".pss", "exciter": ".exc", "governor": ".gov"}
+
+
+@dataclass
+class System:
+    """Everything the integrator needs, plus the names that make its vectors readable."""
+
+    case: Case
+    pf: PowerFlowResult
+    instances: list[Instance]
+    by_name: dict[str, Instance]
+    tables: dict[str, tuple[np.ndarray, np.ndarray]]   # table -> (P, I)
+    nx: int
+    nb: int
+    state_names: list[str]
+    signal_names: list[str]
+    input_slots: dict[str, int]          # user-settable signals (references, auxiliary inputs)
+    inactive: np.ndarray                 # states without dynamics (zero time constants)
+    branches: Branches
+    y_network: np.ndarray                # branches + shunts
+    y_devices: np.ndarray                # per-bus admittance of machine Nortons and impedance loads
+    x0: np.ndarray
+    w0: np.ndarray
+    V0: np.ndarray
+    clamps: tuple[np.ndarray, np.ndarray, np.ndarray]
+    bus_ids: list[int] = field(default_factory=list)
+    frequency_hz: float = 60.0
+    base_mva: float = 100.0
+
+    @property
+    def n(self) -> int:
+        return self.nx + 2 * self.nb
+
+    def tabs(self) -> tuple:
+        return tuple(self.tables[name] for name in dae.TABLE_ORDER)
+
+    def ybus(self, extra: np.ndarray | None = None) -> np.ndarray:
+        Y = self.y_network.copy()
+        Y[np.diag_indices_from(Y)] += self.y_devices
+        if extra is not None:
+            Y[np.diag_indices_from(Y)] += extra
+        return Y
+
+    def z0(self) -> np.ndarray:
+        return np.concatenate([self.x0, self.V0.real, self.V0.imag])
+
+    def equation_name(self, i: int) -> str:
+        """Readable name of row i of the DAE (for divergence messages)."""
+        if i < 0:
+            return "the iteration matrix (singular)"
+        if i < self.nx:
+            return f"d/dt {self.state_names[i]}"
+        k = (i - self.nx) % self.nb
+        part = "real" if i - self.nx < self.nb else "imaginary"
+        return f"network current balance ({part} part) at bus {self.bus_ids[k]}"
+
+    def bus_position(self, bus_id: int) -> int:
+        try:
+            return self.bus_ids.index(bus_id)
+        except ValueError:
+            raise KeyError(f"no bus {bus_id} in case {self.case.system.name}") from None
+
+    def rhs(self, z: np.ndarray, w: np.ndarray | None = None, Y: np.ndarray | None = None) -> np.ndarray:
+        """[f; g] at z (w defaults to the initial signals and is updated in place)."""
+        w = self.w0.copy() if w is None else w
+        Y = self.ybus() if Y is None else Y
+        out = np.empty(self.n)
+        nb = self.nb
+        dae.dae_rhs(z, self.nx, w, self.tabs(), Y, out, np.empty(nb, complex), np.empty(self.nx),
+                    np.empty(nb, complex), np.empty(nb, complex))
+        return out
+
+
+def _validate_devices(case: Case) -> tuple[list[tuple[str, str, type[ModelType], dict]], list[str]]:
+    found, problems = [], []
+    for g in case.generator:
+        for role in ROLE_ORDER:
+            table = g.machine if role == "machine" else getattr(g, role)
+            if table is None:
+                continue
+            where = f"generator {g.id}, {role}"
+            cls, p = lookup(role, table, where)
+            if cls is None:
+                problems += p
+                continue
+            values, p = cls.validate(table, where)
+            problems += p
+            found.append((g.id, role, cls, values))
+    for g in case.generator:
+        if g.exciter is not None and g.machine.get("model", "").upper() == "GENCLS":
+            problems.append(f"generator {g.id}, exciter: a GENCLS machine has constant EMF and takes no exciter")
+        if g.pss is not None and g.exciter is None:
+            problems.append(f"generator {g.id}, pss: a PSS needs an exciter to act on")
+    return found, problems
+
+
+def validate_case_devices(case: Case) -> None:
+    """Raise CaseError if any device table is invalid (model names, parameters, combinations)."""
+    _, problems = _validate_devices(case)
+    if problems:
+        raise CaseError(case.source, problems)
+
+
+def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
+    devices, problems = _validate_devices(case)
+    if problems:
+        raise CaseError(case.source, problems)
+    pf = pf or solve_power_flow(case)
+    sbase = case.system.base_mva
+    fn = case.system.frequency_hz
+    bidx = case.bus_index()
+    gens = {g.id: g for g in case.generator}
+
+    instances: list[Instance] = []
+    for gid, role, cls, values in devices:
+        instances.append(Instance(cls, gid + ROLE_SUFFIX[role], values, bus=bidx[gens[gid].bus], owner=gid))
+    for k, ld in enumerate(case.load):
+        g_i = bidx[ld.bus]
+        values = {"P0": ld.p_mw / sbase, "Q0": ld.q_mvar / sbase, "V0": float(abs(pf.V[g_i])),
+                  "pz": ld.p_zip.z, "pi": ld.p_zip.i, "pp": ld.p_zip.p,
+                  "qz": ld.q_zip.z, "qi": ld.q_zip.i, "qp": ld.q_zip.p, "vthr": ld.v_threshold}
+        instances.append(Instance(ZIPLOAD, ld.id or f"load{k + 1}@{ld.bus}", values, bus=g_i, owner=""))
+
+    # states and outputs, instance by instance
+    state_names: list[str] = []
+    signal_names: list[str] = []
+    for inst in instances:
+        inst.state0 = len(state_names)
+        state_names += [f"{inst.name}.{s}" for s in inst.model.states]
+        inst.out0 = len(signal_names)
+        signal_names += [f"{inst.name}.{o}" for o in inst.model.outputs]
+    by_name = {inst.name: inst for inst in instances}
+    role_of = {(inst.owner, inst.model.role): inst for inst in instances if inst.owner}
+
+    # inputs: an output of a sibling device, or a user slot of their own
+    input_slots: dict[str, int] = {}
+    for inst in instances:
+        for inp, src in inst.model.sources(inst.values).items():
+            sib = role_of.get((inst.owner, src[0])) if src else None
+            if sib is not None:
+                inst.inputs[inp] = sib.output(src[1])
+            else:
+                slot = len(signal_names)
+                name = f"{inst.name}.{inp}"
+                signal_names.append(name)
+                input_slots[name] = slot
+                inst.inputs[inp] = slot
+
+    # parameter and index tables
+    rows: dict[str, list] = {t: [] for t in TABLES}
+    idx: dict[str, list] = {t: [] for t in TABLES}
+    members: dict[str, list[Instance]] = {t: [] for t in TABLES}
+    for inst in instances:
+        table = inst.model.table
+        gen = gens.get(inst.owner)
+        ctx = {"SnSb": (gen.mva_base / sbase) if gen else 1.0, "fn": fn}
+        rows[table].append(inst.model.row(inst.values, ctx))
+        idx[table].append([inst.state0, inst.out0, inst.bus] + [inst.inputs[i] for i in inst.model.inputs])
+        members[table].append(inst)
+    tables = {}
+    for t, cls in TABLES.items():
+        ncol = len(cls.columns())
+        nidx = COL_IN + len(cls.inputs)
+        P = np.array(rows[t], dtype=np.float64).reshape(-1, ncol)
+        I = np.array(idx[t], dtype=np.int64).reshape(-1, nidx)
+        tables[t] = (np.ascontiguousarray(P), np.ascontiguousarray(I))
+    for t, insts in members.items():
+        for r, inst in enumerate(insts):
+            inst.row = r  # position in its table
+
+    nb = len(case.bus)
+    nx = len(state_names)
+    branches = build_branches(case)
+    y_network = branches.stamp(nb)
+    y_network[np.diag_indices_from(y_network)] += shunt_admittance(case)
+    y_devices = np.zeros(nb, dtype=complex)
+
+    # initialise in role order so that each device finds what it needs already set
+    x0 = np.zeros(nx)
+    w0 = np.zeros(len(signal_names))
+    inactive: set[int] = set()
+    gen_pos = {g.id: k for k, g in enumerate(case.generator)}
+    order = {"machine": 0, "pss": 1, "exciter": 2, "governor": 3, "load": 4}
+    for inst in sorted(instances, key=lambda i: order[i.model.role]):
+        P = tables[inst.model.table][0]
+        row = P[inst.row]
+        V = complex(pf.V[inst.bus])
+        S = 0j
+        if inst.model.role == "machine":
+            g = gens[inst.owner]
+            k = gen_pos[inst.owner]
+            S = complex(pf.gen_p[k], pf.gen_q[k]) * sbase / g.mva_base
+            y_devices[inst.bus] += inst.model.norton_admittance(row)
+        elif inst.model.role == "load":
+            y_devices[inst.bus] += ZIPLOAD.impedance_admittance(row)
+        try:
+            inactive |= inst.model.initialize(inst, row, x0, w0, V, S)
+        except InitializationError:
+            raise
+        except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
+            raise InitializationError(f"{inst.name} ({inst.model.name}): cannot initialise: {exc}") from None
+
+    clamps = _clamps(instances, tables)
+    return System(case=case, pf=pf, instances=instances, by_name=by_name, tables=tables, nx=nx, nb=nb,
+                  state_names=state_names, signal_names=signal_names, input_slots=input_slots,
+                  inactive=np.array(sorted(inactive), dtype=np.int64), branches=branches,
+                  y_network=y_network, y_devices=y_devices, x0=x0, w0=w0, V0=pf.V.astype(complex),
+                  clamps=clamps, bus_ids=[b.id for b in case.bus], frequency_hz=fn, base_mva=sbase)
+
+
+def _clamps(instances: list[Instance], tables) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """States held within limits by non-windup limiters (clamped after each step)."""
+    idx, lo, hi = [], [], []
+    for inst in instances:
+        limited = getattr(inst.model, "limited_states", {})
+        row = tables[inst.model.table][0][inst.row]
+        for state, (lo_name, hi_name) in limited.items():
+            idx.append(inst.state(state))
+            lo.append(row[inst.model.col(lo_name)])
+            hi.append(row[inst.model.col(hi_name)])
+    return (np.array(idx, dtype=np.int64), np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64))
+
