@@ -27,9 +27,10 @@ class Branches:
     ytt: np.ndarray
     in_service: np.ndarray  # bool
 
-    def stamp(self, nbus: int) -> np.ndarray:
+    def stamp(self, nbus: int, in_service: np.ndarray | None = None) -> np.ndarray:
+        """Admittance matrix of the branches in service (``in_service`` overrides the case's status)."""
         Y = np.zeros((nbus, nbus), dtype=complex)
-        for k in np.flatnonzero(self.in_service):
+        for k in np.flatnonzero(self.in_service if in_service is None else in_service):
             i, j = self.f[k], self.t[k]
             Y[i, i] += self.yff[k]
             Y[i, j] += self.yft[k]

@@ -206,12 +206,13 @@ def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
 
 
 @njit(cache=True)
-def integrate(t, t_end, h, z, f0, nx, w, tabs, Y, J, piv, jac_state, clamp_idx, clamp_lo, clamp_hi,
+def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, clamp_idx, clamp_lo, clamp_hi,
               tol, max_iter, rec_t, rec_z, rec_w, rec_pos, info):
     """Advance z from t to t_end with steps of at most h; record every step.
 
-    ``f0`` holds [f; g] at the current point and is updated. ``jac_state`` = [valid (0/1), h used]:
-    the factorised iteration matrix is reused across calls while the step size does not change.
+    ``f0`` holds [f; g] at the current point and is updated; ``dz_prev`` the last step's increment, for
+    the predictor. ``jac_state`` = [matrix valid (0/1), h it was built for, predictor valid (0/1)]: the
+    factorised iteration matrix and the predictor carry over between calls (events reset both).
     Returns the time reached; ``info`` reports status, failure time, worst equation and its residual,
     and counts of steps, Jacobian builds and Newton iterations.
     """
@@ -241,6 +242,11 @@ def integrate(t, t_end, h, z, f0, nx, w, tabs, Y, J, piv, jac_state, clamp_idx, 
             jac_state[1] = hs
             info[INFO_JAC] += 1
         z0[:] = z
+        full = abs(hs - h) <= 1e-9 * h
+        if jac_state[2] == 1.0 and full:
+            # linear predictor from the previous step: the first residual is O(h^2) instead of O(h)
+            for i in range(n):
+                z[i] += dz_prev[i]
         converged = False
         for attempt in range(2):
             last = np.inf
@@ -267,8 +273,14 @@ def integrate(t, t_end, h, z, f0, nx, w, tabs, Y, J, piv, jac_state, clamp_idx, 
                 for i in range(n):
                     work[i] = -F[i]
                 lu_solve(J, piv, work)
+                step = 0.0
                 for i in range(n):
                     z[i] += work[i]
+                    step = max(step, abs(work[i]))
+                if step < tol:
+                    # converged on the increment; g (hence w and f0) lags z by less than tol
+                    converged = True
+                    break
             if converged:
                 break
             # slow or failed: rebuild the iteration matrix at the step start and try once more
@@ -293,6 +305,11 @@ def integrate(t, t_end, h, z, f0, nx, w, tabs, Y, J, piv, jac_state, clamp_idx, 
             elif z[i] < clamp_lo[k]:
                 z[i] = clamp_lo[k]
         f0[:] = g
+        for i in range(n):
+            dz_prev[i] = z[i] - z0[i]
+        jac_state[2] = 1.0 if full else 0.0
+        if it > 2:
+            jac_state[0] = 0.0   # slow convergence: refresh the iteration matrix for the next step
         t = t + hs
         if t_end - t < 1e-9 * h:
             t = t_end

@@ -39,7 +39,7 @@ class System:
     input_slots: dict[str, int]          # user-settable signals (references, auxiliary inputs)
     inactive: np.ndarray                 # states without dynamics (zero time constants)
     branches: Branches
-    y_network: np.ndarray                # branches + shunts
+    y_shunt: np.ndarray                  # per-bus admittance of fixed shunts
     y_devices: np.ndarray                # per-bus admittance of machine Nortons and impedance loads
     x0: np.ndarray
     w0: np.ndarray
@@ -56,9 +56,11 @@ class System:
     def tabs(self) -> tuple:
         return tuple(self.tables[name] for name in dae.TABLE_ORDER)
 
-    def ybus(self, extra: np.ndarray | None = None) -> np.ndarray:
-        Y = self.y_network.copy()
-        Y[np.diag_indices_from(Y)] += self.y_devices
+    def ybus(self, branch_on: np.ndarray | None = None, extra: np.ndarray | None = None) -> np.ndarray:
+        """Admittance matrix of the dynamic network: branches, shunts, machine Nortons, impedance loads,
+        and ``extra`` per-bus admittances (faults)."""
+        Y = self.branches.stamp(self.nb, branch_on)
+        Y[np.diag_indices_from(Y)] += self.y_shunt + self.y_devices
         if extra is not None:
             Y[np.diag_indices_from(Y)] += extra
         return Y
@@ -193,8 +195,7 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
     nb = len(case.bus)
     nx = len(state_names)
     branches = build_branches(case)
-    y_network = branches.stamp(nb)
-    y_network[np.diag_indices_from(y_network)] += shunt_admittance(case)
+    y_shunt = shunt_admittance(case)
     y_devices = np.zeros(nb, dtype=complex)
 
     # initialise in role order so that each device finds what it needs already set
@@ -226,7 +227,7 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
     return System(case=case, pf=pf, instances=instances, by_name=by_name, tables=tables, nx=nx, nb=nb,
                   state_names=state_names, signal_names=signal_names, input_slots=input_slots,
                   inactive=np.array(sorted(inactive), dtype=np.int64), branches=branches,
-                  y_network=y_network, y_devices=y_devices, x0=x0, w0=w0, V0=pf.V.astype(complex),
+                  y_shunt=y_shunt, y_devices=y_devices, x0=x0, w0=w0, V0=pf.V.astype(complex),
                   clamps=clamps, bus_ids=[b.id for b in case.bus], frequency_hz=fn, base_mva=sbase)
 
 

@@ -1,0 +1,97 @@
+"""Simulation results as named time series, saved as a file pandas opens (Parquet or CSV).
+
+Columns: every state (``G1.omega``), every signal (``G1.Pe`` pu machine base, ``G1.exc.efd``), bus voltage
+magnitude and angle (``bus7.v`` pu, ``bus7.angle_deg``), and the from-end flow of every branch
+(``L7-8a.p_mw``, ``L7-8a.q_mvar``). Time is the index, ``t`` in seconds; at an event time two rows
+share the time (before and after the event).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def atomic_write(path: str | Path, write) -> Path:
+    """Write through a temporary file in the same folder and rename it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+class Results:
+    def __init__(self, system, t: np.ndarray, Z: np.ndarray, W: np.ndarray, events: list[tuple[float, str]]):
+        self.system = system
+        self.t = t
+        self.Z = Z
+        self.W = W
+        self.events = events
+        self._df = None
+
+    def __len__(self) -> int:
+        return self.t.size
+
+    @property
+    def V(self) -> np.ndarray:
+        """Complex bus voltages, shape (time, bus)."""
+        nx, nb = self.system.nx, self.system.nb
+        return self.Z[:, nx:nx + nb] + 1j * self.Z[:, nx + nb:nx + 2 * nb]
+
+    def state(self, name: str) -> np.ndarray:
+        return self.Z[:, self.system.state_names.index(name)]
+
+    def signal(self, name: str) -> np.ndarray:
+        return self.W[:, self.system.signal_names.index(name)]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        s = self.system
+        if name in s.signal_names:
+            return self.signal(name)
+        if name in s.state_names:
+            return self.state(name)
+        return self.to_pandas()[name].to_numpy()
+
+    def to_pandas(self):
+        import pandas as pd
+        if self._df is not None:
+            return self._df
+        s = self.system
+        cols: dict[str, np.ndarray] = {}
+        for j, name in enumerate(s.state_names):
+            cols[name] = self.Z[:, j]
+        for j, name in enumerate(s.signal_names):
+            if name not in cols:
+                cols[name] = self.W[:, j]
+        V = self.V
+        for k, bus in enumerate(s.bus_ids):
+            cols[f"bus{bus}.v"] = np.abs(V[:, k])
+            cols[f"bus{bus}.angle_deg"] = np.rad2deg(np.angle(V[:, k]))
+        br = s.branches
+        sf, _ = br.flows(V)
+        for k, name in enumerate(br.names):
+            cols[f"{name}.p_mw"] = sf[:, k].real * s.base_mva
+            cols[f"{name}.q_mvar"] = sf[:, k].imag * s.base_mva
+        self._df = pd.DataFrame(cols, index=pd.Index(self.t, name="t"))
+        return self._df
+
+    def save(self, path: str | Path) -> Path:
+        """Save as Parquet (.parquet) or CSV (.csv), atomically."""
+        path = Path(path)
+        df = self.to_pandas().reset_index()
+        if path.suffix == ".parquet":
+            return atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))
+        if path.suffix == ".csv":
+            return atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
+        raise ValueError(f"cannot save results as '{path.suffix}': use .parquet or .csv")

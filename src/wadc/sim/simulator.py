@@ -1,0 +1,227 @@
+"""Time-domain simulation: events at exact times, a stepping interface, and recorded results.
+
+    sim = Simulator(system, step=0.005)
+    sim.add(BusFault(bus=8, t_on=1.0, t_off=1.1))
+    res = sim.run(20.0)                  # or, for control in the loop:
+    while sim.t < 20.0:
+        sim.advance(sim.t + 0.02)
+        sim.set("G1.exc.vaux", controller(sim.get("G1.omega")))
+
+Default step: 5 ms (0.3 cycle at 60 Hz, a quarter cycle at 50 Hz). The trapezoidal rule's phase error
+on a mode of frequency f is about (2 pi f h)^2 / 12: 1e-4 relative for the 1.1 Hz local modes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from wadc.errors import SimulationDiverged
+from wadc.sim import dae
+from wadc.sim.events import Event
+from wadc.sim.results import Results
+from wadc.sim.system import System
+
+
+class Simulator:
+    def __init__(self, system: System, step: float = 0.005, tol: float = 1e-8, max_iter: int = 12,
+                 record: bool = True):
+        if not (math.isfinite(step) and step > 0):
+            raise ValueError(f"step must be a positive time in seconds, got {step}")
+        self.system = system
+        self.h = float(step)
+        self.tol = tol
+        self.max_iter = max_iter
+        self.record = record
+        self.t = 0.0
+        self.z = system.z0()
+        self.w = system.w0.copy()
+        self.tabs = system.tabs()
+        self._branch_on = system.branches.in_service.copy()
+        self._extra_shunt = np.zeros(system.nb, dtype=complex)
+        self.Y = system.ybus()
+        n = system.n
+        self.f0 = np.empty(n)
+        self._J = np.empty((n, n))
+        self._piv = np.zeros(n, dtype=np.int64)
+        self._jac = np.zeros(3)       # [iteration matrix valid, its step size, predictor valid]
+        self._dz = np.zeros(n)
+        self._info = np.zeros(7)
+        self.stats = {"steps": 0, "jacobians": 0, "iterations": 0}
+        self._actions: list[tuple[float, str, callable]] = []
+        self.log: list[tuple[float, str]] = []
+        cidx, clo, chi = system.clamps
+        self._clamp = (cidx, clo, chi)
+        self._rec_t = np.empty(0)
+        self._rec_z = np.empty((0, n))
+        self._rec_w = np.empty((0, self.w.size))
+        self._rec_pos = np.zeros(1, dtype=np.int64)
+        self._name_cache: dict[str, tuple[str, int]] = {}
+        self._resolve(record_point=True)
+
+    # ---- events ------------------------------------------------------------------------------------
+    def add(self, *events: Event) -> "Simulator":
+        for ev in events:
+            for t, label, fn in ev.actions(self):
+                if t < self.t - 1e-12:
+                    raise ValueError(f"event '{label}' at t = {t} s is in the past (now {self.t} s)")
+                self._actions.append((t, label, fn))
+        self._actions.sort(key=lambda a: a[0])
+        return self
+
+    def add_shunt(self, bus_pos: int, y: complex) -> None:
+        self._extra_shunt[bus_pos] += y
+        self._rebuild_y()
+
+    def set_branch(self, k: int, on: bool) -> None:
+        self._branch_on[k] = on
+        self._rebuild_y()
+
+    def _rebuild_y(self) -> None:
+        self.Y = self.system.ybus(branch_on=self._branch_on, extra=self._extra_shunt)
+        self._invalidate()
+
+    def parameter_cell(self, device: str, param: str) -> tuple[np.ndarray, int, int]:
+        inst = self.system.by_name.get(device)
+        if inst is None:
+            raise KeyError(f"no device '{device}'; devices: {', '.join(self.system.by_name)}")
+        try:
+            col = inst.model.col(param)
+        except ValueError:
+            raise KeyError(f"device '{device}' ({inst.model.name}) has no parameter '{param}'; "
+                           f"parameters: {', '.join(inst.model.columns())}") from None
+        return self.system.tables[inst.model.table][0], inst.row, col
+
+    def set_parameter(self, device: str, param: str, value: float) -> None:
+        P, r, c = self.parameter_cell(device, param)
+        P[r, c] = value
+        self._invalidate()
+
+    def _invalidate(self) -> None:
+        self._jac[0] = 0.0
+        self._jac[2] = 0.0
+
+    # ---- reading and setting ------------------------------------------------------------------------
+    def input_slot(self, name: str) -> int:
+        slot = self.system.input_slots.get(name)
+        if slot is None:
+            raise KeyError(f"'{name}' is not a settable input; inputs: {', '.join(self.system.input_slots)}")
+        return slot
+
+    def set(self, name: str, value: float) -> None:
+        """Set an input (reference or auxiliary signal); takes effect from the current time on."""
+        slot = self.system.input_slots.get(name)
+        if slot is None:
+            self.input_slot(name)
+        self.w[slot] = value
+
+    def _locate(self, name: str) -> tuple[str, int]:
+        hit = self._name_cache.get(name)
+        if hit is not None:
+            return hit
+        s = self.system
+        if name in s.signal_names:
+            hit = ("w", s.signal_names.index(name))
+        elif name in s.state_names:
+            hit = ("z", s.state_names.index(name))
+        elif name.startswith("bus") and name.endswith((".v", ".angle")):
+            ident, kind = name[3:].split(".", 1)
+            hit = ("bus_" + kind, s.bus_position(int(ident)))
+        else:
+            raise KeyError(f"unknown variable '{name}': use a state, a signal, bus<ID>.v or bus<ID>.angle")
+        self._name_cache[name] = hit
+        return hit
+
+    def get(self, name: str) -> float:
+        """Current value of a state, signal or bus quantity (bus<ID>.v pu, bus<ID>.angle rad)."""
+        kind, i = self._locate(name)
+        if kind == "w":
+            return float(self.w[i])
+        if kind == "z":
+            return float(self.z[i])
+        nx, nb = self.system.nx, self.system.nb
+        vr, vi = self.z[nx + i], self.z[nx + nb + i]
+        return math.hypot(vr, vi) if kind == "bus_v" else math.atan2(vi, vr)
+
+    # ---- stepping -----------------------------------------------------------------------------------
+    def _ensure_capacity(self, extra: int) -> None:
+        need = self._rec_pos[0] + extra
+        if need > self._rec_t.size:
+            cap = max(need, 2 * self._rec_t.size, 256)
+            for attr in ("_rec_t", "_rec_z", "_rec_w"):
+                old = getattr(self, attr)
+                new = np.empty((cap,) + old.shape[1:])
+                new[:old.shape[0]] = old
+                setattr(self, attr, new)
+
+    def _record_now(self) -> None:
+        if not self.record:
+            return
+        self._ensure_capacity(1)
+        p = self._rec_pos[0]
+        self._rec_t[p] = self.t
+        self._rec_z[p] = self.z
+        self._rec_w[p] = self.w
+        self._rec_pos[0] = p + 1
+
+    def _resolve(self, record_point: bool) -> None:
+        err = dae.solve_algebraic(self.z, self.system.nx, self.w, self.tabs, self.Y, self._J, self._piv,
+                                  self.f0, 1e-10, 30)
+        self._invalidate()
+        if not err < 1e-6:
+            self._diverged(self.t, int(np.argmax(np.abs(self.f0[self.system.nx:]))) + self.system.nx, err)
+        if record_point:
+            self._record_now()
+
+    def _integrate(self, t_end: float) -> None:
+        if t_end <= self.t + 1e-12:
+            return
+        nsteps = int(math.ceil((t_end - self.t) / self.h - 1e-9)) + 1
+        if self.record:
+            self._ensure_capacity(nsteps)
+            rec_t, rec_z, rec_w = self._rec_t, self._rec_z, self._rec_w
+        else:
+            rec_t, rec_z, rec_w = _EMPTY_T, _EMPTY_Z, _EMPTY_Z
+        info = self._info
+        info[:] = 0.0
+        cidx, clo, chi = self._clamp
+        self.t = dae.integrate(self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w, self.tabs, self.Y,
+                               self._J, self._piv, self._jac, cidx, clo, chi, self.tol, self.max_iter,
+                               rec_t, rec_z, rec_w, self._rec_pos if self.record else _NO_POS, info)
+        self.stats["steps"] += int(info[dae.INFO_STEPS])
+        self.stats["jacobians"] += int(info[dae.INFO_JAC])
+        self.stats["iterations"] += int(info[dae.INFO_ITER])
+        if info[dae.INFO_STATUS] != dae.OK:
+            self._diverged(info[dae.INFO_T], int(info[dae.INFO_WORST]), info[dae.INFO_RES])
+
+    def _diverged(self, t: float, worst: int, residual: float) -> None:
+        eq = self.system.equation_name(worst)
+        raise SimulationDiverged(float(t), eq, float(residual), results=self.results())
+
+    def advance(self, t_target: float) -> None:
+        """Integrate to t_target, applying every event due on the way at its exact time."""
+        while self._actions and self._actions[0][0] <= t_target + 1e-12:
+            t_ev = self._actions[0][0]
+            self._integrate(t_ev)
+            self.t = max(self.t, t_ev)
+            while self._actions and self._actions[0][0] <= self.t + 1e-12:
+                _, label, fn = self._actions.pop(0)
+                fn(self)
+                self.log.append((self.t, label))
+            self._resolve(record_point=True)
+        self._integrate(t_target)
+
+    def run(self, t_end: float) -> Results:
+        self.advance(t_end)
+        return self.results()
+
+    def results(self) -> Results:
+        n = int(self._rec_pos[0])
+        return Results(self.system, self._rec_t[:n].copy(), self._rec_z[:n].copy(), self._rec_w[:n].copy(),
+                       list(self.log))
+
+
+_EMPTY_T = np.empty(0)
+_EMPTY_Z = np.empty((0, 0))
+_NO_POS = np.zeros(1, dtype=np.int64)
