@@ -15,7 +15,7 @@ fields are checked by the model itself (:mod:`wadc.models`), which owns its equa
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -128,6 +128,58 @@ class Variant(_Strict):
     load_q_zip: Zip | None = None
 
 
+class BusFaultEvent(_Strict):
+    type: Literal["bus_fault"]
+    bus: int
+    t_on: float = Field(ge=0)
+    t_off: float | None = Field(None, ge=0)
+    r: float = Field(0.0, ge=0, description="fault resistance, pu system base")
+    x: float = Field(1e-5, ge=0, description="fault reactance, pu system base")
+
+
+class BranchTripEvent(_Strict):
+    type: Literal["branch_trip"]
+    branch: str
+    t: float = Field(ge=0)
+    t_reclose: float | None = Field(None, ge=0)
+
+
+class InputStepEvent(_Strict):
+    type: Literal["input_step"]
+    name: str = Field(description="settable input, e.g. 'G2.exc.vref'")
+    value: float
+    t: float = Field(ge=0)
+    relative: bool = False
+
+
+class InputPulseEvent(_Strict):
+    type: Literal["input_pulse"]
+    name: str
+    value: float = Field(description="added to the input for the duration")
+    t: float = Field(ge=0)
+    duration: float = Field(gt=0)
+
+
+class ParameterChangeEvent(_Strict):
+    type: Literal["parameter_change"]
+    device: str = Field(description="device name, e.g. 'G1.exc'")
+    param: str
+    value: float
+    t: float = Field(ge=0)
+
+
+EventSpec = Annotated[BusFaultEvent | BranchTripEvent | InputStepEvent | InputPulseEvent | ParameterChangeEvent,
+                      Field(discriminator="type")]
+
+
+class Scenario(_Strict):
+    """A named disturbance sequence, e.g. ``wadc simulate kundur-textbook --scenario fault-bus8``."""
+
+    description: str = ""
+    t_end: float = Field(20.0, gt=0, description="default simulated time, s")
+    events: list[EventSpec] = Field(default_factory=list)
+
+
 class Case(_Strict):
     system: System = Field(default_factory=System)
     bus: list[Bus]
@@ -137,6 +189,7 @@ class Case(_Strict):
     load: list[Load] = Field(default_factory=list)
     generator: list[Generator] = Field(default_factory=list)
     variants: dict[str, Variant] = Field(default_factory=dict)
+    scenarios: dict[str, Scenario] = Field(default_factory=dict)
 
     # not part of the file: where it came from, for error messages
     source: str = Field("<memory>", exclude=True)

@@ -252,13 +252,20 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             last = np.inf
             for it in range(max_iter):
                 dae_rhs(z, nx, w, tabs, Y, g, Vc, dx, Iinj, mis)
-                err = 0.0
-                worst = 0
                 for i in range(n):
                     if i < nx:
                         F[i] = z[i] - z0[i] - 0.5 * hs * (g[i] + f0[i])
                     else:
                         F[i] = g[i]
+                # a state at its limit whose kernel holds it there (derivative not pointing back
+                # inside) obeys x = limit instead of the trapezoidal rule: it reached the limit in this step
+                for k in range(clamp_idx.shape[0]):
+                    i = clamp_idx[k]
+                    if (z[i] >= clamp_hi[k] and g[i] >= 0.0) or (z[i] <= clamp_lo[k] and g[i] <= 0.0):
+                        F[i] = 0.0
+                err = 0.0
+                worst = 0
+                for i in range(n):
                     a = abs(F[i])
                     if not a <= err:      # also catches NaN
                         err = a
@@ -277,6 +284,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
                 for i in range(n):
                     z[i] += work[i]
                     step = max(step, abs(work[i]))
+                for k in range(clamp_idx.shape[0]):
+                    i = clamp_idx[k]
+                    if z[i] > clamp_hi[k]:
+                        z[i] = clamp_hi[k]
+                    elif z[i] < clamp_lo[k]:
+                        z[i] = clamp_lo[k]
                 if step < tol:
                     # converged on the increment; g (hence w and f0) lags z by less than tol
                     converged = True
@@ -298,12 +311,6 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             info[INFO_RES] = err
             dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
             return t
-        for k in range(clamp_idx.shape[0]):
-            i = clamp_idx[k]
-            if z[i] > clamp_hi[k]:
-                z[i] = clamp_hi[k]
-            elif z[i] < clamp_lo[k]:
-                z[i] = clamp_lo[k]
         f0[:] = g
         for i in range(n):
             dz_prev[i] = z[i] - z0[i]

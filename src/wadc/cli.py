@@ -1,0 +1,184 @@
+"""The ``wadc`` command line.
+
+Every error a user can cause (a bad case, a diverging run, an unknown name) is printed as one clear
+message and exits with status 2; tracebacks are for bugs.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from wadc.errors import SimulationDiverged, WadcError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="wadc: wide-area damping control of wind-integrated power grids.")
+err_console = Console(stderr=True)
+console = Console()
+
+
+def _friendly(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except SimulationDiverged as exc:
+            err_console.print(f"[bold red]error:[/] {exc}")
+            raise typer.Exit(2) from None
+        except WadcError as exc:
+            err_console.print(f"[bold red]error:[/] {exc}")
+            raise typer.Exit(2) from None
+        except KeyError as exc:
+            err_console.print(f"[bold red]error:[/] {exc.args[0] if exc.args else exc}")
+            raise typer.Exit(2) from None
+    return wrapper
+
+
+def _load(case: str, variant: Optional[str]):
+    from wadc.case.loader import load_case
+    from wadc.sim.system import validate_case_devices
+    c = load_case(case, variant=variant)
+    validate_case_devices(c)
+    return c
+
+
+@app.command()
+@_friendly
+def cases() -> None:
+    """List the bundled cases with their variants and scenarios."""
+    from wadc.case.loader import bundled_cases, load_case
+    for name in bundled_cases():
+        c = load_case(name)
+        console.print(f"[bold]{name}[/]: {c.system.description}")
+        for v, spec in c.variants.items():
+            console.print(f"  variant  [cyan]{v}[/]: {spec.description}")
+        for s, spec in c.scenarios.items():
+            console.print(f"  scenario [green]{s}[/]: {spec.description}")
+
+
+@app.command()
+@_friendly
+def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
+       variant: Optional[str] = typer.Option(None, help="variant(s), e.g. st1a-pss or st1a-pss+governors"),
+       as_json: bool = typer.Option(False, "--json", help="print JSON only")) -> None:
+    """Solve the power flow and print bus voltages and generator outputs."""
+    from wadc.network.powerflow import solve_power_flow
+    c = _load(case, variant)
+    res = solve_power_flow(c)
+    buses = [{"bus": b, "v_pu": float(v), "angle_deg": float(a)} for b, v, a in zip(res.bus_ids, res.vm, res.va_deg)]
+    gens = [{"id": g.id, "p_mw": float(p * res.base_mva), "q_mvar": float(q * res.base_mva)}
+            for g, p, q in zip(c.generator, res.gen_p, res.gen_q)]
+    if as_json:
+        print(json.dumps({"buses": buses, "generators": gens, "iterations": res.iterations}))
+        return
+    t = Table(title=f"power flow: {c.system.name} ({res.iterations} iterations)")
+    for col in ("bus", "V (pu)", "angle (deg)"):
+        t.add_column(col, justify="right")
+    for b in buses:
+        t.add_row(str(b["bus"]), f"{b['v_pu']:.4f}", f"{b['angle_deg']:.2f}")
+    console.print(t)
+    g = Table(title="generators")
+    for col in ("id", "P (MW)", "Q (Mvar)"):
+        g.add_column(col, justify="right")
+    for x in gens:
+        g.add_row(x["id"], f"{x['p_mw']:.1f}", f"{x['q_mvar']:.1f}")
+    console.print(g)
+
+
+@app.command()
+@_friendly
+def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
+        variant: Optional[str] = typer.Option(None, help="variant(s), e.g. st1a-pss"),
+        as_json: bool = typer.Option(False, "--json", help="print JSON only"),
+        fmax: float = typer.Option(5.0, help="list oscillatory modes up to this frequency, Hz"),
+        n_dominant: int = typer.Option(5, help="dominant states listed per mode")) -> None:
+    """Eigenvalues of the linearised system: frequency, damping ratio, dominant states (participation)."""
+    from wadc.analysis.linear import linearize
+    from wadc.sim.system import build_system
+    c = _load(case, variant)
+    lm = linearize(build_system(c))
+    modes = [m for m in lm.modes() if m.eigenvalue.imag > 1e-6 and m.frequency_hz <= fmax]
+    if as_json:
+        print(json.dumps({"case": c.system.name, "variant": variant, "n_states": len(lm.states),
+                          "modes": [m.to_dict(n_dominant) for m in modes]}))
+        return
+    t = Table(title=f"oscillatory modes: {c.system.name}" + (f" [{variant}]" if variant else ""))
+    for col in ("real", "imag", "f (Hz)", "zeta", "dominant states"):
+        t.add_column(col, justify="right" if col != "dominant states" else "left")
+    for m in modes:
+        dom = ", ".join(f"{k} {v:.2f}" for k, v in m.dominant(3))
+        t.add_row(f"{m.eigenvalue.real:.4f}", f"{m.eigenvalue.imag:.4f}", f"{m.frequency_hz:.3f}",
+                  f"{m.damping_ratio:.4f}", dom)
+    console.print(t)
+
+
+@app.command()
+@_friendly
+def simulate(case: str = typer.Argument(..., help="bundled case name or case file"),
+             variant: Optional[str] = typer.Option(None, help="variant(s), e.g. st1a-pss"),
+             scenario: Optional[str] = typer.Option(None, help="named scenario of the case"),
+             t_end: Optional[float] = typer.Option(None, help="simulated time, s (default: the scenario's)"),
+             step: float = typer.Option(0.005, help="integration step, s"),
+             out: Optional[Path] = typer.Option(None, help="save the time series (.parquet or .csv)"),
+             quiet: bool = typer.Option(False, help="no progress display")) -> None:
+    """Run a time-domain simulation and save its time series."""
+    from wadc.sim.scenario import add_scenario, run_with_progress
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+    c = _load(case, variant)
+    system = build_system(c)
+    sim = Simulator(system, step=step)
+    horizon = 10.0
+    if scenario:
+        horizon = add_scenario(sim, c, scenario).t_end
+    horizon = t_end if t_end is not None else horizon
+    if not horizon > 0:
+        raise WadcError(f"--t-end must be > 0 s, got {horizon}")
+    try:
+        if quiet or not sys.stderr.isatty():
+            res = run_with_progress(sim, horizon)
+        else:
+            with Progress(TextColumn("[bold]simulating"), BarColumn(), TextColumn("{task.completed:.2f}/{task.total:.2f} s"),
+                          TimeElapsedColumn(), console=err_console, transient=True) as prog:
+                task = prog.add_task("sim", total=horizon)
+                res = run_with_progress(sim, horizon, lambda t: prog.update(task, completed=t))
+    except SimulationDiverged as exc:
+        if out is not None and exc.results is not None and len(exc.results):
+            exc.results.save(out)
+            err_console.print(f"results up to t = {exc.results.t[-1]:.4f} s saved to {out}")
+        raise
+    err_console.print(f"simulated {horizon:g} s in {sim.stats['steps']} steps "
+                      f"({sim.stats['iterations']} Newton iterations, {sim.stats['jacobians']} Jacobians)")
+    for t, label in sim.log:
+        err_console.print(f"  t = {t:.4f} s: {label}")
+    if out is not None:
+        res.save(out)
+        err_console.print(f"saved {len(res)} rows x {res.to_pandas().shape[1]} columns to {out}")
+
+
+@app.command("import-andes")
+@_friendly
+def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx, json, raw+dyr)"),
+                 out: Path = typer.Option(..., help="wadc case file to write (.toml or .json)"),
+                 dyr: Optional[Path] = typer.Option(None, help="PSS/E dyr file to go with a raw file")) -> None:
+    """Convert a case through ANDES's own parser (needs the 'andes' extra)."""
+    from wadc.io.andes_import import import_andes as do_import, write_case
+    raw = do_import(path, dyr=dyr)
+    write_case(raw, out)
+    err_console.print(f"wrote {out}: {len(raw['bus'])} buses, {len(raw['generator'])} generators")
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

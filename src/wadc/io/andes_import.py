@@ -1,0 +1,234 @@
+"""Import any case ANDES reads (its xlsx/json, PSS/E raw+dyr) through ANDES's own parser.
+
+ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported ANDES models map as
+
+    Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
+    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEST, TGOV1;
+    Toggle (of a Line) and Fault become the scenario ``andes-events``.
+
+Any other model present in the case is an error naming it. Machine and control parameters are taken
+as entered (machine base); network values in per unit on the system base.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from wadc.errors import CaseError, WadcError
+
+SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEST", "TGOV1",
+             "Toggle", "Fault", "Area", "Zone"}
+
+
+def _andes():
+    try:
+        import andes  # noqa: F401
+    except ImportError:
+        raise WadcError("the ANDES importer needs ANDES: pip install 'wadc[andes]'") from None
+    import andes
+    andes.config_logger(stream_level=40)
+    return andes
+
+
+def load_andes_system(path: str | Path, dyr: str | Path | None = None):
+    andes = _andes()
+    path = str(path)
+    if not Path(path).exists():
+        raise CaseError(path, ["file not found"])
+    kwargs: dict[str, Any] = {"no_output": True, "default_config": True}
+    if dyr is not None:
+        kwargs["addfile"] = str(dyr)
+    ss = andes.load(path, setup=True, **kwargs)
+    if ss is None:
+        raise CaseError(path, ["ANDES could not parse this file"])
+    return ss
+
+
+def _rows(model, vin: bool = True) -> list[dict[str, Any]]:
+    if model.n == 0:
+        return []
+    return model.as_df(vin=vin).to_dict(orient="records")
+
+
+def _num(v, default=0.0) -> float:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return default
+    return float(v)
+
+
+def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, Any]:
+    """Return a wadc case (plain data, validated) built from an ANDES-readable case."""
+    ss = load_andes_system(path, dyr)
+    source = str(path)
+    problems = []
+    for name, model in ss.models.items():
+        if model.n > 0 and name not in SUPPORTED:
+            problems.append(f"ANDES model {name} ({model.n} device{'s' if model.n > 1 else ''}) is not supported "
+                            f"by the importer")
+    if problems:
+        raise CaseError(source, problems)
+
+    sbase = float(ss.config.mva)
+    freq = float(ss.config.freq)
+    # ANDES bus idx may be strings; wadc needs integers
+    bus_rows = _rows(ss.Bus)
+    ids: dict[Any, int] = {}
+    for k, b in enumerate(bus_rows):
+        idx = b["idx"]
+        ids[idx] = int(idx) if isinstance(idx, (int, float)) and float(idx).is_integer() else k + 1
+    if len(set(ids.values())) != len(ids):
+        ids = {b["idx"]: k + 1 for k, b in enumerate(bus_rows)}
+
+    raw: dict[str, Any] = {
+        "system": {"name": Path(source).stem, "base_mva": sbase, "frequency_hz": freq,
+                   "description": f"imported from {Path(source).name} through ANDES {__import__('andes').__version__}"},
+        "bus": [], "line": [], "transformer": [], "shunt": [], "load": [], "generator": [], "scenarios": {},
+    }
+    for b in bus_rows:
+        if _num(b["u"], 1.0) != 1.0:
+            problems.append(f"Bus {b['idx']}: out-of-service buses are not supported")
+        raw["bus"].append({"id": ids[b["idx"]], "name": str(b["name"]), "base_kv": _num(b["Vn"]),
+                           "v0": _num(b["v0"], 1.0), "angle0_deg": math.degrees(_num(b["a0"])),
+                           **({"area": int(b["area"])} if b.get("area") not in (None, "None") and
+                              str(b.get("area")).isdigit() else {})})
+
+    # network values on the system base: use the converted values (vin=False)
+    for ln_in, ln in zip(_rows(ss.Line), _rows(ss.Line, vin=False)):
+        label = f"Line {ln['idx']}"
+        for extra in ("g", "b1", "g1", "b2", "g2"):
+            if abs(_num(ln[extra])) > 0:
+                problems.append(f"{label}, field '{extra}': per-end shunts and conductance are not supported")
+        is_xf = (ln_in["Vn1"] != ln_in["Vn2"]) or abs(_num(ln["tap"], 1.0) - 1.0) > 1e-12 \
+            or abs(_num(ln["phi"])) > 1e-12 or _num(ln_in.get("trans")) == 1.0
+        common = {"id": str(ln["idx"]), "from": ids[ln["bus1"]], "to": ids[ln["bus2"]], "r": _num(ln["r"]),
+                  "x": _num(ln["x"]), "in_service": _num(ln["u"], 1.0) == 1.0}
+        if is_xf:
+            if abs(_num(ln["b"])) > 0:
+                problems.append(f"{label}: a transformer with line charging b is not supported")
+            raw["transformer"].append({**common, "ratio": _num(ln["tap"], 1.0),
+                                       "phase_deg": math.degrees(_num(ln["phi"]))})
+        else:
+            raw["line"].append({**common, "b": _num(ln["b"])})
+
+    for sh in _rows(ss.Shunt, vin=False):
+        raw["shunt"].append({"id": str(sh["idx"]), "bus": ids[sh["bus"]], "g_mw": _num(sh["g"]) * sbase,
+                             "b_mvar": _num(sh["b"]) * sbase})
+
+    cfg = ss.PQ.config
+    if int(cfg.pq2z) == 1:
+        pzip = {"z": float(cfg.p2z), "i": float(cfg.p2i), "p": float(cfg.p2p)}
+        qzip = {"z": float(cfg.q2z), "i": float(cfg.q2i), "p": float(cfg.q2q)}
+    else:
+        pzip = {"z": 0.0, "i": 0.0, "p": 1.0}
+        qzip = {"z": 0.0, "i": 0.0, "p": 1.0}
+    for ld in _rows(ss.PQ, vin=False):
+        raw["load"].append({"id": str(ld["idx"]), "bus": ids[ld["bus"]], "p_mw": _num(ld["p0"]) * sbase,
+                            "q_mvar": _num(ld["q0"]) * sbase, "p_zip": pzip, "q_zip": qzip})
+
+    statics: dict[Any, dict[str, Any]] = {}
+    for kind in ("PV", "Slack"):
+        for g in _rows(getattr(ss, kind), vin=False):
+            statics[g["idx"]] = {"kind": kind, **g}
+
+    machines = {}
+    for mname in ("GENROU", "GENCLS"):
+        for m in _rows(getattr(ss, mname)):
+            machines[m["idx"]] = (mname, m)
+    exciters = {e["syn"]: ("EXDC2", e) for e in _rows(ss.EXDC2)}
+    govs = {g["syn"]: ("TGOV1", g) for g in _rows(ss.TGOV1)}
+    pss_by_avr = {p["avr"]: ("IEEEST", p) for p in _rows(ss.IEEEST)}
+
+    used_static = set()
+    for midx, (mname, m) in machines.items():
+        label = f"{mname} {midx}"
+        st = statics.get(m["gen"])
+        if st is None:
+            problems.append(f"{label}: its static generator {m['gen']} is missing")
+            continue
+        if st["idx"] in used_static:
+            problems.append(f"{label}: several machines on static generator {m['gen']} are not supported")
+        used_static.add(st["idx"])
+        if abs(_num(m.get("gammap"), 1.0) - 1.0) > 1e-12 or abs(_num(m.get("gammaq"), 1.0) - 1.0) > 1e-12:
+            problems.append(f"{label}: gammap/gammaq other than 1 are not supported")
+        if _num(m.get("kp")) != 0 or _num(m.get("kw")) != 0:
+            problems.append(f"{label}: kp/kw feedback terms are not supported")
+        machine = {"model": mname, "H": _num(m["M"]) / 2.0, "D": _num(m["D"]), "ra": _num(m["ra"]),
+                   "xd1": _num(m["xd1"])}
+        if mname == "GENROU":
+            machine.update({k: _num(m[k]) for k in ("xl", "xd", "xq", "xq1", "xd2", "xq2", "Td10", "Tq10",
+                                                    "Td20", "Tq20", "S10", "S12")})
+        gen = {"id": str(m["name"] if m.get("name") else midx), "bus": ids[m["bus"]],
+               "p_mw": _num(st["p0"]) * sbase, "v_set": _num(st["v0"], 1.0), "slack": st["kind"] == "Slack",
+               "mva_base": _num(m["Sn"]), "machine": machine}
+        if st["kind"] == "Slack":
+            for b in raw["bus"]:
+                if b["id"] == ids[m["bus"]]:
+                    b["angle0_deg"] = math.degrees(_num(st["a0"]))
+        if midx in exciters:
+            _, e = exciters.pop(midx)
+            gen["exciter"] = {"model": "EXDC2", **{k: _num(e[k]) for k in (
+                "TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2")}}
+            if e["idx"] in pss_by_avr:
+                _, p = pss_by_avr.pop(e["idx"])
+                gen["pss"] = {"model": "IEEEST", **{k: _num(p[k]) for k in (
+                    "MODE", "A1", "A2", "A3", "A4", "A5", "A6", "T1", "T2", "T3", "T4", "T5", "T6", "KS",
+                    "LSMAX", "LSMIN", "VCU", "VCL")}}
+        if midx in govs:
+            _, g = govs.pop(midx)
+            if abs(_num(g.get("wref0"), 1.0) - 1.0) > 1e-12:
+                problems.append(f"TGOV1 {g['idx']}: wref0 other than 1 is not supported")
+            gen["governor"] = {"model": "TGOV1", **{k: _num(g[k]) for k in ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt")}}
+        raw["generator"].append(gen)
+    for idx, st in statics.items():
+        if idx not in used_static:
+            problems.append(f"{st['kind']} {idx}: static generators without a dynamic machine are not supported")
+    for left, what in ((exciters, "exciter"), (govs, "governor"), (pss_by_avr, "PSS")):
+        for key, (name, row) in left.items():
+            problems.append(f"{name} {row['idx']}: {what} attached to unknown device {key}")
+
+    events = []
+    for tg in _rows(ss.Toggle):
+        if tg["model"] != "Line":
+            problems.append(f"Toggle {tg['idx']}: only Line toggles are supported (got {tg['model']})")
+            continue
+        line_on = next((ln["in_service"] for ln in raw["line"] + raw["transformer"] if ln["id"] == str(tg["dev"])), True)
+        if line_on:
+            events.append({"type": "branch_trip", "branch": str(tg["dev"]), "t": _num(tg["t"])})
+    for f in _rows(ss.Fault):
+        events.append({"type": "bus_fault", "bus": ids[f["bus"]], "t_on": _num(f["tf"]), "t_off": _num(f["tc"]),
+                       "r": _num(f["rf"]), "x": max(_num(f["xf"]), 1e-8)})
+    if events:
+        raw["scenarios"]["andes-events"] = {"description": "the disturbances defined in the ANDES case",
+                                            "t_end": 20.0, "events": events}
+    if problems:
+        raise CaseError(source, problems)
+
+    from wadc.case.loader import case_from_dict
+    case_from_dict(raw, source)   # validate now so that a bad import fails here, with its source named
+    return raw
+
+
+def write_case(raw: dict[str, Any], path: str | Path) -> Path:
+    """Write case data as TOML or JSON, atomically."""
+    import json
+
+    from wadc.sim.results import atomic_write
+    path = Path(path)
+    if path.suffix == ".json":
+        text = json.dumps(raw, indent=1)
+    elif path.suffix == ".toml":
+        import tomli_w
+        text = tomli_w.dumps(_drop_none(raw))
+    else:
+        raise WadcError(f"cannot write a case as '{path.suffix}': use .toml or .json")
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+
+
+def _drop_none(obj):
+    if isinstance(obj, dict):
+        return {k: _drop_none(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, list):
+        return [_drop_none(v) for v in obj]
+    return obj
