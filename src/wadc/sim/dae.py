@@ -76,7 +76,7 @@ def dae_rhs(z, nx, w, tabs, Y, out, Vc, dx, Iinj, mis):
         out[nx + nb + i] = mis[i].imag
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def lu_factor(A, piv):
     """In-place LU with partial pivoting; returns False if singular."""
     n = A.shape[0]
@@ -105,7 +105,7 @@ def lu_factor(A, piv):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def lu_solve(LU, piv, b):
     """Solve in place: b <- A^-1 b."""
     n = LU.shape[0]
@@ -243,8 +243,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             info[INFO_JAC] += 1
         z0[:] = z
         full = abs(hs - h) <= 1e-9 * h
-        if jac_state[2] == 1.0 and full:
-            # linear predictor from the previous step: the first residual is O(h^2) instead of O(h)
+        if full and jac_state[2] >= 2.0:
+            # quadratic extrapolation through the last three points: first residual O(h^3)
+            for i in range(n):
+                z[i] += 2.0 * dz_prev[i] - dz_prev[n + i]
+        elif full and jac_state[2] >= 1.0:
+            # linear extrapolation: first residual O(h^2) instead of O(h)
             for i in range(n):
                 z[i] += dz_prev[i]
         converged = False
@@ -313,8 +317,9 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             return t
         f0[:] = g
         for i in range(n):
+            dz_prev[n + i] = dz_prev[i]
             dz_prev[i] = z[i] - z0[i]
-        jac_state[2] = 1.0 if full else 0.0
+        jac_state[2] = min(jac_state[2] + 1.0, 2.0) if full else 0.0
         if it > 2:
             jac_state[0] = 0.0   # slow convergence: refresh the iteration matrix for the next step
         t = t + hs

@@ -32,8 +32,11 @@ def atomic_write(path: str | Path, write) -> Path:
 
 
 class Results:
-    def __init__(self, system, t: np.ndarray, Z: np.ndarray, W: np.ndarray, events: list[tuple[float, str]]):
+    def __init__(self, system, t: np.ndarray, Z: np.ndarray, W: np.ndarray, events: list[tuple[float, str]],
+                 branch_on: np.ndarray | None = None):
         self.system = system
+        self.branch_on = branch_on if branch_on is not None else np.broadcast_to(
+            system.branches.in_service, (t.size, system.branches.in_service.size))
         self.t = t
         self.Z = Z
         self.W = W
@@ -80,6 +83,7 @@ class Results:
             cols[f"bus{bus}.angle_deg"] = np.rad2deg(np.angle(V[:, k]))
         br = s.branches
         sf, _ = br.flows(V)
+        sf = sf * self.branch_on
         for k, name in enumerate(br.names):
             cols[f"{name}.p_mw"] = sf[:, k].real * s.base_mva
             cols[f"{name}.q_mvar"] = sf[:, k].imag * s.base_mva

@@ -9,6 +9,9 @@
 
 Default step: 5 ms (0.3 cycle at 60 Hz, a quarter cycle at 50 Hz). The trapezoidal rule's phase error
 on a mode of frequency f is about (2 pi f h)^2 / 12: 1e-4 relative for the 1.1 Hz local modes.
+Newton stops when the largest increment is below ``tol`` (1e-6 in pu/rad by default); a quadratic
+predictor through the last three points makes one or two iterations per step the rule. Tighten ``tol``
+for responses to disturbances much smaller than 1e-3 pu.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from wadc.sim.system import System
 
 
 class Simulator:
-    def __init__(self, system: System, step: float = 0.005, tol: float = 1e-8, max_iter: int = 12,
+    def __init__(self, system: System, step: float = 0.005, tol: float = 1e-6, max_iter: int = 12,
                  record: bool = True):
         if not (math.isfinite(step) and step > 0):
             raise ValueError(f"step must be a positive time in seconds, got {step}")
@@ -39,6 +42,8 @@ class Simulator:
         self.w = system.w0.copy()
         self.tabs = system.tabs()
         self._branch_on = system.branches.in_service.copy()
+        # (first recorded row, branch status from then on): flows of open branches are zero
+        self._branch_history: list[tuple[int, np.ndarray]] = [(0, self._branch_on.copy())]
         self._extra_shunt = np.zeros(system.nb, dtype=complex)
         self.Y = system.ybus()
         n = system.n
@@ -46,7 +51,7 @@ class Simulator:
         self._J = np.empty((n, n))
         self._piv = np.zeros(n, dtype=np.int64)
         self._jac = np.zeros(3)       # [iteration matrix valid, its step size, predictor valid]
-        self._dz = np.zeros(n)
+        self._dz = np.zeros(2 * n)    # last two step increments, for the predictor
         self._info = np.zeros(7)
         self.stats = {"steps": 0, "jacobians": 0, "iterations": 0}
         self._actions: list[tuple[float, str, callable]] = []
@@ -76,6 +81,7 @@ class Simulator:
 
     def set_branch(self, k: int, on: bool) -> None:
         self._branch_on[k] = on
+        self._branch_history.append((int(self._rec_pos[0]), self._branch_on.copy()))
         self._rebuild_y()
 
     def _rebuild_y(self) -> None:
@@ -218,8 +224,11 @@ class Simulator:
 
     def results(self) -> Results:
         n = int(self._rec_pos[0])
+        on = np.empty((n, self._branch_on.size), dtype=bool)
+        for (start, mask), nxt in zip(self._branch_history, self._branch_history[1:] + [(n, None)]):
+            on[start:nxt[0]] = mask
         return Results(self.system, self._rec_t[:n].copy(), self._rec_z[:n].copy(), self._rec_w[:n].copy(),
-                       list(self.log))
+                       list(self.log), branch_on=on)
 
 
 _EMPTY_T = np.empty(0)

@@ -1,0 +1,83 @@
+"""Side-by-side with ANDES (an independent simulator) on ANDES's own kundur_full case.
+
+Tolerances from issue 2: rotor speed deviations within 5 % of their peak and rotor-angle differences
+within 1 deg over a 20 s run; inter-area and local modes within 1 % in frequency and 0.005 in damping
+against ANDES's eigenvalue analysis. ANDES runs with a 1/120 s step here (its default is 1/30 s) so that
+its own step error does not dominate the comparison.
+"""
+
+import numpy as np
+import pytest
+
+andes = pytest.importorskip("andes")
+
+from wadc.analysis.linear import electromechanical_modes, linearize  # noqa: E402
+from wadc.case.loader import case_from_dict  # noqa: E402
+from wadc.io.andes_import import import_andes  # noqa: E402
+from wadc.sim.events import BranchTrip, BusFault  # noqa: E402
+from wadc.sim.simulator import Simulator  # noqa: E402
+from wadc.sim.system import build_system  # noqa: E402
+
+pytestmark = pytest.mark.andes
+CASE = "kundur/kundur_full.xlsx"
+
+
+@pytest.fixture(scope="module")
+def wadc_system():
+    raw = import_andes(andes.get_case(CASE))
+    return build_system(case_from_dict(raw, "kundur_full (imported)"))
+
+
+def _andes_run(disturbance):
+    andes.config_logger(stream_level=40)
+    ss = andes.load(andes.get_case(CASE), setup=False, no_output=True, default_config=True)
+    if disturbance == "fault":
+        ss.add("Fault", {"bus": 8, "tf": 1.0, "tc": 1.1, "xf": 1e-4, "rf": 0.0})
+    ss.setup()
+    if disturbance == "fault":
+        ss.Toggle.u.v[:] = 0
+    ss.PFlow.run()
+    ss.TDS.config.tf = 20.0
+    ss.TDS.config.tstep = 1 / 120
+    ss.TDS.config.no_tqdm = 1
+    ss.TDS.run()
+    ts = ss.dae.ts
+    return ts.t, ts.x[:, ss.GENROU.omega.a], ts.x[:, ss.GENROU.delta.a]
+
+
+def test_importer_maps_every_device(wadc_system):
+    s = wadc_system
+    assert len(s.bus_ids) == 10
+    assert {i.model.name for i in s.instances} == {"GENROU", "EXDC2", "TGOV1", "ZIPLOAD"}
+    assert "andes-events" in s.case.scenarios
+
+
+@pytest.mark.parametrize("disturbance", ["trip", "fault"])
+def test_time_domain_agrees_with_andes(wadc_system, disturbance):
+    T, om, de = _andes_run(disturbance)
+    sim = Simulator(wadc_system)
+    sim.add(BusFault(8, 1.0, 1.1, 0.0, 1e-4) if disturbance == "fault" else BranchTrip("Line_8", 2.0))
+    res = sim.run(20.0)
+    names = [g.id for g in wadc_system.case.generator]
+    for k, n in enumerate(names):
+        w = np.interp(T, res.t, res[f"{n}.omega"])
+        assert np.abs(w - om[:, k]).max() < 0.05 * np.abs(om[:, k] - 1).max(), n
+        d = np.interp(T, res.t, res[f"{n}.delta"] - res[f"{names[0]}.delta"])
+        assert np.rad2deg(np.abs(d - (de[:, k] - de[:, 0])).max()) < 1.0, n
+
+
+def test_modes_agree_with_andes_eigenvalues(wadc_system):
+    andes.config_logger(stream_level=40)
+    ss = andes.load(andes.get_case(CASE), no_output=True, default_config=True)
+    ss.PFlow.run()
+    ss.EIG.run()
+    ref = [complex(v) for v in ss.EIG.mu if 0.4 < abs(complex(v).imag) / (2 * np.pi) < 2.0]
+    ref = sorted({(round(r.real, 6), round(abs(r.imag), 6)) for r in ref}, key=lambda r: r[1])
+    ours = electromechanical_modes(linearize(wadc_system).modes(), fmin=0.3)
+    assert len(ours) == 3
+    for m in ours:
+        best = min(ref, key=lambda r: abs(r[1] - m.eigenvalue.imag))
+        f_ref = best[1] / (2 * np.pi)
+        zeta_ref = -best[0] / abs(complex(*best))
+        assert abs(m.frequency_hz - f_ref) / f_ref < 0.01
+        assert abs(m.damping_ratio - zeta_ref) < 0.005

@@ -1,0 +1,133 @@
+"""Bad input gets a clear error naming file, component, field and reason (issue 2)."""
+
+import copy
+import json
+
+import pytest
+
+from wadc.case.loader import case_from_dict, load_case
+from wadc.errors import CaseError
+from wadc.sim.system import build_system, validate_case_devices
+
+
+@pytest.fixture(scope="module")
+def raw():
+    return load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})
+
+
+def _err(raw, mutate, source="bad.toml", devices=False):
+    data = copy.deepcopy(raw)
+    mutate(data)
+    with pytest.raises(CaseError) as err:
+        case = case_from_dict(data, source)
+        if devices:
+            validate_case_devices(case)
+    msg = str(err.value)
+    assert source in msg
+    return msg
+
+
+def test_unknown_bus_reference(raw):
+    msg = _err(raw, lambda d: d["line"][0].update({"to": 99}))
+    assert "line #1 (L5-6)" in msg and "'to'" in msg and "unknown bus 99" in msg
+
+
+def test_duplicate_bus_id(raw):
+    msg = _err(raw, lambda d: d["bus"][1].update({"id": 1}))
+    assert "bus 1" in msg and "duplicate" in msg
+
+
+def test_non_positive_reactance(raw):
+    msg = _err(raw, lambda d: d["line"][2].update({"x": 0.0}))
+    assert "line #3 (L7-8a)" in msg and "field 'x'" in msg and "greater than 0" in msg
+
+
+def test_non_positive_inertia(raw):
+    msg = _err(raw, lambda d: d["generator"][1]["machine"].update({"H": -1.0}), devices=True)
+    assert "generator G2, machine" in msg and "field 'H'" in msg and "> 0" in msg
+
+
+def test_missing_swing_bus(raw):
+    msg = _err(raw, lambda d: d["generator"][2].update({"slack": False}))
+    assert "no swing" in msg
+
+
+def test_islanded_bus(raw):
+    def cut(d):
+        d["bus"].append({"id": 12, "base_kv": 230.0})
+    msg = _err(raw, cut)
+    assert "bus 12" in msg and "islanded" in msg
+
+
+def test_islanded_by_out_of_service_branch(raw):
+    def cut(d):
+        for tr in d["transformer"]:
+            if tr["id"] == "T1":
+                tr["in_service"] = False
+    msg = _err(raw, cut)
+    assert "bus 1" in msg and "islanded" in msg
+
+
+def test_nan_value(raw):
+    msg = _err(raw, lambda d: d["load"][0].update({"p_mw": float("nan")}))
+    assert "load #1 (L7).p_mw" in msg and "finite" in msg
+
+
+def test_wrong_type(raw):
+    msg = _err(raw, lambda d: d["bus"][4].update({"base_kv": "230 kV"}))
+    assert "bus #5" in msg and "base_kv" in msg
+
+
+def test_wrong_units_in_device_parameter(raw):
+    msg = _err(raw, lambda d: d["generator"][0]["machine"].update({"Td10": "8 s"}), devices=True)
+    assert "generator G1, machine, field 'Td10'" in msg and "must be a number" in msg
+
+
+def test_unknown_field(raw):
+    msg = _err(raw, lambda d: d["line"][0].update({"reactance": 0.1}))
+    assert "line #1" in msg and "unknown field" in msg
+
+
+def test_unknown_device_model(raw):
+    msg = _err(raw, lambda d: d["generator"][0].update({"exciter": {"model": "SEXS9"}}), devices=True)
+    assert "generator G1, exciter" in msg and "unknown exciter model 'SEXS9'" in msg
+
+
+def test_limits_min_above_max(raw):
+    def bad(d):
+        d["generator"][0]["exciter"] = {"model": "ST1A", "KA": 200.0, "VRMAX": -4.0, "VRMIN": 4.0}
+    msg = _err(raw, bad, devices=True)
+    assert "generator G1, exciter" in msg and "VRMIN" in msg and "above VRMAX" in msg
+
+
+def test_zip_shares_must_sum_to_one(raw):
+    msg = _err(raw, lambda d: d["load"][0].update({"p_zip": {"z": 0.5, "i": 0.6, "p": 0.0}}))
+    assert "load #1 (L7)" in msg and "sum to 1" in msg
+
+
+def test_unknown_variant_lists_the_defined_ones():
+    with pytest.raises(CaseError) as err:
+        load_case("kundur-textbook", variant="st9")
+    assert "variant 'st9'" in str(err.value) and "st1a-pss" in str(err.value)
+
+
+def test_unknown_case_lists_bundled():
+    with pytest.raises(CaseError) as err:
+        load_case("kundur-missing")
+    assert "kundur-textbook" in str(err.value)
+
+
+def test_case_file_round_trip(tmp_path, raw):
+    p = tmp_path / "case.json"
+    p.write_text(json.dumps(raw))
+    case = load_case(p)
+    assert case.source == str(p)
+    assert len(build_system(case).state_names) == 24
+
+
+def test_bad_toml_names_file(tmp_path):
+    p = tmp_path / "broken.toml"
+    p.write_text("[system\nname = 1")
+    with pytest.raises(CaseError) as err:
+        load_case(p)
+    assert "broken.toml" in str(err.value) and "TOML" in str(err.value)

@@ -1,0 +1,47 @@
+"""The command line: JSON eigenvalues, simulation files, clear errors without tracebacks."""
+
+import json
+
+import pandas as pd
+from typer.testing import CliRunner
+
+from wadc.cli import app
+
+runner = CliRunner()
+
+
+def test_eig_json_lists_modes_with_dominant_states():
+    r = runner.invoke(app, ["eig", "kundur-textbook", "--variant", "manual", "--json"])
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    modes = data["modes"]
+    assert modes and all({"real", "imag", "frequency_hz", "damping_ratio", "dominant_states"} <= set(m) for m in modes)
+    inter = min((m for m in modes if m["frequency_hz"] > 0.3), key=lambda m: m["frequency_hz"])
+    assert abs(inter["frequency_hz"] - 0.545) < 0.011
+    assert inter["dominant_states"][0]["state"].endswith((".omega", ".delta"))
+
+
+def test_simulate_writes_parquet(tmp_path):
+    out = tmp_path / "run.parquet"
+    r = runner.invoke(app, ["simulate", "kundur-textbook", "--variant", "st1a-pss", "--scenario", "fault-bus8",
+                            "--t-end", "2", "--out", str(out), "--quiet"])
+    assert r.exit_code == 0, r.output
+    df = pd.read_parquet(out)
+    assert df["t"].iloc[-1] == 2.0 and "G3.omega" in df
+
+
+def test_bad_input_is_a_message_not_a_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[bus]]\nid = 1\nbase_kv = -20\n')
+    r = runner.invoke(app, ["pf", str(bad)])
+    assert r.exit_code == 2
+    assert "bad.toml" in r.output and "base_kv" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["simulate", "kundur-textbook", "--scenario", "nope"])
+    assert r.exit_code == 2 and "scenario 'nope'" in r.output
+
+
+def test_pf_json():
+    r = runner.invoke(app, ["pf", "kundur-textbook", "--json"])
+    assert r.exit_code == 0
+    data = json.loads(r.stdout)
+    assert len(data["buses"]) == 11

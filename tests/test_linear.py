@@ -1,0 +1,41 @@
+"""Input/output matrices: the linear model's step response matches a small-step nonlinear simulation."""
+
+import numpy as np
+from scipy.signal import lsim
+
+from wadc.analysis.linear import linearize
+from wadc.sim.events import InputStep
+from wadc.sim.simulator import Simulator
+
+
+def test_linear_step_response_matches_simulation(textbook):
+    s = textbook("st1a-pss")
+    outs = ["G1.omega - G3.omega", "bus8.v", "branch:L7-8a.p", "G1.Pe"]
+    lm = linearize(s, inputs=["G1.exc.vaux"], outputs=outs)
+    du = 1e-3
+    sim = Simulator(s, step=0.005)
+    sim.add(InputStep("G1.exc.vaux", du, 0.0))
+    res = sim.run(5.0)
+    t = res.t[1:]          # from just after the step at t = 0
+    _, y_lin, _ = lsim((lm.A, lm.B, lm.C, lm.D), np.full(t.size, du), t)
+    df = res.to_pandas().iloc[1:]
+    y_sim = np.column_stack([
+        (df["G1.omega"] - df["G3.omega"]).to_numpy(),
+        df["bus8.v"].to_numpy() - df["bus8.v"].iloc[0],
+        (df["L7-8a.p_mw"].to_numpy() - res.to_pandas()["L7-8a.p_mw"].iloc[0]) / 100.0,
+        df["G1.Pe"].to_numpy() - res["G1.Pe"][0],
+    ])
+    y_sim[:, 1] = df["bus8.v"].to_numpy() - res["bus8.v"][0]
+    for j in range(len(outs)):
+        peak = np.abs(y_sim[:, j]).max()
+        assert peak > 0
+        assert np.abs(y_lin[:, j] - y_sim[:, j]).max() < 0.03 * peak, outs[j]
+
+
+def test_residues_reconstruct_transfer_function(textbook):
+    s = textbook("st1a-pss")
+    lm = linearize(s, inputs=["G1.exc.vaux"], outputs=["G1.omega - G3.omega"])
+    sk = 0.3 + 2j
+    direct = lm.transfer(sk)
+    from_res = sum(r / (sk - lam) for lam, r in lm.residues()) + lm.D[0, 0]
+    assert abs(direct - from_res) < 1e-8 * max(1.0, abs(direct))
