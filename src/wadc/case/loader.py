@@ -129,6 +129,12 @@ def check_topology(case: Case) -> list[str]:
         if g.q_min_mvar is not None and g.q_max_mvar is not None and g.q_min_mvar > g.q_max_mvar:
             problems.append(f"generator {g.id}, field 'q_min_mvar': {g.q_min_mvar} is above q_max_mvar "
                             f"{g.q_max_mvar}")
+    farm_ids = Counter(f.id for f in case.wind_farm)
+    for fid, n in farm_ids.items():
+        if n > 1 or fid in gen_ids:
+            problems.append(f"wind_farm {fid}: duplicate id")
+    for f in case.wind_farm:
+        ref(f"wind_farm {f.id}", "bus", f.bus)
     slacks = [g for g in case.generator if g.slack]
     if not slacks:
         problems.append("generator: no swing (slack) generator; set slack = true on one generator")

@@ -113,6 +113,22 @@ class Generator(_Strict):
     governor: dict[str, Any] | None = None
 
 
+class WindFarm(_Strict):
+    """An aggregated wind farm: ``units`` identical turbines behind one machine model (pu on the farm base)."""
+
+    id: str
+    bus: int
+    units: int = Field(gt=0, description="number of identical turbines")
+    unit_mva: float = Field(gt=0, description="rating of one turbine, MVA")
+    wind_speed: float = Field(gt=0, le=50, description="initial wind speed at hub height, m/s")
+    q_mvar: float = Field(0.0, description="reactive power set point (stator), Mvar")
+    model: dict[str, Any] = Field(description="wind-turbine model table, e.g. {model = 'DFIG', ...}")
+
+    @property
+    def mva_base(self) -> float:
+        return self.units * self.unit_mva
+
+
 class Variant(_Strict):
     """Changes applied on top of the base case, selected by name (``kundur-textbook --variant st1a``).
 
@@ -188,6 +204,7 @@ class Case(_Strict):
     shunt: list[Shunt] = Field(default_factory=list)
     load: list[Load] = Field(default_factory=list)
     generator: list[Generator] = Field(default_factory=list)
+    wind_farm: list[WindFarm] = Field(default_factory=list)
     variants: dict[str, Variant] = Field(default_factory=dict)
     scenarios: dict[str, Scenario] = Field(default_factory=dict)
 

@@ -12,6 +12,7 @@ from wadc.models.governors import TGOV1, TGREHEAT
 from wadc.models.loads import ZIPLOAD
 from wadc.models.machines import GENCLS, GENROU
 from wadc.models.pss import IEEEST
+from wadc.models.wind import DFIG
 
 GENROU.table = "GENROU"
 GENCLS.table = "GENCLS"
@@ -26,6 +27,7 @@ TABLES: dict[str, type[ModelType]] = {
     "TGOV1": TGOV1,
     "TGREHEAT": TGREHEAT,
     "ZIPLOAD": ZIPLOAD,
+    "DFIG": DFIG,
 }
 
 #: model name in a case file -> model class, by role
@@ -34,6 +36,7 @@ MODELS: dict[str, dict[str, type[ModelType]]] = {
     "exciter": {"DC1A": DC1A, "ESDC1A": DC1A, "IEEEX1": DC1A, "EXDC2": EXDC2, "ST1A": ST1A},
     "pss": {"IEEEST": IEEEST},
     "governor": {"TGOV1": TGOV1, "TGREHEAT": TGREHEAT},
+    "wind": {"DFIG": DFIG},
 }
 
 

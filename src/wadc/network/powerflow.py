@@ -55,8 +55,12 @@ def _jacobian(Y: np.ndarray, V: np.ndarray):
 
 
 def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
-                     enforce_q_limits: bool = True) -> PowerFlowResult:
-    """Solve the case's power flow; raises :class:`PowerFlowError` on non-convergence."""
+                     enforce_q_limits: bool = True, injections: np.ndarray | None = None) -> PowerFlowResult:
+    """Solve the case's power flow; raises :class:`PowerFlowError` on non-convergence.
+
+    ``injections``: extra complex power injected at each bus (pu system base), e.g. wind farms whose
+    output follows from their wind speed.
+    """
     bidx = case.bus_index()
     nb = len(case.bus)
     sbase = case.system.base_mva
@@ -78,6 +82,9 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
             Pg[k] += g.p_mw / sbase
     Pd = np.zeros(nb)
     Qd = np.zeros(nb)
+    if injections is not None:
+        Pd -= injections.real
+        Qd -= injections.imag
     for ld in case.load:
         Pd[bidx[ld.bus]] += ld.p_mw / sbase
         Qd[bidx[ld.bus]] += ld.q_mvar / sbase

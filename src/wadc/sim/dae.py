@@ -25,9 +25,10 @@ from wadc.models.governors import tgov1_deriv, tgov1_output, tgreheat_deriv, tgr
 from wadc.models.loads import zipload_deriv, zipload_output
 from wadc.models.machines import gencls_deriv, gencls_output, genrou_deriv, genrou_output
 from wadc.models.pss import ieeest_deriv, ieeest_output
+from wadc.models.wind import dfig_deriv, dfig_output
 
 # Order of the device tables in ``tabs``; must match wadc.models.registry.TABLES.
-TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD")
+TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD", "DFIG")
 
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER = range(7)
@@ -47,6 +48,7 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     tgov1_output(tabs[5][0], tabs[5][1], x, V, w, Iinj)
     tgreheat_output(tabs[6][0], tabs[6][1], x, V, w, Iinj)
     zipload_output(tabs[7][0], tabs[7][1], x, V, w, Iinj)
+    dfig_output(tabs[8][0], tabs[8][1], x, V, w, Iinj)
     genrou_deriv(tabs[0][0], tabs[0][1], x, V, w, dx)
     gencls_deriv(tabs[1][0], tabs[1][1], x, V, w, dx)
     ieeest_deriv(tabs[2][0], tabs[2][1], x, V, w, dx)
@@ -55,6 +57,7 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     tgov1_deriv(tabs[5][0], tabs[5][1], x, V, w, dx)
     tgreheat_deriv(tabs[6][0], tabs[6][1], x, V, w, dx)
     zipload_deriv(tabs[7][0], tabs[7][1], x, V, w, dx)
+    dfig_deriv(tabs[8][0], tabs[8][1], x, V, w, dx)
     nb = V.shape[0]
     for i in range(nb):
         acc = 0j
@@ -227,8 +230,10 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
     Iinj = np.empty(nb, dtype=np.complex128)
     mis = np.empty(nb, dtype=np.complex128)
     info[INFO_STATUS] = OK
+    shrink = 0          # the step is h / 2**shrink; it shrinks when Newton fails (limiters switching)
+    good = 0
     while t < t_end - 1e-12:
-        hs = h
+        hs = h / (1 << shrink)
         if t + hs > t_end - 1e-9 * h:
             hs = t_end - t
         if jac_state[0] == 0.0 or abs(hs - jac_state[1]) > 0.25 * jac_state[1]:
@@ -308,6 +313,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
                 jac_state[0] = 1.0
                 jac_state[1] = hs
                 info[INFO_JAC] += 1
+        if not converged and shrink < 6:
+            shrink += 1
+            good = 0
+            jac_state[0] = 0.0
+            jac_state[2] = 0.0
+            continue
         if not converged:
             info[INFO_STATUS] = DIVERGED
             info[INFO_T] = t + hs
@@ -320,6 +331,11 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             dz_prev[n + i] = dz_prev[i]
             dz_prev[i] = z[i] - z0[i]
         jac_state[2] = min(jac_state[2] + 1.0, 2.0) if full else 0.0
+        if shrink > 0:
+            good += 1
+            if good >= 4:
+                shrink -= 1
+                good = 0
         if it > 2:
             jac_state[0] = 0.0   # slow convergence: refresh the iteration matrix for the next step
         t = t + hs

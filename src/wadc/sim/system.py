@@ -110,6 +110,18 @@ def _validate_devices(case: Case) -> tuple[list[tuple[str, str, type[ModelType],
             values, p = cls.validate(table, where)
             problems += p
             found.append((g.id, role, cls, values))
+    for f in case.wind_farm:
+        where = f"wind_farm {f.id}, model"
+        cls, p = lookup("wind", f.model, where)
+        if cls is None:
+            problems += p
+            continue
+        values, p = cls.validate(f.model, where)
+        problems += p
+        if not p and not values["v_cut_in"] <= f.wind_speed <= values["v_cut_out"]:
+            problems.append(f"wind_farm {f.id}, field 'wind_speed': {f.wind_speed:g} m/s is outside the turbine's "
+                            f"operating range [{values['v_cut_in']:g}, {values['v_cut_out']:g}] m/s")
+        found.append((f.id, "wind", cls, values))
     for g in case.generator:
         if g.exciter is not None and g.machine.get("model", "").upper() == "GENCLS":
             problems.append(f"generator {g.id}, exciter: a GENCLS machine has constant EMF and takes no exciter")
@@ -125,18 +137,53 @@ def validate_case_devices(case: Case) -> None:
         raise CaseError(case.source, problems)
 
 
+def _wind_power_flow(case: Case, devices) -> tuple[PowerFlowResult, dict[str, complex]]:
+    """Power flow with each wind farm at the output its wind speed gives (fixed point on P, ~3 passes)."""
+    sbase = case.system.base_mva
+    bidx = case.bus_index()
+    farms = {f.id: f for f in case.wind_farm}
+    models = {fid: (cls, values) for fid, role, cls, values in devices if role == "wind"}
+    S = {fid: complex(min(1.0, (f.wind_speed / models[fid][1]["v_nom"]) ** 3) * models[fid][1]["p_max"],
+                      f.q_mvar / f.mva_base) for fid, f in farms.items()}
+    for _ in range(20):
+        inj = np.zeros(len(case.bus), dtype=complex)
+        for fid, f in farms.items():
+            inj[bidx[f.bus]] += S[fid] * f.mva_base / sbase
+        pf = solve_power_flow(case, injections=inj)
+        change = 0.0
+        for fid, f in farms.items():
+            cls, values = models[fid]
+            ctx = {"SnSb": f.mva_base / sbase, "fn": case.system.frequency_hz}
+            try:
+                op = cls.operating_point(values, ctx, complex(pf.V[bidx[f.bus]]), f.wind_speed, S[fid].imag)
+            except InitializationError as exc:
+                raise InitializationError(f"wind_farm {fid}: {exc}") from None
+            change = max(change, abs(op["P"] - S[fid].real))
+            S[fid] = complex(op["P"], S[fid].imag)
+        if change < 1e-11:
+            return pf, S
+    return pf, S
+
+
 def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
     devices, problems = _validate_devices(case)
     if problems:
         raise CaseError(case.source, problems)
+    farm_power: dict[str, complex] = {}
+    if case.wind_farm:
+        pf, farm_power = _wind_power_flow(case, devices)
     pf = pf or solve_power_flow(case)
     sbase = case.system.base_mva
     fn = case.system.frequency_hz
     bidx = case.bus_index()
     gens = {g.id: g for g in case.generator}
+    farms = {f.id: f for f in case.wind_farm}
 
     instances: list[Instance] = []
     for gid, role, cls, values in devices:
+        if role == "wind":
+            instances.append(Instance(cls, gid, values, bus=bidx[farms[gid].bus], owner=""))
+            continue
         instances.append(Instance(cls, gid + ROLE_SUFFIX[role], values, bus=bidx[gens[gid].bus], owner=gid))
     for k, ld in enumerate(case.load):
         g_i = bidx[ld.bus]
@@ -177,7 +224,8 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
     for inst in instances:
         table = inst.model.table
         gen = gens.get(inst.owner)
-        ctx = {"SnSb": (gen.mva_base / sbase) if gen else 1.0, "fn": fn}
+        base = gen.mva_base if gen else (farms[inst.name].mva_base if inst.name in farms else sbase)
+        ctx = {"SnSb": base / sbase, "fn": fn}
         rows[table].append(inst.model.row(inst.values, ctx))
         idx[table].append([inst.state0, inst.out0, inst.bus] + [inst.inputs[i] for i in inst.model.inputs])
         members[table].append(inst)
@@ -203,7 +251,7 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
     w0 = np.zeros(len(signal_names))
     inactive: set[int] = set()
     gen_pos = {g.id: k for k, g in enumerate(case.generator)}
-    order = {"machine": 0, "pss": 1, "exciter": 2, "governor": 3, "load": 4}
+    order = {"machine": 0, "pss": 1, "exciter": 2, "governor": 3, "load": 4, "wind": 5}
     for inst in sorted(instances, key=lambda i: order[i.model.role]):
         P = tables[inst.model.table][0]
         row = P[inst.row]
@@ -216,6 +264,10 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
             y_devices[inst.bus] += inst.model.norton_admittance(row)
         elif inst.model.role == "load":
             y_devices[inst.bus] += ZIPLOAD.impedance_admittance(row)
+        elif inst.model.role == "wind":
+            S = farm_power[inst.name]
+            w0[inst.inputs["wind"]] = farms[inst.name].wind_speed
+            y_devices[inst.bus] += inst.model.norton_admittance(row)
         try:
             inactive |= inst.model.initialize(inst, row, x0, w0, V, S)
         except InitializationError:
