@@ -11,7 +11,8 @@ Induction machine (motor convention, synchronous frame, stator transients neglec
     => a Norton source behind X' = Xss - Xm^2/Xrr:  E' = j (Xm/Xrr) psi_r,  injection (E' - V)/(Rs + j X')
     Te (generator) = -Im(conj(psi_s) i_s)
 
-Rotor-side converter in stator-flux orientation (d axis on psi_s):
+Rotor-side converter in stator-flux orientation, the frame taken from a PLL on the terminal voltage
+(d axis 90 deg behind V, i.e. on psi_s up to the Rs drop):
 
     Cid, Ciq (inner PI with decoupling, closed-loop time constant tau_i):
         v_r = Kp e + x + j s ((Xm/Xss)|psi_s| + sigma Xrr i_r),  Kp = sigma Xrr/(wb tau_i), Ki = Rr/tau_i
@@ -26,7 +27,9 @@ The paper's reference terms (its Fig. 3), each an input of the farm:
     Q_ref = Q_loc + Q_ss + dQ_wac,   Q_loc = Kv (V_ref - V)
 
 Grid-side converter reduced as usual for RMS studies: it passes the rotor power to the grid at unity
-power factor (P_gsc = -Re(v_r conj(i_r))). Measured P is the farm's total, Q the stator's.
+power factor (P_gsc = -Re(v_r conj(i_r))); below 0.3 pu voltage its current scales with the voltage
+(the DC-link chopper absorbs what it cannot deliver), which keeps faults at the plant solvable.
+Measured P is the farm's total, Q the stator's.
 
 Drive train (two-mass, generator side) and aerodynamics:
 
@@ -40,7 +43,8 @@ Drive train (two-mass, generator side) and aerodynamics:
 so at the nominal wind speed the turbine gives p_max at omega_rated on the MPPT curve.
 
 Pitch: PI on omega_r - omega_max (engages on over-speed), command within [0, beta_max], servo lag
-T_beta with rate limit. Grid frequency for the droop: angle tracking filter with time constant Tf.
+T_beta with rate limit. PLL (first order, time constant Tf): dtheta_m/dt = sin(angle V - theta_m)/Tf,
+frequency f = 1 + (dtheta_m/dt)/wb, for the droop and the control frame.
 """
 
 from __future__ import annotations
@@ -96,7 +100,7 @@ class DFIG(ModelType):
         "priority": Param(0.0, "current-limit priority: 0 active power, 1 reactive power", choices=(0.0, 1.0)),
         "Kv": Param(0.0, "voltage support gain Q_loc = Kv (Vref - V)", "pu Q/pu V", nonnegative=True),
         "Kf": Param(0.0, "frequency droop gain 1/R (0 = off)", "pu P/pu f", nonnegative=True),
-        "Tf": Param(0.1, "frequency measurement time constant", "s", positive=True),
+        "Tf": Param(0.02, "PLL time constant (control frame and frequency)", "s", positive=True),
         "mppt": Param(1.0, "1: MPPT sets P_loc; 0: P_loc frozen at its initial value", choices=(0.0, 1.0)),
         # turbine
         "omega_min": Param(0.7, "minimum rotor speed of the MPPT range", "pu", positive=True),
@@ -216,7 +220,7 @@ class DFIG(ModelType):
         omega, beta, P = op["omega"], op["beta"], S.real
         el = cls.electrical_state(c, V, P, S.imag, omega)
         psi_s = el["psi_s"]
-        rot = np.conj(psi_s) / abs(psi_s)
+        rot = 1j * np.exp(-1j * np.angle(V))     # the kernel's PLL frame at steady state
         i_rf = el["i_r"] * rot
         v_rf = el["v_r"] * rot
         s = el["s"]
@@ -283,8 +287,9 @@ def _cp(lam, beta):
 
 
 @njit(cache=True, inline="always")
-def _wrap(a):
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
+def _pll_error(Vb, th):
+    """sin(angle(V) - th), smooth through zero voltage (no angle wrapping)."""
+    return (Vb.imag * math.cos(th) - Vb.real * math.sin(th)) / max(abs(Vb), 0.1)
 
 
 @njit(cache=True)
@@ -304,7 +309,10 @@ def dfig_output(P, I, x, V, w, Iinj):
         psi_s = Xp * i_s + (Xm / Xrr) * psi_r
         i_r = (psi_r - Xm * i_s) / Xrr
         mag = abs(psi_s)
-        rot = psi_s.conjugate() / mag if mag > 1e-9 else 1.0 + 0j
+        # control frame from the PLL angle: stator flux lags the voltage by 90 deg (stator-flux
+        # orientation up to the small Rs drop); smooth through faults, where the flux angle is not
+        th = x[s0 + 11]
+        rot = complex(math.sin(th), math.cos(th))      # j exp(-j th)
         i_rf = i_r * rot
         s = 1.0 - omega_r
         # outer loops (integral) and the converter current limit
@@ -326,7 +334,9 @@ def dfig_output(P, I, x, V, w, Iinj):
         p_rin = (v_r * i_r.conjugate()).real
         Ss = -Vb * i_s.conjugate()
         pgsc = -p_rin
-        igsc = (pgsc / Vb.conjugate()) if vt > 1e-6 else 0j
+        # GSC at unity power factor; below 0.3 pu its current turns impedance-like (the DC chopper takes
+        # the rest) instead of growing as 1/V
+        igsc = pgsc * Vb / max(vt * vt, 0.09)
         SnSb = P[k, W_SNSB]
         Iinj[b] += (Ep / zs + igsc) * SnSb
         te = -(psi_s.conjugate() * i_s).imag
@@ -336,7 +346,7 @@ def dfig_output(P, I, x, V, w, Iinj):
         cp = max(_cp(lam, beta), 0.0)
         pm = P[k, W_PMAX] * cp / P[k, W_CPMAX] * (vw / P[k, W_VNOM]) ** 3
         # grid frequency and local references
-        f = 1.0 + _wrap(math.atan2(Vb.imag, Vb.real) - x[s0 + 11]) / (P[k, W_TF] * P[k, W_WB])
+        f = 1.0 + _pll_error(Vb, th) / (P[k, W_TF] * P[k, W_WB])
         if P[k, W_MPPT] > 0.0:
             om = clip(omega_r, P[k, W_OMIN], P[k, W_OMAX])
             ploc = min(P[k, W_KOPT] * om * om * om, P[k, W_PMAX])
@@ -403,8 +413,7 @@ def dfig_deriv(P, I, x, V, w, dx):
         rate = P[k, W_BRATE]
         dx[s0 + 10] = antiwindup_rhs(clip((w[o + O_BCMD] - x[s0 + 10]) / P[k, W_TB], -rate, rate),
                                      x[s0 + 10], 0.0, bmax)
-        Vb = V[b]
-        dx[s0 + 11] = _wrap(math.atan2(Vb.imag, Vb.real) - x[s0 + 11]) / P[k, W_TF]
+        dx[s0 + 11] = _pll_error(V[b], x[s0 + 11]) / P[k, W_TF]
 
 
 DFIG.output_kernel = dfig_output

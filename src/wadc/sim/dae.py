@@ -17,8 +17,33 @@ in a simulation is the model's own.
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 from numba import njit
+
+
+def _drop_stale_cache() -> None:
+    """Numba keys a cached function on its own file only; the kernels it calls live in wadc/models.
+    Drop this module's cache when any model source changed, so an edited model is never run stale."""
+    here = Path(__file__)
+    try:
+        sources = sorted((here.parent.parent / "models").glob("*.py")) + [here]
+        digest = hashlib.sha1(b"".join(p.read_bytes() for p in sources)).hexdigest()
+        cache = here.parent / "__pycache__"
+        stamp = cache / "dae.models.sha1"
+        if stamp.exists() and stamp.read_text() == digest:
+            return
+        for f in cache.glob("dae.*.nb[ic]"):
+            f.unlink()
+        cache.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:
+        pass
+
+
+_drop_stale_cache()
 
 from wadc.models.exciters import dcexc_deriv, dcexc_output, st1a_deriv, st1a_output
 from wadc.models.governors import tgov1_deriv, tgov1_output, tgreheat_deriv, tgreheat_output
@@ -32,7 +57,7 @@ TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT
 
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER = range(7)
-OK, DIVERGED = 0, 1
+OK, DIVERGED, BUFFER_FULL = 0, 1, 2
 
 
 @njit(cache=True)
@@ -233,6 +258,9 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
     shrink = 0          # the step is h / 2**shrink; it shrinks when Newton fails (limiters switching)
     good = 0
     while t < t_end - 1e-12:
+        if rec_t.shape[0] > 0 and rec_pos[0] >= rec_t.shape[0]:
+            info[INFO_STATUS] = BUFFER_FULL      # the caller grows the record and calls again
+            return t
         hs = h / (1 << shrink)
         if t + hs > t_end - 1e-9 * h:
             hs = t_end - t

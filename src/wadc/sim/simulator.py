@@ -181,25 +181,25 @@ class Simulator:
             self._record_now()
 
     def _integrate(self, t_end: float) -> None:
-        if t_end <= self.t + 1e-12:
-            return
-        nsteps = int(math.ceil((t_end - self.t) / self.h - 1e-9)) + 1
-        if self.record:
-            self._ensure_capacity(nsteps)
-            rec_t, rec_z, rec_w = self._rec_t, self._rec_z, self._rec_w
-        else:
-            rec_t, rec_z, rec_w = _EMPTY_T, _EMPTY_Z, _EMPTY_Z
-        info = self._info
-        info[:] = 0.0
         cidx, clo, chi = self._clamp
-        self.t = dae.integrate(self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w, self.tabs, self.Y,
-                               self._J, self._piv, self._jac, cidx, clo, chi, self.tol, self.max_iter,
-                               rec_t, rec_z, rec_w, self._rec_pos if self.record else _NO_POS, info)
-        self.stats["steps"] += int(info[dae.INFO_STEPS])
-        self.stats["jacobians"] += int(info[dae.INFO_JAC])
-        self.stats["iterations"] += int(info[dae.INFO_ITER])
-        if info[dae.INFO_STATUS] != dae.OK:
-            self._diverged(info[dae.INFO_T], int(info[dae.INFO_WORST]), info[dae.INFO_RES])
+        info = self._info
+        while t_end > self.t + 1e-12:
+            if self.record:
+                self._ensure_capacity(int(math.ceil((t_end - self.t) / self.h - 1e-9)) + 1)
+                rec_t, rec_z, rec_w, pos = self._rec_t, self._rec_z, self._rec_w, self._rec_pos
+            else:
+                rec_t, rec_z, rec_w, pos = _EMPTY_T, _EMPTY_Z, _EMPTY_Z, _NO_POS
+            info[:] = 0.0
+            self.t = dae.integrate(self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w,
+                                   self.tabs, self.Y, self._J, self._piv, self._jac, cidx, clo, chi, self.tol,
+                                   self.max_iter, rec_t, rec_z, rec_w, pos, info)
+            self.stats["steps"] += int(info[dae.INFO_STEPS])
+            self.stats["jacobians"] += int(info[dae.INFO_JAC])
+            self.stats["iterations"] += int(info[dae.INFO_ITER])
+            if info[dae.INFO_STATUS] == dae.DIVERGED:
+                self._diverged(info[dae.INFO_T], int(info[dae.INFO_WORST]), info[dae.INFO_RES])
+            if info[dae.INFO_STATUS] == dae.OK:
+                break
 
     def _diverged(self, t: float, worst: int, residual: float) -> None:
         eq = self.system.equation_name(worst)
