@@ -1,6 +1,10 @@
-"""wadc against ANDES on ANDES's kundur_full case, measured in the same run.
+"""wadc against ANDES on ANDES's kundur_full case, measured in the same run, and the wind system.
 
     python benchmarks/vs_andes.py --json
+
+Wind: wadc's kundur-wind case 2 (bolted 300 ms fault at bus 13), 10 s stepped in 20 ms intervals:
+wall time and real-time factor; ANDES's own kundur_wtdta1.xlsx wind case (type-3 chain in place of G4,
+its built-in events), 20 s continuous and stepped, for scale (not the same system).
 
 Disturbance: three-phase fault at bus 8 (xf = 1e-4 pu) from 1.0 to 1.1 s, 20 s simulated.
 (a) continuous: one call; (b) stepped: 20 ms control intervals with an input changed at every interval
@@ -94,11 +98,62 @@ def wadc_runs(step: float):
     return system, build, first, continuous, stepped
 
 
+def wind_runs(repeats: int, step: float):
+    import andes
+
+    from wadc.case.loader import load_case
+    from wadc.sim.scenario import add_scenario
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+    case = load_case("kundur-wind")
+    system = build_system(case)
+    t_end = 10.0
+
+    def wadc_stepped():
+        sim = Simulator(system, step=step)
+        add_scenario(sim, case, "case2-fault")
+        n = int(round(t_end / INTERVAL))
+        t1 = time.perf_counter()
+        for k in range(1, n + 1):
+            sim.advance(k * INTERVAL)
+            sim.set("WF.dp_wac", 0.0)
+        return time.perf_counter() - t1
+
+    def andes_wind(stepped: bool):
+        ss = andes.load(andes.get_case("kundur/kundur_wtdta1.xlsx"), no_output=True, default_config=True)
+        ss.PFlow.run()
+        ss.TDS.config.no_tqdm = 1
+        t1 = time.perf_counter()
+        if stepped:
+            for k in range(1, int(round(T_END / INTERVAL)) + 1):
+                ss.TDS.config.tf = k * INTERVAL
+                ss.TDS.run()
+        else:
+            ss.TDS.config.tf = T_END
+            ss.TDS.run()
+        return time.perf_counter() - t1
+
+    wadc_stepped()
+    w = [wadc_stepped() for _ in range(repeats)]
+    a_c = [andes_wind(False) for _ in range(max(1, repeats // 2))]
+    a_s = [andes_wind(True) for _ in range(max(1, repeats // 2))]
+    med = statistics.median
+    return {
+        "wadc_kundur_wind_case2_10s_stepped_s": med(w),
+        "wadc_kundur_wind_real_time_factor": t_end / med(w),
+        "wadc_kundur_wind_per_interval_ms": med(w) / (t_end / INTERVAL) * 1e3,
+        "andes_wtdta1_20s_continuous_s": med(a_c),
+        "andes_wtdta1_20s_stepped_s": med(a_s),
+        "andes_wtdta1_per_interval_ms": med(a_s) / (T_END / INTERVAL) * 1e3,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print one line of JSON")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--step", type=float, default=0.005, help="wadc integration step, s")
+    ap.add_argument("--no-wind", action="store_true", help="skip the wind-system timings")
     args = ap.parse_args()
 
     import andes
@@ -132,6 +187,8 @@ def main() -> None:
         "wadc_build_s": build, "wadc_first_run_s_incl_jit_or_cache_load": first,
         "omega_error_vs_fine_andes": {"wadc": err_w, "andes_default": err_a},
     }
+    if not args.no_wind:
+        out["wind"] = wind_runs(args.repeats, args.step)
     if args.json:
         print(json.dumps(out))
     else:

@@ -81,3 +81,25 @@ def test_modes_agree_with_andes_eigenvalues(wadc_system):
         zeta_ref = -best[0] / abs(complex(*best))
         assert abs(m.frequency_hz - f_ref) / f_ref < 0.01
         assert abs(m.damping_ratio - zeta_ref) < 0.005
+
+
+def test_importer_names_unsupported_models(tmp_path):
+    from wadc.errors import CaseError
+    with pytest.raises(CaseError) as err:
+        import_andes(andes.get_case("kundur/kundur_wtdta1.xlsx"))
+    msg = str(err.value)
+    assert "kundur_wtdta1.xlsx" in msg
+    for model in ("REGCA1", "REECA1", "WTDTA1", "BusFreq"):
+        assert f"ANDES model {model}" in msg
+
+
+def test_import_andes_cli_writes_a_loadable_case(tmp_path):
+    from typer.testing import CliRunner
+
+    from wadc.case.loader import load_case
+    from wadc.cli import app
+    out = tmp_path / "kf.toml"
+    r = CliRunner().invoke(app, ["import-andes", andes.get_case(CASE), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    case = load_case(out)
+    assert len(case.generator) == 4 and case.generator[0].exciter["model"] == "EXDC2"

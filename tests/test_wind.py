@@ -196,3 +196,17 @@ def test_bad_wind_data(raw):
     assert "field 'Xm'" in msg
     msg = _bad(raw, lambda d: d["wind_farm"][0].update({"wind_speed": 4.5}))
     assert "too low" in msg
+
+
+def test_wind_time_series_moves_the_turbine():
+    case = load_case("kundur-wind")
+    sim = Simulator(build_system(case))
+    add_scenario(sim, case, "wind-gust")
+    res = sim.run(30.0)
+    t = res.t
+    wind = res["WF.wind"]
+    assert wind[np.searchsorted(t, 5.0)] == 14.0 and wind[-1] == 11.0
+    assert res["WF.beta"].max() > 0.5                          # pitch limits the gust
+    lull = np.searchsorted(t, 17.9)
+    assert res["WF.P"][lull] < 0.7 * res["WF.P"][0]              # heading for (9/12)^3 ~ 0.42 of rated
+    assert res["WF.omega_r"][lull] < res["WF.omega_r"][0] - 0.05  # MPPT slows the rotor

@@ -105,7 +105,8 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
     from wadc.sim.system import build_system
     c = _load(case, variant)
     lm = linearize(build_system(c))
-    modes = [m for m in lm.modes() if m.eigenvalue.imag > 1e-6 and m.frequency_hz <= fmax]
+    # oscillatory: a complex pair that is not a numerically split real pair (the rigid-body zero modes)
+    modes = [m for m in lm.modes() if m.frequency_hz >= 0.005 and m.damping_ratio < 0.999 and m.frequency_hz <= fmax]
     if as_json:
         print(json.dumps({"case": c.system.name, "variant": variant, "n_states": len(lm.states),
                           "modes": [m.to_dict(n_dominant) for m in modes]}))

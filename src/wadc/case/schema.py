@@ -176,6 +176,13 @@ class InputPulseEvent(_Strict):
     duration: float = Field(gt=0)
 
 
+class InputSeriesEvent(_Strict):
+    type: Literal["input_series"]
+    name: str = Field(description="settable input, e.g. 'WF.wind' (m/s)")
+    times: list[float] = Field(min_length=1)
+    values: list[float] = Field(min_length=1)
+
+
 class ParameterChangeEvent(_Strict):
     type: Literal["parameter_change"]
     device: str = Field(description="device name, e.g. 'G1.exc'")
@@ -184,7 +191,8 @@ class ParameterChangeEvent(_Strict):
     t: float = Field(ge=0)
 
 
-EventSpec = Annotated[BusFaultEvent | BranchTripEvent | InputStepEvent | InputPulseEvent | ParameterChangeEvent,
+EventSpec = Annotated[BusFaultEvent | BranchTripEvent | InputStepEvent | InputPulseEvent | InputSeriesEvent
+                      | ParameterChangeEvent,
                       Field(discriminator="type")]
 
 

@@ -105,6 +105,28 @@ class InputPulse:
 
 
 @dataclass
+class InputSeries:
+    """Drive an input from a time series (zero-order hold), e.g. the wind speed 'WF.wind' in m/s."""
+
+    name: str
+    times: list[float]
+    values: list[float]
+
+    def actions(self, sim: Simulator) -> list[Action]:
+        sim.input_slot(self.name)
+        if len(self.times) != len(self.values) or not self.times:
+            raise ValueError(f"series on {self.name}: times and values must be non-empty and of equal length")
+        if any(b <= a for a, b in zip(self.times, self.times[1:])):
+            raise ValueError(f"series on {self.name}: times must increase")
+        for t, v in zip(self.times, self.values):
+            _positive_time("t", t)
+            if not math.isfinite(v):
+                raise ValueError(f"series on {self.name}: value at t = {t} is not finite")
+        return [(t, f"{self.name} = {v:g}", (lambda s, v=v: s.set(self.name, v)))
+                for t, v in zip(self.times, self.values)]
+
+
+@dataclass
 class ParameterChange:
     """Change a device parameter (e.g. device 'G1.exc', parameter 'KA') at time t."""
 
@@ -120,4 +142,4 @@ class ParameterChange:
                  lambda s: s.set_parameter(self.device, self.param, self.value))]
 
 
-Event = BusFault | BranchTrip | InputStep | InputPulse | ParameterChange
+Event = BusFault | BranchTrip | InputStep | InputPulse | InputSeries | ParameterChange

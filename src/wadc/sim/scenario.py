@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import Callable
 
-from wadc.case.schema import (BranchTripEvent, BusFaultEvent, Case, InputPulseEvent, InputStepEvent,
-                              ParameterChangeEvent, Scenario)
+from wadc.case.schema import (BranchTripEvent, BusFaultEvent, Case, InputPulseEvent, InputSeriesEvent,
+                              InputStepEvent, ParameterChangeEvent, Scenario)
 from wadc.errors import CaseError
-from wadc.sim.events import BranchTrip, BusFault, Event, InputPulse, InputStep, ParameterChange
+from wadc.sim.events import BranchTrip, BusFault, Event, InputPulse, InputSeries, InputStep, ParameterChange
 from wadc.sim.results import Results
 from wadc.sim.simulator import Simulator
 
@@ -31,6 +31,8 @@ def to_events(scenario: Scenario) -> list[Event]:
             out.append(InputStep(ev.name, ev.value, ev.t, ev.relative))
         elif isinstance(ev, InputPulseEvent):
             out.append(InputPulse(ev.name, ev.value, ev.t, ev.duration))
+        elif isinstance(ev, InputSeriesEvent):
+            out.append(InputSeries(ev.name, list(ev.times), list(ev.values)))
         elif isinstance(ev, ParameterChangeEvent):
             out.append(ParameterChange(ev.device, ev.param, ev.value, ev.t))
     return out
