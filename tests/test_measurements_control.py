@@ -1,0 +1,142 @@
+"""PMU layer, supervisor and the conventional (residue-designed) wide-area damper (issue 4)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from wadc.analysis.linear import linearize
+from wadc.case.loader import load_case
+from wadc.control.loop import NoWideArea, Supervisor, run_closed_loop
+from wadc.control.pod import ConventionalWAC, _closed_loop_mode, design_pod
+from wadc.measurements.pmu import PMUConfig, PMUStream, WideAreaState, wide_area_measurements
+from wadc.sim.events import InputStep
+from wadc.sim.scenario import add_scenario
+from wadc.sim.simulator import Simulator
+from wadc.sim.system import build_system
+
+
+@pytest.fixture(scope="module")
+def wind():
+    return build_system(load_case("kundur-wind"))
+
+
+def _drive(stream, signal, t_end):
+    """Feed a stream with frames of signal(t) at its rate; return (t, newest received value, its timestamp)."""
+    out = []
+    period = stream.config.period
+    for k in range(int(round(t_end / period)) + 1):
+        t = k * period
+        stream.measure(t, lambda name: signal(t))
+        fr = stream.receive(t)
+        out.append((t, np.nan if fr is None else fr.values[0], np.nan if fr is None else fr.timestamp))
+    return np.array(out)
+
+
+def test_delayed_step_arrives_one_latency_later():
+    stream = PMUStream(["y"], PMUConfig(rate=60.0, latency=0.05))
+    rec = _drive(stream, lambda t: 1.0 if t >= 0.5 - 1e-9 else 0.0, 1.0)
+    first = rec[np.argmax(rec[:, 1] == 1.0)]
+    assert first[0] == pytest.approx(0.55, abs=1e-9)      # measured at 0.5, seen at 0.5 + latency
+    assert first[2] == pytest.approx(0.5, abs=1e-9)
+
+
+def test_reporting_rate_and_jitter_bounds():
+    stream = PMUStream(["y"], PMUConfig(rate=30.0, latency=0.02, jitter=0.01, seed=3))
+    rec = _drive(stream, lambda t: t, 2.0)
+    stamps = np.unique(rec[~np.isnan(rec[:, 2]), 2])
+    assert np.allclose(stamps * 30, np.round(stamps * 30))     # frames only at reporting instants
+    age = rec[:, 0] - rec[:, 2]
+    assert np.nanmin(age) >= 0.02 - 1e-9
+
+
+def test_lost_frames_are_not_replaced_by_fresh_data():
+    stream = PMUStream(["y"], PMUConfig(rate=60.0, latency=0.0, loss=0.3, seed=1))
+    rec = _drive(stream, lambda t: t, 5.0)
+    assert 0.2 < stream.lost / stream.sent < 0.4
+    held = rec[:, 2] < rec[:, 0] - 1e-9            # instants where the newest frame is older than now
+    assert held.sum() == pytest.approx(stream.lost, abs=2)
+    assert np.allclose(rec[:, 1], rec[:, 2])         # the value is always the one measured at its timestamp
+
+
+def test_noise_is_seeded_and_has_the_configured_size():
+    a = PMUStream(["y"], PMUConfig(latency=0.0, noise=0.01, seed=7))
+    b = PMUStream(["y"], PMUConfig(latency=0.0, noise=0.01, seed=7))
+    ra, rb = _drive(a, lambda t: 0.0, 20.0), _drive(b, lambda t: 0.0, 20.0)
+    assert np.array_equal(ra[:, 1], rb[:, 1])
+    assert np.std(ra[:, 1]) == pytest.approx(0.01, rel=0.1)
+
+
+def test_bad_pmu_config():
+    with pytest.raises(ValueError, match="loss"):
+        PMUConfig(loss=1.5)
+    with pytest.raises(ValueError, match="rate"):
+        PMUConfig(rate=0)
+
+
+def test_wide_area_state_is_coi_referenced(wind):
+    meas = wide_area_measurements(wind, PMUConfig(latency=0.0))
+    sim = Simulator(wind)
+    sim.add(InputStep("G1.gov.pref", 0.05, 0.0, relative=True))
+    sim.advance(1.0)
+    meas.measure(sim.t, sim.get)
+    st = meas.state(sim.t)
+    assert st.x_G.shape == (4,) and st.x_w.shape == (2,)
+    assert abs(np.dot(meas.M, st.x_G)) / meas.M.sum() < 1e-14   # COI reference (eq. 7)
+    assert st.x_G[0] > 0                                  # G1 accelerated by its reference step
+
+
+class _Bad:
+    def __init__(self, value):
+        self.channels = ["G1.exc.vaux", "WF.dp_wac"]
+        self.value = value
+
+    def reset(self):
+        pass
+
+    def act(self, state):
+        return np.array([self.value, 0.01])
+
+
+@pytest.mark.parametrize("value,reason", [(np.nan, "non-finite"), (1e6, "out-of-range")])
+def test_supervisor_keeps_bad_outputs_from_the_plant(wind, value, reason):
+    sim = Simulator(wind)
+    sup = Supervisor()
+    log = run_closed_loop(sim, _Bad(value), 0.5, pmu=PMUConfig(latency=0.0), supervisor=sup)
+    assert np.all(log.u_applied == 0.0)
+    assert sim.get("G1.exc.vaux") == 0.0 and sim.get("WF.dp_wac") == 0.0
+    assert any(reason in r for _, r in sup.log)
+
+
+def test_supervisor_clips_and_falls_back_on_stale_data(wind):
+    sim = Simulator(wind)
+    sup = Supervisor(limit=0.1, stale_after=0.1)
+    log = run_closed_loop(sim, _Bad(0.5), 2.0, pmu=PMUConfig(latency=0.0, loss=0.9, seed=2), supervisor=sup)
+    fresh = log.u_applied[:, 0] != 0
+    assert np.all(np.abs(log.u_applied) <= 0.1 + 1e-12)
+    assert fresh.any() and (~fresh).any()
+    assert any("stale" in r for _, r in sup.log)
+
+
+def test_residue_design_reaches_target_damping(wind):
+    d = design_pod(wind, actuator="WF.dp_wac", target_damping=0.25)
+    lm = linearize(wind, inputs=["WF.dp_wac"], outputs=["G1.omega - G3.omega"])
+    m = _closed_loop_mode(lm, d, d.K, d.mode_closed)
+    assert -m.real / abs(m) == pytest.approx(0.25, abs=1e-3)
+    assert d.damping_open < 0.2
+    text = d.describe()
+    assert "residue" in text and "T1" in text and "K =" in text
+
+
+def test_conventional_wac_damps_the_fault_ringdown(wind):
+    case = wind.case
+    d = design_pod(wind, actuator="WF.dp_wac", target_damping=0.25)
+    iae = {}
+    for name, ctrl in (("pss", NoWideArea()), ("conv", ConventionalWAC(d, 1 / 60))):
+        sim = Simulator(wind, step=1 / 240)
+        add_scenario(sim, case, "case2-fault")
+        run_closed_loop(sim, ctrl, 10.0, pmu=PMUConfig(latency=0.02))
+        res = sim.results()
+        keep = res.t > 2.0
+        iae[name] = np.trapezoid(np.abs(res["G1.omega"] - res["G3.omega"])[keep], res.t[keep])
+    assert iae["conv"] < iae["pss"]
