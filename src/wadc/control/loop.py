@@ -98,6 +98,8 @@ class EpisodeLog:
     u_applied: np.ndarray      # what reached the plant
     x: np.ndarray              # wide-area state seen at each instant (NaN rows before the first frame)
     fallbacks: list[tuple[float, str]]
+    frames: dict[str, np.ndarray]   # every PMU channel as received at each instant
+    timestamps: np.ndarray          # measurement time of the frame used at each instant
 
 
 def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
@@ -115,7 +117,7 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
     base = {c: sim.get(c) for c in channels}      # set points under the wide-area signals
     k0 = int(math.floor(sim.t / period + 1e-9))
     n = int(math.floor(t_end / period + 1e-9)) - k0
-    ts, ucmd, uapp, xs = [], [], [], []
+    ts, ucmd, uapp, xs, raws, stamps = [], [], [], [], [], []
     nx = None
     for k in range(k0, k0 + n + 1):
         t = k * period
@@ -136,6 +138,8 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
         ucmd.append(u_row)
         uapp.append(applied)
         xs.append(state.x if state is not None else None)
+        raws.append([state.raw[c] for c in meas.channels] if state is not None else [np.nan] * len(meas.channels))
+        stamps.append(state.timestamp if state is not None else np.nan)
         if progress is not None:
             progress(t)
     if t_end > sim.t + 1e-12:
@@ -144,4 +148,6 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
     X = np.array([x if x is not None else np.full(nx, np.nan) for x in xs]).reshape(len(xs), nx)
     U = np.array(ucmd).reshape(len(ts), len(channels)) if channels else np.zeros((len(ts), 0))
     A = np.array(uapp).reshape(len(ts), len(channels)) if channels else np.zeros((len(ts), 0))
-    return EpisodeLog(np.array(ts), channels, U, A, X, list(sup.log))
+    R = np.array(raws, dtype=float).reshape(len(ts), len(meas.channels))
+    frames = {c: R[:, j] for j, c in enumerate(meas.channels)}
+    return EpisodeLog(np.array(ts), channels, U, A, X, list(sup.log), frames, np.array(stamps))

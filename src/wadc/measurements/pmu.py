@@ -166,4 +166,6 @@ def wide_area_measurements(system, config: PMUConfig | None = None, extra: list[
                for g in system.case.generator if g.id == i.name]
     farms = [f.id for f in system.case.wind_farm]
     buses = [f.bus for f in system.case.wind_farm]
-    return WideAreaMeasurements(machines, inertia, farms, buses, extra=extra, config=config)
+    # PMUs also report the electrical power of every machine and P, Q of every farm (for the energy estimate)
+    powers = [f"{m}.Pe" for m in machines] + [f"{f}.{q}" for f in farms for q in ("P", "Q")]
+    return WideAreaMeasurements(machines, inertia, farms, buses, extra=powers + list(extra), config=config)
