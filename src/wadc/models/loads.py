@@ -6,7 +6,8 @@ At the solved voltage V0 the load draws P0 + jQ0. In dynamics
 
 The constant-impedance share is stamped into the network admittance matrix; the kernel injects the
 constant-current and constant-power shares. Below ``v_threshold`` those two shares turn into constant
-impedance (as PSS/E's PQBRAK does), which keeps faulted networks solvable.
+impedance (as PSS/E's PQBRAK does), which keeps faulted networks solvable; the change is blended over
++-0.05 pu around the threshold (smoothstep) so that the equations stay continuously differentiable.
 """
 
 from __future__ import annotations
@@ -57,11 +58,13 @@ def zipload_output(P, I, x, V, w, Iinj):
         Vb = V[b]
         v = abs(Vb)
         r = v / P[k, L_V0]
-        if v >= P[k, L_VTHR]:
-            fi, fp = r, 1.0
-        else:
-            q = v / P[k, L_VTHR]
-            fi, fp = r * q, q * q
+        # blend to constant impedance over vthr +- 0.05 with a smoothstep (C1: Newton-friendly)
+        vthr = P[k, L_VTHR]
+        q = v / vthr
+        a = min(max((v - (vthr - 0.05)) / 0.1, 0.0), 1.0)
+        sm = a * a * (3.0 - 2.0 * a)
+        fi = r * (sm + (1.0 - sm) * q)
+        fp = sm + (1.0 - sm) * q * q
         p = P[k, L_P0] * (P[k, L_PI] * fi + P[k, L_PP] * fp)
         qv = P[k, L_Q0] * (P[k, L_QI] * fi + P[k, L_QP] * fp)
         if v > 0.0:

@@ -56,7 +56,7 @@ from wadc.models.wind import dfig_deriv, dfig_output
 TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD", "DFIG")
 
 # info vector layout returned by `integrate`
-INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER = range(7)
+INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
 OK, DIVERGED, BUFFER_FULL = 0, 1, 2
 
 
@@ -250,6 +250,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
     g = np.empty(n)
     work = np.empty(n)
     z0 = np.empty(n)
+    zbest = np.empty(n)
     Vc = np.empty(nb, dtype=np.complex128)
     dx = np.empty(nx)
     Iinj = np.empty(nb, dtype=np.complex128)
@@ -285,6 +286,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             for i in range(n):
                 z[i] += dz_prev[i]
         converged = False
+        best = np.inf
         for attempt in range(2):
             last = np.inf
             for it in range(max_iter):
@@ -311,6 +313,9 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
                 if err < tol:
                     converged = True
                     break
+                if err < best:
+                    best = err
+                    zbest[:] = z
                 if not np.isfinite(err) or (it > 3 and err > 0.5 * last):
                     break
                 last = err
@@ -347,6 +352,13 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             jac_state[0] = 0.0
             jac_state[2] = 0.0
             continue
+        if not converged and best < 100.0 * tol:
+            # a limiter chattering at the smallest step: the residual is tiny but will not go below tol;
+            # accept the best iterate (counted) rather than stop the run
+            z[:] = zbest
+            dae_rhs(z, nx, w, tabs, Y, g, Vc, dx, Iinj, mis)
+            info[INFO_RELAXED] += 1
+            converged = True
         if not converged:
             info[INFO_STATUS] = DIVERGED
             info[INFO_T] = t + hs

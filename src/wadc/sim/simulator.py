@@ -52,8 +52,8 @@ class Simulator:
         self._piv = np.zeros(n, dtype=np.int64)
         self._jac = np.zeros(3)       # [iteration matrix valid, its step size, predictor valid]
         self._dz = np.zeros(2 * n)    # last two step increments, for the predictor
-        self._info = np.zeros(7)
-        self.stats = {"steps": 0, "jacobians": 0, "iterations": 0}
+        self._info = np.zeros(8)
+        self.stats = {"steps": 0, "jacobians": 0, "iterations": 0, "relaxed_steps": 0}
         self._actions: list[tuple[float, str, callable]] = []
         self.log: list[tuple[float, str]] = []
         cidx, clo, chi = system.clamps
@@ -196,6 +196,7 @@ class Simulator:
             self.stats["steps"] += int(info[dae.INFO_STEPS])
             self.stats["jacobians"] += int(info[dae.INFO_JAC])
             self.stats["iterations"] += int(info[dae.INFO_ITER])
+            self.stats["relaxed_steps"] += int(info[dae.INFO_RELAXED])
             if info[dae.INFO_STATUS] == dae.DIVERGED:
                 self._diverged(info[dae.INFO_T], int(info[dae.INFO_WORST]), info[dae.INFO_RES])
             if info[dae.INFO_STATUS] == dae.OK:
