@@ -19,7 +19,8 @@ Rotor-side converter in stator-flux orientation, the frame taken from a PLL on t
     Cp (outer, integral):  d i_qr*/dt = Kip (P_ref - P),  Kip = 1/(tau_p G),  G = dP/di_qr at t = 0
     Cq (outer, integral):  d i_dr*/dt = Kiq (Q_ref - Q),  Kiq = 1/(tau_q G)
     so P and Q follow their references as first-order lags of tau_p and tau_q (inner loop much faster).
-    Converter current limit |i_r*| <= Imax with P priority (priority = 0) or Q priority (1).
+    Converter current limit |i_r*| <= Imax with P priority (priority = 0) or Q priority (1); rotor voltage
+    limit |v_r| <= Vrmax (the converter saturates during close faults, as a real one does).
 
 The paper's reference terms (its Fig. 3), each an input of the farm:
 
@@ -97,6 +98,7 @@ class DFIG(ModelType):
         "tau_p": Param(0.05, "active power loop time constant", "s", positive=True),
         "tau_q": Param(0.05, "reactive power loop time constant", "s", positive=True),
         "Imax": Param(1.3, "rotor-side converter current limit", "pu", positive=True),
+        "Vrmax": Param(0.4, "rotor-side converter voltage limit (rotor voltage magnitude)", "pu", positive=True),
         "priority": Param(0.0, "current-limit priority: 0 active power, 1 reactive power", choices=(0.0, 1.0)),
         "Kv": Param(0.0, "voltage support gain Q_loc = Kv (Vref - V)", "pu Q/pu V", nonnegative=True),
         "Kf": Param(0.0, "frequency droop gain 1/R (0 = off)", "pu P/pu f", nonnegative=True),
@@ -268,10 +270,10 @@ class DFIG(ModelType):
 
 
 _c = DFIG.col
-(W_RS, W_XM, W_RR, W_HT, W_HG, W_KS, W_DS, W_IMAX, W_PRIO, W_KV, W_KF, W_TF, W_MPPT, W_OMIN, W_OMAX, W_ORAT,
+(W_RS, W_XM, W_RR, W_HT, W_HG, W_KS, W_DS, W_IMAX, W_VRMAX, W_PRIO, W_KV, W_KF, W_TF, W_MPPT, W_OMIN, W_OMAX, W_ORAT,
  W_PMAX, W_VNOM, W_KPB, W_KIB, W_TB, W_BMAX, W_BRATE, W_XSS, W_XRR, W_XP, W_SXRR, W_KPI, W_KII, W_KIP,
  W_KIQ, W_KOPT, W_LOPT, W_CPMAX, W_PLOC0, W_SNSB, W_WB) = (
-    _c(k) for k in ("Rs", "Xm", "Rr", "Ht", "Hg", "Ks", "Ds", "Imax", "priority", "Kv", "Kf", "Tf", "mppt",
+    _c(k) for k in ("Rs", "Xm", "Rr", "Ht", "Hg", "Ks", "Ds", "Imax", "Vrmax", "priority", "Kv", "Kf", "Tf", "mppt",
                     "omega_min", "omega_max", "omega_rated", "p_max", "v_nom", "Kp_beta", "Ki_beta", "T_beta",
                     "beta_max", "beta_rate", "Xss", "Xrr", "Xp", "sXrr", "Kp_i", "Ki_i", "Ki_p", "Ki_q", "k_opt",
                     "lam_opt", "cp_max", "p_loc0", "SnSb", "wb"))
@@ -320,23 +322,31 @@ def dfig_output(P, I, x, V, w, Iinj):
         imax = P[k, W_IMAX]
         if P[k, W_PRIO] == 0.0:
             irq_c = clip(irq_c, -imax, imax)
-            lim = math.sqrt(max(imax * imax - irq_c * irq_c, 0.0))
+            # the secondary axis keeps 10 % of Imax: sqrt has an infinite slope at zero headroom
+            lim = math.sqrt(max(imax * imax - irq_c * irq_c, 0.01 * imax * imax))
             ird_c = clip(ird_c, -lim, lim)
         else:
             ird_c = clip(ird_c, -imax, imax)
-            lim = math.sqrt(max(imax * imax - ird_c * ird_c, 0.0))
+            lim = math.sqrt(max(imax * imax - ird_c * ird_c, 0.01 * imax * imax))
             irq_c = clip(irq_c, -lim, lim)
         ed = ird_c - i_rf.real
         eq = irq_c - i_rf.imag
         vd = P[k, W_KPI] * ed + x[s0 + 2] - s * sXrr * i_rf.imag
         vq = P[k, W_KPI] * eq + x[s0 + 3] + s * ((Xm / Xss) * mag + sXrr * i_rf.real)
+        vmag = math.hypot(vd, vq)
+        if vmag > P[k, W_VRMAX]:            # the converter cannot make more rotor voltage than it is rated for
+            vd *= P[k, W_VRMAX] / vmag
+            vq *= P[k, W_VRMAX] / vmag
         v_r = complex(vd, vq) / rot
         p_rin = (v_r * i_r.conjugate()).real
         Ss = -Vb * i_s.conjugate()
         pgsc = -p_rin
         # GSC at unity power factor; below 0.3 pu its current turns impedance-like (the DC chopper takes
-        # the rest) instead of growing as 1/V
-        igsc = pgsc * Vb / max(vt * vt, 0.09)
+        # the rest) instead of growing as 1/V, blended over 0.25-0.35 pu so the equations stay C1
+        a = min(max((vt - 0.25) / 0.1, 0.0), 1.0)
+        sm = a * a * (3.0 - 2.0 * a)
+        pdel = pgsc * (sm + (1.0 - sm) * vt * vt / 0.09)
+        igsc = pdel * Vb / max(vt * vt, 1e-12)
         SnSb = P[k, W_SNSB]
         Iinj[b] += (Ep / zs + igsc) * SnSb
         te = -(psi_s.conjugate() * i_s).imag
@@ -355,10 +365,10 @@ def dfig_output(P, I, x, V, w, Iinj):
         ploc -= P[k, W_KF] * (f - 1.0)
         qloc = P[k, W_KV] * (vref - vt)
         bcmd = clip(P[k, W_KPB] * (omega_r - P[k, W_OMAX]) + x[s0 + 9], 0.0, P[k, W_BMAX])
-        w[o + O_P] = Ss.real + pgsc
+        w[o + O_P] = Ss.real + pdel
         w[o + O_Q] = Ss.imag
         w[o + O_PS] = Ss.real
-        w[o + O_PGSC] = pgsc
+        w[o + O_PGSC] = pdel
         w[o + O_TE] = te
         w[o + O_TM] = pm / max(omega_t, 0.05)
         w[o + O_PM] = pm

@@ -199,33 +199,50 @@ def _iteration_matrix(z, nx, h, w, tabs, Y, J, piv, work):
 def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
     """Re-solve the network with states frozen (after an event); returns the final max mismatch.
 
-    ``f_out`` receives [f; g] at the solution, i.e. the derivative the next step starts from.
+    Full Newton with a backtracking line search: an event can move the voltages far (a bolted fault),
+    across the kinks of converter and load models. ``f_out`` receives [f; g] at the solution, i.e. the
+    derivative the next step starts from.
     """
     n = z.shape[0]
     nb = Y.shape[0]
     work = np.empty(n)
+    trial = np.empty(n)
     Vc = np.empty(nb, dtype=np.complex128)
     dx = np.empty(nx)
     Iinj = np.empty(nb, dtype=np.complex128)
     mis = np.empty(nb, dtype=np.complex128)
-    err = np.inf
+    dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
+    err = 0.0
+    for i in range(nx, n):
+        err = max(err, abs(f_out[i]))
     for it in range(max_iter):
-        dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
-        err = 0.0
-        for i in range(nx, n):
-            err = max(err, abs(f_out[i]))
         if err < tol:
             return err
-        if it == 0 or it % 4 == 0:
-            if not _iteration_matrix(z, nx, 0.0, w, tabs, Y, J, piv, work):
-                return np.inf
+        if not _iteration_matrix(z, nx, 0.0, w, tabs, Y, J, piv, work):
+            return np.inf
         for i in range(nx):
             work[i] = 0.0
         for i in range(nx, n):
             work[i] = -f_out[i]
         lu_solve(J, piv, work)
-        for i in range(nx, n):
-            z[i] += work[i]
+        lam = 1.0
+        accepted = False
+        for ls in range(12):
+            for i in range(n):
+                trial[i] = z[i] + lam * work[i]
+            dae_rhs(trial, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
+            e2 = 0.0
+            for i in range(nx, n):
+                e2 = max(e2, abs(f_out[i]))
+            if e2 < err or ls == 11:
+                accepted = e2 < err
+                break
+            lam *= 0.5
+        z[:] = trial
+        if not accepted and e2 >= err:
+            err = e2
+            break
+        err = e2
     dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
     err = 0.0
     for i in range(nx, n):

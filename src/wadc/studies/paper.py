@@ -1,0 +1,144 @@
+"""The paper's case studies (Section V, Figs. 6-9) on ``kundur-wind``, with their metrics.
+
+Controllers, by key (the keys of metrics.json):
+
+    none         no damping control: machines without PSS, no wide-area signal (variant no-pss)
+    pss          local PSS on every machine, no wide-area signal
+    conv-wac     PSS + the residue-designed lead-lag damper on the farm's P reference, input omega_1 - omega_3
+    wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q)
+    wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
+
+Metrics, from the simulated trajectories (omega_31 = omega_1 - omega_3, delta_31 = delta_1 - delta_3):
+damping ratio and frequency of the dominant inter-area oscillation (matrix pencil on omega_31 after the
+disturbance), 2 % settling time of delta_31, peak delta_31 deviation, integral of |omega_31|, peak
+wide-area control effort and peak DFIG rotor speed.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from wadc.analysis.ringdown import dominant_mode
+from wadc.case.loader import load_case
+from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
+from wadc.control.energy import energy_from_measurements, energy_from_results
+from wadc.control.loop import EpisodeLog, NoWideArea, run_closed_loop
+from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
+from wadc.measurements.pmu import PMUConfig, wide_area_measurements
+from wadc.sim.results import Results
+from wadc.sim.scenario import add_scenario
+from wadc.sim.simulator import Simulator
+from wadc.sim.system import System, build_system
+
+CASES = {
+    "case1-vref": ("pss", "wac-no-wind", "wac"),
+    "case2-fault": ("none", "pss", "conv-wac", "wac"),
+}
+METRIC_KEYS = ("damping_ratio", "frequency_hz", "settling_time_s", "peak_delta31_deg", "iae_omega31",
+               "peak_control_pu", "peak_dfig_speed_pu")
+STEP = 1 / 240          # a quarter cycle: four steps per 60 frames/s PMU interval
+T_END = 10.0
+
+
+@dataclass
+class Run:
+    case: str
+    controller: str
+    results: Results
+    log: EpisodeLog
+    metrics: dict[str, float]
+    J: np.ndarray | None = None           # critic's estimate over time (adaptive critic only)
+    extra: dict = field(default_factory=dict)
+
+
+def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict[str, float]:
+    t = res.t
+    w31 = res["G1.omega"] - res["G3.omega"]
+    d31 = np.rad2deg(res["G1.delta"] - res["G3.delta"])
+    d0 = d31[0]
+    after = t >= disturbance_end + 0.5
+    try:
+        m = dominant_mode(t[after], w31[after], fmin=0.2, fmax=1.5)
+        zeta, f = m.damping_ratio, m.frequency_hz
+    except (ValueError, np.linalg.LinAlgError):
+        zeta, f = math.nan, math.nan
+    dev = np.abs(d31 - d31[-1])
+    band = 0.02 * max(np.abs(d31 - d0).max(), 1e-9)
+    outside = np.flatnonzero(dev > band)
+    settling = float(t[outside[-1]] - disturbance_end) if outside.size else 0.0
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    iae = float(np.trapezoid(np.abs(w31[keep]), t[keep]))
+    peak_u = float(np.abs(log.u_applied).max()) if log.u_applied.size else 0.0
+    speed = float(res["WF.omega_r"].max()) if "WF.omega_r" in res.system.state_names else math.nan
+    return {"damping_ratio": float(zeta), "frequency_hz": float(f), "settling_time_s": settling,
+            "peak_delta31_deg": float(np.abs(d31 - d0).max()), "iae_omega31": iae,
+            "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed}
+
+
+class Study:
+    """Builds the systems once and runs the paper's cases with any of the controllers."""
+
+    def __init__(self, pmu: PMUConfig | None = None, case_name: str = "kundur-wind",
+                 target_damping: float = 0.25):
+        self.pmu = pmu or PMUConfig(rate=60.0, latency=0.05, seed=0)
+        self.case_name = case_name
+        self.case = load_case(case_name)
+        self.case_no_pss = load_case(case_name, variant="no-pss")
+        self.system = build_system(self.case)
+        self.system_no_pss = build_system(self.case_no_pss)
+        self.target_damping = target_damping
+        self._pod: PODDesign | None = None
+        self.weights: dict[str, AdaptiveCriticWAC] = {}
+
+    @property
+    def pod(self) -> PODDesign:
+        if self._pod is None:
+            self._pod = design_pod(self.system, actuator="WF.dp_wac", signal="G1.omega - G3.omega",
+                                   target_damping=self.target_damping)
+        return self._pod
+
+    def controller(self, key: str):
+        if key in ("none", "pss"):
+            return NoWideArea()
+        if key == "conv-wac":
+            return ConventionalWAC(self.pod, self.pmu.period)
+        if key in ("wac", "wac-no-wind"):
+            base = self.weights.get(key)
+            if base is None:
+                raise KeyError(f"no trained weights for '{key}': train first (wadc train) or pass --weights")
+            return copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
+        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, wac, wac-no-wind")
+
+    def run(self, case: str, key: str, t_end: float = T_END,
+            progress: Callable[[float], None] | None = None) -> Run:
+        system = self.system_no_pss if key == "none" else self.system
+        sim = Simulator(system, step=STEP)
+        scenario = add_scenario(sim, system.case, case)
+        ctrl = self.controller(key)
+        meas = wide_area_measurements(system, self.pmu)
+        log = run_closed_loop(sim, ctrl, t_end, measurements=meas, progress=progress)
+        res = sim.results()
+        ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in scenario.events]
+        metrics = metrics_of(res, log, max(ends) if ends else 1.0)
+        J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
+        return Run(case, key, res, log, metrics, J, {"measurements": meas})
+
+    def energy(self, run: Run):
+        """(actual, estimated) energy traces of a run (Fig. 9c)."""
+        system = run.results.system
+        meas = run.extra["measurements"]
+        base = np.array([g.mva_base / system.base_mva for g in system.case.generator])
+        farms = [f.id for f in system.case.wind_farm]
+        est = energy_from_measurements(run.log.t, run.log.frames, meas.machines, meas.M / system.base_mva, base,
+                                       farms, np.array([f.mva_base / system.base_mva for f in system.case.wind_farm]),
+                                       [f.bus for f in system.case.wind_farm], system.frequency_hz)
+        return energy_from_results(run.results), est
+
+
+def acd_config(key: str, seed: int = 0) -> ACDConfig:
+    return ACDConfig(wind=(key == "wac"), seed=seed)
