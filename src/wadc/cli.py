@@ -129,8 +129,14 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
              t_end: Optional[float] = typer.Option(None, help="simulated time, s (default: the scenario's)"),
              step: float = typer.Option(0.005, help="integration step, s"),
              out: Optional[Path] = typer.Option(None, help="save the time series (.parquet or .csv)"),
+             controller: Optional[str] = typer.Option(
+                 None, help="wide-area controller on kundur-wind: none, pss, conv-wac, wac, wac-no-wind"),
+             weights: Optional[Path] = typer.Option(None, help="weights (.npz) for --controller wac / wac-no-wind"),
              quiet: bool = typer.Option(False, help="no progress display")) -> None:
     """Run a time-domain simulation and save its time series."""
+    if controller is not None:
+        _simulate_controlled(case, scenario, t_end, out, controller, weights)
+        return
     from wadc.sim.scenario import add_scenario, run_with_progress
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
@@ -163,6 +169,86 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     if out is not None:
         res.save(out)
         err_console.print(f"saved {len(res)} rows x {res.to_pandas().shape[1]} columns to {out}")
+
+
+@app.command()
+@_friendly
+def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wac-no-wind.npz, training.json"),
+          seed: int = typer.Option(0, help="seed of disturbances, exploration and initial weights"),
+          quick: bool = typer.Option(False, help="a reduced training budget (for smoke tests)")) -> None:
+    """Pre-train the adaptive-critic controllers (with and without the wind channels) over randomised
+    disturbances that exclude the paper's two test scenarios."""
+    from wadc.studies.reproduce import train_controllers
+    with _status() as status:
+        train_controllers(out, seed=seed, budget="quick" if quick else "full", progress=status)
+    report = json.loads((out / "training.json").read_text())
+    for key, rep in report.items():
+        err_console.print(f"{key}: held-out episode cost {rep['cost_untrained']:.1f} (untrained) -> "
+                          f"{rep['cost_trained']:.1f} (trained); identifier RMSE {rep['identifier_rmse_heldout']:.4f} "
+                          f"vs {rep['persistence_rmse_heldout']:.4f} persistence; {rep['wall_s']:.1f} s")
+    err_console.print(f"weights written to {out}")
+
+
+@app.command()
+@_friendly
+def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folder"),
+              weights: Optional[Path] = typer.Option(None, help="folder of trained weights (default: train now)"),
+              seed: int = typer.Option(0, help="training seed"),
+              quick: bool = typer.Option(False, help="reduced training budget (for smoke tests)")) -> None:
+    """Reproduce the paper's case studies end to end: figures, metrics.json, time series and report.md."""
+    from wadc.studies.reproduce import reproduce as run
+    with _status() as status:
+        summary = run(out, weights=weights, seed=seed, budget="quick" if quick else "full", progress=status)
+    t = Table(title="metrics (see report.md)")
+    for col in ("case", "controller", "zeta", "f (Hz)", "settling (s)", "peak d31 (deg)", "IAE w31"):
+        t.add_column(col)
+    for case, per in summary["metrics"].items():
+        for key, m in per.items():
+            t.add_row(case, key, f"{m['damping_ratio']:.3f}", f"{m['frequency_hz']:.3f}",
+                      f"{m['settling_time_s']:.2f}", f"{m['peak_delta31_deg']:.1f}", f"{m['iae_omega31']:.4f}")
+    console.print(t)
+    err_console.print(f"wrote {out}/report.md, metrics.json, figures/ and timeseries/ in {summary['wall_s']:.1f} s")
+
+
+class _status:
+    """A rich status line for long runs (silent when stderr is not a terminal)."""
+
+    def __enter__(self):
+        self._live = err_console.status("starting") if sys.stderr.isatty() else None
+        if self._live:
+            self._live.__enter__()
+        return self
+
+    def __call__(self, message: str) -> None:
+        if self._live:
+            self._live.update(message)
+
+    def __exit__(self, *exc):
+        if self._live:
+            self._live.__exit__(*exc)
+        return False
+
+
+def _simulate_controlled(case, scenario, t_end, out, controller, weights) -> None:
+    from wadc.control.acd import AdaptiveCriticWAC
+    from wadc.studies.paper import Study
+    if case != "kundur-wind":
+        raise WadcError("--controller runs the paper's study system: use the case kundur-wind")
+    if scenario is None:
+        raise WadcError("--controller needs a --scenario (case1-vref or case2-fault)")
+    study = Study()
+    if controller in ("wac", "wac-no-wind"):
+        if weights is None:
+            raise WadcError(f"--controller {controller} needs --weights (train them with: wadc train)")
+        study.weights[controller] = AdaptiveCriticWAC.load(weights)
+    run = study.run(scenario, controller, t_end=t_end or 10.0)
+    for k, v in run.metrics.items():
+        err_console.print(f"  {k}: {v:.4g}")
+    for t, reason in run.log.fallbacks:
+        err_console.print(f"  supervisor at t = {t:.3f} s: {reason}")
+    if out is not None:
+        run.results.save(out)
+        err_console.print(f"saved {len(run.results)} rows to {out}")
 
 
 @app.command("import-andes")

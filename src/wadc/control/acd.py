@@ -83,7 +83,7 @@ class ACDConfig:
     gamma: float = 0.9
     Q: float = 1.0                    # weight on scaled COI speeds
     R: float = 0.05                   # weight on scaled generator inputs
-    kappa: float = 0.5                # weight of the wind coupling term x_w' u_w
+    kappa: float = 0.2                # weight of the wind coupling term x_w' u_w
     u_max: float = 0.1                # pu, the paper's Fig. 9 range
     speed_scale: float = 0.004        # pu speed that maps to 1 in the networks
     edot_scale: float = 0.5           # 1/s of Edot/E that maps to 1
@@ -301,8 +301,8 @@ class TeacherLaw:
     """
 
     K_G: float = 10.0
-    K_P: float = 40.0
-    K_Q: float = 0.2
+    K_P: float = 10.0
+    K_Q: float = 0.02
     u_max: float = 0.1
     wind: bool = True
     channels: list[str] = field(default_factory=lambda: GEN_CHANNELS + WIND_CHANNELS)

@@ -121,6 +121,9 @@ def energy_from_measurements(t: np.ndarray, frames: dict[str, np.ndarray], machi
     ``frames`` maps channel names ('G1.omega', 'G1.Pe', 'WF.f', 'bus14.v', 'WF.P', 'WF.Q') to arrays.
     ``M`` in the same unit as :func:`energy` expects (system base, s); powers converted with the bases.
     """
+    have = np.isfinite(frames[f"{machines[0]}.omega"])       # instants before the first frame carry NaN
+    t = t[have]
+    frames = {k: v[have] for k, v in frames.items()}
     omega = np.column_stack([frames[f"{m}.omega"] for m in machines])
     pe = np.column_stack([frames[f"{m}.Pe"] for m in machines]) * machine_base
     pm = np.broadcast_to(pe[0], pe.shape)

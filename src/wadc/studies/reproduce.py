@@ -1,0 +1,239 @@
+"""``wadc reproduce``: train (or load) the controllers, run the paper's cases, write figures, metrics, the
+time series and a report.
+
+    DIR/figures/fig6_case1.png ... fig9_control.png
+    DIR/metrics.json            {"case1-vref": {"pss": {...}, ...}, "case2-fault": {...}}
+    DIR/timeseries/<case>__<controller>.parquet
+    DIR/weights/wac.npz, wac-no-wind.npz, training.json
+    DIR/report.md
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from wadc.control.acd import AdaptiveCriticWAC
+from wadc.control.training import SystemCache, train
+from wadc.sim.results import atomic_write
+from wadc.studies.paper import CASES, METRIC_KEYS, Run, Study, acd_config
+
+LABELS = {"none": "No control", "pss": "PSS", "conv-wac": "Conv. WAC", "wac": "Prop. WAC (with wind)",
+          "wac-no-wind": "Prop. WAC (no wind)"}
+TRAINING = {"full": dict(n_identify=40, n_adapt=60, n_eval=10), "quick": dict(n_identify=6, n_adapt=6, n_eval=3)}
+
+
+def train_controllers(out: Path, seed: int = 0, budget: str = "full",
+                      progress: Callable[[str], None] | None = None) -> dict[str, AdaptiveCriticWAC]:
+    """Pre-train the with-wind and generator-only controllers; save weights and the training report."""
+    note = progress or (lambda msg: None)
+    cache = SystemCache()
+    ctrls, reports = {}, {}
+    for key in ("wac", "wac-no-wind"):
+        t0 = time.perf_counter()
+        ctrl, rep = train(acd_config(key, seed), seed=seed, cache=cache,
+                          progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
+                          **TRAINING[budget])
+        ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget})
+        ctrls[key] = ctrl
+        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0}
+    atomic_write(out / "training.json", lambda tmp: Path(tmp).write_text(json.dumps(reports, indent=1)))
+    return ctrls
+
+
+def load_controllers(folder: Path) -> dict[str, AdaptiveCriticWAC]:
+    return {key: AdaptiveCriticWAC.load(folder / f"{key}.npz") for key in ("wac", "wac-no-wind")}
+
+
+def _tie(res) -> np.ndarray:
+    df = res.to_pandas()
+    return (df["L7-8a.p_mw"] + df["L7-8b.p_mw"]).to_numpy()
+
+
+def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+
+    def save(fig, name):
+        path = out / name
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png", bbox_inches="tight"))
+        plt.close(fig)
+        written.append(name)
+
+    def w31(r):
+        return r.results["G1.omega"] - r.results["G3.omega"]
+
+    def d31(r):
+        return np.rad2deg(r.results["G1.delta"] - r.results["G3.delta"])
+
+    # Fig. 6: case 1
+    keys = CASES["case1-vref"]
+    fig, ax = plt.subplots(5, 1, figsize=(7, 11), sharex=True)
+    for k in keys:
+        r = runs[("case1-vref", k)]
+        t = r.results.t
+        ax[0].plot(t, w31(r), label=LABELS[k])
+        ax[1].plot(t, d31(r), label=LABELS[k])
+        ax[2].plot(t, _tie(r.results), label=LABELS[k])
+        ax[3].plot(t, r.results["WF.P"] * 210, label=LABELS[k])
+        ax[4].plot(t, r.results["WF.Q"] * 210, label=LABELS[k])
+    for a, lab in zip(ax, ("$\\omega_{31}$ (pu)", "$\\delta_{31}$ (degree)", "$P_{Tie-line}$ (MW)",
+                           "$P_{Wind G.}$ (MW)", "$Q_{Wind G.}$ (MVar)")):
+        a.set_ylabel(lab)
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, loc="upper right")
+    ax[-1].set_xlabel("t (s)")
+    fig.suptitle("Fig. 6: case 1, G2 Vref 1.0 -> 1.3 pu for 300 ms")
+    save(fig, "fig6_case1.png")
+
+    # Fig. 7: wind generator under the proposed WAC (case 1)
+    r = runs[("case1-vref", "wac")]
+    t = r.results.t
+    fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    ax[0].plot(t, r.results["WF.omega_r"], label="Rotor speed")
+    ax[0].plot(t, r.results["WF.omega_t"], label="Turbine speed")
+    ax[0].set_ylabel("Speed (pu)")
+    ax[0].legend(fontsize=8)
+    ax[1].plot(t, r.results["WF.Pm"])
+    ax[1].set_ylabel("$P_m$ (pu)")
+    ax[1].set_xlabel("t (s)")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.suptitle("Fig. 7: wind generator response with the proposed WAC (case 1)")
+    save(fig, "fig7_wind.png")
+
+    # Fig. 8: case 2
+    fig, ax = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    for k in CASES["case2-fault"]:
+        r = runs[("case2-fault", k)]
+        ax[0].plot(r.results.t, w31(r), label=LABELS[k])
+        ax[1].plot(r.results.t, d31(r), label=LABELS[k])
+    ax[0].set_ylabel("$\\omega_{31}$ (pu)")
+    ax[1].set_ylabel("$\\delta_{31}$ (deg.)")
+    ax[1].set_xlabel("t (s)")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle("Fig. 8: case 2, 300 ms fault at bus 13")
+    save(fig, "fig8_case2.png")
+
+    # Fig. 9: control signals and energy function (case 2, proposed WAC)
+    r = runs[("case2-fault", "wac")]
+    res, log = r.results, r.log
+    t = res.t
+    fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+    for g in ("G1", "G2", "G3", "G4"):
+        ax[0].plot(t, res[f"{g}.pss.vss"], lw=0.8, label=f"{g} PSS ($\\Delta V_t$)")
+    ax[0].plot(t, res["WF.ploc"] - res["WF.ploc"][0], "k--", label="Wind $\\Delta P_{loc}$")
+    ax[0].plot(t, res["WF.qloc"] - res["WF.qloc"][0], "k:", label="Wind $\\Delta Q_{loc}$")
+    ax[0].set_ylabel("$u_{loc}$ (pu)")
+    for j, c in enumerate(log.channels):
+        ax[1].step(log.t, log.u_applied[:, j], where="post", lw=0.8, label=c)
+    ax[1].set_ylabel("$u_{wac}$ (pu)")
+    actual, est = study.energy(r)
+    after = t > 1.5
+
+    def norm(tt, y, sel):
+        y = y - y[-1]
+        return y / max(np.abs(y[sel]).max(), 1e-12)
+    ax[2].plot(t, norm(t, actual.V_G, after), label="Actual energy function $V_G$ (simulator state)")
+    ax[2].plot(est.t, norm(est.t, est.V_G, est.t > 1.5), label="Estimated $V_G$ from PMU frames")
+    if r.J is not None and len(r.J):
+        ax[2].plot(r.J[:, 0], norm(r.J[:, 0], r.J[:, 1], r.J[:, 0] > 1.5), label="Critic J")
+    ax[2].set_ylim(-1.5, 1.5)
+    ax[2].set_ylabel("J (normalised)")
+    ax[2].set_xlabel("t (s)")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, loc="upper right")
+    fig.suptitle("Fig. 9: local and wide-area control and the energy function (case 2, proposed WAC)")
+    save(fig, "fig9_control.png")
+    return written
+
+
+def _fmt(v: float) -> str:
+    if isinstance(v, float) and math.isnan(v):
+        return "n/a"
+    return f"{v:.4g}"
+
+
+def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0, budget: str = "full",
+              progress: Callable[[str], None] | None = None) -> dict:
+    out = Path(out)
+    note = progress or (lambda msg: None)
+    t0 = time.perf_counter()
+    study = Study()
+    if weights is not None:
+        ctrls = load_controllers(Path(weights))
+        trained_here = False
+    else:
+        ctrls = train_controllers(out / "weights", seed=seed, budget=budget, progress=note)
+        trained_here = True
+    t_train = time.perf_counter() - t0
+    study.weights.update(ctrls)
+    note("designing the conventional WAC")
+    pod_text = study.pod.describe()
+    runs: dict[tuple[str, str], Run] = {}
+    metrics: dict[str, dict[str, dict[str, float]]] = {}
+    per_frame = []
+    for case, keys in CASES.items():
+        metrics[case] = {}
+        for key in keys:
+            note(f"running {case} / {key}")
+            t1 = time.perf_counter()
+            r = study.run(case, key)
+            if key.startswith("wac"):
+                per_frame.append((time.perf_counter() - t1) / max(1, len(r.log.t)))
+            runs[(case, key)] = r
+            metrics[case][key] = {k: r.metrics[k] for k in METRIC_KEYS}
+            path = out / "timeseries" / f"{case}__{key}.parquet"
+            r.results.save(path)
+    note("writing figures and report")
+    figs = _figures(runs, study, out / "figures")
+    atomic_write(out / "metrics.json", lambda tmp: Path(tmp).write_text(json.dumps(metrics, indent=1)))
+    training = {}
+    if (out / "weights" / "training.json").exists():
+        training = json.loads((out / "weights" / "training.json").read_text())
+    elif weights is not None and (Path(weights) / "training.json").exists():
+        training = json.loads((Path(weights) / "training.json").read_text())
+    report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
+                     time.perf_counter() - t0)
+    atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(report))
+    return {"metrics": metrics, "figures": figs, "wall_s": time.perf_counter() - t0, "train_s": t_train}
+
+
+def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool, t_train: float, wall: float) -> str:
+    lines = ["# wadc reproduction: Yousefian, Bhattarai & Kamalasadan, wide-area damping with a DFIG farm", ""]
+    lines += [f"System: `{study.case_name}` (docs/wind.md). PMU: {study.pmu.rate:g} frames/s, latency "
+              f"{study.pmu.latency * 1e3:g} ms, jitter {study.pmu.jitter * 1e3:g} ms, loss {study.pmu.loss:g}. "
+              f"Integration step 1/240 s. Wide-area outputs limited to +-0.1 pu by the supervisor.", ""]
+    lines += ["## Metrics", "",
+              "Damping ratio and frequency: matrix pencil on omega_31 from 0.5 s after the disturbance; settling: "
+              "2 % band of delta_31; IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
+    head = "| case | controller | " + " | ".join(METRIC_KEYS) + " |"
+    lines += [head, "|" + "---|" * (len(METRIC_KEYS) + 2)]
+    for case, per in metrics.items():
+        for key, m in per.items():
+            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in METRIC_KEYS) + " |")
+    lines += ["", "Whichever controller comes out ahead, these are the numbers this run measured.", ""]
+    lines += ["## Figures", ""] + [f"![{f}](figures/{f})" for f in figs] + [""]
+    lines += ["## Conventional WAC design", "", "```", pod_text, "```", ""]
+    lines += ["## Adaptive critic training", ""]
+    lines.append(f"{'Trained in this run' if trained_here else 'Weights loaded'}; training wall time "
+                 f"{t_train:.1f} s; total run {wall:.1f} s.")
+    for key, rep in training.items():
+        lines += ["", f"- `{key}`: identifier held-out RMSE {rep['identifier_rmse_heldout']:.4f} "
+                  f"(persistence {rep['persistence_rmse_heldout']:.4f}); mean held-out episode cost: untrained "
+                  f"{rep['cost_untrained']:.1f}, energy-based teacher {rep['cost_teacher']:.1f}, trained "
+                  f"{rep['cost_trained']:.1f}; {rep['episodes']} adaptation episodes, "
+                  f"{len(rep.get('skipped', []))} skipped (lost stability)."]
+    lines.append("")
+    return "\n".join(lines)
