@@ -121,6 +121,7 @@ class AdaptiveCriticWAC:
         self.channels = GEN_CHANNELS + WIND_CHANNELS
         self.mask = np.ones(N_U) if cfg.wind else np.array([1, 1, 1, 1, 0, 0], dtype=float)
         self.x_scale = np.array([1 / cfg.speed_scale] * 5 + [1 / cfg.edot_scale])
+        self._zero_s = np.zeros(2 * N_X)
         self.exploration = 0.0
         self.rng = np.random.default_rng(cfg.seed + 1)
         self.learning = cfg.learn_online
@@ -159,9 +160,13 @@ class AdaptiveCriticWAC:
         return dx, du
 
     def policy(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Scaled action us = tanh(y) * mask, with the hidden layer and y."""
+        """Scaled action us = (tanh(y(s)) - tanh(y(0))) * mask, with the hidden layer and y.
+
+        Centred so that the controller is silent at the equilibrium (x = 0): a wide-area damper must not
+        move the operating point."""
         y, h = self.action.forward(s)
-        return np.tanh(y) * self.mask, h, y
+        y0, _ = self.action.forward(self._zero_s)
+        return np.clip(np.tanh(y) - np.tanh(y0), -1.0, 1.0) * self.mask, h, y
 
     def J(self, s: np.ndarray) -> tuple[float | np.ndarray, np.ndarray]:
         out, h = self.critic.forward(s)
@@ -225,14 +230,17 @@ class AdaptiveCriticWAC:
         else:
             lam0, hc0 = self.J(s0)
             lam1, _ = self.J(s1)
-            du_dx = ((1 - us0 ** 2) * self.mask)[:, None] * self.action.input_jacobian(ha)[:, :N_X]
+            du_dx = ((1 - np.tanh(ya) ** 2) * self.mask)[:, None] * self.action.input_jacobian(ha)[:, :N_X]
             target = dc_dx + du_dx.T @ dc_du + cfg.gamma * (dxhat_dx + dxhat_du @ du_dx).T @ lam1
             e_c = lam0 - target
             self.critic.step(self.critic.param_grads(s0, hc0, e_c), cfg.lr_critic)
             dJ_du = dc_du + cfg.gamma * dxhat_du.T @ lam1
             e_c = float(np.linalg.norm(e_c))
-        dy = dJ_du * (1 - us0 ** 2) * self.mask
-        self.action.step(self.action.param_grads(s0, ha, dy), cfg.lr_action)
+        g = dJ_du * self.mask
+        grads = self.action.param_grads(s0, ha, g * (1 - np.tanh(ya) ** 2))
+        y0, h0 = self.action.forward(self._zero_s)
+        g0 = self.action.param_grads(self._zero_s, h0, g * (1 - np.tanh(y0) ** 2))
+        self.action.step({k: grads[k] - g0[k] for k in grads}, cfg.lr_action)
         return {"identifier": float(e_m @ e_m), "critic": float(e_c), "cost": c0}
 
     # -- weights ---------------------------------------------------------------------------------------

@@ -256,7 +256,7 @@ def train(config: ACDConfig | None = None, n_identify: int = 16, n_adapt: int = 
     _adam_fit(ctrl.action, S, np.clip(U_t, -0.99, 0.99) * ctrl.mask, epochs=80, lr=3e-3, seed=seed + 1, out_fn="tanh")
     if config.mode == "hdp":
         S1 = np.hstack([x1, x])
-        us = np.tanh(np.tanh(S @ ctrl.action.W1.T + ctrl.action.b1) @ ctrl.action.W2.T + ctrl.action.b2) * ctrl.mask
+        us = np.array([ctrl.policy(row)[0] for row in S])
         c = np.array([ctrl.utility(a, b) for a, b in zip(x, us)])
         for sweep in range(8):     # fitted value iteration: J <- c + gamma J(next)
             J1 = (np.tanh(S1 @ ctrl.critic.W1.T + ctrl.critic.b1) @ ctrl.critic.W2.T + ctrl.critic.b2).sum(1)
