@@ -11,7 +11,8 @@ Schedule:
 2. warm-start: the action network imitates the energy-based law (:class:`~wadc.control.acd.TeacherLaw`)
    and the critic is fitted to its cost-to-go (fitted value iteration on the recorded transitions);
 3. adapt: episodes with the controller in the loop, learning online every frame (HDP or DHP), with
-   decaying exploration;
+   decaying exploration; the weights kept are those that do best on a separate validation set (the warm
+   start is a candidate too), so adaptation can only help on it;
 4. evaluate: mean episode cost (the utility of eq. 19 summed over frames) on held-out disturbances.
 """
 
@@ -207,6 +208,8 @@ class TrainingReport:
     cost_teacher: float = math.nan
     cost_trained: float = math.nan
     episodes: int = 0
+    kept_after_episode: int = 0                   # 0: the warm start beat every adapted snapshot
+    validation: list[float] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     history: list[float] = field(default_factory=list)
 
@@ -214,9 +217,15 @@ class TrainingReport:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
+def _explore(ctrl: AdaptiveCriticWAC, k: int, n: int) -> AdaptiveCriticWAC:
+    ctrl.exploration = 0.1 * (1 - k / max(1, n))
+    return ctrl
+
+
 def train(config: ACDConfig | None = None, n_identify: int = 16, n_adapt: int = 24, n_eval: int = 8,
           seed: int = 0, t_end: float = 8.0, progress: Callable[[str, int, int], None] | None = None,
-          cache: SystemCache | None = None) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          cache: SystemCache | None = None, n_val: int = 3,
+          validate_every: int = 10) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``."""
     config = config or ACDConfig(seed=seed)
     cache = cache or SystemCache()
@@ -231,6 +240,7 @@ def train(config: ACDConfig | None = None, n_identify: int = 16, n_adapt: int = 
     dist = sample_disturbances(n_identify + n_eval + n_adapt + n_eval, seed)
     d_id, d_id_eval = dist[:n_identify], dist[n_identify:n_identify + n_eval]
     d_adapt, d_eval = dist[n_identify + n_eval:n_identify + n_eval + n_adapt], dist[-n_eval:]
+    d_val = sample_disturbances(n_val, seed + 7919)
     for k, d, log in _episodes(cache, d_id + d_id_eval, lambda k: PRBSController(seed=seed + k, wind=config.wind),
                                t_end, pmu, report.skipped):
         data.append((k < n_identify, transitions(log, ctrl)))
@@ -263,14 +273,28 @@ def train(config: ACDConfig | None = None, n_identify: int = 16, n_adapt: int = 
             target = np.repeat(((c + config.gamma * J1) / N_U)[:, None], N_U, axis=1)
             _adam_fit(ctrl.critic, S, target, epochs=5, lr=3e-3, seed=seed + 2 + sweep)
 
-    # 3. adapt online with the controller in the loop
+    # 3. adapt online with the controller in the loop; keep the weights that do best on a validation
+    #    set (the warm start included), checked every `validate_every` episodes
+    def validation_cost():
+        ctrl.learning, ctrl.exploration = False, 0.0
+        costs = [episode_cost(log, config) for _, _, log in _episodes(cache, d_val, lambda k: ctrl, t_end, pmu, [])]
+        ctrl.learning = True
+        return float(np.mean(costs)) if costs else math.inf
+    best = (validation_cost(), copy.deepcopy(ctrl.state_dict()), 0)
+    report.validation.append(best[0])
     ctrl.learning = True
-    def explore(k):
-        ctrl.exploration = 0.1 * (1 - k / max(1, len(d_adapt)))
-        return ctrl
-    for k, d, log in _episodes(cache, d_adapt, explore, t_end, pmu, report.skipped):
+    for k, d, log in _episodes(cache, d_adapt, lambda k: _explore(ctrl, k, len(d_adapt)), t_end, pmu,
+                               report.skipped):
         report.history.append(episode_cost(log, config))
         note("adapt", k + 1, len(d_adapt))
+        if (k + 1) % validate_every == 0 or k + 1 == len(d_adapt):
+            v = validation_cost()
+            report.validation.append(v)
+            if v < best[0]:
+                best = (v, copy.deepcopy(ctrl.state_dict()), k + 1)
+    for name, arr in best[1].items():
+        ctrl.state_dict()[name][...] = arr
+    report.kept_after_episode = best[2]
     ctrl.exploration = 0.0
     report.episodes = len(report.history)
 

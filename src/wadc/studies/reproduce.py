@@ -233,7 +233,8 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
         lines += ["", f"- `{key}`: identifier held-out RMSE {rep['identifier_rmse_heldout']:.4f} "
                   f"(persistence {rep['persistence_rmse_heldout']:.4f}); mean held-out episode cost: untrained "
                   f"{rep['cost_untrained']:.1f}, energy-based teacher {rep['cost_teacher']:.1f}, trained "
-                  f"{rep['cost_trained']:.1f}; {rep['episodes']} adaptation episodes, "
+                  f"{rep['cost_trained']:.1f}; {rep['episodes']} adaptation episodes (weights kept from "
+                  f"episode {rep['kept_after_episode']}, validation costs {[round(v, 1) for v in rep['validation']]}), "
                   f"{len(rep.get('skipped', []))} skipped (lost stability)."]
     lines.append("")
     return "\n".join(lines)

@@ -1,0 +1,54 @@
+"""End to end: a short `wadc reproduce` (reduced training) writes every figure, the metrics with all keys,
+the time series and the report (issue 4)."""
+
+import json
+
+import pandas as pd
+from typer.testing import CliRunner
+
+from wadc.cli import app
+from wadc.studies.paper import CASES, METRIC_KEYS
+
+
+def test_reproduce_quick_writes_everything(tmp_path):
+    out = tmp_path / "repro"
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--quick"])
+    assert r.exit_code == 0, r.output
+    for fig in ("fig6_case1.png", "fig7_wind.png", "fig8_case2.png", "fig9_control.png"):
+        assert (out / "figures" / fig).stat().st_size > 10_000
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) == {"case1-vref", "case2-fault"}
+    assert set(metrics["case1-vref"]) == {"pss", "wac-no-wind", "wac"}
+    assert set(metrics["case2-fault"]) == {"none", "pss", "conv-wac", "wac"}
+    for case, per in metrics.items():
+        for key, m in per.items():
+            assert set(m) == set(METRIC_KEYS)
+    # the paper's qualitative ranking for the fault: no control is the worst damped
+    c2 = metrics["case2-fault"]
+    assert c2["none"]["damping_ratio"] < c2["pss"]["damping_ratio"]
+    assert c2["none"]["iae_omega31"] > c2["pss"]["iae_omega31"]
+    report = (out / "report.md").read_text()
+    assert "figures/fig8_case2.png" in report and "| case2-fault |" in report and "residue" in report
+    for case, keys in CASES.items():
+        for key in keys:
+            df = pd.read_parquet(out / "timeseries" / f"{case}__{key}.parquet")
+            assert df["t"].iloc[-1] == 10.0
+    assert (out / "weights" / "wac.npz").exists() and (out / "weights" / "wac-no-wind.npz").exists()
+
+    # reuse the weights: same metrics for the deterministic controllers, no training
+    out2 = tmp_path / "again"
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out2), "--weights", str(out / "weights")])
+    assert r.exit_code == 0, r.output
+    m2 = json.loads((out2 / "metrics.json").read_text())
+    assert m2["case2-fault"]["wac"] == metrics["case2-fault"]["wac"]
+    assert not (out2 / "weights").exists()
+
+
+def test_simulate_with_a_controller(tmp_path):
+    out = tmp_path / "conv.parquet"
+    r = CliRunner().invoke(app, ["simulate", "kundur-wind", "--scenario", "case2-fault", "--controller", "conv-wac",
+                                 "--t-end", "3", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert pd.read_parquet(out)["t"].iloc[-1] == 3.0
+    r = CliRunner().invoke(app, ["simulate", "kundur-wind", "--scenario", "case2-fault", "--controller", "wac"])
+    assert r.exit_code == 2 and "--weights" in r.output
