@@ -140,3 +140,13 @@ def test_conventional_wac_damps_the_fault_ringdown(wind):
         keep = res.t > 2.0
         iae[name] = np.trapezoid(np.abs(res["G1.omega"] - res["G3.omega"])[keep], res.t[keep])
     assert iae["conv"] < iae["pss"]
+
+
+def test_declared_extra_channels_reach_the_controller(wind):
+    meas = wide_area_measurements(wind, PMUConfig(latency=0.0), extra=["branch:L7-8a.p", "bus7.angle"])
+    sim = Simulator(wind)
+    meas.measure(0.0, sim.get)
+    st = meas.state(0.0)
+    sf, _ = wind.branches.flows(wind.pf.V)
+    assert st.raw["branch:L7-8a.p"] == pytest.approx(sf[wind.branches.index("L7-8a")].real)
+    assert st.raw["bus7.angle"] == pytest.approx(np.angle(wind.pf.V[wind.bus_position(7)]))

@@ -134,19 +134,31 @@ class Simulator:
         elif name.startswith("bus") and name.endswith((".v", ".angle")):
             ident, kind = name[3:].split(".", 1)
             hit = ("bus_" + kind, s.bus_position(int(ident)))
+        elif name.startswith("branch:") and name.endswith((".p", ".q")):
+            hit = ("branch_" + name[-1], s.branches.index(name[len("branch:"):-2]))
         else:
-            raise KeyError(f"unknown variable '{name}': use a state, a signal, bus<ID>.v or bus<ID>.angle")
+            raise KeyError(f"unknown variable '{name}': use a state, a signal, bus<ID>.v, bus<ID>.angle or "
+                           f"branch:<name>.p / .q")
         self._name_cache[name] = hit
         return hit
 
     def get(self, name: str) -> float:
-        """Current value of a state, signal or bus quantity (bus<ID>.v pu, bus<ID>.angle rad)."""
+        """Current value of a state, signal, bus quantity (bus<ID>.v pu, bus<ID>.angle rad) or branch flow
+        (branch:<name>.p / .q, from end, pu system base)."""
         kind, i = self._locate(name)
         if kind == "w":
             return float(self.w[i])
         if kind == "z":
             return float(self.z[i])
         nx, nb = self.system.nx, self.system.nb
+        if kind.startswith("branch"):
+            if not self._branch_on[i]:
+                return 0.0
+            br = self.system.branches
+            V = self.z[nx:nx + nb] + 1j * self.z[nx + nb:nx + 2 * nb]
+            f, t = br.f[i], br.t[i]
+            sf = V[f] * np.conj(br.yff[i] * V[f] + br.yft[i] * V[t])
+            return float(sf.real if kind == "branch_p" else sf.imag)
         vr, vi = self.z[nx + i], self.z[nx + nb + i]
         return math.hypot(vr, vi) if kind == "bus_v" else math.atan2(vi, vr)
 
