@@ -3,7 +3,6 @@
 import copy
 
 import numpy as np
-import pytest
 
 from wadc.case.loader import case_from_dict, load_case
 from wadc.control.energy import energy_from_measurements, energy_from_results

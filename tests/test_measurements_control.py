@@ -1,6 +1,5 @@
 """PMU layer, supervisor and the conventional (residue-designed) wide-area damper (issue 4)."""
 
-import math
 
 import numpy as np
 import pytest
@@ -9,7 +8,7 @@ from wadc.analysis.linear import linearize
 from wadc.case.loader import load_case
 from wadc.control.loop import NoWideArea, Supervisor, run_closed_loop
 from wadc.control.pod import ConventionalWAC, _closed_loop_mode, design_pod
-from wadc.measurements.pmu import PMUConfig, PMUStream, WideAreaState, wide_area_measurements
+from wadc.measurements.pmu import PMUConfig, PMUStream, wide_area_measurements
 from wadc.sim.events import InputStep
 from wadc.sim.scenario import add_scenario
 from wadc.sim.simulator import Simulator

@@ -12,7 +12,7 @@ import numpy as np
 
 from wadc.case.schema import Case
 from wadc.errors import CaseError, PowerFlowError
-from wadc.network.ybus import build_branches, build_ybus
+from wadc.network.ybus import build_ybus
 
 SLACK, PV, PQ = 0, 1, 2
 

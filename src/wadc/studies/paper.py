@@ -33,7 +33,7 @@ from wadc.measurements.pmu import PMUConfig, wide_area_measurements
 from wadc.sim.results import Results
 from wadc.sim.scenario import add_scenario
 from wadc.sim.simulator import Simulator
-from wadc.sim.system import System, build_system
+from wadc.sim.system import build_system
 
 CASES = {
     "case1-vref": ("pss", "wac-no-wind", "wac"),
