@@ -66,10 +66,16 @@ class MLP:
         return (self.W2 * (1.0 - h * h)) @ self.W1
 
     def step(self, grads: dict[str, np.ndarray], lr: float, clip: float = 1.0) -> None:
-        norm = math.sqrt(sum(float(np.sum(g * g)) for g in grads.values()))
+        """Gradient step with the gradient norm clipped (online learning must not blow up on a fault)."""
+        sq = 0.0
+        for g in grads.values():
+            v = g.ravel()
+            sq += float(v @ v)
+        norm = math.sqrt(sq)
         scale = lr * (clip / norm if norm > clip else 1.0)
         for k, g in grads.items():
-            getattr(self, k)[...] -= scale * g
+            arr = getattr(self, k)
+            arr -= scale * g
 
     def copy_from(self, other: "MLP") -> None:
         for k in ("W1", "b1", "W2", "b2"):
