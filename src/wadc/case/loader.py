@@ -16,7 +16,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from wadc.case.schema import Case, Generator
+from wadc.case.schema import Case
 from wadc.errors import CaseError
 
 _BUNDLED_DIR = "data"
@@ -227,13 +227,3 @@ def load_case(name_or_path: str | Path, variant: str | None = None) -> Case:
     text, source = _resolve(name_or_path)
     raw = _parse(text, source)
     return case_from_dict(raw, source, variant)
-
-
-def generator_devices(gen: Generator) -> dict[str, dict[str, Any]]:
-    """The dynamic-device tables of a generator, by role."""
-    out = {"machine": gen.machine}
-    for role in ("exciter", "pss", "governor"):
-        table = getattr(gen, role)
-        if table is not None:
-            out[role] = table
-    return out

@@ -20,10 +20,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-C37118_RATES_60HZ = (10.0, 12.0, 15.0, 20.0, 30.0, 60.0)
-C37118_RATES_50HZ = (10.0, 25.0, 50.0)
-
-
 @dataclass
 class PMUConfig:
     rate: float = 60.0        # frames per second

@@ -175,12 +175,6 @@ class Instance:
 # ---- small compiled building blocks shared by the kernels -------------------------------------------
 
 @njit(cache=True, inline="always")
-def lag_rhs(u, x, T):
-    """dx/dt of K/(1+sT) with K folded into u; T > 0."""
-    return (u - x) / T
-
-
-@njit(cache=True, inline="always")
 def antiwindup_rhs(rhs, x, lo, hi):
     """Non-windup limiter on a lag state: the derivative stops pushing past a limit."""
     if x >= hi and rhs > 0.0:
