@@ -95,7 +95,20 @@ def wadc_runs(step: float):
     t1 = time.perf_counter()
     continuous()
     first = time.perf_counter() - t1
-    return system, build, first, continuous, stepped
+
+    def call_overhead():
+        """Median cost of advance() to the current time plus one get and one set: the stepping interface
+        itself, without integration work."""
+        sim = Simulator(system, step=step)
+        ts = []
+        for _ in range(20000):
+            t0 = time.perf_counter()
+            sim.advance(sim.t)
+            sim.get("GENROU_1.omega")
+            sim.set("GENROU_1.gov.paux", 0.0)
+            ts.append(time.perf_counter() - t0)
+        return statistics.median(ts)
+    return system, build, first, continuous, stepped, call_overhead
 
 
 def wind_runs(repeats: int, step: float):
@@ -159,7 +172,7 @@ def main() -> None:
     import andes
     andes.config_logger(stream_level=40)
 
-    _, build, first, wc, ws = wadc_runs(args.step)
+    _, build, first, wc, ws, overhead = wadc_runs(args.step)
     w_cont, w_step, a_cont, a_step = [], [], [], []
     for _ in range(args.repeats):
         wall, tw, omw = wc()
@@ -185,6 +198,7 @@ def main() -> None:
         "andes_per_interval_ms": med(a_step) / (T_END / INTERVAL) * 1e3,
         "wadc_per_interval_ms": med(w_step) / (T_END / INTERVAL) * 1e3,
         "wadc_build_s": build, "wadc_first_run_s_incl_jit_or_cache_load": first,
+        "wadc_stepping_call_overhead_us": overhead() * 1e6,
         "omega_error_vs_fine_andes": {"wadc": err_w, "andes_default": err_a},
     }
     if not args.no_wind:

@@ -19,6 +19,11 @@ def test_eig_json_lists_modes_with_dominant_states():
     inter = min((m for m in modes if m["frequency_hz"] > 0.3), key=lambda m: m["frequency_hz"])
     assert abs(inter["frequency_hz"] - 0.545) < 0.011
     assert inter["dominant_states"][0]["state"].endswith((".omega", ".delta"))
+    # inter-area mode shape: area 1 machines swing against area 2 (Kundur, Example 12.6)
+    shape = {s["state"]: s for s in inter["speed_mode_shape"]}
+    a1 = shape["G1.omega"]["angle_deg"]
+    a3 = shape["G3.omega"]["angle_deg"]
+    assert 150 < abs((a1 - a3 + 180) % 360 - 180) <= 180
 
 
 def test_simulate_writes_parquet(tmp_path):

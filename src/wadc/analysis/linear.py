@@ -40,9 +40,13 @@ class Mode:
         return list(self.participation.items())[:n]
 
     def to_dict(self, n_dominant: int = 5) -> dict:
+        speeds = {k: v for k, v in self.shape.items() if k.endswith((".omega", ".omega_r"))}
+        peak = max((abs(v) for v in speeds.values()), default=0.0) or 1.0
         return {"real": self.eigenvalue.real, "imag": self.eigenvalue.imag,
                 "frequency_hz": self.frequency_hz, "damping_ratio": self.damping_ratio,
-                "dominant_states": [{"state": k, "participation": v} for k, v in self.dominant(n_dominant)]}
+                "dominant_states": [{"state": k, "participation": v} for k, v in self.dominant(n_dominant)],
+                "speed_mode_shape": [{"state": k, "magnitude": abs(v) / peak,
+                                      "angle_deg": math.degrees(np.angle(v))} for k, v in sorted(speeds.items())]}
 
 
 @dataclass

@@ -1,0 +1,98 @@
+"""A Gymnasium environment of the wide-area damping problem, for Stable-Baselines3-style agents.
+
+    from wadc.control.gym_env import WideAreaDampingEnv
+    env = WideAreaDampingEnv(seed=0)
+    obs, info = env.reset()
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+
+One step is one PMU frame (60 frames/s by default). Observation: the wide-area state the adaptive critic
+sees, [x(t), x(t-1)] scaled (12 values: COI speeds of G1..G4, the farm's frequency against the COI and
+its Edot/E, two taps). Action: six values in [-1, 1], scaled by 0.1 pu onto the exciters' dVt and the
+farm's dP, dQ (the supervisor still applies). Reward: minus the utility of eq. 19. Each episode draws a
+training disturbance (never the paper's two test scenarios); an episode that loses stability terminates
+with a penalty. Needs the optional dependency ``gymnasium`` (``pip install wadc[rl]``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import gymnasium as gym
+    from gymnasium import spaces
+except ImportError as exc:  # pragma: no cover
+    raise ImportError("the Gymnasium environment needs gymnasium: pip install 'wadc[rl]'") from exc
+
+from wadc.control.acd import GEN_CHANNELS, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC
+from wadc.control.loop import Supervisor
+from wadc.control.training import SystemCache, sample_disturbances
+from wadc.errors import SimulationDiverged
+from wadc.measurements.pmu import PMUConfig, wide_area_measurements
+from wadc.sim.simulator import Simulator
+
+
+class WideAreaDampingEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, t_end: float = 8.0, pmu: PMUConfig | None = None, config: ACDConfig | None = None,
+                 seed: int = 0, step: float = 1 / 240, cache: SystemCache | None = None):
+        self.t_end = t_end
+        self.pmu = pmu or PMUConfig(rate=60.0, latency=0.05)
+        self.config = config or ACDConfig()
+        self._scaler = AdaptiveCriticWAC(self.config)     # scaling and utility of the paper's controller
+        self.h = step
+        self.cache = cache or SystemCache()
+        self.channels = GEN_CHANNELS + WIND_CHANNELS
+        self.observation_space = spaces.Box(-5.0, 5.0, shape=(2 * N_X,), dtype=np.float64)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(N_U,), dtype=np.float64)
+        self._seed = seed
+        self._episode = 0
+        self.sim = None
+
+    def _observe(self) -> np.ndarray:
+        state = self.meas.state(self.sim.t)
+        x = self._scaler.scale_x(state) if state is not None else np.zeros(N_X)
+        obs = np.concatenate([x, self._x_prev])
+        self._x_prev = x
+        self._state = state
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._seed, self._episode = seed, 0
+        dist = sample_disturbances(1, self._seed * 100003 + self._episode)[0]
+        self._episode += 1
+        system = self.cache.get(dist.wind, dist.load)
+        self.sim = Simulator(system, step=self.h)
+        self.sim.add(*dist.events())
+        self.meas = wide_area_measurements(system, self.pmu)
+        self.supervisor = Supervisor()
+        self.base = {c: self.sim.get(c) for c in self.channels}
+        self._x_prev = np.zeros(N_X)
+        self.meas.measure(0.0, self.sim.get)
+        self.k = 0
+        return self._observe(), {"disturbance": dist}
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=float).reshape(N_U), -1.0, 1.0) * self._scaler.mask
+        u = self.supervisor.filter(self.sim.t, self.channels, a * self.config.u_max, self._state)
+        for c, v in zip(self.channels, u):
+            self.sim.set(c, self.base[c] + v)
+        xs = self._x_prev
+        reward = -self._scaler.utility(xs, u / self.config.u_max)
+        self.k += 1
+        t_next = self.k * self.pmu.period
+        try:
+            self.sim.advance(t_next)
+        except SimulationDiverged as exc:
+            return np.concatenate([xs, xs]), reward - 100.0, True, False, {"lost_stability": str(exc)}
+        self.meas.measure(t_next, self.sim.get)
+        obs = self._observe()
+        truncated = t_next >= self.t_end - 1e-9
+        return obs, float(reward), False, truncated, {"t": t_next}
+
+
+def make_env(**kwargs) -> WideAreaDampingEnv:
+    return WideAreaDampingEnv(**kwargs)
+
