@@ -89,7 +89,7 @@ def test_importer_names_unsupported_models(tmp_path):
         import_andes(andes.get_case("kundur/kundur_wtdta1.xlsx"))
     msg = str(err.value)
     assert "kundur_wtdta1.xlsx" in msg
-    for model in ("REGCA1", "REECA1", "WTDTA1", "BusFreq"):
+    for model in ("REGCA1", "REECA1", "REPCA1", "WTDTA1", "WTARA1", "WTPTA1", "WTTQA1"):
         assert f"ANDES model {model}" in msg
 
 
@@ -103,3 +103,46 @@ def test_import_andes_cli_writes_a_loadable_case(tmp_path):
     assert r.exit_code == 0, r.output
     case = load_case(out)
     assert len(case.generator) == 4 and case.generator[0].exciter["model"] == "EXDC2"
+
+
+def _andes_trip_run(case, dyr=None):
+    andes.config_logger(stream_level=40)
+    kw = {"addfile": andes.get_case(dyr)} if dyr else {}
+    ss = andes.load(andes.get_case(case), no_output=True, default_config=True, **kw)
+    ss.PFlow.run()
+    ss.TDS.config.tf = 20.0
+    ss.TDS.config.tstep = 1 / 120
+    ss.TDS.config.no_tqdm = 1
+    ss.TDS.run()
+    return ss
+
+
+def _wadc_trip_run(case, dyr=None):
+    from wadc.sim.scenario import add_scenario
+    raw = import_andes(andes.get_case(case), dyr=andes.get_case(dyr) if dyr else None)
+    s = build_system(case_from_dict(raw, case))
+    sim = Simulator(s)
+    add_scenario(sim, s.case, "andes-events")
+    return s, sim.run(20.0)
+
+
+def test_psse_raw_dyr_classical_machines_agree_with_andes():
+    """PSS/E raw + dyr through ANDES's parser (GENCLS machines), the case's line trip: speeds within 1 %."""
+    ss = _andes_trip_run("kundur/kundur.raw", "kundur/kundur_gencls.dyr")
+    s, res = _wadc_trip_run("kundur/kundur.raw", "kundur/kundur_gencls.dyr")
+    om = ss.dae.ts.x[:, ss.GENCLS.omega.a]
+    for k, g in enumerate(s.case.generator):
+        w = np.interp(ss.dae.ts.t, res.t, res[f"{g.id}.omega"])
+        assert np.abs(w - om[:, k]).max() < 0.01 * np.abs(om[:, k] - 1).max()
+
+
+def test_ieeest_with_torsional_filter_agrees_with_andes():
+    """kundur_ieeest.xlsx: IEEEST with A1-A6 = 1 (second-order filters); the stabiliser output itself
+    within 1 % of its peak (ANDES's eigenvalues are not used here, see the reference)."""
+    ss = _andes_trip_run("kundur/kundur_ieeest.xlsx")
+    s, res = _wadc_trip_run("kundur/kundur_ieeest.xlsx")
+    vs = ss.dae.ts.y[:, ss.IEEEST.vsout.a[0]]
+    name = [i.name for i in s.instances if i.model.name == "IEEEST"][0]
+    ours = np.interp(ss.dae.ts.t, res.t, res[f"{name}.vss"])
+    assert np.abs(vs).max() > 1e-4
+    assert np.abs(ours - vs).max() < 0.01 * np.abs(vs).max()

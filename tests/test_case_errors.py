@@ -131,3 +131,11 @@ def test_bad_toml_names_file(tmp_path):
     with pytest.raises(CaseError) as err:
         load_case(p)
     assert "broken.toml" in str(err.value) and "TOML" in str(err.value)
+
+
+def test_improper_pss_filter_is_rejected(raw):
+    def bad(d):
+        d["generator"][0]["exciter"] = {"model": "ST1A", "KA": 200.0, "VRMAX": 4.0, "VRMIN": -4.0}
+        d["generator"][0]["pss"] = {"model": "IEEEST", "KS": 20.0, "T5": 10.0, "T6": 10.0, "A6": 0.1}
+    msg = _err(raw, bad, devices=True)
+    assert "generator G1, pss, field 'A6'" in msg and "higher order" in msg

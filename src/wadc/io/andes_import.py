@@ -4,7 +4,7 @@ ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
     shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEST, TGOV1;
-    Toggle (of a Line) and Fault become the scenario ``andes-events``.
+    Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq (a measurement) is skipped.
 
 Any other model present in the case is an error naming it. Machine and control parameters are taken
 as entered (machine base); network values in per unit on the system base.
@@ -20,6 +20,8 @@ from wadc.errors import CaseError, WadcError
 
 SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEST", "TGOV1",
              "Toggle", "Fault", "Area", "Zone"}
+# measurement devices without effect on the dynamics unless a supported model reads them
+PASSIVE = {"BusFreq"}
 
 
 def _andes():
@@ -64,7 +66,7 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
     source = str(path)
     problems = []
     for name, model in ss.models.items():
-        if model.n > 0 and name not in SUPPORTED:
+        if model.n > 0 and name not in SUPPORTED | PASSIVE:
             problems.append(f"ANDES model {name} ({model.n} device{'s' if model.n > 1 else ''}) is not supported "
                             f"by the importer")
     if problems:
@@ -139,6 +141,10 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
     exciters = {e["syn"]: ("EXDC2", e) for e in _rows(ss.EXDC2)}
     govs = {g["syn"]: ("TGOV1", g) for g in _rows(ss.TGOV1)}
     pss_by_avr = {p["avr"]: ("IEEEST", p) for p in _rows(ss.IEEEST)}
+    for _, p in pss_by_avr.values():
+        if _num(p["MODE"]) not in (1.0, 3.0):
+            problems.append(f"IEEEST {p['idx']}, field 'MODE': input mode {p['MODE']:g} is not supported "
+                            f"(1 speed, 3 power)")
 
     used_static = set()
     for midx, (mname, m) in machines.items():
