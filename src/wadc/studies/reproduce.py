@@ -104,6 +104,8 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     ax[0].legend(fontsize=8)
     ax[1].plot(t, r.results["WF.Pm"])
     ax[1].set_ylabel("$P_m$ (pu)")
+    for a in ax:
+        a.ticklabel_format(axis="y", useOffset=False)
     ax[1].set_xlabel("t (s)")
     for a in ax:
         a.grid(alpha=0.3)
