@@ -28,6 +28,16 @@ T_END = 20.0
 INTERVAL = 0.02
 
 
+def stepped_wall(sim, t_end: float, channel: str) -> float:
+    """Wall time of running sim to t_end in control intervals, setting an input at every interval."""
+    n = int(round(t_end / INTERVAL))
+    t1 = time.perf_counter()
+    for k in range(1, n + 1):
+        sim.advance(k * INTERVAL)
+        sim.set(channel, 0.0)
+    return time.perf_counter() - t1
+
+
 def andes_system(andes, tstep: float | None = None):
     ss = andes.load(andes.get_case(CASE), setup=False, no_output=True, default_config=True)
     ss.add("Fault", {"bus": 8, "tf": 1.0, "tc": 1.1, "xf": 1e-4, "rf": 0.0})
@@ -85,12 +95,7 @@ def wadc_runs(step: float):
     def stepped():
         sim = Simulator(system, step=step)
         sim.add(BusFault(8, 1.0, 1.1, 0.0, 1e-4))
-        n = int(round(T_END / INTERVAL))
-        t1 = time.perf_counter()
-        for k in range(1, n + 1):
-            sim.advance(k * INTERVAL)
-            sim.set("GENROU_1.gov.paux", 0.0)
-        return time.perf_counter() - t1
+        return stepped_wall(sim, T_END, "GENROU_1.gov.paux")
 
     t1 = time.perf_counter()
     continuous()
@@ -125,12 +130,7 @@ def wind_runs(repeats: int, step: float):
     def wadc_stepped():
         sim = Simulator(system, step=step)
         add_scenario(sim, case, "case2-fault")
-        n = int(round(t_end / INTERVAL))
-        t1 = time.perf_counter()
-        for k in range(1, n + 1):
-            sim.advance(k * INTERVAL)
-            sim.set("WF.dp_wac", 0.0)
-        return time.perf_counter() - t1
+        return stepped_wall(sim, t_end, "WF.dp_wac")
 
     def andes_wind(stepped: bool):
         ss = andes.load(andes.get_case("kundur/kundur_wtdta1.xlsx"), no_output=True, default_config=True)
