@@ -30,10 +30,7 @@ def _friendly(fn):
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except SimulationDiverged as exc:
-            err_console.print(f"[bold red]error:[/] {exc}")
-            raise typer.Exit(2) from None
-        except WadcError as exc:
+        except WadcError as exc:          # SimulationDiverged included
             err_console.print(f"[bold red]error:[/] {exc}")
             raise typer.Exit(2) from None
         except KeyError as exc:

@@ -47,13 +47,13 @@ class EnergyTrace:
 
     def rate(self) -> np.ndarray:
         """dV/dt (central differences on the recorded points)."""
-        t, v = _unique(self.t, self.total)
-        return np.interp(self.t, t, np.gradient(v, t))
+        return _derivative(self.t, self.total)
 
 
-def _unique(t, y):
+def _derivative(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """dy/dt at every recorded point; an event time recorded twice is differentiated once."""
     keep = np.concatenate([[True], np.diff(t) > 1e-12])
-    return t[keep], y[keep]
+    return np.interp(t, t[keep], np.gradient(y[keep], t[keep]))
 
 
 def _cumtrapz(y: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -77,10 +77,8 @@ def energy(t: np.ndarray, M: np.ndarray, omega: np.ndarray, pm: np.ndarray, pe: 
         field = 0.5 * ((e1q - e1q[0]) ** 2) @ field_coeff
     wind = np.zeros_like(t)
     if farm_f is not None and farm_f.size:
-        tu, _ = _unique(t, t)
-        keep = np.concatenate([[True], np.diff(t) > 1e-12])
         lnE = np.log(np.maximum(farm_v, 1e-6))
-        dlnE = np.stack([np.interp(t, tu, np.gradient(lnE[keep, j], tu)) for j in range(farm_v.shape[1])], axis=1)
+        dlnE = np.stack([_derivative(t, lnE[:, j]) for j in range(farm_v.shape[1])], axis=1)
         rate = -np.sum((farm_p - farm_p[0]) * wb * (farm_f - coi[:, None]) + (farm_q - farm_q[0]) * dlnE, axis=1)
         wind = _cumtrapz(rate, t)
     return EnergyTrace(t, kinetic, potential, field, wind)

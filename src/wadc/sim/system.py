@@ -270,8 +270,6 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
             y_devices[inst.bus] += inst.model.norton_admittance(row)
         try:
             inactive |= inst.model.initialize(inst, row, x0, w0, V, S)
-        except InitializationError:
-            raise
         except (ValueError, ZeroDivisionError, FloatingPointError) as exc:
             raise InitializationError(f"{inst.name} ({inst.model.name}): cannot initialise: {exc}") from None
 
