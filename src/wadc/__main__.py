@@ -1,0 +1,4 @@
+"""`python -m wadc` is the `wadc` command."""
+from wadc.cli import main
+
+main()
