@@ -1,0 +1,282 @@
+"""Damping of the dominant oscillation in a ringdown, by two independent methods that must agree.
+
+:func:`estimate_damping` answers "how damped is the swing in this window" for signals a linear-system
+estimator gets wrong: growing (negative damping), nonlinear (large swings, harmonics), with a drifting
+frequency, several modes (a fast local mode on top of the inter-area one) and a slow trend or offset.
+
+1. **Matrix pencil** (:mod:`wadc.analysis.ringdown`, Hua & Sarkar 1990). The model carries the trend as
+   real poles (only the window mean is removed). Modes are ranked by the energy of their reconstructed
+   contribution over the window, restricted to a band (inter-area 0.2-0.9 Hz by default). A swing whose
+   frequency drifts is split by the pencil into several poles closer together than the window's
+   resolution 1/T (typically one decaying, one growing); such a cluster is one physical swing, so the
+   cluster with the most energy is re-fitted as a single damped sinusoid, jointly with the other poles
+   held fixed (variable projection: the amplitudes are linear, only sigma and omega are searched).
+2. **Log decrement** of the band-passed signal (zero-phase Butterworth, Gustafsson's edge handling):
+   extrema (peaks and troughs, parabolically refined) larger than ``floor`` times the largest one;
+   sigma is the least-squares slope of ln|A_k| against t_k, the frequency comes from the extremum
+   spacing, and zeta = -sigma / sqrt(sigma^2 + omega^2). Per cycle this is the textbook
+   zeta = -ln(A_{k+1}/A_k) / sqrt(4 pi^2 + ln^2(A_{k+1}/A_k)); the per-cycle values (peak to peak,
+   trough to trough) are kept in ``zeta_cycles``. An exponential e^{st} passes a linear filter as
+   H(s) e^{st}, so band-passing changes amplitudes, not the decay rate.
+
+Agreement: |zeta - zeta_peaks| <= atol + rtol * max(|zeta|, |zeta_peaks|) (defaults 0.01 and 0.25), and
+the same sign unless both are within atol/2 of zero. When they disagree both are returned with
+``agree = False``; neither is silently preferred. ``zeta`` is the matrix pencil's value whenever the
+pencil finds an in-band mode (``method = "matrix-pencil"``), otherwise the log decrement's
+(``method = "log-decrement"``); when neither works the estimate is NaN with the reason in ``notes``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.signal import butter, sosfiltfilt
+
+from wadc.analysis.ringdown import PencilFit, pencil_fit, uniform
+
+INTER_AREA_BAND = (0.2, 0.9)
+ATOL, RTOL = 0.01, 0.25
+
+
+@dataclass(frozen=True)
+class PeakDecrement:
+    zeta: float
+    frequency_hz: float
+    sigma: float                       # 1/s, from the slope of ln|A_k|
+    n_peaks: int                       # extrema used (peaks and troughs)
+    zeta_cycles: tuple[float, ...]     # per full cycle, peak to peak and trough to trough, in time order
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class DampingEstimate:
+    zeta: float
+    frequency_hz: float
+    method: str                        # "matrix-pencil", "log-decrement" or "none"
+    zeta_pencil: float
+    frequency_pencil_hz: float
+    zeta_peaks: float
+    frequency_peaks_hz: float
+    agree: bool | None                 # None when one of the two could not be computed
+    tolerance: str
+    n_peaks: int
+    window: tuple[float, float]
+    band: tuple[float, float]
+    energy_fraction: float             # share of the (mean-removed) window energy in the selected mode
+    zeta_cycles: tuple[float, ...] = ()
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict:
+        return {"zeta": self.zeta, "frequency_hz": self.frequency_hz, "method": self.method,
+                "zeta_pencil": self.zeta_pencil, "frequency_pencil_hz": self.frequency_pencil_hz,
+                "zeta_peaks": self.zeta_peaks, "frequency_peaks_hz": self.frequency_peaks_hz,
+                "agree": self.agree, "tolerance": self.tolerance, "n_peaks": self.n_peaks,
+                "window": list(self.window), "band": list(self.band), "energy_fraction": self.energy_fraction,
+                "zeta_cycles": list(self.zeta_cycles), "notes": list(self.notes)}
+
+
+def _zeta(sigma: float, omega: float) -> float:
+    mag = math.hypot(sigma, omega)
+    return -sigma / mag if mag > 0 else math.nan
+
+
+def _check_band(band: tuple[float, float]) -> tuple[float, float]:
+    fmin, fmax = (float(b) for b in band)
+    if not (0 < fmin < fmax):
+        raise ValueError(f"damping band must satisfy 0 < fmin < fmax (got {band})")
+    return fmin, fmax
+
+
+def _extrema(x: np.ndarray) -> np.ndarray:
+    """Indices of the interior extrema of x, alternating (of two maxima in a row the larger is kept)."""
+    d = np.diff(x)
+    idx = np.flatnonzero(((d[:-1] > 0) & (d[1:] <= 0)) | ((d[:-1] < 0) & (d[1:] >= 0))) + 1
+    out: list[int] = []
+    for i in idx:
+        if out and (x[i] > x[i - 1]) == (x[out[-1]] > x[out[-1] - 1]):
+            if abs(x[i]) > abs(x[out[-1]]):
+                out[-1] = int(i)
+        else:
+            out.append(int(i))
+    return np.array(out, dtype=int)
+
+
+def log_decrement(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTER_AREA_BAND,
+                  floor: float = 0.02, filter_order: int = 4) -> PeakDecrement:
+    """Damping from successive extrema of y, low-passed at the band's upper edge (module docstring)."""
+    fmin, fmax = _check_band(band)
+    tu, yu, dt = uniform(t, y)
+    nyq = 0.5 / dt
+    if fmax >= nyq:
+        raise ValueError(f"log decrement: band up to {fmax} Hz needs samples faster than {2 * fmax} /s "
+                         f"(got {1 / dt:.3g} /s)")
+    if tu[-1] - tu[0] < 1.0 / fmax:
+        return PeakDecrement(math.nan, math.nan, math.nan, 0, (),
+                             f"window {tu[-1] - tu[0]:.3g} s is shorter than one period of {fmax} Hz")
+    sos = butter(filter_order, fmax / nyq, output="sos")
+    x = sosfiltfilt(sos, yu - yu.mean())
+    idx = _extrema(x)
+    if idx.size < 2:
+        return PeakDecrement(math.nan, math.nan, math.nan, int(idx.size), (),
+                             f"fewer than 2 turning points of the signal below {fmax} Hz in the window")
+    # parabolic refinement of each extremum's time and value
+    a, b, c = x[idx - 1], x[idx], x[idx + 1]
+    den = a - 2 * b + c
+    off = np.clip(np.where(den != 0, 0.5 * (a - c) / np.where(den == 0, 1, den), 0.0), -0.5, 0.5)
+    tk = tu[idx] + off * dt
+    xk = b - 0.25 * (a - c) * off
+    # half peak-to-trough swings: an offset or a trend slow against a half period cancels
+    Ak = 0.5 * np.abs(np.diff(xk))
+    tm = 0.5 * (tk[1:] + tk[:-1])
+    # the unbroken run of half cycles above the floor around the largest one; beyond it the swing has
+    # settled into the noise or not yet risen out of it
+    big = Ak >= floor * Ak.max()
+    k0 = int(np.argmax(Ak))
+    lo, hi = k0, k0
+    while lo > 0 and big[lo - 1]:
+        lo -= 1
+    while hi < Ak.size - 1 and big[hi + 1]:
+        hi += 1
+    tm, Ak, half = tm[lo:hi + 1], Ak[lo:hi + 1], np.diff(tk)[lo:hi + 1]
+    n = int(Ak.size + 1)
+    if Ak.size < 3:
+        return PeakDecrement(math.nan, math.nan, math.nan, n, (),
+                             f"{Ak.size} successive half cycles above {floor:g} of the largest: at least 3 are needed")
+    sigma = float(np.polyfit(tm, np.log(Ak), 1)[0])
+    omega = math.pi / float(np.mean(half))
+    cycles = []
+    for k in range(Ak.size - 2):
+        lnr = math.log(Ak[k + 2] / Ak[k])
+        cycles.append(-lnr / math.sqrt(4 * math.pi ** 2 + lnr ** 2))
+    note = ""
+    f = omega / (2 * math.pi)
+    if not (fmin <= f <= fmax):
+        note = f"extremum spacing gives {f:.3g} Hz, outside the {fmin}-{fmax} Hz band"
+    return PeakDecrement(_zeta(sigma, omega), f, sigma, n, tuple(cycles), note)
+
+
+def _cluster_pole(fit: PencilFit, idx: np.ndarray) -> complex:
+    """The one eigenvalue sigma + j omega that best describes the summed contribution of the poles idx.
+
+    Their positive-frequency terms sum to the analytic signal a(t) of the swing they describe together;
+    sigma is the least-squares slope of ln|a(t)| and omega that of its unwrapped phase. For a single pole
+    this returns the pole itself; for a frequency-drifting swing split into several it returns the
+    envelope's mean growth and the mean frequency.
+    """
+    pos = np.array([i for i in idx if fit.z[i].imag > 0], dtype=int)
+    k = np.arange(fit.n)[:, None]
+    a = (fit.z[pos][None, :] ** k) @ fit.R[pos]
+    tn = np.arange(fit.n) * fit.dt
+    sigma = float(np.polyfit(tn, np.log(np.maximum(np.abs(a), 1e-300)), 1)[0])
+    omega = float(np.polyfit(tn, np.unwrap(np.angle(a)), 1)[0])
+    return complex(sigma, abs(omega))
+
+
+def _pencil_mode(fit: PencilFit, band: tuple[float, float]) -> tuple[complex, float, list[str]]:
+    """(eigenvalue, energy fraction, notes) of the in-band swing with the most energy."""
+    fmin, fmax = band
+    modes = fit.modes()
+    total = float(np.sum((fit.y - fit.offset) ** 2)) or 1.0
+    inband = [(m, idx) for m, idx in modes if m.oscillatory and fmin <= m.frequency_hz <= fmax]
+    if not inband:
+        raise ValueError(f"no oscillatory mode between {fmin} and {fmax} Hz in the window")
+    top = inband[0][0].energy
+    strong = sorted([mi for mi in inband if mi[0].energy >= 0.05 * top], key=lambda mi: mi[0].frequency_hz)
+    # clusters of poles closer than the window's resolution are one swing
+    res = 1.0 / (fit.n * fit.dt)
+    clusters, cur = [], [strong[0]]
+    for mi in strong[1:]:
+        if mi[0].frequency_hz - cur[-1][0].frequency_hz < res:
+            cur.append(mi)
+        else:
+            clusters.append(cur)
+            cur = [mi]
+    clusters.append(cur)
+
+    def cluster_energy(cl):
+        c = fit.contribution(np.concatenate([idx for _, idx in cl]))
+        return float(c @ c)
+
+    best = max(clusters, key=cluster_energy)
+    notes = []
+    lead = max(best, key=lambda mi: mi[0].energy)[0]
+    s = lead.eigenvalue
+    if len(best) > 1:
+        s = _cluster_pole(fit, np.concatenate([idx for _, idx in best]))
+        notes.append(f"{len(best)} poles within the resolution {res:.3g} Hz "
+                     f"({', '.join(f'{m.frequency_hz:.3f} Hz/zeta {m.damping_ratio:+.3f}' for m, _ in best)}) "
+                     "taken as one swing (envelope and phase of their sum)")
+    f = abs(s.imag) / (2 * math.pi)
+    if not (fmin <= f <= fmax):
+        raise ValueError(f"the dominant in-band swing re-fits to {f:.3g} Hz, outside {fmin}-{fmax} Hz")
+    return s, cluster_energy(best) / total, notes
+
+
+def estimate_damping(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTER_AREA_BAND,
+                     t_start: float | None = None, t_end: float | None = None, atol: float = ATOL,
+                     rtol: float = RTOL, floor: float = 0.02, **pencil_kw) -> DampingEstimate:
+    """Damping ratio and frequency of the dominant in-band oscillation of y over [t_start, t_end].
+
+    Never raises for a signal that merely has no usable oscillation (too short, flat, out of band): the
+    estimate is NaN and ``notes`` says why. Malformed input (mismatched arrays, non-finite samples, a bad
+    band) raises ``ValueError`` naming the problem.
+    """
+    fmin, fmax = _check_band(band)
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if t.shape != y.shape or t.ndim != 1:
+        raise ValueError(f"estimate_damping: t and y must be 1-D arrays of equal length (got {t.shape} and {y.shape})")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
+        raise ValueError("estimate_damping: the signal holds non-finite values (a diverged run?)")
+    sel = np.ones(t.size, dtype=bool)
+    if t_start is not None:
+        sel &= t >= t_start
+    if t_end is not None:
+        sel &= t <= t_end
+    t, y = t[sel], y[sel]
+    window = (float(t[0]), float(t[-1])) if t.size else (math.nan, math.nan)
+    tol = f"|dzeta| <= {atol:g} + {rtol:g} max|zeta|, same sign unless both within {atol / 2:g} of 0"
+    notes: list[str] = []
+    nan = math.nan
+    if t.size < 2 or window[1] - window[0] <= 0:
+        return DampingEstimate(nan, nan, "none", nan, nan, nan, nan, None, tol, 0, window, (fmin, fmax), nan,
+                               (), (f"window holds {t.size} sample(s)",))
+    if np.ptp(y) == 0.0:
+        return DampingEstimate(nan, nan, "none", nan, nan, nan, nan, None, tol, 0, window, (fmin, fmax), nan,
+                               (), ("the signal is constant over the window",))
+
+    zp = fp = efrac = nan
+    try:
+        fit = pencil_fit(t, y, **pencil_kw)
+        s, efrac, more = _pencil_mode(fit, (fmin, fmax))
+        zp, fp = _zeta(s.real, abs(s.imag)), abs(s.imag) / (2 * math.pi)
+        notes += more
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        notes.append(f"matrix pencil: {exc}")
+
+    try:
+        pk = log_decrement(t, y, (fmin, fmax), floor=floor)
+    except ValueError as exc:
+        pk = PeakDecrement(nan, nan, nan, 0, (), str(exc))
+    if pk.note:
+        notes.append(f"log decrement: {pk.note}")
+
+    if math.isfinite(zp) and math.isfinite(pk.zeta):
+        close = abs(zp - pk.zeta) <= atol + rtol * max(abs(zp), abs(pk.zeta))
+        same_sign = (np.sign(zp) == np.sign(pk.zeta)) or max(abs(zp), abs(pk.zeta)) <= atol / 2
+        agree: bool | None = bool(close and same_sign)
+        if not agree:
+            notes.append(f"matrix pencil {zp:+.4f} and log decrement {pk.zeta:+.4f} disagree ({tol})")
+    else:
+        agree = None
+    if math.isfinite(zp):
+        zeta, f, method = zp, fp, "matrix-pencil"
+    elif math.isfinite(pk.zeta):
+        zeta, f, method = pk.zeta, pk.frequency_hz, "log-decrement"
+    else:
+        zeta, f, method = nan, nan, "none"
+    return DampingEstimate(float(zeta), float(f), method, float(zp), float(fp), float(pk.zeta),
+                           float(pk.frequency_hz), agree, tol, pk.n_peaks, window, (fmin, fmax), float(efrac),
+                           pk.zeta_cycles, tuple(notes))
