@@ -8,16 +8,24 @@ frequency, several modes (a fast local mode on top of the inter-area one) and a 
    real poles (only the window mean is removed). Modes are ranked by the energy of their reconstructed
    contribution over the window, restricted to a band (inter-area 0.2-0.9 Hz by default). A swing whose
    frequency drifts is split by the pencil into several poles closer together than the window's
-   resolution 1/T (typically one decaying, one growing); such a cluster is one physical swing, so the
-   cluster with the most energy is re-fitted as a single damped sinusoid, jointly with the other poles
-   held fixed (variable projection: the amplitudes are linear, only sigma and omega are searched).
-2. **Log decrement** of the band-passed signal (zero-phase Butterworth, Gustafsson's edge handling):
-   extrema (peaks and troughs, parabolically refined) larger than ``floor`` times the largest one;
-   sigma is the least-squares slope of ln|A_k| against t_k, the frequency comes from the extremum
-   spacing, and zeta = -sigma / sqrt(sigma^2 + omega^2). Per cycle this is the textbook
-   zeta = -ln(A_{k+1}/A_k) / sqrt(4 pi^2 + ln^2(A_{k+1}/A_k)); the per-cycle values (peak to peak,
-   trough to trough) are kept in ``zeta_cycles``. An exponential e^{st} passes a linear filter as
-   H(s) e^{st}, so band-passing changes amplitudes, not the decay rate.
+   resolution 1/T (typically one decaying, one growing); such a cluster is one physical swing. The
+   positive-frequency terms of the cluster with the most energy sum to the swing's analytic signal
+   a(t); its growth rate is the slope of ln|a(t)| and its frequency that of the unwrapped phase
+   (least squares weighted by |a|, i.e. by energy). For a single pole this is the pole itself. The
+   selected swing must hold at least ``min_energy`` of the window's energy, else it is noise.
+2. **Log decrement** of successive extrema (peaks and troughs, parabolically refined) of the signal
+   low-passed at the band's upper edge, or at 1.6 times the pencil's frequency when that is lower
+   (zero-phase Butterworth: removes local modes, harmonics and noise; an exponential e^{st} passes a
+   linear filter as H(s) e^{st}, so filtering changes amplitudes, not the decay rate). Each extremum's
+   amplitude is half its distance from the midline through its two neighbours, in which an offset and
+   a linear trend cancel, while for an exponential swing it stays a constant multiple of the envelope.
+   No high-pass is used: one with a 0.2 Hz corner rings for seconds, as long as a typical window.
+   Extrema below ``floor`` times the largest end the run used.
+   sigma is the least-squares slope of ln A_k against time, the frequency comes from the extremum
+   spacing (which must be regular: coefficient of variation below 0.3), and
+   zeta = -sigma / sqrt(sigma^2 + omega^2). Per cycle this is the textbook
+   zeta = -ln(A_{k+1}/A_k) / sqrt(4 pi^2 + ln^2(A_{k+1}/A_k)); the per-cycle values are kept in
+   ``zeta_cycles``.
 
 Agreement: |zeta - zeta_peaks| <= atol + rtol * max(|zeta|, |zeta_peaks|) (defaults 0.01 and 0.25), and
 the same sign unless both are within atol/2 of zero. When they disagree both are returned with
@@ -46,7 +54,7 @@ class PeakDecrement:
     frequency_hz: float
     sigma: float                       # 1/s, from the slope of ln|A_k|
     n_peaks: int                       # extrema used (peaks and troughs)
-    zeta_cycles: tuple[float, ...]     # per full cycle, peak to peak and trough to trough, in time order
+    zeta_cycles: tuple[float, ...]     # per cycle: half swings one period apart, in time order
     note: str = ""
 
 
@@ -95,8 +103,9 @@ def _extrema(x: np.ndarray) -> np.ndarray:
     idx = np.flatnonzero(((d[:-1] > 0) & (d[1:] <= 0)) | ((d[:-1] < 0) & (d[1:] >= 0))) + 1
     out: list[int] = []
     for i in idx:
-        if out and (x[i] > x[i - 1]) == (x[out[-1]] > x[out[-1] - 1]):
-            if abs(x[i]) > abs(x[out[-1]]):
+        is_max = x[i] > x[i - 1]
+        if out and is_max == (x[out[-1]] > x[out[-1] - 1]):
+            if (x[i] > x[out[-1]]) == is_max:
                 out[-1] = int(i)
         else:
             out.append(int(i))
@@ -104,8 +113,8 @@ def _extrema(x: np.ndarray) -> np.ndarray:
 
 
 def log_decrement(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTER_AREA_BAND,
-                  floor: float = 0.02, filter_order: int = 4) -> PeakDecrement:
-    """Damping from successive extrema of y, low-passed at the band's upper edge (module docstring)."""
+                  floor: float = 0.02, lowpass_hz: float | None = None, filter_order: int = 4) -> PeakDecrement:
+    """Damping from successive extrema of y, low-passed at ``lowpass_hz`` (default: the band's upper edge)."""
     fmin, fmax = _check_band(band)
     tu, yu, dt = uniform(t, y)
     nyq = 0.5 / dt
@@ -115,21 +124,25 @@ def log_decrement(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTE
     if tu[-1] - tu[0] < 1.0 / fmax:
         return PeakDecrement(math.nan, math.nan, math.nan, 0, (),
                              f"window {tu[-1] - tu[0]:.3g} s is shorter than one period of {fmax} Hz")
-    sos = butter(filter_order, fmax / nyq, output="sos")
-    x = sosfiltfilt(sos, yu - yu.mean())
+    fc = min(lowpass_hz or fmax, fmax)
+    sos = butter(filter_order, fc / nyq, output="sos")
+    # odd extension over two periods of the corner: the filter's edge transient stays outside the window
+    x = sosfiltfilt(sos, yu - yu.mean(), padlen=min(yu.size - 1, int(round(2.0 / (fc * dt)))))
     idx = _extrema(x)
-    if idx.size < 2:
-        return PeakDecrement(math.nan, math.nan, math.nan, int(idx.size), (),
-                             f"fewer than 2 turning points of the signal below {fmax} Hz in the window")
     # parabolic refinement of each extremum's time and value
     a, b, c = x[idx - 1], x[idx], x[idx + 1]
     den = a - 2 * b + c
     off = np.clip(np.where(den != 0, 0.5 * (a - c) / np.where(den == 0, 1, den), 0.0), -0.5, 0.5)
     tk = tu[idx] + off * dt
     xk = b - 0.25 * (a - c) * off
-    # half peak-to-trough swings: an offset or a trend slow against a half period cancels
-    Ak = 0.5 * np.abs(np.diff(xk))
-    tm = 0.5 * (tk[1:] + tk[:-1])
+    # each extremum against the midline through its two neighbours: an offset and a linear trend cancel,
+    # and for a pure exponential swing the result is a constant multiple of its envelope at t_k
+    if idx.size < 3:
+        return PeakDecrement(math.nan, math.nan, math.nan, int(idx.size), (),
+                             f"fewer than 3 turning points of the signal below {fmax} Hz in the window")
+    mid = xk[:-2] + (xk[2:] - xk[:-2]) * (tk[1:-1] - tk[:-2]) / (tk[2:] - tk[:-2])
+    Ak = 0.5 * np.abs(xk[1:-1] - mid)
+    tm = tk[1:-1]
     # the unbroken run of half cycles above the floor around the largest one; beyond it the swing has
     # settled into the noise or not yet risen out of it
     big = Ak >= floor * Ak.max()
@@ -139,11 +152,14 @@ def log_decrement(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTE
         lo -= 1
     while hi < Ak.size - 1 and big[hi + 1]:
         hi += 1
-    tm, Ak, half = tm[lo:hi + 1], Ak[lo:hi + 1], np.diff(tk)[lo:hi + 1]
-    n = int(Ak.size + 1)
+    tm, Ak, half = tm[lo:hi + 1], Ak[lo:hi + 1], np.diff(tk)[lo:hi + 2]
+    n = int(Ak.size)
     if Ak.size < 3:
         return PeakDecrement(math.nan, math.nan, math.nan, n, (),
-                             f"{Ak.size} successive half cycles above {floor:g} of the largest: at least 3 are needed")
+                             f"{Ak.size} successive extrema above {floor:g} of the largest: at least 3 are needed")
+    if np.std(half) > 0.3 * np.mean(half):
+        return PeakDecrement(math.nan, math.nan, math.nan, n, (), "the extrema are irregularly spaced "
+                             f"(half periods {np.min(half):.3g}-{np.max(half):.3g} s): no single swing")
     sigma = float(np.polyfit(tm, np.log(Ak), 1)[0])
     omega = math.pi / float(np.mean(half))
     cycles = []
@@ -169,8 +185,10 @@ def _cluster_pole(fit: PencilFit, idx: np.ndarray) -> complex:
     k = np.arange(fit.n)[:, None]
     a = (fit.z[pos][None, :] ** k) @ fit.R[pos]
     tn = np.arange(fit.n) * fit.dt
-    sigma = float(np.polyfit(tn, np.log(np.maximum(np.abs(a), 1e-300)), 1)[0])
-    omega = float(np.polyfit(tn, np.unwrap(np.angle(a)), 1)[0])
+    mag = np.abs(a)
+    w = mag / (mag.max() or 1.0)
+    sigma = float(np.polyfit(tn, np.log(np.maximum(mag, 1e-300)), 1, w=w)[0])
+    omega = float(np.polyfit(tn, np.unwrap(np.angle(a)), 1, w=w)[0])
     return complex(sigma, abs(omega))
 
 
@@ -216,7 +234,8 @@ def _pencil_mode(fit: PencilFit, band: tuple[float, float]) -> tuple[complex, fl
 
 def estimate_damping(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTER_AREA_BAND,
                      t_start: float | None = None, t_end: float | None = None, atol: float = ATOL,
-                     rtol: float = RTOL, floor: float = 0.02, **pencil_kw) -> DampingEstimate:
+                     rtol: float = RTOL, floor: float = 0.02, min_energy: float = 0.05,
+                     **pencil_kw) -> DampingEstimate:
     """Damping ratio and frequency of the dominant in-band oscillation of y over [t_start, t_end].
 
     Never raises for a signal that merely has no usable oscillation (too short, flat, out of band): the
@@ -251,13 +270,18 @@ def estimate_damping(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = I
     try:
         fit = pencil_fit(t, y, **pencil_kw)
         s, efrac, more = _pencil_mode(fit, (fmin, fmax))
-        zp, fp = _zeta(s.real, abs(s.imag)), abs(s.imag) / (2 * math.pi)
         notes += more
+        if efrac >= min_energy:
+            zp, fp = _zeta(s.real, abs(s.imag)), abs(s.imag) / (2 * math.pi)
+        else:
+            notes.append(f"matrix pencil: the strongest {fmin}-{fmax} Hz swing holds {efrac:.1%} of the window's "
+                         f"energy (< {min_energy:.0%}): no oscillation in band")
     except (ValueError, np.linalg.LinAlgError) as exc:
         notes.append(f"matrix pencil: {exc}")
 
     try:
-        pk = log_decrement(t, y, (fmin, fmax), floor=floor)
+        pk = log_decrement(t, y, (fmin, fmax), floor=floor,
+                           lowpass_hz=1.6 * fp if math.isfinite(fp) else None)
     except ValueError as exc:
         pk = PeakDecrement(nan, nan, nan, 0, (), str(exc))
     if pk.note:

@@ -1,0 +1,142 @@
+"""Damping estimates that cannot get the sign wrong (issue 7, item 2): matrix pencil with energy-based mode
+selection and drift clusters, cross-checked by the log decrement of successive extrema.
+
+Synthetic signals have known answers: y = sum A_k exp(sigma_k t) cos(omega_k t + phi_k) with
+sigma_k = -zeta_k omega_k / sqrt(1 - zeta_k^2). The estimator that came before (matrix pencil minus the
+last sample, amplitude at the window start as the ranking) gets the local-mode, energy-ranking, chirp and
+case-2 tests wrong: 0.15 at 1.3 Hz, 0.15, 0.037 and +0.0225 respectively.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from wadc.analysis.damping import estimate_damping, log_decrement
+from wadc.analysis.linear import electromechanical_modes, linearize
+from wadc.sim.events import InputPulse
+from wadc.sim.simulator import Simulator
+
+
+def swing(zeta, f, t, amp=1.0, phase=0.0):
+    w = 2 * math.pi * f
+    return amp * np.exp(-zeta * w / math.sqrt(1 - zeta ** 2) * t) * np.cos(w * t + phase)
+
+
+T = np.arange(0.0, 20.0, 0.01)
+
+
+def both(e, zeta, f=None, tol=0.003):
+    assert e.method == "matrix-pencil"
+    assert e.zeta == pytest.approx(zeta, abs=tol)
+    assert e.zeta_peaks == pytest.approx(zeta, abs=tol)
+    if f is not None:
+        assert e.frequency_hz == pytest.approx(f, abs=0.005)
+        assert e.frequency_peaks_hz == pytest.approx(f, abs=0.01)
+    assert e.agree is True
+
+
+def test_growing_oscillation_is_negatively_damped():
+    e = estimate_damping(T, swing(-0.02, 0.55, T))
+    both(e, -0.02, 0.55, tol=0.001)
+    assert e.zeta < 0 and e.zeta_peaks < 0
+    assert e.n_peaks >= 18 and e.window == (0.0, pytest.approx(19.99))
+
+
+@pytest.mark.parametrize("t_end", [8.0, 8.5, 9.25])       # at a peak, at a trough, at a zero crossing
+def test_growing_signal_truncated_mid_swing(t_end):
+    t = np.arange(0.0, t_end + 1e-9, 0.01)
+    y = 0.3 + swing(-0.03, 0.5, t) + 0.01 * np.random.default_rng(1).standard_normal(t.size)
+    both(estimate_damping(t, y), -0.03, 0.5)
+
+
+def test_energy_not_initial_amplitude_picks_the_mode():
+    # the 0.6 Hz mode starts 1.5x larger but decays within a few seconds; the 0.5 Hz one carries the window
+    y = swing(0.02, 0.5, T) + swing(0.15, 0.6, T, amp=1.5, phase=0.5)
+    both(estimate_damping(T, y), 0.02, 0.5)
+
+
+@pytest.mark.parametrize("band", [(0.2, 0.9), (0.2, 1.5)])
+def test_local_mode_on_top_of_the_inter_area_swing(band):
+    # a 1.3 Hz local mode twice as large at the start: inside the wider band, but with less energy
+    y = swing(0.05, 0.55, T) + swing(0.2, 1.3, T, amp=2.0, phase=1.0)
+    e = estimate_damping(T, y, band=band)
+    assert e.zeta == pytest.approx(0.05, abs=0.002) and e.frequency_hz == pytest.approx(0.55, abs=0.002)
+    assert e.zeta_peaks == pytest.approx(0.05, abs=0.005) and e.agree
+
+
+def test_frequency_drift_is_one_swing_with_its_envelope():
+    # chirp 0.65 -> 0.50 Hz under the known envelope exp(-0.05 t): the pencil splits it into several poles
+    sigma, f0, f1 = -0.05, 0.65, 0.5
+    y = np.exp(sigma * T) * np.cos(2 * math.pi * (f0 * T + (f1 - f0) * T ** 2 / (2 * T[-1])))
+    e = estimate_damping(T, y)
+    assert any("taken as one swing" in n for n in e.notes)
+    for zeta, f in ((e.zeta, e.frequency_hz), (e.zeta_peaks, e.frequency_peaks_hz)):
+        assert f1 < f < f0
+        w = 2 * math.pi * f
+        assert -zeta * w / math.sqrt(1 - zeta ** 2) == pytest.approx(sigma, rel=0.1)
+    assert e.agree
+
+
+def test_noise():
+    y = swing(0.05, 0.55, T) + 0.05 * np.random.default_rng(0).standard_normal(T.size)
+    both(estimate_damping(T, y), 0.05, 0.55)
+
+
+def test_offset_and_slow_trend():
+    y = 0.5 + 0.05 * T - 0.8 * np.exp(-T / 6.0) + swing(0.05, 0.55, T)
+    both(estimate_damping(T, y), 0.05, 0.55)
+
+
+def test_window_selection():
+    y = np.where(T < 5.0, 0.0, swing(0.08, 0.6, T - 5.0))
+    e = estimate_damping(T, y, t_start=5.0, t_end=15.0)
+    assert e.window == (pytest.approx(5.0), pytest.approx(15.0))
+    both(e, 0.08, 0.6)
+
+
+def test_disagreement_is_flagged_with_both_values():
+    # the two methods differ by a few 1e-3 on a noisy swing; a tolerance tighter than that must flag it
+    y = swing(0.05, 0.55, T) + 0.05 * np.random.default_rng(0).standard_normal(T.size)
+    e = estimate_damping(T, y, atol=1e-5, rtol=0.0)
+    assert e.agree is False and math.isfinite(e.zeta) and math.isfinite(e.zeta_peaks)
+    assert e.zeta != e.zeta_peaks and e.method == "matrix-pencil"
+    assert any("disagree" in n for n in e.notes) and "1e-05" in e.tolerance
+
+
+def test_log_decrement_per_cycle():
+    pk = log_decrement(T, swing(0.1, 0.6, T))
+    assert pk.zeta == pytest.approx(0.1, abs=0.002)
+    assert np.median(pk.zeta_cycles) == pytest.approx(0.1, abs=0.001)
+
+
+@pytest.mark.parametrize("y,reason", [
+    (np.exp(-T), "no oscillatory mode"),
+    (np.random.default_rng(0).standard_normal(T.size), "no oscillat"),
+    (np.ones_like(T), "constant"),
+])
+def test_no_oscillation_gives_nan_and_a_reason(y, reason):
+    e = estimate_damping(T, y)
+    assert math.isnan(e.zeta) and e.method == "none" and e.agree is None
+    assert any(reason in n for n in e.notes), e.notes
+
+
+def test_short_window_and_bad_input():
+    e = estimate_damping(T[:5], np.sin(T[:5]))
+    assert math.isnan(e.zeta) and any("too short" in n for n in e.notes)
+    with pytest.raises(ValueError, match="equal length"):
+        estimate_damping(T, T[:-1])
+    with pytest.raises(ValueError, match="non-finite"):
+        estimate_damping(T, np.full(T.size, np.nan))
+    with pytest.raises(ValueError, match="band"):
+        estimate_damping(T, np.sin(T), band=(0.9, 0.2))
+
+
+def test_linear_run_against_the_eigenvalue(textbook):
+    s = textbook("manual")
+    inter = electromechanical_modes(linearize(s).modes())[0]
+    sim = Simulator(s)
+    sim.add(InputPulse("G1.efd", 0.05, 1.0, 0.1))
+    res = sim.run(16.0)
+    e = estimate_damping(res.t, res["G1.omega"] - res["G3.omega"], t_start=1.5)
+    both(e, inter.damping_ratio, inter.frequency_hz, tol=0.005)
