@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from wadc.analysis.damping import estimate_damping, log_decrement
+from wadc.analysis.damping import estimate_damping, log_decrement, settling_time
 from wadc.analysis.linear import electromechanical_modes, linearize
 from wadc.sim.events import InputPulse
 from wadc.sim.simulator import Simulator
@@ -140,3 +140,45 @@ def test_linear_run_against_the_eigenvalue(textbook):
     res = sim.run(16.0)
     e = estimate_damping(res.t, res["G1.omega"] - res["G3.omega"], t_start=1.5)
     both(e, inter.damping_ratio, inter.frequency_hz, tol=0.005)
+
+
+def test_settling_time_known_answers():
+    t = np.arange(0.0, 10.0, 0.001)
+    # first order: within 2 % of the final value once exp(-t) < 0.02, t = ln 50
+    assert settling_time(t, 1 - np.exp(-t), 0.0) == pytest.approx(math.log(50), abs=0.01)
+    assert settling_time(t, 1 - np.exp(-t), 1.0) == pytest.approx(math.log(50) - 1, abs=0.01)
+    # a swing that persists (or grows) to the end has not settled, whatever the last sample is
+    assert settling_time(t, swing(-0.02, 0.6, t), 0.0) == math.inf
+    assert settling_time(t, swing(0.01, 0.6, t), 0.0) == math.inf
+    assert settling_time(t, np.zeros_like(t), 0.0) == 0.0
+
+
+@pytest.fixture(scope="module")
+def case2_none():
+    from wadc.studies.paper import Study
+    return Study().run("case2-fault", "none")
+
+
+def test_case2_without_control_is_negatively_damped_by_both_methods(case2_none):
+    """Kundur-wind, 300 ms fault at bus 13, no PSS and no wide-area control: the omega_31 peaks grow.
+
+    Reference: the least-squares growth of the raw peaks and of the raw troughs (zeta about -0.013 and
+    -0.008), averaged; the linearised inter-area mode of this system is -0.0055.
+    """
+    r = case2_none
+    m = r.metrics
+    assert m["damping_method"] == "matrix-pencil" and m["damping_agree"] is True
+    assert m["damping_ratio"] < 0 and m["damping_ratio_peaks"] < 0
+    t, w = r.results.t, r.results["G1.omega"] - r.results["G3.omega"]
+    keep = t >= 1.8
+    t, w = t[keep], w[keep]
+    ref = []
+    for sgn in (1, -1):
+        i = np.flatnonzero((sgn * w[1:-1] > sgn * w[:-2]) & (sgn * w[1:-1] >= sgn * w[2:])) + 1
+        s = np.polyfit(t[i], np.log(sgn * w[i]), 1)[0]
+        ref.append(-s / math.hypot(s, 2 * math.pi / np.mean(np.diff(t[i]))))
+    assert all(z < 0 for z in ref)
+    for z in (m["damping_ratio"], m["damping_ratio_peaks"]):
+        assert z == pytest.approx(np.mean(ref), abs=0.004)
+    assert 0.5 < m["frequency_hz"] < 0.65
+    assert m["settling_time_s"] == math.inf and m["settled"] is False

@@ -32,6 +32,9 @@ the same sign unless both are within atol/2 of zero. When they disagree both are
 ``agree = False``; neither is silently preferred. ``zeta`` is the matrix pencil's value whenever the
 pencil finds an in-band mode (``method = "matrix-pencil"``), otherwise the log decrement's
 (``method = "log-decrement"``); when neither works the estimate is NaN with the reason in ``notes``.
+
+:func:`settling_time` is the companion yardstick for the same runs: it reports inf for a swing that has
+not settled by the end of the window instead of a time measured to a mid-swing "final" sample.
 """
 
 from __future__ import annotations
@@ -304,3 +307,26 @@ def estimate_damping(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = I
     return DampingEstimate(float(zeta), float(f), method, float(zp), float(fp), float(pk.zeta),
                            float(pk.frequency_hz), agree, tol, pk.n_peaks, window, (fmin, fmax), float(efrac),
                            pk.zeta_cycles, tuple(notes))
+
+
+def settling_time(t: np.ndarray, y: np.ndarray, t_from: float, band: float = 0.02,
+                  dwell: float = 1.0) -> float:
+    """Time after ``t_from`` from which y stays within ``band`` x its peak deviation of its final value.
+
+    The final value is the mean over the last ``dwell`` seconds, not the last sample (mid-swing when the
+    swing persists). A signal still outside the band within ``dwell`` of the end has not settled: inf.
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if t.shape != y.shape or t.ndim != 1 or t.size == 0:
+        raise ValueError(f"settling_time: t and y must be non-empty 1-D arrays of equal length "
+                         f"(got {t.shape} and {y.shape})")
+    tail = t >= t[-1] - dwell
+    final = float(np.mean(y[tail]))
+    tol = band * max(float(np.abs(y - y[0]).max()), 1e-12)
+    outside = np.flatnonzero(np.abs(y - final) > tol)
+    if not outside.size:
+        return 0.0
+    if t[outside[-1]] > t[-1] - dwell:
+        return math.inf
+    return max(0.0, float(t[outside[-1]] - t_from))

@@ -9,9 +9,11 @@ Controllers, by key (the keys of metrics.json):
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
 
 Metrics, from the simulated trajectories (omega_31 = omega_1 - omega_3, delta_31 = delta_1 - delta_3):
-damping ratio and frequency of the dominant inter-area oscillation (matrix pencil on omega_31 after the
-disturbance), 2 % settling time of delta_31, peak delta_31 deviation, integral of |omega_31|, peak
-wide-area control effort and peak DFIG rotor speed.
+damping ratio and frequency of the dominant inter-area oscillation of omega_31 from 0.5 s after the
+disturbance, by two methods (``wadc.analysis.damping``: matrix pencil, and the log decrement of successive
+extrema), with the method and whether they agree; 2 % settling time of delta_31 (inf when it has not
+settled by the end of the run); peak delta_31 deviation, integral of |omega_31|, peak wide-area control
+effort and peak DFIG rotor speed.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from wadc.analysis.ringdown import dominant_mode
+from wadc.analysis.damping import estimate_damping, settling_time
 from wadc.case.loader import load_case
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
 from wadc.control.energy import energy_from_measurements, energy_from_results
@@ -39,8 +41,9 @@ CASES = {
     "case1-vref": ("pss", "wac-no-wind", "wac"),
     "case2-fault": ("none", "pss", "conv-wac", "wac"),
 }
-METRIC_KEYS = ("damping_ratio", "frequency_hz", "settling_time_s", "peak_delta31_deg", "iae_omega31",
-               "peak_control_pu", "peak_dfig_speed_pu")
+METRIC_KEYS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "damping_agree", "frequency_hz",
+               "settling_time_s", "settled", "peak_delta31_deg", "iae_omega31", "peak_control_pu",
+               "peak_dfig_speed_pu", "damping_notes")
 STEP = 1 / 240          # a quarter cycle: four steps per 60 frames/s PMU interval
 T_END = 10.0
 
@@ -56,28 +59,24 @@ class Run:
     extra: dict = field(default_factory=dict)
 
 
-def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict[str, float]:
+def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict:
     t = res.t
     w31 = res["G1.omega"] - res["G3.omega"]
     d31 = np.rad2deg(res["G1.delta"] - res["G3.delta"])
     d0 = d31[0]
-    after = t >= disturbance_end + 0.5
-    try:
-        m = dominant_mode(t[after], w31[after], fmin=0.2, fmax=1.5)
-        zeta, f = m.damping_ratio, m.frequency_hz
-    except (ValueError, np.linalg.LinAlgError):
-        zeta, f = math.nan, math.nan
-    dev = np.abs(d31 - d31[-1])
-    band = 0.02 * max(np.abs(d31 - d0).max(), 1e-9)
-    outside = np.flatnonzero(dev > band)
-    settling = float(t[outside[-1]] - disturbance_end) if outside.size else 0.0
+    est = estimate_damping(t, w31, t_start=disturbance_end + 0.5)
+    # hold the band for at least one period of the swing (1 s when there is none)
+    f = est.frequency_hz
+    settling = settling_time(t, d31, disturbance_end, dwell=max(1.0, 1.0 / f) if f > 0 else 1.0)
     keep = np.concatenate([[True], np.diff(t) > 0])
     iae = float(np.trapezoid(np.abs(w31[keep]), t[keep]))
     peak_u = float(np.abs(log.u_applied).max()) if log.u_applied.size else 0.0
     speed = float(res["WF.omega_r"].max()) if "WF.omega_r" in res.system.state_names else math.nan
-    return {"damping_ratio": float(zeta), "frequency_hz": float(f), "settling_time_s": settling,
-            "peak_delta31_deg": float(np.abs(d31 - d0).max()), "iae_omega31": iae,
-            "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed}
+    return {"damping_ratio": est.zeta, "damping_ratio_peaks": est.zeta_peaks, "damping_method": est.method,
+            "damping_agree": est.agree, "frequency_hz": est.frequency_hz, "settling_time_s": settling,
+            "settled": math.isfinite(settling), "peak_delta31_deg": float(np.abs(d31 - d0).max()),
+            "iae_omega31": iae, "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed,
+            "damping_notes": list(est.notes)}
 
 
 class Study:

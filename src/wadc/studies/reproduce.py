@@ -18,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 
+from wadc.analysis.damping import ATOL, RTOL
 from wadc.control.acd import AdaptiveCriticWAC
 from wadc.control.training import SystemCache, train
 from wadc.sim.results import atomic_write
@@ -161,9 +162,15 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     return written
 
 
-def _fmt(v: float) -> str:
-    if isinstance(v, float) and math.isnan(v):
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    if isinstance(v, str):
+        return v
+    if isinstance(v, float) and math.isinf(v):
+        return "not settled"
     return f"{v:.4g}"
 
 
@@ -218,13 +225,19 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
               f"{study.pmu.latency * 1e3:g} ms, jitter {study.pmu.jitter * 1e3:g} ms, loss {study.pmu.loss:g}. "
               f"Integration step 1/240 s. Wide-area outputs limited to +-0.1 pu by the supervisor.", ""]
     lines += ["## Metrics", "",
-              "Damping ratio and frequency: matrix pencil on omega_31 from 0.5 s after the disturbance; settling: "
-              "2 % band of delta_31; IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
-    head = "| case | controller | " + " | ".join(METRIC_KEYS) + " |"
-    lines += [head, "|" + "---|" * (len(METRIC_KEYS) + 2)]
+              "Damping ratio and frequency of the 0.2-0.9 Hz swing of omega_31 from 0.5 s after the disturbance, "
+              "by two methods (`wadc.analysis.damping`): `damping_ratio` by the method named in `damping_method` "
+              "(matrix pencil, modes ranked by energy in the window), `damping_ratio_peaks` by the log decrement "
+              "of successive extrema; `damping_agree` says whether they agree within "
+              f"{ATOL:g} + {RTOL:g} max|zeta| (a **no** means read both; notes in metrics.json). Settling: 2 % band of "
+              "delta_31 around its final mean, \"not settled\" when it is still outside the band at the end; "
+              "IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
+    cols = [k for k in METRIC_KEYS if k != "damping_notes"]
+    head = "| case | controller | " + " | ".join(cols) + " |"
+    lines += [head, "|" + "---|" * (len(cols) + 2)]
     for case, per in metrics.items():
         for key, m in per.items():
-            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in METRIC_KEYS) + " |")
+            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in cols) + " |")
     lines += ["", "Whichever controller comes out ahead, these are the numbers this run measured.", ""]
     lines += ["## Figures", ""] + [f"![{f}](figures/{f})" for f in figs] + [""]
     lines += ["## Conventional WAC design", "", "```", pod_text, "```", ""]
