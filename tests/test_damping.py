@@ -114,6 +114,8 @@ def test_log_decrement_per_cycle():
     (np.exp(-T), "no oscillatory mode"),
     (np.random.default_rng(0).standard_normal(T.size), "no oscillat"),
     (np.ones_like(T), "constant"),
+    # a 1.5 Hz local swing with a 1 % wiggle in the band: too little of the signal to call it the swing
+    (swing(0.02, 1.5, T) + 0.01 * swing(0.05, 0.5, T), "no significant oscillation in band"),
 ])
 def test_no_oscillation_gives_nan_and_a_reason(y, reason):
     e = estimate_damping(T, y)

@@ -30,3 +30,13 @@ def test_ringdown_damping_matches_eigenvalues(textbook, variant, signal):
     m = dominant_mode(res.t[keep], (res["G1.omega"] - res["G3.omega"])[keep], fmax=0.8)
     assert abs(m.frequency_hz - inter.frequency_hz) < 0.005
     assert abs(m.damping_ratio - inter.damping_ratio) < 0.01
+
+
+def test_dominant_mode_is_the_one_with_most_energy_in_the_window():
+    # 0.6 Hz starts 1.5x larger but decays fast; 0.5 Hz carries the window (issue 7)
+    t = np.arange(0, 20, 0.02)
+    y = np.exp(-0.063 * t) * np.cos(2 * np.pi * 0.5 * t) + 1.5 * np.exp(-0.572 * t) * np.cos(2 * np.pi * 0.6 * t + 0.5)
+    m = dominant_mode(t, y, fmin=0.2, fmax=0.9)
+    assert abs(m.frequency_hz - 0.5) < 1e-3 and abs(m.eigenvalue.real + 0.063) < 1e-3
+    modes = matrix_pencil(t, y)
+    assert modes[0].energy > modes[1].energy and modes[1].amplitude > modes[0].amplitude

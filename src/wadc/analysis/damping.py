@@ -169,11 +169,11 @@ def log_decrement(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTE
     for k in range(Ak.size - 2):
         lnr = math.log(Ak[k + 2] / Ak[k])
         cycles.append(-lnr / math.sqrt(4 * math.pi ** 2 + lnr ** 2))
-    note = ""
     f = omega / (2 * math.pi)
     if not (fmin <= f <= fmax):
-        note = f"extremum spacing gives {f:.3g} Hz, outside the {fmin}-{fmax} Hz band"
-    return PeakDecrement(_zeta(sigma, omega), f, sigma, n, tuple(cycles), note)
+        return PeakDecrement(math.nan, f, sigma, n, tuple(cycles),
+                             f"extremum spacing gives {f:.3g} Hz, outside the {fmin}-{fmax} Hz band")
+    return PeakDecrement(_zeta(sigma, omega), f, sigma, n, tuple(cycles))
 
 
 def _cluster_pole(fit: PencilFit, idx: np.ndarray) -> complex:
@@ -278,7 +278,7 @@ def estimate_damping(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = I
             zp, fp = _zeta(s.real, abs(s.imag)), abs(s.imag) / (2 * math.pi)
         else:
             notes.append(f"matrix pencil: the strongest {fmin}-{fmax} Hz swing holds {efrac:.1%} of the window's "
-                         f"energy (< {min_energy:.0%}): no oscillation in band")
+                         f"energy (< {min_energy:.0%}): no significant oscillation in band")
     except (ValueError, np.linalg.LinAlgError) as exc:
         notes.append(f"matrix pencil: {exc}")
 
