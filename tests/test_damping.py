@@ -7,6 +7,7 @@ last sample, amplitude at the window start as the ranking) gets the local-mode, 
 case-2 tests wrong: 0.15 at 1.3 Hz, 0.15, 0.037 and +0.0225 respectively.
 """
 
+import json
 import math
 
 import numpy as np
@@ -93,6 +94,8 @@ def test_window_selection():
     e = estimate_damping(T, y, t_start=5.0, t_end=15.0)
     assert e.window == (pytest.approx(5.0), pytest.approx(15.0))
     both(e, 0.08, 0.6)
+    d = json.loads(json.dumps(e.to_dict()))
+    assert d["zeta"] == e.zeta and d["method"] == "matrix-pencil" and d["window"] == list(e.window)
 
 
 def test_disagreement_is_flagged_with_both_values():

@@ -40,7 +40,7 @@ not settled by the end of the window instead of a time measured to a mid-swing "
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
@@ -80,12 +80,7 @@ class DampingEstimate:
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def to_dict(self) -> dict:
-        return {"zeta": self.zeta, "frequency_hz": self.frequency_hz, "method": self.method,
-                "zeta_pencil": self.zeta_pencil, "frequency_pencil_hz": self.frequency_pencil_hz,
-                "zeta_peaks": self.zeta_peaks, "frequency_peaks_hz": self.frequency_peaks_hz,
-                "agree": self.agree, "tolerance": self.tolerance, "n_peaks": self.n_peaks,
-                "window": list(self.window), "band": list(self.band), "energy_fraction": self.energy_fraction,
-                "zeta_cycles": list(self.zeta_cycles), "notes": list(self.notes)}
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
 def _zeta(sigma: float, omega: float) -> float:
