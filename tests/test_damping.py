@@ -129,6 +129,8 @@ def test_no_oscillation_gives_nan_and_a_reason(y, reason):
 def test_short_window_and_bad_input():
     e = estimate_damping(T[:5], np.sin(T[:5]))
     assert math.isnan(e.zeta) and any("too short" in n for n in e.notes)
+    e = estimate_damping(T, swing(0.05, 0.55, T), t_end=2.0)          # 1.1 cycles
+    assert math.isnan(e.zeta) and any("at least 1.5 are needed" in n for n in e.notes), e.notes
     with pytest.raises(ValueError, match="equal length"):
         estimate_damping(T, T[:-1])
     with pytest.raises(ValueError, match="non-finite"):

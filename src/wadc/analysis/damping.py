@@ -12,7 +12,8 @@ frequency, several modes (a fast local mode on top of the inter-area one) and a 
    positive-frequency terms of the cluster with the most energy sum to the swing's analytic signal
    a(t); its growth rate is the slope of ln|a(t)| and its frequency that of the unwrapped phase
    (least squares weighted by |a|, i.e. by energy). For a single pole this is the pole itself. The
-   selected swing must hold at least ``min_energy`` of the window's energy, else it is noise.
+   selected swing must hold at least ``min_energy`` of the window's energy, else it is noise, and the
+   window must span at least ``min_cycles`` of its periods.
 2. **Log decrement** of successive extrema (peaks and troughs, parabolically refined) of the signal
    low-passed at the band's upper edge, or at 1.6 times the pencil's frequency when that is lower
    (zero-phase Butterworth: removes local modes, harmonics and noise; an exponential e^{st} passes a
@@ -232,7 +233,7 @@ def _pencil_mode(fit: PencilFit, band: tuple[float, float]) -> tuple[complex, fl
 
 def estimate_damping(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTER_AREA_BAND,
                      t_start: float | None = None, t_end: float | None = None, atol: float = ATOL,
-                     rtol: float = RTOL, floor: float = 0.02, min_energy: float = 0.05,
+                     rtol: float = RTOL, floor: float = 0.02, min_energy: float = 0.05, min_cycles: float = 1.5,
                      **pencil_kw) -> DampingEstimate:
     """Damping ratio and frequency of the dominant in-band oscillation of y over [t_start, t_end].
 
@@ -269,7 +270,11 @@ def estimate_damping(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = I
         fit = pencil_fit(t, y, **pencil_kw)
         s, efrac, more = _pencil_mode(fit, (fmin, fmax))
         notes += more
-        if efrac >= min_energy:
+        cycles = (window[1] - window[0]) * abs(s.imag) / (2 * math.pi)
+        if cycles < min_cycles:
+            notes.append(f"matrix pencil: the window holds {cycles:.2g} cycles of the {abs(s.imag) / (2 * math.pi):.3g} Hz "
+                         f"swing, at least {min_cycles:g} are needed")
+        elif efrac >= min_energy:
             zp, fp = _zeta(s.real, abs(s.imag)), abs(s.imag) / (2 * math.pi)
         else:
             notes.append(f"matrix pencil: the strongest {fmin}-{fmax} Hz swing holds {efrac:.1%} of the window's "
