@@ -270,12 +270,13 @@ def estimate_damping(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = I
         fit = pencil_fit(t, y, **pencil_kw)
         s, efrac, more = _pencil_mode(fit, (fmin, fmax))
         notes += more
-        cycles = (window[1] - window[0]) * abs(s.imag) / (2 * math.pi)
+        f_s = abs(s.imag) / (2 * math.pi)
+        cycles = (window[1] - window[0]) * f_s
         if cycles < min_cycles:
-            notes.append(f"matrix pencil: the window holds {cycles:.2g} cycles of the {abs(s.imag) / (2 * math.pi):.3g} Hz "
-                         f"swing, at least {min_cycles:g} are needed")
+            notes.append(f"matrix pencil: the window holds {cycles:.2g} cycles of the {f_s:.3g} Hz swing, "
+                         f"at least {min_cycles:g} are needed")
         elif efrac >= min_energy:
-            zp, fp = _zeta(s.real, abs(s.imag)), abs(s.imag) / (2 * math.pi)
+            zp, fp = _zeta(s.real, abs(s.imag)), f_s
         else:
             notes.append(f"matrix pencil: the strongest {fmin}-{fmax} Hz swing holds {efrac:.1%} of the window's "
                          f"energy (< {min_energy:.0%}): no significant oscillation in band")
