@@ -1,70 +1,127 @@
-"""Energy function (eqs. 9-13): conservation without damping, decrease with it, estimate vs actual."""
+"""The transient energy function (analysis/energy.py): a function of the state, not an integral of powers.
+
+Known answers: on a lossless network with classical machines and no damping, V is constant along the
+motion while KE and PE exchange; damping makes it fall; V = 0 at the equilibrium it is referenced to;
+the PMU estimate follows the actual function on the paper's case 2.
+"""
 
 import copy
 
 import numpy as np
+import pytest
 
+from wadc.analysis.energy import EnergyEstimator, agreement, energy_from_measurements, energy_from_results
 from wadc.case.loader import case_from_dict, load_case
-from wadc.control.energy import energy_from_measurements, energy_from_results
-from wadc.control.loop import NoWideArea, run_closed_loop
-from wadc.measurements.pmu import PMUConfig, wide_area_measurements
-from wadc.sim.events import BusFault
-from wadc.sim.scenario import add_scenario
+from wadc.sim.events import BranchTrip
 from wadc.sim.simulator import Simulator
 from wadc.sim.system import build_system
+from wadc.studies.paper import Study
+
+TRIP, RECLOSE = 1.0, 1.3
 
 
-def _classical(D):
+def _classical(d_over_h: float):
+    """Kundur's system with GENCLS machines, no controls, r = 0 and loads without conductance.
+
+    The active loads are constant power: a constant-impedance active load is a conductance, and no
+    conductance has an exact path-independent energy term; the reactive loads are constant impedance.
+    Damping D_i = d H_i keeps D_i / M_i equal, so the COI motion does not feed the relative motion."""
     raw = load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})
     d = copy.deepcopy(raw)
     for g in d["generator"]:
-        g["machine"] = {"model": "GENCLS", "H": g["machine"]["H"], "D": D, "ra": 0.0, "xd1": 0.3}
+        H = g["machine"]["H"]
+        g["machine"] = {"model": "GENCLS", "H": H, "D": d_over_h * H, "ra": 0.0, "xd1": 0.3}
+        for k in ("exciter", "pss", "governor"):
+            g.pop(k, None)
     for ln in d["line"]:
         ln["r"] = 0.0
     for ld in d["load"]:
-        ld["p_zip"] = ld["q_zip"] = {"z": 1.0, "i": 0.0, "p": 0.0}
+        ld["p_zip"] = {"z": 0.0, "i": 0.0, "p": 1.0}
+        ld["q_zip"] = {"z": 1.0, "i": 0.0, "p": 0.0}
     return build_system(case_from_dict(d))
 
 
-def _run(system, t_end=10.0):
+def _trip_reclose(system):
     sim = Simulator(system, step=0.005, tol=1e-10)
-    sim.add(BusFault(8, 1.0, 1.1))
-    return sim.run(t_end)
+    sim.add(BranchTrip("L8-9a", TRIP, RECLOSE))
+    return sim.run(10.0)
 
 
-def test_energy_is_conserved_without_damping():
-    res = _run(_classical(0.0))
+@pytest.fixture(scope="module")
+def undamped():
+    return _trip_reclose(_classical(0.0))
+
+
+def test_energy_is_constant_without_damping_while_its_parts_swing(undamped):
+    res = undamped
     e = energy_from_results(res)
-    assert e.kinetic.max() > 0.01
-    # integration error of the trapezoidal rule at 5 ms against the kinetic energy swing
-    assert np.ptp(e.V_G) < 1e-3 * e.kinetic.max()
+    before, after = res.t < TRIP, res.t > RECLOSE + 1e-9
+    assert np.abs(e.total[before]).max() < 1e-12
+    swing = np.ptp(e.kinetic[after])
+    assert swing > 1e-4
+    assert np.ptp(e.total[after]) < 0.01 * swing
+    # kinetic and potential energy exchange
+    assert np.ptp(e.potential[after]) > 0.9 * swing
+    assert np.corrcoef(e.kinetic[after], e.potential[after])[0, 1] < -0.99
+    # the trip put energy into the system and it stays there: an integral of the machines' power
+    # along the trajectory (KE + PE cancelling by construction) would stay at zero instead
+    assert e.total[after].mean() > 0.5 * e.kinetic[after].max()
 
 
-def test_energy_decreases_with_damping():
-    res = _run(_classical(2.0))
+def test_energy_falls_with_damping():
+    res = _trip_reclose(_classical(0.3))
     e = energy_from_results(res)
-    after = res.t > 1.15
-    assert np.all(e.rate()[after] < 1e-6)
-    assert e.V_G[-1] < e.V_G[np.argmax(after)] - 0.5 * e.kinetic.max()
+    after = res.t > RECLOSE + 1e-9
+    V = e.total[after]
+    assert np.all(np.diff(V) < 1e-6 * V[0])
+    assert V[-1] < 0.5 * V[0]
 
 
-def test_estimated_energy_tracks_actual_on_the_wind_system():
+def test_estimate_from_pmu_frames_equals_actual_on_the_lossless_case(undamped):
+    res = undamped
+    est = EnergyEstimator(res.system)
+    frames = {c: res[c] if not c.endswith(".angle") else np.deg2rad(res[c + "_deg"]) for c in est.channels}
+    e = energy_from_measurements(res.t, frames, est)
+    a = energy_from_results(res)
+    after = res.t > RECLOSE + 1e-9
+    assert np.abs(e.total[after] - a.total[after]).max() < 1e-3 * a.total[after].max()
+
+
+def test_zero_at_the_equilibrium_for_actual_and_estimate():
     system = build_system(load_case("kundur-wind"))
     sim = Simulator(system, step=1 / 240)
-    add_scenario(sim, system.case, "case1-vref")
-    meas = wide_area_measurements(system, PMUConfig(latency=0.0))
-    log = run_closed_loop(sim, NoWideArea(), 10.0, measurements=meas)
-    actual = energy_from_results(sim.results())
-    machines = meas.machines
-    base = np.array([g.mva_base / system.base_mva for g in system.case.generator])
-    M = meas.M / system.base_mva
-    farms = [f.id for f in system.case.wind_farm]
-    est = energy_from_measurements(log.t, log.frames, machines, M, base, farms,
-                                   np.array([f.mva_base / system.base_mva for f in system.case.wind_farm]),
-                                   [f.bus for f in system.case.wind_farm], system.frequency_hz)
-    ke_actual = np.interp(log.t, actual.t, actual.kinetic)
-    assert np.abs(est.kinetic - ke_actual).max() < 0.02 * ke_actual.max()
-    # the farm's term uses the same PMU quantities in both (frequency, voltage, P, Q): only sampling differs
-    w_actual = np.interp(log.t, actual.t, actual.wind)
-    assert np.ptp(w_actual) > 0
-    assert np.abs(est.wind - w_actual).max() < 0.1 * np.ptp(w_actual)
+    est = EnergyEstimator(system)
+    frame = {c: sim.get(c) for c in est.channels}
+    res = sim.run(0.5)
+    a = energy_from_results(res)
+    assert np.abs(a.total).max() < 1e-9
+    # referenced to the operator's power flow, and to a pre-disturbance frame
+    assert abs(est(frame).total) < 1e-9
+    est.reset(frame)
+    assert abs(est(frame).total) < 1e-12
+    shifted = dict(frame, **{"G1.omega": frame["G1.omega"] + 1e-3})
+    assert est(shifted).kinetic > 0
+
+
+def test_estimator_rejects_a_placement_that_misses_a_source_and_frames_without_its_channels():
+    system = build_system(load_case("kundur-wind"))
+    with pytest.raises(ValueError, match=r"buses \[3, 4, 14\] carry a machine or wind farm"):
+        EnergyEstimator(system, pmu_buses=[1, 2])
+    with pytest.raises(ValueError, match=r"\[99\] are not buses"):
+        EnergyEstimator(system, pmu_buses=[1, 2, 3, 4, 14, 99])
+    est = EnergyEstimator(system, pmu_buses=[1, 2, 3, 4, 7, 9, 14])
+    assert "bus7.angle" in est.channels
+    with pytest.raises(KeyError, match="lacks channels"):
+        est({"G1.omega": 1.0})
+
+
+def test_estimate_tracks_actual_on_case2():
+    # the paper's case 2 (300 ms fault at bus 13) with the PSS: the estimate from the frames the
+    # controller received (60 frames/s, default placement) against the simulator's state after clearing
+    study = Study()
+    run = study.run("case2-fault", "pss")
+    actual, est = study.energy(run)
+    m = agreement(actual, est, 1.3)
+    assert m["corr"] >= 0.95
+    assert m["rms_frac"] <= 0.10
+    assert np.ptp(actual.total[actual.t > 1.3]) > 0.5 * np.abs(actual.total[actual.t > 1.3]).max()

@@ -124,7 +124,7 @@ class WideAreaMeasurements:
         channels = [f"{m}.omega" for m in machines]
         channels += [f"{f}.f" for f in farms]       # PMU frequency at the farm's terminal, pu
         channels += [f"bus{b}.v" for b in farm_buses]
-        channels += list(extra)
+        channels += [c for c in dict.fromkeys(extra) if c not in channels]    # a channel is sent once
         self.stream = PMUStream(channels, config or PMUConfig())
         self._prev: tuple[float, np.ndarray] | None = None
         self._edot = np.zeros(len(self.farms))
@@ -162,6 +162,9 @@ def wide_area_measurements(system, config: PMUConfig | None = None, extra: list[
                for g in system.case.generator if g.id == i.name]
     farms = [f.id for f in system.case.wind_farm]
     buses = [f.bus for f in system.case.wind_farm]
-    # PMUs also report the electrical power of every machine and P, Q of every farm (for the energy estimate)
-    powers = [f"{m}.Pe" for m in machines] + [f"{f}.{q}" for f in farms for q in ("P", "Q")]
+    # PMUs also report every machine's terminal P, Q, every farm's P, Q and the voltage phasors of the
+    # generator and farm buses: the default placement of wadc.analysis.energy.EnergyEstimator
+    pmu_buses = sorted({g.bus for g in system.case.generator} | set(buses))
+    powers = [f"{m}.{q}" for m in machines for q in ("Pe", "Qe")] + [f"{f}.{q}" for f in farms for q in ("P", "Q")]
+    powers += [f"bus{b}.{q}" for b in pmu_buses for q in ("v", "angle")]
     return WideAreaMeasurements(machines, inertia, farms, buses, extra=powers + list(extra), config=config)

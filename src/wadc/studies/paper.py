@@ -23,10 +23,10 @@ from typing import Callable
 
 import numpy as np
 
+from wadc.analysis.energy import EnergyEstimator, EnergyTrace, energy_from_measurements, energy_from_results
 from wadc.analysis.ringdown import dominant_mode
 from wadc.case.loader import load_case
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
-from wadc.control.energy import energy_from_measurements, energy_from_results
 from wadc.control.loop import EpisodeLog, NoWideArea, run_closed_loop
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
@@ -128,15 +128,15 @@ class Study:
         J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
         return Run(case, key, res, log, metrics, J, {"measurements": meas})
 
-    def energy(self, run: Run):
-        """(actual, estimated) energy traces of a run (Fig. 9c)."""
-        system = run.results.system
-        meas = run.extra["measurements"]
-        base = np.array([g.mva_base / system.base_mva for g in system.case.generator])
-        farms = [f.id for f in system.case.wind_farm]
-        est = energy_from_measurements(run.log.t, run.log.frames, meas.machines, meas.M / system.base_mva, base,
-                                       farms, np.array([f.mva_base / system.base_mva for f in system.case.wind_farm]),
-                                       [f.bus for f in system.case.wind_farm], system.frequency_hz)
+    def energy(self, run: Run) -> tuple[EnergyTrace, EnergyTrace]:
+        """(actual, estimated) energy function of a run (Fig. 9c): the estimate from the PMU frames the
+        controller received, at their measurement times (so latency shifts neither), with the default
+        PMU placement and the pre-disturbance power flow as its reference."""
+        log = run.log
+        ts = log.timestamps
+        new = np.isfinite(ts) & ~(ts <= np.concatenate([[-np.inf], ts[:-1]]))    # each frame once
+        est = energy_from_measurements(ts[new], {c: v[new] for c, v in log.frames.items()},
+                                       EnergyEstimator(run.results.system))
         return energy_from_results(run.results), est
 
 
