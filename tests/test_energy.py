@@ -20,12 +20,13 @@ from wadc.studies.paper import Study
 TRIP, RECLOSE = 1.0, 1.3
 
 
-def _classical(d_over_h: float):
+def _classical(d_over_h: float, lossy: bool = False):
     """Kundur's system with GENCLS machines, no controls, r = 0 and loads without conductance.
 
     The active loads are constant power: a constant-impedance active load is a conductance, and no
     conductance has an exact path-independent energy term; the reactive loads are constant impedance.
-    Damping D_i = d H_i keeps D_i / M_i equal, so the COI motion does not feed the relative motion."""
+    Damping D_i = d H_i keeps D_i / M_i equal, so the COI motion does not feed the relative motion.
+    ``lossy``: the lines keep their resistance and half of each active load is constant impedance."""
     raw = load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})
     d = copy.deepcopy(raw)
     for g in d["generator"]:
@@ -34,9 +35,9 @@ def _classical(d_over_h: float):
         for k in ("exciter", "pss", "governor"):
             g.pop(k, None)
     for ln in d["line"]:
-        ln["r"] = 0.0
+        ln["r"] = ln["r"] if lossy else 0.0
     for ld in d["load"]:
-        ld["p_zip"] = {"z": 0.0, "i": 0.0, "p": 1.0}
+        ld["p_zip"] = {"z": 0.5, "i": 0.0, "p": 0.5} if lossy else {"z": 0.0, "i": 0.0, "p": 1.0}
         ld["q_zip"] = {"z": 1.0, "i": 0.0, "p": 0.0}
     return build_system(case_from_dict(d))
 
@@ -65,6 +66,16 @@ def test_energy_is_constant_without_damping_while_its_parts_swing(undamped):
     assert np.corrcoef(e.kinetic[after], e.potential[after])[0, 1] < -0.99
     # the trip put energy into the system and it stays there: an integral of the machines' power
     # along the trajectory (KE + PE cancelling by construction) would stay at zero instead
+    assert e.total[after].mean() > 0.5 * e.kinetic[after].max()
+
+
+def test_conductances_take_the_straight_line_path():
+    # transfer and load conductances have no exact energy term; the linear-trajectory term keeps the
+    # undamped drift to a few % of the kinetic swing (without it: 58 % here)
+    res = _trip_reclose(_classical(0.0, lossy=True))
+    e = energy_from_results(res)
+    after = res.t > RECLOSE + 1e-9
+    assert np.ptp(e.total[after]) < 0.1 * np.ptp(e.kinetic[after])
     assert e.total[after].mean() > 0.5 * e.kinetic[after].max()
 
 
@@ -101,6 +112,9 @@ def test_zero_at_the_equilibrium_for_actual_and_estimate():
     assert abs(est(frame).total) < 1e-12
     shifted = dict(frame, **{"G1.omega": frame["G1.omega"] + 1e-3})
     assert est(shifted).kinetic > 0
+    # kinetic energy about the centre of inertia: a common speed change carries none
+    common = dict(frame, **{f"G{i}.omega": frame[f"G{i}.omega"] + 1e-3 for i in (1, 2, 3, 4)})
+    assert abs(est(common).kinetic) < 1e-15
 
 
 def test_estimator_rejects_a_placement_that_misses_a_source_and_frames_without_its_channels():
