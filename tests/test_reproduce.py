@@ -22,7 +22,9 @@ def test_reproduce_quick_writes_everything(tmp_path):
     assert set(metrics["case2-fault"]) == {"none", "pss", "conv-wac", "wac"}
     for case, per in metrics.items():
         for key, m in per.items():
-            assert set(m) == set(METRIC_KEYS)
+            assert set(METRIC_KEYS) <= set(m)
+    # issue 7: the PMU estimate of the energy function against the actual one after clearing
+    assert set(metrics["case2-fault"]["wac"]["energy_estimate"]) == {"corr", "rms_frac"}
     # the paper's qualitative ranking for the fault: no control is the worst damped
     c2 = metrics["case2-fault"]
     assert c2["none"]["damping_ratio"] < c2["pss"]["damping_ratio"]

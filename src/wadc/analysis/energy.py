@@ -67,6 +67,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from wadc.models.loads import ZIPLOAD
 from wadc.models.machines import GENCLS
@@ -74,6 +75,7 @@ from wadc.models.machines import GENCLS
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(6)
 _GAUSS_X = 0.5 * (_GAUSS_X + 1.0)          # on [0, 1]
 _GAUSS_W = 0.5 * _GAUSS_W
+_SWEEPS = 5             # fixed-point sweeps of the load model in the reconstruction (contraction ~0.1 each)
 
 
 @dataclass
@@ -154,7 +156,7 @@ class _EnergyFunction:
             Y[k, i] -= y
         self.Y = Y
         self.B = 0.5 * (Y.imag + Y.imag.T)
-        self.G = Y.real
+        self.G = np.ascontiguousarray(Y.real)
         self.lossless = not np.any(self.G)
         # loads
         rows, bus = [], []
@@ -165,18 +167,21 @@ class _EnergyFunction:
                 bus.append(inst.bus)
         cols = [ZIPLOAD.col(k) for k in ("P0", "Q0", "V0", "pz", "pi", "pp", "qz", "qi", "qp")]
         self.load = np.array(rows)[:, cols] if rows else np.zeros((0, 9))
-        self.load_node = ng + np.array(bus, dtype=int)
+        self._ld = tuple(np.ascontiguousarray(c) for c in self.load.T)    # P0, Q0, V0, pz, pi, pp, qz, qi, qp
+        self.load_node = ng + np.array(bus, dtype=np.int64)
         # field energy of the GENROU machines
         self.rou = [k for k, m in enumerate(machines) if m.model.name == "GENROU"]
         self.field_coeff = np.array([self.ratio[k] / (machines[k].values["xd"] - machines[k].values["xd1"])
                                      for k in self.rou])
         self.farm_node = ng + np.array([s.bus_position(f.bus) for f in s.case.wind_farm], dtype=int)
+        self._farm = np.zeros(nb)
+        self._farm[self.farm_node - ng] = 1.0
         self.Us = None
 
     # ---- pieces shared by the actual and the estimated function ---------------------------------------
     def load_power(self, V: np.ndarray) -> np.ndarray:
         """Complex power drawn by each load at bus voltage magnitudes V (..., nloads)."""
-        P0, Q0, V0, pz, pi, pp, qz, qi, qp = self.load.T
+        P0, Q0, V0, pz, pi, pp, qz, qi, qp = self._ld
         r = V / V0
         return P0 * (pz * r * r + pi * r + pp) + 1j * Q0 * (qz * r * r + qi * r + qp)
 
@@ -206,44 +211,133 @@ class _EnergyFunction:
         """Terms over time: U (nt, ng + nb) node phasors, omega (nt, ng) pu speeds, e1q (nt, n_GENROU)."""
         if self.Us is None:
             raise RuntimeError("energy function has no equilibrium reference: call set_equilibrium first")
-        U = np.atleast_2d(U)
-        omega = np.atleast_2d(omega)
-        ng = self.ng
-        w = omega - (omega @ self.M / self.M.sum())[:, None]
-        kinetic = 0.5 * (w * w) @ self.M
-        th = self.coi_angles(U)
-        mag = np.abs(U)
-        dth = th - self.th_s
-        dV = mag - self.mag_s
-        pot = -dth[:, :ng] @ self.pm_s - np.log(mag[:, :ng] / self.mag_s[:ng]) @ self.qint_s
-        pot += -0.5 * np.real(np.einsum("tn,nm,tm->t", np.conj(U), self.B, U)) + self._wb_s
-        if not self.lossless:
-            path = np.zeros(U.shape[0])
-            for x, wt in zip(_GAUSS_X, _GAUSS_W):
-                m = self.mag_s + x * dV
-                Ux = m * np.exp(1j * (self.th_s + x * dth))
-                Sg = Ux * np.conj(Ux @ self.G.T)
-                path += wt * np.sum(Sg.real * dth + Sg.imag * dV / m, axis=1)
-            pot += path
-        if self.load.size:
-            P0, Q0, V0, pz, pi, pp, qz, qi, qp = self.load.T
-            Vs, Vk, d = self.mag_s[self.load_node], mag[:, self.load_node], dV[:, self.load_node]
-            # straight-line path for the voltage-dependent active shares; exact reactive integrals
-            p_mean = P0 * (pz * (Vs * Vs + Vs * d + d * d / 3.0) / V0 ** 2 + pi * (Vs + 0.5 * d) / V0 + pp)
-            pot += np.sum(p_mean * dth[:, self.load_node], axis=1)
-            pot += np.sum(Q0 * (qz * (Vk * Vk - Vs * Vs) / (2.0 * V0 ** 2) + qi * d / V0
-                                + qp * np.log(Vk / Vs)), axis=1)
-        # constant injections at buses: the farms' go to the wind term (eq. 12), the rest (zero up to the
-        # power-flow mismatch) to the potential energy
-        inj_term = -(dth[:, ng:] * self.inj_s.real + np.log(mag[:, ng:] / self.mag_s[ng:]) * self.inj_s.imag)
-        farm = np.zeros(self.nb, dtype=bool)
-        farm[self.farm_node - ng] = True
-        wind = inj_term[:, farm].sum(axis=1)
-        pot += inj_term[:, ~farm].sum(axis=1)
+        U = np.ascontiguousarray(np.atleast_2d(U), dtype=complex)
+        omega = np.ascontiguousarray(np.atleast_2d(omega), dtype=float)
+        out = _terms(U, omega, self.M, self.B, self.G, not self.lossless, self.th_s, self.mag_s, self.pm_s,
+                     self.qint_s, self._wb_s, self.load_node, self.load, self.inj_s, self._farm,
+                     _GAUSS_X, _GAUSS_W)
+        kinetic, pot, wind = out[:, 0], out[:, 1], out[:, 2]
         field = np.zeros(U.shape[0])
         if e1q is not None and self.e1q_s is not None and self.rou:
             field = 0.5 * ((np.atleast_2d(e1q) - self.e1q_s) ** 2) @ self.field_coeff
         return {"kinetic": kinetic, "potential": pot / self.wb, "field": field / self.wb, "wind": wind / self.wb}
+
+
+@njit(cache=True)
+def _terms(U, omega, M, B, G, lossy, th_s, mag_s, pm_s, qint_s, wb_s, load_node, load, inj_s, farm, gx, gw):
+    """[kinetic, wb * potential, wb * wind] per row: the formula of the module docstring, compiled
+    (one PMU frame costs microseconds, not the overhead of a hundred small array operations)."""
+    nt, N = U.shape
+    ng = M.size
+    MT = M.sum()
+    out = np.zeros((nt, 3))
+    th = np.empty(N)
+    mag = np.empty(N)
+    for t in range(nt):
+        wc = 0.0
+        for i in range(ng):
+            wc += M[i] * omega[t, i]
+        wc /= MT
+        ke = 0.0
+        for i in range(ng):
+            ke += 0.5 * M[i] * (omega[t, i] - wc) ** 2
+        # angles against the first internal node (no wrapping), then against the COI
+        ref = U[t, 0].conjugate()
+        coi = 0.0
+        for n in range(N):
+            z = U[t, n] * ref
+            th[n] = math.atan2(z.imag, z.real)
+            mag[n] = abs(U[t, n])
+        for i in range(ng):
+            coi += M[i] * th[i]
+        coi /= MT
+        for n in range(N):
+            th[n] -= coi + th_s[n]          # th now holds the change of the COI angle from s
+        pot = wb_s
+        for i in range(ng):
+            pot -= pm_s[i] * th[i] + qint_s[i] * math.log(mag[i] / mag_s[i])
+        for n in range(N):
+            acc = 0.0
+            for m in range(N):
+                if B[n, m] != 0.0:
+                    acc += B[n, m] * (U[t, n].conjugate() * U[t, m]).real
+            pot -= 0.5 * acc
+        if lossy:
+            for q in range(gx.size):
+                x = gx[q]
+                acc = 0.0
+                for n in range(N):
+                    mn = mag_s[n] + x * (mag[n] - mag_s[n])
+                    an = th_s[n] + x * th[n]
+                    pg = 0.0
+                    qg = 0.0
+                    for m in range(N):
+                        if G[n, m] != 0.0:
+                            mm = mag_s[m] + x * (mag[m] - mag_s[m])
+                            d = an - (th_s[m] + x * th[m])
+                            pg += G[n, m] * mn * mm * math.cos(d)
+                            qg += G[n, m] * mn * mm * math.sin(d)
+                    acc += pg * th[n] + qg * (mag[n] - mag_s[n]) / mn
+                pot += gw[q] * acc
+        for l in range(load_node.size):
+            k = load_node[l]
+            P0, Q0, V0, pz, pi, pp, qz, qi, qp = (load[l, 0], load[l, 1], load[l, 2], load[l, 3], load[l, 4],
+                                                  load[l, 5], load[l, 6], load[l, 7], load[l, 8])
+            Vs, Vk = mag_s[k], mag[k]
+            d = Vk - Vs
+            # straight-line path for the voltage-dependent active shares; exact reactive integrals
+            pot += P0 * (pz * (Vs * Vs + Vs * d + d * d / 3.0) / V0 ** 2 + pi * (Vs + 0.5 * d) / V0 + pp) * th[k]
+            pot += Q0 * (qz * (Vk * Vk - Vs * Vs) / (2.0 * V0 ** 2) + qi * d / V0 + qp * math.log(Vk / Vs))
+        # constant injections at buses: the farms' go to the wind term (eq. 12), the rest (zero up to the
+        # power-flow mismatch) to the potential energy
+        wind = 0.0
+        for b in range(N - ng):
+            n = ng + b
+            term = -(inj_s[b].real * th[n] + inj_s[b].imag * math.log(mag[n] / mag_s[n]))
+            if farm[b] > 0.0:
+                wind += term
+            else:
+                pot += term
+        out[t, 0] = ke
+        out[t, 1] = pot
+        out[t, 2] = wind
+    return out
+
+
+@njit(cache=True)
+def _reconstruct(Vk, k_idx, u_idx, Yuk, Yuu_inv, ld_bus, y_ld, load, sweeps, nb):
+    """Bus voltages (nt, nb): PMU phasors where measured, elsewhere the network solution with the loads'
+    characteristic, by fixed-point sweeps from their impedance equivalents at the power flow."""
+    nt = Vk.shape[0]
+    nu = u_idx.size
+    V = np.zeros((nt, nb), dtype=np.complex128)
+    rhs = np.empty(nu, dtype=np.complex128)
+    inj = np.zeros(nb, dtype=np.complex128)
+    for t in range(nt):
+        for j in range(k_idx.size):
+            V[t, k_idx[j]] = Vk[t, j]
+        for sweep in range(sweeps + 1):
+            for a in range(nu):
+                acc = inj[u_idx[a]]
+                for j in range(k_idx.size):
+                    acc -= Yuk[a, j] * Vk[t, j]
+                rhs[a] = acc
+            for a in range(nu):
+                acc = 0j
+                for c in range(nu):
+                    acc += Yuu_inv[a, c] * rhs[c]
+                V[t, u_idx[a]] = acc
+            # load current beyond its impedance equivalent, as an injection into its bus
+            inj[:] = 0j
+            for l in range(ld_bus.size):
+                b = ld_bus[l]
+                Vl = V[t, b]
+                r = abs(Vl) / load[l, 2]
+                S = complex(load[l, 0] * (load[l, 3] * r * r + load[l, 4] * r + load[l, 5]),
+                            load[l, 1] * (load[l, 6] * r * r + load[l, 7] * r + load[l, 8]))
+                inj[b] += y_ld[l] * Vl - (S / Vl).conjugate()
+        inj[:] = 0j
+    return V
 
 
 def _internal_emf(fn: _EnergyFunction, names: list[str], get) -> tuple[np.ndarray, np.ndarray]:
@@ -314,18 +408,18 @@ class EnergyEstimator:
         self.channels += [f"{m}.{q}" for m in fn.machines for q in ("omega", "Pe", "Qe")]
         # reconstruction of the other buses through the operator's network: branches, shunts and loads as
         # impedances at the power-flow voltages, corrected by the loads' own characteristic
-        self._k = np.array([system.bus_position(b) for b in pmu_buses])
-        self._u = np.array([k for k in range(system.nb) if k not in set(self._k)], dtype=int)
+        self._k = np.array([system.bus_position(b) for b in pmu_buses], dtype=np.int64)
+        self._u = np.array([k for k in range(system.nb) if k not in set(self._k)], dtype=np.int64)
         Vpf = system.pf.V.astype(complex)
         Yr = system.branches.stamp(system.nb) + np.diag(system.y_shunt)
         self._ld_bus = fn.load_node - fn.ng
+        self._y_ld = np.zeros(0, dtype=complex)
         if fn.load.size:
             y_ld = np.conj(fn.load_power(np.abs(Vpf[self._ld_bus]))) / np.abs(Vpf[self._ld_bus]) ** 2
             np.add.at(Yr, (self._ld_bus, self._ld_bus), y_ld)
             self._y_ld = y_ld
-        self._Yuu_inv = np.linalg.inv(Yr[np.ix_(self._u, self._u)]) if self._u.size else np.zeros((0, 0))
+        self._Yuu_inv = np.linalg.inv(Yr[np.ix_(self._u, self._u)]) if self._u.size else np.zeros((0, 0), complex)
         self._Yuk = Yr[np.ix_(self._u, self._k)]
-        self._pos_u = {k: j for j, k in enumerate(self._u)}
         self.reset()
 
     def _nodes(self, v: np.ndarray, ang: np.ndarray, pe: np.ndarray, qe: np.ndarray) -> np.ndarray:
@@ -333,35 +427,22 @@ class EnergyEstimator:
         fn = self.fn
         nt = v.shape[0]
         Vk = v * np.exp(1j * ang)
-        V = np.zeros((nt, fn.nb), dtype=complex)
-        V[:, self._k] = Vk
-        if self._u.size:
-            rhs0 = -Vk @ self._Yuk.T
-            inj = np.zeros((nt, self._u.size), dtype=complex)
-            on_u = np.array([b in self._pos_u for b in self._ld_bus], dtype=bool)
-            cols = np.array([self._pos_u.get(b, 0) for b in self._ld_bus], dtype=int)
-            for _ in range(6):
-                V[:, self._u] = (rhs0 + inj) @ self._Yuu_inv.T
-                if not fn.load.size:
-                    break
-                Vl = V[:, self._ld_bus]
-                # load current beyond its impedance equivalent, as an injection into the bus
-                corr = -(np.conj(fn.load_power(np.abs(Vl)) / Vl) - self._y_ld * Vl)
-                inj = np.zeros_like(inj)
-                np.add.at(inj, (slice(None), cols[on_u]), corr[:, on_u])
+        V = _reconstruct(np.ascontiguousarray(Vk), self._k, self._u, self._Yuk, self._Yuu_inv,
+                         self._ld_bus, self._y_ld, fn.load, _SWEEPS, fn.nb)
         Vt = V[:, fn.gen_bus]
         I = np.conj((pe + 1j * qe) / Vt)             # machine base
         E = Vt + fn.z * I
         return np.concatenate([E, V], axis=1)
 
-    def _arrays(self, get) -> tuple:
-        fn = self.fn
-        v = np.column_stack([get(f"bus{b}.v") for b in self.pmu_buses])
-        ang = np.column_stack([get(f"bus{b}.angle") for b in self.pmu_buses])
-        om = np.column_stack([get(f"{m}.omega") for m in fn.machines])
-        pe = np.column_stack([get(f"{m}.Pe") for m in fn.machines])
-        qe = np.column_stack([get(f"{m}.Qe") for m in fn.machines])
-        return v, ang, om, pe, qe
+    def _split(self, X: np.ndarray) -> tuple:
+        """Columns of X (nt, channels in the order of ``channels``): v, angle, omega, Pe, Qe."""
+        nk = len(self.pmu_buses)
+        G = X[:, 2 * nk:].reshape(X.shape[0], -1, 3)
+        return X[:, 0:2 * nk:2], X[:, 1:2 * nk:2], G[:, :, 0], G[:, :, 1], G[:, :, 2]
+
+    def _frame(self, raw) -> np.ndarray:
+        self._check(raw)
+        return np.array([[raw[c] for c in self.channels]], dtype=float)
 
     def reset(self, raw: dict[str, float] | None = None) -> None:
         """Reference the function to an equilibrium: the operator's power flow (raw None) or a
@@ -376,8 +457,7 @@ class EnergyEstimator:
             pe = (s.pf.gen_p[idx] / self.fn.ratio)[None]
             qe = (s.pf.gen_q[idx] / self.fn.ratio)[None]
         else:
-            self._check(raw)
-            v, ang, _, pe, qe = self._arrays(lambda n: np.array([raw[n]], dtype=float))
+            v, ang, _, pe, qe = self._split(self._frame(raw))
         self.fn.set_equilibrium(self._nodes(v, ang, pe, qe)[0])
 
     def _check(self, raw) -> None:
@@ -386,13 +466,13 @@ class EnergyEstimator:
             raise KeyError(f"EnergyEstimator: PMU frame lacks channels {missing}; add estimator.channels to "
                            f"the measurements' extra channels")
 
-    def evaluate(self, get) -> dict[str, np.ndarray]:
-        v, ang, om, pe, qe = self._arrays(get)
+    def evaluate(self, X: np.ndarray) -> dict[str, np.ndarray]:
+        """Terms over rows of X (nt, channels in the order of ``channels``)."""
+        v, ang, om, pe, qe = self._split(X)
         return self.fn.evaluate(self._nodes(v, ang, pe, qe), om)
 
     def __call__(self, raw: dict[str, float]) -> EnergyTerms:
-        self._check(raw)
-        terms = self.evaluate(lambda n: np.array([raw[n]], dtype=float))
+        terms = self.evaluate(self._frame(raw))
         return EnergyTerms(**{k: float(v[0]) for k, v in terms.items()})
 
 
@@ -401,8 +481,9 @@ def energy_from_measurements(t: np.ndarray, frames: dict[str, np.ndarray], estim
     frame, NaN, are dropped)."""
     estimator._check(frames)
     t = np.asarray(t, dtype=float)
-    have = np.all([np.isfinite(frames[c]) for c in estimator.channels], axis=0)
-    terms = estimator.evaluate(lambda n: np.asarray(frames[n], dtype=float)[have])
+    X = np.column_stack([np.asarray(frames[c], dtype=float) for c in estimator.channels])
+    have = np.all(np.isfinite(X), axis=1)
+    terms = estimator.evaluate(X[have])
     return EnergyTrace(t[have], terms["kinetic"], terms["potential"], terms["field"], terms["wind"])
 
 

@@ -23,7 +23,8 @@ from typing import Callable
 
 import numpy as np
 
-from wadc.analysis.energy import EnergyEstimator, EnergyTrace, energy_from_measurements, energy_from_results
+from wadc.analysis.energy import (EnergyEstimator, EnergyTrace, agreement, energy_from_measurements,
+                                 energy_from_results)
 from wadc.analysis.ringdown import dominant_mode
 from wadc.case.loader import load_case
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
@@ -126,7 +127,8 @@ class Study:
         ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in scenario.events]
         metrics = metrics_of(res, log, max(ends) if ends else 1.0)
         J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
-        return Run(case, key, res, log, metrics, J, {"measurements": meas})
+        return Run(case, key, res, log, metrics, J, {"measurements": meas,
+                                                     "disturbance_end": max(ends) if ends else 1.0})
 
     def energy(self, run: Run) -> tuple[EnergyTrace, EnergyTrace]:
         """(actual, estimated) energy function of a run (Fig. 9c): the estimate from the PMU frames the
@@ -138,6 +140,11 @@ class Study:
         est = energy_from_measurements(ts[new], {c: v[new] for c, v in log.frames.items()},
                                        EnergyEstimator(run.results.system))
         return energy_from_results(run.results), est
+
+    def energy_estimate(self, run: Run) -> dict[str, float]:
+        """Estimated against actual energy after the disturbance (metrics.json ``energy_estimate``)."""
+        actual, est = self.energy(run)
+        return agreement(actual, est, run.extra["disturbance_end"])
 
 
 def acd_config(key: str, seed: int = 0) -> ACDConfig:

@@ -134,24 +134,27 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
     for g in ("G1", "G2", "G3", "G4"):
         ax[0].plot(t, res[f"{g}.pss.vss"], lw=0.8, label=f"{g} PSS ($\\Delta V_t$)")
-    ax[0].plot(t, res["WF.ploc"] - res["WF.ploc"][0], "k--", label="Wind $\\Delta P_{loc}$")
-    ax[0].plot(t, res["WF.qloc"] - res["WF.qloc"][0], "k:", label="Wind $\\Delta Q_{loc}$")
+    # the farm's local control as it reaches the grid: its voltage-support reference asks for up to 1.7 pu
+    # during the fault, the current-limited converter delivers a fraction of that (farm base)
+    ax[0].plot(t, res["WF.P"] - res["WF.P"][0], "k--", label="Wind $\\Delta P$ delivered")
+    ax[0].plot(t, res["WF.Q"] - res["WF.Q"][0], "k:", label="Wind $\\Delta Q$ delivered")
     ax[0].set_ylabel("$u_{loc}$ (pu)")
     for j, c in enumerate(log.channels):
         ax[1].step(log.t, log.u_applied[:, j], where="post", lw=0.8, label=c)
     ax[1].set_ylabel("$u_{wac}$ (pu)")
     actual, est = study.energy(r)
-    after = t > 1.5
-
-    def norm(tt, y, sel):
-        y = y - y[-1]
-        return y / max(np.abs(y[sel]).max(), 1e-12)
-    ax[2].plot(t, norm(t, actual.V_G, after), label="Actual energy function $V_G$ (simulator state)")
-    ax[2].plot(est.t, norm(est.t, est.V_G, est.t > 1.5), label="Estimated $V_G$ from PMU frames")
+    # both as they are, on one axis: the estimate's own zero is the operator's pre-disturbance power flow
+    ax[2].plot(actual.t, actual.total, label="Actual $V$ (simulator state)")
+    ax[2].plot(est.t, est.total, "--", label="Estimated $V$ (PMU frames)")
+    after = actual.t > r.extra["disturbance_end"]
+    top = 1.3 * max(np.abs(actual.total[after]).max(), np.abs(est.total[est.t > r.extra["disturbance_end"]]).max())
+    ax[2].set_ylim(-0.3 * top, top)          # the fault-on values run off the scale
+    ax[2].set_ylabel("V (pu s)")
     if r.J is not None and len(r.J):
-        ax[2].plot(r.J[:, 0], norm(r.J[:, 0], r.J[:, 1], r.J[:, 0] > 1.5), label="Critic J")
-    ax[2].set_ylim(-1.5, 1.5)
-    ax[2].set_ylabel("J (normalised)")
+        axj = ax[2].twinx()
+        axj.plot(r.J[:, 0], r.J[:, 1], color="0.6", lw=0.8, label="Critic J (right axis)")
+        axj.set_ylabel("critic J")
+        axj.legend(fontsize=7, loc="lower right")
     ax[2].set_xlabel("t (s)")
     for a in ax:
         a.grid(alpha=0.3)
@@ -196,6 +199,8 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
                 per_frame.append((time.perf_counter() - t1) / max(1, len(r.log.t)))
             runs[(case, key)] = r
             metrics[case][key] = {k: r.metrics[k] for k in METRIC_KEYS}
+            if (case, key) == ("case2-fault", "wac"):
+                metrics[case][key]["energy_estimate"] = study.energy_estimate(r)
             path = out / "timeseries" / f"{case}__{key}.parquet"
             r.results.save(path)
     note("writing figures and report")
