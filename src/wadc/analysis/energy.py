@@ -1,7 +1,7 @@
 """A structure-preserving transient energy function, evaluated from the state at each instant.
 
 The function (Bergen and Hill 1981; Narasimhamurthi and Musavi 1984; Padiyar and Sastry 1987; Pai, *Energy
-Function Analysis for Power System Stability*, 1989, ch. 5-6) lives on the network with its buses kept and
+Function Analysis for Power System Stability*, 1989) lives on the network with its buses kept and
 every machine's internal node added. Nodes n carry phasors U_n e^{j theta_n}; Y = G + jB is the admittance
 of branches, fixed shunts and, between each internal node and its terminal bus, the machine's internal
 impedance. Angles are referred to the centre of inertia (COI) of the machines' internal nodes,
@@ -23,8 +23,9 @@ lossless network with constant-power active loads, dV/dt = 0 exactly: the gradie
 angle and voltage is that bus's power mismatch (zero: the network is algebraic), in each internal-node
 angle it is Pe_i - Pm_i = -M_i domega_i/dt, which KE returns. Damping, exciters, governors and the farm's
 controls are inputs that change V: e.g. a deviation (dP_w, dQ_w) of the farm's injection from its
-equilibrium adds wb dP_w omega~_j + dQ_w Vdot_j/V_j to dV/dt (eq. 13, the farm seen as a negative load);
-a damping torque D (omega - 1) removes D omega~ (omega - 1).
+equilibrium adds dP_w omega~_j + dQ_w Vdot_j / (wb V_j) to dV/dt (eq. 13, the farm seen as a negative
+load; omega~_j the farm bus's frequency against the COI, pu); a damping torque D (omega - 1) removes
+D omega~ (omega - 1).
 
 Choices and approximations (what makes the function exact, and where it is not):
 
