@@ -86,6 +86,16 @@ def test_energy_falls_with_damping():
     V = e.total[after]
     assert np.all(np.diff(V) < 1e-6 * V[0])
     assert V[-1] < 0.5 * V[0]
+    # and at the rate the damping torques take it: dV/dt = -sum D_i omega~_i (omega_i - 1) (system base)
+    s = res.system
+    base = {g.id: g.mva_base / s.base_mva for g in s.case.generator}
+    machines = [i for i in s.instances if i.model.role == "machine"]
+    D = np.array([i.values["D"] * base[i.name] for i in machines])
+    M = np.array([2 * i.values["H"] * base[i.name] for i in machines])
+    om = np.column_stack([res[f"{i.name}.omega"] for i in machines])
+    rate = -np.sum(D * (om - (om @ M / M.sum())[:, None]) * (om - 1.0), axis=1)
+    settled = res.t > RECLOSE + 0.05          # central differences across the reclosing step
+    assert np.abs(e.rate()[settled] - rate[settled]).max() < 0.01 * np.abs(rate[settled]).max()
 
 
 def test_estimate_from_pmu_frames_equals_actual_on_the_lossless_case(undamped):
