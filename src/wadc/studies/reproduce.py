@@ -134,10 +134,11 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
     for g in ("G1", "G2", "G3", "G4"):
         ax[0].plot(t, res[f"{g}.pss.vss"], lw=0.8, label=f"{g} PSS ($\\Delta V_t$)")
-    # the farm's local control as it reaches the grid: its voltage-support reference asks for up to 1.7 pu
-    # during the fault, the current-limited converter delivers a fraction of that (farm base)
-    ax[0].plot(t, res["WF.P"] - res["WF.P"][0], "k--", label="Wind $\\Delta P$ delivered")
-    ax[0].plot(t, res["WF.Q"] - res["WF.Q"][0], "k:", label="Wind $\\Delta Q$ delivered")
+    # the farm's control as it reaches the grid: its voltage-support reference asks for up to 1.7 pu
+    # during the fault, the current-limited converter delivers about half of that (farm base); what it
+    # delivers includes the wide-area share of panel (b)
+    ax[0].plot(t, res["WF.P"] - res["WF.P"][0], "k--", label="Wind $\\Delta P$ delivered (local + WAC)")
+    ax[0].plot(t, res["WF.Q"] - res["WF.Q"][0], "k:", label="Wind $\\Delta Q$ delivered (local + WAC)")
     ax[0].set_ylabel("$u_{loc}$ (pu)")
     for j, c in enumerate(log.channels):
         ax[1].step(log.t, log.u_applied[:, j], where="post", lw=0.8, label=c)
