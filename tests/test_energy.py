@@ -12,7 +12,7 @@ import pytest
 
 from wadc.analysis.energy import EnergyEstimator, agreement, energy_from_measurements, energy_from_results
 from wadc.case.loader import case_from_dict, load_case
-from wadc.sim.events import BranchTrip
+from wadc.sim.events import BranchTrip, ParameterChange
 from wadc.sim.simulator import Simulator
 from wadc.sim.system import build_system
 from wadc.studies.paper import Study
@@ -26,7 +26,7 @@ def _classical(d_over_h: float, lossy: bool = False):
     The active loads are constant power: a constant-impedance active load is a conductance, and no
     conductance has an exact path-independent energy term; the reactive loads are constant impedance.
     Damping D_i = d H_i keeps D_i / M_i equal, so the COI motion does not feed the relative motion.
-    ``lossy``: the lines keep their resistance and half of each active load is constant impedance."""
+    ``lossy``: the lines keep their resistance, active loads are 25 % impedance, 50 % current."""
     raw = load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})
     d = copy.deepcopy(raw)
     for g in d["generator"]:
@@ -37,7 +37,7 @@ def _classical(d_over_h: float, lossy: bool = False):
     for ln in d["line"]:
         ln["r"] = ln["r"] if lossy else 0.0
     for ld in d["load"]:
-        ld["p_zip"] = {"z": 0.5, "i": 0.0, "p": 0.5} if lossy else {"z": 0.0, "i": 0.0, "p": 1.0}
+        ld["p_zip"] = {"z": 0.25, "i": 0.5, "p": 0.25} if lossy else {"z": 0.0, "i": 0.0, "p": 1.0}
         ld["q_zip"] = {"z": 1.0, "i": 0.0, "p": 0.0}
     return build_system(case_from_dict(d))
 
@@ -98,6 +98,29 @@ def test_energy_falls_with_damping():
     assert np.abs(e.rate()[settled] - rate[settled]).max() < 0.01 * np.abs(rate[settled]).max()
 
 
+def test_an_injection_off_its_equilibrium_changes_v_as_eq13_says():
+    # a load stepping up by dP at bus 7 is the farm's negative-load deviation with the sign turned:
+    # dV/dt = -dP omega~_7, omega~_7 the bus frequency against the COI (pu)
+    system = _classical(0.0)
+    dP = 0.5
+    sim = Simulator(system, step=0.005, tol=1e-10)
+    sim.add(ParameterChange("L7", "P0", system.by_name["L7"].values["P0"] + dP, 1.0))
+    res = sim.run(4.0)
+    e = energy_from_results(res)
+    machines = [i for i in system.instances if i.model.role == "machine"]
+    M = np.array([i.values["H"] for i in machines])
+    delta = np.column_stack([res[f"{i.name}.delta"] for i in machines])
+    d1 = delta[:, 0]
+    theta7 = np.angle(res.V[:, system.bus_position(7)] * np.exp(-1j * d1)) + d1 - delta @ M / M.sum()
+    keep = np.concatenate([np.diff(res.t) > 1e-12, [True]])
+    t = res.t[keep]
+    w7 = np.gradient(theta7[keep], t) / (2 * np.pi * system.frequency_hz)
+    rate = np.gradient(e.total[keep], t)
+    after = t > 1.05
+    assert np.abs(w7[after]).max() > 1e-5
+    assert np.abs(rate[after] + dP * w7[after]).max() < 1e-3 * np.abs(dP * w7[after]).max()
+
+
 def test_estimate_from_pmu_frames_equals_actual_on_the_lossless_case(undamped):
     res = undamped
     est = EnergyEstimator(res.system)
@@ -149,3 +172,19 @@ def test_estimate_tracks_actual_on_case2():
     assert m["corr"] >= 0.95
     assert m["rms_frac"] <= 0.10
     assert np.ptp(actual.total[actual.t > 1.3]) > 0.5 * np.abs(actual.total[actual.t > 1.3]).max()
+
+
+def test_zip_load_work_is_the_straight_line_integral():
+    # against quadrature of int_0^1 [P_L(V(x)) dth + Q_L(V(x)) / V(x) dV] dx on the straight line
+    from scipy.integrate import quad
+
+    from wadc.analysis.energy import _zip_work
+    row = np.array([9.67, 1.0, 1.01, 0.3, 0.5, 0.2, 0.6, 0.3, 0.1])     # P0, Q0, V0, pz, pi, pp, qz, qi, qp
+    P0, Q0, V0, pz, pi, pp, qz, qi, qp = row
+    Vs, V, dth = 0.98, 0.91, 0.17
+
+    def integrand(x):
+        v = Vs + x * (V - Vs)
+        r = v / V0
+        return (P0 * (pz * r * r + pi * r + pp) * dth + Q0 * (qz * r * r + qi * r + qp) / v * (V - Vs))
+    assert _zip_work(row, Vs, V, dth) == pytest.approx(quad(integrand, 0.0, 1.0, epsabs=1e-13)[0], rel=1e-10)

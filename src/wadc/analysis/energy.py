@@ -225,6 +225,17 @@ class _EnergyFunction:
 
 
 @njit(cache=True)
+def _zip_work(row, Vs, V, dth):
+    """int P_L dtheta + int Q_L / V dV of a ZIP load (row: P0, Q0, V0, pz, pi, pp, qz, qi, qp) from
+    (theta^s, V^s) to (theta^s + dth, V) along the straight line: exact for the reactive terms (functions of
+    V alone) and for constant power, the straight-line value for the voltage-dependent active shares."""
+    P0, Q0, V0, pz, pi, pp, qz, qi, qp = row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8]
+    d = V - Vs
+    p_mean = pz * (Vs * Vs + Vs * d + d * d / 3.0) / V0 ** 2 + pi * (Vs + 0.5 * d) / V0 + pp
+    return P0 * p_mean * dth + Q0 * (qz * (V * V - Vs * Vs) / (2.0 * V0 ** 2) + qi * d / V0 + qp * math.log(V / Vs))
+
+
+@njit(cache=True)
 def _terms(U, omega, M, B, G, lossy, th_s, mag_s, pm_s, qint_s, wb_s, load_node, load, inj_s, farm, gx, gw):
     """[kinetic, wb * potential, wb * wind] per row: the formula of the module docstring, compiled
     (one PMU frame costs microseconds, not the overhead of a hundred small array operations)."""
@@ -282,13 +293,7 @@ def _terms(U, omega, M, B, G, lossy, th_s, mag_s, pm_s, qint_s, wb_s, load_node,
                 pot += gw[q] * acc
         for l in range(load_node.size):
             k = load_node[l]
-            P0, Q0, V0, pz, pi, pp, qz, qi, qp = (load[l, 0], load[l, 1], load[l, 2], load[l, 3], load[l, 4],
-                                                  load[l, 5], load[l, 6], load[l, 7], load[l, 8])
-            Vs, Vk = mag_s[k], mag[k]
-            d = Vk - Vs
-            # straight-line path for the voltage-dependent active shares; exact reactive integrals
-            pot += P0 * (pz * (Vs * Vs + Vs * d + d * d / 3.0) / V0 ** 2 + pi * (Vs + 0.5 * d) / V0 + pp) * th[k]
-            pot += Q0 * (qz * (Vk * Vk - Vs * Vs) / (2.0 * V0 ** 2) + qi * d / V0 + qp * math.log(Vk / Vs))
+            pot += _zip_work(load[l], mag_s[k], mag[k], th[k])
         # constant injections at buses: the farms' go to the wind term (eq. 12), the rest (zero up to the
         # power-flow mismatch) to the potential energy
         wind = 0.0
