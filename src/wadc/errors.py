@@ -57,3 +57,31 @@ class SimulationDiverged(WadcError):
 
 class WeightsError(WadcError):
     """A saved controller-weights file is malformed."""
+
+
+class LossOfSynchronism(SimulationDiverged):
+    """A machine's rotor angle left the centre of inertia by more than the simulator's limit (a pole slip).
+
+    A kind of :class:`SimulationDiverged`: the run stops, the results up to the detection are kept on
+    ``results``; ``machine`` and ``angle_deg`` name the machine and its angle against the COI.
+    """
+
+    def __init__(self, time: float, machine: str, angle_deg: float, limit_deg: float, results=None):
+        self.machine = machine
+        self.angle_deg = angle_deg
+        self.limit_deg = limit_deg
+        WadcError.__init__(
+            self, f"loss of synchronism at t = {time:.4f} s: {machine} is {angle_deg:.0f} deg from the centre "
+            f"of inertia (limit {limit_deg:g} deg; results up to this point are kept)")
+        self.time = time
+        self.equation = f"rotor angle {machine}.delta against the COI"
+        self.residual = float("nan")
+        self.results = results
+
+
+class UsageError(WadcError):
+    """A command-line option or API argument is out of range, inconsistent or cannot be honoured."""
+
+
+class OutputError(WadcError):
+    """An output path cannot be written (bad suffix, not writable, exists without --force)."""

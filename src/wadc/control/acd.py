@@ -17,7 +17,7 @@ HDP (default): critic e_c = J(t) - c(t) - gamma J(t+1); action gradient
 dJ/du = dc/du + gamma (dx^/du)' dJ/dx(t+1) through the identifier. DHP: the critic outputs the costate
 lambda = dJ/dx with target dc/dx + (du/dx)' dc/du + gamma [dx^/dx + dx^/du du/dx]' lambda(t+1).
 Learning is online (every PMU frame) and in pre-training (:mod:`wadc.control.training`). Weights are
-plain arrays in an ``.npz`` read with ``allow_pickle=False`` and checked for shape and finiteness.
+saved in the identity-carrying container of :mod:`wadc.io.weights` (plain arrays, ``allow_pickle=False``).
 """
 
 from __future__ import annotations
@@ -257,52 +257,58 @@ class AdaptiveCriticWAC:
                 out[f"{net}.{k}"] = getattr(getattr(self, net), k)
         return out
 
-    def save(self, path: str | Path, meta: dict | None = None) -> Path:
-        """Weights and configuration as plain arrays (``.npz``), written atomically."""
-        import json
+    @property
+    def active_channels(self) -> list[str]:
+        """The channels this controller can move (the wind channels are silent without ``wind``)."""
+        return [c for c, m in zip(self.channels, self.mask) if m]
 
-        from wadc.sim.results import atomic_write
-        arrays = dict(self.state_dict())
-        arrays["config_json"] = np.array(json.dumps({**asdict(self.config), **({"meta": meta} if meta else {})}))
-        path = Path(path)
-
-        def write(tmp):
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-        return atomic_write(path, write)
+    def save(self, path: str | Path, meta: dict | None = None, label: str | None = None,
+             fingerprint: str | None = None) -> Path:
+        """Weights with their identity (:mod:`wadc.io.weights`): kind "acd", the active channels, the
+        configuration, ``label`` (e.g. "wac-no-wind") and the training system's ``fingerprint``."""
+        from wadc.io.weights import Weights, save_weights
+        cfg = asdict(self.config)
+        cfg["hidden"] = list(cfg["hidden"])
+        return save_weights(path, Weights("acd", self.state_dict(), cfg, self.active_channels, label, fingerprint,
+                                          dict(meta or {})))
 
     @classmethod
-    def load(cls, path: str | Path) -> "AdaptiveCriticWAC":
-        """Load weights saved by :meth:`save`; never executes code from the file."""
-        import json
+    def load(cls, path: str | Path, label: str | None = None, channels: list[str] | None = None,
+             fingerprint: str | None = None) -> "AdaptiveCriticWAC":
+        """Load weights saved by :meth:`save`; never executes code from the file. ``label``, ``channels``
+        and ``fingerprint``, when given, must match the file's identity (else WeightsError)."""
+        from wadc.io.weights import check_config_types, check_identity, load_weights
         path = Path(path)
+        w = load_weights(path, kind="acd")
+        problems = check_config_types(w.config, asdict(ACDConfig()), path)
+        if problems:
+            raise WeightsError(f"{path}: invalid controller configuration: {'; '.join(problems)}")
         try:
-            data = np.load(path, allow_pickle=False)
-        except FileNotFoundError:
-            raise WeightsError(f"{path}: no such weights file") from None
-        except (ValueError, OSError) as exc:
-            raise WeightsError(f"{path}: not a readable .npz of plain arrays ({exc})") from None
-        with data:
-            if "config_json" not in data.files:
-                raise WeightsError(f"{path}: missing 'config_json' (not saved by wadc)")
-            try:
-                cfg = json.loads(str(data["config_json"]))
-                cfg.pop("meta", None)
+            cfg = dict(w.config)
+            if "hidden" in cfg:
                 cfg["hidden"] = tuple(cfg["hidden"])
-                config = ACDConfig(**cfg)
-                config.validate()
-            except (TypeError, ValueError, KeyError) as exc:
-                raise WeightsError(f"{path}: invalid controller configuration ({exc})") from None
-            ctrl = cls(config)
-            for name, expected in ctrl.state_dict().items():
-                if name not in data.files:
-                    raise WeightsError(f"{path}: missing array '{name}'")
-                arr = data[name]
-                if arr.shape != expected.shape:
-                    raise WeightsError(f"{path}: array '{name}' has shape {arr.shape}, expected {expected.shape}")
-                if not np.all(np.isfinite(arr)):
-                    raise WeightsError(f"{path}: array '{name}' holds non-finite values")
-                expected[...] = arr
+            config = ACDConfig(**cfg)
+            config.validate()
+        except (TypeError, ValueError) as exc:
+            raise WeightsError(f"{path}: invalid controller configuration ({exc})") from None
+        ctrl = cls(config)
+        if w.channels != ctrl.active_channels:
+            raise WeightsError(f"{path}: header channels {w.channels} disagree with its configuration "
+                               f"(wind={config.wind}: {ctrl.active_channels})")
+        check_identity(w, path, label=label, channels=channels, fingerprint=fingerprint,
+                       what=f"--controller {label}" if label else "this run")
+        for name, expected in ctrl.state_dict().items():
+            if name not in w.arrays:
+                raise WeightsError(f"{path}: missing array '{name}'")
+            arr = w.arrays[name]
+            if arr.shape != expected.shape:
+                raise WeightsError(f"{path}: array '{name}' has shape {arr.shape}, expected {expected.shape}")
+            expected[...] = arr
+        extra = sorted(set(w.arrays) - set(ctrl.state_dict()))
+        if extra:
+            raise WeightsError(f"{path}: unexpected arrays {extra} for an adaptive critic")
+        ctrl.meta = dict(w.meta)
+        ctrl.label = w.label
         return ctrl
 
 

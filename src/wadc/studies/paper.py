@@ -43,6 +43,7 @@ METRIC_KEYS = ("damping_ratio", "frequency_hz", "settling_time_s", "peak_delta31
                "peak_control_pu", "peak_dfig_speed_pu")
 STEP = 1 / 240          # a quarter cycle: four steps per 60 frames/s PMU interval
 T_END = 10.0
+STUDY_CASE = "kundur-wind"
 
 
 @dataclass
@@ -83,7 +84,7 @@ def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict[st
 class Study:
     """Builds the systems once and runs the paper's cases with any of the controllers."""
 
-    def __init__(self, pmu: PMUConfig | None = None, case_name: str = "kundur-wind",
+    def __init__(self, pmu: PMUConfig | None = None, case_name: str = STUDY_CASE,
                  target_damping: float = 0.25):
         self.pmu = pmu or PMUConfig(rate=60.0, latency=0.05, seed=0)
         self.case_name = case_name

@@ -13,15 +13,19 @@ from __future__ import annotations
 import json
 import math
 import time
+import uuid
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from wadc.case.loader import load_case
 from wadc.control.acd import AdaptiveCriticWAC
+from wadc.errors import WeightsError
+from wadc.io.weights import case_fingerprint
 from wadc.control.training import SystemCache, train
 from wadc.sim.results import atomic_write
-from wadc.studies.paper import CASES, METRIC_KEYS, Run, Study, acd_config
+from wadc.studies.paper import CASES, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config
 
 LABELS = {"none": "No control", "pss": "PSS", "conv-wac": "Conv. WAC", "wac": "Prop. WAC (with wind)",
           "wac-no-wind": "Prop. WAC (no wind)"}
@@ -34,20 +38,32 @@ def train_controllers(out: Path, seed: int = 0, budget: str = "full",
     note = progress or (lambda msg: None)
     cache = SystemCache()
     ctrls, reports = {}, {}
+    run_id = uuid.uuid4().hex          # ties the two weights files and training.json of one training run
+    fingerprint = case_fingerprint(load_case(STUDY_CASE))
     for key in ("wac", "wac-no-wind"):
         t0 = time.perf_counter()
         ctrl, rep = train(acd_config(key, seed), seed=seed, cache=cache,
                           progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
                           **TRAINING[budget])
-        ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget})
+        ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget, "run_id": run_id}, label=key,
+                  fingerprint=fingerprint)
         ctrls[key] = ctrl
-        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0}
+        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0, "run_id": run_id}
     atomic_write(out / "training.json", lambda tmp: Path(tmp).write_text(json.dumps(reports, indent=1)))
     return ctrls
 
 
 def load_controllers(folder: Path) -> dict[str, AdaptiveCriticWAC]:
-    return {key: AdaptiveCriticWAC.load(folder / f"{key}.npz") for key in ("wac", "wac-no-wind")}
+    """Both controllers of one training run, each checked against its key, channels and the study system."""
+    fingerprint = case_fingerprint(load_case(STUDY_CASE))
+    ctrls = {key: AdaptiveCriticWAC.load(folder / f"{key}.npz", label=key, fingerprint=fingerprint,
+                                         channels=AdaptiveCriticWAC(acd_config(key)).active_channels)
+             for key in ("wac", "wac-no-wind")}
+    runs = {key: c.meta.get("run_id") for key, c in ctrls.items()}
+    if len(set(runs.values())) != 1:
+        raise WeightsError(f"{folder}: wac.npz and wac-no-wind.npz come from different training runs {runs}; "
+                           f"retrain both with: wadc train")
+    return ctrls
 
 
 def _tie(res) -> np.ndarray:
@@ -201,11 +217,14 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
     note("writing figures and report")
     figs = _figures(runs, study, out / "figures")
     atomic_write(out / "metrics.json", lambda tmp: Path(tmp).write_text(json.dumps(metrics, indent=1)))
+    # the report describes the weights used: X's own training.json with --weights X, never OUT's
     training = {}
-    if (out / "weights" / "training.json").exists():
-        training = json.loads((out / "weights" / "training.json").read_text())
-    elif weights is not None and (Path(weights) / "training.json").exists():
-        training = json.loads((Path(weights) / "training.json").read_text())
+    source = Path(weights) if weights is not None else out / "weights"
+    if (source / "training.json").exists():
+        training = json.loads((source / "training.json").read_text())
+        run_id = next(iter(ctrls.values())).meta.get("run_id") if weights is not None else None
+        if run_id is not None and any(rep.get("run_id") != run_id for rep in training.values()):
+            raise WeightsError(f"{source / 'training.json'} belongs to another training run than its weights")
     report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
                      time.perf_counter() - t0)
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(report))

@@ -1,0 +1,170 @@
+"""Where commands put what they produce: checked up front, written atomically, never mixed.
+
+Every result folder (``wadc train``, ``wadc reproduce``) is built in a hidden temporary folder next to
+its destination and renamed into place only when the command has finished, with a ``manifest.json``
+(command, options, versions, seed, checksums of the inputs and of every file written, times). A run that
+fails or is interrupted removes its temporary folder and leaves the previous result untouched. A single
+result file (``simulate --out run.parquet``) is written through a temporary file and gets a sidecar
+``run.parquet.manifest.json``. An existing result is replaced only with ``--force``. Files and folders
+get the modes the user's umask gives (not mkstemp's 0600).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Iterable
+
+from wadc.errors import OutputError
+from wadc.sim.results import atomic_write, umask_mode
+
+MANIFEST = "manifest.json"
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def checksums(paths: Iterable[str | Path]) -> dict[str, str]:
+    """sha256 of each file; a folder contributes every file under it (relative names)."""
+    out: dict[str, str] = {}
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            for f in sorted(q for q in p.rglob("*") if q.is_file()):
+                out[str(f)] = sha256_file(f)
+        elif p.is_file():
+            out[str(p)] = sha256_file(p)
+    return out
+
+
+def versions() -> dict[str, str]:
+    import numpy
+    import scipy
+
+    import wadc
+    return {"wadc": wadc.__version__, "python": platform.python_version(), "numpy": numpy.__version__,
+            "scipy": scipy.__version__}
+
+
+def _probe_writable(folder: Path, what: str) -> None:
+    """Create (if needed) and write-test ``folder``: a bad path fails before any work, not after it."""
+    if folder.exists() and not folder.is_dir():
+        raise OutputError(f"{what}: '{folder}' is a file, not a folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".wadc-probe-", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{what}: cannot write into '{folder}' ({exc.strerror or exc})") from None
+
+
+def check_file_target(path: str | Path, suffixes: tuple[str, ...], force: bool, what: str = "--out") -> Path:
+    """An output file: suffix known, not a folder, its folder writable, not existing unless ``force``."""
+    path = Path(path)
+    if path.suffix not in suffixes:
+        raise OutputError(f"{what} '{path}': unknown suffix '{path.suffix}'; use {' or '.join(suffixes)}")
+    if path.is_dir():
+        raise OutputError(f"{what} '{path}' is a folder; give a file name ending in {' or '.join(suffixes)}")
+    if path.exists() and not force:
+        raise OutputError(f"{what} '{path}' exists; pass --force to replace it")
+    _probe_writable(path.parent, what)
+    return path
+
+
+def check_dir_target(path: str | Path, force: bool, what: str = "--out") -> Path:
+    """An output folder: not a file, its parent writable, not an existing non-empty folder unless ``force``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{what} '{path}' is a file; give a folder")
+    if path.is_dir() and any(path.iterdir()) and not force:
+        raise OutputError(f"{what} '{path}' already holds results; pass --force to replace it "
+                          f"(or choose another folder)")
+    _probe_writable(path.parent if path.parent != Path("") else Path("."), what)
+    return path
+
+
+def manifest(command: str, options: dict, seed: int | None, inputs: Iterable[str | Path] = (),
+             started: float | None = None) -> dict:
+    return {"command": command, "argv": list(sys.argv), "options": {k: _plain(v) for k, v in options.items()},
+            "seed": seed, "versions": versions(), "inputs": checksums(inputs),
+            "started": _iso(started) if started else None, "finished": _iso(time.time()), "complete": True}
+
+
+def _plain(v):
+    return str(v) if isinstance(v, Path) else v
+
+
+def _iso(t: float) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
+
+
+class OutputFolder:
+    """``with OutputFolder(out, "train", options, seed) as tmp:`` write into ``tmp``; on success it becomes
+    ``out`` (with a manifest), on any error or interrupt it is removed and ``out`` keeps its old content."""
+
+    def __init__(self, path: str | Path, command: str, options: dict, seed: int | None = None,
+                 inputs: Iterable[str | Path] = (), force: bool = False):
+        self.path = Path(path)
+        self.command = command
+        self.options = options
+        self.seed = seed
+        self.inputs = list(inputs)
+        self.force = force
+        self.tmp: Path | None = None
+
+    def __enter__(self) -> Path:
+        check_dir_target(self.path, self.force)
+        self.started = time.time()
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-", dir=self.path.parent))
+        os.chmod(self.tmp, umask_mode(0o777))
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            return False
+        info = manifest(self.command, self.options, self.seed, self.inputs, self.started)
+        written = checksums([self.tmp])
+        info["files"] = {str(Path(k).relative_to(self.tmp)): v for k, v in written.items()}
+        atomic_write(self.tmp / MANIFEST, lambda t: Path(t).write_text(json.dumps(info, indent=1)))
+        old = None
+        try:
+            if self.path.exists():
+                # replaced only after the new result is complete; the old one is removed last
+                old = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.old-", dir=self.path.parent))
+                os.rmdir(old)
+                os.replace(self.path, old)
+            os.replace(self.tmp, self.path)
+        except OSError as exc:
+            if old is not None and old.exists() and not self.path.exists():
+                os.replace(old, self.path)
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            raise OutputError(f"cannot move the result into '{self.path}' ({exc.strerror or exc})") from None
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return False
+
+
+def write_file_with_manifest(path: str | Path, save, command: str, options: dict, seed: int | None = None,
+                             inputs: Iterable[str | Path] = ()) -> Path:
+    """Write one result file with ``save(path)`` (atomic itself) and its sidecar manifest."""
+    started = time.time()
+    path = Path(path)
+    save(path)
+    info = manifest(command, options, seed, inputs, started)
+    info["files"] = {path.name: sha256_file(path)}
+    atomic_write(Path(f"{path}.{MANIFEST}"), lambda t: Path(t).write_text(json.dumps(info, indent=1)))
+    return path
