@@ -137,7 +137,7 @@ class ParameterChange:
 
     def actions(self, sim: Simulator) -> list[Action]:
         _positive_time("t", self.t)
-        sim.parameter_cell(self.device, self.param)
+        sim.check_parameter(self.device, self.param, self.value)   # same rules as the case file, up front
         return [(self.t, f"{self.device}.{self.param} = {self.value}",
                  lambda s: s.set_parameter(self.device, self.param, self.value))]
 

@@ -12,6 +12,16 @@ on a mode of frequency f is about (2 pi f h)^2 / 12: 1e-4 relative for the 1.1 H
 Newton stops when the largest increment is below ``tol`` (1e-6 in pu/rad by default); a quadratic
 predictor through the last three points makes one or two iterations per step the rule. Tighten ``tol``
 for responses to disturbances much smaller than 1e-3 pu.
+
+Nothing non-finite passes silently: ``set`` refuses NaN/inf, every recorded point is checked, and a
+non-finite state or signal stops the run with :class:`~wadc.errors.SimulationDiverged` naming it.
+Loss of synchronism: when a machine's rotor angle is more than ``max_angle_deg`` (default 180 deg, half a
+pole pitch: the machine has slipped against the rest of the system) from the centre of inertia
+(angles weighted by M_i = 2 H_i S_i), the run stops with :class:`~wadc.errors.LossOfSynchronism` (a
+``SimulationDiverged``) carrying the results so far. ``max_angle_deg=None`` turns the check off.
+Parameter changes are validated by the device model's own rules (as in the case file) and update the
+constants derived from the parameter. Actions still pending when ``run`` ends (events after its end)
+are not applied and are listed in ``warnings``.
 """
 
 from __future__ import annotations
@@ -20,7 +30,7 @@ import math
 
 import numpy as np
 
-from wadc.errors import SimulationDiverged
+from wadc.errors import LossOfSynchronism, SimulationDiverged
 from wadc.sim import dae
 from wadc.sim.events import Event
 from wadc.sim.results import Results
@@ -29,9 +39,13 @@ from wadc.sim.system import System
 
 class Simulator:
     def __init__(self, system: System, step: float = 0.005, tol: float = 1e-6, max_iter: int = 12,
-                 record: bool = True):
+                 record: bool = True, max_angle_deg: float | None = 180.0):
         if not (math.isfinite(step) and step > 0):
             raise ValueError(f"step must be a positive time in seconds, got {step}")
+        if not (math.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be a positive number, got {tol}")
+        if max_angle_deg is not None and not (math.isfinite(max_angle_deg) and max_angle_deg > 0):
+            raise ValueError(f"max_angle_deg must be a positive angle in degrees or None, got {max_angle_deg}")
         self.system = system
         self.h = float(step)
         self.tol = tol
@@ -63,6 +77,11 @@ class Simulator:
         self._rec_w = np.empty((0, self.w.size))
         self._rec_pos = np.zeros(1, dtype=np.int64)
         self._name_cache: dict[str, tuple[str, int]] = {}
+        self.warnings: list[str] = []
+        self._values: dict[str, dict[str, float]] = {}    # device -> parameters after changes
+        self._checked = 0                                 # recorded rows already checked
+        self.max_angle_deg = max_angle_deg
+        self._delta, self._coi_w, self._machines = _coi_weights(system)
         self._resolve(record_point=True)
 
     # ---- events ------------------------------------------------------------------------------------
@@ -99,9 +118,32 @@ class Simulator:
                            f"parameters: {', '.join(inst.model.columns())}") from None
         return self.system.tables[inst.model.table][0], inst.row, col
 
+    def check_parameter(self, device: str, param: str, value: float) -> dict[str, float]:
+        """The device's parameters with ``param`` = value, checked by the model's own rules (ValueError)."""
+        self.parameter_cell(device, param)
+        inst = self.system.by_name[device]
+        name = inst.model.aliases.get(param, param)
+        if name not in inst.model.params:
+            raise KeyError(f"'{param}' of device '{device}' ({inst.model.name}) is derived from its parameters; "
+                           f"change one of: {', '.join(inst.model.params)}")
+        current = self._values.get(device, inst.values)
+        values, problems = inst.model.validate({**current, name: value}, f"parameter change of {device}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return values
+
     def set_parameter(self, device: str, param: str, value: float) -> None:
-        P, r, c = self.parameter_cell(device, param)
-        P[r, c] = value
+        """Change a parameter, validated as in a case file; derived constants follow."""
+        values = self.check_parameter(device, param, value)
+        inst = self.system.by_name[device]
+        P, r, _ = self.parameter_cell(device, param)
+        ctx = _device_context(self.system, inst)
+        old = inst.model.canonical(self._values.get(device, inst.values), ctx)
+        new = inst.model.canonical(values, ctx)
+        for col, key in enumerate(inst.model.columns()):
+            if new[key] != old[key]:
+                P[r, col] = new[key]
+        self._values[device] = values
         self._invalidate()
 
     def _invalidate(self) -> None:
@@ -120,6 +162,8 @@ class Simulator:
         slot = self.system.input_slots.get(name)
         if slot is None:
             self.input_slot(name)
+        if not math.isfinite(value):
+            raise ValueError(f"cannot set '{name}' to {value}: inputs must be finite")
         self.w[slot] = value
 
     def _locate(self, name: str) -> tuple[str, int]:
@@ -209,10 +253,40 @@ class Simulator:
             self.stats["jacobians"] += int(info[dae.INFO_JAC])
             self.stats["iterations"] += int(info[dae.INFO_ITER])
             self.stats["relaxed_steps"] += int(info[dae.INFO_RELAXED])
+            self._check_recorded()
             if info[dae.INFO_STATUS] == dae.DIVERGED:
                 self._diverged(info[dae.INFO_T], int(info[dae.INFO_WORST]), info[dae.INFO_RES])
             if info[dae.INFO_STATUS] == dae.OK:
                 break
+
+    def _check_recorded(self) -> None:
+        """Non-finite values and loss of synchronism in the points computed since the last check."""
+        if self.record:
+            start, end = self._checked, int(self._rec_pos[0])
+            if end <= start:
+                return
+            Z, W, T = self._rec_z[start:end], self._rec_w[start:end], self._rec_t[start:end]
+            self._checked = end
+        else:
+            Z, W, T = self.z[None, :], self.w[None, :], np.array([self.t])
+        if not (np.isfinite(Z).all() and np.isfinite(W).all()):
+            k = int(np.flatnonzero(~(np.isfinite(Z).all(axis=1) & np.isfinite(W).all(axis=1)))[0])
+            bad_z = np.flatnonzero(~np.isfinite(Z[k]))
+            where = (self.system.equation_name(int(bad_z[0])) if bad_z.size
+                     else f"signal {self.system.signal_names[int(np.flatnonzero(~np.isfinite(W[k]))[0])]}")
+            if self.record:        # keep the results up to the last finite point
+                self._rec_pos[0] = start + k
+            raise SimulationDiverged(float(T[k]), f"{where} (not finite)", math.nan, results=self.results())
+        if self.max_angle_deg is None or self._delta.size < 2:
+            return
+        D = Z[:, self._delta]
+        dev = D - (D @ self._coi_w)[:, None]
+        over = np.abs(dev).max(axis=1) > math.radians(self.max_angle_deg)
+        if over.any():
+            k = int(np.argmax(over))
+            j = int(np.argmax(np.abs(dev[k])))
+            raise LossOfSynchronism(float(T[k]), self._machines[j], math.degrees(dev[k, j]), self.max_angle_deg,
+                                    results=self.results())
 
     def _diverged(self, t: float, worst: int, residual: float) -> None:
         eq = self.system.equation_name(worst)
@@ -233,7 +307,15 @@ class Simulator:
 
     def run(self, t_end: float) -> Results:
         self.advance(t_end)
+        self.note_pending()
         return self.results()
+
+    def note_pending(self) -> list[str]:
+        """Record in ``warnings`` (once each) the actions left for after the end of the run: never applied."""
+        new = [f"'{label}' at t = {t:g} s is after the end of the run (t = {self.t:g} s): not applied"
+               for t, label, _ in self._actions]
+        self.warnings += [w for w in new if w not in self.warnings]
+        return new
 
     def results(self) -> Results:
         n = int(self._rec_pos[0])
@@ -242,6 +324,29 @@ class Simulator:
             on[start:nxt[0]] = mask
         return Results(self.system, self._rec_t[:n].copy(), self._rec_z[:n].copy(), self._rec_w[:n].copy(),
                        list(self.log), branch_on=on)
+
+
+def _coi_weights(system: System) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Rotor-angle states of the synchronous machines and their COI weights M_i = 2 H_i S_i (normalised)."""
+    idx, weights, names = [], [], []
+    gens = {g.id: g for g in system.case.generator}
+    for inst in system.instances:
+        if inst.model.role == "machine" and "delta" in inst.model.states and inst.name in gens:
+            idx.append(inst.state("delta"))
+            weights.append(2.0 * inst.values.get("H", 1.0) * gens[inst.name].mva_base)
+            names.append(inst.name)
+    w = np.array(weights, dtype=float)
+    return np.array(idx, dtype=np.int64), w / w.sum() if w.size else w, names
+
+
+def _device_context(system: System, inst) -> dict[str, float]:
+    """The bases a device's derived constants use (as build_system computes them)."""
+    gens = {g.id: g for g in system.case.generator}
+    farms = {f.id: f for f in system.case.wind_farm}
+    sbase = system.base_mva
+    gen = gens.get(inst.owner) or gens.get(inst.name)
+    base = gen.mva_base if gen else (farms[inst.name].mva_base if inst.name in farms else sbase)
+    return {"SnSb": base / sbase, "fn": system.frequency_hz}
 
 
 _EMPTY_T = np.empty(0)
