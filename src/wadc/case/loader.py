@@ -120,6 +120,21 @@ def check_topology(case: Case) -> list[str]:
     for k, ld in enumerate(case.load):
         ref(f"load #{k + 1} ({ld.id or f'at bus {ld.bus}'})", "bus", ld.bus)
 
+    # branch names as the simulator knows them (events and results address branches by these)
+    branch_names = Counter([ln.id or f"line{k + 1}:{ln.from_bus}-{ln.to_bus}" for k, ln in enumerate(case.line)]
+                           + [tr.id or f"xfmr{k + 1}:{tr.from_bus}-{tr.to_bus}"
+                              for k, tr in enumerate(case.transformer)])
+    for name, n in branch_names.items():
+        if n > 1:
+            problems.append(f"branch {name}: duplicate id ({n} lines/transformers share it; a trip or a "
+                            f"flow would address only one of them)")
+    for kind, items in (("shunt", case.shunt), ("load", case.load)):
+        for ident, n in Counter(x.id for x in items if x.id is not None).items():
+            if n > 1:
+                problems.append(f"{kind} {ident}: duplicate {kind} id ({n} share it)")
+    machines = {g.id for g in case.generator} | {f.id for f in case.wind_farm}
+    for ident in sorted({ld.id for ld in case.load if ld.id is not None} & machines):
+        problems.append(f"load {ident}: id also used by a generator or wind farm (device names must be unique)")
     gen_ids = Counter(g.id for g in case.generator)
     for gid, n in gen_ids.items():
         if n > 1:
@@ -141,6 +156,7 @@ def check_topology(case: Case) -> list[str]:
     elif len(slacks) > 1:
         problems.append(f"generator: more than one slack generator ({', '.join(g.id for g in slacks)})")
 
+    problems += _scenario_times(case)
     if problems:
         return problems
 
@@ -161,6 +177,26 @@ def check_topology(case: Case) -> list[str]:
     for b in case.bus:
         if b.id not in seen:
             problems.append(f"bus {b.id}: islanded (no in-service path to the slack bus {start})")
+    return problems
+
+
+def _event_times(ev) -> list[float]:
+    times = [getattr(ev, k) for k in ("t", "t_on", "t_off", "t_reclose") if getattr(ev, k, None) is not None]
+    if getattr(ev, "duration", None) is not None:
+        times.append(ev.t + ev.duration)
+    return times + list(getattr(ev, "times", []))
+
+
+def _scenario_times(case: Case) -> list[str]:
+    """An event of a scenario after the scenario's own t_end would never happen: an error in the file.
+    (A shorter run chosen on the command line only warns: see ``Simulator.note_pending``.)"""
+    problems = []
+    for name, sc in case.scenarios.items():
+        for k, ev in enumerate(sc.events):
+            late = [t for t in _event_times(ev) if t > sc.t_end]
+            if late:
+                problems.append(f"scenario '{name}', event #{k + 1} ({ev.type}): at t = {max(late):g} s, after the "
+                                f"scenario's t_end = {sc.t_end:g} s (it would never be applied)")
     return problems
 
 

@@ -114,6 +114,9 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
     for c in channels:
         sim.input_slot(c)
     period = meas.stream.config.period
+    if meas.stream.config.latency >= t_end - sim.t:
+        sup._note(sim.t, f"PMU latency {meas.stream.config.latency:g} s is not shorter than the run "
+                         f"({t_end - sim.t:g} s): no frame arrives, no wide-area control")
     base = {c: sim.get(c) for c in channels}      # set points under the wide-area signals
     k0 = int(math.floor(sim.t / period + 1e-9))
     n = int(math.floor(t_end / period + 1e-9)) - k0
