@@ -1,42 +1,100 @@
 """The ``wadc`` command line.
 
-Every error a user can cause (a bad case, a diverging run, an unknown name) is printed as one clear
-message and exits with status 2; tracebacks are for bugs.
+Every option is checked before any work starts (ranges, finiteness, output paths and suffixes,
+combinations a mode cannot honour). Every error a user can cause (a bad case or option, a diverging
+run, unusable weights, an existing output without ``--force``) is printed as one clear message and
+exits with status 2; anything else is a bug: one line and exit 1, the traceback with ``wadc --debug``.
+Results are written atomically with a manifest (:mod:`wadc.io.output`).
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from wadc.errors import SimulationDiverged, WadcError
+from wadc.errors import SimulationDiverged, UsageError, WadcError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="wadc: wide-area damping control of wind-integrated power grids.")
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)   # messages unbroken, whatever the width
 console = Console()
+_options = {"debug": False}
+
+CONTROLLERS = ("none", "pss", "conv-wac", "wac", "wac-no-wind")
+RESULT_SUFFIXES = (".parquet", ".csv")
+MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is refused up front
+
+
+@app.callback()
+def _main(debug: bool = typer.Option(False, "--debug", help="show the Python traceback of unexpected errors")):
+    _options["debug"] = debug
+
+
+def _error(message: str) -> None:
+    err_console.print(f"[bold red]error:[/] {escape(message)}")
+
+
+def _warn(message: str) -> None:
+    err_console.print(f"[yellow]warning:[/] {escape(message)}")
 
 
 def _friendly(fn):
+    """The edge of every command: expected errors -> one message, exit 2; bugs -> one line, exit 1."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except WadcError as exc:          # SimulationDiverged included
-            err_console.print(f"[bold red]error:[/] {exc}")
+        except (typer.Exit, typer.Abort):
+            raise
+        except WadcError as exc:                  # SimulationDiverged and LossOfSynchronism included
+            _error(str(exc))
             raise typer.Exit(2) from None
-        except KeyError as exc:
-            err_console.print(f"[bold red]error:[/] {exc.args[0] if exc.args else exc}")
+        except (KeyError, ValueError) as exc:     # the API's deliberate errors: unknown names, bad arguments
+            _error(str(exc.args[0]) if exc.args else repr(exc))
             raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            _error("interrupted; no result was written (a previous result, if any, is unchanged)")
+            raise typer.Exit(130) from None
+        except Exception as exc:
+            if _options["debug"]:
+                raise
+            _error(f"internal error ({type(exc).__name__}: {exc}); this is a bug in wadc. "
+                   f"Run again with 'wadc --debug ...' for the traceback.")
+            raise typer.Exit(1) from None
     return wrapper
+
+
+def _positive(name: str, value: float | None, upper: float | None = None) -> None:
+    if value is None:
+        return
+    if not (math.isfinite(value) and value > 0):
+        raise UsageError(f"{name} must be a finite number > 0, got {value}")
+    if upper is not None and value > upper:
+        raise UsageError(f"{name} must be at most {upper:g}, got {value:g}")
+
+
+def _seed(value: int | None) -> None:
+    if value is not None and not 0 <= value < 2 ** 63:
+        raise UsageError(f"--seed must be an integer in [0, 2^63), got {value}")
+
+
+def _check_record_size(system, t_end: float, step: float) -> None:
+    """A run whose recorded time series would not fit in memory is refused before it starts."""
+    rows = t_end / step + 1
+    size = 2 * rows * (system.n + system.w0.size + 1) * 8        # buffers grow by doubling
+    if size > MAX_RECORD_BYTES:
+        raise UsageError(f"--t-end {t_end:g} s with --step {step:g} s records about {size / 1024 ** 3:.1f} GiB "
+                         f"(limit {MAX_RECORD_BYTES / 1024 ** 3:g} GiB); shorten the run or take a longer step")
 
 
 def _load(case: str, variant: Optional[str]):
@@ -54,11 +112,11 @@ def cases() -> None:
     from wadc.case.loader import bundled_cases, load_case
     for name in bundled_cases():
         c = load_case(name)
-        console.print(f"[bold]{name}[/]: {c.system.description}")
+        console.print(f"[bold]{escape(name)}[/]: {escape(c.system.description)}")
         for v, spec in c.variants.items():
-            console.print(f"  variant  [cyan]{v}[/]: {spec.description}")
+            console.print(f"  variant  [cyan]{escape(v)}[/]: {escape(spec.description)}")
         for s, spec in c.scenarios.items():
-            console.print(f"  scenario [green]{s}[/]: {spec.description}")
+            console.print(f"  scenario [green]{escape(s)}[/]: {escape(spec.description)}")
 
 
 @app.command()
@@ -76,7 +134,7 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
     if as_json:
         print(json.dumps({"buses": buses, "generators": gens, "iterations": res.iterations}))
         return
-    t = Table(title=f"power flow: {c.system.name} ({res.iterations} iterations)")
+    t = Table(title=escape(f"power flow: {c.system.name} ({res.iterations} iterations)"))
     for col in ("bus", "V (pu)", "angle (deg)"):
         t.add_column(col, justify="right")
     for b in buses:
@@ -86,7 +144,7 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
     for col in ("id", "P (MW)", "Q (Mvar)"):
         g.add_column(col, justify="right")
     for x in gens:
-        g.add_row(x["id"], f"{x['p_mw']:.1f}", f"{x['q_mvar']:.1f}")
+        g.add_row(escape(x["id"]), f"{x['p_mw']:.1f}", f"{x['q_mvar']:.1f}")
     console.print(g)
 
 
@@ -98,6 +156,9 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
         fmax: float = typer.Option(5.0, help="list oscillatory modes up to this frequency, Hz"),
         n_dominant: int = typer.Option(5, help="dominant states listed per mode")) -> None:
     """Eigenvalues of the linearised system: frequency, damping ratio, dominant states (participation)."""
+    _positive("--fmax", fmax)
+    if n_dominant < 1:
+        raise UsageError(f"--n-dominant must be >= 1, got {n_dominant}")
     from wadc.analysis.linear import linearize
     from wadc.sim.system import build_system
     c = _load(case, variant)
@@ -108,13 +169,13 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
         print(json.dumps({"case": c.system.name, "variant": variant, "n_states": len(lm.states),
                           "modes": [m.to_dict(n_dominant) for m in modes]}))
         return
-    t = Table(title=f"oscillatory modes: {c.system.name}" + (f" [{variant}]" if variant else ""))
+    t = Table(title=escape(f"oscillatory modes: {c.system.name}" + (f" [{variant}]" if variant else "")))
     for col in ("real", "imag", "f (Hz)", "zeta", "dominant states"):
         t.add_column(col, justify="right" if col != "dominant states" else "left")
     for m in modes:
         dom = ", ".join(f"{k} {v:.2f}" for k, v in m.dominant(3))
         t.add_row(f"{m.eigenvalue.real:.4f}", f"{m.eigenvalue.imag:.4f}", f"{m.frequency_hz:.3f}",
-                  f"{m.damping_ratio:.4f}", dom)
+                  f"{m.damping_ratio:.4f}", escape(dom))
     console.print(t)
 
 
@@ -123,29 +184,49 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
 def simulate(case: str = typer.Argument(..., help="bundled case name or case file"),
              variant: Optional[str] = typer.Option(None, help="variant(s), e.g. st1a-pss"),
              scenario: Optional[str] = typer.Option(None, help="named scenario of the case"),
-             t_end: Optional[float] = typer.Option(None, help="simulated time, s (default: the scenario's)"),
-             step: float = typer.Option(0.005, help="integration step, s"),
+             t_end: Optional[float] = typer.Option(None, help="simulated time, s (default: the scenario's, else 10)"),
+             step: Optional[float] = typer.Option(None, help="integration step, s (default 0.005)"),
              out: Optional[Path] = typer.Option(None, help="save the time series (.parquet or .csv)"),
+             force: bool = typer.Option(False, "--force", help="replace an existing --out file"),
              controller: Optional[str] = typer.Option(
                  None, help="wide-area controller on kundur-wind: none, pss, conv-wac, wac, wac-no-wind"),
              weights: Optional[Path] = typer.Option(None, help="weights (.npz) for --controller wac / wac-no-wind"),
+             max_angle: float = typer.Option(180.0, help="loss-of-synchronism limit: rotor angle against the "
+                                                         "centre of inertia, deg"),
              quiet: bool = typer.Option(False, help="no progress display")) -> None:
-    """Run a time-domain simulation and save its time series."""
+    """Run a time-domain simulation and save its time series.
+
+    Events of the scenario after --t-end are not applied and are listed as warnings."""
+    _positive("--t-end", t_end)
+    _positive("--step", step, upper=0.1)
+    _positive("--max-angle", max_angle, upper=3600.0)
+    if t_end is not None and step is not None and step > t_end:
+        raise UsageError(f"--step {step:g} s is longer than --t-end {t_end:g} s")
+    if weights is not None and controller not in ("wac", "wac-no-wind"):
+        raise UsageError("--weights is used only with --controller wac or wac-no-wind")
+    if out is not None:
+        from wadc.io.output import check_file_target
+        check_file_target(out, RESULT_SUFFIXES, force)
     if controller is not None:
-        _simulate_controlled(case, scenario, t_end, out, controller, weights)
+        _simulate_controlled(case, variant, scenario, t_end, step, out, controller, weights, max_angle)
         return
     from wadc.sim.scenario import add_scenario, run_with_progress
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
     c = _load(case, variant)
     system = build_system(c)
-    sim = Simulator(system, step=step)
+    step = step if step is not None else 0.005
+    sim = Simulator(system, step=step, max_angle_deg=max_angle)
     horizon = 10.0
     if scenario:
         horizon = add_scenario(sim, c, scenario).t_end
     horizon = t_end if t_end is not None else horizon
-    if not horizon > 0:
-        raise WadcError(f"--t-end must be > 0 s, got {horizon}")
+    if step > horizon:
+        raise UsageError(f"--step {step:g} s is longer than the run ({horizon:g} s)")
+    _check_record_size(system, horizon, step)
+    options = {"case": case, "variant": variant, "scenario": scenario, "t_end": horizon, "step": step,
+               "max_angle": max_angle}
+    inputs = [case] if Path(case).suffix else []
     try:
         if quiet or not sys.stderr.isatty():
             res = run_with_progress(sim, horizon)
@@ -156,46 +237,78 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
                 res = run_with_progress(sim, horizon, lambda t: prog.update(task, completed=t))
     except SimulationDiverged as exc:
         if out is not None and exc.results is not None and len(exc.results):
-            exc.results.save(out)
-            err_console.print(f"results up to t = {exc.results.t[-1]:.4f} s saved to {out}")
+            _save_results(exc.results, out, options, inputs, partial=True)
+            err_console.print(f"results up to t = {exc.results.t[-1]:.4f} s saved to {escape(str(out))}")
         raise
     err_console.print(f"simulated {horizon:g} s in {sim.stats['steps']} steps "
                       f"({sim.stats['iterations']} Newton iterations, {sim.stats['jacobians']} Jacobians)")
     for t, label in sim.log:
-        err_console.print(f"  t = {t:.4f} s: {label}")
+        err_console.print(f"  t = {t:.4f} s: {escape(label)}")
+    for w in sim.note_pending():
+        _warn(w)
     if out is not None:
-        res.save(out)
-        err_console.print(f"saved {len(res)} rows x {res.to_pandas().shape[1]} columns to {out}")
+        _save_results(res, out, options, inputs)
+        err_console.print(f"saved {len(res)} rows x {res.to_pandas().shape[1]} columns to {escape(str(out))}")
+
+
+def _save_results(res, out: Path, options: dict, inputs: list, partial: bool = False) -> None:
+    from wadc.io.output import write_file_with_manifest
+    write_file_with_manifest(out, res.save, "simulate", {**options, "partial": partial}, inputs=inputs)
 
 
 @app.command()
 @_friendly
 def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wac-no-wind.npz, training.json"),
           seed: int = typer.Option(0, help="seed of disturbances, exploration and initial weights"),
-          quick: bool = typer.Option(False, help="a reduced training budget (for smoke tests)")) -> None:
+          quick: bool = typer.Option(False, help="a reduced training budget (for smoke tests)"),
+          force: bool = typer.Option(False, "--force", help="replace an existing --out folder")) -> None:
     """Pre-train the adaptive-critic controllers (with and without the wind channels) over randomised
     disturbances that exclude the paper's two test scenarios."""
+    _seed(seed)
+    from wadc.io.output import OutputFolder
     from wadc.studies.reproduce import train_controllers
-    with _status() as status:
-        train_controllers(out, seed=seed, budget="quick" if quick else "full", progress=status)
+    budget = "quick" if quick else "full"
+    with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget}, seed=seed, force=force) as tmp:
+        with _status() as status:
+            train_controllers(tmp, seed=seed, budget=budget, progress=status)
     report = json.loads((out / "training.json").read_text())
     for key, rep in report.items():
         err_console.print(f"{key}: held-out episode cost {rep['cost_untrained']:.1f} (untrained) -> "
                           f"{rep['cost_trained']:.1f} (trained); identifier RMSE {rep['identifier_rmse_heldout']:.4f} "
                           f"vs {rep['persistence_rmse_heldout']:.4f} persistence; {rep['wall_s']:.1f} s")
-    err_console.print(f"weights written to {out}")
+    err_console.print(f"weights written to {escape(str(out))}")
 
 
 @app.command()
 @_friendly
 def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folder"),
               weights: Optional[Path] = typer.Option(None, help="folder of trained weights (default: train now)"),
-              seed: int = typer.Option(0, help="training seed"),
-              quick: bool = typer.Option(False, help="reduced training budget (for smoke tests)")) -> None:
+              seed: Optional[int] = typer.Option(None, help="training seed (default 0)"),
+              quick: bool = typer.Option(False, help="reduced training budget (for smoke tests)"),
+              force: bool = typer.Option(False, "--force", help="replace an existing --out folder")) -> None:
     """Reproduce the paper's case studies end to end: figures, metrics.json, time series and report.md."""
+    _seed(seed)
+    inputs = []
+    if weights is not None:
+        if seed is not None or quick:
+            raise UsageError("--seed and --quick set the training, which --weights skips; drop them or --weights")
+        if not weights.is_dir():
+            raise UsageError(f"--weights '{weights}' must be a folder written by 'wadc train' "
+                             f"(wac.npz, wac-no-wind.npz, training.json)")
+        from wadc.studies.reproduce import load_controllers
+        load_controllers(weights)          # identity and integrity checked before any work
+        inputs = [weights]
+        if out.resolve() == weights.resolve() or out.resolve() in weights.resolve().parents:
+            if force:
+                raise UsageError(f"--weights '{weights}' lies inside --out '{out}', which --force would replace")
+    from wadc.io.output import OutputFolder
     from wadc.studies.reproduce import reproduce as run
-    with _status() as status:
-        summary = run(out, weights=weights, seed=seed, budget="quick" if quick else "full", progress=status)
+    seed = 0 if seed is None else seed
+    budget = "quick" if quick else "full"
+    options = {"out": out, "weights": weights, "seed": seed, "budget": budget}
+    with OutputFolder(out, "reproduce", options, seed=None if weights else seed, inputs=inputs, force=force) as tmp:
+        with _status() as status:
+            summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status)
     t = Table(title="metrics (see report.md)")
     for col in ("case", "controller", "zeta", "f (Hz)", "settling (s)", "peak d31 (deg)", "IAE w31"):
         t.add_column(col)
@@ -204,7 +317,8 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
             t.add_row(case, key, f"{m['damping_ratio']:.3f}", f"{m['frequency_hz']:.3f}",
                       f"{m['settling_time_s']:.2f}", f"{m['peak_delta31_deg']:.1f}", f"{m['iae_omega31']:.4f}")
     console.print(t)
-    err_console.print(f"wrote {out}/report.md, metrics.json, figures/ and timeseries/ in {summary['wall_s']:.1f} s")
+    err_console.print(f"wrote {escape(str(out))}/report.md, metrics.json, figures/ and timeseries/ in "
+                      f"{summary['wall_s']:.1f} s")
 
 
 class _status:
@@ -218,7 +332,7 @@ class _status:
 
     def __call__(self, message: str) -> None:
         if self._live:
-            self._live.update(message)
+            self._live.update(escape(message))
 
     def __exit__(self, *exc):
         if self._live:
@@ -226,38 +340,65 @@ class _status:
         return False
 
 
-def _simulate_controlled(case, scenario, t_end, out, controller, weights) -> None:
-    from wadc.control.acd import AdaptiveCriticWAC
-    from wadc.studies.paper import Study
-    if case != "kundur-wind":
-        raise WadcError("--controller runs the paper's study system: use the case kundur-wind")
+def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, weights, max_angle) -> None:
+    from wadc.studies.paper import STEP, STUDY_CASE, T_END
+    if controller not in CONTROLLERS:
+        raise UsageError(f"--controller '{controller}': unknown; one of {', '.join(CONTROLLERS)}")
+    if case != STUDY_CASE:
+        raise UsageError(f"--controller runs the paper's study system: use the case {STUDY_CASE}")
+    if variant is not None:
+        raise UsageError("--variant cannot be combined with --controller: the controller key selects the plant "
+                         "(none = without PSS, the others with PSS)")
+    if step is not None and not math.isclose(step, STEP):
+        raise UsageError(f"--step cannot be changed with --controller: the study integrates at 1/240 s "
+                         f"(four steps per PMU frame), got {step:g}")
+    if max_angle != 180.0:
+        raise UsageError("--max-angle is not used with --controller (the study keeps the default 180 deg)")
     if scenario is None:
-        raise WadcError("--controller needs a --scenario (case1-vref or case2-fault)")
+        raise UsageError("--controller needs a --scenario (case1-vref or case2-fault)")
+    if controller in ("wac", "wac-no-wind") and weights is None:
+        raise UsageError(f"--controller {controller} needs --weights (train them with: wadc train)")
+    from wadc.control.acd import AdaptiveCriticWAC
+    from wadc.io.weights import case_fingerprint
+    from wadc.sim.scenario import scenario_of
+    from wadc.studies.paper import Study, acd_config
     study = Study()
-    if controller in ("wac", "wac-no-wind"):
-        if weights is None:
-            raise WadcError(f"--controller {controller} needs --weights (train them with: wadc train)")
-        study.weights[controller] = AdaptiveCriticWAC.load(weights)
-    run = study.run(scenario, controller, t_end=t_end or 10.0)
+    scenario_of(study.case, scenario)
+    horizon = t_end if t_end is not None else T_END
+    _check_record_size(study.system, horizon, STEP)
+    if weights is not None:
+        expected = AdaptiveCriticWAC(acd_config(controller)).active_channels
+        study.weights[controller] = AdaptiveCriticWAC.load(weights, label=controller, channels=expected,
+                                                           fingerprint=case_fingerprint(study.case))
+    run = study.run(scenario, controller, t_end=horizon)
     for k, v in run.metrics.items():
         err_console.print(f"  {k}: {v:.4g}")
     for t, reason in run.log.fallbacks:
-        err_console.print(f"  supervisor at t = {t:.3f} s: {reason}")
+        err_console.print(f"  supervisor at t = {t:.3f} s: {escape(reason)}")
     if out is not None:
-        run.results.save(out)
-        err_console.print(f"saved {len(run.results)} rows to {out}")
+        options = {"case": case, "scenario": scenario, "controller": controller, "t_end": horizon}
+        _save_results(run.results, out, options, [weights] if weights else [])
+        err_console.print(f"saved {len(run.results)} rows to {escape(str(out))}")
 
 
 @app.command("import-andes")
 @_friendly
 def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx, json, raw+dyr)"),
                  out: Path = typer.Option(..., help="wadc case file to write (.toml or .json)"),
-                 dyr: Optional[Path] = typer.Option(None, help="PSS/E dyr file to go with a raw file")) -> None:
+                 dyr: Optional[Path] = typer.Option(None, help="PSS/E dyr file to go with a raw file"),
+                 force: bool = typer.Option(False, "--force", help="replace an existing --out file")) -> None:
     """Convert a case through ANDES's own parser (needs the 'andes' extra)."""
+    from wadc.io.output import check_file_target
+    check_file_target(out, (".toml", ".json"), force)
+    for name, p in (("case", path), ("--dyr", dyr)):
+        if p is not None and not p.is_file():
+            raise UsageError(f"{name} '{p}': no such file")
     from wadc.io.andes_import import import_andes as do_import, write_case
+    from wadc.io.output import write_file_with_manifest
     raw = do_import(path, dyr=dyr)
-    write_case(raw, out)
-    err_console.print(f"wrote {out}: {len(raw['bus'])} buses, {len(raw['generator'])} generators")
+    write_file_with_manifest(out, lambda p: write_case(raw, p), "import-andes", {"path": path, "dyr": dyr},
+                             inputs=[p for p in (path, dyr) if p is not None])
+    err_console.print(f"wrote {escape(str(out))}: {len(raw['bus'])} buses, {len(raw['generator'])} generators")
 
 
 def main() -> None:  # pragma: no cover
