@@ -265,8 +265,9 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
     """Pre-train the adaptive-critic controllers (with and without the wind channels) over randomised
     disturbances that exclude the paper's two test scenarios."""
     _seed(seed)
-    from wadc.io.output import OutputFolder
+    from wadc.io.output import OutputFolder, check_dir_target
     from wadc.studies.reproduce import train_controllers
+    check_dir_target(out, force)
     budget = "quick" if quick else "full"
     with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget}, seed=seed, force=force) as tmp:
         with _status() as status:
@@ -288,6 +289,8 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
               force: bool = typer.Option(False, "--force", help="replace an existing --out folder")) -> None:
     """Reproduce the paper's case studies end to end: figures, metrics.json, time series and report.md."""
     _seed(seed)
+    from wadc.io.output import check_dir_target
+    check_dir_target(out, force)
     inputs = []
     if weights is not None:
         if seed is not None or quick:
@@ -358,18 +361,27 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
         raise UsageError("--controller needs a --scenario (case1-vref or case2-fault)")
     if controller in ("wac", "wac-no-wind") and weights is None:
         raise UsageError(f"--controller {controller} needs --weights (train them with: wadc train)")
+    from wadc.case.loader import load_case
     from wadc.control.acd import AdaptiveCriticWAC
     from wadc.io.weights import case_fingerprint
     from wadc.sim.scenario import scenario_of
     from wadc.studies.paper import Study, acd_config
-    study = Study()
-    scenario_of(study.case, scenario)
-    horizon = t_end if t_end is not None else T_END
-    _check_record_size(study.system, horizon, STEP)
-    if weights is not None:
+    scenario_of(load_case(STUDY_CASE), scenario)      # a bad name fails before anything is built
+    ctrl = None
+    if weights is not None:       # identity checked before the study systems are built
         expected = AdaptiveCriticWAC(acd_config(controller)).active_channels
-        study.weights[controller] = AdaptiveCriticWAC.load(weights, label=controller, channels=expected,
-                                                           fingerprint=case_fingerprint(study.case))
+        ctrl = AdaptiveCriticWAC.load(weights, label=controller, channels=expected,
+                                      fingerprint=case_fingerprint(load_case(STUDY_CASE)))
+    horizon = t_end if t_end is not None else T_END
+    events = scenario_of(load_case(STUDY_CASE), scenario).events
+    ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in events]
+    if ends and horizon < max(ends) + 1.0:
+        raise UsageError(f"--t-end {horizon:g} s: the metrics of '{scenario}' are measured from 0.5 s after its "
+                         f"disturbance ends ({max(ends):g} s); run to at least {max(ends) + 1.0:g} s")
+    study = Study()
+    _check_record_size(study.system, horizon, STEP)
+    if ctrl is not None:
+        study.weights[controller] = ctrl
     run = study.run(scenario, controller, t_end=horizon)
     for k, v in run.metrics.items():
         err_console.print(f"  {k}: {v:.4g}")

@@ -1,0 +1,344 @@
+"""Bad and edge inputs, table-driven (issue 9): each row is an input, the expected exit code (or exception)
+and a fragment of the message. Every row was a traceback, a misleading error or a silent wrong result
+before the reliability work; none may come back. Runs use short horizons (at most 1 s of simulated time)."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from wadc.case.loader import case_from_dict, load_case
+from wadc.cli import app
+from wadc.control.acd import AdaptiveCriticWAC
+from wadc.errors import CaseError, LossOfSynchronism, OutputError, SimulationDiverged, WeightsError
+from wadc.io.output import OutputFolder
+from wadc.io.weights import Weights, case_fingerprint, load_weights, save_weights
+from wadc.sim.events import BusFault, ParameterChange
+from wadc.sim.simulator import Simulator
+from wadc.sim.system import build_system
+from wadc.studies.paper import STUDY_CASE, acd_config
+
+runner = CliRunner()
+
+
+def _save_pair(folder, run_ids=("r1", "r1"), swap=False):
+    """A weights folder as `wadc train` writes it (untrained networks: identity is what is tested)."""
+    folder.mkdir()
+    fp = case_fingerprint(load_case(STUDY_CASE))
+    for (key, rid), name in zip(zip(("wac", "wac-no-wind"), run_ids),
+                                ("wac-no-wind", "wac") if swap else ("wac", "wac-no-wind")):
+        AdaptiveCriticWAC(acd_config(key)).save(folder / f"{name}.npz", meta={"run_id": rid}, label=key,
+                                                fingerprint=fp)
+    rep = {"cost_untrained": 1.0, "cost_trained": 1.0, "cost_teacher": 1.0, "identifier_rmse_heldout": 0.1,
+           "persistence_rmse_heldout": 0.1, "episodes": 0, "kept_after_episode": 0, "validation": [],
+           "wall_s": 0.0}
+    (folder / "training.json").write_text(json.dumps({k: {**rep, "run_id": r}
+                                                      for k, r in zip(("wac", "wac-no-wind"), run_ids)}))
+    return folder
+
+
+def _rewrite(src, dst, edit_header=None, edit_arrays=None):
+    """Copy a weights file, editing its header or arrays without fixing the checksum."""
+    with np.load(src, allow_pickle=False) as d:
+        arrays = {k: d[k] for k in d.files}
+    header = json.loads(arrays.pop("__header__").tobytes().decode())
+    if edit_header:
+        edit_header(header)
+    if edit_arrays:
+        edit_arrays(arrays)
+    np.savez(dst, __header__=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8), **arrays)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bad")
+    f = {"dir": d}
+    f["good"] = _save_pair(d / "good")
+    f["swapped"] = _save_pair(d / "swapped", swap=True)
+    f["mixed"] = _save_pair(d / "mixed", run_ids=("r1", "r2"))
+    wac = f["good"] / "wac.npz"
+    data = wac.read_bytes()
+    (d / "truncated.npz").write_bytes(data[: len(data) // 2])
+    (d / "empty.npz").write_bytes(b"")
+    np.savez(d / "object.npz", **{"__header__": np.frombuffer(b"{}", dtype=np.uint8)},
+             x=np.array([{"a": 1}], dtype=object))
+    _rewrite(wac, d / "int.npz", edit_arrays=lambda a: a.__setitem__("action.W1", a["action.W1"].astype(np.int64)))
+
+    def tamper(a):
+        a["critic.W2"] = a["critic.W2"].copy()
+        a["critic.W2"][0, 0] += 1e-3
+    _rewrite(wac, d / "tampered.npz", edit_arrays=tamper)
+    _rewrite(wac, d / "version.npz", edit_header=lambda h: h.__setitem__("version", 99))
+    w = load_weights(wac)
+    save_weights(d / "gamma.npz", Weights("acd", w.arrays, {**w.config, "gamma": 5.0}, w.channels, "wac",
+                                          w.fingerprint, w.meta))
+    save_weights(d / "hidden.npz", Weights("acd", w.arrays, {**w.config, "hidden": ["a", 25, 25]}, w.channels,
+                                           "wac", w.fingerprint, w.meta))
+    save_weights(d / "lqr.npz", Weights("lqr", {"K": np.zeros((6, 6))}, {}, w.channels, "lqr"))
+    save_weights(d / "othersys.npz", Weights("acd", w.arrays, w.config, w.channels, "wac", "0" * 64, w.meta))
+    np.savez(d / "old.npz", config_json=np.array(json.dumps(w.config)), **w.arrays)
+    np.save(d / "single.npy", np.zeros(3))
+    os.replace(d / "single.npy", d / "single.npz")
+
+    raw = load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})
+    dup = json.loads(json.dumps(raw))
+    dup["line"][3]["id"] = dup["line"][2]["id"]
+    (d / "dup_branch.json").write_text(json.dumps(dup))
+    for name, value in (("h0", 0.0), ("hneg", -2.0)):
+        c = json.loads(json.dumps(raw))
+        c["scenarios"] = {"bad": {"t_end": 1.0, "events": [
+            {"type": "parameter_change", "device": "G1", "param": "H", "value": value, "t": 0.2}]}}
+        (d / f"{name}.json").write_text(json.dumps(c))
+    late = json.loads(json.dumps(raw))
+    late["scenarios"] = {"late": {"t_end": 1.0, "events": [{"type": "bus_fault", "bus": 8, "t_on": 2.0}]}}
+    (d / "late.json").write_text(json.dumps(late))
+    (d / "existing.parquet").write_bytes(b"old result")
+    (d / "blocker").write_text("a file where a folder is expected")
+    (d / "folder.csv").mkdir()
+    (d / "full").mkdir()
+    (d / "full" / "old.txt").write_text("old result")
+    return f
+
+
+W = "kundur-wind --scenario case2-fault --t-end 0.3"
+CLI = [
+    # options: ranges, finiteness, combinations
+    ("t-end zero", "simulate kundur-textbook --t-end 0", 2, "--t-end must be a finite number > 0"),
+    ("t-end negative", "simulate kundur-textbook --t-end -5", 2, "--t-end must be a finite number > 0"),
+    ("t-end inf", "simulate kundur-textbook --t-end inf", 2, "got inf"),
+    ("t-end nan", "simulate kundur-textbook --t-end nan", 2, "got nan"),
+    ("t-end huge", "simulate kundur-textbook --t-end 1e7", 2, "GiB"),
+    ("step zero", "simulate kundur-textbook --step 0", 2, "--step must be a finite number > 0"),
+    ("step negative", "simulate kundur-textbook --step -0.01", 2, "--step must be"),
+    ("step nan", "simulate kundur-textbook --step nan", 2, "--step must be"),
+    ("step too long", "simulate kundur-textbook --step 0.5", 2, "at most 0.1"),
+    ("step > t-end", "simulate kundur-textbook --step 0.05 --t-end 0.01", 2, "longer than --t-end"),
+    ("max-angle zero", "simulate kundur-textbook --max-angle 0", 2, "--max-angle"),
+    ("seed negative (train)", "train --seed -1 --out {dir}/s", 2, "--seed must be an integer"),
+    ("seed negative (reproduce)", "reproduce --seed -1 --out {dir}/s", 2, "--seed must be an integer"),
+    ("fmax", "eig kundur-textbook --fmax nan", 2, "--fmax"),
+    ("n-dominant", "eig kundur-textbook --n-dominant 0", 2, "--n-dominant"),
+    ("controller + variant", f"simulate {W} --controller pss --variant no-pss", 2, "--variant cannot be combined"),
+    ("controller + step", f"simulate {W} --controller pss --step 0.05", 2, "--step cannot be changed"),
+    ("controller + max-angle", f"simulate {W} --controller pss --max-angle 90", 2, "--max-angle is not used"),
+    ("controller unknown", f"simulate {W} --controller lqr", 2, "unknown; one of none"),
+    ("controller on other case", "simulate kundur-textbook --controller pss --scenario fault-bus8", 2,
+     "use the case kundur-wind"),
+    ("controller without scenario", "simulate kundur-wind --controller pss", 2, "needs a --scenario"),
+    ("controller bad scenario", "simulate kundur-wind --controller pss --scenario nope", 2, "scenario 'nope'"),
+    ("weights without wac", f"simulate {W} --controller pss --weights {{good}}/wac.npz", 2,
+     "--weights is used only with"),
+    ("weights without controller", "simulate kundur-textbook --weights {good}/wac.npz", 2,
+     "--weights is used only with"),
+    ("wac without weights", f"simulate {W} --controller wac", 2, "needs --weights"),
+    ("reproduce weights + seed", "reproduce --weights {good} --seed 3 --out {dir}/r", 2, "--seed and --quick"),
+    ("reproduce weights + quick", "reproduce --weights {good} --quick --out {dir}/r", 2, "--seed and --quick"),
+    ("reproduce weights is a file", "reproduce --weights {good}/wac.npz --out {dir}/r", 2, "must be a folder"),
+    ("markup in variant", "eig kundur-textbook --variant [/x]", 2, "variant '[/x]': not defined"),
+    ("markup in case name", "pf [bold]nope", 2, "[bold]nope"),
+    # output paths: checked before any work
+    ("out bad suffix", "simulate kundur-textbook --t-end 0.1 --out {dir}/res.xlsx", 2, "unknown suffix '.xlsx'"),
+    ("out is a folder", "simulate kundur-textbook --t-end 0.1 --out {dir}/folder.csv", 2, "is a folder"),
+    ("out folder", "simulate kundur-textbook --t-end 0.1 --out {dir}/full", 2, "unknown suffix"),
+    ("out not writable", "simulate kundur-textbook --t-end 0.1 --out {dir}/blocker/res.csv", 2, "is a file"),
+    ("out exists", "simulate kundur-textbook --t-end 0.1 --out {dir}/existing.parquet", 2, "pass --force"),
+    ("train out is a file", "train --quick --out {dir}/blocker", 2, "is a file"),
+    ("train out holds results", "train --quick --out {dir}/full", 2, "already holds results"),
+    ("reproduce out holds results", "reproduce --quick --out {dir}/full", 2, "already holds results"),
+    ("reproduce weights inside out", "reproduce --weights {good} --out {dir} --force", 2, "inside --out"),
+    ("import-andes bad suffix", "import-andes x.xlsx --out {dir}/c.yaml", 2, "unknown suffix '.yaml'"),
+    ("import-andes missing", "import-andes {dir}/nope.xlsx --out {dir}/c.toml", 2, "no such file"),
+    # weights identity and integrity
+    ("wac with no-wind weights", f"simulate {W} --controller wac --weights {{good}}/wac-no-wind.npz", 2,
+     "'wac-no-wind' weights, but --controller wac needs 'wac'"),
+    ("no-wind with wac weights", f"simulate {W} --controller wac-no-wind --weights {{good}}/wac.npz", 2,
+     "'wac' weights, but --controller wac-no-wind"),
+    ("weights of another system", f"simulate {W} --controller wac --weights {{dir}}/othersys.npz", 2,
+     "trained on another system"),
+    ("weights of another kind", f"simulate {W} --controller wac --weights {{dir}}/lqr.npz", 2, "'lqr' controller"),
+    ("weights truncated", f"simulate {W} --controller wac --weights {{dir}}/truncated.npz", 2, "not a readable .npz"),
+    ("weights empty", f"simulate {W} --controller wac --weights {{dir}}/empty.npz", 2, "empty file"),
+    ("weights missing", f"simulate {W} --controller wac --weights {{dir}}/none.npz", 2, "no such weights file"),
+    ("weights object array", f"simulate {W} --controller wac --weights {{dir}}/object.npz", 2, "object array"),
+    ("weights int dtype", f"simulate {W} --controller wac --weights {{dir}}/int.npz", 2, "expected floats"),
+    ("weights tampered", f"simulate {W} --controller wac --weights {{dir}}/tampered.npz", 2, "checksum mismatch"),
+    ("weights version", f"simulate {W} --controller wac --weights {{dir}}/version.npz", 2, "format version 99"),
+    ("weights gamma", f"simulate {W} --controller wac --weights {{dir}}/gamma.npz", 2, "gamma must be in"),
+    ("weights hidden", f"simulate {W} --controller wac --weights {{dir}}/hidden.npz", 2, "field 'hidden'"),
+    ("weights old format", f"simulate {W} --controller wac --weights {{dir}}/old.npz", 2, "older wadc"),
+    ("weights .npy", f"simulate {W} --controller wac --weights {{dir}}/single.npz", 2, "single .npy"),
+    ("reproduce swapped weights", "reproduce --weights {swapped} --out {dir}/r1", 2, "'wac-no-wind' weights"),
+    ("reproduce mixed weights", "reproduce --weights {mixed} --out {dir}/r2", 2, "different training runs"),
+    # cases and events
+    ("duplicate branch id", "pf {dir}/dup_branch.json", 2, "duplicate id"),
+    ("parameter change H = 0", "simulate {dir}/h0.json --scenario bad", 2, "field 'H': must be > 0"),
+    ("parameter change H < 0", "simulate {dir}/hneg.json --scenario bad", 2, "field 'H': must be > 0"),
+    ("event after scenario end", "pf {dir}/late.json", 2, "after the scenario's t_end"),
+    ("event after --t-end", "simulate kundur-textbook --scenario fault-bus8 --t-end 0.2", 0, "not applied"),
+    # numerics
+    ("loss of synchronism", "simulate kundur-textbook --variant st1a-pss --scenario fault-bus8 --t-end 1.5 "
+     "--max-angle 20", 2, "loss of synchronism at t = 1."),
+    # a working control: the identity checks do not refuse matching weights
+    ("controller run too short", f"simulate {W} --controller pss", 2, "run to at least 2.3 s"),
+    ("matching weights", "simulate kundur-wind --scenario case2-fault --t-end 2.4 --controller wac --weights "
+     "{good}/wac.npz", 0, "peak_control_pu"),
+]
+
+
+@pytest.mark.parametrize("args, code, fragment", [c[1:] for c in CLI], ids=[c[0] for c in CLI])
+def test_cli_bad_input(files, args, code, fragment):
+    argv = [a.format(**files) for a in args.split()]
+    r = runner.invoke(app, argv)
+    # an uncaught exception is invisible in r.output under CliRunner: it shows up here instead
+    assert isinstance(r.exception, SystemExit) or r.exception is None, repr(r.exception)
+    assert r.exit_code == code, r.output
+    if fragment:
+        assert fragment in r.output, r.output
+
+
+def test_existing_result_is_kept_without_force(files):
+    assert (files["dir"] / "existing.parquet").read_bytes() == b"old result"
+    assert (files["dir"] / "full" / "old.txt").read_text() == "old result"
+    assert [p.name for p in files["dir"].iterdir() if ".partial-" in p.name] == []
+
+
+# ---- the Python API ---------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def pss():
+    return build_system(load_case("kundur-textbook", variant="st1a-pss"))
+
+
+def test_non_finite_inputs_are_refused(pss):
+    sim = Simulator(pss)
+    for v in (float("nan"), float("inf"), -float("inf")):
+        with pytest.raises(ValueError, match="must be finite"):
+            sim.set("G1.exc.vaux", v)
+    with pytest.raises(ValueError, match="max_angle_deg"):
+        Simulator(pss, max_angle_deg=-1.0)
+
+
+def test_a_non_finite_value_that_gets_in_stops_the_run(pss):
+    """Even past ``set`` (here written straight into the signal vector) NaN cannot run on silently."""
+    sim = Simulator(pss)
+    sim.advance(0.2)
+    sim.w[pss.input_slots["G1.exc.vaux"]] = np.nan
+    with pytest.raises(SimulationDiverged, match="not finite") as err:
+        sim.advance(0.5)
+    res = err.value.results
+    assert len(res) > 10 and np.isfinite(res.Z).all() and np.isfinite(res.W).all()
+
+
+def test_loss_of_synchronism_is_reported_with_the_results(pss):
+    """A 1 s fault at bus 8 pole-slips G3/G4 (about 970 deg against the COI by t = 5 s when unchecked)."""
+    sim = Simulator(pss)
+    sim.add(BusFault(8, 1.0, 2.0))
+    with pytest.raises(LossOfSynchronism) as err:
+        sim.run(5.0)
+    e = err.value
+    assert isinstance(e, SimulationDiverged) and 1.0 < e.time < 5.0
+    assert e.machine in ("G3", "G4") and abs(e.angle_deg) > 180
+    assert len(e.results) > 100 and e.results.t[-1] >= e.time
+    # a cleared fault of 0.1 s stays in synchronism: no false alarm
+    ok = Simulator(pss)
+    ok.add(BusFault(8, 0.2, 0.3))
+    assert ok.run(1.0).t[-1] == 1.0
+
+
+def test_parameter_changes_follow_the_case_rules(pss):
+    sim = Simulator(pss)
+    for value in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="field 'H'"):
+            sim.add(ParameterChange("G1", "H", value, 0.1))
+    with pytest.raises(KeyError, match="derived"):
+        sim.add(ParameterChange("G1", "wb", 1.0, 0.1))
+
+
+def test_events_after_the_end_are_listed(pss):
+    sim = Simulator(pss)
+    sim.add(BusFault(8, 0.5, 0.6))
+    sim.run(0.2)
+    assert len(sim.warnings) == 2 and all("not applied" in w for w in sim.warnings)
+
+
+def test_duplicate_ids_of_every_kind():
+    raw = load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})
+    for section, k1, k2, fragment in (("line", 2, 3, "branch"), ("transformer", 0, 1, "branch"),
+                                      ("load", 0, 1, "duplicate load id")):
+        data = json.loads(json.dumps(raw))
+        data[section][k1]["id"] = "X"
+        data[section][k2]["id"] = "X"
+        with pytest.raises(CaseError, match=fragment):
+            case_from_dict(data, "dup.toml")
+    data = json.loads(json.dumps(raw))
+    data["line"][0]["id"] = "X"
+    data["transformer"][0]["id"] = "X"       # lines and transformers share one namespace (branch ids)
+    with pytest.raises(CaseError, match="duplicate id"):
+        case_from_dict(data, "dup.toml")
+
+
+def test_pmu_latency_longer_than_the_run_is_logged():
+    from wadc.control.loop import NoWideArea, run_closed_loop
+    from wadc.measurements.pmu import PMUConfig
+    system = build_system(load_case(STUDY_CASE))
+    sim = Simulator(system, step=1 / 240)
+    log = run_closed_loop(sim, NoWideArea(), 0.1, pmu=PMUConfig(latency=0.5))
+    assert any("latency" in reason for _, reason in log.fallbacks)
+
+
+def test_weights_identity_in_the_api(files):
+    ctrl = AdaptiveCriticWAC.load(files["good"] / "wac-no-wind.npz")
+    assert ctrl.label == "wac-no-wind" and ctrl.config.wind is False
+    with pytest.raises(WeightsError, match="needs 'wac' weights"):
+        AdaptiveCriticWAC.load(files["good"] / "wac-no-wind.npz", label="wac")
+    with pytest.raises(WeightsError, match="drive"):
+        AdaptiveCriticWAC.load(files["good"] / "wac-no-wind.npz", channels=ctrl.channels)
+    with pytest.raises(WeightsError, match="must be finite floats"):
+        save_weights(files["dir"] / "x.npz", Weights("acd", {"a": np.array([np.nan])}))
+
+
+# ---- outputs ------------------------------------------------------------------------------------------
+
+def test_interrupted_output_leaves_the_previous_result(tmp_path):
+    out = tmp_path / "res"
+    with OutputFolder(out, "test", {}, force=False) as tmp:
+        (tmp / "a.txt").write_text("first")
+    with pytest.raises(KeyboardInterrupt):
+        with OutputFolder(out, "test", {}, force=True) as tmp:
+            (tmp / "a.txt").write_text("second, half written")
+            raise KeyboardInterrupt
+    assert (out / "a.txt").read_text() == "first"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res"]
+    with pytest.raises(OutputError, match="--force"):
+        with OutputFolder(out, "test", {}):
+            pass
+    with OutputFolder(out, "test", {"x": 1}, seed=5, force=True) as tmp:
+        (tmp / "b.txt").write_text("new")
+    assert sorted(p.name for p in out.iterdir()) == ["b.txt", "manifest.json"]   # never mixed with the old
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["command"] == "test" and man["seed"] == 5 and man["complete"] and "wadc" in man["versions"]
+    assert set(man["files"]) == {"b.txt"}
+
+
+def test_result_files_follow_the_umask_and_carry_a_manifest(tmp_path):
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "run.csv"
+        r = runner.invoke(app, ["simulate", "kundur-textbook", "--t-end", "0.1", "--out", str(out)])
+        assert r.exit_code == 0, r.output
+        assert stat.S_IMODE(out.stat().st_mode) == 0o644
+        man = json.loads((tmp_path / "run.csv.manifest.json").read_text())
+        from wadc.io.output import sha256_file
+        assert man["command"] == "simulate" and man["files"]["run.csv"] == sha256_file(out)
+        assert man["options"]["t_end"] == 0.1
+        r = runner.invoke(app, ["simulate", "kundur-textbook", "--t-end", "0.2", "--out", str(out), "--force"])
+        assert r.exit_code == 0, r.output
+        assert json.loads((tmp_path / "run.csv.manifest.json").read_text())["options"]["t_end"] == 0.2
+    finally:
+        os.umask(old)
