@@ -95,9 +95,10 @@ def test_weights_round_trip_and_validation(tmp_path):
     np.savez(tmp_path / "nan.npz", **bad)
     with pytest.raises(WeightsError, match="critic.b2.*non-finite"):
         AdaptiveCriticWAC.load(tmp_path / "nan.npz")
-    np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
-    (tmp_path / "obj.npz").write_bytes((tmp_path / "obj.npy").read_bytes())
-    with pytest.raises(WeightsError):
+    bad = dict(arrays)
+    bad["action.W1"] = np.array([{"a": 1}], dtype=object)     # an object array inside the .npz (pickle)
+    np.savez(tmp_path / "obj.npz", **bad)
+    with pytest.raises(WeightsError, match="action.W1.*object array"):
         AdaptiveCriticWAC.load(tmp_path / "obj.npz")
     with pytest.raises(WeightsError, match="no such"):
         AdaptiveCriticWAC.load(tmp_path / "missing.npz")

@@ -36,13 +36,27 @@ def test_simulate_writes_parquet(tmp_path):
 
 
 def test_bad_input_is_a_message_not_a_traceback(tmp_path):
+    # under CliRunner an uncaught exception is never printed: it is r.exception, with exit code 1
     bad = tmp_path / "bad.toml"
     bad.write_text('[[bus]]\nid = 1\nbase_kv = -20\n')
     r = runner.invoke(app, ["pf", str(bad)])
-    assert r.exit_code == 2
-    assert "bad.toml" in r.output and "base_kv" in r.output and "Traceback" not in r.output
+    assert isinstance(r.exception, SystemExit) and r.exit_code == 2
+    assert "bad.toml" in r.output and "base_kv" in r.output
     r = runner.invoke(app, ["simulate", "kundur-textbook", "--scenario", "nope"])
-    assert r.exit_code == 2 and "scenario 'nope'" in r.output
+    assert isinstance(r.exception, SystemExit) and r.exit_code == 2 and "scenario 'nope'" in r.output
+
+
+def test_a_bug_is_one_line_and_debug_shows_the_traceback(monkeypatch):
+    import wadc.network.powerflow as powerflow
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("[red]deliberate[/red] bug")
+    monkeypatch.setattr(powerflow, "solve_power_flow", broken)
+    r = runner.invoke(app, ["pf", "kundur-textbook"])
+    assert isinstance(r.exception, SystemExit) and r.exit_code == 1
+    assert "internal error (RuntimeError: [red]deliberate[/red] bug)" in r.output and "--debug" in r.output
+    r = runner.invoke(app, ["--debug", "pf", "kundur-textbook"])
+    assert isinstance(r.exception, RuntimeError)
 
 
 def test_pf_json():

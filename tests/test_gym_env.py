@@ -16,16 +16,28 @@ def test_env_passes_the_gymnasium_checker():
 
 
 def test_episode_runs_and_rewards_damping():
+    """Reward = minus the cost of eq. 19: never positive without control, and higher for the energy-based
+    damping law than for the same law with its sign flipped (which feeds the oscillation)."""
+    from wadc.control.acd import TeacherLaw
     env = WideAreaDampingEnv(t_end=3.0, seed=2)
+    law = TeacherLaw()
+
+    def teacher(sign):
+        def policy(obs):
+            x = obs[:6] / env._scaler.x_scale
+            return sign * law.law(x[:4], x[4:6]) / law.u_max
+        return policy
     totals = []
-    for policy in (lambda obs: np.zeros(6), lambda obs: np.ones(6)):
+    for policy in (lambda obs: np.zeros(6), teacher(1.0), teacher(-1.0)):
         obs, info = env.reset(seed=2)
         assert obs.shape == (12,) and "disturbance" in info
-        total, done = 0.0, False
+        total, done, rewards = 0.0, False, []
         while not done:
             obs, r, term, trunc, _ = env.step(policy(obs))
-            total += r
+            rewards.append(r)
             done = term or trunc
-        totals.append(total)
-        assert np.isfinite(total)
-    assert totals[0] != totals[1]          # the action reaches the plant
+        totals.append(sum(rewards))
+        assert np.all(np.isfinite(rewards))
+        if len(totals) == 1:
+            assert max(rewards) <= 0.0 and totals[0] < 0.0     # a cost, and the disturbance costs something
+    assert totals[1] > totals[2]          # damping is rewarded over anti-damping

@@ -102,7 +102,7 @@ def test_divergence_reports_time_equation_and_keeps_results(textbook):
         s.tables["GENROU"][0][0, 0] = 6.5
     e = err.value
     assert 0.5 <= e.time <= 3.0
-    assert "G1" in e.equation or "bus" in e.equation
+    assert e.equation == "d/dt G1.omega"        # the swing equation of the machine without inertia
     assert len(e.results) > 50 and e.results.t[-1] <= e.time
 
 

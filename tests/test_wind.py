@@ -138,7 +138,7 @@ def test_paper_scenarios_run_to_completion(scenario, variant):
     res = sim.run(15.0)
     assert res.t[-1] == 15.0
     om = res["WF.omega_r"]
-    assert np.all(np.isfinite(res.Z)) and om.max() < 1.4
+    assert np.all(np.isfinite(res.Z)) and np.all(np.isfinite(res.W)) and om.max() < 1.4
 
 
 def test_frozen_farm_behaves_as_negative_load(raw):
