@@ -222,6 +222,8 @@ def test_non_finite_inputs_are_refused(pss):
             sim.set("G1.exc.vaux", v)
     with pytest.raises(ValueError, match="max_angle_deg"):
         Simulator(pss, max_angle_deg=-1.0)
+    with pytest.raises(ValueError, match="must be finite"):
+        sim.run(float("inf"))
 
 
 def test_a_non_finite_value_that_gets_in_stops_the_run(pss):

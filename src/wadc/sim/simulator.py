@@ -294,6 +294,8 @@ class Simulator:
 
     def advance(self, t_target: float) -> None:
         """Integrate to t_target, applying every event due on the way at its exact time."""
+        if not math.isfinite(t_target):
+            raise ValueError(f"cannot advance to t = {t_target}: the target time must be finite")
         while self._actions and self._actions[0][0] <= t_target + 1e-12:
             t_ev = self._actions[0][0]
             self._integrate(t_ev)
