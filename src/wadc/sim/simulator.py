@@ -279,11 +279,14 @@ class Simulator:
             raise SimulationDiverged(float(T[k]), f"{where} (not finite)", math.nan, results=self.results())
         if self.max_angle_deg is None or self._delta.size < 2:
             return
-        D = Z[:, self._delta]
-        dev = D - (D @ self._coi_w)[:, None]
-        over = np.abs(dev).max(axis=1) > math.radians(self.max_angle_deg)
-        if over.any():
-            k = int(np.argmax(over))
+        # angles are unbounded states: a slipped machine stays beyond the limit, so the last point decides
+        # and the first crossing is looked up only then (keeps the per-call cost of advance small)
+        last = Z[-1, self._delta]
+        limit = math.radians(self.max_angle_deg)
+        if np.abs(last - last @ self._coi_w).max() > limit:
+            D = Z[:, self._delta]
+            dev = D - (D @ self._coi_w)[:, None]
+            k = int(np.argmax(np.abs(dev).max(axis=1) > limit))
             j = int(np.argmax(np.abs(dev[k])))
             raise LossOfSynchronism(float(T[k]), self._machines[j], math.degrees(dev[k, j]), self.max_angle_deg,
                                     results=self.results())
