@@ -262,6 +262,15 @@ def test_parameter_changes_follow_the_case_rules(pss):
         sim.add(ParameterChange("G1", "wb", 1.0, 0.1))
 
 
+def test_non_finite_event_values_are_refused_when_added(pss):
+    from wadc.sim.events import InputPulse, InputStep
+    sim = Simulator(pss)
+    for ev in (InputStep("G1.exc.vref", float("nan"), 0.1), InputPulse("G1.exc.vref", float("inf"), 0.1, 0.1),
+               InputPulse("G1.exc.vref", 0.1, 0.1, float("inf"))):
+        with pytest.raises(ValueError, match="not finite|duration"):
+            sim.add(ev)
+
+
 def test_events_after_the_end_are_listed(pss):
     sim = Simulator(pss)
     sim.add(BusFault(8, 0.5, 0.6))
@@ -326,6 +335,35 @@ def test_interrupted_output_leaves_the_previous_result(tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     assert man["command"] == "test" and man["seed"] == 5 and man["complete"] and "wadc" in man["versions"]
     assert set(man["files"]) == {"b.txt"}
+
+
+def test_an_interrupted_command_keeps_the_previous_result(tmp_path, monkeypatch):
+    import wadc.studies.reproduce as rep
+    out = tmp_path / "weights"
+    out.mkdir()
+    (out / "wac.npz").write_text("previous run")
+
+    def interrupted(folder, **kwargs):
+        (folder / "wac.npz").write_text("half of a new run")
+        raise KeyboardInterrupt
+    monkeypatch.setattr(rep, "train_controllers", interrupted)
+    r = runner.invoke(app, ["train", "--out", str(out), "--force"])
+    assert r.exit_code == 130 and "interrupted" in r.output
+    assert (out / "wac.npz").read_text() == "previous run"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["weights"]
+
+
+def test_hints_with_brackets_print_as_written(monkeypatch, tmp_path):
+    import wadc.io.andes_import as ai
+    from wadc.errors import WadcError
+
+    def missing(*args, **kwargs):
+        raise WadcError("the ANDES importer needs ANDES: pip install 'wadc[andes]'")
+    monkeypatch.setattr(ai, "import_andes", missing)
+    src = tmp_path / "case.xlsx"
+    src.write_bytes(b"x")
+    r = runner.invoke(app, ["import-andes", str(src), "--out", str(tmp_path / "c.toml")])
+    assert r.exit_code == 2 and "pip install 'wadc[andes]'" in r.output
 
 
 def test_result_files_follow_the_umask_and_carry_a_manifest(tmp_path):

@@ -22,6 +22,12 @@ def _positive_time(name: str, value: float | None) -> None:
         raise ValueError(f"{name} must be a finite time >= 0 s, got {value}")
 
 
+def _finite_value(name: str, value: float) -> None:
+    # checked when the event is added: a NaN found only when the action fires would stop the run midway
+    if not math.isfinite(value):
+        raise ValueError(f"event on {name}: value {value} is not finite")
+
+
 @dataclass
 class BusFault:
     """Shunt fault at a bus (three-phase through impedance r + jx, pu on the system base)."""
@@ -78,6 +84,7 @@ class InputStep:
 
     def actions(self, sim: Simulator) -> list[Action]:
         _positive_time("t", self.t)
+        _finite_value(self.name, self.value)
         sim.input_slot(self.name)  # fail early on unknown names
 
         def act(s: Simulator) -> None:
@@ -96,7 +103,8 @@ class InputPulse:
 
     def actions(self, sim: Simulator) -> list[Action]:
         _positive_time("t", self.t)
-        if not self.duration > 0:
+        _finite_value(self.name, self.value)
+        if not (math.isfinite(self.duration) and self.duration > 0):
             raise ValueError(f"pulse on {self.name}: duration must be > 0 s")
         sim.input_slot(self.name)
         return [(self.t, f"pulse on {self.name}", lambda s: s.set(self.name, s.get(self.name) + self.value)),
