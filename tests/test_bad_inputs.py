@@ -100,6 +100,7 @@ def files(tmp_path_factory):
     (d / "late.json").write_text(json.dumps(late))
     (d / "existing.parquet").write_bytes(b"old result")
     (d / "blocker").write_text("a file where a folder is expected")
+    (d / "binary.toml").write_bytes(b"\xff\xfe\x00bus")
     (d / "folder.csv").mkdir()
     (d / "full").mkdir()
     (d / "full" / "old.txt").write_text("old result")
@@ -177,6 +178,9 @@ CLI = [
     ("reproduce mixed weights", "reproduce --weights {mixed} --out {dir}/r2", 2, "different training runs"),
     # cases and events
     ("duplicate branch id", "pf {dir}/dup_branch.json", 2, "duplicate id"),
+    ("case is a folder", "pf {dir}/folder.csv", 2, "is a folder"),
+    ("case of unknown type", "pf {dir}/blocker", 2, "unknown case file type"),
+    ("case not UTF-8", "pf {dir}/binary.toml", 2, "not a UTF-8 text file"),
     ("parameter change H = 0", "simulate {dir}/h0.json --scenario bad", 2, "field 'H': must be > 0"),
     ("parameter change H < 0", "simulate {dir}/hneg.json --scenario bad", 2, "field 'H': must be > 0"),
     ("event after scenario end", "pf {dir}/late.json", 2, "after the scenario's t_end"),

@@ -31,8 +31,18 @@ def bundled_cases() -> list[str]:
 def _resolve(name_or_path: str | Path) -> tuple[str, str]:
     """Return (text, source label) for a bundled case name or a file path."""
     path = Path(name_or_path)
-    if path.suffix and path.exists():
-        return path.read_text(encoding="utf-8"), str(path)
+    bundled = (resources.files("wadc.case") / _BUNDLED_DIR / f"{name_or_path}.toml").is_file()
+    if path.exists() and (path.suffix or not bundled):
+        if path.is_dir():
+            raise CaseError(str(path), ["is a folder, not a case file"])
+        if path.suffix not in (".toml", ".json"):
+            raise CaseError(str(path), [f"unknown case file type '{path.suffix}': use .toml or .json"])
+        try:
+            return path.read_text(encoding="utf-8"), str(path)
+        except UnicodeDecodeError as exc:
+            raise CaseError(str(path), [f"not a UTF-8 text file ({exc.reason} at byte {exc.start})"]) from None
+        except OSError as exc:
+            raise CaseError(str(path), [f"cannot be read ({exc.strerror or exc})"]) from None
     name = str(name_or_path)
     root = resources.files("wadc.case") / _BUNDLED_DIR
     candidate = root / f"{name}.toml"
