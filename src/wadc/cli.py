@@ -62,6 +62,10 @@ def _friendly(fn):
         except (KeyError, ValueError) as exc:     # the API's deliberate errors: unknown names, bad arguments
             _error(str(exc.args[0]) if exc.args else repr(exc))
             raise typer.Exit(2) from None
+        except BrokenPipeError:                   # the reader went away (wadc ... | head): nothing to say
+            import os
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            raise typer.Exit(1) from None
         except KeyboardInterrupt:
             _error("interrupted; no result was written (a previous result, if any, is unchanged)")
             raise typer.Exit(130) from None
