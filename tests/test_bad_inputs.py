@@ -307,6 +307,23 @@ def test_pmu_latency_longer_than_the_run_is_logged():
     assert any("latency" in reason for _, reason in log.fallbacks)
 
 
+def test_the_report_describes_the_weights_used(files, tmp_path):
+    from wadc.studies.reproduce import load_controllers, training_report
+    out = tmp_path / "out"
+    (out / "weights").mkdir(parents=True)
+    (out / "weights" / "training.json").write_text(json.dumps({"wac": {"run_id": "stale", "cost_trained": -1}}))
+    ctrls = load_controllers(files["good"])
+    assert training_report(out, files["good"], ctrls)["wac"]["run_id"] == "r1"
+    assert training_report(out, None, {})["wac"]["run_id"] == "stale"      # trained in this run: its own
+    other = tmp_path / "other"
+    other.mkdir()
+    for f in ("wac.npz", "wac-no-wind.npz"):
+        (other / f).write_bytes((files["good"] / f).read_bytes())
+    (other / "training.json").write_text(json.dumps({"wac": {"run_id": "r9"}, "wac-no-wind": {"run_id": "r9"}}))
+    with pytest.raises(WeightsError, match="another training run"):
+        training_report(out, other, load_controllers(other))
+
+
 def test_weights_identity_in_the_api(files):
     ctrl = AdaptiveCriticWAC.load(files["good"] / "wac-no-wind.npz")
     assert ctrl.label == "wac-no-wind" and ctrl.config.wind is False

@@ -217,18 +217,23 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
     note("writing figures and report")
     figs = _figures(runs, study, out / "figures")
     atomic_write(out / "metrics.json", lambda tmp: Path(tmp).write_text(json.dumps(metrics, indent=1)))
-    # the report describes the weights used: X's own training.json with --weights X, never OUT's
-    training = {}
-    source = Path(weights) if weights is not None else out / "weights"
-    if (source / "training.json").exists():
-        training = json.loads((source / "training.json").read_text())
-        run_id = next(iter(ctrls.values())).meta.get("run_id") if weights is not None else None
-        if run_id is not None and any(rep.get("run_id") != run_id for rep in training.values()):
-            raise WeightsError(f"{source / 'training.json'} belongs to another training run than its weights")
+    training = training_report(out, weights, ctrls)
     report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
                      time.perf_counter() - t0)
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(report))
     return {"metrics": metrics, "figures": figs, "wall_s": time.perf_counter() - t0, "train_s": t_train}
+
+
+def training_report(out: Path, weights: str | Path | None, ctrls: dict[str, AdaptiveCriticWAC]) -> dict:
+    """The training report of the weights used: X's own training.json with --weights X, never OUT's."""
+    source = Path(weights) if weights is not None else Path(out) / "weights"
+    if not (source / "training.json").exists():
+        return {}
+    training = json.loads((source / "training.json").read_text())
+    run_id = next(iter(ctrls.values())).meta.get("run_id") if weights is not None else None
+    if run_id is not None and any(rep.get("run_id") != run_id for rep in training.values()):
+        raise WeightsError(f"{source / 'training.json'} belongs to another training run than its weights")
+    return training
 
 
 def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool, t_train: float, wall: float) -> str:
