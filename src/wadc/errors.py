@@ -72,7 +72,7 @@ class LossOfSynchronism(SimulationDiverged):
         self.limit_deg = limit_deg
         WadcError.__init__(
             self, f"loss of synchronism at t = {time:.4f} s: {machine} is {angle_deg:.0f} deg from the centre "
-            f"of inertia (limit {limit_deg:g} deg; results up to this point are kept)")
+            f"of inertia (limit {limit_deg:g} deg; the results computed so far are kept)")
         self.time = time
         self.equation = f"rotor angle {machine}.delta against the COI"
         self.residual = float("nan")
