@@ -275,6 +275,25 @@ def test_non_finite_event_values_are_refused_when_added(pss):
             sim.add(ev)
 
 
+def test_a_parameter_change_reaches_the_network_matrix():
+    """Raising a constant-impedance load by 0.5 pu is the same as connecting a 0.5 pu conductance (at V0 = 1
+    pu base of the load) at its bus: the network must see the change, not only the load's table."""
+    raw = load_case("kundur-textbook", variant="manual").model_dump(by_alias=True, exclude={"source", "variant"})
+    for ld in raw["load"]:
+        ld["p_zip"] = {"z": 1.0, "i": 0.0, "p": 0.0}
+        ld["q_zip"] = {"z": 1.0, "i": 0.0, "p": 0.0}
+    system = build_system(case_from_dict(raw))
+    inst = next(i for i in system.instances if i.model.name == "ZIPLOAD")
+    P0, V0 = inst.values["P0"], inst.values["V0"]
+    a, b = Simulator(system), Simulator(system)
+    a.add(ParameterChange(inst.name, "P0", P0 + 0.5, 0.2))
+    b.add(BusFault(system.bus_ids[inst.bus], 0.2, None, r=V0 ** 2 / 0.5, x=0.0))
+    ra, rb = a.run(1.0), b.run(1.0)
+    nx = system.nx
+    assert np.abs(ra.Z[-1, nx:] - rb.Z[0, nx:]).max() > 1e-3          # the change moved the voltages
+    assert np.abs(ra.Z[:, nx:] - rb.Z[:, nx:]).max() < 1e-8
+
+
 def test_events_after_the_end_are_listed(pss):
     sim = Simulator(pss)
     sim.add(BusFault(8, 0.5, 0.6))

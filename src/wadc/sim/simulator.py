@@ -140,10 +140,15 @@ class Simulator:
         ctx = _device_context(self.system, inst)
         old = inst.model.canonical(self._values.get(device, inst.values), ctx)
         new = inst.model.canonical(values, ctx)
+        y_old = _network_share(inst.model, P[r])
         for col, key in enumerate(inst.model.columns()):
             if new[key] != old[key]:
                 P[r, col] = new[key]
         self._values[device] = values
+        # a machine's Norton admittance or a load's impedance share lives in the network matrix: follow it
+        y_new = _network_share(inst.model, P[r])
+        if y_new != y_old:
+            self.add_shunt(inst.bus, y_new - y_old)
         self._invalidate()
 
     def _invalidate(self) -> None:
@@ -342,6 +347,15 @@ def _coi_weights(system: System) -> tuple[np.ndarray, np.ndarray, list[str]]:
             names.append(inst.name)
     w = np.array(weights, dtype=float)
     return np.array(idx, dtype=np.int64), w / w.sum() if w.size else w, names
+
+
+def _network_share(model, row: np.ndarray) -> complex:
+    """What a device puts into the network admittance matrix (as build_system stamps it)."""
+    if hasattr(model, "norton_admittance"):
+        return complex(model.norton_admittance(row))
+    if hasattr(model, "impedance_admittance"):
+        return complex(model.impedance_admittance(row))
+    return 0j
 
 
 def _device_context(system: System, inst) -> dict[str, float]:
