@@ -294,6 +294,19 @@ def test_a_parameter_change_reaches_the_network_matrix():
     assert np.abs(ra.Z[:, nx:] - rb.Z[:, nx:]).max() < 1e-8
 
 
+def test_a_parameter_change_stays_in_its_simulator(pss):
+    """One run's parameter change must not leak into the system or into the next run on it."""
+    ref = Simulator(pss)
+    ref.add(BusFault(8, 0.1, 0.15))
+    before = ref.run(0.5).Z[-1].copy()
+    changed = Simulator(pss)
+    changed.add(ParameterChange("G1", "H", 1.0, 0.05), BusFault(8, 0.1, 0.15))
+    moved = changed.run(0.5).Z[-1]
+    again = Simulator(pss)
+    again.add(BusFault(8, 0.1, 0.15))
+    assert np.abs(moved - before).max() > 1e-4 and np.array_equal(again.run(0.5).Z[-1], before)
+
+
 def test_events_after_the_end_are_listed(pss):
     sim = Simulator(pss)
     sim.add(BusFault(8, 0.5, 0.6))

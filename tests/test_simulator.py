@@ -81,12 +81,10 @@ def test_parameter_change(textbook):
     sim = Simulator(s)
     P, r, c = sim.parameter_cell("G1.pss", "KS")
     saved = P[r, c]
-    try:
-        sim.add(ParameterChange("G1.pss", "KS", 0.0, 0.5))
-        sim.advance(0.6)
-        assert P[r, c] == 0.0
-    finally:
-        P[r, c] = saved
+    sim.add(ParameterChange("G1.pss", "KS", 0.0, 0.5))
+    sim.advance(0.6)
+    P_run, _, _ = sim.parameter_cell("G1.pss", "KS")
+    assert P_run[r, c] == 0.0 and P[r, c] == saved       # the run's copy changed, the built system did not
     with pytest.raises(KeyError, match="no parameter"):
         sim.parameter_cell("G1.pss", "K9")
 

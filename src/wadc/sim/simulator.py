@@ -54,6 +54,7 @@ class Simulator:
         self.t = 0.0
         self.z = system.z0()
         self.w = system.w0.copy()
+        self._tables = dict(system.tables)     # parameter changes copy a table first: the system stays as built
         self.tabs = system.tabs()
         self._branch_on = system.branches.in_service.copy()
         # (first recorded row, branch status from then on): flows of open branches are zero
@@ -116,7 +117,7 @@ class Simulator:
         except ValueError:
             raise KeyError(f"device '{device}' ({inst.model.name}) has no parameter '{param}'; "
                            f"parameters: {', '.join(inst.model.columns())}") from None
-        return self.system.tables[inst.model.table][0], inst.row, col
+        return self._tables[inst.model.table][0], inst.row, col
 
     def check_parameter(self, device: str, param: str, value: float) -> dict[str, float]:
         """The device's parameters with ``param`` = value, checked by the model's own rules (ValueError)."""
@@ -136,6 +137,10 @@ class Simulator:
         """Change a parameter, validated as in a case file; derived constants follow."""
         values = self.check_parameter(device, param, value)
         inst = self.system.by_name[device]
+        table = inst.model.table
+        if self._tables[table][0] is self.system.tables[table][0]:
+            self._tables[table] = (self._tables[table][0].copy(), self._tables[table][1])
+            self.tabs = tuple(self._tables[name] for name in dae.TABLE_ORDER)
         P, r, _ = self.parameter_cell(device, param)
         ctx = _device_context(self.system, inst)
         old = inst.model.canonical(self._values.get(device, inst.values), ctx)
