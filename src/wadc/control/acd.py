@@ -280,7 +280,7 @@ class AdaptiveCriticWAC:
         from wadc.io.weights import check_config_types, check_identity, load_weights
         path = Path(path)
         w = load_weights(path, kind="acd")
-        problems = check_config_types(w.config, asdict(ACDConfig()), path)
+        problems = check_config_types(w.config, asdict(ACDConfig()))
         if problems:
             raise WeightsError(f"{path}: invalid controller configuration: {'; '.join(problems)}")
         try:

@@ -173,7 +173,7 @@ def check_identity(w: Weights, path: str | Path, *, label: str | None = None, ch
                            f"{what} simulates {fingerprint[:12]})")
 
 
-def check_config_types(config: dict, defaults: dict, path: str | Path) -> list[str]:
+def check_config_types(config: dict, defaults: dict) -> list[str]:
     """Problems of a JSON config against a dataclass's defaults: unknown keys, wrong types, non-finite."""
     problems = []
     for k, v in config.items():
