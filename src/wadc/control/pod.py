@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import cont2discrete
 
-from wadc.analysis.linear import LinearModel, electromechanical_modes, linearize
+from wadc.analysis.linear import LinearModel, electromechanical_modes, linearize, modes_of
 from wadc.measurements.pmu import WideAreaState
 
 
@@ -150,8 +150,7 @@ class ConventionalWAC:
         self.period = period
         Ac, Bc, Cc, Dc = design.state_space()
         self.Ad, self.Bd, self.Cd, self.Dd, _ = cont2discrete((Ac, Bc, Cc, Dc), period, method="bilinear")
-        a, b = design.input_signal.split(" - ")
-        self._a, self._b = a.strip(), b.strip()
+        self._signal = signal_reader(design.input_signal)
         self.reset()
 
     def reset(self) -> None:
@@ -160,7 +159,7 @@ class ConventionalWAC:
         self._last = None
 
     def act(self, state: WideAreaState) -> np.ndarray:
-        y = state.raw[self._a] - state.raw[self._b]
+        y = self._signal(state)
         if self._last == state.timestamp:          # no new frame: hold the output
             return self._u
         self._last = state.timestamp
@@ -168,3 +167,236 @@ class ConventionalWAC:
         self.xc = self.Ad @ self.xc + self.Bd[:, 0] * y
         self._u = np.array([u])
         return self._u
+
+
+# -- signals from PMU frames --------------------------------------------------------------------------------
+
+def signal_reader(spec: str):
+    """A function WideAreaState -> value for a wide-area signal ``"A - B"`` of two PMU channels, or
+    ``"Gi.omega - COI"`` (machine speed against the centre of inertia, the x_G of the measurement layer)."""
+    if " - " not in spec:
+        raise ValueError(f"wide-area signal '{spec}': expected 'A - B' (two PMU channels, or a speed - COI)")
+    a, b = (part.strip() for part in spec.split(" - ", 1))
+    if b == "COI":
+        index: list[int] = []
+
+        def against_coi(state: WideAreaState) -> float:
+            if not index:        # machine speeds are the first channels of a frame, in x_G's order
+                speeds = list(state.raw)[:state.x_G.size]
+                if a not in speeds:
+                    raise KeyError(f"wide-area signal '{spec}': '{a}' is not a measured machine speed "
+                                   f"({', '.join(speeds)})")
+                index.append(speeds.index(a))
+            return float(state.x_G[index[0]])
+        return against_coi
+    return lambda state: float(state.raw[a] - state.raw[b])
+
+
+# -- the conventional damper on all six channels ------------------------------------------------------------
+
+WAC_CHANNELS = ["G1.exc.vaux", "G2.exc.vaux", "G3.exc.vaux", "G4.exc.vaux", "WF.dp_wac", "WF.dq_wac"]
+# each exciter sees its own machine's speed against the COI (what its PSS would see, wide-area referenced);
+# the farm's P and Q see the inter-area speed difference, as the paper's single-channel damper
+WAC_SIGNALS = ["G1.omega - COI", "G2.omega - COI", "G3.omega - COI", "G4.omega - COI",
+               "G1.omega - G3.omega", "G1.omega - G3.omega"]
+
+
+@dataclass
+class WideAreaLinearModel:
+    """The linearised plant seen from the wide-area level: the six actuators in, PMU speeds out."""
+
+    lm: LinearModel                 # inputs: the actuators; outputs: machine speeds, then farm frequencies
+    machines: list[str]
+    inertia: np.ndarray             # 2 H S per machine (MW s), the COI weights of the PMU layer
+
+    def signal_row(self, spec: str) -> np.ndarray:
+        """C row of a wide-area signal (same grammar as :func:`signal_reader`) on the plant's states."""
+        C, names = self.lm.C, self.lm.outputs
+        a, b = (part.strip() for part in spec.split(" - ", 1))
+        if a not in names:
+            raise KeyError(f"wide-area signal '{spec}': '{a}' is not a linearised output ({', '.join(names)})")
+        if b == "COI":
+            speeds = C[[names.index(f"{m}.omega") for m in self.machines]]
+            return C[names.index(a)] - self.inertia @ speeds / self.inertia.sum()
+        if b not in names:
+            raise KeyError(f"wide-area signal '{spec}': '{b}' is not a linearised output ({', '.join(names)})")
+        return C[names.index(a)] - C[names.index(b)]
+
+    def input_index(self, channel: str) -> int:
+        if channel not in self.lm.inputs:
+            raise KeyError(f"actuator '{channel}' is not an input of the linear model ({', '.join(self.lm.inputs)})")
+        return self.lm.inputs.index(channel)
+
+
+def linearize_wide_area(system, channels: list[str] = tuple(WAC_CHANNELS)) -> WideAreaLinearModel:
+    """Linearise ``system`` once with the wide-area actuators as inputs and the PMU speeds as outputs."""
+    machines = [i.name for i in system.instances if i.model.role == "machine"]
+    inertia = np.array([i.values["H"] * 2 * g.mva_base for i in system.instances if i.model.role == "machine"
+                        for g in system.case.generator if g.id == i.name])
+    outputs = [f"{m}.omega" for m in machines] + [f"{f.id}.f" for f in system.case.wind_farm]
+    lm = linearize(system, inputs=list(channels), outputs=outputs)
+    if np.any(np.abs(lm.D) > 1e-9):
+        raise ValueError("a PMU speed responds instantly to an actuator (D != 0): not a damping design problem")
+    return WideAreaLinearModel(lm, machines, inertia)
+
+
+def _inter_area_mode(A: np.ndarray, states: list[str]) -> complex:
+    modes = electromechanical_modes(modes_of(A, states), fmin=0.2, fmax=1.0)
+    if not modes:
+        raise ValueError("no inter-area mode between 0.2 and 1 Hz to design for")
+    return min(modes, key=lambda m: m.frequency_hz).eigenvalue
+
+
+def _zeta(lam: complex) -> float:
+    return -lam.real / abs(lam)
+
+
+@dataclass
+class MultiChannelPOD:
+    """Sequentially designed lead-lag dampers, one per actuator (each a :class:`PODDesign`)."""
+
+    channels: list[PODDesign]       # in design order
+    mode_open: complex
+    mode_closed: complex
+    damping_target: float
+    shares: dict[str, float]        # fraction of the damping increase asked of each channel
+    min_damping_other: float        # worst damping of the other closed-loop modes (stability margin)
+
+    def describe(self) -> str:
+        lines = [f"multi-channel conventional WAC (sequential residue design, {len(self.channels)} channels):",
+                 f"  inter-area mode  {self.mode_open.real:+.4f} {self.mode_open.imag:+.4f}j (zeta {_zeta(self.mode_open):.4f})"
+                 f" -> {self.mode_closed.real:+.4f} {self.mode_closed.imag:+.4f}j (zeta {_zeta(self.mode_closed):.4f},"
+                 f" target {self.damping_target:.4f}); worst other mode zeta {self.min_damping_other:.4f}"]
+        for d in self.channels:
+            lines.append(f"  {d.actuator:12s} <- {d.input_signal:20s} share {self.shares[d.actuator]:.2f}  "
+                         f"|R| {abs(d.residue):.3g}  phi {d.phi_deg:+6.1f} deg  T1 {d.T1:.4f}  T2 {d.T2:.4f}  "
+                         f"K {d.K:+.4g}  -> zeta {d.damping_closed:.4f}")
+        return "\n".join(lines)
+
+
+def _closed_loop(A: np.ndarray, B: np.ndarray, rows: list[np.ndarray], blocks: list[tuple[int, PODDesign, float]]):
+    """A of the plant with dampers closed: u_k = K_k(s) y_k, y_k = rows[k] x; blocks (input, design, gain)."""
+    n = A.shape[0]
+    parts = [d.state_space(K) for _, d, K in blocks]
+    m = sum(p[0].shape[0] for p in parts)
+    Acl = np.zeros((n + m, n + m))
+    Acl[:n, :n] = A
+    at = n
+    for (k, _, _), (Ac, Bc, Cc, Dc), row in zip(blocks, parts, [rows[b[0]] for b in blocks]):
+        nc = Ac.shape[0]
+        b = B[:, k]
+        Acl[:n, :n] += Dc[0, 0] * np.outer(b, row)
+        Acl[:n, at:at + nc] = np.outer(b, Cc[0])
+        Acl[at:at + nc, :n] = np.outer(Bc[:, 0], row)
+        Acl[at:at + nc, at:at + nc] = Ac
+        at += nc
+    return Acl
+
+
+def _track(A, B, rows, fixed, k, design, K, start, steps=8) -> complex:
+    """Follow the mode starting at ``start`` while channel k's gain goes from 0 to K."""
+    lam = start
+    for frac in np.linspace(0.0, 1.0, steps + 1)[1:]:
+        ev = np.linalg.eigvals(_closed_loop(A, B, rows, fixed + [(k, design, K * frac)]))
+        lam = complex(ev[np.argmin(np.abs(ev - lam))])
+    return lam
+
+
+def design_multichannel_pod(system=None, target_damping: float = 0.25, stages: int = 2, Tw: float = 10.0,
+                            channels: list[str] = tuple(WAC_CHANNELS), signals: list[str] = tuple(WAC_SIGNALS),
+                            model: WideAreaLinearModel | None = None, max_gain: float = 200.0) -> MultiChannelPOD:
+    """Residue design of one lead-lag damper per actuator, channel after channel on the linear model with
+    the channels already designed closed, so that their interaction is accounted for.
+
+    The increase of inter-area damping (open loop to ``target_damping``) is shared in proportion to
+    |R_k|^2, the open-loop residues from each actuator to its own signal: for a given shift, that
+    minimises the sum of squared gains (the effort). Channels are designed in order of decreasing |R_k|.
+    Each channel's sign is chosen so that its compensation stays within +-90 deg; its gain is found by
+    bisection on the tracked closed-loop mode, at most ``max_gain`` (pu/pu).
+    """
+    wa = model or linearize_wide_area(system, channels)
+    lm = wa.lm
+    if len(signals) != len(channels):
+        raise ValueError(f"{len(channels)} actuators but {len(signals)} input signals")
+    A = lm.A
+    B = lm.B[:, [wa.input_index(c) for c in channels]]
+    rows = [wa.signal_row(s) for s in signals]
+    lam0 = _inter_area_mode(A, lm.states)
+    if _zeta(lam0) >= target_damping:
+        raise ValueError(f"the inter-area mode is already damped to {_zeta(lam0):.3f} >= target {target_damping}")
+
+    def residue(Acl, lam, k):
+        ev, V = np.linalg.eig(Acl)
+        i = int(np.argmin(np.abs(ev - lam)))
+        W = np.linalg.inv(V)
+        n_extra = Acl.shape[0] - A.shape[0]
+        c = np.concatenate([rows[k], np.zeros(n_extra)])
+        b = np.concatenate([B[:, k], np.zeros(n_extra)])
+        return complex(ev[i]), complex((c @ V[:, i]) * (W[i] @ b))
+
+    R_open = np.array([residue(A, lam0, k)[1] for k in range(len(channels))])
+    weight = np.abs(R_open) ** 2
+    shares = weight / weight.sum()
+    order = list(np.argsort(-np.abs(R_open)))
+    fixed: list[tuple[int, PODDesign, float]] = []
+    designs: list[PODDesign] = []
+    lam, done = lam0, 0.0
+    for k in order:
+        done += shares[k]
+        zeta_k = _zeta(lam0) + done * (target_damping - _zeta(lam0))
+        Acl = _closed_loop(A, B, rows, fixed)
+        lam, R = residue(Acl, lam, k)
+        w = abs(lam.imag)
+        wash = (1j * w * Tw) / (1 + 1j * w * Tw)
+        phi = math.pi - np.angle(R * wash)
+        phi = (phi + math.pi) % (2 * math.pi) - math.pi
+        sign = 1.0
+        if abs(phi) > math.pi / 2:       # a negative gain needs less phase: phi - 180 deg
+            sign = -1.0
+            phi = phi - math.copysign(math.pi, phi)
+        per = phi / stages
+        alpha = (1 - math.sin(per)) / (1 + math.sin(per))
+        T1 = 1.0 / (w * math.sqrt(alpha))
+        d = PODDesign(signals[k], channels[k], lam, R, math.degrees(phi), stages, alpha, T1, alpha * T1, Tw,
+                      0.0, _zeta(lam), zeta_k, _zeta(lam), lam)
+
+        def zeta_at(K):
+            return _zeta(_track(A, B, rows, fixed, k, d, sign * K, lam))
+
+        if zeta_at(max_gain) < zeta_k:           # the channel cannot give its share: take the most it gives
+            K = max_gain
+        else:
+            lo, hi = 0.0, max_gain
+            for _ in range(30):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if zeta_at(mid) < zeta_k else (lo, mid)
+            K = hi
+        d.K = sign * K
+        d.mode_closed = _track(A, B, rows, fixed, k, d, d.K, lam)
+        d.damping_closed = _zeta(d.mode_closed)
+        fixed.append((k, d, d.K))
+        designs.append(d)
+        lam = d.mode_closed
+    ev = np.linalg.eigvals(_closed_loop(A, B, rows, fixed))
+    others = [e for e in ev if abs(e - lam) > 1e-6 and abs(e - np.conj(lam)) > 1e-6 and abs(e) > 1e-6]
+    worst = min(_zeta(complex(e)) for e in others)
+    return MultiChannelPOD(designs, lam0, lam, target_damping,
+                           {channels[k]: float(shares[k]) for k in range(len(channels))}, worst)
+
+
+class MultiChannelWAC:
+    """A :class:`MultiChannelPOD` at the PMU rate: one :class:`ConventionalWAC` filter per actuator."""
+
+    def __init__(self, design: MultiChannelPOD, period: float):
+        self.design = design
+        parts = sorted(design.channels, key=lambda d: WAC_CHANNELS.index(d.actuator)
+                       if d.actuator in WAC_CHANNELS else len(WAC_CHANNELS))
+        self.parts = [ConventionalWAC(d, period) for d in parts]
+        self.channels = [d.actuator for d in parts]
+
+    def reset(self) -> None:
+        for p in self.parts:
+            p.reset()
+
+    def act(self, state: WideAreaState) -> np.ndarray:
+        return np.concatenate([p.act(state) for p in self.parts])

@@ -5,6 +5,7 @@ Controllers, by key (the keys of metrics.json):
     none         no damping control: machines without PSS, no wide-area signal (variant no-pss)
     pss          local PSS on every machine, no wide-area signal
     conv-wac     PSS + the residue-designed lead-lag damper on the farm's P reference, input omega_1 - omega_3
+    conv-wac-mc, lqr, sb3   PSS + the fair baselines on all six channels (control/baselines.py)
     wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q)
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
 
@@ -28,6 +29,7 @@ from wadc.case.loader import load_case
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
 from wadc.control.energy import energy_from_measurements, energy_from_results
 from wadc.control.loop import EpisodeLog, NoWideArea, run_closed_loop
+from wadc.control.baselines import BASELINES, Baselines
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
 from wadc.sim.results import Results
@@ -94,6 +96,7 @@ class Study:
         self.target_damping = target_damping
         self._pod: PODDesign | None = None
         self.weights: dict[str, AdaptiveCriticWAC] = {}
+        self.baselines = Baselines(self.system, self.pmu, target_damping)   # designed on first use
 
     @property
     def pod(self) -> PODDesign:
@@ -107,12 +110,14 @@ class Study:
             return NoWideArea()
         if key == "conv-wac":
             return ConventionalWAC(self.pod, self.pmu.period)
+        if key in BASELINES:
+            return self.baselines.controller(key)
         if key in ("wac", "wac-no-wind"):
             base = self.weights.get(key)
             if base is None:
                 raise KeyError(f"no trained weights for '{key}': train first (wadc train) or pass --weights")
             return copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
-        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, wac, wac-no-wind")
+        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, wac, wac-no-wind")
 
     def run(self, case: str, key: str, t_end: float = T_END,
             progress: Callable[[float], None] | None = None) -> Run:
