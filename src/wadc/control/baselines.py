@@ -25,11 +25,12 @@ BASELINES = ("conv-wac-mc", "lqr", "sb3")
 class Baselines:
     """Designs (lazily, once) and hands out fresh baseline controllers for one system and PMU configuration."""
 
-    def __init__(self, system, pmu: PMUConfig, target_damping: float = 0.25):
+    def __init__(self, system, pmu: PMUConfig, target_damping: float = 0.25,
+                 model: WideAreaLinearModel | None = None):
         self.system = system
         self.pmu = pmu
         self.target_damping = target_damping
-        self._model: WideAreaLinearModel | None = None
+        self._model = model             # the linearisation of ``system``, when the caller has it already
         self._pod: MultiChannelPOD | None = None
         self._lqg = None
         self._sb3 = None

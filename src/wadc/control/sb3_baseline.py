@@ -1,0 +1,216 @@
+"""A Stable-Baselines3 agent as a baseline (key ``sb3``; optional extra ``rl``).
+
+PPO (SB3's defaults, tanh MLP 64-64 for the policy and the value function) is trained on
+:class:`wadc.control.gym_env.WideAreaDampingEnv`: the adaptive critic's observation ([x(t), x(t-1)] scaled
+as the critic scales it), its six channels at +-0.1 pu, its utility (eq. 19) as minus the reward, the
+same PMU configuration (60 frames/s, 50 ms latency) and the same training disturbances. The budget is
+counted in simulated seconds and defaults to what the adaptive critic's full pre-training simulates
+(:func:`pretraining_simulated_seconds` of ``studies/reproduce.py``'s ``TRAINING["full"]``: 1048 s, 62 880
+PMU frames).
+
+Weights never go through pickle: :func:`export_policy` writes the deterministic policy (the Gaussian's
+mean: the actor's linear layers and the action head) as plain arrays in an ``.npz`` with a JSON
+configuration inside (``config_json``); :meth:`SB3Controller.load` reads it with ``allow_pickle=False``,
+checks format, shapes and finiteness, and runs the policy in numpy. Training needs stable-baselines3
+(and torch); running a saved policy needs neither.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from wadc.control.acd import GEN_CHANNELS, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC
+from wadc.errors import WeightsError
+from wadc.measurements.pmu import PMUConfig, WideAreaState
+
+FORMAT = "wadc-sb3-policy"
+VERSION = 1
+ACTIVATIONS = {"tanh": np.tanh, "relu": lambda v: np.maximum(v, 0.0)}
+
+
+def pretraining_simulated_seconds(n_identify: int = 16, n_adapt: int = 24, n_eval: int = 8, t_end: float = 8.0,
+                                  n_val: int = 3, validate_every: int = 10) -> float:
+    """Simulated seconds that :func:`wadc.control.training.train` runs with these arguments before its final
+    held-out evaluation: identification episodes (training and held-out), adaptation episodes, and the
+    validation set once for the warm start and after every ``validate_every`` adaptation episodes."""
+    validations = 1 + sum(1 for k in range(n_adapt) if (k + 1) % validate_every == 0 or k + 1 == n_adapt)
+    return t_end * (n_identify + n_eval + n_adapt + n_val * validations)
+
+
+class SB3Controller:
+    """A trained policy on WideAreaState objects, exactly as the environment presents the state."""
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], head: tuple[np.ndarray, np.ndarray],
+                 config: dict):
+        self.layers = [(np.asarray(W, dtype=float), np.asarray(b, dtype=float)) for W, b in layers]
+        self.head = (np.asarray(head[0], dtype=float), np.asarray(head[1], dtype=float))
+        self.config = dict(config)
+        self.act_fn = ACTIVATIONS[self.config["activation"]]
+        self.u_max = float(self.config["u_max"])
+        self.channels = list(self.config["channels"])
+        self._scaler = AdaptiveCriticWAC(ACDConfig(speed_scale=self.config["speed_scale"],
+                                                   edot_scale=self.config["edot_scale"]))
+        self.reset()
+
+    def reset(self) -> None:
+        self._x_prev = np.zeros(N_X)
+
+    def fresh(self) -> "SB3Controller":
+        return SB3Controller(self.layers, self.head, self.config)
+
+    def policy(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic action in [-1, 1] for an environment observation."""
+        h = np.asarray(obs, dtype=float)
+        for W, b in self.layers:
+            h = self.act_fn(W @ h + b)
+        return np.clip(self.head[0] @ h + self.head[1], -1.0, 1.0)
+
+    def act(self, state: WideAreaState) -> np.ndarray:
+        # the environment's observation: the scaled state now and at the previous control instant
+        x = self._scaler.scale_x(state)
+        obs = np.concatenate([x, self._x_prev])
+        self._x_prev = x
+        return self.policy(obs) * self.u_max
+
+    # -- weights ---------------------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        from wadc.sim.results import atomic_write
+        arrays = {"config_json": np.array(json.dumps(self.config))}
+        for i, (W, b) in enumerate(self.layers):
+            arrays[f"layer{i}.W"], arrays[f"layer{i}.b"] = W, b
+        arrays["head.W"], arrays["head.b"] = self.head
+
+        def write(tmp):
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+        return atomic_write(Path(path), write)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SB3Controller":
+        """Load a policy saved by :meth:`save` / :func:`train_sb3`; never executes code from the file."""
+        path = Path(path)
+        try:
+            data = np.load(path, allow_pickle=False)
+        except FileNotFoundError:
+            raise WeightsError(f"{path}: no such policy file") from None
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            raise WeightsError(f"{path}: not a readable .npz of plain arrays ({exc})") from None
+        if not hasattr(data, "files"):
+            raise WeightsError(f"{path}: a single array, not an .npz policy archive")
+        with data:
+            if "config_json" not in data.files:
+                raise WeightsError(f"{path}: missing 'config_json' (not a policy saved by wadc)")
+            try:
+                cfg = json.loads(str(data["config_json"]))
+            except (ValueError, TypeError) as exc:
+                raise WeightsError(f"{path}: 'config_json' is not valid JSON ({exc})") from None
+            if not isinstance(cfg, dict) or cfg.get("format") != FORMAT:
+                raise WeightsError(f"{path}: config format is {cfg.get('format') if isinstance(cfg, dict) else cfg!r},"
+                                   f" expected '{FORMAT}'")
+            if cfg.get("version") != VERSION:
+                raise WeightsError(f"{path}: policy format version {cfg.get('version')!r}, this wadc reads {VERSION}")
+            for key, kind in (("hidden", list), ("activation", str), ("u_max", (int, float)),
+                              ("channels", list), ("speed_scale", (int, float)), ("edot_scale", (int, float))):
+                if not isinstance(cfg.get(key), kind):
+                    raise WeightsError(f"{path}: config field '{key}' missing or of the wrong type")
+            if cfg["activation"] not in ACTIVATIONS:
+                raise WeightsError(f"{path}: activation '{cfg['activation']}' not one of {', '.join(ACTIVATIONS)}")
+            if cfg["channels"] != GEN_CHANNELS + WIND_CHANNELS:
+                raise WeightsError(f"{path}: channels {cfg['channels']} are not the wide-area actuators "
+                                   f"{GEN_CHANNELS + WIND_CHANNELS}")
+            if not (math.isfinite(cfg["u_max"]) and 0 < cfg["u_max"] <= 1.0):
+                raise WeightsError(f"{path}: u_max {cfg['u_max']} outside (0, 1] pu")
+            sizes = [2 * N_X] + [int(h) for h in cfg["hidden"]]
+
+            def array(name, shape):
+                if name not in data.files:
+                    raise WeightsError(f"{path}: missing array '{name}'")
+                try:
+                    arr = data[name]
+                except ValueError as exc:        # object arrays need pickle: refused
+                    raise WeightsError(f"{path}: array '{name}' is not a readable plain array ({exc})") from None
+                if arr.shape != shape:
+                    raise WeightsError(f"{path}: array '{name}' has shape {arr.shape}, expected {shape}")
+                if arr.dtype.kind != "f" or not np.all(np.isfinite(arr)):
+                    raise WeightsError(f"{path}: array '{name}' is not finite floating point")
+                return arr
+            layers = [(array(f"layer{i}.W", (sizes[i + 1], sizes[i])), array(f"layer{i}.b", (sizes[i + 1],)))
+                      for i in range(len(sizes) - 1)]
+            head = (array("head.W", (N_U, sizes[-1])), array("head.b", (N_U,)))
+        return cls(layers, head, cfg)
+
+
+def export_policy(model, env, meta: dict | None = None) -> SB3Controller:
+    """The deterministic policy of an SB3 PPO model with an MLP actor, as an :class:`SB3Controller`."""
+    import torch
+
+    policy = model.policy
+    mods = list(policy.mlp_extractor.policy_net)
+    linears = [m for m in mods if isinstance(m, torch.nn.Linear)]
+    acts = {type(m).__name__ for m in mods if not isinstance(m, torch.nn.Linear)}
+    names = {"Tanh": "tanh", "ReLU": "relu"}
+    if len(acts) != 1 or next(iter(acts)) not in names:
+        raise ValueError(f"cannot export an actor with activations {sorted(acts)}: only one of Tanh or ReLU")
+    layers = [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in linears]
+    head = (policy.action_net.weight.detach().double().numpy().copy(),
+            policy.action_net.bias.detach().double().numpy().copy())
+    cfg = {"format": FORMAT, "version": VERSION, "algorithm": type(model).__name__,
+           "hidden": [int(W.shape[0]) for W, _ in layers], "activation": names[next(iter(acts))],
+           "u_max": float(env.config.u_max), "channels": list(env.channels),
+           "speed_scale": float(env.config.speed_scale), "edot_scale": float(env.config.edot_scale),
+           "pmu": {"rate": env.pmu.rate, "latency": env.pmu.latency}, **(meta or {})}
+    return SB3Controller(layers, head, cfg)
+
+
+def train_sb3(out_path: str | Path, seed: int = 0, simulated_seconds: float | None = None,
+              progress: Callable[[float, float], None] | None = None, pmu: PMUConfig | None = None,
+              t_end: float = 8.0) -> SB3Controller:
+    """Train PPO on the damping environment for ``simulated_seconds`` (default: the adaptive critic's full
+    pre-training budget), save the policy to ``out_path`` (.npz, no pickle) and return it.
+    ``progress(simulated, total)`` is called after every rollout."""
+    try:
+        import torch
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.callbacks import BaseCallback
+    except ImportError as exc:
+        raise ImportError("the SB3 baseline needs stable-baselines3: pip install 'wadc[rl]'") from exc
+    from wadc.control.gym_env import WideAreaDampingEnv
+
+    if simulated_seconds is None:
+        simulated_seconds = pretraining_simulated_seconds(n_identify=40, n_adapt=60, n_eval=10, t_end=t_end)
+    if not (math.isfinite(simulated_seconds) and simulated_seconds > 0):
+        raise ValueError(f"simulated_seconds must be a positive number, got {simulated_seconds}")
+    env = WideAreaDampingEnv(t_end=t_end, pmu=pmu, seed=seed)
+    frames = int(round(simulated_seconds * env.pmu.rate))
+    # whole rollouts of at most SB3's default 2048 steps that fit the budget (PPO only stops between
+    # rollouts), and the mini-batch size closest to SB3's 64 that divides a rollout
+    rollouts = max(1, math.ceil(frames / 2048))
+    n_steps = max(2, frames // rollouts)
+    steps = n_steps * rollouts
+    batch = min((b for b in range(2, n_steps + 1) if n_steps % b == 0), key=lambda b: abs(b - 64))
+    torch.manual_seed(seed)
+
+    class Note(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if progress is not None:
+                progress(self.num_timesteps / env.pmu.rate, steps / env.pmu.rate)
+
+    model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=batch, seed=seed, device="cpu", verbose=0,
+                policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.Tanh})
+    model.learn(total_timesteps=steps, callback=Note())
+    import stable_baselines3
+    ctrl = export_policy(model, env, {"seed": seed, "simulated_seconds": model.num_timesteps / env.pmu.rate,
+                                      "stable_baselines3": stable_baselines3.__version__,
+                                      "torch": torch.__version__})
+    ctrl.save(out_path)
+    ctrl.model = model          # the live SB3 model, for checks; not saved
+    return ctrl

@@ -1,0 +1,236 @@
+"""The fair baselines (issue 7, item 3): multi-channel residue damper, LQG, Stable-Baselines3 policy.
+
+All drive the adaptive critic's six actuators. Design claims are checked on the full linear model by an
+independent route (a discrete-time run of the runtime controller, ringdown against the design), the
+nonlinear claim on the paper's case 2 against PSS alone.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from wadc.analysis.ringdown import dominant_mode
+from wadc.case.loader import load_case
+from wadc.control.lqr import LQGController, _zoh, closed_loop_check, design_lqg, modal_truncation
+from wadc.control.pod import (WAC_CHANNELS, MultiChannelWAC, _closed_loop, design_multichannel_pod,
+                              linearize_wide_area)
+from wadc.errors import WeightsError
+from wadc.measurements.pmu import PMUConfig, WideAreaState
+from wadc.sim.system import build_system
+from wadc.studies.paper import Study
+
+
+@pytest.fixture(scope="module")
+def wa():
+    return linearize_wide_area(build_system(load_case("kundur-wind")))
+
+
+@pytest.fixture(scope="module")
+def study(wa):
+    st = Study()
+    st.baselines._model = wa           # one linearisation for the module
+    return st
+
+
+def _states(wa, y_speeds, y_farm, t, stamp):
+    """The WideAreaState the PMU layer would build from linear speed deviations."""
+    M = wa.inertia
+    coi = M @ y_speeds / M.sum()
+    raw = {f"{m}.omega": 1.0 + v for m, v in zip(wa.machines, y_speeds)}
+    raw["WF.f"] = 1.0 + y_farm
+    return WideAreaState(t, stamp, y_speeds - coi, np.array([y_farm - coi, 0.0]), raw)
+
+
+def _linear_run(wa, ctrl, delay, T=1 / 60, n=900, pulse=12):
+    """Full linear plant (ZOH at T) with a runtime controller; returns t, omega_1 - omega_3, and the run."""
+    lm = wa.lm
+    A, B = lm.A, lm.B[:, [wa.input_index(c) for c in ctrl.channels]]
+    Ad, Bd = _zoh(A, B, T)
+    names = lm.outputs
+    Cs = lm.C[[names.index(f"{m}.omega") for m in wa.machines]]
+    Cf = lm.C[names.index("WF.f")]
+    x = np.zeros(A.shape[0])
+    kick = np.zeros(B.shape[1])
+    kick[0] = 0.1
+    for _ in range(pulse):               # a 0.2 s pulse on G1's exciter: every mode rings
+        x = Ad @ x + Bd @ kick
+    xs, w31 = [], []
+    ctrl.reset()
+    for k in range(n):
+        xs.append(x)
+        y = Cs @ x
+        w31.append(y[0] - y[2])
+        m = k - delay
+        u = np.zeros(B.shape[1])
+        if m >= 0:
+            ym = Cs @ xs[m]
+            u = np.clip(ctrl.act(_states(wa, ym, Cf @ xs[m], k * T, m * T)), -0.1, 0.1)
+        x = Ad @ x + Bd @ u
+    return np.arange(n) * T, np.array(w31), xs
+
+
+# -- multi-channel conventional damper ------------------------------------------------------------------
+
+def test_multichannel_design_reaches_target_and_the_runtime_damper_delivers_it(wa):
+    d = design_multichannel_pod(model=wa, target_damping=0.25)
+    assert [c.actuator for c in d.channels] != [] and {c.actuator for c in d.channels} == set(WAC_CHANNELS)
+    zeta = -d.mode_closed.real / abs(d.mode_closed)
+    assert abs(zeta - 0.25) < 0.002                       # the bisection's tolerance
+    assert d.min_damping_other > 0.05                     # no other mode pushed towards instability
+    # every channel shares the work and was designed with the earlier ones closed
+    assert all(c.damping_closed >= c.damping_open - 1e-6 for c in d.channels)
+    # with all gains zero the assembled loop is the open loop (known answer)
+    B = wa.lm.B
+    rows = [wa.signal_row(c.input_signal) for c in d.channels]
+    ev0 = np.linalg.eigvals(_closed_loop(wa.lm.A, B[:, [wa.input_index(c.actuator) for c in d.channels]], rows,
+                                         [(k, c, 0.0) for k, c in enumerate(d.channels)]))
+    assert np.min(np.abs(ev0 - d.mode_open)) < 1e-8
+    # independent route: the discretised runtime damper on the linear plant, no latency, ringdown of omega_31
+    t, w31, _ = _linear_run(wa, MultiChannelWAC(d, 1 / 60), delay=0)
+    mode = dominant_mode(t[60:], w31[60:], fmin=0.4, fmax=0.9)
+    assert abs(mode.damping_ratio - 0.25) < 0.02, mode
+    t, w31o, _ = _linear_run(wa, _Silent(), delay=0)
+    assert dominant_mode(t[60:], w31o[60:], fmin=0.4, fmax=0.9).damping_ratio < 0.15
+
+
+class _Silent:
+    channels = list(WAC_CHANNELS)
+
+    def reset(self):
+        pass
+
+    def act(self, state):
+        return np.zeros(6)
+
+
+def test_multichannel_damper_beats_pss_alone_on_case2(study):
+    pss = study.run("case2-fault", "pss").metrics
+    mc = study.run("case2-fault", "conv-wac-mc")
+    assert mc.log.channels == WAC_CHANNELS and not mc.log.fallbacks
+    assert mc.metrics["iae_omega31"] < 0.8 * pss["iae_omega31"]
+    assert mc.metrics["damping_ratio"] > pss["damping_ratio"] + 0.05
+
+
+# -- LQG ------------------------------------------------------------------------------------------------
+
+def test_lqg_closed_loop_on_the_full_model_with_latency(wa):
+    d = design_lqg(pmu=PMUConfig(rate=60.0, latency=0.05), model=wa)
+    assert d.delay == 3 and d.Ad.shape == (6, 6)          # 50 ms at 60 frames/s; three modes kept
+    assert d.worst_radius < 1.0
+    assert d.checked_damping >= 0.25                      # at least the conventional dampers' target
+    # known answer: without feedback the check returns the plant's inter-area mode
+    K = d.K.copy()
+    d.K[...] = 0.0
+    mode, _ = closed_loop_check(d, wa, d.delay)
+    d.K[...] = K
+    lam0 = min((s for s in np.linalg.eigvals(wa.lm.A) if 2 * math.pi * 0.2 < s.imag < 2 * math.pi * 1.0),
+               key=lambda s: s.imag)
+    assert abs(mode - lam0) < 1e-6
+    # the latency matters: the same controller checked with a 12-frame delay damps less
+    worse, _ = closed_loop_check(d, wa, 12)
+    assert -worse.real / abs(worse) < d.checked_damping - 0.1
+
+
+def test_lqg_observer_converges_on_a_linear_run(wa):
+    d = design_lqg(pmu=PMUConfig(rate=60.0, latency=0.05), model=wa)
+    B = wa.lm.B[:, [wa.input_index(c) for c in d.channels]]
+    Cy = np.array([wa.signal_row(s) for s in d.outputs])
+    W = modal_truncation(wa.lm.A, B, Cy, wa.lm.states)[4]
+
+    class Probe(LQGController):
+        def act(self, state):
+            u = super().act(state)
+            # a priori estimate at the frame after the newest one, against the plant's modal state there
+            self.errors.append((self.idx, self.z.copy()))
+            return u
+    ctrl = Probe(d)
+    ctrl.errors = []
+    _, _, xs = _linear_run(wa, ctrl, delay=d.delay, n=300)
+    err = np.array([np.linalg.norm(z - W @ xs[i]) for i, z in ctrl.errors])
+    assert err[0] > 0.05                                   # the filter starts from zero, the plant is ringing
+    assert err[180] < 0.05 * err[0] and err[-1] < 0.01 * err[0]
+
+
+def test_lqg_beats_pss_alone_on_case2(study):
+    pss = study.run("case2-fault", "pss").metrics
+    lq = study.run("case2-fault", "lqr")
+    assert lq.log.channels == WAC_CHANNELS and not lq.log.fallbacks
+    assert lq.metrics["iae_omega31"] < 0.8 * pss["iae_omega31"]
+    assert lq.metrics["damping_ratio"] > pss["damping_ratio"] + 0.05
+
+
+# -- SB3 ------------------------------------------------------------------------------------------------
+
+def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
+    import wadc.control.training as training
+    from wadc.control.sb3_baseline import pretraining_simulated_seconds
+    seen = []
+    real = training.run_episode
+
+    def counting(system, disturbance, controller, t_end=8.0, pmu=None, step=1 / 240):
+        seen.append(t_end)
+        return real(system, disturbance, controller, t_end, pmu, step)
+    monkeypatch.setattr(training, "run_episode", counting)
+    args = dict(n_identify=2, n_adapt=3, n_eval=1, t_end=1.5, n_val=1, validate_every=2)
+    training.train(seed=3, **args)
+    final_evaluation = 3 * args["n_eval"] * args["t_end"]     # untrained, teacher, trained
+    assert sum(seen) - final_evaluation == pytest.approx(pretraining_simulated_seconds(**args))
+    assert pretraining_simulated_seconds(n_identify=40, n_adapt=60, n_eval=10) == 1048.0
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    pytest.importorskip("stable_baselines3")
+    from wadc.control.sb3_baseline import train_sb3
+    path = tmp_path_factory.mktemp("sb3") / "policy.npz"
+    return path, train_sb3(path, seed=1, simulated_seconds=4.0)
+
+
+def test_tiny_sb3_training_loads_back_with_identical_actions(tiny_policy):
+    from wadc.control.sb3_baseline import SB3Controller
+    path, ctrl = tiny_policy
+    loaded = SB3Controller.load(path)
+    assert loaded.config["simulated_seconds"] == pytest.approx(4.0, abs=1 / 60)
+    obs = np.random.default_rng(0).uniform(-3, 3, (50, 12))
+    a = np.array([ctrl.policy(o) for o in obs])
+    assert np.array_equal(a, np.array([loaded.policy(o) for o in obs]))
+    sb3 = ctrl.model.predict(obs.astype(np.float32), deterministic=True)[0]
+    assert np.allclose(a, np.clip(sb3, -1, 1), atol=1e-5)          # float32 torch against float64 numpy
+    assert not np.allclose(a, a[0])                                 # the policy depends on its input
+
+
+def test_malformed_policy_files_are_clear_errors(tiny_policy, tmp_path):
+    from wadc.control.sb3_baseline import SB3Controller
+    path, _ = tiny_policy
+    with np.load(path, allow_pickle=False) as z:
+        good = {k: z[k] for k in z.files}
+
+    def write(name, arrays):
+        p = tmp_path / name
+        np.savez(p, **arrays)
+        return p
+    cfg = json.loads(str(good["config_json"]))
+    cases = {
+        "not-npz.npz": ("not a readable", None),
+        "no-config.npz": ("missing 'config_json'", {k: v for k, v in good.items() if k != "config_json"}),
+        "format.npz": ("expected 'wadc-sb3-policy'", {**good, "config_json": np.array(json.dumps({**cfg, "format": "x"}))}),
+        "shape.npz": ("'layer1.W' has shape", {**good, "layer1.W": good["layer1.W"][:, :3]}),
+        "nan.npz": ("not finite", {**good, "head.b": np.full(6, np.nan)}),
+        "missing.npz": ("missing array 'head.W'", {k: v for k, v in good.items() if k != "head.W"}),
+        "channels.npz": ("not the wide-area actuators",
+                         {**good, "config_json": np.array(json.dumps({**cfg, "channels": cfg["channels"][:5]}))}),
+        "pickle.npz": ("not a readable plain array", {**good, "head.b": np.array([{"x": 1}], dtype=object)}),
+    }
+    for name, (msg, arrays) in cases.items():
+        p = tmp_path / name
+        if arrays is None:
+            p.write_bytes(b"PK\x03\x04 this is no zip")
+        else:
+            p = write(name, arrays)
+        with pytest.raises(WeightsError, match=msg) as err:
+            SB3Controller.load(p)
+        assert str(p) in str(err.value)
+    with pytest.raises(WeightsError, match="no such policy file"):
+        SB3Controller.load(tmp_path / "absent.npz")
