@@ -134,7 +134,11 @@ def test_lqg_closed_loop_on_the_full_model_with_latency(wa):
 
 
 def test_lqg_observer_converges_on_a_linear_run(wa):
+    """The Kalman filter, fed delayed PMU speeds of the full linear plant ringing after a pulse, tracks the
+    plant's modal state (exact for the kept modes: z = W x evolves as the reduced model). Observed with the
+    feedback off, so that the state keeps ringing while the error must shrink relative to it."""
     d = design_lqg(pmu=PMUConfig(rate=60.0, latency=0.05), model=wa)
+    d.K[...] = 0.0
     B = wa.lm.B[:, [wa.input_index(c) for c in d.channels]]
     Cy = np.array([wa.signal_row(s) for s in d.outputs])
     W = modal_truncation(wa.lm.A, B, Cy, wa.lm.states)[4]
@@ -142,15 +146,14 @@ def test_lqg_observer_converges_on_a_linear_run(wa):
     class Probe(LQGController):
         def act(self, state):
             u = super().act(state)
-            # a priori estimate at the frame after the newest one, against the plant's modal state there
-            self.errors.append((self.idx, self.z.copy()))
+            self.trace.append((self.idx, self.z.copy()))     # a priori estimate at frame idx
             return u
     ctrl = Probe(d)
-    ctrl.errors = []
-    _, _, xs = _linear_run(wa, ctrl, delay=d.delay, n=300)
-    err = np.array([np.linalg.norm(z - W @ xs[i]) for i, z in ctrl.errors])
-    assert err[0] > 0.05                                   # the filter starts from zero, the plant is ringing
-    assert err[180] < 0.05 * err[0] and err[-1] < 0.01 * err[0]
+    ctrl.trace = []
+    _, _, xs = _linear_run(wa, ctrl, delay=d.delay, n=400)
+    rel = np.array([np.linalg.norm(z - W @ xs[i]) / np.linalg.norm(W @ xs[i]) for i, z in ctrl.trace])
+    assert rel[0] > 0.4                        # the filter starts from zero while the plant rings
+    assert rel[180] < 0.15 and rel[390] < 0.03, rel[[0, 60, 180, 390]]
 
 
 def test_lqg_beats_pss_alone_on_case2(study):
