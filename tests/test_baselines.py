@@ -89,10 +89,10 @@ def test_multichannel_design_reaches_target_and_the_runtime_damper_delivers_it(w
     assert np.min(np.abs(ev0 - d.mode_open)) < 1e-8
     # independent route: the discretised runtime damper on the linear plant, no latency, ringdown of omega_31
     t, w31, _ = _linear_run(wa, MultiChannelWAC(d, 1 / 60), delay=0)
-    mode = dominant_mode(t[60:], w31[60:], fmin=0.4, fmax=0.9)
+    mode = dominant_mode(t[60::3], w31[60::3], fmin=0.4, fmax=0.9)      # 20 samples/s: ample at 0.64 Hz
     assert abs(mode.damping_ratio - 0.25) < 0.02, mode
     t, w31o, _ = _linear_run(wa, _Silent(), delay=0)
-    assert dominant_mode(t[60:], w31o[60:], fmin=0.4, fmax=0.9).damping_ratio < 0.15
+    assert dominant_mode(t[60::3], w31o[60::3], fmin=0.4, fmax=0.9).damping_ratio < 0.15
 
 
 class _Silent:

@@ -367,7 +367,7 @@ def design_multichannel_pod(system=None, target_damping: float = 0.25, stages: i
             K = max_gain
         else:
             lo, hi = 0.0, max_gain
-            for _ in range(30):
+            for _ in range(24):
                 mid = 0.5 * (lo + hi)
                 lo, hi = (mid, hi) if zeta_at(mid) < zeta_k else (lo, mid)
             K = hi
