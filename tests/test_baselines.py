@@ -204,6 +204,25 @@ def test_tiny_sb3_training_loads_back_with_identical_actions(tiny_policy):
     assert not np.allclose(a, a[0])                                 # the policy depends on its input
 
 
+@pytest.mark.parametrize("algo", ["PPO", "SAC"])
+def test_exported_policy_acts_as_sb3_predicts(algo, tmp_path):
+    """Export of both actor layouts (PPO's Gaussian mean, SAC's squashed mean), without training."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    from wadc.control.gym_env import WideAreaDampingEnv
+    from wadc.control.sb3_baseline import SB3Controller, export_policy
+    env = WideAreaDampingEnv(t_end=0.5, seed=0)
+    model = getattr(sb3, algo)("MlpPolicy", env, seed=2, device="cpu", policy_kwargs={"net_arch": [16, 16]})
+    ctrl = export_policy(model, env)
+    ctrl.save(tmp_path / "p.npz")
+    loaded = SB3Controller.load(tmp_path / "p.npz")
+    obs = np.random.default_rng(1).uniform(-5, 5, (40, 12))
+    ours = np.array([loaded.policy(o) for o in obs])
+    theirs = model.predict(obs.astype(np.float32), deterministic=True)[0]
+    assert loaded.config["squash"] == ("tanh" if algo == "SAC" else "none")
+    assert np.allclose(ours, np.clip(theirs, -1, 1), atol=1e-5)
+    assert np.ptp(ours) > 1e-3           # PPO initialises its action head with gain 0.01
+
+
 def test_malformed_policy_files_are_clear_errors(tiny_policy, tmp_path):
     from wadc.control.sb3_baseline import SB3Controller
     path, _ = tiny_policy

@@ -69,7 +69,8 @@ class SB3Controller:
         h = np.asarray(obs, dtype=float)
         for W, b in self.layers:
             h = self.act_fn(W @ h + b)
-        return np.clip(self.head[0] @ h + self.head[1], -1.0, 1.0)
+        a = self.head[0] @ h + self.head[1]
+        return np.tanh(a) if self.config.get("squash") == "tanh" else np.clip(a, -1.0, 1.0)
 
     def act(self, state: WideAreaState) -> np.ndarray:
         # the environment's observation: the scaled state now and at the previous control instant
@@ -119,6 +120,8 @@ class SB3Controller:
                               ("channels", list), ("speed_scale", (int, float)), ("edot_scale", (int, float))):
                 if not isinstance(cfg.get(key), kind):
                     raise WeightsError(f"{path}: config field '{key}' missing or of the wrong type")
+            if cfg.get("squash", "none") not in ("none", "tanh"):
+                raise WeightsError(f"{path}: squash '{cfg.get('squash')}' not one of none, tanh")
             if cfg["activation"] not in ACTIVATIONS:
                 raise WeightsError(f"{path}: activation '{cfg['activation']}' not one of {', '.join(ACTIVATIONS)}")
             if cfg["channels"] != GEN_CHANNELS + WIND_CHANNELS:
@@ -147,22 +150,25 @@ class SB3Controller:
 
 
 def export_policy(model, env, meta: dict | None = None) -> SB3Controller:
-    """The deterministic policy of an SB3 PPO model with an MLP actor, as an :class:`SB3Controller`."""
+    """The deterministic policy of an SB3 PPO (Gaussian mean) or SAC (tanh of the mean) model with an MLP
+    actor, as an :class:`SB3Controller`."""
     import torch
 
     policy = model.policy
-    mods = list(policy.mlp_extractor.policy_net)
+    if hasattr(policy, "actor") and hasattr(policy.actor, "mu"):          # SAC: squashed Gaussian
+        mods, last, squash = list(policy.actor.latent_pi), policy.actor.mu, "tanh"
+    else:                                                                  # PPO: Gaussian on [-1, 1]
+        mods, last, squash = list(policy.mlp_extractor.policy_net), policy.action_net, "none"
     linears = [m for m in mods if isinstance(m, torch.nn.Linear)]
     acts = {type(m).__name__ for m in mods if not isinstance(m, torch.nn.Linear)}
     names = {"Tanh": "tanh", "ReLU": "relu"}
     if len(acts) != 1 or next(iter(acts)) not in names:
         raise ValueError(f"cannot export an actor with activations {sorted(acts)}: only one of Tanh or ReLU")
     layers = [(m.weight.detach().double().numpy().copy(), m.bias.detach().double().numpy().copy()) for m in linears]
-    head = (policy.action_net.weight.detach().double().numpy().copy(),
-            policy.action_net.bias.detach().double().numpy().copy())
+    head = (last.weight.detach().double().numpy().copy(), last.bias.detach().double().numpy().copy())
     cfg = {"format": FORMAT, "version": VERSION, "algorithm": type(model).__name__,
            "hidden": [int(W.shape[0]) for W, _ in layers], "activation": names[next(iter(acts))],
-           "u_max": float(env.config.u_max), "channels": list(env.channels),
+           "squash": squash, "u_max": float(env.config.u_max), "channels": list(env.channels),
            "speed_scale": float(env.config.speed_scale), "edot_scale": float(env.config.edot_scale),
            "pmu": {"rate": env.pmu.rate, "latency": env.pmu.latency}, **(meta or {})}
     return SB3Controller(layers, head, cfg)
@@ -170,44 +176,54 @@ def export_policy(model, env, meta: dict | None = None) -> SB3Controller:
 
 def train_sb3(out_path: str | Path, seed: int = 0, simulated_seconds: float | None = None,
               progress: Callable[[float, float], None] | None = None, pmu: PMUConfig | None = None,
-              t_end: float = 8.0) -> SB3Controller:
-    """Train PPO on the damping environment for ``simulated_seconds`` (default: the adaptive critic's full
-    pre-training budget), save the policy to ``out_path`` (.npz, no pickle) and return it.
-    ``progress(simulated, total)`` is called after every rollout."""
+              t_end: float = 8.0, algorithm: str = "ppo") -> SB3Controller:
+    """Train PPO or SAC on the damping environment for ``simulated_seconds`` (default: the adaptive critic's
+    full pre-training budget), save the policy to ``out_path`` (.npz, no pickle) and return it.
+    ``progress(simulated, total)`` is called after every rollout (PPO) or every episode (SAC)."""
     try:
         import torch
-        from stable_baselines3 import PPO
+        import stable_baselines3
+        from stable_baselines3 import PPO, SAC
         from stable_baselines3.common.callbacks import BaseCallback
     except ImportError as exc:
         raise ImportError("the SB3 baseline needs stable-baselines3: pip install 'wadc[rl]'") from exc
     from wadc.control.gym_env import WideAreaDampingEnv
 
+    if algorithm not in ("ppo", "sac"):
+        raise ValueError(f"algorithm must be 'ppo' or 'sac', got {algorithm!r}")
     if simulated_seconds is None:
         simulated_seconds = pretraining_simulated_seconds(n_identify=40, n_adapt=60, n_eval=10, t_end=t_end)
     if not (math.isfinite(simulated_seconds) and simulated_seconds > 0):
         raise ValueError(f"simulated_seconds must be a positive number, got {simulated_seconds}")
     env = WideAreaDampingEnv(t_end=t_end, pmu=pmu, seed=seed)
     frames = int(round(simulated_seconds * env.pmu.rate))
-    # whole rollouts of at most SB3's default 2048 steps that fit the budget (PPO only stops between
-    # rollouts), and the mini-batch size closest to SB3's 64 that divides a rollout
-    rollouts = max(1, math.ceil(frames / 2048))
-    n_steps = max(2, frames // rollouts)
-    steps = n_steps * rollouts
-    batch = min((b for b in range(2, n_steps + 1) if n_steps % b == 0), key=lambda b: abs(b - 64))
     torch.manual_seed(seed)
+    if algorithm == "ppo":
+        # whole rollouts of at most SB3's default 2048 steps that fit the budget (PPO only stops between
+        # rollouts), and the mini-batch size closest to SB3's 64 that divides a rollout
+        rollouts = max(1, math.ceil(frames / 2048))
+        n_steps = max(2, frames // rollouts)
+        steps = n_steps * rollouts
+        batch = min((b for b in range(2, n_steps + 1) if n_steps % b == 0), key=lambda b: abs(b - 64))
+        model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=batch, seed=seed, device="cpu", verbose=0,
+                    policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.Tanh})
+    else:
+        # SB3's defaults but the network size (64-64 as PPO's) and a warm-up that fits small budgets
+        steps = frames
+        model = SAC("MlpPolicy", env, seed=seed, device="cpu", verbose=0, learning_starts=min(1000, frames // 4),
+                    policy_kwargs={"net_arch": [64, 64]})
 
     class Note(BaseCallback):
         def _on_step(self) -> bool:
+            if progress is not None and algorithm == "sac" and any(self.locals.get("dones", [])):
+                progress(self.num_timesteps / env.pmu.rate, steps / env.pmu.rate)
             return True
 
         def _on_rollout_end(self) -> None:
-            if progress is not None:
+            if progress is not None and algorithm == "ppo":
                 progress(self.num_timesteps / env.pmu.rate, steps / env.pmu.rate)
 
-    model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=batch, seed=seed, device="cpu", verbose=0,
-                policy_kwargs={"net_arch": {"pi": [64, 64], "vf": [64, 64]}, "activation_fn": torch.nn.Tanh})
     model.learn(total_timesteps=steps, callback=Note())
-    import stable_baselines3
     ctrl = export_policy(model, env, {"seed": seed, "simulated_seconds": model.num_timesteps / env.pmu.rate,
                                       "stable_baselines3": stable_baselines3.__version__,
                                       "torch": torch.__version__})
