@@ -1,6 +1,7 @@
 """A Stable-Baselines3 agent as a baseline (key ``sb3``; optional extra ``rl``).
 
-PPO (SB3's defaults, tanh MLP 64-64 for the policy and the value function) is trained on
+PPO (SB3's defaults, tanh MLP 64-64 for the policy and the value function; SAC with ``algorithm="sac"``)
+is trained on
 :class:`wadc.control.gym_env.WideAreaDampingEnv`: the adaptive critic's observation ([x(t), x(t-1)] scaled
 as the critic scales it), its six channels at +-0.1 pu, its utility (eq. 19) as minus the reward, the
 same PMU configuration (60 frames/s, 50 ms latency) and the same training disturbances. The budget is
@@ -9,7 +10,7 @@ counted in simulated seconds and defaults to what the adaptive critic's full pre
 PMU frames).
 
 Weights never go through pickle: :func:`export_policy` writes the deterministic policy (the Gaussian's
-mean: the actor's linear layers and the action head) as plain arrays in an ``.npz`` with a JSON
+mean, tanh-squashed for SAC: the actor's linear layers and the action head) as plain arrays in an ``.npz`` with a JSON
 configuration inside (``config_json``); :meth:`SB3Controller.load` reads it with ``allow_pickle=False``,
 checks format, shapes and finiteness, and runs the policy in numpy. Training needs stable-baselines3
 (and torch); running a saved policy needs neither.
