@@ -146,7 +146,7 @@ def test_lqg_observer_converges_on_a_linear_run(wa):
     class Probe(LQGController):
         def act(self, state):
             u = super().act(state)
-            self.trace.append((self.idx, self.z.copy()))     # a priori estimate at frame idx
+            self.trace.append((self.idx, self.zf.copy()))    # filtered estimate at frame idx
             return u
     ctrl = Probe(d)
     ctrl.trace = []

@@ -75,7 +75,7 @@ class LQGDesign:
     Bd: np.ndarray
     Cy: np.ndarray                # measured outputs on the reduced states
     K: np.ndarray                 # u = -K z
-    L: np.ndarray                 # Kalman gain (a priori form)
+    M: np.ndarray                 # Kalman gain, filtered form: z(m|m) = z(m|m-1) + M (y_m - Cy z(m|m-1))
     outputs: list[str]            # measured signals, in the rows of Cy
     channels: list[str]
     u_max: float
@@ -130,9 +130,9 @@ def design_lqg(system=None, pmu: PMUConfig | None = None, model: WideAreaLinearM
     Wn = process_noise * (u_max ** 2 * Bd @ Bd.T + (meas_noise ** 2) * np.eye(Ad.shape[0]))
     Vn = meas_noise ** 2 * np.eye(Cy.shape[0])
     S = solve_discrete_are(Ad.T, Cy.T, Wn, Vn)
-    L = Ad @ S @ Cy.T @ np.linalg.inv(Cy @ S @ Cy.T + Vn)     # a priori (predictor) gain
+    Mk = S @ Cy.T @ np.linalg.inv(Cy @ S @ Cy.T + Vn)
     zd = _least_damped(np.log(np.linalg.eigvals(Ad - Bd @ K).astype(complex)) / T)
-    d = LQGDesign(T, _delay_frames(pmu), Ad, Bd, Cy, K, L, outputs, channels, u_max, kept,
+    d = LQGDesign(T, _delay_frames(pmu), Ad, Bd, Cy, K, Mk, outputs, channels, u_max, kept,
                   float(-zd.real / abs(zd)), math.nan, complex("nan"), math.nan)
     mode, radius = closed_loop_check(d, wa, d.delay)
     d.checked_mode, d.checked_damping, d.worst_radius = mode, float(-mode.real / abs(mode)), radius
@@ -149,46 +149,39 @@ def _least_damped(s: np.ndarray, fmin: float = 0.2, fmax: float = 1.0) -> comple
     return complex(min(band, key=lambda c: -c.real / abs(c))) if band.size else complex(-1.0, 0.0)
 
 
-def _controller_step(d: LQGDesign, zo, ybuf, ubuf):
-    """One control instant of the delayed LQG in matrix form: (u_k, next a priori estimate).
-
-    zo: a priori estimate at the index of the newest frame (k - delay), ybuf[-1] that frame, ubuf the
-    inputs u_{k-1} .. u_{k-delay} (newest first)."""
-    Ad, Bd = d.Ad, d.Bd
-    if d.delay == 0:
-        raise ValueError("_controller_step needs delay >= 1")
-    zn = Ad @ zo + d.L @ (ybuf[-1] - d.Cy @ zo) + Bd @ ubuf[-1]
-    p = zn
-    for j in range(d.delay - 2, -1, -1):          # u_{k-delay+1} .. u_{k-1}
-        p = Ad @ p + Bd @ ubuf[j]
-    return -d.K @ p, zn
+def _predict(d: LQGDesign, z: np.ndarray, inputs) -> np.ndarray:
+    for u in inputs:
+        z = d.Ad @ z + d.Bd @ u
+    return z
 
 
 def closed_loop_check(d: LQGDesign, wa: WideAreaLinearModel, delay: int) -> tuple[complex, float]:
-    """(inter-area mode, largest |z|) of the LQG around the full linear plant, ``delay`` frames of latency."""
+    """(inter-area mode, largest |z|) of the LQG around the full linear plant, ``delay`` frames of latency.
+
+    The loop is written as one linear map of [x_k, y_{k-1..k-delay}, z(k-delay-1 | k-delay-1),
+    u_{k-1..k-delay-1}], the same steps as :meth:`LQGController.act`, and its matrix built column by column."""
     lm = wa.lm
     B = lm.B[:, [wa.input_index(c) for c in d.channels]]
     Cy = np.array([wa.signal_row(s) for s in d.outputs])
     Adf, Bdf = _zoh(lm.A, B, d.T)
     n, r, ny, nu = lm.A.shape[0], d.Ad.shape[0], Cy.shape[0], B.shape[1]
-    dd = max(delay, 1)          # without latency the newest frame is one period old at the earliest
-    dims = [n, ny * dd, r, nu * dd]
-    N = sum(dims)
+    N = n + ny * delay + r + nu * (delay + 1)
 
     def step(s):
         x = s[:n]
-        ybuf = s[n:n + ny * dd].reshape(dd, ny)
-        zo = s[n + ny * dd:n + ny * dd + r]
-        ubuf = s[n + ny * dd + r:].reshape(dd, nu)
-        dl = LQGDesign(**{**d.__dict__, "delay": dd})
-        u, zn = _controller_step(dl, zo, ybuf, ubuf)
-        x1 = Adf @ x + Bdf @ u
-        y1 = np.vstack([Cy @ x, ybuf[:-1]])
+        ybuf = s[n:n + ny * delay].reshape(delay, ny)
+        zf = s[n + ny * delay:n + ny * delay + r]
+        ubuf = s[n + ny * delay + r:].reshape(delay + 1, nu)
+        y = ybuf[-1] if delay else Cy @ x                  # the newest frame: y_{k-delay}
+        z = _predict(d, zf, [ubuf[delay]])
+        zf = z + d.M @ (y - d.Cy @ z)
+        u = -d.K @ _predict(d, zf, ubuf[:delay][::-1])     # u_{k-delay} .. u_{k-1}
+        y1 = np.vstack([Cy @ x, ybuf[:-1]]) if delay else ybuf
         u1 = np.vstack([u, ubuf[:-1]])
-        return np.concatenate([x1, y1.ravel(), zn, u1.ravel()])
+        return np.concatenate([Adf @ x + Bdf @ u, y1.ravel(), zf, u1.ravel()])
 
-    M = np.column_stack([step(e) for e in np.eye(N)])
-    z = np.linalg.eigvals(M)
+    Mcl = np.column_stack([step(e) for e in np.eye(N)])
+    z = np.linalg.eigvals(Mcl)
     z = z[np.abs(z) > 1e-12]                     # pure delays (z = 0) have no continuous counterpart
     s = np.log(z.astype(complex)) / d.T
     keep = np.abs(s) > 1e-4                      # the angle-reference mode (z = 1) is no oscillation
@@ -205,11 +198,9 @@ class LQGController:
         self.reset()
 
     def reset(self) -> None:
-        r = self.design.Ad.shape[0]
-        self.z = np.zeros(r)           # a priori estimate at frame index self.idx
+        self.zf = np.zeros(self.design.Ad.shape[0])   # filtered estimate at frame index self.idx
         self.idx: int | None = None
         self.u_hist: dict[int, np.ndarray] = {}
-        self.innovations: list[float] = []
 
     def _u(self, j: int) -> np.ndarray:
         return self.u_hist.get(j, np.zeros(len(self.channels)))
@@ -217,30 +208,18 @@ class LQGController:
     def measurement(self, state: WideAreaState) -> np.ndarray:
         return np.concatenate([state.x_G, state.x_w[:1]])[:self.design.Cy.shape[0]]
 
-    def estimate_at_frame(self) -> np.ndarray:
-        return self.z.copy()
-
     def act(self, state: WideAreaState) -> np.ndarray:
         d = self.design
-        T = d.T
-        k = int(round(state.t / T))
-        m = int(round(state.timestamp / T))
-        if self.idx is None:
+        k = int(round(state.t / d.T))
+        m = int(round(state.timestamp / d.T))
+        if self.idx is None:                    # before the first frame: at rest
+            self.idx = m - 1
+        if m > self.idx:                        # a new frame: predict up to it (lost frames too), correct
+            z = _predict(d, self.zf, [self._u(j) for j in range(self.idx, m)])
+            self.zf = z + d.M @ (self.measurement(state) - d.Cy @ z)
             self.idx = m
-        if m >= self.idx:                       # a new frame: predict up to it, then correct
-            while self.idx < m:                 # frames lost in between: predict only
-                self.z = d.Ad @ self.z + d.Bd @ self._u(self.idx)
-                self.idx += 1
-            y = self.measurement(state)
-            e = y - d.Cy @ self.z
-            self.innovations.append(float(np.linalg.norm(e)))
-            self.z = d.Ad @ self.z + d.L @ e + d.Bd @ self._u(m)
-            self.idx = m + 1
-        p = self.z
-        for j in range(self.idx, k):
-            p = d.Ad @ p + d.Bd @ self._u(j)
-        u = np.clip(-d.K @ p, -d.u_max, d.u_max)
+        u = np.clip(-d.K @ _predict(d, self.zf, [self._u(j) for j in range(self.idx, k)]), -d.u_max, d.u_max)
         self.u_hist[k] = u
-        for j in [j for j in self.u_hist if j < self.idx - 1]:
+        for j in [j for j in self.u_hist if j < self.idx]:
             del self.u_hist[j]
         return u
