@@ -13,7 +13,7 @@ import pytest
 
 from wadc.analysis.ringdown import dominant_mode
 from wadc.case.loader import load_case
-from wadc.control.lqr import LQGController, _zoh, closed_loop_check, design_lqg, modal_truncation
+from wadc.control.lqr import LQGController, _zoh, closed_loop_check, closed_loop_matrix, design_lqg, modal_truncation
 from wadc.control.pod import (WAC_CHANNELS, MultiChannelWAC, _closed_loop, design_multichannel_pod,
                               linearize_wide_area)
 from wadc.errors import WeightsError
@@ -43,7 +43,7 @@ def _states(wa, y_speeds, y_farm, t, stamp):
     return WideAreaState(t, stamp, y_speeds - coi, np.array([y_farm - coi, 0.0]), raw)
 
 
-def _linear_run(wa, ctrl, delay, T=1 / 60, n=900, pulse=12):
+def _linear_run(wa, ctrl, delay, T=1 / 60, n=900, pulse=12, size=0.1):
     """Full linear plant (ZOH at T) with a runtime controller; returns t, omega_1 - omega_3, and the run."""
     lm = wa.lm
     A, B = lm.A, lm.B[:, [wa.input_index(c) for c in ctrl.channels]]
@@ -53,7 +53,7 @@ def _linear_run(wa, ctrl, delay, T=1 / 60, n=900, pulse=12):
     Cf = lm.C[names.index("WF.f")]
     x = np.zeros(A.shape[0])
     kick = np.zeros(B.shape[1])
-    kick[0] = 0.1
+    kick[0] = size
     for _ in range(pulse):               # a 0.2 s pulse on G1's exciter: every mode rings
         x = Ad @ x + Bd @ kick
     xs, w31 = [], []
@@ -128,6 +128,17 @@ def test_lqg_closed_loop_on_the_full_model_with_latency(wa):
     lam0 = min((s for s in np.linalg.eigvals(wa.lm.A) if 2 * math.pi * 0.2 < s.imag < 2 * math.pi * 1.0),
                key=lambda s: s.imag)
     assert abs(mode - lam0) < 1e-6
+    # the matrix whose eigenvalues are checked is the runtime controller's loop: same trajectory
+    n = wa.lm.A.shape[0]
+    t, w31, xs = _linear_run(wa, LQGController(d), delay=d.delay, n=240, size=1e-4)
+    Mcl = closed_loop_matrix(d, wa, d.delay)
+    s = np.zeros(Mcl.shape[0])
+    s[:n] = xs[0]
+    traj = []
+    for _ in range(240):
+        traj.append(s[:n])
+        s = Mcl @ s
+    assert np.allclose(np.array(traj), np.array(xs), rtol=0, atol=1e-9 * np.abs(xs).max())
     # the latency matters: the same controller checked with a 12-frame delay damps less
     worse, _ = closed_loop_check(d, wa, 12)
     assert -worse.real / abs(worse) < d.checked_damping - 0.1

@@ -155,11 +155,10 @@ def _predict(d: LQGDesign, z: np.ndarray, inputs) -> np.ndarray:
     return z
 
 
-def closed_loop_check(d: LQGDesign, wa: WideAreaLinearModel, delay: int) -> tuple[complex, float]:
-    """(inter-area mode, largest |z|) of the LQG around the full linear plant, ``delay`` frames of latency.
-
-    The loop is written as one linear map of [x_k, y_{k-1..k-delay}, z(k-delay-1 | k-delay-1),
-    u_{k-1..k-delay-1}], the same steps as :meth:`LQGController.act`, and its matrix built column by column."""
+def closed_loop_matrix(d: LQGDesign, wa: WideAreaLinearModel, delay: int) -> np.ndarray:
+    """The LQG around the full linear plant (ZOH at T) with ``delay`` frames of latency, as one linear map
+    of [x_k, y_{k-1..k-delay}, z(k-delay-1 | k-delay-1), u_{k-1..k-delay-1}]: the same steps as
+    :meth:`LQGController.act`, the matrix built column by column (clipping left out)."""
     lm = wa.lm
     B = lm.B[:, [wa.input_index(c) for c in d.channels]]
     Cy = np.array([wa.signal_row(s) for s in d.outputs])
@@ -180,8 +179,12 @@ def closed_loop_check(d: LQGDesign, wa: WideAreaLinearModel, delay: int) -> tupl
         u1 = np.vstack([u, ubuf[:-1]])
         return np.concatenate([Adf @ x + Bdf @ u, y1.ravel(), zf, u1.ravel()])
 
-    Mcl = np.column_stack([step(e) for e in np.eye(N)])
-    z = np.linalg.eigvals(Mcl)
+    return np.column_stack([step(e) for e in np.eye(N)])
+
+
+def closed_loop_check(d: LQGDesign, wa: WideAreaLinearModel, delay: int) -> tuple[complex, float]:
+    """(least damped mode in the inter-area band, largest |z|) of :func:`closed_loop_matrix`."""
+    z = np.linalg.eigvals(closed_loop_matrix(d, wa, delay))
     z = z[np.abs(z) > 1e-12]                     # pure delays (z = 0) have no continuous counterpart
     s = np.log(z.astype(complex)) / d.T
     keep = np.abs(s) > 1e-4                      # the angle-reference mode (z = 1) is no oscillation
