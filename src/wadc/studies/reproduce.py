@@ -18,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 
+from wadc.analysis.damping import ATOL, RTOL
 from wadc.control.acd import AdaptiveCriticWAC
 from wadc.control.training import SystemCache, train
 from wadc.sim.results import atomic_write
@@ -134,24 +135,28 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
     for g in ("G1", "G2", "G3", "G4"):
         ax[0].plot(t, res[f"{g}.pss.vss"], lw=0.8, label=f"{g} PSS ($\\Delta V_t$)")
-    ax[0].plot(t, res["WF.ploc"] - res["WF.ploc"][0], "k--", label="Wind $\\Delta P_{loc}$")
-    ax[0].plot(t, res["WF.qloc"] - res["WF.qloc"][0], "k:", label="Wind $\\Delta Q_{loc}$")
+    # the farm's control as it reaches the grid: its voltage-support reference asks for up to 1.7 pu
+    # during the fault, the current-limited converter delivers about half of that (farm base); what it
+    # delivers includes the wide-area share of panel (b)
+    ax[0].plot(t, res["WF.P"] - res["WF.P"][0], "k--", label="Wind $\\Delta P$ delivered (local + WAC)")
+    ax[0].plot(t, res["WF.Q"] - res["WF.Q"][0], "k:", label="Wind $\\Delta Q$ delivered (local + WAC)")
     ax[0].set_ylabel("$u_{loc}$ (pu)")
     for j, c in enumerate(log.channels):
         ax[1].step(log.t, log.u_applied[:, j], where="post", lw=0.8, label=c)
     ax[1].set_ylabel("$u_{wac}$ (pu)")
     actual, est = study.energy(r)
-    after = t > 1.5
-
-    def norm(tt, y, sel):
-        y = y - y[-1]
-        return y / max(np.abs(y[sel]).max(), 1e-12)
-    ax[2].plot(t, norm(t, actual.V_G, after), label="Actual energy function $V_G$ (simulator state)")
-    ax[2].plot(est.t, norm(est.t, est.V_G, est.t > 1.5), label="Estimated $V_G$ from PMU frames")
+    # both as they are, on one axis: the estimate's own zero is the operator's pre-disturbance power flow
+    ax[2].plot(actual.t, actual.total, label="Actual $V$ (simulator state)")
+    ax[2].plot(est.t, est.total, "--", label="Estimated $V$ (PMU frames)")
+    after = actual.t > r.extra["disturbance_end"]
+    top = 1.3 * max(np.abs(actual.total[after]).max(), np.abs(est.total[est.t > r.extra["disturbance_end"]]).max())
+    ax[2].set_ylim(-0.3 * top, top)          # the fault-on values run off the scale
+    ax[2].set_ylabel("V (pu s)")
     if r.J is not None and len(r.J):
-        ax[2].plot(r.J[:, 0], norm(r.J[:, 0], r.J[:, 1], r.J[:, 0] > 1.5), label="Critic J")
-    ax[2].set_ylim(-1.5, 1.5)
-    ax[2].set_ylabel("J (normalised)")
+        axj = ax[2].twinx()
+        axj.plot(r.J[:, 0], r.J[:, 1], color="0.6", lw=0.8, label="Critic J (right axis)")
+        axj.set_ylabel("critic J")
+        axj.legend(fontsize=7, loc="lower right")
     ax[2].set_xlabel("t (s)")
     for a in ax:
         a.grid(alpha=0.3)
@@ -161,9 +166,15 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     return written
 
 
-def _fmt(v: float) -> str:
-    if isinstance(v, float) and math.isnan(v):
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    if isinstance(v, str):
+        return v
+    if isinstance(v, float) and math.isinf(v):
+        return "not settled"
     return f"{v:.4g}"
 
 
@@ -196,6 +207,8 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
                 per_frame.append((time.perf_counter() - t1) / max(1, len(r.log.t)))
             runs[(case, key)] = r
             metrics[case][key] = {k: r.metrics[k] for k in METRIC_KEYS}
+            if (case, key) == ("case2-fault", "wac"):
+                metrics[case][key]["energy_estimate"] = study.energy_estimate(r)
             path = out / "timeseries" / f"{case}__{key}.parquet"
             r.results.save(path)
     note("writing figures and report")
@@ -218,13 +231,19 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
               f"{study.pmu.latency * 1e3:g} ms, jitter {study.pmu.jitter * 1e3:g} ms, loss {study.pmu.loss:g}. "
               f"Integration step 1/240 s. Wide-area outputs limited to +-0.1 pu by the supervisor.", ""]
     lines += ["## Metrics", "",
-              "Damping ratio and frequency: matrix pencil on omega_31 from 0.5 s after the disturbance; settling: "
-              "2 % band of delta_31; IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
-    head = "| case | controller | " + " | ".join(METRIC_KEYS) + " |"
-    lines += [head, "|" + "---|" * (len(METRIC_KEYS) + 2)]
+              "Damping ratio and frequency of the 0.2-0.9 Hz swing of omega_31 from 0.5 s after the disturbance, "
+              "by two methods (`wadc.analysis.damping`): `damping_ratio` by the method named in `damping_method` "
+              "(matrix pencil, modes ranked by energy in the window), `damping_ratio_peaks` by the log decrement "
+              "of successive extrema; `damping_agree` says whether they agree within "
+              f"{ATOL:g} + {RTOL:g} max|zeta| (a **no** means read both; notes in metrics.json). Settling: 2 % band of "
+              "delta_31 around its final mean, \"not settled\" when it is still outside the band at the end; "
+              "IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
+    cols = [k for k in METRIC_KEYS if k != "damping_notes"]
+    head = "| case | controller | " + " | ".join(cols) + " |"
+    lines += [head, "|" + "---|" * (len(cols) + 2)]
     for case, per in metrics.items():
         for key, m in per.items():
-            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in METRIC_KEYS) + " |")
+            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in cols) + " |")
     lines += ["", "Whichever controller comes out ahead, these are the numbers this run measured.", ""]
     lines += ["## Figures", ""] + [f"![{f}](figures/{f})" for f in figs] + [""]
     lines += ["## Conventional WAC design", "", "```", pod_text, "```", ""]
