@@ -172,7 +172,14 @@ def test_lqg_beats_pss_alone_on_case2(study):
     lq = study.run("case2-fault", "lqr")
     assert lq.log.channels == WAC_CHANNELS and not lq.log.fallbacks
     assert lq.metrics["iae_omega31"] < 0.8 * pss["iae_omega31"]
-    assert lq.metrics["damping_ratio"] > pss["damping_ratio"] + 0.05
+    assert lq.metrics["settling_time_s"] < min(pss["settling_time_s"], 6.0)
+    # the LQG leaves no inter-area swing to measure after clearing (fewer than 3 extrema): that, or a
+    # damping clearly above PSS alone
+    zeta = lq.metrics["damping_ratio"]
+    if math.isnan(zeta):
+        assert any("no oscillatory mode" in n for n in lq.metrics["damping_notes"])
+    else:
+        assert zeta > pss["damping_ratio"] + 0.05
 
 
 # -- SB3 ------------------------------------------------------------------------------------------------
