@@ -149,3 +149,63 @@ def test_declared_extra_channels_reach_the_controller(wind):
     sf, _ = wind.branches.flows(wind.pf.V)
     assert st.raw["branch:L7-8a.p"] == pytest.approx(sf[wind.branches.index("L7-8a")].real)
     assert st.raw["bus7.angle"] == pytest.approx(np.angle(wind.pf.V[wind.bus_position(7)]))
+
+
+def _case2(wind, ctrl, supervisor, t_end=15.0, latency=0.05):
+    """case2-fault with a controller; returns (IAE of omega_31, peak |omega_31| over the last 2 s, log)."""
+    sim = Simulator(wind, step=1 / 240)
+    add_scenario(sim, wind.case, "case2-fault")
+    log = run_closed_loop(sim, ctrl, t_end, pmu=PMUConfig(latency=latency), supervisor=supervisor)
+    res = sim.results()
+    keep = np.concatenate([[True], np.diff(res.t) > 0])
+    t, w31 = res.t[keep], (res["G1.omega"] - res["G3.omega"])[keep]
+    return np.trapezoid(np.abs(w31), t), np.abs(w31[t > t_end - 2.0]).max(), log
+
+
+@pytest.fixture(scope="module")
+def pss_alone(wind):
+    return _case2(wind, NoWideArea(), Supervisor())
+
+
+def test_harm_detector_ramps_a_sign_flipped_damper_out(wind, pss_alone):
+    """A sign-flipped energy damper (the teacher law with K = -10) makes case 2 four times worse than PSS
+    alone; the harm detector must trip, log why, and the run must stay within the stated margins of PSS alone:
+    IAE at most 2.2 x PSS alone's (4.1 x without the detector). The swing over the last 2 s is at most 12 x
+    PSS alone's (the WAC leaves at 3.4 s and 9.8 s with a larger swing than PSS alone had then, which PSS
+    then damps) and a tenth of the swing left without the detector (220 x PSS alone's, not decaying)."""
+    from wadc.control.acd import TeacherLaw
+    from wadc.control.loop import HarmDetector
+    flipped = TeacherLaw(K_G=-10.0, K_P=-10.0, K_Q=-0.02)
+    iae_pss, end_pss, _ = pss_alone
+    iae_off, end_off, _ = _case2(wind, flipped, Supervisor(stale_after=1.0, harm=None))
+    sup = Supervisor(stale_after=1.0, harm=HarmDetector())
+    iae_on, end_on, log = _case2(wind, flipped, sup)
+    assert iae_off > 3.0 * iae_pss                       # the controller is harmful
+    trips = [(t, r) for t, r in log.fallbacks if "harm detector: oscillation energy" in r]
+    assert trips and trips[0][0] < 4.0
+    assert iae_on < 2.2 * iae_pss and iae_on < 0.6 * iae_off
+    assert end_on < 0.1 * end_off and end_on < 12 * end_pss      # decaying under PSS alone at the end
+
+
+def test_harm_detector_leaves_a_good_damper_alone_and_readmits(wind, pss_alone):
+    from wadc.control.acd import TeacherLaw
+    from wadc.control.loop import HarmDetector
+    iae, _, log = _case2(wind, TeacherLaw(), Supervisor(stale_after=1.0, harm=HarmDetector()))
+    assert not log.fallbacks and iae < 0.7 * pss_alone[0]
+    # a damper that harms only for a while (sign flipped until 4 s) is ramped out, then admitted again
+    class Temporary(TeacherLaw):
+        def act(self, state):
+            return self.law(state.x_G, state.x_w) * (-3.0 if state.t < 4.0 else 1.0)
+    sup = Supervisor(stale_after=1.0, harm=HarmDetector(hold=2.0))
+    _, _, log = _case2(wind, Temporary(), sup)
+    reasons = [r for _, r in log.fallbacks]
+    assert any("ramping the WAC out" in r for r in reasons) and "re-admitting" in reasons[-1]
+    assert sup.harm.admitted and sup.harm.scale == 1.0
+
+
+def test_supervisor_settings_are_checked():
+    from wadc.control.loop import HarmDetector
+    with pytest.raises(ValueError, match="stale_after"):
+        Supervisor(stale_after=-1.0)
+    with pytest.raises(ValueError, match="growth"):
+        HarmDetector(growth=0.2)

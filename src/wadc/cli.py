@@ -180,8 +180,8 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
         train_controllers(out, seed=seed, budget="quick" if quick else "full", progress=status)
     report = json.loads((out / "training.json").read_text())
     for key, rep in report.items():
-        err_console.print(f"{key}: held-out episode cost {rep['cost_untrained']:.1f} (untrained) -> "
-                          f"{rep['cost_trained']:.1f} (trained); identifier RMSE {rep['identifier_rmse_heldout']:.4f} "
+        err_console.print(f"{key}: held-out episode cost {rep['heldout_cost_init']:.2f} (init: {rep['init']}) -> "
+                          f"{rep['heldout_cost_trained']:.2f} (trained); identifier RMSE {rep['identifier_rmse_heldout']:.4f} "
                           f"vs {rep['persistence_rmse_heldout']:.4f} persistence; {rep['wall_s']:.1f} s")
     err_console.print(f"weights written to {out}")
 

@@ -1,27 +1,54 @@
 """The paper's intelligent wide-area controller: an adaptive critic design (Section IV, Table I, eqs. 15-19).
 
-Three feed-forward networks (one tanh hidden layer, linear output, eqs. 15-17), inputs through tapped
-delay lines of two taps (shared/reference/adaptive_critic.md, "Dimensions in Table I"):
+Three feed-forward networks (one tanh hidden layer, linear output, eqs. 15-17; hidden sizes 35/25/25 of
+Table I), on the controller's *information state* at decision k
 
-    identifier (WANNID)  [x(t), x(t-1), u(t), u(t-1)] (24) -> 35 -> x(t+1) (6)   (predicts the increment)
-    action               [x(t), x(t-1)] (12)               -> 25 -> u(t) (6)     u = u_max tanh(.)
-    critic               [x(t), x(t-1)] (12)               -> 25 -> J (6)        HDP: J = sum; DHP: dJ/dx
+    s_k = [x_k, x_{k-1}, u_{k-1}, ..., u_{k-L}, age_k / 0.3 s]
 
-x = [x_G (4 COI speeds), x_w (farm frequency against the COI, Edot/E)], u = [dVt of G1..G4, dP, dQ of the
-farm]; both scaled to about [-1, 1] before entering the networks. Utility (eq. 19, sign flipped to a
-cost c = -U >= 0 for the quadratic part):
+    identifier (WANNID)  [s_k, u_k]  -> 35 -> x_{k+1} - x_k     (predicts the next received frame)
+    action               s_k         -> 25 -> u_k                u = u_max (tanh y(s) - tanh y(0))
+    critic               s_k         -> 25 -> J (HDP, scalar) or lambda = dJ/ds (DHP)
 
-    c(t) = x_G' Q x_G + u_G' R u_G + kappa x_w' u_w,   J(t) = sum_k gamma^k c(t + k)   (eq. 18)
+x = the wide-area state of the PMU layer (COI speeds of the machines, per farm its frequency against the
+COI and Edot/E), u = one value per actuator channel; both scaled to about [-1, 1]. Sizes follow from the
+system's channels (:class:`ACDSpec`): on kundur-wind x and u have 6 entries each, as in Table I.
 
-HDP (default): critic e_c = J(t) - c(t) - gamma J(t+1); action gradient
-dJ/du = dc/du + gamma (dx^/du)' dJ/dx(t+1) through the identifier. DHP: the critic outputs the costate
-lambda = dJ/dx with target dc/dx + (du/dx)' dc/du + gamma [dx^/dx + dx^/du du/dx]' lambda(t+1).
-Learning is online (every PMU frame) and in pre-training (:mod:`wadc.control.training`). Weights are
-plain arrays in an ``.npz`` read with ``allow_pickle=False`` and checked for shape and finiteness.
+Departures from the paper, and why (docs/control.md, "Adaptive critic"):
+
+* **Delay taps.** Table I's two-tap lines see x(t), x(t-1), u(t), u(t-1). The frames a controller receives
+  are ``latency`` old (3 frames at 50 ms, 18 at 300 ms), so the action decided now shows up in the received
+  frames only after the latency: a one-step identifier sees no effect of u(t) on x(t+1) and the action
+  gradient through it is zero. The information state therefore carries the actions still "in flight"
+  (L = ``u_taps`` past decisions, 6 x 50 ms = 300 ms by default) and the age of the newest frame; with it the
+  plant is Markov again and the critic learns what an action in flight costs.
+* **Decision rate and discount.** The paper decides every frame with an unstated discount; gamma = 0.9 per
+  1/60 s frame is a 0.17 s horizon against a 1.5-1.9 s inter-area period. Here the controller decides every
+  ``decide_every`` frames (3: 20 Hz at 60 frames/s) with gamma = 0.97 per decision: a horizon of
+  0.05 s / (1 - 0.97) = 1.7 s, about one inter-area period (the ablation is in docs/control.md).
+* **Stage cost (eq. 19).** As printed, U = -x_G' Q x_G - u_G' R u_G - x_w' u_w is linear in u_w: the cost has no
+  lower bound and the wind channels can "earn" cost by pushing. Here
+
+      c_k = sum_i (M_i / mean M) (omega~_i / s_w)^2 + q_w sum_farms (omega~_j / s_w)^2 + R sum_channels u_s^2
+
+  the kinetic energy about the centre of inertia (the kinetic part of the energy function of eqs. 9-11,
+  normalised by 1/2 mean(M) s_w^2), the farm's frequency deviation (the kinetic-like term of the farm seen as
+  a negative load, eqs. 12-13) and a quadratic cost on *every* channel, wind P and Q included. c >= 0,
+  c = 0 only at rest with u = 0. The potential part of the energy function is not in c: its rate is the
+  kinetic part's with the sign flipped, so over a horizon of a period the discounted kinetic energy already
+  measures the oscillation.
+
+HDP: critic e_c = J(s_k) - c_k - gamma J(s_{k+1}); action gradient
+dQ/du = dc/du + gamma [(dx^/du)' dJ/dx' + dJ/du_tap'] through the identifier and the shifted taps.
+DHP: the critic outputs lambda = dJ/ds with target dc/ds + (du/ds)' dc/du + gamma (ds'/ds + ds'/du du/ds)'
+lambda(s'). Learning is online (every decision, ``learn_online``) and in pre-training
+(:mod:`wadc.control.training`, batched). Weights are plain arrays in an ``.npz`` read with
+``allow_pickle=False`` and checked for shape and finiteness.
 """
 
 from __future__ import annotations
 
+import functools
+import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,12 +58,17 @@ import numpy as np
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import WideAreaState
 
+# kundur-wind's channels (the paper's six): kept for code that addresses them by name
 GEN_CHANNELS = ["G1.exc.vaux", "G2.exc.vaux", "G3.exc.vaux", "G4.exc.vaux"]
 WIND_CHANNELS = ["WF.dp_wac", "WF.dq_wac"]
+N_X, N_U = 6, 6
+AGE_SCALE = 0.3          # s of frame age that maps to 1 in the networks
 
 
 class MLP:
-    """y = W2 tanh(W1 x + b1) + b2, with the gradients the adaptive critic needs."""
+    """y = W2 tanh(W1 x + b1) + b2, with the gradients the adaptive critic needs (one row or a batch)."""
+
+    PARAMS = ("W1", "b1", "W2", "b2")
 
     def __init__(self, n_in: int, n_hidden: int, n_out: int, rng: np.random.Generator, out_scale: float = 0.1):
         self.W1 = rng.normal(0.0, 1.0 / math.sqrt(n_in), (n_hidden, n_in))
@@ -46,56 +78,119 @@ class MLP:
 
     @property
     def shapes(self) -> dict[str, tuple[int, ...]]:
-        return {k: getattr(self, k).shape for k in ("W1", "b1", "W2", "b2")}
+        return {k: getattr(self, k).shape for k in self.PARAMS}
 
     def forward(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        h = np.tanh(self.W1 @ x + self.b1)
-        return self.W2 @ h + self.b2, h
+        h = np.tanh(x @ self.W1.T + self.b1)
+        return h @ self.W2.T + self.b2, h
 
     def param_grads(self, x: np.ndarray, h: np.ndarray, dy: np.ndarray) -> dict[str, np.ndarray]:
-        """Gradients of dy . y with respect to the weights."""
-        da = (self.W2.T @ dy) * (1.0 - h * h)
-        return {"W2": np.outer(dy, h), "b2": dy.copy(), "W1": np.outer(da, x), "b1": da}
+        """Gradients of sum(dy * y) with respect to the weights (rows of a batch summed)."""
+        da = (dy @ self.W2) * (1.0 - h * h)
+        if x.ndim == 1:
+            return {"W2": np.outer(dy, h), "b2": dy.copy(), "W1": np.outer(da, x), "b1": da}
+        return {"W2": dy.T @ h, "b2": dy.sum(0), "W1": da.T @ x, "b1": da.sum(0)}
 
     def input_grad(self, h: np.ndarray, dy: np.ndarray) -> np.ndarray:
-        """Gradient of dy . y with respect to the input."""
-        return self.W1.T @ ((self.W2.T @ dy) * (1.0 - h * h))
+        """Gradient of dy . y with respect to the input (per row)."""
+        return ((dy @ self.W2) * (1.0 - h * h)) @ self.W1
 
     def input_jacobian(self, h: np.ndarray) -> np.ndarray:
-        """dy/dx (n_out x n_in)."""
-        return (self.W2 * (1.0 - h * h)) @ self.W1
+        """dy/dx: (n_out x n_in), or (batch x n_out x n_in)."""
+        if h.ndim == 1:
+            return (self.W2 * (1.0 - h * h)) @ self.W1
+        return np.einsum("oh,bh,hi->boi", self.W2, 1.0 - h * h, self.W1, optimize=True)
 
     def step(self, grads: dict[str, np.ndarray], lr: float, clip: float = 1.0) -> None:
         """Gradient step with the gradient norm clipped (online learning must not blow up on a fault)."""
-        sq = 0.0
-        for g in grads.values():
-            v = g.ravel()
-            sq += float(v @ v)
-        norm = math.sqrt(sq)
+        norm = math.sqrt(sum(float(np.vdot(g, g)) for g in grads.values()))
         scale = lr * (clip / norm if norm > clip else 1.0)
         for k, g in grads.items():
-            arr = getattr(self, k)
-            arr -= scale * g
+            getattr(self, k)[...] -= scale * g
 
     def copy_from(self, other: "MLP") -> None:
-        for k in ("W1", "b1", "W2", "b2"):
+        for k in self.PARAMS:
             getattr(self, k)[...] = getattr(other, k)
+
+
+class Adam:
+    """Adam on an MLP's weights (batched pre-training)."""
+
+    def __init__(self, net: MLP, lr: float):
+        self.net, self.lr, self.t = net, lr, 0
+        self.m = {k: np.zeros_like(getattr(net, k)) for k in MLP.PARAMS}
+        self.v = {k: np.zeros_like(getattr(net, k)) for k in MLP.PARAMS}
+
+    def step(self, grads: dict[str, np.ndarray]) -> None:
+        self.t += 1
+        for k, g in grads.items():
+            self.m[k] = 0.9 * self.m[k] + 0.1 * g
+            self.v[k] = 0.999 * self.v[k] + 0.001 * g * g
+            mh = self.m[k] / (1 - 0.9 ** self.t)
+            vh = self.v[k] / (1 - 0.999 ** self.t)
+            getattr(self.net, k)[...] -= self.lr * mh / (np.sqrt(vh) + 1e-8)
+
+
+@dataclass(frozen=True)
+class ACDSpec:
+    """What the controller's sizes follow from: the system's machines, farms and actuator channels.
+
+    ``inertia`` are M_i = 2 H_i S_i (MW s), static data a WAMS operator has. ``channels`` are the actuators'
+    auxiliary inputs: every machine's ``exc.vaux`` (those with an exciter), then each farm's ``dp_wac`` and
+    ``dq_wac`` when ``wind``."""
+
+    machines: tuple[str, ...]
+    inertia: tuple[float, ...]
+    farms: tuple[str, ...]
+    channels: tuple[str, ...]
+
+    @property
+    def n_x(self) -> int:
+        return len(self.machines) + 2 * len(self.farms)
+
+    @property
+    def n_u(self) -> int:
+        return len(self.channels)
+
+    @classmethod
+    def from_case(cls, case, wind: bool = True) -> "ACDSpec":
+        gens = list(case.generator)
+        machines = tuple(g.id for g in gens)
+        inertia = tuple(2.0 * float(g.machine["H"]) * g.mva_base for g in gens)
+        farms = tuple(f.id for f in getattr(case, "wind_farm", []) or [])
+        channels = [f"{g.id}.exc.vaux" for g in gens if g.exciter is not None]
+        if wind:
+            channels += [f"{f}.{c}" for f in farms for c in ("dp_wac", "dq_wac")]
+        if not channels:
+            raise ValueError(f"case '{case.name}' has no wide-area actuator (no exciter{' or farm' if wind else ''})")
+        return cls(machines, inertia, farms, tuple(channels))
+
+    def as_dict(self) -> dict:
+        return {k: list(v) for k, v in asdict(self).items()}
+
+
+@functools.lru_cache(maxsize=4)
+def default_spec(wind: bool = True) -> ACDSpec:
+    """kundur-wind's channels (the paper's system)."""
+    from wadc.case.loader import load_case
+    return ACDSpec.from_case(load_case("kundur-wind"), wind)
 
 
 @dataclass
 class ACDConfig:
     wind: bool = True                 # False: generator channels only ("Prop. WAC (no wind)")
     mode: str = "hdp"                 # "hdp" or "dhp"
-    gamma: float = 0.9
-    Q: float = 1.0                    # weight on scaled COI speeds
-    R: float = 0.05                   # weight on scaled generator inputs
-    kappa: float = 0.2                # weight of the wind coupling term x_w' u_w
+    decide_every: int = 3             # PMU frames per decision (20 Hz at 60 frames/s)
+    gamma: float = 0.97               # per decision: horizon decide_every/rate/(1 - gamma) = 1.7 s
+    q_wind: float = 0.5               # weight of the farms' frequency deviation in the stage cost
+    R: float = 0.05                   # weight of every scaled channel (wind P and Q included)
     u_max: float = 0.1                # pu, the paper's Fig. 9 range
     speed_scale: float = 0.004        # pu speed that maps to 1 in the networks
     edot_scale: float = 0.5           # 1/s of Edot/E that maps to 1
     hidden: tuple[int, int, int] = (35, 25, 25)
-    lr_identifier: float = 0.001
-    lr_critic: float = 0.003
+    u_taps: int = 6                   # past decisions in the information state (actions in flight)
+    lr_identifier: float = 0.002
+    lr_critic: float = 0.002
     lr_action: float = 0.0005
     learn_online: bool = True
     seed: int = 0
@@ -103,167 +198,275 @@ class ACDConfig:
     def validate(self) -> None:
         if self.mode not in ("hdp", "dhp"):
             raise ValueError(f"ACD mode must be 'hdp' or 'dhp', got {self.mode!r}")
-        if not 0 < self.gamma <= 1:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
-        if self.Q <= 0 or self.R <= 0:
-            raise ValueError("Q and R must be positive (Lyapunov condition of eq. 19)")
-
-
-N_X, N_U = 6, 6
+        if not 0 < self.gamma < 1:
+            raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
+        if self.R <= 0 or self.q_wind < 0:
+            raise ValueError("R must be positive and q_wind >= 0 (the stage cost is bounded below by 0)")
+        if int(self.decide_every) != self.decide_every or self.decide_every < 1:
+            raise ValueError(f"decide_every must be a positive whole number of frames, got {self.decide_every}")
+        if int(self.u_taps) != self.u_taps or self.u_taps < 1:
+            raise ValueError(f"u_taps must be a positive whole number, got {self.u_taps}")
+        if len(self.hidden) != 3 or min(self.hidden) < 1:
+            raise ValueError(f"hidden must be three positive sizes (identifier, action, critic), got {self.hidden}")
 
 
 class AdaptiveCriticWAC:
-    """The wide-area controller of the paper. ``act`` is called once per PMU frame."""
+    """The wide-area controller of the paper. ``act`` is called once per PMU frame; it decides every
+    ``decide_every`` frames and holds its output in between."""
 
-    def __init__(self, config: ACDConfig | None = None):
+    def __init__(self, config: ACDConfig | None = None, spec: ACDSpec | None = None):
         self.config = config or ACDConfig()
         self.config.validate()
         cfg = self.config
+        self.spec = spec or default_spec(cfg.wind)
+        nx, nu = self.spec.n_x, self.spec.n_u
+        self.n_x, self.n_u = nx, nu
+        self.n_s = 2 * nx + cfg.u_taps * nu + 1
         rng = np.random.default_rng(cfg.seed)
         hi, ha, hc = cfg.hidden
-        self.identifier = MLP(2 * N_X + 2 * N_U, hi, N_X, rng, out_scale=0.01)
-        self.action = MLP(2 * N_X, ha, N_U, rng, out_scale=0.01)
-        self.critic = MLP(2 * N_X, hc, N_X if cfg.mode == "dhp" else N_U, rng, out_scale=0.01)
-        self.channels = GEN_CHANNELS + WIND_CHANNELS
-        self.mask = np.ones(N_U) if cfg.wind else np.array([1, 1, 1, 1, 0, 0], dtype=float)
-        self.x_scale = np.array([1 / cfg.speed_scale] * 5 + [1 / cfg.edot_scale])
-        self._zero_s = np.zeros(2 * N_X)
+        self.identifier = MLP(self.n_s + nu, hi, nx, rng, out_scale=0.01)
+        self.action = MLP(self.n_s, ha, nu, rng, out_scale=0.01)
+        self.critic = MLP(self.n_s, hc, self.n_s if cfg.mode == "dhp" else 1, rng, out_scale=0.01)
+        self.channels = list(self.spec.channels)
+        self.mask = np.ones(nu)
+        nm, nf = len(self.spec.machines), len(self.spec.farms)
+        self.x_scale = np.array([1 / cfg.speed_scale] * nm + [1 / cfg.speed_scale, 1 / cfg.edot_scale] * nf)
+        M = np.asarray(self.spec.inertia, dtype=float)
+        self.q = np.concatenate([M / M.mean(), np.tile([cfg.q_wind, 0.0], nf)])   # stage-cost weights on xs^2
+        self._zero_s = np.zeros(self.n_s)
         self.exploration = 0.0
         self.rng = np.random.default_rng(cfg.seed + 1)
         self.learning = cfg.learn_online
+        self.record: list | None = None      # pre-training: (s_k, u_k) of every decision
+        self.behaviour = None                # pre-training: a controller that acts instead of the policy
         self.reset()
 
     # -- bookkeeping ----------------------------------------------------------------------------------
     def reset(self) -> None:
-        self.x_hist = [np.zeros(N_X), np.zeros(N_X)]     # scaled x(t-1), x(t-2)
-        self.u_hist = [np.zeros(N_U), np.zeros(N_U)]     # scaled u(t-1), u(t-2)
-        self.frames = 0
-        self.last_stamp = None
-        self.last_u = np.zeros(N_U)
+        self.s = np.zeros(self.n_s)          # information state of the last decision
+        self.calls = 0
+        self.decisions = 0
+        self.last_u = np.zeros(self.n_u)
         self.J_trace: list[tuple[float, float]] = []
         self.cost_sum = 0.0
+        if self.record is not None:
+            self.record.append(None)         # episode boundary
 
     def scale_x(self, state: WideAreaState) -> np.ndarray:
-        x = np.zeros(N_X)
-        x[:4] = state.x_G[:4]
-        if state.x_w.size >= 2:
-            x[4:6] = state.x_w[:2]
+        x = np.concatenate([state.x_G, state.x_w])
+        if x.size != self.n_x:
+            raise ValueError(f"wide-area state has {x.size} entries, this controller expects {self.n_x} "
+                             f"(machines {list(self.spec.machines)}, farms {list(self.spec.farms)})")
         return np.clip(x * self.x_scale, -5.0, 5.0)
 
-    # -- the pieces of eq. 19 ---------------------------------------------------------------------------
-    def utility(self, xs: np.ndarray, us: np.ndarray) -> float:
-        cfg = self.config
-        return float(cfg.Q * xs[:4] @ xs[:4] + cfg.R * us[:4] @ us[:4] + cfg.kappa * xs[4:6] @ us[4:6])
+    def info_state(self, x: np.ndarray, s_prev: np.ndarray, u_prev: np.ndarray, age: float) -> np.ndarray:
+        """s_k from the new frame, the previous information state and the last decision."""
+        nx, nu = self.n_x, self.n_u
+        taps = np.concatenate([u_prev, s_prev[2 * nx:2 * nx + (self.config.u_taps - 1) * nu]])
+        return np.concatenate([x, s_prev[:nx], taps, [min(age / AGE_SCALE, 5.0)]])
+
+    def shift(self, s: np.ndarray, xnext: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """s_{k+1} predicted from s_k, the predicted frame and u_k (the age assumed unchanged); batched."""
+        nx, nu, L = self.n_x, self.n_u, self.config.u_taps
+        return np.concatenate([xnext, s[..., :nx], u, s[..., 2 * nx:2 * nx + (L - 1) * nu], s[..., -1:]], axis=-1)
+
+    # -- stage cost (eq. 19, made well posed; see the module docstring) -------------------------------
+    def utility(self, xs: np.ndarray, us: np.ndarray) -> float | np.ndarray:
+        return (xs * xs) @ self.q + self.config.R * np.sum(us * us, axis=-1)
 
     def utility_grads(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        cfg = self.config
-        dx = np.zeros(N_X)
-        du = np.zeros(N_U)
-        dx[:4] = 2 * cfg.Q * xs[:4]
-        dx[4:6] = cfg.kappa * us[4:6]
-        du[:4] = 2 * cfg.R * us[:4]
-        du[4:6] = cfg.kappa * xs[4:6]
-        return dx, du
+        return 2.0 * self.q * xs, 2.0 * self.config.R * us
 
     def policy(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Scaled action us = (tanh(y(s)) - tanh(y(0))) * mask, with the hidden layer and y.
+        """Scaled action us = tanh(y(s)) - tanh(y(0)), with the hidden layer and y (one row or a batch).
 
-        Centred so that the controller is silent at the equilibrium (x = 0): a wide-area damper must not
+        Centred so that the controller is silent at the equilibrium (s = 0): a wide-area damper must not
         move the operating point."""
         y, h = self.action.forward(s)
         y0, _ = self.action.forward(self._zero_s)
-        return np.clip(np.tanh(y) - np.tanh(y0), -1.0, 1.0) * self.mask, h, y
+        return np.clip(np.tanh(y) - np.tanh(y0), -1.0, 1.0), h, y
 
     def J(self, s: np.ndarray) -> tuple[float | np.ndarray, np.ndarray]:
         out, h = self.critic.forward(s)
-        return (float(out.sum()) if self.config.mode == "hdp" else out), h
+        return (out[..., 0] if self.config.mode == "hdp" else out), h
 
     # -- online control --------------------------------------------------------------------------------
     def act(self, state: WideAreaState) -> np.ndarray:
-        if self.last_stamp is not None and state.timestamp == self.last_stamp:
-            return self.last_u * self.config.u_max            # no new frame: hold
-        self.last_stamp = state.timestamp
+        k = self.calls
+        self.calls += 1
+        if k % self.config.decide_every:
+            return self.last_u * self.config.u_max            # between decisions: hold
         x = self.scale_x(state)
-        s = np.concatenate([x, self.x_hist[0]])
-        if self.learning and self.frames >= 2:
-            self.learn(self.x_hist[0], self.x_hist[1], self.u_hist[0], self.u_hist[1], x)
-        us, _, _ = self.policy(s)
+        s = self.info_state(x, self.s, self.last_u, state.age)
+        if self.learning and self.decisions >= 1:
+            self.learn(self.s[None], self.last_u[None], s[None], online=True)
+        if self.behaviour is not None:     # pre-training: another law drives the plant, the taps record it
+            us = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
+        else:
+            us, _, _ = self.policy(s)
         if self.exploration > 0:
-            us = np.clip(us + self.rng.normal(0.0, self.exploration, N_U) * self.mask, -1, 1)
+            us = np.clip(us + self.rng.normal(0.0, self.exploration, self.n_u), -1, 1)
         if self.config.mode == "hdp":
-            self.J_trace.append((state.t, self.J(s)[0]))
-        self.cost_sum += self.utility(x, us)
-        self.x_hist = [x, self.x_hist[0]]
-        self.u_hist = [us, self.u_hist[0]]
-        self.frames += 1
+            self.J_trace.append((state.t, float(self.J(s)[0])))
+        self.cost_sum += float(self.utility(x, us))
+        if self.record is not None:
+            self.record.append((s, us.copy()))
+        self.s = s
+        self.decisions += 1
         self.last_u = us
         return us * self.config.u_max
 
     # -- learning --------------------------------------------------------------------------------------
-    def identifier_input(self, x, xp, u, up) -> np.ndarray:
-        return np.concatenate([x, xp, u, up])
-
-    def predict(self, x, xp, u, up) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        z = self.identifier_input(x, xp, u, up)
+    def predict(self, s: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        z = np.concatenate([s, u], axis=-1)
         d, h = self.identifier.forward(z)
-        return x + d, h, z
+        return s[..., :self.n_x] + d, h, z
 
-    def learn(self, x0, xm1, u0, um1, x1) -> dict[str, float]:
-        """One update from the transition (x0, u0) -> x1 (scaled; xm1, um1 the previous taps)."""
-        cfg = self.config
-        # identifier: one-step prediction error
-        xhat, hm, z = self.predict(x0, xm1, u0, um1)
-        e_m = xhat - x1
-        self.identifier.step(self.identifier.param_grads(z, hm, e_m), cfg.lr_identifier)
-        xhat, hm, z = self.predict(x0, xm1, u0, um1)
-        dxdz = self.identifier.input_jacobian(hm)           # d xhat / d z (6 x 24); xhat = x + d
-        dxhat_dx = dxdz[:, :N_X] + np.eye(N_X)
-        dxhat_du = dxdz[:, 2 * N_X:2 * N_X + N_U]
-        s0 = np.concatenate([x0, xm1])
-        s1 = np.concatenate([x1, x0])
-        us0, ha, ya = self.policy(s0)
-        c0 = self.utility(x0, us0)
-        dc_dx, dc_du = self.utility_grads(x0, us0)
+    def action_gradient(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """dQ/du at u = pi(s) for rows of S, Q(s, u) = c(x, u) + gamma J(s'(s, u)); with u, h, y of the policy."""
+        cfg, nx, nu = self.config, self.n_x, self.n_u
+        U, Ha, Ya = self.policy(S)
+        X = S[:, :nx]
+        xhat, hm, _ = self.predict(S, U)
+        S1 = self.shift(S, xhat, U)
+        _, dc_du = self.utility_grads(X, U)
+        dxhat_du_rows = slice(self.n_s, self.n_s + nu)
+        utap = slice(2 * nx, 2 * nx + nu)
         if cfg.mode == "hdp":
-            J0, hc0 = self.J(s0)
-            J1, hc1 = self.J(s1)
-            e_c = J0 - (c0 + cfg.gamma * J1)
-            self.critic.step(self.critic.param_grads(s0, hc0, np.full(N_U, e_c)), cfg.lr_critic)
-            s1hat = np.concatenate([xhat, x0])
-            _, hc1h = self.J(s1hat)
-            dJ_dx1 = self.critic.input_grad(hc1h, np.ones(N_U))[:N_X]
-            dJ_du = dc_du + cfg.gamma * dxhat_du.T @ dJ_dx1
+            _, hc = self.J(S1)
+            gJ = self.critic.input_grad(hc, np.ones((len(S), 1)))
         else:
-            lam0, hc0 = self.J(s0)
-            lam1, _ = self.J(s1)
-            du_dx = ((1 - np.tanh(ya) ** 2) * self.mask)[:, None] * self.action.input_jacobian(ha)[:, :N_X]
-            target = dc_dx + du_dx.T @ dc_du + cfg.gamma * (dxhat_dx + dxhat_du @ du_dx).T @ lam1
-            e_c = lam0 - target
-            self.critic.step(self.critic.param_grads(s0, hc0, e_c), cfg.lr_critic)
-            dJ_du = dc_du + cfg.gamma * dxhat_du.T @ lam1
-            e_c = float(np.linalg.norm(e_c))
-        g = dJ_du * self.mask
-        grads = self.action.param_grads(s0, ha, g * (1 - np.tanh(ya) ** 2))
+            gJ, _ = self.J(S1)
+        through_model = self.identifier.input_grad(hm, gJ[:, :nx])[:, dxhat_du_rows]
+        return dc_du + cfg.gamma * (through_model + gJ[:, utap]), U, Ha, Ya
+
+    def step_action(self, S: np.ndarray, lr: float | None = None, opt: Adam | None = None,
+                    anchor: np.ndarray | None = None, rho: float = 0.0) -> None:
+        """One descent step of the action network on mean Q over the rows of S; with ``anchor`` (the previous
+        policy's outputs on S) a proximal term rho |u - anchor|^2 keeps each batch improvement a small step, so
+        the policy stays where the identifier and critic were fitted."""
+        G, U, Ha, Ya = self.action_gradient(S)
+        if anchor is not None:
+            G = G + 2.0 * rho * (U - anchor)
+        G = G / len(S)
+        grads = self.action.param_grads(S, Ha, G * (1 - np.tanh(Ya) ** 2))
         y0, h0 = self.action.forward(self._zero_s)
-        g0 = self.action.param_grads(self._zero_s, h0, g * (1 - np.tanh(y0) ** 2))
-        self.action.step({k: grads[k] - g0[k] for k in grads}, cfg.lr_action)
-        return {"identifier": float(e_m @ e_m), "critic": float(e_c), "cost": c0}
+        g0 = self.action.param_grads(self._zero_s, h0, G.sum(0) * (1 - np.tanh(y0) ** 2))
+        grads = {k: grads[k] - g0[k] for k in grads}
+        if opt is not None:
+            opt.step(grads)
+        else:
+            self.action.step(grads, lr if lr is not None else self.config.lr_action)
+
+    def rollout_gradient(self, S: np.ndarray, horizon: int, anchor: np.ndarray | None = None,
+                         rho: float = 0.0) -> tuple[dict[str, np.ndarray], float]:
+        """Gradient of the mean of Q_H(s) = sum_{j<H} gamma^j c(x^_j, u_j) + gamma^H J(s^_H) over rows of S
+        with respect to the action network's weights, the policy acting at every step of the identifier's
+        rollout (backpropagation through time, the action-network training of Prokhorov & Wunsch's
+        model-based ACDs). H = 1 is the one-step HDP gradient. With the actions in flight in the taps, an
+        action shows up in the predicted frames only after the latency: H must span it."""
+        cfg, nx, nu, ns, L = self.config, self.n_x, self.n_u, self.n_s, self.config.u_taps
+        g, B = cfg.gamma, len(S)
+        y0, h0 = self.action.forward(self._zero_s)
+        t0 = np.tanh(y0)
+        tape, s, total = [], S, 0.0
+        for j in range(horizon):
+            y, ha = self.action.forward(s)
+            u = np.clip(np.tanh(y) - t0, -1.0, 1.0)
+            z = np.concatenate([s, u], axis=1)
+            d, hm = self.identifier.forward(z)
+            tape.append((s, y, ha, u, z, hm))
+            total += g ** j * float(np.sum(self.utility(s[:, :nx], u)))
+            s = self.shift(s, s[:, :nx] + d, u)
+        if cfg.mode == "hdp":
+            JH, hc = self.J(s)
+            total += g ** horizon * float(np.sum(JH))
+            a = g ** horizon * self.critic.input_grad(hc, np.ones((B, 1)))
+        else:
+            lam, _ = self.J(s)
+            a = g ** horizon * lam
+        grads = {k: np.zeros_like(getattr(self.action, k)) for k in MLP.PARAMS}
+        gy0 = np.zeros(nu)
+        for j in range(horizon - 1, -1, -1):
+            s, y, ha, u, z, hm = tape[j]
+            a_xhat = a[:, :nx]
+            a_z = self.identifier.input_grad(hm, a_xhat)
+            a_s = a_z[:, :ns].copy()
+            a_s[:, :nx] += a_xhat + a[:, nx:2 * nx]                         # x^ = x + f; x moves one tap
+            a_s[:, 2 * nx:2 * nx + (L - 1) * nu] += a[:, 2 * nx + nu:2 * nx + L * nu]
+            a_s[:, -1] += a[:, -1]
+            dc_dx, dc_du = self.utility_grads(s[:, :nx], u)
+            a_s[:, :nx] += g ** j * dc_dx
+            a_u = a_z[:, ns:] + a[:, 2 * nx:2 * nx + nu] + g ** j * dc_du
+            if j == 0 and anchor is not None:
+                a_u = a_u + 2.0 * rho * (u - anchor)
+            a_y = a_u * (1 - np.tanh(y) ** 2)
+            for k, v in self.action.param_grads(s, ha, a_y).items():
+                grads[k] += v
+            gy0 += a_u.sum(0)
+            a = a_s + self.action.input_grad(ha, a_y)
+        for k, v in self.action.param_grads(self._zero_s, h0, gy0 * (1 - t0 ** 2)).items():
+            grads[k] -= v
+        return {k: v / B for k, v in grads.items()}, total / B
+
+    def critic_targets(self, S: np.ndarray, U: np.ndarray, S1: np.ndarray) -> np.ndarray:
+        """Bootstrapped targets: HDP c + gamma J(s'); DHP the costate recursion (module docstring)."""
+        cfg, nx, nu = self.config, self.n_x, self.n_u
+        X = S[:, :nx]
+        c = self.utility(X, U)
+        if cfg.mode == "hdp":
+            return (c + cfg.gamma * self.J(S1)[0])[:, None]
+        dc_dx, dc_du = self.utility_grads(X, U)
+        lam1, _ = self.J(S1)
+        Up, Ha, Ya = self.policy(S)
+        du_ds = (1 - np.tanh(Ya) ** 2)[:, :, None] * self.action.input_jacobian(Ha)          # B x nu x ns
+        _, hm, _ = self.predict(S, U)
+        dm = self.identifier.input_jacobian(hm)                                              # B x nx x (ns+nu)
+        # ds'/ds and ds'/du: the predicted frame on top, the rest a shift of the taps
+        ns, L = self.n_s, cfg.u_taps
+        B = len(S)
+        ds_ds = np.zeros((B, ns, ns))
+        ds_ds[:, :nx, :] = dm[:, :, :ns]
+        ds_ds[:, :nx, :nx] += np.eye(nx)
+        ds_ds[:, nx:2 * nx, :nx] = np.eye(nx)
+        ds_ds[:, 2 * nx + nu:2 * nx + L * nu, 2 * nx:2 * nx + (L - 1) * nu] = np.eye((L - 1) * nu)
+        ds_ds[:, -1, -1] = 1.0
+        ds_du = np.zeros((B, ns, nu))
+        ds_du[:, :nx, :] = dm[:, :, ns:]
+        ds_du[:, 2 * nx:2 * nx + nu, :] = np.eye(nu)
+        dc_ds = np.zeros((B, ns))
+        dc_ds[:, :nx] = dc_dx
+        total = ds_ds + np.einsum("bij,bjk->bik", ds_du, du_ds)
+        return dc_ds + np.einsum("bj,bjk->bk", dc_du, du_ds) + cfg.gamma * np.einsum("bjk,bj->bk", total, lam1)
+
+    def learn(self, S: np.ndarray, U: np.ndarray, S1: np.ndarray, online: bool = False) -> dict[str, float]:
+        """One update of the three networks from transitions (s_k, u_k) -> s_{k+1} (rows)."""
+        cfg, nx = self.config, self.n_x
+        xhat, hm, z = self.predict(S, U)
+        e_m = xhat - S1[:, :nx]
+        self.identifier.step(self.identifier.param_grads(z, hm, e_m / len(S)), cfg.lr_identifier)
+        target = self.critic_targets(S, U, S1)
+        out, hc = self.critic.forward(S)
+        e_c = out - target
+        self.critic.step(self.critic.param_grads(S, hc, e_c / len(S)), cfg.lr_critic)
+        self.step_action(S)
+        return {"identifier": float(np.mean(e_m ** 2)), "critic": float(np.mean(e_c ** 2))}
 
     # -- weights ---------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
-        out = {}
-        for net in ("identifier", "action", "critic"):
-            for k in ("W1", "b1", "W2", "b2"):
-                out[f"{net}.{k}"] = getattr(getattr(self, net), k)
-        return out
+        return {f"{net}.{k}": getattr(getattr(self, net), k)
+                for net in ("identifier", "action", "critic") for k in MLP.PARAMS}
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        for name, arr in arrays.items():
+            self.state_dict()[name][...] = arr
 
     def save(self, path: str | Path, meta: dict | None = None) -> Path:
-        """Weights and configuration as plain arrays (``.npz``), written atomically."""
-        import json
-
+        """Weights, configuration and channel spec as plain arrays (``.npz``), written atomically."""
         from wadc.sim.results import atomic_write
         arrays = dict(self.state_dict())
         arrays["config_json"] = np.array(json.dumps({**asdict(self.config), **({"meta": meta} if meta else {})}))
+        arrays["spec_json"] = np.array(json.dumps(self.spec.as_dict()))
         path = Path(path)
 
         def write(tmp):
@@ -274,7 +477,6 @@ class AdaptiveCriticWAC:
     @classmethod
     def load(cls, path: str | Path) -> "AdaptiveCriticWAC":
         """Load weights saved by :meth:`save`; never executes code from the file."""
-        import json
         path = Path(path)
         try:
             data = np.load(path, allow_pickle=False)
@@ -291,9 +493,13 @@ class AdaptiveCriticWAC:
                 cfg["hidden"] = tuple(cfg["hidden"])
                 config = ACDConfig(**cfg)
                 config.validate()
+                spec = None
+                if "spec_json" in data.files:
+                    raw = json.loads(str(data["spec_json"]))
+                    spec = ACDSpec(**{k: tuple(raw[k]) for k in ("machines", "inertia", "farms", "channels")})
             except (TypeError, ValueError, KeyError) as exc:
                 raise WeightsError(f"{path}: invalid controller configuration ({exc})") from None
-            ctrl = cls(config)
+            ctrl = cls(config, spec)
             for name, expected in ctrl.state_dict().items():
                 if name not in data.files:
                     raise WeightsError(f"{path}: missing array '{name}'")
@@ -308,10 +514,10 @@ class AdaptiveCriticWAC:
 
 @dataclass
 class TeacherLaw:
-    """Energy-based proportional damping law, used to warm-start the action network.
+    """Energy-based proportional damping law, the warm start's teacher (and the `teacher` baseline).
 
     Makes the energy derivative of eqs. 11 and 13 more negative: dVt_i = +K_G omega~_i (the PSS sign),
-    dP = -K_P omega~_j (farm against the COI), dQ = -K_Q Edot/E.
+    dP = -K_P omega~_j (farm against the COI), dQ = -K_Q Edot/E; channels as in the controller's spec.
     """
 
     K_G: float = 10.0
@@ -319,15 +525,25 @@ class TeacherLaw:
     K_Q: float = 0.02
     u_max: float = 0.1
     wind: bool = True
-    channels: list[str] = field(default_factory=lambda: GEN_CHANNELS + WIND_CHANNELS)
+    spec: ACDSpec | None = None
+    channels: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        self.spec = self.spec or default_spec(self.wind)
+        self.channels = list(self.spec.channels)
+        self._gen = [i for i, c in enumerate(self.channels) if c.endswith(".exc.vaux")]
+        self._machine = [list(self.spec.machines).index(self.channels[i].split(".")[0]) for i in self._gen]
 
     def reset(self) -> None:
         pass
 
     def law(self, x_G: np.ndarray, x_w: np.ndarray) -> np.ndarray:
-        u = np.concatenate([self.K_G * x_G[:4], [-self.K_P * x_w[0], -self.K_Q * x_w[1]]])
-        if not self.wind:
-            u[4:] = 0.0
+        u = np.zeros(len(self.channels))
+        u[self._gen] = self.K_G * np.asarray(x_G)[self._machine]
+        if self.wind:
+            for j, f in enumerate(self.spec.farms):
+                u[self.channels.index(f"{f}.dp_wac")] = -self.K_P * x_w[2 * j]
+                u[self.channels.index(f"{f}.dq_wac")] = -self.K_Q * x_w[2 * j + 1]
         return np.clip(u, -self.u_max, self.u_max)
 
     def act(self, state: WideAreaState) -> np.ndarray:

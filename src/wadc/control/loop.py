@@ -43,19 +43,130 @@ class NoWideArea:
 
 
 @dataclass
+class HarmDetector:
+    """Ramps the wide-area signals out when the oscillation grows under them, and back in on recovery.
+
+    Measure: the kinetic energy of the COI speeds in the frames, e = sum_i (M_i / sum M) omega~_i^2 (pu^2),
+    the kinetic part of the energy function, available from every frame. Its envelope (maximum over a
+    ``window``, about one inter-area period) is compared with the envelope one window earlier: a ratio above ``growth`` while the wide-area level is acting (the oscillation
+    grows, or persists instead of decaying as local control alone would make it) trips the detector. Only windows that lie wholly
+    after the onset of the swing (the first frame above ``floor`` after a quiet window) are compared, so a
+    disturbance arriving from rest is not mistaken for growth. It then ramps the wide-area output
+    to zero over ``ramp`` seconds (local control alone remains), and re-admits it (ramping in) once the frames
+    are fresh and the envelope has not grown for ``hold`` seconds; ``hold`` doubles after every trip and after
+    ``max_trips`` trips the WAC stays out, so a controller that harms again is not given room again.
+    """
+
+    window: float = 1.0           # s: e = omega~^2 peaks twice per cycle, so half an inter-area period of
+                                  # kundur-wind (1.5-1.9 s) and a little more holds one peak
+    growth: float = 0.9           # envelope ratio between consecutive windows that counts as harm: 0.9 = the
+                                  # oscillation energy fell by less than 10 % in a window (zeta below ~0.015)
+    floor: float = 1e-7           # pu^2 (COI speeds of about 3e-4 pu): smaller swings are not judged
+    ramp: float = 0.5             # s to ramp the wide-area level out or in
+    hold: float = 3.0             # s without growth before re-admission (doubled after each trip)
+    settle: float = 0.3           # s after the onset before the first window that is compared (the fault itself is not judged)
+    max_trips: int = 2            # after this many trips the WAC stays out for the rest of the run
+
+    def __post_init__(self):
+        for name in ("window", "growth", "ramp", "hold", "settle"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"HarmDetector.{name} must be a positive number, got {v}")
+        if self.growth < 0.5:
+            raise ValueError(f"HarmDetector.growth must be >= 0.5 (a ratio of energy envelopes over one window; "
+                             f"a well-damped swing gives about 0.3), got {self.growth}")
+        self.reset()
+
+    def reset(self) -> None:
+        self.history: list[tuple[float, float]] = []
+        self.scale = 1.0
+        self.admitted = True
+        self.trips = 0
+        self.calm_since: float | None = None
+        self.acted = False
+        self.onset: float | None = None
+        self.quiet_since: float | None = -math.inf
+
+    def envelopes(self, now: float) -> tuple[float, float]:
+        cur = [e for t, e in self.history if t > now - self.window]
+        prev = [e for t, e in self.history if now - 2 * self.window < t <= now - self.window]
+        return (max(cur) if cur else 0.0), (max(prev) if prev else 0.0)
+
+    def update(self, t: float, state: WideAreaState, weights: np.ndarray | None, dt: float,
+               fresh: bool, note: Callable[[float, str], None]) -> float:
+        """Feed one control instant; returns the factor (0..1) on the wide-area output."""
+        x = np.asarray(state.x_G, dtype=float)
+        w = weights if weights is not None and len(weights) == len(x) else np.full(len(x), 1.0 / max(1, len(x)))
+        now = state.timestamp
+        if not self.history or now > self.history[-1][0]:
+            e = float(w @ (x * x))
+            self.history.append((now, e))
+            while self.history and self.history[0][0] < now - 2 * self.window:
+                self.history.pop(0)
+            if e < self.floor:
+                if self.quiet_since is None:
+                    self.quiet_since = now
+            else:
+                if self.quiet_since is not None and (self.onset is None or now - self.quiet_since >= self.window):
+                    self.onset = now
+                self.quiet_since = None
+        cur, prev = self.envelopes(now)
+        judged = self.onset is not None and now - self.onset >= self.settle + 2 * self.window
+        growing = judged and prev > self.floor and cur > self.growth * prev
+        if self.admitted:
+            if growing and self.acted:
+                self.admitted = False
+                self.trips += 1
+                self.calm_since = None
+                final = "; it stays out for the rest of the run" if self.trips >= self.max_trips else ""
+                note(t, f"harm detector: oscillation energy x{cur / prev:.2f} in {self.window:g} s (bound {self.growth:g}) under "
+                        f"wide-area action; ramping the WAC out, local control only{final}")
+        else:
+            if growing or not fresh:
+                self.calm_since = None
+            elif self.calm_since is None:
+                self.calm_since = t
+            elif self.trips < self.max_trips and t - self.calm_since >= self.hold * 2 ** (self.trips - 1):
+                self.admitted = True
+                note(t, f"harm detector: no growth for {t - self.calm_since:.1f} s and fresh frames; "
+                        f"re-admitting the WAC")
+        target = 1.0 if self.admitted else 0.0
+        step = dt / self.ramp
+        self.scale = min(target, self.scale + step) if target > self.scale else max(target, self.scale - step)
+        return self.scale
+
+
+@dataclass
 class Supervisor:
     """Keeps a wide-area controller's output safe; falls back to local control alone when needed.
 
     * each channel is clipped to [-limit, limit] (default 0.1 pu, the paper's Fig. 9);
     * a non-finite answer, or one beyond ``reject`` x limit on any channel, is refused: u_wac = 0;
-    * measurements older than ``stale_after`` seconds (losses, latency) also mean u_wac = 0.
-    Every fall-back is logged with its time and reason.
+    * ``stale_after`` (s, default 0.25): measurements older than this (losses, latency) mean u_wac = 0.
+      It is a setting of the deployment, not of the controller: set it above the communication latency
+      for the wide-area level to act at all (the evaluation and pre-training do);
+    * ``harm`` (a :class:`HarmDetector`, or None to switch it off): ramps the wide-area level out when the
+      oscillation grows under it and back in when it recovers.
+    Every fall-back and re-admission is logged with its time and reason.
     """
 
     limit: float | dict[str, float] = 0.1
     reject: float = 10.0
     stale_after: float = 0.25
+    harm: HarmDetector | None = field(default_factory=HarmDetector)
+    weights: np.ndarray | None = None        # inertia weights of the machines (the loop sets them)
     log: list[tuple[float, str]] = field(default_factory=list)
+
+    def __post_init__(self):
+        if not (math.isfinite(self.stale_after) and self.stale_after > 0):
+            raise ValueError(f"Supervisor.stale_after must be a positive number of seconds, got {self.stale_after}")
+        self._t_last: float | None = None
+
+    def reset(self) -> None:
+        self.log.clear()
+        self._t_last = None
+        if self.harm is not None:
+            self.harm.reset()
 
     def limits(self, channels: list[str]) -> np.ndarray:
         if isinstance(self.limit, dict):
@@ -64,9 +175,15 @@ class Supervisor:
 
     def filter(self, t: float, channels: list[str], u: np.ndarray | None, state: WideAreaState | None) -> np.ndarray:
         lim = self.limits(channels)
+        dt = 0.0 if self._t_last is None else max(0.0, t - self._t_last)
+        self._t_last = t
         if state is None:
             return np.zeros(len(channels))
-        if state.age > self.stale_after + 1e-9:
+        fresh = state.age <= self.stale_after + 1e-9
+        scale = 1.0
+        if self.harm is not None and channels:
+            scale = self.harm.update(t, state, self.weights, dt, fresh, self._note)
+        if not fresh:
             self._note(t, f"stale measurements (age {state.age * 1e3:.0f} ms > {self.stale_after * 1e3:.0f} ms)")
             return np.zeros(len(channels))
         u = np.asarray(u, dtype=float)
@@ -82,7 +199,10 @@ class Supervisor:
             bad = [f"{c} = {v:.3g}" for c, v, o in zip(channels, u, over) if o]
             self._note(t, f"out-of-range output ({', '.join(bad)})")
             return np.zeros(len(channels))
-        return np.clip(u, -lim, lim)
+        out = scale * np.clip(u, -lim, lim)
+        if self.harm is not None and np.any(out != 0.0):
+            self.harm.acted = True
+        return out
 
     def _note(self, t: float, reason: str) -> None:
         # one entry per episode of the same reason, not one per frame
@@ -109,6 +229,9 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
     """Run sim to t_end with the controller acting at every PMU reporting instant."""
     meas = measurements or wide_area_measurements(sim.system, pmu)
     sup = supervisor or Supervisor()
+    sup.reset()
+    if sup.weights is None:
+        sup.weights = meas.M / meas.M.sum()
     controller.reset()
     channels = list(controller.channels)
     for c in channels:

@@ -1,19 +1,27 @@
-"""Pre-training the adaptive critic over randomised disturbances (shared/reference/adaptive_critic.md,
-"Training schedule used in this literature").
+"""Pre-training the adaptive critic over randomised disturbances and communication (docs/control.md).
 
 Disturbances are drawn from a seeded generator and never include the paper's two test scenarios:
 faults at buses other than 13 (and not a Vref pulse on G2), with random duration and impedance;
-exciter reference pulses on G1, G3 or G4; wind speed and load level varied per episode.
+exciter reference pulses on G1, G3 or G4; wind speed and load level varied per episode. Every episode
+also draws its communication: latency 0-300 ms, jitter 0-20 ms, frame loss 0-20 % (:func:`sample_comms`).
 
-Schedule:
+Schedule (:func:`train`):
+
 1. identify: episodes under persistently exciting random inputs (PRBS on every channel); the identifier
-   is fitted offline (Adam, mini-batches) and checked on held-out episodes;
-2. warm-start: the action network imitates the energy-based law (:class:`~wadc.control.acd.TeacherLaw`)
-   and the critic is fitted to its cost-to-go (fitted value iteration on the recorded transitions);
-3. adapt: episodes with the controller in the loop, learning online every frame (HDP or DHP), with
-   decaying exploration; the weights kept are those that do best on a separate validation set (the warm
-   start is a candidate too), so adaptation can only help on it;
-4. evaluate: mean episode cost (the utility of eq. 19 summed over frames) on held-out disturbances.
+   is fitted offline (Adam, mini-batches) on the controller's information states and checked on held-out
+   episodes against persistence;
+2. initialise the action network: ``"scratch"`` (random weights, no imitation) or ``"teacher"`` (imitation
+   of the energy-based proportional law :class:`~wadc.control.acd.TeacherLaw`);
+3. critic iterations (approximate policy iteration, batched): run episodes with the current action network
+   in the loop (exploration noise, random communication); refit the identifier on everything seen; fit the
+   critic to the current policy's cost-to-go (HDP: TD(lambda) returns, the temporal-difference critic with
+   eligibility traces of the paper's ref. [7]; DHP: the costate recursion); step the action network
+   down dQ/du through the identifier and the critic. After every iteration the held-out cost is measured
+   (the training curve) and the validation cost decides which trained iteration is kept;
+4. report the held-out cost of the initial and the kept weights (learning off, same disturbances).
+
+The yardstick (:func:`episode_cost`) is the controller's stage cost evaluated on the *simulator's* state
+(true COI speeds and farm frequency), not on the delayed frames, summed over the decisions.
 """
 
 from __future__ import annotations
@@ -26,16 +34,17 @@ from typing import Callable
 import numpy as np
 
 from wadc.case.loader import case_from_dict, load_case
-from wadc.control.acd import GEN_CHANNELS, MLP, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC, TeacherLaw
-from wadc.control.loop import EpisodeLog, run_closed_loop
+from wadc.control.acd import ACDConfig, ACDSpec, Adam, AdaptiveCriticWAC, MLP, TeacherLaw
+from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
+from wadc.errors import SimulationDiverged
 from wadc.measurements.pmu import PMUConfig, WideAreaState
 from wadc.sim.events import BusFault, InputPulse
-from wadc.errors import SimulationDiverged
 from wadc.sim.simulator import Simulator
 from wadc.sim.system import System, build_system
 
 TRAIN_FAULT_BUSES = (5, 6, 7, 8, 10, 11, 12)      # bus 13 is the test scenario's
 TRAIN_PULSE_GENS = ("G1", "G3", "G4")             # G2's pulse is the test scenario's
+TRAIN_STALE_AFTER = 1.0                           # s: the supervisor lets the controller act at every latency drawn
 
 
 @dataclass(frozen=True)
@@ -54,7 +63,8 @@ class Disturbance:
         return [InputPulse(f"{self.target}.exc.vref", self.size, self.t0, self.duration)]
 
 
-def sample_disturbances(n: int, seed: int) -> list[Disturbance]:
+def sample_disturbances(n: int, seed: int, buses: tuple[int, ...] = TRAIN_FAULT_BUSES,
+                        gens: tuple[str, ...] = TRAIN_PULSE_GENS) -> list[Disturbance]:
     rng = np.random.default_rng(seed)
     winds = (10.5, 12.0)
     loads = (0.97, 1.0, 1.03)
@@ -63,16 +73,22 @@ def sample_disturbances(n: int, seed: int) -> list[Disturbance]:
         wind = float(rng.choice(winds))
         load = float(rng.choice(loads))
         if rng.random() < 0.6:
-            out.append(Disturbance("fault", str(int(rng.choice(TRAIN_FAULT_BUSES))), 1.0,
+            out.append(Disturbance("fault", str(int(rng.choice(buses))), 1.0,
                                    float(rng.uniform(0.05, 0.15)), float(10 ** rng.uniform(-3, -1.3)), wind, load))
         else:
-            out.append(Disturbance("pulse", str(rng.choice(TRAIN_PULSE_GENS)), 1.0, float(rng.uniform(0.1, 0.3)),
+            out.append(Disturbance("pulse", str(rng.choice(gens)), 1.0, float(rng.uniform(0.1, 0.3)),
                                    float(rng.choice([-1, 1]) * rng.uniform(0.1, 0.3)), wind, load))
     return out
 
 
+def sample_comms(rng: np.random.Generator, max_latency: float = 0.3) -> PMUConfig:
+    """Randomised communication for one training episode (60 frames/s)."""
+    return PMUConfig(rate=60.0, latency=float(rng.uniform(0.0, max_latency)), jitter=float(rng.uniform(0.0, 0.02)),
+                     loss=float(rng.choice([0.0, 0.0, 0.05, 0.1, 0.2])), seed=int(rng.integers(1 << 31)))
+
+
 class SystemCache:
-    """kundur-wind built once per (wind speed, load level, variant)."""
+    """A case built once per (wind speed, load level, variant)."""
 
     def __init__(self, case_name: str = "kundur-wind"):
         self.case_name = case_name
@@ -91,226 +107,265 @@ class SystemCache:
                 ld["q_mvar"] *= load
             for g in raw["generator"]:
                 g["p_mw"] *= load
-            for f in raw["wind_farm"]:
+            for f in raw.get("wind_farm") or []:
                 f["wind_speed"] = wind
             self._systems[key] = build_system(case_from_dict(raw, f"{self.case_name} (wind {wind}, load {load})"))
         return self._systems[key]
 
 
 def run_episode(system: System, disturbance: Disturbance, controller, t_end: float = 8.0,
-                pmu: PMUConfig | None = None, step: float = 1 / 240) -> tuple[Simulator, EpisodeLog]:
+                pmu: PMUConfig | None = None, step: float = 1 / 240,
+                supervisor: Supervisor | None = None) -> tuple[Simulator, EpisodeLog]:
     sim = Simulator(system, step=step)
     sim.add(*disturbance.events())
-    log = run_closed_loop(sim, controller, t_end, pmu=pmu or PMUConfig(latency=0.05))
+    log = run_closed_loop(sim, controller, t_end, pmu=pmu or PMUConfig(latency=0.05),
+                          supervisor=supervisor or Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None))
     return sim, log
 
 
-def _episodes(cache, disturbances, make_controller, t_end, pmu, skipped: list):
-    """Run episodes, leaving out (and noting) those that lose stability: they teach nothing to a damper."""
-    for k, d in enumerate(disturbances):
-        try:
-            yield k, d, run_episode(cache.get(d.wind, d.load), d, make_controller(k), t_end, pmu)[1]
-        except SimulationDiverged as exc:
-            skipped.append(f"{d}: {exc}")
-
-
-def episode_cost(log: EpisodeLog, config: ACDConfig) -> float:
-    """The utility of eq. 19 summed over the frames of an episode (scaled units, as the controller sees them)."""
-    ref = AdaptiveCriticWAC(config)
-    X = np.nan_to_num(log.x[:, :N_X])
-    U = np.zeros((len(log.t), N_U))
+def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> float:
+    """The stage cost on the simulator's true state (COI speeds, farm frequency) and the applied signals,
+    summed over the decision instants of an episode."""
+    res = sim.results()
+    spec, cfg = ctrl.spec, ctrl.config
+    td = log.t[::cfg.decide_every]
+    keep = np.concatenate([[True], np.diff(res.t) > 0])
+    t = res.t[keep]
+    w = np.array([np.interp(td, t, res[f"{m}.omega"][keep]) for m in spec.machines])
+    M = np.asarray(spec.inertia)
+    coi = M @ w / M.sum()
+    x = [w - coi]
+    for f in spec.farms:
+        x.append(np.interp(td, t, res[f"{f}.f"][keep]) - coi)
+        x.append(np.zeros_like(td))                      # Edot/E carries no energy weight
+    X = np.vstack(x).T * ctrl.x_scale
+    U = np.zeros((len(td), ctrl.n_u))
     for j, c in enumerate(log.channels):
-        k = (GEN_CHANNELS + WIND_CHANNELS).index(c)
-        U[:, k] = log.u_applied[:, j]
-    total = 0.0
-    for x, u in zip(X, U):
-        xs = np.clip(x * ref.x_scale, -5, 5)
-        total += ref.utility(xs, u / config.u_max)
-    return total
+        U[:, ctrl.channels.index(c)] = log.u_applied[::cfg.decide_every, j] / cfg.u_max
+    return float(np.sum(ctrl.utility(X, U)))
 
 
 class PRBSController:
     """Persistently exciting random steps on every channel (for identification)."""
 
-    def __init__(self, amplitude: float = 0.05, hold: float = 0.25, seed: int = 0, wind: bool = True):
-        self.channels = GEN_CHANNELS + WIND_CHANNELS
+    def __init__(self, channels: list[str], amplitude: float = 0.05, hold: float = 0.25, seed: int = 0):
+        self.channels = list(channels)
         self.amplitude, self.hold = amplitude, hold
         self.rng = np.random.default_rng(seed)
-        self.wind = wind
         self.reset()
 
     def reset(self) -> None:
         self.next_change = -1.0
-        self.u = np.zeros(N_U)
+        self.u = np.zeros(len(self.channels))
 
     def act(self, state: WideAreaState) -> np.ndarray:
         if state.t >= self.next_change:
-            self.u = self.amplitude * self.rng.choice([-1.0, 0.0, 1.0], N_U)
-            if not self.wind:
-                self.u[4:] = 0.0
+            self.u = self.amplitude * self.rng.choice([-1.0, 0.0, 1.0], len(self.channels))
             self.next_change = state.t + self.hold
         return self.u
 
 
-def transitions(log: EpisodeLog, ctrl: AdaptiveCriticWAC):
-    """Scaled (x_t, x_{t-1}, u_t, u_{t-1}, x_{t+1}) rows of an episode, frames with data only."""
-    X = np.clip(log.x[:, :N_X] * ctrl.x_scale, -5, 5)
-    U = np.zeros((len(log.t), N_U))
-    for j, c in enumerate(log.channels):
-        U[:, (GEN_CHANNELS + WIND_CHANNELS).index(c)] = log.u_applied[:, j] / ctrl.config.u_max
-    ok = np.all(np.isfinite(X), axis=1)
-    rows = [k for k in range(1, len(X) - 1) if ok[k - 1] and ok[k] and ok[k + 1]]
-    k = np.array(rows, dtype=int)
-    return X[k], X[k - 1], U[k], U[k - 1], X[k + 1]
+def episodes_to_rows(record: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per episode: (S, U, S1) of consecutive decisions from a controller's record."""
+    out, cur = [], []
+    for item in record + [None]:
+        if item is None:
+            if len(cur) > 2:
+                S = np.array([s for s, _ in cur])
+                U = np.array([u for _, u in cur])
+                out.append((S[:-1], U[:-1], S[1:]))
+            cur = []
+        else:
+            cur.append(item)
+    return out
 
 
-def _adam_fit(net: MLP, inputs: np.ndarray, targets: np.ndarray, epochs: int, lr: float, seed: int,
-              out_fn: str = "linear", batch: int = 256) -> float:
-    """Mean-squared fit of a network on a data set (batched), Adam; returns the final training MSE."""
+def fit(net: MLP, inputs: np.ndarray, targets: np.ndarray, epochs: int, lr: float, seed: int,
+        out_fn: str = "linear", batch: int = 256, opt: Adam | None = None) -> float:
+    """Mean-squared fit of a network on a data set (mini-batches, Adam); returns the final training MSE."""
     rng = np.random.default_rng(seed)
-    params = ("W1", "b1", "W2", "b2")
-    m = {k: np.zeros_like(getattr(net, k)) for k in params}
-    v = {k: np.zeros_like(getattr(net, k)) for k in params}
-    t = 0
+    opt = opt or Adam(net, lr)
     n = inputs.shape[0]
     for _ in range(epochs):
         order = rng.permutation(n)
         for start in range(0, n, batch):
             idx = order[start:start + batch]
-            Xb, Tb = inputs[idx], targets[idx]
-            H = np.tanh(Xb @ net.W1.T + net.b1)
-            Y = H @ net.W2.T + net.b2
+            Y, H = net.forward(inputs[idx])
             out = np.tanh(Y) if out_fn == "tanh" else Y
-            dY = 2 * (out - Tb) / len(idx)
+            dY = 2 * (out - targets[idx]) / len(idx)
             if out_fn == "tanh":
                 dY = dY * (1 - out ** 2)
-            dA = (dY @ net.W2) * (1 - H ** 2)
-            grads = {"W2": dY.T @ H, "b2": dY.sum(0), "W1": dA.T @ Xb, "b1": dA.sum(0)}
-            t += 1
-            for k in params:
-                m[k] = 0.9 * m[k] + 0.1 * grads[k]
-                v[k] = 0.999 * v[k] + 0.001 * grads[k] ** 2
-                mh = m[k] / (1 - 0.9 ** t)
-                vh = v[k] / (1 - 0.999 ** t)
-                getattr(net, k)[...] -= lr * mh / (np.sqrt(vh) + 1e-8)
-    H = np.tanh(inputs @ net.W1.T + net.b1)
-    Y = H @ net.W2.T + net.b2
+            opt.step(net.param_grads(inputs[idx], H, dY))
+    Y, _ = net.forward(inputs)
     out = np.tanh(Y) if out_fn == "tanh" else Y
     return float(np.mean((out - targets) ** 2))
 
 
+def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, lam: float) -> np.ndarray:
+    """TD(lambda) targets along one episode: G_k = c_k + gamma [(1 - lam) J(s_{k+1}) + lam G_{k+1}]."""
+    g = ctrl.config.gamma
+    c = ctrl.utility(S[:, :ctrl.n_x], U)
+    J1 = ctrl.J(S1)[0]
+    G = np.empty(len(c))
+    nxt = J1[-1]
+    for k in range(len(c) - 1, -1, -1):
+        nxt = c[k] + g * ((1 - lam) * J1[k] + lam * nxt)
+        G[k] = nxt
+    return G
+
+
 @dataclass
 class TrainingReport:
+    init: str = "teacher"
+    mode: str = "hdp"
     identifier_mse_train: float = math.nan
     identifier_rmse_heldout: float = math.nan
     persistence_rmse_heldout: float = math.nan   # predicting x(t+1) = x(t), for scale
-    cost_untrained: float = math.nan
-    cost_teacher: float = math.nan
-    cost_trained: float = math.nan
+    heldout_cost_init: float = math.nan          # the initial weights (scratch or teacher imitation)
+    heldout_cost_trained: float = math.nan       # the kept, critic-trained weights
+    heldout_cost_teacher: float = math.nan       # the teacher law itself
+    heldout_cost_none: float = math.nan          # no wide-area signal
+    kept_iteration: int = 0                      # 1-based iteration whose weights were kept
+    curve: list[dict] = field(default_factory=list)   # per iteration: episodes, heldout_cost, validation_cost
     episodes: int = 0
-    kept_after_episode: int = 0                   # 0: the warm start beat every adapted snapshot
-    validation: list[float] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
-    history: list[float] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def _explore(ctrl: AdaptiveCriticWAC, k: int, n: int) -> AdaptiveCriticWAC:
-    ctrl.exploration = 0.1 * (1 - k / max(1, n))
-    return ctrl
-
-
-def train(config: ACDConfig | None = None, n_identify: int = 16, n_adapt: int = 24, n_eval: int = 8,
-          seed: int = 0, t_end: float = 8.0, progress: Callable[[str, int, int], None] | None = None,
-          cache: SystemCache | None = None, n_val: int = 3,
-          validate_every: int = 10) -> tuple[AdaptiveCriticWAC, TrainingReport]:
-    """Pre-train an adaptive critic; reproducible from ``seed``."""
+def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: int = 16, n_iter: int = 10,
+          episodes_per_iter: int = 6, n_eval: int = 8, n_val: int = 6, seed: int = 0, t_end: float = 8.0,
+          progress: Callable[[str, int, int], None] | None = None, cache: SystemCache | None = None,
+          spec: ACDSpec | None = None, buses: tuple[int, ...] = TRAIN_FAULT_BUSES,
+          gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
+          exploration: float = 0.15) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+    """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher"."""
+    if init not in ("scratch", "teacher"):
+        raise ValueError(f"init must be 'scratch' or 'teacher', got {init!r}")
     config = config or ACDConfig(seed=seed)
     cache = cache or SystemCache()
-    report = TrainingReport()
-    ctrl = AdaptiveCriticWAC(config)
-    untrained = copy.deepcopy(ctrl)
-    pmu = PMUConfig(latency=0.05, seed=seed)
+    if spec is None:
+        spec = ACDSpec.from_case(cache.get(10.5, 1.0).case, config.wind)
+    ctrl = AdaptiveCriticWAC(config, spec)
+    report = TrainingReport(init=init, mode=config.mode)
     note = progress or (lambda stage, k, n: None)
+    rng = np.random.default_rng(seed + 12345)
+    nominal = PMUConfig(latency=0.05, seed=seed)
+    nx = ctrl.n_x
 
-    # 1. identification under PRBS excitation
-    data = []
-    dist = sample_disturbances(n_identify + n_eval + n_adapt + n_eval, seed)
-    d_id, d_id_eval = dist[:n_identify], dist[n_identify:n_identify + n_eval]
-    d_adapt, d_eval = dist[n_identify + n_eval:n_identify + n_eval + n_adapt], dist[-n_eval:]
-    d_val = sample_disturbances(n_val, seed + 7919)
-    for k, d, log in _episodes(cache, d_id + d_id_eval, lambda k: PRBSController(seed=seed + k, wind=config.wind),
-                               t_end, pmu, report.skipped):
-        data.append((k < n_identify, transitions(log, ctrl)))
-        note("identify", k + 1, len(d_id) + len(d_id_eval))
-    train_sets = [rows for is_train, rows in data if is_train]
-    eval_sets = [rows for is_train, rows in data if not is_train]
-    train_rows = [np.concatenate(c) for c in zip(*train_sets)]
-    eval_rows = [np.concatenate(c) for c in zip(*eval_sets)]
-    x, xp, u, up, x1 = train_rows
-    Z = np.hstack([x, xp, u, up])
-    report.identifier_mse_train = _adam_fit(ctrl.identifier, Z, x1 - x, epochs=60, lr=3e-3, seed=seed)
-    ex, exp_, eu, eup, ex1 = eval_rows
-    pred = ex + (np.tanh(np.hstack([ex, exp_, eu, eup]) @ ctrl.identifier.W1.T + ctrl.identifier.b1)
-                 @ ctrl.identifier.W2.T + ctrl.identifier.b2)
-    report.identifier_rmse_heldout = float(np.sqrt(np.mean((pred - ex1) ** 2)))
-    report.persistence_rmse_heldout = float(np.sqrt(np.mean((ex - ex1) ** 2)))
+    def sample(n, s):
+        return sample_disturbances(n, s, buses, gens)
+    d_all = sample(n_identify + n_iter * episodes_per_iter, seed)
+    d_id, d_iter = d_all[:n_identify], d_all[n_identify:]
+    d_val = sample(n_val, seed + 7919)
+    d_eval = sample(n_eval, seed + 104729)
 
-    # 2. warm start: imitate the energy-based law, fit the critic to its cost-to-go
-    teacher = TeacherLaw(wind=config.wind)
-    S = np.hstack([x, xp])
-    state_like = x / ctrl.x_scale
-    U_t = np.array([teacher.law(r[:4], r[4:6]) for r in state_like]) / config.u_max
-    _adam_fit(ctrl.action, S, np.clip(U_t, -0.99, 0.99) * ctrl.mask, epochs=80, lr=3e-3, seed=seed + 1, out_fn="tanh")
-    if config.mode == "hdp":
-        S1 = np.hstack([x1, x])
-        us = np.array([ctrl.policy(row)[0] for row in S])
-        c = np.array([ctrl.utility(a, b) for a, b in zip(x, us)])
-        for sweep in range(8):     # fitted value iteration: J <- c + gamma J(next)
-            J1 = (np.tanh(S1 @ ctrl.critic.W1.T + ctrl.critic.b1) @ ctrl.critic.W2.T + ctrl.critic.b2).sum(1)
-            target = np.repeat(((c + config.gamma * J1) / N_U)[:, None], N_U, axis=1)
-            _adam_fit(ctrl.critic, S, target, epochs=5, lr=3e-3, seed=seed + 2 + sweep)
+    def run(d, controller, pmu):
+        try:
+            return run_episode(cache.get(d.wind, d.load), d, controller, t_end, pmu)
+        except SimulationDiverged as exc:
+            report.skipped.append(f"{d}: {exc}")
+            return None
 
-    # 3. adapt online with the controller in the loop; keep the weights that do best on a validation
-    #    set (the warm start included), checked every `validate_every` episodes
-    def validation_cost():
-        ctrl.learning, ctrl.exploration = False, 0.0
-        costs = [episode_cost(log, config) for _, _, log in _episodes(cache, d_val, lambda k: ctrl, t_end, pmu, [])]
-        ctrl.learning = True
+    def collect(disturbances, behaviour, stage):
+        ctrl.record, ctrl.learning = [], False
+        for k, d in enumerate(disturbances):
+            ctrl.behaviour = behaviour(k)
+            run(d, ctrl, sample_comms(rng))
+            note(stage, k + 1, len(disturbances))
+        rows = episodes_to_rows(ctrl.record)
+        ctrl.record, ctrl.behaviour = None, None
+        return rows
+
+    def mean_cost(controller, disturbances):
+        saved = (getattr(controller, "learning", None), getattr(controller, "exploration", None))
+        if saved[0] is not None:
+            controller.learning, controller.exploration = False, 0.0
+        costs = []
+        for d in disturbances:
+            out = run(d, controller, nominal)
+            if out is not None:
+                costs.append(episode_cost(out[0], out[1], ctrl))
+        if saved[0] is not None:
+            controller.learning, controller.exploration = saved
         return float(np.mean(costs)) if costs else math.inf
-    best = (validation_cost(), copy.deepcopy(ctrl.state_dict()), 0)
-    report.validation.append(best[0])
-    ctrl.learning = True
-    for k, d, log in _episodes(cache, d_adapt, lambda k: _explore(ctrl, k, len(d_adapt)), t_end, pmu,
-                               report.skipped):
-        report.history.append(episode_cost(log, config))
-        note("adapt", k + 1, len(d_adapt))
-        if (k + 1) % validate_every == 0 or k + 1 == len(d_adapt):
-            v = validation_cost()
-            report.validation.append(v)
-            if v < best[0]:
-                best = (v, copy.deepcopy(ctrl.state_dict()), k + 1)
-    for name, arr in best[1].items():
-        ctrl.state_dict()[name][...] = arr
-    report.kept_after_episode = best[2]
-    ctrl.exploration = 0.0
-    report.episodes = len(report.history)
 
-    # 4. held-out evaluation (learning off, so every controller is judged on the same footing)
-    def mean_cost(c):
-        saved = getattr(c, "learning", None)
-        if saved is not None:
-            c.learning = False
-        costs = [episode_cost(log, config) for _, _, log in _episodes(cache, d_eval, lambda k: c, t_end, pmu, [])]
-        if saved is not None:
-            c.learning = saved
-        return float(np.mean(costs)) if costs else math.nan
-    untrained.learning = False
-    report.cost_untrained = mean_cost(untrained)
-    report.cost_teacher = mean_cost(teacher)
-    report.cost_trained = mean_cost(ctrl)
+    # 1. identification under PRBS excitation (half the episodes held out for the check)
+    rows = collect(d_id, lambda k: PRBSController(ctrl.channels, seed=seed + k), "identify")
+    n_fit = max(1, len(rows) * 3 // 4)
+    fit_rows, check_rows = rows[:n_fit], rows[n_fit:] or rows[:1]
+    data = list(fit_rows)
+
+    def stack(rs):
+        return [np.concatenate(c) for c in zip(*rs)]
+    id_opt = Adam(ctrl.identifier, 3e-3)
+
+    def fit_identifier(epochs):
+        S, U, S1 = stack(data)
+        return fit(ctrl.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], epochs, 3e-3, seed, opt=id_opt)
+    report.identifier_mse_train = fit_identifier(40)
+    S, U, S1 = stack(check_rows)
+    pred = ctrl.predict(S, U)[0]
+    report.identifier_rmse_heldout = float(np.sqrt(np.mean((pred - S1[:, :nx]) ** 2)))
+    report.persistence_rmse_heldout = float(np.sqrt(np.mean((S[:, :nx] - S1[:, :nx]) ** 2)))
+
+    # 2. initial action network
+    teacher = TeacherLaw(wind=config.wind, spec=spec, u_max=config.u_max)
+    if init == "teacher":
+        S = stack(data)[0]
+        Xp = S[:, :nx] / ctrl.x_scale
+        nm = len(spec.machines)
+        T = np.array([teacher.law(r[:nm], r[nm:]) for r in Xp]) / config.u_max
+        fit(ctrl.action, S, np.clip(T, -0.99, 0.99), 60, 3e-3, seed + 1, out_fn="tanh")
+    initial = copy.deepcopy(ctrl)
+    report.heldout_cost_init = mean_cost(initial, d_eval)
+    report.heldout_cost_teacher = mean_cost(teacher, d_eval)
+    report.heldout_cost_none = mean_cost(NoWideArea(), d_eval)
+    report.curve.append({"episodes": 0, "heldout_cost": report.heldout_cost_init,
+                         "validation_cost": mean_cost(initial, d_val)})
+
+    # 3. critic iterations
+    critic_opt = Adam(ctrl.critic, 2e-3)
+    actor_opt = Adam(ctrl.action, actor_lr)
+    best = (math.inf, None, 0)
+    episodes = 0
+    recent: list = []
+    for it in range(n_iter):
+        batch = d_iter[it * episodes_per_iter:(it + 1) * episodes_per_iter]
+        sigma = exploration * (1 - it / max(1, n_iter))
+
+        ctrl.exploration = sigma
+        new = collect(batch, lambda k: None, f"iteration {it + 1}/{n_iter}")
+        ctrl.exploration = 0.0
+        episodes += len(batch)
+        data.extend(new)
+        recent = (recent + new)[-3 * episodes_per_iter:]
+        fit_identifier(5)
+        S, U, S1 = stack(recent)
+        for sweep in range(4):
+            if config.mode == "hdp":
+                target = np.concatenate([lambda_returns(ctrl, *r, lam) for r in recent])[:, None]
+            else:
+                target = ctrl.critic_targets(S, U, S1)
+            fit(ctrl.critic, S, target, 3, 2e-3, seed + 100 * it + sweep, opt=critic_opt)
+        rng_a = np.random.default_rng(seed + it)
+        anchor = ctrl.policy(S)[0]
+        for _ in range(actor_steps):
+            idx = rng_a.integers(0, len(S), min(256, len(S)))
+            grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho)
+            actor_opt.step(grads)
+        val = mean_cost(ctrl, d_val)
+        held = mean_cost(ctrl, d_eval)
+        report.curve.append({"episodes": episodes, "heldout_cost": held, "validation_cost": val})
+        if val < best[0]:
+            best = (val, copy.deepcopy(ctrl.state_dict()), it + 1)
+    if best[1] is not None:
+        ctrl.load_state(best[1])
+    report.kept_iteration = best[2]
+    report.episodes = episodes
+    report.heldout_cost_trained = mean_cost(ctrl, d_eval)
     note("evaluate", 1, 1)
     ctrl.learning = config.learn_online
+    ctrl.exploration = 0.0
     return ctrl, report

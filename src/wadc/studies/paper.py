@@ -5,8 +5,13 @@ Controllers, by key (the keys of metrics.json):
     none         no damping control: machines without PSS, no wide-area signal (variant no-pss)
     pss          local PSS on every machine, no wide-area signal
     conv-wac     PSS + the residue-designed lead-lag damper on the farm's P reference, input omega_1 - omega_3
-    wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q)
+    wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q),
+                 warm-started from the teacher, critic-trained (HDP), learning online during the run
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
+    wac-frozen   the `wac` weights with online learning off (ablation)
+    wac-scratch  PSS + the adaptive critic trained from a random initialisation, no imitation (ablation)
+    wac-dhp      PSS + the adaptive critic trained with DHP instead of HDP (ablation)
+    teacher      PSS + the energy-based proportional law the warm start imitates (ablation)
 
 Metrics, from the simulated trajectories (omega_31 = omega_1 - omega_3, delta_31 = delta_1 - delta_3):
 damping ratio and frequency of the dominant inter-area oscillation (matrix pencil on omega_31 after the
@@ -25,7 +30,7 @@ import numpy as np
 
 from wadc.analysis.ringdown import dominant_mode
 from wadc.case.loader import load_case
-from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
+from wadc.control.acd import ACDConfig, AdaptiveCriticWAC, TeacherLaw
 from wadc.control.energy import energy_from_measurements, energy_from_results
 from wadc.control.loop import EpisodeLog, NoWideArea, run_closed_loop
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
@@ -107,12 +112,17 @@ class Study:
             return NoWideArea()
         if key == "conv-wac":
             return ConventionalWAC(self.pod, self.pmu.period)
-        if key in ("wac", "wac-no-wind"):
-            base = self.weights.get(key)
+        if key == "teacher":
+            return TeacherLaw()
+        if key in ACD_KEYS or key == "wac-frozen":
+            base = self.weights.get("wac" if key == "wac-frozen" else key)
             if base is None:
                 raise KeyError(f"no trained weights for '{key}': train first (wadc train) or pass --weights")
-            return copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
-        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, wac, wac-no-wind")
+            ctrl = copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
+            ctrl.learning = key != "wac-frozen"
+            return ctrl
+        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, teacher, wac-frozen, "
+                       f"{', '.join(ACD_KEYS)}")
 
     def run(self, case: str, key: str, t_end: float = T_END,
             progress: Callable[[float], None] | None = None) -> Run:
@@ -140,5 +150,12 @@ class Study:
         return energy_from_results(run.results), est
 
 
-def acd_config(key: str, seed: int = 0) -> ACDConfig:
-    return ACDConfig(wind=(key == "wac"), seed=seed)
+ACD_KEYS = ("wac", "wac-no-wind", "wac-scratch", "wac-dhp")     # controllers with trained weights
+
+
+def acd_config(key: str, seed: int = 0) -> tuple[ACDConfig, str]:
+    """Configuration and initialisation ("teacher" or "scratch") of each trained adaptive critic."""
+    if key not in ACD_KEYS:
+        raise KeyError(f"no adaptive-critic configuration for '{key}'; one of {', '.join(ACD_KEYS)}")
+    cfg = ACDConfig(wind=(key != "wac-no-wind"), mode="dhp" if key == "wac-dhp" else "hdp", seed=seed)
+    return cfg, "scratch" if key == "wac-scratch" else "teacher"

@@ -21,33 +21,68 @@ import numpy as np
 from wadc.control.acd import AdaptiveCriticWAC
 from wadc.control.training import SystemCache, train
 from wadc.sim.results import atomic_write
-from wadc.studies.paper import CASES, METRIC_KEYS, Run, Study, acd_config
+from wadc.studies.paper import ACD_KEYS, CASES, METRIC_KEYS, Run, Study, acd_config
 
 LABELS = {"none": "No control", "pss": "PSS", "conv-wac": "Conv. WAC", "wac": "Prop. WAC (with wind)",
           "wac-no-wind": "Prop. WAC (no wind)"}
-TRAINING = {"full": dict(n_identify=40, n_adapt=60, n_eval=10), "quick": dict(n_identify=6, n_adapt=6, n_eval=3)}
+TRAINING = {"full": dict(n_identify=30, n_iter=10, episodes_per_iter=6, n_eval=10, n_val=6),
+            "quick": dict(n_identify=4, n_iter=2, episodes_per_iter=3, n_eval=2, n_val=2, actor_steps=5)}
+TRAINED = {"full": ACD_KEYS, "quick": ("wac", "wac-no-wind")}
 
 
 def train_controllers(out: Path, seed: int = 0, budget: str = "full",
                       progress: Callable[[str], None] | None = None) -> dict[str, AdaptiveCriticWAC]:
-    """Pre-train the with-wind and generator-only controllers; save weights and the training report."""
+    """Pre-train the adaptive critics (the quick budget only `wac` and `wac-no-wind`); save the weights, the
+    training report ``training.json`` and the training curves ``training_curves.png``."""
     note = progress or (lambda msg: None)
     cache = SystemCache()
     ctrls, reports = {}, {}
-    for key in ("wac", "wac-no-wind"):
+    for key in TRAINED[budget]:
         t0 = time.perf_counter()
-        ctrl, rep = train(acd_config(key, seed), seed=seed, cache=cache,
+        config, init = acd_config(key, seed)
+        ctrl, rep = train(config, init=init, seed=seed, cache=cache,
                           progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
                           **TRAINING[budget])
         ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget})
         ctrls[key] = ctrl
-        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0}
+        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0,
+                        "beats_init": bool(rep.heldout_cost_trained < rep.heldout_cost_init)}
     atomic_write(out / "training.json", lambda tmp: Path(tmp).write_text(json.dumps(reports, indent=1)))
+    training_figure(reports, out / "training_curves.png")
     return ctrls
 
 
+def training_figure(reports: dict[str, dict], path: Path) -> Path:
+    """Held-out cost against training episodes, one line per controller (the initial weights at 0)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, rep in reports.items():
+        ep = [p["episodes"] for p in rep["curve"]]
+        ax.plot(ep, [p["heldout_cost"] for p in rep["curve"]], marker="o", ms=3,
+                label=f"{key} (init: {rep['init']}, {rep['mode'].upper()})")
+        if math.isfinite(rep.get("heldout_cost_teacher", math.nan)) and key == "wac":
+            ax.axhline(rep["heldout_cost_teacher"], color="k", ls=":", lw=0.8, label="teacher law")
+            ax.axhline(rep["heldout_cost_none"], color="k", ls="--", lw=0.8, label="PSS alone")
+    ax.set_xlabel("training episodes (critic iterations)")
+    ax.set_ylabel("mean held-out episode cost")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Adaptive-critic training: held-out cost (learning off, 50 ms latency)")
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png", bbox_inches="tight"))
+    plt.close(fig)
+    return path
+
+
 def load_controllers(folder: Path) -> dict[str, AdaptiveCriticWAC]:
-    return {key: AdaptiveCriticWAC.load(folder / f"{key}.npz") for key in ("wac", "wac-no-wind")}
+    """Every trained adaptive critic in the folder (`wac` and `wac-no-wind` at least)."""
+    out = {}
+    for key in ACD_KEYS:
+        if key in ("wac", "wac-no-wind") or (folder / f"{key}.npz").exists():
+            out[key] = AdaptiveCriticWAC.load(folder / f"{key}.npz")
+    return out
 
 
 def _tie(res) -> np.ndarray:
@@ -232,11 +267,16 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
     lines.append(f"{'Trained in this run' if trained_here else 'Weights loaded'}; training wall time "
                  f"{t_train:.1f} s; total run {wall:.1f} s.")
     for key, rep in training.items():
-        lines += ["", f"- `{key}`: identifier held-out RMSE {rep['identifier_rmse_heldout']:.4f} "
-                  f"(persistence {rep['persistence_rmse_heldout']:.4f}); mean held-out episode cost: untrained "
-                  f"{rep['cost_untrained']:.1f}, energy-based teacher {rep['cost_teacher']:.1f}, trained "
-                  f"{rep['cost_trained']:.1f}; {rep['episodes']} adaptation episodes (weights kept from "
-                  f"episode {rep['kept_after_episode']}, validation costs {[round(v, 1) for v in rep['validation']]}), "
+        change = (rep["heldout_cost_trained"] / rep["heldout_cost_init"] - 1) * 100
+        lines += ["", f"- `{key}` (init: {rep['init']}, {rep['mode'].upper()}): identifier held-out RMSE "
+                  f"{rep['identifier_rmse_heldout']:.4f} (persistence {rep['persistence_rmse_heldout']:.4f}); mean "
+                  f"held-out episode cost: PSS alone {rep['heldout_cost_none']:.2f}, teacher law "
+                  f"{rep['heldout_cost_teacher']:.2f}, initial weights {rep['heldout_cost_init']:.2f}, "
+                  f"critic-trained {rep['heldout_cost_trained']:.2f} ({change:+.1f} % against its initialisation"
+                  f"{'' if rep['heldout_cost_trained'] < rep['heldout_cost_init'] else ': training did NOT beat it'}); "
+                  f"{rep['episodes']} training episodes, weights kept from iteration {rep['kept_iteration']}, "
                   f"{len(rep.get('skipped', []))} skipped (lost stability)."]
+    if training:
+        lines += ["", "![training curves](weights/training_curves.png)"]
     lines.append("")
     return "\n".join(lines)
