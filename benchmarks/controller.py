@@ -2,9 +2,10 @@
 
     python benchmarks/controller.py --json
 
-Feeds a pre-trained-size controller (Table I networks) with wide-area states and times ``act`` with
-online learning on (identifier, critic and action updates every frame), HDP and DHP. Medians of
---frames calls. Target (issue 4): at most 0.2 ms per frame.
+Feeds a controller of kundur-wind's size (Table I hidden sizes, information state with 6 delay taps) with
+wide-area states and times ``act`` with online learning on (identifier, critic and action updates at every
+decision), HDP and DHP. Reports the median per decision (every ``decide_every`` = 3 frames: the call that
+learns and decides) and per frame (all calls). Target (issue 8): at most 0.2 ms per decision.
 """
 
 from __future__ import annotations
@@ -20,17 +21,21 @@ from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
 from wadc.measurements.pmu import WideAreaState
 
 
-def per_frame(mode: str, frames: int) -> float:
+def timings(mode: str, frames: int) -> tuple[float, float]:
+    """(median s per decision, mean s per frame) of ``act`` with online learning on."""
     ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0))
     rng = np.random.default_rng(0)
-    times = []
-    for k in range(frames + 10):
-        st = WideAreaState(k / 60, k / 60, rng.normal(size=4) * 1e-3, rng.normal(size=2) * 1e-3, {})
+    decide, every = [], []
+    for k in range(frames + 30):
+        st = WideAreaState(k / 60, k / 60 - 0.05, rng.normal(size=4) * 1e-3, rng.normal(size=2) * 1e-3, {})
         t0 = time.perf_counter()
         ctrl.act(st)
-        if k >= 10:
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        dt = time.perf_counter() - t0
+        if k >= 30:
+            every.append(dt)
+            if k % ctrl.config.decide_every == 0:
+                decide.append(dt)
+    return statistics.median(decide), statistics.fmean(every)
 
 
 def main() -> None:
@@ -38,7 +43,11 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--frames", type=int, default=5000)
     args = ap.parse_args()
-    out = {f"{mode}_ms_per_frame": per_frame(mode, args.frames) * 1e3 for mode in ("hdp", "dhp")}
+    out = {}
+    for mode in ("hdp", "dhp"):
+        d, f = timings(mode, args.frames)
+        out[f"{mode}_ms_per_decision"] = d * 1e3
+        out[f"{mode}_ms_per_frame"] = f * 1e3
     print(json.dumps(out) if args.json else "\n".join(f"{k:25s} {v:.4f}" for k, v in out.items()))
 
 

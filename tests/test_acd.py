@@ -218,3 +218,23 @@ class _Variant:
 
     def get(self, wind, load, variant=None):
         return self.cache.get(wind, load, self.variant)
+
+
+def test_dhp_costate_target_is_the_derivative_of_the_bellman_right_hand_side():
+    """lambda_target(s) = d/ds [c(x, pi(s)) + gamma lambda(s')' s'(s, pi(s))], lambda(s') held fixed."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=5, mode="dhp"))
+    for net in (ctrl.identifier, ctrl.critic, ctrl.action):
+        net.W2 *= 30.0
+    rng = np.random.default_rng(6)
+    s = rng.normal(size=(1, ctrl.n_s)) * 0.5
+    u = ctrl.policy(s)[0]
+    s1 = ctrl.shift(s, ctrl.predict(s, u)[0], u)
+    lam1 = ctrl.J(s1)[0][0]
+    target = ctrl.critic_targets(s, u, s1)[0]
+
+    def rhs(v):
+        v = v[None]
+        uv = ctrl.policy(v)[0]
+        nxt = ctrl.shift(v, ctrl.predict(v, uv)[0], uv)
+        return float(ctrl.utility(v[:, :ctrl.n_x], uv)[0] + ctrl.config.gamma * lam1 @ nxt[0])
+    assert np.allclose(target, _fd(rhs, s[0].copy()), atol=1e-6)

@@ -99,7 +99,7 @@ class MLP:
         """dy/dx: (n_out x n_in), or (batch x n_out x n_in)."""
         if h.ndim == 1:
             return (self.W2 * (1.0 - h * h)) @ self.W1
-        return np.einsum("oh,bh,hi->boi", self.W2, 1.0 - h * h, self.W1, optimize=True)
+        return (self.W2[None, :, :] * (1.0 - h * h)[:, None, :]) @ self.W1
 
     def step(self, grads: dict[str, np.ndarray], lr: float, clip: float = 1.0) -> None:
         """Gradient step with the gradient norm clipped (online learning must not blow up on a fault)."""
@@ -436,8 +436,9 @@ class AdaptiveCriticWAC:
         ds_du[:, 2 * nx:2 * nx + nu, :] = np.eye(nu)
         dc_ds = np.zeros((B, ns))
         dc_ds[:, :nx] = dc_dx
-        total = ds_ds + np.einsum("bij,bjk->bik", ds_du, du_ds)
-        return dc_ds + np.einsum("bj,bjk->bk", dc_du, du_ds) + cfg.gamma * np.einsum("bjk,bj->bk", total, lam1)
+        total = ds_ds + ds_du @ du_ds
+        return (dc_ds + (dc_du[:, None, :] @ du_ds)[:, 0]
+                + cfg.gamma * (lam1[:, None, :] @ total)[:, 0])
 
     def learn(self, S: np.ndarray, U: np.ndarray, S1: np.ndarray, online: bool = False) -> dict[str, float]:
         """One update of the three networks from transitions (s_k, u_k) -> s_{k+1} (rows)."""
