@@ -16,9 +16,11 @@ Schedule (:func:`train`):
    in the loop (exploration noise, random communication); refit the identifier on everything seen; fit the
    critic to the current policy's cost-to-go (HDP: TD(lambda) returns, the temporal-difference critic with
    eligibility traces of the paper's ref. [7]; DHP: the costate recursion); step the action network
-   down dQ/du through the identifier and the critic. After every iteration the held-out cost is measured
-   (the training curve) and the validation cost decides which trained iteration is kept;
-4. report the held-out cost of the initial and the kept weights (learning off, same disturbances).
+   down the rollout objective through the identifier and the critic. A step is accepted only if it lowers
+   the cost on a separate validation set (a line search on it: a rejected step is undone and the step size
+   halved); after every iteration the held-out cost of the current policy is recorded (the training curve);
+4. report the held-out cost of the initial and the kept weights (learning off, same disturbances). If no
+   step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
 
 The yardstick (:func:`episode_cost`) is the controller's stage cost evaluated on the *simulator's* state
 (true COI speeds and farm frequency), not on the delayed frames, summed over the decisions.
@@ -225,7 +227,8 @@ class TrainingReport:
     heldout_cost_trained: float = math.nan       # the kept, critic-trained weights
     heldout_cost_teacher: float = math.nan       # the teacher law itself
     heldout_cost_none: float = math.nan          # no wide-area signal
-    kept_iteration: int = 0                      # 1-based iteration whose weights were kept
+    kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
+    rejected: list[int] = field(default_factory=list)   # iterations whose action step was undone
     curve: list[dict] = field(default_factory=list)   # per iteration: episodes, heldout_cost, validation_cost
     episodes: int = 0
     skipped: list[str] = field(default_factory=list)
@@ -329,6 +332,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     critic_opt = Adam(ctrl.critic, 2e-3)
     actor_opt = Adam(ctrl.action, actor_lr)
     best = (math.inf, None, 0)
+    current = (report.curve[0]["validation_cost"], report.heldout_cost_init)   # validation, held-out of the policy
     episodes = 0
     recent: list = []
     for it in range(n_iter):
@@ -351,15 +355,22 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             fit(ctrl.critic, S, target, 3, 2e-3, seed + 100 * it + sweep, opt=critic_opt)
         rng_a = np.random.default_rng(seed + it)
         anchor = ctrl.policy(S)[0]
+        before = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
         for _ in range(actor_steps):
             idx = rng_a.integers(0, len(S), min(256, len(S)))
             grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho)
             actor_opt.step(grads)
         val = mean_cost(ctrl, d_val)
-        held = mean_cost(ctrl, d_eval)
-        report.curve.append({"episodes": episodes, "heldout_cost": held, "validation_cost": val})
-        if val < best[0]:
+        if val < current[0]:
+            current = (val, mean_cost(ctrl, d_eval))
             best = (val, copy.deepcopy(ctrl.state_dict()), it + 1)
+        else:       # the step made the validation cost worse: undo it and halve the step size
+            for k, v in before.items():
+                getattr(ctrl.action, k)[...] = v
+            actor_opt.lr *= 0.5
+            report.rejected.append(it + 1)
+        report.curve.append({"episodes": episodes, "heldout_cost": current[1], "validation_cost": current[0],
+                             "accepted": it + 1 not in report.rejected, "actor_lr": actor_opt.lr})
     if best[1] is not None:
         ctrl.load_state(best[1])
     report.kept_iteration = best[2]
