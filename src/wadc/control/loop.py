@@ -46,8 +46,9 @@ class NoWideArea:
 class HarmDetector:
     """Ramps the wide-area signals out when the oscillation grows under them, and back in on recovery.
 
-    Measure: the kinetic energy of the COI speeds in the frames, e = sum_i (M_i / sum M) omega~_i^2 (pu^2),
-    the kinetic part of the energy function, available from every frame. Its envelope (maximum over a
+    Measure: the mean square of the COI speeds in the frames, e = sum_i w_i omega~_i^2 (pu^2), with w_i equal
+    by default or the inertia shares M_i / sum M (``Supervisor.weights``: then e is the kinetic part of the
+    energy function per unit inertia); available from every frame, without a network model. Its envelope (maximum over a
     ``window``, about one inter-area period) is compared with the envelope one window earlier: a ratio above ``growth`` while the wide-area level is acting (the oscillation
     grows, or persists instead of decaying as local control alone would make it) trips the detector. Only windows that lie wholly
     after the onset of the swing (the first frame above ``floor`` after a quiet window) are compared, so a
@@ -154,7 +155,7 @@ class Supervisor:
     reject: float = 10.0
     stale_after: float = 0.25
     harm: HarmDetector | None = field(default_factory=HarmDetector)
-    weights: np.ndarray | None = None        # inertia weights of the machines (the loop sets them)
+    weights: np.ndarray | None = None        # harm detector: weights of the machines' speeds (None: equal)
     log: list[tuple[float, str]] = field(default_factory=list)
 
     def __post_init__(self):
@@ -230,8 +231,6 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
     meas = measurements or wide_area_measurements(sim.system, pmu)
     sup = supervisor or Supervisor()
     sup.reset()
-    if sup.weights is None:
-        sup.weights = meas.M / meas.M.sum()
     controller.reset()
     channels = list(controller.channels)
     for c in channels:

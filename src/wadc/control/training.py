@@ -121,7 +121,7 @@ def run_episode(system: System, disturbance: Disturbance, controller, t_end: flo
     sim = Simulator(system, step=step)
     sim.add(*disturbance.events())
     log = run_closed_loop(sim, controller, t_end, pmu=pmu or PMUConfig(latency=0.05),
-                          supervisor=supervisor or Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None))
+                          supervisor=supervisor or Supervisor())
     return sim, log
 
 
@@ -265,8 +265,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     d_eval = sample(n_eval, seed + 104729)
 
     def run(d, controller, pmu):
+        # the controller acts at every latency drawn, and is judged (and recorded) without the harm detector
+        sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
         try:
-            return run_episode(cache.get(d.wind, d.load), d, controller, t_end, pmu)
+            return run_episode(cache.get(d.wind, d.load), d, controller, t_end, pmu, supervisor=sup)
         except SimulationDiverged as exc:
             report.skipped.append(f"{d}: {exc}")
             return None
