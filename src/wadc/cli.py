@@ -207,6 +207,52 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
     err_console.print(f"wrote {out}/report.md, metrics.json, figures/ and timeseries/ in {summary['wall_s']:.1f} s")
 
 
+# ---- wadc evaluate (docs/evaluate.md) ----------------------------------------------------------------
+@app.command()
+@_friendly
+def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, runs.csv, summary.json, summary.md"),
+             quick: bool = typer.Option(False, help="a reduced suite (for smoke tests)"),
+             workers: Optional[int] = typer.Option(None, help="local Dask worker processes (default: all cores)"),
+             scheduler: Optional[str] = typer.Option(None, help="address of an existing Dask scheduler, tcp://..."),
+             serial: bool = typer.Option(False, help="run in this process, without Dask (debugging)"),
+             controllers: Optional[str] = typer.Option(None, help="comma-separated keys (default: all registered)"),
+             weights: Optional[Path] = typer.Option(None, help="folder of trained weights (DIR/wac.npz ...); "
+                                                   "default: train the controllers that need them first"),
+             seed: int = typer.Option(0, help="seed of the PMU realisations (and of training)")) -> None:
+    """The generalisation benchmark: every controller on disturbances none is trained on, crossed with
+    latency, frame loss, jitter and noise."""
+    from wadc.studies.evaluate import run_evaluation
+    if workers is not None and workers < 1:
+        raise WadcError(f"--workers must be >= 1, got {workers}")
+    if weights is not None and not weights.is_dir():
+        raise WadcError(f"--weights {weights}: not a folder")
+    keys = [k.strip() for k in controllers.split(",")] if controllers is not None else None
+    live = sys.stderr.isatty()
+    with _status() as status, Progress(TextColumn("[bold]evaluate"), BarColumn(),
+                                       TextColumn("{task.completed}/{task.total} runs {task.description}"),
+                                       TimeElapsedColumn(), console=err_console, transient=True,
+                                       disable=not live) as prog:
+        bar = prog.add_task("", total=None)
+
+        def step(done, total, row):
+            prog.update(bar, completed=done, total=total, description=f"{row['controller']} {row['scenario']}")
+        summary = run_evaluation(out, keys, quick=quick, workers=workers, scheduler=scheduler,
+                                 weights_dir=weights, seed=seed, serial=serial, progress=step, note=status)
+    t = Table(title=f"evaluation headline ({summary['suite']['runs']} runs; see {out}/summary.md)")
+    for col in ("controller", "runs", "better than PSS", "better than best baseline", "unstable"):
+        t.add_column(col)
+    for key, p in summary["controllers"].items():
+        t.add_row(key, str(p["runs"]), str(p["better_than_pss"] if p["better_than_pss"] is not None else "n/a"),
+                  f"{p['better_than_best_baseline']}/{p['compared_with_baselines']}"
+                  if p["better_than_best_baseline"] is not None else "n/a", str(p["unstable"]))
+    console.print(t)
+    for key, why in summary["skipped"].items():
+        err_console.print(f"skipped {key}: {why}")
+    err_console.print(f"wrote {out}/summary.md, summary.json, runs.parquet, runs.csv in "
+                      f"{summary['suite']['wall_s']:.0f} s")
+# ---- end of wadc evaluate ------------------------------------------------------------------------------
+
+
 class _status:
     """A rich status line for long runs (silent when stderr is not a terminal)."""
 

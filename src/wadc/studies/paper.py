@@ -17,6 +17,7 @@ wide-area control effort and peak DFIG rotor speed.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -27,9 +28,11 @@ from wadc.analysis.ringdown import dominant_mode
 from wadc.case.loader import load_case
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
 from wadc.control.energy import energy_from_measurements, energy_from_results
-from wadc.control.loop import EpisodeLog, NoWideArea, run_closed_loop
+from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
+from wadc.control.training import SystemCache
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
+from wadc.sim.events import ParameterChange
 from wadc.sim.results import Results
 from wadc.sim.scenario import add_scenario
 from wadc.sim.simulator import Simulator
@@ -94,6 +97,7 @@ class Study:
         self.target_damping = target_damping
         self._pod: PODDesign | None = None
         self.weights: dict[str, AdaptiveCriticWAC] = {}
+        self._op_cache: SystemCache | None = None   # other operating points, built on first use
 
     @property
     def pod(self) -> PODDesign:
@@ -114,17 +118,43 @@ class Study:
             return copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
         raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, wac, wac-no-wind")
 
+    def system_for(self, key: str, operating_point: tuple[float, float] | None = None):
+        """The system controller ``key`` runs on (no PSS for 'none'), at the case's or another operating point."""
+        if operating_point is None:
+            return self.system_no_pss if key == "none" else self.system
+        if self._op_cache is None:
+            self._op_cache = SystemCache(self.case_name)
+        return self._op_cache.get(float(operating_point[0]), float(operating_point[1]),
+                                  "no-pss" if key == "none" else None)
+
     def run(self, case: str, key: str, t_end: float = T_END,
-            progress: Callable[[float], None] | None = None) -> Run:
-        system = self.system_no_pss if key == "none" else self.system
+            progress: Callable[[float], None] | None = None, *, pmu: PMUConfig | None = None,
+            supervisor: Supervisor | None = None, events: list | None = None,
+            operating_point: tuple[float, float] | None = None, disturbance_end: float | None = None) -> Run:
+        """Run a case with controller ``key``. The paper's cases need only ``case`` (a scenario of the case).
+
+        ``events`` (simulator events) replace the named scenario, ``case`` is then only a label;
+        ``operating_point`` = (wind m/s, load scale) runs at that operating point instead of the case's
+        (built as for pre-training, control/training.py); ``pmu`` and ``supervisor`` replace the study's
+        defaults for this run; ``disturbance_end`` (s) overrides the end read from the events.
+        """
+        system = self.system_for(key, operating_point)
+        if events is not None and any(isinstance(e, ParameterChange) for e in events):
+            # a parameter change writes into the system's tables, which every later run shares
+            system = dataclasses.replace(system, tables={k: (P.copy(), I) for k, (P, I) in system.tables.items()})
         sim = Simulator(system, step=STEP)
-        scenario = add_scenario(sim, system.case, case)
+        if events is None:
+            events = add_scenario(sim, system.case, case).events
+        else:
+            sim.add(*events)
         ctrl = self.controller(key)
-        meas = wide_area_measurements(system, self.pmu)
-        log = run_closed_loop(sim, ctrl, t_end, measurements=meas, progress=progress)
+        meas = wide_area_measurements(system, pmu or self.pmu)
+        log = run_closed_loop(sim, ctrl, t_end, measurements=meas, supervisor=supervisor, progress=progress)
         res = sim.results()
-        ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in scenario.events]
-        metrics = metrics_of(res, log, max(ends) if ends else 1.0)
+        if disturbance_end is None:
+            ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in events]
+            disturbance_end = max(ends) if ends else 1.0
+        metrics = metrics_of(res, log, disturbance_end)
         J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
         return Run(case, key, res, log, metrics, J, {"measurements": meas})
 

@@ -1,0 +1,671 @@
+"""``wadc evaluate``: the generalisation benchmark. Every controller on disturbances no controller is
+trained on, crossed with communication conditions (docs/evaluate.md).
+
+Suite (``suite(quick=False)``):
+
+* ``nominal``: every disturbance of :data:`DISTURBANCES` (faults of several durations and impedances at
+  buses of both areas and on the tie, faults cleared by tripping a tie circuit, line trips with and
+  without reclosing, exciter and governor reference pulses and steps of both signs, load steps, wind gusts
+  and drops) at the case's operating point under nominal communication (:data:`NOMINAL_COMMS`);
+* ``comms``: the representative disturbances :data:`REPRESENTATIVE` under every condition of
+  :data:`COMMS` (latency 0-500 ms x frame loss 0-30 %, jitter, measurement noise);
+* ``operating-point``: :data:`REPRESENTATIVE_OP` at the operating points :data:`OPERATING_POINTS`
+  (other wind speeds and loading levels), nominal communication.
+
+Training and evaluation are disjoint by construction: a disturbance is identified by its *signature*,
+the set of (event type, location) pairs it applies (a fault at bus 9, a pulse on G2's Vref, a trip of
+L8-9a), independent of its sizes and of the operating point; the suite uses only signatures the
+pre-training sampler (``control/training.py``, ``sample_disturbances``) never produces: faults at buses it
+never faults (2, 3, 9, 13, 14), tie faults cleared by a trip, line trips, Vref pulses on G2 only, Vref
+steps, governor references, load steps, wind series. ``tests/test_evaluate.py`` checks it against the
+sampler for many seeds.
+
+Supervisor: its stale limit is set per communication condition to latency + 3 x jitter + 5 frame
+periods (:func:`stale_limit`), so that the controllers act at every latency; fallbacks are counted.
+
+Controllers that do not use the PMU (no wide-area channels: ``none``, ``pss``) give the same trajectory
+under every communication condition; each of their runs is simulated once per disturbance and
+operating point and its row repeated for each condition (column ``shared_run``).
+
+"Better" (summary.json, ``definition``): on the same disturbance, operating point and communication
+condition, a stable run with an IAE of omega_31 at least :data:`MARGIN` lower than the comparator's, or
+any stable run against an unstable comparator. The best other baseline of a run is the stable lowest-IAE
+run among the baselines (:data:`BASELINES`, the controller itself excluded).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+import zlib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from wadc.errors import SimulationDiverged, WadcError
+from wadc.sim.events import BranchTrip, BusFault, InputPulse, InputSeries, InputStep, ParameterChange
+from wadc.studies.runner import Runner, worker_cache
+
+T0 = 1.0                       # disturbance start, s
+T_END = 10.0                   # simulated time per run, s (the paper's cases)
+T_END_QUICK = 6.0
+MARGIN = 0.01                  # "better": at least 1 % lower IAE
+BASELINES = ("pss", "conv-wac", "conv-wac-mc", "lqr", "sb3")
+# every controller key Study.controller may know; the ones it does not build are skipped with the reason
+KNOWN_CONTROLLERS = ("none", "pss", "conv-wac", "conv-wac-mc", "lqr", "sb3", "teacher", "wac", "wac-no-wind",
+                     "wac-scratch", "wac-frozen")
+
+
+# ---- disturbances ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EvalDisturbance:
+    """One disturbance of the suite; plain data, so it pickles to a worker and names its run."""
+
+    name: str
+    kind: str                  # fault, fault-trip, line-trip, trip-reclose, vref-pulse, vref-step,
+                               # pref-pulse, pref-step, load-step, wind
+    target: str                # bus id, generator, branch or load id, "WF"
+    duration: float = 0.0      # s (faults, pulses, reclose delay)
+    size: float = 0.0          # fault reactance (pu), pulse/step height (pu), load change (fraction)
+    branch: str = ""           # the circuit a fault-trip opens
+    series: tuple[tuple[float, float], ...] = ()    # wind: (time, m/s) zero-order hold
+
+    def events(self, system) -> list:
+        t0 = T0
+        k = self.kind
+        if k == "fault":
+            return [BusFault(int(self.target), t0, t0 + self.duration, 0.0, self.size)]
+        if k == "fault-trip":            # the protection clears the fault by opening the faulted circuit
+            return [BusFault(int(self.target), t0, t0 + self.duration, 0.0, self.size),
+                    BranchTrip(self.branch, t0 + self.duration)]
+        if k == "line-trip":
+            return [BranchTrip(self.target, t0)]
+        if k == "trip-reclose":
+            return [BranchTrip(self.target, t0, t0 + self.duration)]
+        if k == "vref-pulse":
+            return [InputPulse(f"{self.target}.exc.vref", self.size, t0, self.duration)]
+        if k == "vref-step":
+            return [InputStep(f"{self.target}.exc.vref", self.size, t0, relative=True)]
+        if k == "pref-pulse":
+            return [InputPulse(f"{self.target}.gov.pref", self.size, t0, self.duration)]
+        if k == "pref-step":
+            return [InputStep(f"{self.target}.gov.pref", self.size, t0, relative=True)]
+        if k == "load-step":
+            inst = system.by_name[self.target]
+            P0 = system.tables[inst.model.table][0][inst.row, inst.model.col("P0")]
+            return [ParameterChange(self.target, "P0", float(P0 * (1 + self.size)), t0)]
+        if k == "wind":
+            return [InputSeries(f"{self.target}.wind", [t for t, _ in self.series], [v for _, v in self.series])]
+        raise ValueError(f"disturbance '{self.name}': unknown kind '{k}'")
+
+    @property
+    def end(self) -> float:
+        """When the disturbance is over (the damping window starts after it)."""
+        if self.kind in ("fault", "fault-trip", "vref-pulse", "pref-pulse", "trip-reclose"):
+            return T0 + self.duration
+        if self.kind == "wind":
+            return max(t for t, _ in self.series)
+        return T0
+
+
+def signature(events) -> frozenset:
+    """What a disturbance does and where, without its sizes: {(event type, location), ...}."""
+    out = set()
+    for e in events:
+        if isinstance(e, BusFault):
+            out.add(("BusFault", str(e.bus)))
+        elif isinstance(e, BranchTrip):
+            out.add(("BranchTrip", e.branch))
+        elif isinstance(e, (InputPulse, InputStep, InputSeries)):
+            out.add((type(e).__name__, e.name))
+        elif isinstance(e, ParameterChange):
+            out.add(("ParameterChange", f"{e.device}.{e.param}"))
+        else:
+            out.add((type(e).__name__, repr(e)))
+    return frozenset(out)
+
+
+def _f(name, bus, duration, x):
+    return EvalDisturbance(name, "fault", str(bus), duration, x)
+
+
+DISTURBANCES: tuple[EvalDisturbance, ...] = (
+    # self-clearing three-phase faults (x on 100 MVA; 1e-4 is bolted), buses the training never faults
+    _f("fault-b2-bolted-100ms", 2, 0.10, 1e-4),          # area 1, G2's terminal
+    _f("fault-b3-bolted-80ms", 3, 0.08, 1e-4),           # area 2, G3's terminal
+    _f("fault-b9-bolted-200ms", 9, 0.20, 1e-4),          # area 2 end of the tie
+    _f("fault-b9-x0.05-300ms", 9, 0.30, 0.05),
+    _f("fault-b13-bolted-150ms", 13, 0.15, 1e-4),        # the farm's PCC
+    _f("fault-b13-x0.02-350ms", 13, 0.35, 0.02),
+    _f("fault-b14-x0.01-100ms", 14, 0.10, 0.01),         # the farm's terminal
+    # faults on a tie circuit, cleared by opening it
+    EvalDisturbance("fault-b8-trip-L8-9a-100ms", "fault-trip", "8", 0.10, 1e-4, branch="L8-9a"),
+    EvalDisturbance("fault-b7-trip-L7-8a-80ms", "fault-trip", "7", 0.08, 1e-4, branch="L7-8a"),
+    # line trips
+    EvalDisturbance("trip-L8-9a", "line-trip", "L8-9a"),
+    EvalDisturbance("trip-L7-8b", "line-trip", "L7-8b"),
+    EvalDisturbance("trip-reclose-L8-9b-500ms", "trip-reclose", "L8-9b", 0.5),
+    # exciter and governor references (pu), both signs
+    EvalDisturbance("vref-pulse-G2-minus0.2-200ms", "vref-pulse", "G2", 0.2, -0.2),
+    EvalDisturbance("vref-pulse-G2-plus0.15-400ms", "vref-pulse", "G2", 0.4, 0.15),
+    EvalDisturbance("vref-step-G1-plus0.05", "vref-step", "G1", size=0.05),
+    EvalDisturbance("vref-step-G4-minus0.05", "vref-step", "G4", size=-0.05),
+    EvalDisturbance("pref-step-G1-plus0.05", "pref-step", "G1", size=0.05),
+    EvalDisturbance("pref-step-G3-minus0.05", "pref-step", "G3", size=-0.05),
+    EvalDisturbance("pref-pulse-G2-plus0.1-500ms", "pref-pulse", "G2", 0.5, 0.1),
+    EvalDisturbance("pref-pulse-G4-minus0.1-500ms", "pref-pulse", "G4", 0.5, -0.1),
+    # load steps (fraction of the load's active power)
+    EvalDisturbance("load-L9-plus5pct", "load-step", "L9", size=0.05),
+    EvalDisturbance("load-L7-minus5pct", "load-step", "L7", size=-0.05),
+    EvalDisturbance("load-L13-plus30pct", "load-step", "L13", size=0.30),
+    # wind (m/s at the farm, zero-order hold)
+    EvalDisturbance("wind-gust-15", "wind", "WF", series=((1.0, 13.5), (1.5, 15.0), (3.0, 13.5), (3.5, 12.0))),
+    EvalDisturbance("wind-drop-8", "wind", "WF", series=((1.0, 8.0),)),
+    EvalDisturbance("wind-ramp-down-9", "wind", "WF", series=((1.0, 11.0), (1.5, 10.0), (2.0, 9.0))),
+)
+_BY_NAME = {d.name: d for d in DISTURBANCES}
+REPRESENTATIVE = ("fault-b9-bolted-200ms", "fault-b8-trip-L8-9a-100ms", "vref-pulse-G2-minus0.2-200ms",
+                  "trip-L8-9a")
+REPRESENTATIVE_OP = ("fault-b9-bolted-200ms", "vref-pulse-G2-minus0.2-200ms", "trip-L8-9a")
+NOMINAL_OP = (12.0, 1.0)       # kundur-wind's own operating point (wind m/s, load scale)
+OPERATING_POINTS = ((8.0, 1.0), (14.0, 1.0), (12.0, 0.92), (12.0, 1.06))
+
+
+# ---- communication ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Comms:
+    latency: float = 0.05
+    loss: float = 0.0
+    jitter: float = 0.0
+    noise: float = 0.0
+
+    @property
+    def label(self) -> str:
+        s = f"lat{self.latency * 1e3:.0f}ms-loss{self.loss * 100:.0f}%"
+        if self.jitter:
+            s += f"-jit{self.jitter * 1e3:.0f}ms"
+        if self.noise:
+            s += f"-noise{self.noise:g}"
+        return s
+
+
+NOMINAL_COMMS = Comms()
+LATENCIES = (0.0, 0.05, 0.15, 0.3, 0.5)
+LOSSES = (0.0, 0.1, 0.3)
+NOISE = 1e-4                   # pu on speeds and voltages (std), a tenth of a typical swing's peak
+COMMS: tuple[Comms, ...] = tuple(Comms(lat, loss) for lat in LATENCIES for loss in LOSSES) + (
+    Comms(0.05, jitter=0.02), Comms(0.15, jitter=0.03), Comms(0.05, noise=NOISE),
+    Comms(0.15, 0.1, 0.02, NOISE))
+RATE = 60.0                    # PMU frames/s
+
+
+def stale_limit(c: Comms, rate: float = RATE) -> float:
+    """The supervisor's stale limit: above the latency (and most jitter), plus five frame periods of
+    loss tolerance, so the controllers act under every condition of the suite."""
+    return c.latency + 3 * c.jitter + 5 / rate
+
+
+# ---- tasks ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Task:
+    controller: str
+    disturbance: EvalDisturbance
+    comms: Comms
+    operating_point: tuple[float, float]
+    group: str
+    seed: int
+    t_end: float
+
+    @property
+    def pmu_seed(self) -> int:
+        # from the run's description only (not the controller: every controller meets the same frame
+        # losses and noise on a given disturbance and condition), never from worker state
+        text = f"{self.seed}|{self.disturbance.name}|{self.comms}|{self.operating_point}"
+        return zlib.crc32(text.encode())
+
+
+@dataclass(frozen=True)
+class Case:
+    """One (disturbance, operating point, communication condition) of the suite."""
+
+    disturbance: EvalDisturbance
+    comms: Comms
+    operating_point: tuple[float, float]
+    group: str
+
+
+def suite(quick: bool = False) -> list[Case]:
+    if quick:
+        d = [_BY_NAME["fault-b9-bolted-200ms"], _BY_NAME["vref-pulse-G2-minus0.2-200ms"]]
+        return ([Case(x, NOMINAL_COMMS, NOMINAL_OP, "nominal") for x in d]
+                + [Case(d[0], Comms(0.3, 0.0), NOMINAL_OP, "comms"), Case(d[0], Comms(0.05, 0.3), NOMINAL_OP, "comms")]
+                + [Case(d[1], NOMINAL_COMMS, (9.0, 1.06), "operating-point")])
+    out = [Case(d, NOMINAL_COMMS, NOMINAL_OP, "nominal") for d in DISTURBANCES]
+    out += [Case(_BY_NAME[n], c, NOMINAL_OP, "comms") for n in REPRESENTATIVE for c in COMMS if c != NOMINAL_COMMS]
+    out += [Case(_BY_NAME[n], NOMINAL_COMMS, op, "operating-point") for n in REPRESENTATIVE_OP
+            for op in OPERATING_POINTS]
+    return out
+
+
+# ---- one run on a worker ------------------------------------------------------------------------------------
+@dataclass
+class Context:
+    """What every worker needs besides its tasks: the case and the controllers' trained weights."""
+
+    case_name: str = "kundur-wind"
+    weights: dict = field(default_factory=dict)     # key -> controller object, as Study.weights holds them
+    token: str = ""                                 # names this context in the worker cache
+
+
+def _study(ctx: Context):
+    from wadc.studies.paper import Study
+    study = Study(case_name=ctx.case_name)
+    study.weights.update(ctx.weights)
+    return study
+
+
+ROW_METRICS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "frequency_hz", "settling_time_s",
+               "peak_delta31_deg", "iae_omega31", "peak_control_pu", "peak_dfig_speed_pu")
+
+
+def run_task(task: Task, ctx: Context) -> dict:
+    """One run of the suite: a row of runs.parquet."""
+    from wadc.control.loop import Supervisor
+    from wadc.measurements.pmu import PMUConfig
+
+    study = worker_cache(("evaluate-study", ctx.token), lambda: _study(ctx))
+    c = task.comms
+    pmu = PMUConfig(rate=RATE, latency=c.latency, jitter=c.jitter, loss=c.loss, noise=c.noise, seed=task.pmu_seed)
+    sup = Supervisor(stale_after=stale_limit(c))
+    op = None if task.operating_point == NOMINAL_OP else task.operating_point
+    d = task.disturbance
+    row = {"controller": task.controller, "scenario": d.name, "kind": d.kind, "group": task.group,
+           "wind_ms": task.operating_point[0], "load_scale": task.operating_point[1],
+           "latency_s": c.latency, "loss": c.loss, "jitter_s": c.jitter, "noise": c.noise,
+           "stale_after_s": sup.stale_after, "pmu_seed": task.pmu_seed, "t_end_s": task.t_end}
+    t0 = time.perf_counter()
+    system = study.system_for(task.controller, op)   # a load step reads its load from it
+    try:
+        run = study.run(d.name, task.controller, t_end=task.t_end, pmu=pmu, supervisor=sup,
+                        events=d.events(system), operating_point=op, disturbance_end=d.end)
+    except SimulationDiverged as exc:
+        row.update({k: math.nan for k in ROW_METRICS})
+        row.update(damping_method="", control_effort=math.nan, stable=False,
+                   instability=f"diverged at t = {exc.time:.3f} s ({exc.equation})", fallbacks=-1,
+                   fallback_frames=-1, fallback_reasons="",
+                   wac_active_frac=math.nan, wall_s=time.perf_counter() - t0)
+        return row
+    m = run.metrics
+    for k in ROW_METRICS:
+        row[k] = m.get(k, "" if k == "damping_method" else math.nan)
+    if not row["damping_method"] and "damping_ratio" in m:
+        row["damping_method"] = "matrix pencil (metrics_of)"
+    res, log = run.results, run.log
+    row["control_effort"] = _effort(log)
+    row["instability"] = _instability(res)
+    row["stable"] = not row["instability"]
+    row.update(_fallbacks(log))
+    after = log.t >= d.end
+    active = np.any(np.abs(log.u_applied) > 0, axis=1) if log.u_applied.shape[1] else np.zeros(len(log.t), bool)
+    row["wac_active_frac"] = float(active[after].mean()) if log.u_applied.shape[1] and after.any() else 0.0
+    row["wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def _fallbacks(log) -> dict:
+    """Frames at which the supervisor refused the controller's answer (u_wac = 0 although the controller
+    asked for something), episodes of consecutive such frames, and the distinct reasons it logged."""
+    if not log.u_applied.shape[1]:
+        return {"fallbacks": 0, "fallback_frames": 0, "fallback_reasons": ""}
+    asked = ~np.all(log.u_cmd == 0, axis=1)          # NaN rows (no answer / bad shape) count as asking
+    refused = asked & np.all(log.u_applied == 0, axis=1)
+    episodes = int(refused[0]) + int(np.sum(refused[1:] & ~refused[:-1]))
+    reasons = sorted({r.split(" (")[0] for _, r in log.fallbacks})
+    return {"fallbacks": episodes, "fallback_frames": int(refused.sum()), "fallback_reasons": "; ".join(reasons)}
+
+
+def _effort(log) -> float:
+    """Integral of the squared applied wide-area signals, summed over channels (pu^2 s)."""
+    if not log.u_applied.size:
+        return 0.0
+    dt = np.diff(log.t, append=log.t[-1])
+    return float(np.sum((log.u_applied ** 2).sum(axis=1) * dt))
+
+
+def _instability(res) -> str:
+    """Why a finished run counts as unstable ('' if it does not): loss of synchronism (a machine's angle
+    against G1 moved by more than 180 degrees) or non-finite values."""
+    machines = [n[:-len(".delta")] for n in res.system.state_names if n.endswith(".delta")]
+    ref = res[f"{machines[0]}.delta"]
+    for m in machines[1:]:
+        rel = res[f"{m}.delta"] - ref
+        if not np.all(np.isfinite(rel)):
+            return f"non-finite angle of {m}"
+        swing = np.abs(rel - rel[0]).max()
+        if swing > math.pi:
+            k = int(np.argmax(np.abs(rel - rel[0]) > math.pi))
+            return f"loss of synchronism: {m} against {machines[0]} beyond 180 deg at t = {res.t[k]:.2f} s"
+    return ""
+
+
+# ---- the benchmark ------------------------------------------------------------------------------------------
+@dataclass
+class Evaluation:
+    rows: list[dict]
+    skipped: dict[str, str]
+    controllers: list[str]
+    wall_s: float
+    workers: int
+    simulated_s: float
+
+
+def controller_notes(study, keys) -> tuple[list[str], dict[str, str], set[str]]:
+    """(buildable keys, {skipped key: why}, keys without wide-area channels)."""
+    ok, skipped, local = [], {}, set()
+    for key in keys:
+        try:
+            ctrl = study.controller(key)
+        except (KeyError, ImportError, WadcError, ValueError) as exc:
+            skipped[key] = str(exc.args[0] if isinstance(exc, KeyError) and exc.args else exc)
+            continue
+        ok.append(key)
+        if not list(getattr(ctrl, "channels", [])):
+            local.add(key)
+    return ok, skipped, local
+
+
+def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: int = 0,
+             weights: dict | None = None, runner: Runner | None = None, case_name: str = "kundur-wind",
+             progress: Callable[[int, int, dict], None] | None = None, study=None,
+             cases: list[Case] | None = None) -> Evaluation:
+    """Run the suite for the given controller keys (default: every key this build knows)."""
+    from wadc.studies.paper import Study
+    t0 = time.perf_counter()
+    keys = list(controllers or KNOWN_CONTROLLERS)
+    study = study or Study(case_name=case_name)
+    study.weights.update(weights or {})
+    ok, skipped, local = controller_notes(study, keys)
+    if controllers is None:    # keys this build does not register are not worth a note in the default list
+        skipped = {k: v for k, v in skipped.items() if not v.startswith("unknown controller")}
+    cases = cases if cases is not None else suite(quick)
+    t_end = T_END_QUICK if quick else T_END
+    tasks, slots = [], []        # slots: (task index, case) per output row
+    shared: dict[tuple, int] = {}
+    for key in ok:
+        for case in cases:
+            if key in local:
+                ident = (key, case.disturbance.name, case.operating_point)
+                if ident not in shared:
+                    shared[ident] = len(tasks)
+                    tasks.append(Task(key, case.disturbance, NOMINAL_COMMS, case.operating_point, case.group,
+                                      seed, t_end))
+                slots.append((shared[ident], case, key))
+            else:
+                slots.append((len(tasks), case, key))
+                tasks.append(Task(key, case.disturbance, case.comms, case.operating_point, case.group, seed, t_end))
+    ctx = Context(case_name, dict(study.weights), token=f"{case_name}|{seed}|{os.getpid()}|{time.time_ns()}")
+    own = runner is None
+    runner = runner or Runner()
+    try:
+        results = runner.map(run_task, tasks, progress=progress, context=ctx)
+        workers = runner.workers
+    finally:
+        if own:
+            runner.close()
+    rows = []
+    for k, case, key in slots:
+        row = dict(results[k])
+        if key in local:
+            c = case.comms
+            row.update(group=case.group, latency_s=c.latency, loss=c.loss, jitter_s=c.jitter, noise=c.noise,
+                       stale_after_s=stale_limit(c))
+            row["shared_run"] = True
+        else:
+            row["shared_run"] = False
+        rows.append(row)
+    return Evaluation(rows, skipped, ok, time.perf_counter() - t0, workers, float(len(tasks) * t_end))
+
+
+# ---- summary -------------------------------------------------------------------------------------------------
+RUN_KEY = ("scenario", "wind_ms", "load_scale", "latency_s", "loss", "jitter_s", "noise")
+
+
+def _better(a: dict, b: dict | None) -> bool:
+    if b is None:
+        return False
+    if not a["stable"]:
+        return False
+    if not b["stable"]:
+        return True
+    ia, ib = a["iae_omega31"], b["iae_omega31"]
+    return bool(math.isfinite(ia) and math.isfinite(ib) and ia <= (1 - MARGIN) * ib)
+
+
+def summarise(ev: Evaluation) -> dict:
+    by_run: dict[tuple, dict[str, dict]] = {}
+    for r in ev.rows:
+        by_run.setdefault(tuple(r[k] for k in RUN_KEY), {})[r["controller"]] = r
+    baselines = [k for k in BASELINES if k in ev.controllers]
+    per = {}
+    for key in ev.controllers:
+        rows = [r for r in ev.rows if r["controller"] == key]
+        n_pss = n_best = n_cmp_best = 0
+        iae_ratio = []
+        for r in rows:
+            peers = by_run[tuple(r[k] for k in RUN_KEY)]
+            if key != "pss" and "pss" in peers:
+                n_pss += _better(r, peers["pss"])
+                p = peers["pss"]["iae_omega31"]
+                if r["stable"] and peers["pss"]["stable"] and p > 0:
+                    iae_ratio.append(r["iae_omega31"] / p)
+            others = [peers[b] for b in baselines if b != key and b in peers]
+            if others:
+                n_cmp_best += 1
+                stable = [o for o in others if o["stable"]]
+                best = min(stable, key=lambda o: o["iae_omega31"]) if stable else others[0]
+                n_best += _better(r, best)
+        per[key] = {
+            "runs": len(rows),
+            "better_than_pss": n_pss if key != "pss" and "pss" in ev.controllers else None,
+            "better_than_best_baseline": n_best if n_cmp_best else None,
+            "compared_with_baselines": n_cmp_best,
+            "unstable": sum(not r["stable"] for r in rows),
+            "fallbacks": int(sum(max(r["fallbacks"], 0) for r in rows)),
+            "median_iae_ratio_to_pss": float(np.median(iae_ratio)) if iae_ratio else None,
+            "median_damping_ratio": _median([r["damping_ratio"] for r in rows]),
+        }
+    return {
+        "definition": (f"'better' = on the same disturbance, operating point and communication condition, a "
+                       f"stable run whose IAE of omega_31 is at least {MARGIN:.0%} lower than the comparator's, "
+                       f"or any stable run against an unstable one. 'best baseline' = the stable lowest-IAE run "
+                       f"among the other baselines {', '.join(baselines) or '(none evaluated)'} on that run."),
+        "baselines": baselines,
+        "controllers": per,
+        "skipped": ev.skipped,
+        "suite": {"runs": len(ev.rows), "simulations": int(round(ev.simulated_s / max(_t_end(ev), 1e-9))),
+                  "simulated_s": ev.simulated_s, "wall_s": ev.wall_s, "workers": ev.workers,
+                  "groups": _count(ev.rows, "group")},
+    }
+
+
+def _t_end(ev: Evaluation) -> float:
+    return ev.rows[0]["t_end_s"] if ev.rows else T_END
+
+
+def _median(v) -> float | None:
+    v = [x for x in v if isinstance(x, float) and math.isfinite(x)]
+    return float(np.median(v)) if v else None
+
+
+def _count(rows, key) -> dict:
+    out: dict = {}
+    for r in rows:
+        out[r[key]] = out.get(r[key], 0) + 1
+    return out
+
+
+# ---- writing ----------------------------------------------------------------------------------------------------
+def write(ev: Evaluation, out: str | Path, notes: list[str] = (), weights_from: Path | None = None) -> dict:
+    """runs.parquet, runs.csv, summary.json, summary.md and figures/ written into a temporary folder next
+    to ``out`` and renamed into place (a previous ``out`` is replaced only once everything is written)."""
+    import pandas as pd
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        if weights_from is not None:
+            shutil.copytree(weights_from, tmp / "weights")
+        df = pd.DataFrame(ev.rows)
+        df.to_parquet(tmp / "runs.parquet", index=False)
+        df.to_csv(tmp / "runs.csv", index=False)
+        summary = summarise(ev)
+        summary["notes"] = list(notes)
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
+        figs = _figures(df, ev.controllers, tmp / "figures")
+        (tmp / "summary.md").write_text(_markdown(summary, figs))
+        old = None
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, old)
+        os.replace(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return summary
+
+
+def _figures(df, controllers, folder: Path) -> list[str]:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    folder.mkdir(parents=True, exist_ok=True)
+    plain = (df["jitter_s"] == 0) & (df["noise"] == 0) & (df["wind_ms"] == NOMINAL_OP[0]) & \
+            (df["load_scale"] == NOMINAL_OP[1]) & df["scenario"].isin(REPRESENTATIVE + ("fault-b9-bolted-200ms",))
+    pss = df[df["controller"] == "pss"].set_index(list(RUN_KEY))["iae_omega31"]
+    names = []
+    for axis, fixed, label, fname in (("latency_s", ("loss", 0.0), "latency (s)", "vs_latency.png"),
+                                      ("loss", ("latency_s", 0.05), "frame loss", "vs_loss.png")):
+        sel = df[plain & (df[fixed[0]] == fixed[1])]
+        if sel[axis].nunique() < 2:
+            continue
+        fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+        for key in controllers:
+            s = sel[sel["controller"] == key]
+            if s.empty:
+                continue
+            g = s.groupby(axis)
+            ax[0].plot(g["damping_ratio"].median().index, g["damping_ratio"].median().values, "o-", label=key)
+            if len(pss):
+                ratio = s.set_index(list(RUN_KEY))["iae_omega31"] / pss.reindex(s.set_index(list(RUN_KEY)).index)
+                r = ratio.groupby(level=axis).median()
+                ax[1].plot(r.index, r.values, "o-", label=key)
+        ax[0].set_ylabel("damping ratio of omega_31 (median)")
+        ax[1].set_ylabel("IAE omega_31 / IAE with PSS alone (median)")
+        for a in ax:
+            a.set_xlabel(label)
+            a.grid(alpha=0.3)
+        ax[1].legend(fontsize=7)
+        fig.suptitle(f"representative disturbances, {fixed[0]} = {fixed[1]:g}, no jitter or noise")
+        fig.tight_layout()
+        fig.savefig(folder / fname, dpi=100)
+        plt.close(fig)
+        names.append(fname)
+    return names
+
+
+def _markdown(summary: dict, figs: list[str]) -> str:
+    s = summary["suite"]
+    lines = ["# wadc evaluate: generalisation benchmark", "",
+             f"{s['runs']} runs ({s['simulations']} simulations of {summary_t(summary)}; groups "
+             f"{', '.join(f'{k} {v}' for k, v in s['groups'].items())}) in {s['wall_s']:.0f} s on "
+             f"{s['workers']} worker(s); no disturbance of the suite is in the training domain "
+             "(docs/evaluate.md).", "", "## Headline", "", summary["definition"], "",
+             "| controller | runs | better than PSS | better than best other baseline | unstable | fallbacks "
+             "| median IAE / PSS | median damping |", "|---|---|---|---|---|---|---|---|"]
+
+    def frac(n, d):
+        return "n/a" if n is None else f"{n}/{d}"
+    for key, p in summary["controllers"].items():
+        ratio = "n/a" if p["median_iae_ratio_to_pss"] is None else f"{p['median_iae_ratio_to_pss']:.3f}"
+        zeta = "n/a" if p["median_damping_ratio"] is None else f"{p['median_damping_ratio']:.3f}"
+        lines.append(f"| {key} | {p['runs']} | {frac(p['better_than_pss'], p['runs'])} | "
+                     f"{frac(p['better_than_best_baseline'], p['compared_with_baselines'])} | {p['unstable']} | "
+                     f"{p['fallbacks']} | {ratio} | {zeta} |")
+    lines.append("")
+    if summary["skipped"]:
+        lines += ["## Skipped controllers", ""] + [f"- `{k}`: {v}" for k, v in summary["skipped"].items()] + [""]
+    if summary.get("notes"):
+        lines += ["## Notes", ""] + [f"- {n}" for n in summary["notes"]] + [""]
+    if figs:
+        lines += ["## Damping and IAE against latency and frame loss", ""] + [f"![{f}](figures/{f})" for f in figs]
+        lines.append("")
+    lines += ["Every run: `runs.parquet` / `runs.csv`.", ""]
+    return "\n".join(lines)
+
+
+def summary_t(summary: dict) -> str:
+    s = summary["suite"]
+    per = s["simulated_s"] / max(s["simulations"], 1)
+    return f"{per:g} s"
+
+
+# ---- end to end (the CLI's entry) ------------------------------------------------------------------------------
+def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: int, quick: bool,
+                        scratch: Path, note: Callable[[str], None]) -> tuple[list[str], Path | None]:
+    """Give the study the trained weights the requested controllers need: from ``weights_dir``
+    (DIR/<key>.npz as ``wadc train`` writes them), or, without one, trained here into ``scratch`` with the
+    stated budget. Returns (notes for the summary, folder of weights trained here or None)."""
+    from wadc.control.acd import AdaptiveCriticWAC
+    _, missing, _ = controller_notes(study, keys)
+    need = [k for k, why in missing.items() if "weights" in why]
+    notes: list[str] = []
+    if not need:
+        return notes, None
+    if weights_dir is not None:
+        for key in need:
+            path = Path(weights_dir) / f"{key}.npz"
+            if path.exists():     # a malformed file is an error the user must see, not a skip
+                study.weights[key] = AdaptiveCriticWAC.load(path)
+                notes.append(f"`{key}`: weights {path}")
+            else:
+                notes.append(f"`{key}`: no {path}")
+        return notes, None
+    from wadc.studies.reproduce import TRAINING, train_controllers
+    budget = "quick" if quick else "full"
+    note(f"training {', '.join(need)} ({budget} budget)")
+    t0 = time.perf_counter()
+    trained = train_controllers(scratch, seed=seed, budget=budget, progress=note)
+    study.weights.update({k: v for k, v in trained.items() if k in need})
+    notes.append(f"no --weights: {', '.join(sorted(trained))} trained here (budget '{budget}': "
+                 f"{TRAINING[budget]}, seed {seed}) in {time.perf_counter() - t0:.0f} s; weights in weights/")
+    return notes, scratch
+
+
+def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick: bool = False,
+                   workers: int | None = None, scheduler: str | None = None, weights_dir: Path | None = None,
+                   seed: int = 0, serial: bool = False, progress: Callable[[int, int, dict], None] | None = None,
+                   note: Callable[[str], None] | None = None) -> dict:
+    """``wadc evaluate``: prepare the controllers, run the suite on the runner, write DIR atomically."""
+    from wadc.studies.paper import Study
+    note = note or (lambda msg: None)
+    if controllers is not None:
+        unknown = [k for k in controllers if not k]
+        if unknown or not controllers:
+            raise WadcError("--controllers: give a comma-separated list of controller keys, e.g. pss,conv-wac")
+    keys = list(controllers or KNOWN_CONTROLLERS)
+    note("building the study system")
+    study = Study()
+    with tempfile.TemporaryDirectory(prefix="wadc-evaluate-weights-") as scratch:
+        notes, trained = prepare_controllers(study, keys, weights_dir, seed, quick, Path(scratch), note)
+        note("starting the workers")
+        with Runner(n_workers=workers, scheduler=scheduler, serial=serial) as runner:
+            ev = evaluate(controllers, quick=quick, seed=seed, runner=runner, progress=progress, study=study)
+        return write(ev, out, notes, weights_from=trained)
