@@ -260,6 +260,7 @@ class Context:
 
     case_name: str = "kundur-wind"
     weights: dict = field(default_factory=dict)     # key -> controller object, as Study.weights holds them
+    pod: object = None                              # the conventional WAC's design, made once (seconds)
     token: str = ""                                 # names this context in the worker cache
 
 
@@ -267,6 +268,8 @@ def _study(ctx: Context):
     from wadc.studies.paper import Study
     study = Study(case_name=ctx.case_name)
     study.weights.update(ctx.weights)
+    if ctx.pod is not None:
+        study._pod = ctx.pod
     return study
 
 
@@ -409,9 +412,12 @@ def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: in
             else:
                 slots.append((len(tasks), case, key))
                 tasks.append(Task(key, case.disturbance, case.comms, case.operating_point, case.group, seed, t_end))
-    ctx = Context(case_name, dict(study.weights), token=f"{case_name}|{seed}|{os.getpid()}|{time.time_ns()}")
+    ctx = Context(case_name, dict(study.weights), getattr(study, "_pod", None),
+                  token=f"{case_name}|{seed}|{os.getpid()}|{time.time_ns()}")
     own = runner is None
     runner = runner or Runner()
+    if runner.serial:       # this process is the worker: it has the study already
+        worker_cache(("evaluate-study", ctx.token), lambda: study)
     try:
         results = runner.map(run_task, tasks, progress=progress, context=ctx)
         workers = runner.workers

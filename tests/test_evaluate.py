@@ -1,0 +1,144 @@
+"""wadc evaluate: the generalisation benchmark (docs/evaluate.md), its runner and its output contract."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from wadc.cli import app
+from wadc.control.training import sample_disturbances
+from wadc.studies import evaluate as E
+from wadc.studies.runner import Runner
+
+CONTRACT = ("controller", "scenario", "latency_s", "loss", "jitter_s", "noise", "iae_omega31", "damping_ratio",
+            "damping_ratio_peaks", "damping_method", "settling_time_s", "peak_delta31_deg", "control_effort",
+            "stable", "fallbacks")
+
+
+def test_quick_end_to_end_through_the_cli(tmp_path):
+    out = tmp_path / "ev"
+    empty = tmp_path / "weights"
+    empty.mkdir()
+    res = CliRunner().invoke(app, ["evaluate", "--out", str(out), "--quick", "--serial",
+                                   "--controllers", "pss,conv-wac,wac", "--weights", str(empty)])
+    assert res.exit_code == 0, res.output
+    df = pd.read_parquet(out / "runs.parquet")
+    assert set(CONTRACT) <= set(df.columns)
+    assert pd.read_csv(out / "runs.csv").shape == df.shape
+    n = len(E.suite(quick=True))
+    assert sorted(df["controller"].unique()) == ["conv-wac", "pss"] and len(df) == 2 * n
+    assert df["stable"].all() and np.isfinite(df["iae_omega31"]).all()
+    # PSS alone does not use the PMUs: one simulation per disturbance, repeated for each condition
+    pss = df[df["controller"] == "pss"]
+    fault = pss[pss["scenario"] == "fault-b9-bolted-200ms"]
+    assert fault["shared_run"].all() and fault["iae_omega31"].nunique() == 1 and len(fault) == 3
+    conv = df[(df["controller"] == "conv-wac") & (df["scenario"] == "fault-b9-bolted-200ms")]
+    assert conv["iae_omega31"].nunique() == 3            # it does see the latency and the losses
+    assert (conv["stale_after_s"] > conv["latency_s"]).all()
+    s = json.loads((out / "summary.json").read_text())
+    assert "better" in s["definition"]
+    assert set(s["controllers"]) == {"pss", "conv-wac"}
+    for key, p in s["controllers"].items():
+        assert {"runs", "better_than_pss", "better_than_best_baseline", "unstable"} <= set(p)
+        assert p["runs"] == n
+    # the counts agree with the table
+    c = df[df["controller"] == "conv-wac"].set_index(list(E.RUN_KEY))["iae_omega31"]
+    p = pss.set_index(list(E.RUN_KEY))["iae_omega31"].reindex(c.index)
+    assert s["controllers"]["conv-wac"]["better_than_pss"] == int((c <= 0.99 * p).sum())
+    assert "wac" in s["skipped"] and "weights" in s["skipped"]["wac"]
+    md = (out / "summary.md").read_text()
+    assert "figures/vs_latency.png" in md and "figures/vs_loss.png" in md and "Skipped" in md
+    assert (out / "figures" / "vs_latency.png").stat().st_size > 1000
+    assert not list(tmp_path.glob(".ev.*"))                # no temporary folder left behind
+
+
+def test_same_results_serial_and_two_workers():
+    cases = [E.Case(E._BY_NAME["fault-b9-bolted-200ms"], E.Comms(0.15, 0.1, 0.02, E.NOISE), E.NOMINAL_OP, "comms"),
+             E.Case(E._BY_NAME["load-L9-plus5pct"], E.Comms(0.05, 0.3), (9.0, 1.06), "operating-point")]
+    kw = dict(controllers=["conv-wac"], quick=True, seed=3, cases=cases)
+    with Runner(serial=True) as r:
+        a = E.evaluate(runner=r, **kw)
+    with Runner(n_workers=2) as r:
+        assert r.workers == 2
+        b = E.evaluate(runner=r, **kw)
+    assert len(a.rows) == len(b.rows) == 2
+    for ra, rb in zip(a.rows, b.rows):
+        assert ra["fallback_frames"] > 0 or ra["loss"] == 0  # losses and noise are in play
+        for k, v in ra.items():
+            if k == "wall_s":
+                continue
+            if isinstance(v, float) and math.isnan(v):
+                assert math.isnan(rb[k]), k
+            else:
+                assert rb[k] == v, (k, v, rb[k])
+
+
+def test_suite_disjoint_from_the_training_sampler():
+    suite_sigs = {d.name: E.signature(d.events(_FakeSystem())) for d in E.DISTURBANCES}
+    train_sigs = set()
+    for seed in range(300):
+        for d in sample_disturbances(40, seed):
+            train_sigs.add(E.signature(d.events()))
+    clash = {n: s for n, s in suite_sigs.items() if s in train_sigs}
+    assert not clash
+    # the comparison does see a training-like disturbance (a fault at bus 7, a Vref pulse on G1)
+    probe = [E.EvalDisturbance("p1", "fault", "7", 0.3, 0.2), E.EvalDisturbance("p2", "vref-pulse", "G1", 1.0, -0.5)]
+    assert all(E.signature(p.events(None)) in train_sigs for p in probe)
+    # and the suite has what the benchmark promises: both areas, the tie, every kind of disturbance
+    kinds = {d.kind for d in E.DISTURBANCES}
+    assert kinds == {"fault", "fault-trip", "line-trip", "trip-reclose", "vref-pulse", "vref-step", "pref-pulse",
+                     "pref-step", "load-step", "wind"}
+    buses = {int(d.target) for d in E.DISTURBANCES if d.kind.startswith("fault")}
+    assert {2, 7} & buses and {3, 9, 13} <= buses and 8 in buses
+    for ref in ("vref", "pref"):      # both signs of every reference
+        assert {d.size > 0 for d in E.DISTURBANCES if d.kind.startswith(ref)} == {True, False}
+    full = E.suite()
+    assert {c.comms.latency for c in full} == set(E.LATENCIES) and {c.comms.loss for c in full} == set(E.LOSSES)
+    assert all(E.stale_limit(c) > c.latency for c in E.COMMS)
+
+
+class _FakeSystem:
+    """Enough of a system for the events of a load step (its P0)."""
+
+    class _Inst:
+        row = 0
+
+        class model:
+            table = "ZIPLOAD"
+
+            @staticmethod
+            def col(name):
+                return 0
+    by_name = {"L7": _Inst, "L9": _Inst, "L13": _Inst}
+    tables = {"ZIPLOAD": (np.ones((1, 1)), None)}
+
+
+def test_an_unstable_run_is_recorded_as_unstable():
+    d = E.EvalDisturbance("fault-b9-bolted-600ms", "fault", "9", 0.6, 1e-4)
+    task = E.Task("pss", d, E.NOMINAL_COMMS, E.NOMINAL_OP, "test", 0, 4.0)
+    row = E.run_task(task, E.Context(token="test-unstable"))
+    assert row["stable"] is False and "loss of synchronism" in row["instability"]
+    ok = E.run_task(E.Task("pss", E.EvalDisturbance("f", "fault", "9", 0.1, 1e-4), E.NOMINAL_COMMS, E.NOMINAL_OP,
+                           "test", 0, 4.0), E.Context(token="test-unstable"))
+    assert ok["stable"] is True and ok["instability"] == ""
+
+
+def test_headline_counts_on_known_rows():
+    def row(ctrl, scen, iae, stable=True):
+        return {"controller": ctrl, "scenario": scen, "wind_ms": 12.0, "load_scale": 1.0, "latency_s": 0.05,
+                "loss": 0.0, "jitter_s": 0.0, "noise": 0.0, "iae_omega31": iae, "stable": stable, "fallbacks": 0,
+                "damping_ratio": 0.1, "group": "nominal", "t_end_s": 10.0, "shared_run": False}
+    rows = [row("pss", "a", 1.0), row("conv-wac", "a", 0.8), row("wac", "a", 0.7),
+            row("pss", "b", 1.0), row("conv-wac", "b", 0.5), row("wac", "b", 0.6),
+            row("pss", "c", 1.0, stable=False), row("conv-wac", "c", 2.0), row("wac", "c", 0.995, stable=False),
+            row("pss", "d", 1.0), row("conv-wac", "d", 1.0), row("wac", "d", 0.995)]   # 0.5 % is not better
+    s = E.summarise(E.Evaluation(rows, {}, ["pss", "conv-wac", "wac"], 1.0, 1, 40.0))["controllers"]
+    assert s["wac"]["better_than_pss"] == 2 and s["wac"]["better_than_best_baseline"] == 1
+    assert s["wac"]["unstable"] == 1
+    assert s["conv-wac"]["better_than_pss"] == 3 and s["conv-wac"]["better_than_best_baseline"] == 3
+    assert s["pss"]["better_than_pss"] is None and s["pss"]["better_than_best_baseline"] == 0
