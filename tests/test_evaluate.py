@@ -142,3 +142,16 @@ def test_headline_counts_on_known_rows():
     assert s["wac"]["unstable"] == 1
     assert s["conv-wac"]["better_than_pss"] == 3 and s["conv-wac"]["better_than_best_baseline"] == 3
     assert s["pss"]["better_than_pss"] is None and s["pss"]["better_than_best_baseline"] == 0
+
+
+def test_reproduce_report_links_the_evaluation(tmp_path):
+    from wadc.studies.reproduce import _evaluation_link
+    assert _evaluation_link(tmp_path / "reproduce", tmp_path / "evaluate") == ""
+    ev = E.Evaluation([{"controller": "pss", "scenario": "a", "wind_ms": 12.0, "load_scale": 1.0, "latency_s": 0.05,
+                        "loss": 0.0, "jitter_s": 0.0, "noise": 0.0, "iae_omega31": 1.0, "stable": True,
+                        "fallbacks": 0, "damping_ratio": 0.1, "group": "nominal", "t_end_s": 10.0,
+                        "shared_run": True}], {}, ["pss"], 1.0, 1, 10.0)
+    (tmp_path / "evaluate").mkdir()
+    (tmp_path / "evaluate" / "summary.json").write_text(json.dumps(E.summarise(ev)))
+    text = _evaluation_link(tmp_path / "reproduce", tmp_path / "evaluate")
+    assert "](../evaluate/summary.md)" in text and "`pss`: n/a / n/a of 1, 0 unstable" in text

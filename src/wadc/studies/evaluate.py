@@ -300,7 +300,7 @@ def run_task(task: Task, ctx: Context) -> dict:
     except SimulationDiverged as exc:
         row.update({k: math.nan for k in ROW_METRICS})
         row.update(damping_method="", control_effort=math.nan, stable=False,
-                   instability=f"diverged at t = {exc.time:.3f} s ({exc.equation})", fallbacks=-1,
+                   instability=str(exc).split(" (results")[0], fallbacks=-1,
                    fallback_frames=-1, fallback_reasons="",
                    wac_active_frac=math.nan, wall_s=time.perf_counter() - t0)
         return row

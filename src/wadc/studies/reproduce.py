@@ -168,7 +168,7 @@ def _fmt(v: float) -> str:
 
 
 def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0, budget: str = "full",
-              progress: Callable[[str], None] | None = None) -> dict:
+              progress: Callable[[str], None] | None = None, evaluation: str | Path | None = None) -> dict:
     out = Path(out)
     note = progress or (lambda msg: None)
     t0 = time.perf_counter()
@@ -208,8 +208,27 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
         training = json.loads((Path(weights) / "training.json").read_text())
     report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
                      time.perf_counter() - t0)
+    report += _evaluation_link(out, Path(evaluation) if evaluation is not None else out.parent / "evaluate")
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(report))
     return {"metrics": metrics, "figures": figs, "wall_s": time.perf_counter() - t0, "train_s": t_train}
+
+
+def _evaluation_link(out: Path, folder: Path) -> str:
+    """A section pointing at the generalisation benchmark (wadc evaluate) when its summary exists."""
+    summary = folder / "summary.json"
+    if not summary.exists():
+        return ""
+    import os
+    s = json.loads(summary.read_text())
+    rel = os.path.relpath(folder / "summary.md", out)
+    lines = ["## Generalisation benchmark", "",
+             f"Beyond the paper's two cases: [{rel}]({rel}) ({s['suite']['runs']} runs on held-out disturbances "
+             "and communication conditions). Runs better than PSS alone / than the best other baseline:", ""]
+    for key, p in s["controllers"].items():
+        lines.append(f"- `{key}`: {p['better_than_pss'] if p['better_than_pss'] is not None else 'n/a'} / "
+                     f"{p['better_than_best_baseline'] if p['better_than_best_baseline'] is not None else 'n/a'} "
+                     f"of {p['runs']}, {p['unstable']} unstable")
+    return "\n".join(lines + ["", s["definition"], ""])
 
 
 def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool, t_train: float, wall: float) -> str:
