@@ -260,7 +260,7 @@ class Context:
 
     case_name: str = "kundur-wind"
     weights: dict = field(default_factory=dict)     # key -> controller object, as Study.weights holds them
-    pod: object = None                              # the conventional WAC's design, made once (seconds)
+    designs: dict = field(default_factory=dict)     # controller designs made once in the main process
     token: str = ""                                 # names this context in the worker cache
 
 
@@ -268,9 +268,20 @@ def _study(ctx: Context):
     from wadc.studies.paper import Study
     study = Study(case_name=ctx.case_name)
     study.weights.update(ctx.weights)
-    if ctx.pod is not None:
-        study._pod = ctx.pod
+    for name, value in ctx.designs.items():
+        owner, attr = (study.baselines, name.split(".", 1)[1]) if name.startswith("baselines.") else (study, name)
+        setattr(owner, attr, value)
     return study
+
+
+def _designs(study) -> dict:
+    """The designs the main process made while checking which controllers it can build (linearisations,
+    residue and LQG designs: seconds each), so that the workers do not repeat them."""
+    out = {"_pod": getattr(study, "_pod", None)}
+    b = getattr(study, "baselines", None)
+    if b is not None:
+        out.update({f"baselines.{k}": getattr(b, k, None) for k in ("_model", "_pod", "_lqg", "_sb3")})
+    return {k: v for k, v in out.items() if v is not None}
 
 
 ROW_METRICS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "frequency_hz", "settling_time_s",
@@ -412,7 +423,7 @@ def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: in
             else:
                 slots.append((len(tasks), case, key))
                 tasks.append(Task(key, case.disturbance, case.comms, case.operating_point, case.group, seed, t_end))
-    ctx = Context(case_name, dict(study.weights), getattr(study, "_pod", None),
+    ctx = Context(case_name, dict(study.weights), _designs(study),
                   token=f"{case_name}|{seed}|{os.getpid()}|{time.time_ns()}")
     own = runner is None
     runner = runner or Runner()
@@ -631,8 +642,14 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
     stated budget. Returns (notes for the summary, folder of weights trained here or None)."""
     from wadc.control.acd import AdaptiveCriticWAC
     _, missing, _ = controller_notes(study, keys)
-    need = [k for k, why in missing.items() if "weights" in why]
     notes: list[str] = []
+    if "sb3" in missing and weights_dir is not None and (Path(weights_dir) / "sb3.npz").exists():
+        study.baselines.load_sb3(Path(weights_dir) / "sb3.npz")
+        notes.append(f"`sb3`: policy {Path(weights_dir) / 'sb3.npz'}")
+    elif "sb3" in missing and "sb3" in keys:
+        notes.append("`sb3` is not trained by wadc evaluate (wadc.control.sb3_baseline.train_sb3 writes sb3.npz; "
+                     "pass its folder as --weights)")
+    need = [k for k, why in missing.items() if "weights" in why]
     if not need:
         return notes, None
     if weights_dir is not None:

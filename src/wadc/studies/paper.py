@@ -5,6 +5,7 @@ Controllers, by key (the keys of metrics.json):
     none         no damping control: machines without PSS, no wide-area signal (variant no-pss)
     pss          local PSS on every machine, no wide-area signal
     conv-wac     PSS + the residue-designed lead-lag damper on the farm's P reference, input omega_1 - omega_3
+    conv-wac-mc, lqr, sb3   PSS + the fair baselines on all six channels (control/baselines.py)
     wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q)
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
 
@@ -31,6 +32,7 @@ from wadc.case.loader import load_case
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
 from wadc.control.energy import energy_from_measurements, energy_from_results
 from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
+from wadc.control.baselines import BASELINES, Baselines
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
 from wadc.control.training import SystemCache
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
@@ -96,6 +98,7 @@ class Study:
         self.target_damping = target_damping
         self._pod: PODDesign | None = None
         self.weights: dict[str, AdaptiveCriticWAC] = {}
+        self.baselines = Baselines(self.system, self.pmu, target_damping)   # designed on first use
         self._op_cache: SystemCache | None = None   # other operating points, built on first use
 
     @property
@@ -110,12 +113,14 @@ class Study:
             return NoWideArea()
         if key == "conv-wac":
             return ConventionalWAC(self.pod, self.pmu.period)
+        if key in BASELINES:
+            return self.baselines.controller(key)
         if key in ("wac", "wac-no-wind"):
             base = self.weights.get(key)
             if base is None:
                 raise KeyError(f"no trained weights for '{key}': train first (wadc train) or pass --weights")
             return copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
-        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, wac, wac-no-wind")
+        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, wac, wac-no-wind")
 
     def system_for(self, key: str, operating_point: tuple[float, float] | None = None):
         """The system controller ``key`` runs on (no PSS for 'none'), at the case's or another operating point."""
