@@ -67,8 +67,12 @@ class Runner:
         else:
             n = self.n_workers or os.cpu_count() or 1
             # dashboard off: a fixed port would clash between concurrent runs on one machine
-            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                         dashboard_address=None, silence_logs=40)
+            try:
+                self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                             dashboard_address=None, silence_logs=40)
+            except (RuntimeError, OSError) as exc:
+                raise RunnerError(f"could not start a local Dask cluster of {n} worker processes: {exc} "
+                                  "(run from a script or the wadc command, not from stdin; or use serial mode)") from None
             self._client = Client(self._cluster)
         return self._client
 
