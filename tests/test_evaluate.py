@@ -60,7 +60,8 @@ def test_quick_end_to_end_through_the_cli(tmp_path):
 def test_same_results_serial_and_two_workers():
     cases = [E.Case(E._BY_NAME["fault-b9-bolted-200ms"], E.Comms(0.15, 0.1, 0.02, E.NOISE), E.NOMINAL_OP, "comms"),
              E.Case(E._BY_NAME["load-L9-plus5pct"], E.Comms(0.05, 0.3), (9.0, 1.06), "operating-point")]
-    kw = dict(controllers=["conv-wac"], quick=True, seed=3, cases=cases)
+    from wadc.studies.paper import Study
+    kw = dict(controllers=["conv-wac"], quick=True, seed=3, cases=cases, study=Study())
     with Runner(serial=True) as r:
         a = E.evaluate(runner=r, **kw)
     with Runner(n_workers=2) as r:
@@ -155,3 +156,18 @@ def test_reproduce_report_links_the_evaluation(tmp_path):
     (tmp_path / "evaluate" / "summary.json").write_text(json.dumps(E.summarise(ev)))
     text = _evaluation_link(tmp_path / "reproduce", tmp_path / "evaluate")
     assert "](../evaluate/summary.md)" in text and "`pss`: n/a / n/a of 1, 0 unstable" in text
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--controllers", "pss,conv-wca"], "unknown controller 'conv-wca'"),
+    (["--controllers", "wac", "--weights", "{empty}"], "none of the controllers can be built"),
+    (["--serial", "--workers", "2"], "--serial"),
+    (["--workers", "0"], "--workers must be >= 1"),
+    (["--weights", "{missing}"], "not a folder"),
+])
+def test_bad_options_are_clear_errors(tmp_path, args, message):
+    (tmp_path / "empty").mkdir()
+    args = [a.format(empty=tmp_path / "empty", missing=tmp_path / "missing") for a in args]
+    res = CliRunner().invoke(app, ["evaluate", "--out", str(tmp_path / "ev"), "--quick", *args])
+    assert res.exit_code == 2 and message in " ".join(res.output.split()), res.output
+    assert not (tmp_path / "ev").exists()

@@ -224,6 +224,10 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
     from wadc.studies.evaluate import run_evaluation
     if workers is not None and workers < 1:
         raise WadcError(f"--workers must be >= 1, got {workers}")
+    if serial and (workers is not None or scheduler is not None):
+        raise WadcError("--serial runs in this process: it does not take --workers or --scheduler")
+    if workers is not None and scheduler is not None:
+        raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
     if weights is not None and not weights.is_dir():
         raise WadcError(f"--weights {weights}: not a folder")
     keys = [k.strip() for k in controllers.split(",")] if controllers is not None else None

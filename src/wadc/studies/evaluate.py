@@ -405,8 +405,14 @@ def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: in
     study = study or Study(case_name=case_name)
     study.weights.update(weights or {})
     ok, skipped, local = controller_notes(study, keys)
+    unknown = {k: v for k, v in skipped.items() if v.startswith("unknown controller")}
     if controllers is None:    # keys this build does not register are not worth a note in the default list
-        skipped = {k: v for k, v in skipped.items() if not v.startswith("unknown controller")}
+        skipped = {k: v for k, v in skipped.items() if k not in unknown}
+    elif unknown:              # a typo is the user's to fix, not a skip
+        raise WadcError(f"--controllers: {'; '.join(unknown.values())}")
+    if not ok:
+        raise WadcError("none of the controllers can be built: "
+                        + "; ".join(f"{k}: {v}" for k, v in skipped.items()))
     cases = cases if cases is not None else suite(quick)
     t_end = T_END_QUICK if quick else T_END
     tasks, slots = [], []        # slots: (task index, case) per output row
