@@ -5,6 +5,7 @@ Controllers, by key (the keys of metrics.json):
     none         no damping control: machines without PSS, no wide-area signal (variant no-pss)
     pss          local PSS on every machine, no wide-area signal
     conv-wac     PSS + the residue-designed lead-lag damper on the farm's P reference, input omega_1 - omega_3
+    conv-wac-mc, lqr, sb3   PSS + the fair baselines on all six channels (control/baselines.py)
     wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q),
                  warm-started from the teacher, critic-trained (HDP), learning online during the run
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
@@ -14,27 +15,33 @@ Controllers, by key (the keys of metrics.json):
     teacher      PSS + the energy-based proportional law the warm start imitates (ablation)
 
 Metrics, from the simulated trajectories (omega_31 = omega_1 - omega_3, delta_31 = delta_1 - delta_3):
-damping ratio and frequency of the dominant inter-area oscillation (matrix pencil on omega_31 after the
-disturbance), 2 % settling time of delta_31, peak delta_31 deviation, integral of |omega_31|, peak
-wide-area control effort and peak DFIG rotor speed.
+damping ratio and frequency of the dominant inter-area oscillation of omega_31 from 0.5 s after the
+disturbance, by two methods (``wadc.analysis.damping``: matrix pencil, and the log decrement of successive
+extrema), with the method and whether they agree; 2 % settling time of delta_31 (inf when it has not
+settled by the end of the run); peak delta_31 deviation, integral of |omega_31|, peak wide-area control
+effort and peak DFIG rotor speed.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from wadc.analysis.ringdown import dominant_mode
+from wadc.analysis.damping import estimate_damping, settling_time
 from wadc.case.loader import load_case
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC, TeacherLaw
 from wadc.control.energy import energy_from_measurements, energy_from_results
-from wadc.control.loop import EpisodeLog, NoWideArea, run_closed_loop
+from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
+from wadc.control.baselines import BASELINES, Baselines
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
+from wadc.control.training import SystemCache
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
+from wadc.sim.events import ParameterChange
 from wadc.sim.results import Results
 from wadc.sim.scenario import add_scenario
 from wadc.sim.simulator import Simulator
@@ -44,8 +51,9 @@ CASES = {
     "case1-vref": ("pss", "wac-no-wind", "wac"),
     "case2-fault": ("none", "pss", "conv-wac", "wac"),
 }
-METRIC_KEYS = ("damping_ratio", "frequency_hz", "settling_time_s", "peak_delta31_deg", "iae_omega31",
-               "peak_control_pu", "peak_dfig_speed_pu")
+METRIC_KEYS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "damping_agree", "frequency_hz",
+               "settling_time_s", "settled", "peak_delta31_deg", "iae_omega31", "peak_control_pu",
+               "peak_dfig_speed_pu", "damping_notes")
 STEP = 1 / 240          # a quarter cycle: four steps per 60 frames/s PMU interval
 T_END = 10.0
 
@@ -61,28 +69,24 @@ class Run:
     extra: dict = field(default_factory=dict)
 
 
-def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict[str, float]:
+def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict:
     t = res.t
     w31 = res["G1.omega"] - res["G3.omega"]
     d31 = np.rad2deg(res["G1.delta"] - res["G3.delta"])
     d0 = d31[0]
-    after = t >= disturbance_end + 0.5
-    try:
-        m = dominant_mode(t[after], w31[after], fmin=0.2, fmax=1.5)
-        zeta, f = m.damping_ratio, m.frequency_hz
-    except (ValueError, np.linalg.LinAlgError):
-        zeta, f = math.nan, math.nan
-    dev = np.abs(d31 - d31[-1])
-    band = 0.02 * max(np.abs(d31 - d0).max(), 1e-9)
-    outside = np.flatnonzero(dev > band)
-    settling = float(t[outside[-1]] - disturbance_end) if outside.size else 0.0
+    est = estimate_damping(t, w31, t_start=disturbance_end + 0.5)
+    # hold the band for at least one period of the swing (1 s when there is none)
+    f = est.frequency_hz
+    settling = settling_time(t, d31, disturbance_end, dwell=max(1.0, 1.0 / f) if f > 0 else 1.0)
     keep = np.concatenate([[True], np.diff(t) > 0])
     iae = float(np.trapezoid(np.abs(w31[keep]), t[keep]))
     peak_u = float(np.abs(log.u_applied).max()) if log.u_applied.size else 0.0
     speed = float(res["WF.omega_r"].max()) if "WF.omega_r" in res.system.state_names else math.nan
-    return {"damping_ratio": float(zeta), "frequency_hz": float(f), "settling_time_s": settling,
-            "peak_delta31_deg": float(np.abs(d31 - d0).max()), "iae_omega31": iae,
-            "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed}
+    return {"damping_ratio": est.zeta, "damping_ratio_peaks": est.zeta_peaks, "damping_method": est.method,
+            "damping_agree": est.agree, "frequency_hz": est.frequency_hz, "settling_time_s": settling,
+            "settled": math.isfinite(settling), "peak_delta31_deg": float(np.abs(d31 - d0).max()),
+            "iae_omega31": iae, "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed,
+            "damping_notes": list(est.notes)}
 
 
 class Study:
@@ -99,6 +103,8 @@ class Study:
         self.target_damping = target_damping
         self._pod: PODDesign | None = None
         self.weights: dict[str, AdaptiveCriticWAC] = {}
+        self.baselines = Baselines(self.system, self.pmu, target_damping)   # designed on first use
+        self._op_cache: SystemCache | None = None   # other operating points, built on first use
 
     @property
     def pod(self) -> PODDesign:
@@ -112,6 +118,8 @@ class Study:
             return NoWideArea()
         if key == "conv-wac":
             return ConventionalWAC(self.pod, self.pmu.period)
+        if key in BASELINES:
+            return self.baselines.controller(key)
         if key == "teacher":
             return TeacherLaw()
         if key in ACD_KEYS or key == "wac-frozen":
@@ -121,20 +129,47 @@ class Study:
             ctrl = copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
             ctrl.learning = key != "wac-frozen"
             return ctrl
-        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, teacher, wac-frozen, "
+        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, teacher, "
+                       f"wac-frozen, "
                        f"{', '.join(ACD_KEYS)}")
 
+    def system_for(self, key: str, operating_point: tuple[float, float] | None = None):
+        """The system controller ``key`` runs on (no PSS for 'none'), at the case's or another operating point."""
+        if operating_point is None:
+            return self.system_no_pss if key == "none" else self.system
+        if self._op_cache is None:
+            self._op_cache = SystemCache(self.case_name)
+        return self._op_cache.get(float(operating_point[0]), float(operating_point[1]),
+                                  "no-pss" if key == "none" else None)
+
     def run(self, case: str, key: str, t_end: float = T_END,
-            progress: Callable[[float], None] | None = None) -> Run:
-        system = self.system_no_pss if key == "none" else self.system
+            progress: Callable[[float], None] | None = None, *, pmu: PMUConfig | None = None,
+            supervisor: Supervisor | None = None, events: list | None = None,
+            operating_point: tuple[float, float] | None = None, disturbance_end: float | None = None) -> Run:
+        """Run a case with controller ``key``. The paper's cases need only ``case`` (a scenario of the case).
+
+        ``events`` (simulator events) replace the named scenario, ``case`` is then only a label;
+        ``operating_point`` = (wind m/s, load scale) runs at that operating point instead of the case's
+        (built as for pre-training, control/training.py); ``pmu`` and ``supervisor`` replace the study's
+        defaults for this run; ``disturbance_end`` (s) overrides the end read from the events.
+        """
+        system = self.system_for(key, operating_point)
+        if events is not None and any(isinstance(e, ParameterChange) for e in events):
+            # a parameter change writes into the system's tables, which every later run shares
+            system = dataclasses.replace(system, tables={k: (P.copy(), I) for k, (P, I) in system.tables.items()})
         sim = Simulator(system, step=STEP)
-        scenario = add_scenario(sim, system.case, case)
+        if events is None:
+            events = add_scenario(sim, system.case, case).events
+        else:
+            sim.add(*events)
         ctrl = self.controller(key)
-        meas = wide_area_measurements(system, self.pmu)
-        log = run_closed_loop(sim, ctrl, t_end, measurements=meas, progress=progress)
+        meas = wide_area_measurements(system, pmu or self.pmu)
+        log = run_closed_loop(sim, ctrl, t_end, measurements=meas, supervisor=supervisor, progress=progress)
         res = sim.results()
-        ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in scenario.events]
-        metrics = metrics_of(res, log, max(ends) if ends else 1.0)
+        if disturbance_end is None:
+            ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in events]
+            disturbance_end = max(ends) if ends else 1.0
+        metrics = metrics_of(res, log, disturbance_end)
         J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
         return Run(case, key, res, log, metrics, J, {"measurements": meas})
 

@@ -18,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 
+from wadc.analysis.damping import ATOL, RTOL
 from wadc.control.acd import AdaptiveCriticWAC
 from wadc.control.training import SystemCache, train
 from wadc.sim.results import atomic_write
@@ -196,14 +197,20 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     return written
 
 
-def _fmt(v: float) -> str:
-    if isinstance(v, float) and math.isnan(v):
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    if isinstance(v, str):
+        return v
+    if isinstance(v, float) and math.isinf(v):
+        return "not settled"
     return f"{v:.4g}"
 
 
 def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0, budget: str = "full",
-              progress: Callable[[str], None] | None = None) -> dict:
+              progress: Callable[[str], None] | None = None, evaluation: str | Path | None = None) -> dict:
     out = Path(out)
     note = progress or (lambda msg: None)
     t0 = time.perf_counter()
@@ -243,8 +250,27 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
         training = json.loads((Path(weights) / "training.json").read_text())
     report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
                      time.perf_counter() - t0)
+    report += _evaluation_link(out, Path(evaluation) if evaluation is not None else out.parent / "evaluate")
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(report))
     return {"metrics": metrics, "figures": figs, "wall_s": time.perf_counter() - t0, "train_s": t_train}
+
+
+def _evaluation_link(out: Path, folder: Path) -> str:
+    """A section pointing at the generalisation benchmark (wadc evaluate) when its summary exists."""
+    summary = folder / "summary.json"
+    if not summary.exists():
+        return ""
+    import os
+    s = json.loads(summary.read_text())
+    rel = os.path.relpath(folder / "summary.md", out)
+    lines = ["## Generalisation benchmark", "",
+             f"Beyond the paper's two cases: [{rel}]({rel}) ({s['suite']['runs']} runs on held-out disturbances "
+             "and communication conditions). Runs better than PSS alone / than the best other baseline:", ""]
+    for key, p in s["controllers"].items():
+        lines.append(f"- `{key}`: {p['better_than_pss'] if p['better_than_pss'] is not None else 'n/a'} / "
+                     f"{p['better_than_best_baseline'] if p['better_than_best_baseline'] is not None else 'n/a'} "
+                     f"of {p['runs']}, {p['unstable']} unstable")
+    return "\n".join(lines + ["", s["definition"], ""])
 
 
 def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool, t_train: float, wall: float) -> str:
@@ -253,13 +279,19 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
               f"{study.pmu.latency * 1e3:g} ms, jitter {study.pmu.jitter * 1e3:g} ms, loss {study.pmu.loss:g}. "
               f"Integration step 1/240 s. Wide-area outputs limited to +-0.1 pu by the supervisor.", ""]
     lines += ["## Metrics", "",
-              "Damping ratio and frequency: matrix pencil on omega_31 from 0.5 s after the disturbance; settling: "
-              "2 % band of delta_31; IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
-    head = "| case | controller | " + " | ".join(METRIC_KEYS) + " |"
-    lines += [head, "|" + "---|" * (len(METRIC_KEYS) + 2)]
+              "Damping ratio and frequency of the 0.2-0.9 Hz swing of omega_31 from 0.5 s after the disturbance, "
+              "by two methods (`wadc.analysis.damping`): `damping_ratio` by the method named in `damping_method` "
+              "(matrix pencil, modes ranked by energy in the window), `damping_ratio_peaks` by the log decrement "
+              "of successive extrema; `damping_agree` says whether they agree within "
+              f"{ATOL:g} + {RTOL:g} max|zeta| (a **no** means read both; notes in metrics.json). Settling: 2 % band of "
+              "delta_31 around its final mean, \"not settled\" when it is still outside the band at the end; "
+              "IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
+    cols = [k for k in METRIC_KEYS if k != "damping_notes"]
+    head = "| case | controller | " + " | ".join(cols) + " |"
+    lines += [head, "|" + "---|" * (len(cols) + 2)]
     for case, per in metrics.items():
         for key, m in per.items():
-            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in METRIC_KEYS) + " |")
+            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in cols) + " |")
     lines += ["", "Whichever controller comes out ahead, these are the numbers this run measured.", ""]
     lines += ["## Figures", ""] + [f"![{f}](figures/{f})" for f in figs] + [""]
     lines += ["## Conventional WAC design", "", "```", pod_text, "```", ""]
