@@ -127,7 +127,7 @@ def run_episode(system: System, disturbance: Disturbance, controller, t_end: flo
 
 def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> float:
     """The stage cost on the simulator's true state (COI speeds, farm frequency) and the applied signals,
-    summed over the decision instants of an episode."""
+    integrated over the episode (summed over the decision instants times the decision interval)."""
     res = sim.results()
     spec, cfg = ctrl.spec, ctrl.config
     td = log.t[::cfg.decide_every]
@@ -144,7 +144,9 @@ def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> fl
     U = np.zeros((len(td), ctrl.n_u))
     for j, c in enumerate(log.channels):
         U[:, ctrl.channels.index(c)] = log.u_applied[::cfg.decide_every, j] / cfg.u_max
-    return float(np.sum(ctrl.utility(X, U)))
+    # per second of the episode (sum x decision interval), so that decision rates compare
+    period = float(log.t[1] - log.t[0]) if len(log.t) > 1 else 1.0
+    return float(np.sum(ctrl.utility(X, U)) * period * cfg.decide_every)
 
 
 class PRBSController:
