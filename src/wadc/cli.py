@@ -290,7 +290,7 @@ def _simulate_controlled(case, scenario, t_end, out, controller, weights) -> Non
         study.weights[controller] = AdaptiveCriticWAC.load(weights)
     run = study.run(scenario, controller, t_end=t_end or 10.0)
     for k, v in run.metrics.items():
-        err_console.print(f"  {k}: {v:.4g}")
+        err_console.print(f"  {k}: {v:.4g}" if isinstance(v, (int, float)) else f"  {k}: {v}")
     for t, reason in run.log.fallbacks:
         err_console.print(f"  supervisor at t = {t:.3f} s: {reason}")
     if out is not None:
