@@ -238,3 +238,23 @@ def test_dhp_costate_target_is_the_derivative_of_the_bellman_right_hand_side():
         nxt = ctrl.shift(v, ctrl.predict(v, uv)[0], uv)
         return float(ctrl.utility(v[:, :ctrl.n_x], uv)[0] + ctrl.config.gamma * lam1 @ nxt[0])
     assert np.allclose(target, _fd(rhs, s[0].copy()), atol=1e-6)
+
+
+def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
+    """pretraining_simulated_seconds = every episode train() runs except the held-out evaluations it reports
+    (initial weights, teacher, PSS alone, after each accepted step, final)."""
+    import wadc.control.training as training
+    seen = []
+    real = training.run_episode
+
+    def counting(system, disturbance, controller, t_end=8.0, pmu=None, step=1 / 240, supervisor=None):
+        seen.append(t_end)
+        return real(system, disturbance, controller, t_end, pmu, step, supervisor)
+    monkeypatch.setattr(training, "run_episode", counting)
+    budget = dict(n_identify=2, n_iter=2, episodes_per_iter=1, n_eval=1, n_val=1, t_end=1.5, actor_steps=2)
+    _, rep = training.train(ACDConfig(seed=3), seed=3, cache=SystemCache(), **budget)
+    accepted = budget["n_iter"] - len(rep.rejected)
+    held_out = (3 + accepted + 1) * budget["n_eval"] * budget["t_end"]
+    assert sum(seen) - held_out == pytest.approx(training.pretraining_simulated_seconds(**budget))
+    from wadc.studies.reproduce import TRAINING
+    assert training.pretraining_simulated_seconds(**TRAINING["full"]) == 1248.0

@@ -239,6 +239,15 @@ class TrainingReport:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
+def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
+                                  n_val: int = 6, t_end: float = 8.0, **_ignored) -> float:
+    """Simulated seconds :func:`train` uses to learn (identification, training episodes and the validation
+    runs that accept or reject each step), not counting the held-out evaluations it reports; the budget a
+    fair comparison (e.g. the SB3 baseline) should get. Other keyword arguments of :func:`train` are
+    accepted and ignored, so ``pretraining_simulated_seconds(**budget)`` works on a training budget."""
+    return t_end * (n_identify + n_val + n_iter * (episodes_per_iter + n_val))
+
+
 def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: int = 16, n_iter: int = 10,
           episodes_per_iter: int = 6, n_eval: int = 8, n_val: int = 6, seed: int = 0, t_end: float = 8.0,
           progress: Callable[[str, int, int], None] | None = None, cache: SystemCache | None = None,
