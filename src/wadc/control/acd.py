@@ -91,6 +91,10 @@ class MLP:
             return {"W2": np.outer(dy, h), "b2": dy.copy(), "W1": np.outer(da, x), "b1": da}
         return {"W2": dy.T @ h, "b2": dy.sum(0), "W1": da.T @ x, "b1": da.sum(0)}
 
+    def at_zero(self) -> np.ndarray:
+        """y(0) = W2 tanh(b1) + b2 (the output at a zero input, without the W1 product)."""
+        return self.W2 @ np.tanh(self.b1) + self.b2
+
     def input_grad(self, h: np.ndarray, dy: np.ndarray) -> np.ndarray:
         """Gradient of dy . y with respect to the input (per row)."""
         return ((dy @ self.W2) * (1.0 - h * h)) @ self.W1
@@ -103,7 +107,10 @@ class MLP:
 
     def step(self, grads: dict[str, np.ndarray], lr: float, clip: float = 1.0) -> None:
         """Gradient step with the gradient norm clipped (online learning must not blow up on a fault)."""
-        norm = math.sqrt(sum(float(np.vdot(g, g)) for g in grads.values()))
+        norm = 0.0
+        for g in grads.values():
+            norm += float(np.vdot(g, g))
+        norm = math.sqrt(norm)
         scale = lr * (clip / norm if norm > clip else 1.0)
         for k, g in grads.items():
             getattr(self, k)[...] -= scale * g
@@ -283,8 +290,7 @@ class AdaptiveCriticWAC:
         Centred so that the controller is silent at the equilibrium (s = 0): a wide-area damper must not
         move the operating point."""
         y, h = self.action.forward(s)
-        y0, _ = self.action.forward(self._zero_s)
-        return np.clip(np.tanh(y) - np.tanh(y0), -1.0, 1.0), h, y
+        return np.clip(np.tanh(y) - np.tanh(self.action.at_zero()), -1.0, 1.0), h, y
 
     def J(self, s: np.ndarray) -> tuple[float | np.ndarray, np.ndarray]:
         out, h = self.critic.forward(s)
@@ -451,7 +457,7 @@ class AdaptiveCriticWAC:
         e_c = out - target
         self.critic.step(self.critic.param_grads(S, hc, e_c / len(S)), cfg.lr_critic)
         self.step_action(S)
-        return {"identifier": float(np.mean(e_m ** 2)), "critic": float(np.mean(e_c ** 2))}
+        return {"identifier": float(np.vdot(e_m, e_m)) / e_m.size, "critic": float(np.vdot(e_c, e_c)) / e_c.size}
 
     # -- weights ---------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
