@@ -6,8 +6,13 @@ Controllers, by key (the keys of metrics.json):
     pss          local PSS on every machine, no wide-area signal
     conv-wac     PSS + the residue-designed lead-lag damper on the farm's P reference, input omega_1 - omega_3
     conv-wac-mc, lqr, sb3   PSS + the fair baselines on all six channels (control/baselines.py)
-    wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q)
+    wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q),
+                 warm-started from the teacher, critic-trained (HDP), learning online during the run
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
+    wac-frozen   the `wac` weights with online learning off (ablation)
+    wac-scratch  PSS + the adaptive critic trained from a random initialisation, no imitation (ablation)
+    wac-dhp      PSS + the adaptive critic trained with DHP instead of HDP (ablation)
+    teacher      PSS + the energy-based proportional law the warm start imitates (ablation)
 
 Metrics, from the simulated trajectories (omega_31 = omega_1 - omega_3, delta_31 = delta_1 - delta_3):
 damping ratio and frequency of the dominant inter-area oscillation of omega_31 from 0.5 s after the
@@ -20,6 +25,7 @@ effort and peak DFIG rotor speed.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -30,11 +36,13 @@ from wadc.analysis.damping import estimate_damping, settling_time
 from wadc.analysis.energy import (EnergyEstimator, EnergyTrace, agreement, energy_from_measurements,
                                  energy_from_results)
 from wadc.case.loader import load_case
-from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
-from wadc.control.loop import EpisodeLog, NoWideArea, run_closed_loop
+from wadc.control.acd import ACDConfig, AdaptiveCriticWAC, TeacherLaw
+from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
 from wadc.control.baselines import BASELINES, Baselines
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
+from wadc.control.training import SystemCache
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
+from wadc.sim.events import ParameterChange
 from wadc.sim.results import Results
 from wadc.sim.scenario import add_scenario
 from wadc.sim.simulator import Simulator
@@ -98,6 +106,7 @@ class Study:
         self._pod: PODDesign | None = None
         self.weights: dict[str, AdaptiveCriticWAC] = {}
         self.baselines = Baselines(self.system, self.pmu, target_damping)   # designed on first use
+        self._op_cache: SystemCache | None = None   # other operating points, built on first use
 
     @property
     def pod(self) -> PODDesign:
@@ -113,27 +122,58 @@ class Study:
             return ConventionalWAC(self.pod, self.pmu.period)
         if key in BASELINES:
             return self.baselines.controller(key)
-        if key in ("wac", "wac-no-wind"):
-            base = self.weights.get(key)
+        if key == "teacher":
+            return TeacherLaw()
+        if key in ACD_KEYS or key == "wac-frozen":
+            base = self.weights.get("wac" if key == "wac-frozen" else key)
             if base is None:
                 raise KeyError(f"no trained weights for '{key}': train first (wadc train) or pass --weights")
-            return copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
-        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, wac, wac-no-wind")
+            ctrl = copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
+            ctrl.learning = key != "wac-frozen"
+            return ctrl
+        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, teacher, "
+                       f"wac-frozen, "
+                       f"{', '.join(ACD_KEYS)}")
+
+    def system_for(self, key: str, operating_point: tuple[float, float] | None = None):
+        """The system controller ``key`` runs on (no PSS for 'none'), at the case's or another operating point."""
+        if operating_point is None:
+            return self.system_no_pss if key == "none" else self.system
+        if self._op_cache is None:
+            self._op_cache = SystemCache(self.case_name)
+        return self._op_cache.get(float(operating_point[0]), float(operating_point[1]),
+                                  "no-pss" if key == "none" else None)
 
     def run(self, case: str, key: str, t_end: float = T_END,
-            progress: Callable[[float], None] | None = None) -> Run:
-        system = self.system_no_pss if key == "none" else self.system
+            progress: Callable[[float], None] | None = None, *, pmu: PMUConfig | None = None,
+            supervisor: Supervisor | None = None, events: list | None = None,
+            operating_point: tuple[float, float] | None = None, disturbance_end: float | None = None) -> Run:
+        """Run a case with controller ``key``. The paper's cases need only ``case`` (a scenario of the case).
+
+        ``events`` (simulator events) replace the named scenario, ``case`` is then only a label;
+        ``operating_point`` = (wind m/s, load scale) runs at that operating point instead of the case's
+        (built as for pre-training, control/training.py); ``pmu`` and ``supervisor`` replace the study's
+        defaults for this run; ``disturbance_end`` (s) overrides the end read from the events.
+        """
+        system = self.system_for(key, operating_point)
+        if events is not None and any(isinstance(e, ParameterChange) for e in events):
+            # a parameter change writes into the system's tables, which every later run shares
+            system = dataclasses.replace(system, tables={k: (P.copy(), I) for k, (P, I) in system.tables.items()})
         sim = Simulator(system, step=STEP)
-        scenario = add_scenario(sim, system.case, case)
+        if events is None:
+            events = add_scenario(sim, system.case, case).events
+        else:
+            sim.add(*events)
         ctrl = self.controller(key)
-        meas = wide_area_measurements(system, self.pmu)
-        log = run_closed_loop(sim, ctrl, t_end, measurements=meas, progress=progress)
+        meas = wide_area_measurements(system, pmu or self.pmu)
+        log = run_closed_loop(sim, ctrl, t_end, measurements=meas, supervisor=supervisor, progress=progress)
         res = sim.results()
-        ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in scenario.events]
-        metrics = metrics_of(res, log, max(ends) if ends else 1.0)
+        if disturbance_end is None:
+            ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in events]
+            disturbance_end = max(ends) if ends else 1.0
+        metrics = metrics_of(res, log, disturbance_end)
         J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
-        return Run(case, key, res, log, metrics, J, {"measurements": meas,
-                                                     "disturbance_end": max(ends) if ends else 1.0})
+        return Run(case, key, res, log, metrics, J, {"measurements": meas, "disturbance_end": disturbance_end})
 
     def energy(self, run: Run) -> tuple[EnergyTrace, EnergyTrace]:
         """(actual, estimated) energy function of a run (Fig. 9c): the estimate from the PMU frames the
@@ -152,5 +192,12 @@ class Study:
         return agreement(actual, est, run.extra["disturbance_end"])
 
 
-def acd_config(key: str, seed: int = 0) -> ACDConfig:
-    return ACDConfig(wind=(key == "wac"), seed=seed)
+ACD_KEYS = ("wac", "wac-no-wind", "wac-scratch", "wac-dhp")     # controllers with trained weights
+
+
+def acd_config(key: str, seed: int = 0) -> tuple[ACDConfig, str]:
+    """Configuration and initialisation ("teacher" or "scratch") of each trained adaptive critic."""
+    if key not in ACD_KEYS:
+        raise KeyError(f"no adaptive-critic configuration for '{key}'; one of {', '.join(ACD_KEYS)}")
+    cfg = ACDConfig(wind=(key != "wac-no-wind"), mode="dhp" if key == "wac-dhp" else "hdp", seed=seed)
+    return cfg, "scratch" if key == "wac-scratch" else "teacher"

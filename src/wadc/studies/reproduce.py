@@ -26,44 +26,78 @@ from wadc.errors import WeightsError
 from wadc.io.weights import case_fingerprint
 from wadc.control.training import SystemCache, train
 from wadc.sim.results import atomic_write
-from wadc.studies.paper import CASES, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config
+from wadc.studies.paper import ACD_KEYS, CASES, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config
 
 LABELS = {"none": "No control", "pss": "PSS", "conv-wac": "Conv. WAC", "wac": "Prop. WAC (with wind)",
           "wac-no-wind": "Prop. WAC (no wind)"}
-TRAINING = {"full": dict(n_identify=40, n_adapt=60, n_eval=10), "quick": dict(n_identify=6, n_adapt=6, n_eval=3)}
+TRAINING = {"full": dict(n_identify=30, n_iter=10, episodes_per_iter=6, n_eval=10, n_val=6),
+            "quick": dict(n_identify=4, n_iter=2, episodes_per_iter=3, n_eval=2, n_val=2, actor_steps=5)}
+TRAINED = {"full": ACD_KEYS, "quick": ("wac", "wac-no-wind")}
 
 
 def train_controllers(out: Path, seed: int = 0, budget: str = "full",
                       progress: Callable[[str], None] | None = None) -> dict[str, AdaptiveCriticWAC]:
-    """Pre-train the with-wind and generator-only controllers; save weights and the training report."""
+    """Pre-train the adaptive critics (the quick budget only `wac` and `wac-no-wind`); save the weights, the
+    training report ``training.json`` and the training curves ``training_curves.png``."""
     note = progress or (lambda msg: None)
     cache = SystemCache()
     ctrls, reports = {}, {}
     run_id = uuid.uuid4().hex          # ties the two weights files and training.json of one training run
     fingerprint = case_fingerprint(load_case(STUDY_CASE))
-    for key in ("wac", "wac-no-wind"):
+    for key in TRAINED[budget]:
         t0 = time.perf_counter()
-        ctrl, rep = train(acd_config(key, seed), seed=seed, cache=cache,
+        config, init = acd_config(key, seed)
+        ctrl, rep = train(config, init=init, seed=seed, cache=cache,
                           progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
                           **TRAINING[budget])
         ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget, "run_id": run_id}, label=key,
                   fingerprint=fingerprint)
         ctrls[key] = ctrl
-        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0, "run_id": run_id}
+        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0, "run_id": run_id,
+                        "beats_init": bool(rep.heldout_cost_trained < rep.heldout_cost_init)}
     atomic_write(out / "training.json", lambda tmp: Path(tmp).write_text(json.dumps(reports, indent=1)))
+    training_figure(reports, out / "training_curves.png")
     return ctrls
 
 
+def training_figure(reports: dict[str, dict], path: Path) -> Path:
+    """Held-out cost against training episodes, one line per controller (the initial weights at 0)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, rep in reports.items():
+        ep = [p["episodes"] for p in rep["curve"]]
+        ax.plot(ep, [p["heldout_cost"] for p in rep["curve"]], marker="o", ms=3,
+                label=f"{key} (init: {rep['init']}, {rep['mode'].upper()})")
+        if math.isfinite(rep.get("heldout_cost_teacher", math.nan)) and key == "wac":
+            ax.axhline(rep["heldout_cost_teacher"], color="k", ls=":", lw=0.8, label="teacher law")
+            ax.axhline(rep["heldout_cost_none"], color="k", ls="--", lw=0.8, label="PSS alone")
+    ax.set_xlabel("training episodes (critic iterations)")
+    ax.set_ylabel("mean held-out episode cost")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Adaptive-critic training: held-out cost (learning off, 50 ms latency)")
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png", bbox_inches="tight"))
+    plt.close(fig)
+    return path
+
+
 def load_controllers(folder: Path) -> dict[str, AdaptiveCriticWAC]:
-    """Both controllers of one training run, each checked against its key, channels and the study system."""
+    """Every trained adaptive critic of one training run in the folder (`wac` and `wac-no-wind` at least), each
+    checked against its key, channels and the study system."""
     fingerprint = case_fingerprint(load_case(STUDY_CASE))
-    ctrls = {key: AdaptiveCriticWAC.load(folder / f"{key}.npz", label=key, fingerprint=fingerprint,
-                                         channels=AdaptiveCriticWAC(acd_config(key)).active_channels)
-             for key in ("wac", "wac-no-wind")}
+    ctrls = {}
+    for key in ACD_KEYS:
+        if key in ("wac", "wac-no-wind") or (folder / f"{key}.npz").exists():
+            expected = AdaptiveCriticWAC(acd_config(key)[0]).active_channels
+            ctrls[key] = AdaptiveCriticWAC.load(folder / f"{key}.npz", label=key, fingerprint=fingerprint,
+                                                channels=expected)
     runs = {key: c.meta.get("run_id") for key, c in ctrls.items()}
     if len(set(runs.values())) != 1:
-        raise WeightsError(f"{folder}: wac.npz and wac-no-wind.npz come from different training runs {runs}; "
-                           f"retrain both with: wadc train")
+        raise WeightsError(f"{folder}: the weights files come from different training runs {runs}; "
+                           f"retrain them together with: wadc train")
     return ctrls
 
 
@@ -195,7 +229,7 @@ def _fmt(v) -> str:
 
 
 def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0, budget: str = "full",
-              progress: Callable[[str], None] | None = None) -> dict:
+              progress: Callable[[str], None] | None = None, evaluation: str | Path | None = None) -> dict:
     out = Path(out)
     note = progress or (lambda msg: None)
     t0 = time.perf_counter()
@@ -233,6 +267,7 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
     training = training_report(out, weights, ctrls)
     report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
                      time.perf_counter() - t0)
+    report += _evaluation_link(out, Path(evaluation) if evaluation is not None else out.parent / "evaluate")
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(report))
     return {"metrics": metrics, "figures": figs, "wall_s": time.perf_counter() - t0, "train_s": t_train}
 
@@ -247,6 +282,24 @@ def training_report(out: Path, weights: str | Path | None, ctrls: dict[str, Adap
     if run_id is not None and any(rep.get("run_id") != run_id for rep in training.values()):
         raise WeightsError(f"{source / 'training.json'} belongs to another training run than its weights")
     return training
+
+
+def _evaluation_link(out: Path, folder: Path) -> str:
+    """A section pointing at the generalisation benchmark (wadc evaluate) when its summary exists."""
+    summary = folder / "summary.json"
+    if not summary.exists():
+        return ""
+    import os
+    s = json.loads(summary.read_text())
+    rel = os.path.relpath(folder / "summary.md", out)
+    lines = ["## Generalisation benchmark", "",
+             f"Beyond the paper's two cases: [{rel}]({rel}) ({s['suite']['runs']} runs on held-out disturbances "
+             "and communication conditions). Runs better than PSS alone / than the best other baseline:", ""]
+    for key, p in s["controllers"].items():
+        lines.append(f"- `{key}`: {p['better_than_pss'] if p['better_than_pss'] is not None else 'n/a'} / "
+                     f"{p['better_than_best_baseline'] if p['better_than_best_baseline'] is not None else 'n/a'} "
+                     f"of {p['runs']}, {p['unstable']} unstable")
+    return "\n".join(lines + ["", s["definition"], ""])
 
 
 def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool, t_train: float, wall: float) -> str:
@@ -275,11 +328,16 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
     lines.append(f"{'Trained in this run' if trained_here else 'Weights loaded'}; training wall time "
                  f"{t_train:.1f} s; total run {wall:.1f} s.")
     for key, rep in training.items():
-        lines += ["", f"- `{key}`: identifier held-out RMSE {rep['identifier_rmse_heldout']:.4f} "
-                  f"(persistence {rep['persistence_rmse_heldout']:.4f}); mean held-out episode cost: untrained "
-                  f"{rep['cost_untrained']:.1f}, energy-based teacher {rep['cost_teacher']:.1f}, trained "
-                  f"{rep['cost_trained']:.1f}; {rep['episodes']} adaptation episodes (weights kept from "
-                  f"episode {rep['kept_after_episode']}, validation costs {[round(v, 1) for v in rep['validation']]}), "
+        change = (rep["heldout_cost_trained"] / rep["heldout_cost_init"] - 1) * 100
+        lines += ["", f"- `{key}` (init: {rep['init']}, {rep['mode'].upper()}): identifier held-out RMSE "
+                  f"{rep['identifier_rmse_heldout']:.4f} (persistence {rep['persistence_rmse_heldout']:.4f}); mean "
+                  f"held-out episode cost: PSS alone {rep['heldout_cost_none']:.2f}, teacher law "
+                  f"{rep['heldout_cost_teacher']:.2f}, initial weights {rep['heldout_cost_init']:.2f}, "
+                  f"critic-trained {rep['heldout_cost_trained']:.2f} ({change:+.1f} % against its initialisation"
+                  f"{'' if rep['heldout_cost_trained'] < rep['heldout_cost_init'] else ': training did NOT beat it'}); "
+                  f"{rep['episodes']} training episodes, weights kept from iteration {rep['kept_iteration']}, "
                   f"{len(rep.get('skipped', []))} skipped (lost stability)."]
+    if training:
+        lines += ["", "![training curves](weights/training_curves.png)"]
     lines.append("")
     return "\n".join(lines)
