@@ -32,7 +32,7 @@ def _save_pair(folder, run_ids=("r1", "r1"), swap=False):
     fp = case_fingerprint(load_case(STUDY_CASE))
     for (key, rid), name in zip(zip(("wac", "wac-no-wind"), run_ids),
                                 ("wac-no-wind", "wac") if swap else ("wac", "wac-no-wind")):
-        AdaptiveCriticWAC(acd_config(key)).save(folder / f"{name}.npz", meta={"run_id": rid}, label=key,
+        AdaptiveCriticWAC(acd_config(key)[0]).save(folder / f"{name}.npz", meta={"run_id": rid}, label=key,
                                                 fingerprint=fp)
     rep = {"cost_untrained": 1.0, "cost_trained": 1.0, "cost_teacher": 1.0, "identifier_rmse_heldout": 0.1,
            "persistence_rmse_heldout": 0.1, "episodes": 0, "kept_after_episode": 0, "validation": [],
@@ -362,7 +362,7 @@ def test_weights_identity_in_the_api(files):
     with pytest.raises(WeightsError, match="needs 'wac' weights"):
         AdaptiveCriticWAC.load(files["good"] / "wac-no-wind.npz", label="wac")
     with pytest.raises(WeightsError, match="drive"):
-        AdaptiveCriticWAC.load(files["good"] / "wac-no-wind.npz", channels=ctrl.channels)
+        AdaptiveCriticWAC.load(files["good"] / "wac-no-wind.npz", channels=AdaptiveCriticWAC(acd_config("wac")[0]).channels)
     with pytest.raises(WeightsError, match="must be finite floats"):
         save_weights(files["dir"] / "x.npz", Weights("acd", {"a": np.array([np.nan])}))
 

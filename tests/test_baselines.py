@@ -184,21 +184,12 @@ def test_lqg_beats_pss_alone_on_case2(study):
 
 # -- SB3 ------------------------------------------------------------------------------------------------
 
-def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
-    import wadc.control.training as training
-    from wadc.control.sb3_baseline import pretraining_simulated_seconds
-    seen = []
-    real = training.run_episode
-
-    def counting(system, disturbance, controller, t_end=8.0, pmu=None, step=1 / 240):
-        seen.append(t_end)
-        return real(system, disturbance, controller, t_end, pmu, step)
-    monkeypatch.setattr(training, "run_episode", counting)
-    args = dict(n_identify=2, n_adapt=3, n_eval=1, t_end=1.5, n_val=1, validate_every=2)
-    training.train(seed=3, **args)
-    final_evaluation = 3 * args["n_eval"] * args["t_end"]     # untrained, teacher, trained
-    assert sum(seen) - final_evaluation == pytest.approx(pretraining_simulated_seconds(**args))
-    assert pretraining_simulated_seconds(n_identify=40, n_adapt=60, n_eval=10) == 1048.0
+def test_sb3_default_budget_is_the_adaptive_critics():
+    """The SB3 agent gets the simulated seconds of the adaptive critic's full pre-training (counted against
+    the episodes train() actually runs in tests/test_acd.py)."""
+    from wadc.control.sb3_baseline import default_simulated_seconds
+    from wadc.control.training import BUDGETS, pretraining_simulated_seconds
+    assert default_simulated_seconds() == pretraining_simulated_seconds(**BUDGETS["full"]) == 1248.0
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ is trained on
 as the critic scales it), its six channels at +-0.1 pu, its utility (eq. 19) as minus the reward, the
 same PMU configuration (60 frames/s, 50 ms latency) and the same training disturbances. The budget is
 counted in simulated seconds and defaults to what the adaptive critic's full pre-training simulates
-(:func:`pretraining_simulated_seconds` of ``studies/reproduce.py``'s ``TRAINING["full"]``: 1048 s, 62 880
+(:func:`wadc.control.training.pretraining_simulated_seconds` of ``BUDGETS["full"]``: 1248 s, 74 880
 PMU frames).
 
 Weights never go through pickle: :func:`export_policy` writes the deterministic policy (the Gaussian's
@@ -27,6 +27,7 @@ from typing import Callable
 import numpy as np
 
 from wadc.control.acd import GEN_CHANNELS, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC
+from wadc.control.training import BUDGETS, pretraining_simulated_seconds
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import PMUConfig, WideAreaState
 
@@ -35,13 +36,9 @@ VERSION = 1
 ACTIVATIONS = {"tanh": np.tanh, "relu": lambda v: np.maximum(v, 0.0)}
 
 
-def pretraining_simulated_seconds(n_identify: int = 16, n_adapt: int = 24, n_eval: int = 8, t_end: float = 8.0,
-                                  n_val: int = 3, validate_every: int = 10) -> float:
-    """Simulated seconds that :func:`wadc.control.training.train` runs with these arguments before its final
-    held-out evaluation: identification episodes (training and held-out), adaptation episodes, and the
-    validation set once for the warm start and after every ``validate_every`` adaptation episodes."""
-    validations = 1 + sum(1 for k in range(n_adapt) if (k + 1) % validate_every == 0 or k + 1 == n_adapt)
-    return t_end * (n_identify + n_eval + n_adapt + n_val * validations)
+def default_simulated_seconds(t_end: float = 8.0) -> float:
+    """The adaptive critic's full pre-training budget, in simulated seconds (episodes of ``t_end``)."""
+    return pretraining_simulated_seconds(**{**BUDGETS["full"], "t_end": t_end})
 
 
 class SB3Controller:
@@ -193,7 +190,7 @@ def train_sb3(out_path: str | Path, seed: int = 0, simulated_seconds: float | No
     if algorithm not in ("ppo", "sac"):
         raise ValueError(f"algorithm must be 'ppo' or 'sac', got {algorithm!r}")
     if simulated_seconds is None:
-        simulated_seconds = pretraining_simulated_seconds(n_identify=40, n_adapt=60, n_eval=10, t_end=t_end)
+        simulated_seconds = default_simulated_seconds(t_end)
     if not (math.isfinite(simulated_seconds) and simulated_seconds > 0):
         raise ValueError(f"simulated_seconds must be a positive number, got {simulated_seconds}")
     env = WideAreaDampingEnv(t_end=t_end, pmu=pmu, seed=seed)

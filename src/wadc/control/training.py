@@ -239,6 +239,11 @@ class TrainingReport:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
+# the pre-training budgets of `wadc train` / `wadc reproduce` (simulated seconds: pretraining_simulated_seconds)
+BUDGETS = {"full": dict(n_identify=30, n_iter=10, episodes_per_iter=6, n_eval=10, n_val=6),
+           "quick": dict(n_identify=4, n_iter=2, episodes_per_iter=3, n_eval=2, n_val=2, actor_steps=5)}
+
+
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
                                   n_val: int = 6, t_end: float = 8.0, **_ignored) -> float:
     """Simulated seconds :func:`train` uses to learn (identification, training episodes and the validation

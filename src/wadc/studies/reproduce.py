@@ -24,14 +24,13 @@ from wadc.case.loader import load_case
 from wadc.control.acd import AdaptiveCriticWAC
 from wadc.errors import WeightsError
 from wadc.io.weights import case_fingerprint
-from wadc.control.training import SystemCache, train
+from wadc.control.training import BUDGETS, SystemCache, train
 from wadc.sim.results import atomic_write
 from wadc.studies.paper import ACD_KEYS, CASES, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config
 
 LABELS = {"none": "No control", "pss": "PSS", "conv-wac": "Conv. WAC", "wac": "Prop. WAC (with wind)",
           "wac-no-wind": "Prop. WAC (no wind)"}
-TRAINING = {"full": dict(n_identify=30, n_iter=10, episodes_per_iter=6, n_eval=10, n_val=6),
-            "quick": dict(n_identify=4, n_iter=2, episodes_per_iter=3, n_eval=2, n_val=2, actor_steps=5)}
+TRAINING = BUDGETS
 TRAINED = {"full": ACD_KEYS, "quick": ("wac", "wac-no-wind")}
 
 
