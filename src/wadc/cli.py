@@ -231,17 +231,18 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
     if weights is not None and not weights.is_dir():
         raise WadcError(f"--weights {weights}: not a folder")
     keys = [k.strip() for k in controllers.split(",")] if controllers is not None else None
-    live = sys.stderr.isatty()
-    with _status() as status, Progress(TextColumn("[bold]evaluate"), BarColumn(),
-                                       TextColumn("{task.completed}/{task.total} runs {task.description}"),
-                                       TimeElapsedColumn(), console=err_console, transient=True,
-                                       disable=not live) as prog:
-        bar = prog.add_task("", total=None)
+    # one live display (rich allows one at a time): preparation messages, then the runs as they finish
+    with Progress(TextColumn("[bold]evaluate"), BarColumn(), TextColumn("{task.description}"),
+                  TimeElapsedColumn(), console=err_console, transient=True,
+                  disable=not sys.stderr.isatty()) as prog:
+        bar = prog.add_task("starting", total=None)
 
         def step(done, total, row):
-            prog.update(bar, completed=done, total=total, description=f"{row['controller']} {row['scenario']}")
+            prog.update(bar, completed=done, total=total,
+                        description=f"{done}/{total} simulations, last: {row['controller']} {row['scenario']}")
         summary = run_evaluation(out, keys, quick=quick, workers=workers, scheduler=scheduler,
-                                 weights_dir=weights, seed=seed, serial=serial, progress=step, note=status)
+                                 weights_dir=weights, seed=seed, serial=serial, progress=step,
+                                 note=lambda msg: prog.update(bar, description=msg))
     t = Table(title=f"evaluation headline ({summary['suite']['runs']} runs; see {out}/summary.md)")
     for col in ("controller", "runs", "better than PSS", "better than best baseline", "unstable"):
         t.add_column(col)
