@@ -164,10 +164,13 @@ def test_reproduce_report_links_the_evaluation(tmp_path):
     (["--serial", "--workers", "2"], "--serial"),
     (["--workers", "0"], "--workers must be >= 1"),
     (["--weights", "{missing}"], "not a folder"),
+    (["--out", "{other}"], "not an earlier wadc evaluate output"),
 ])
 def test_bad_options_are_clear_errors(tmp_path, args, message):
     (tmp_path / "empty").mkdir()
-    args = [a.format(empty=tmp_path / "empty", missing=tmp_path / "missing") for a in args]
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "precious.txt").write_text("keep me")
+    args = [a.format(empty=tmp_path / "empty", missing=tmp_path / "missing", other=tmp_path / "other") for a in args]
     res = CliRunner().invoke(app, ["evaluate", "--out", str(tmp_path / "ev"), "--quick", *args])
     assert res.exit_code == 2 and message in " ".join(res.output.split()), res.output
-    assert not (tmp_path / "ev").exists()
+    assert not (tmp_path / "ev").exists() and (tmp_path / "other" / "precious.txt").exists()

@@ -534,11 +534,21 @@ def _count(rows, key) -> dict:
 
 
 # ---- writing ----------------------------------------------------------------------------------------------------
+def check_output(out: Path) -> None:
+    """``out`` is replaced as a whole: refuse anything but a new folder, an empty one or an earlier evaluation."""
+    if out.exists() and not out.is_dir():
+        raise WadcError(f"--out {out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "summary.json").exists():
+        raise WadcError(f"--out {out}: a non-empty folder that is not an earlier wadc evaluate output "
+                        "(it would be replaced); choose another folder")
+
+
 def write(ev: Evaluation, out: str | Path, notes: list[str] = (), weights_from: Path | None = None) -> dict:
     """runs.parquet, runs.csv, summary.json, summary.md and figures/ written into a temporary folder next
     to ``out`` and renamed into place (a previous ``out`` is replaced only once everything is written)."""
     import pandas as pd
     out = Path(out)
+    check_output(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
@@ -607,7 +617,7 @@ def _figures(df, controllers, folder: Path) -> list[str]:
 def _markdown(summary: dict, figs: list[str]) -> str:
     s = summary["suite"]
     lines = ["# wadc evaluate: generalisation benchmark", "",
-             f"{s['runs']} runs ({s['simulations']} simulations of {summary_t(summary)}; groups "
+             f"{s['runs']} runs ({s['simulations']} simulations of {_per_run(summary)}; groups "
              f"{', '.join(f'{k} {v}' for k, v in s['groups'].items())}) in {s['wall_s']:.0f} s on "
              f"{s['workers']} worker(s); no disturbance of the suite is in the training domain "
              "(docs/evaluate.md).", "", "## Headline", "", summary["definition"], "",
@@ -634,7 +644,7 @@ def _markdown(summary: dict, figs: list[str]) -> str:
     return "\n".join(lines)
 
 
-def summary_t(summary: dict) -> str:
+def _per_run(summary: dict) -> str:
     s = summary["suite"]
     per = s["simulated_s"] / max(s["simulations"], 1)
     return f"{per:g} s"
@@ -685,6 +695,7 @@ def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick:
     """``wadc evaluate``: prepare the controllers, run the suite on the runner, write DIR atomically."""
     from wadc.studies.paper import Study
     note = note or (lambda msg: None)
+    check_output(Path(out))
     if controllers is not None:
         unknown = [k for k in controllers if not k]
         if unknown or not controllers:
