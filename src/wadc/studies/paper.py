@@ -6,8 +6,13 @@ Controllers, by key (the keys of metrics.json):
     pss          local PSS on every machine, no wide-area signal
     conv-wac     PSS + the residue-designed lead-lag damper on the farm's P reference, input omega_1 - omega_3
     conv-wac-mc, lqr, sb3   PSS + the fair baselines on all six channels (control/baselines.py)
-    wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q)
+    wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q),
+                 warm-started from the teacher, critic-trained (HDP), learning online during the run
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
+    wac-frozen   the `wac` weights with online learning off (ablation)
+    wac-scratch  PSS + the adaptive critic trained from a random initialisation, no imitation (ablation)
+    wac-dhp      PSS + the adaptive critic trained with DHP instead of HDP (ablation)
+    teacher      PSS + the energy-based proportional law the warm start imitates (ablation)
 
 Metrics, from the simulated trajectories (omega_31 = omega_1 - omega_3, delta_31 = delta_1 - delta_3):
 damping ratio and frequency of the dominant inter-area oscillation of omega_31 from 0.5 s after the
@@ -29,7 +34,7 @@ import numpy as np
 
 from wadc.analysis.damping import estimate_damping, settling_time
 from wadc.case.loader import load_case
-from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
+from wadc.control.acd import ACDConfig, AdaptiveCriticWAC, TeacherLaw
 from wadc.control.energy import energy_from_measurements, energy_from_results
 from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
 from wadc.control.baselines import BASELINES, Baselines
@@ -115,12 +120,18 @@ class Study:
             return ConventionalWAC(self.pod, self.pmu.period)
         if key in BASELINES:
             return self.baselines.controller(key)
-        if key in ("wac", "wac-no-wind"):
-            base = self.weights.get(key)
+        if key == "teacher":
+            return TeacherLaw()
+        if key in ACD_KEYS or key == "wac-frozen":
+            base = self.weights.get("wac" if key == "wac-frozen" else key)
             if base is None:
                 raise KeyError(f"no trained weights for '{key}': train first (wadc train) or pass --weights")
-            return copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
-        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, wac, wac-no-wind")
+            ctrl = copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
+            ctrl.learning = key != "wac-frozen"
+            return ctrl
+        raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, teacher, "
+                       f"wac-frozen, "
+                       f"{', '.join(ACD_KEYS)}")
 
     def system_for(self, key: str, operating_point: tuple[float, float] | None = None):
         """The system controller ``key`` runs on (no PSS for 'none'), at the case's or another operating point."""
@@ -174,5 +185,12 @@ class Study:
         return energy_from_results(run.results), est
 
 
-def acd_config(key: str, seed: int = 0) -> ACDConfig:
-    return ACDConfig(wind=(key == "wac"), seed=seed)
+ACD_KEYS = ("wac", "wac-no-wind", "wac-scratch", "wac-dhp")     # controllers with trained weights
+
+
+def acd_config(key: str, seed: int = 0) -> tuple[ACDConfig, str]:
+    """Configuration and initialisation ("teacher" or "scratch") of each trained adaptive critic."""
+    if key not in ACD_KEYS:
+        raise KeyError(f"no adaptive-critic configuration for '{key}'; one of {', '.join(ACD_KEYS)}")
+    cfg = ACDConfig(wind=(key != "wac-no-wind"), mode="dhp" if key == "wac-dhp" else "hdp", seed=seed)
+    return cfg, "scratch" if key == "wac-scratch" else "teacher"
