@@ -38,6 +38,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -340,7 +341,7 @@ def _fallbacks(log) -> dict:
     asked = ~np.all(log.u_cmd == 0, axis=1)          # NaN rows (no answer / bad shape) count as asking
     refused = asked & np.all(log.u_applied == 0, axis=1)
     episodes = int(refused[0]) + int(np.sum(refused[1:] & ~refused[:-1]))
-    reasons = sorted({r.split(" (")[0] for _, r in log.fallbacks})
+    reasons = sorted({re.split(r" \(|:", r)[0] for _, r in log.fallbacks})    # the kind, without the numbers
     return {"fallbacks": episodes, "fallback_frames": int(refused.sum()), "fallback_reasons": "; ".join(reasons)}
 
 
