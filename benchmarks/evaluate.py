@@ -50,7 +50,7 @@ def main() -> None:
     keys = args.controllers.split(",") if args.controllers else None
     study = Study()
     with tempfile.TemporaryDirectory() as scratch:
-        notes, _ = E.prepare_controllers(study, list(keys or E.KNOWN_CONTROLLERS), args.weights, 0, args.quick,
+        notes, _ = E.prepare_controllers(study, list(keys or E.registered_controllers()), args.weights, 0, args.quick,
                                          Path(scratch), lambda m: None) if args.weights else ([], None)
     study.pod    # designed once, before the clock starts, as `wadc evaluate` does when probing controllers
     report: dict = {"suite_cases": len(E.suite(args.quick)), "runs": {}}

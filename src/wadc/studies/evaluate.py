@@ -58,9 +58,13 @@ T_END = 10.0                   # simulated time per run, s (the paper's cases)
 T_END_QUICK = 6.0
 MARGIN = 0.01                  # "better": at least 1 % lower IAE
 BASELINES = ("pss", "conv-wac", "conv-wac-mc", "lqr", "sb3")
-# every controller key Study.controller may know; the ones it does not build are skipped with the reason
-KNOWN_CONTROLLERS = ("none", "pss", "conv-wac", "conv-wac-mc", "lqr", "sb3", "teacher", "wac", "wac-no-wind",
-                     "wac-scratch", "wac-frozen")
+
+
+def registered_controllers() -> tuple[str, ...]:
+    """Every controller key Study.controller knows (the default of ``wadc evaluate``)."""
+    from wadc.control.baselines import BASELINES as fair
+    from wadc.studies.paper import ACD_KEYS
+    return ("none", "pss", "conv-wac", *fair, "teacher", *ACD_KEYS, "wac-frozen")
 
 
 # ---- disturbances ------------------------------------------------------------------------------------
@@ -402,7 +406,7 @@ def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: in
     """Run the suite for the given controller keys (default: every key this build knows)."""
     from wadc.studies.paper import Study
     t0 = time.perf_counter()
-    keys = list(controllers or KNOWN_CONTROLLERS)
+    keys = list(controllers or registered_controllers())
     study = study or Study(case_name=case_name)
     study.weights.update(weights or {})
     ok, skipped, local = controller_notes(study, keys)
@@ -675,8 +679,8 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
             if path.exists():     # a malformed file is an error the user must see, not a skip
                 study.weights[key] = AdaptiveCriticWAC.load(path)
                 notes.append(f"`{key}`: weights {path}")
-            else:
-                notes.append(f"`{key}`: no {path}")
+        _, still, _ = controller_notes(study, need)       # some keys share weights (wac-frozen: wac's)
+        notes += [f"`{key}`: no {Path(weights_dir) / (key + '.npz')}" for key in still]
         return notes, None
     from wadc.studies.reproduce import TRAINING, train_controllers
     budget = "quick" if quick else "full"
@@ -701,7 +705,7 @@ def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick:
         unknown = [k for k in controllers if not k]
         if unknown or not controllers:
             raise WadcError("--controllers: give a comma-separated list of controller keys, e.g. pss,conv-wac")
-    keys = list(controllers or KNOWN_CONTROLLERS)
+    keys = list(controllers or registered_controllers())
     note("building the study system")
     study = Study()
     with tempfile.TemporaryDirectory(prefix="wadc-evaluate-weights-") as scratch:
