@@ -25,7 +25,6 @@ effort and peak DFIG rotor speed.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -42,7 +41,6 @@ from wadc.control.baselines import BASELINES, Baselines
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
 from wadc.control.training import SystemCache
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
-from wadc.sim.events import ParameterChange
 from wadc.sim.results import Results
 from wadc.sim.scenario import add_scenario
 from wadc.sim.simulator import Simulator
@@ -156,9 +154,6 @@ class Study:
         defaults for this run; ``disturbance_end`` (s) overrides the end read from the events.
         """
         system = self.system_for(key, operating_point)
-        if events is not None and any(isinstance(e, ParameterChange) for e in events):
-            # a parameter change writes into the system's tables, which every later run shares
-            system = dataclasses.replace(system, tables={k: (P.copy(), I) for k, (P, I) in system.tables.items()})
         sim = Simulator(system, step=STEP)
         if events is None:
             events = add_scenario(sim, system.case, case).events
