@@ -195,7 +195,7 @@ def test_harm_detector_leaves_a_good_damper_alone_and_readmits(wind, pss_alone):
     # a damper that harms only for a while (sign flipped until 4 s) is ramped out, then admitted again
     class Temporary(TeacherLaw):
         def act(self, state):
-            return self.law(state.x_G, state.x_w) * (-3.0 if state.t < 4.0 else 1.0)
+            return self.law(state.x_G, state.x_w) * (-1.5 if state.t < 4.0 else 1.0)
     sup = Supervisor(stale_after=1.0, harm=HarmDetector(hold=2.0))
     _, _, log = _case2(wind, Temporary(), sup)
     reasons = [r for _, r in log.fallbacks]
