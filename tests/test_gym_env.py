@@ -31,7 +31,7 @@ def test_episode_runs_and_rewards_damping():
     for policy in (lambda obs: np.zeros(6), teacher(1.0), teacher(-1.0)):
         obs, info = env.reset(seed=2)
         assert obs.shape == (12,) and "disturbance" in info
-        total, done, rewards = 0.0, False, []
+        done, rewards = False, []
         while not done:
             obs, r, term, trunc, _ = env.step(policy(obs))
             rewards.append(r)

@@ -265,17 +265,25 @@ def _save_results(res, out: Path, options: dict, inputs: list, partial: bool = F
 def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wac-no-wind.npz, training.json"),
           seed: int = typer.Option(0, help="seed of disturbances, exploration and initial weights"),
           quick: bool = typer.Option(False, help="a reduced training budget (for smoke tests)"),
-          force: bool = typer.Option(False, "--force", help="replace an existing --out folder")) -> None:
+          force: bool = typer.Option(False, "--force", help="replace an existing --out folder"),
+          sb3: bool = typer.Option(False, "--sb3", help="also train the Stable-Baselines3 baseline (sb3.npz; "
+                                   "needs the 'rl' extra) on the same simulated seconds")) -> None:
     """Pre-train the adaptive-critic controllers (with and without the wind channels) over randomised
     disturbances that exclude the paper's two test scenarios."""
     _seed(seed)
     from wadc.io.output import OutputFolder, check_dir_target
     from wadc.studies.reproduce import train_controllers
     check_dir_target(out, force)
+    if sb3:
+        try:
+            import stable_baselines3  # noqa: F401
+        except ImportError:
+            raise UsageError("--sb3 needs the 'rl' extra: pip install 'wadc[rl]' (CPU torch first)") from None
     budget = "quick" if quick else "full"
-    with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget}, seed=seed, force=force) as tmp:
+    with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget, "sb3": sb3}, seed=seed,
+                      force=force) as tmp:
         with _status() as status:
-            train_controllers(tmp, seed=seed, budget=budget, progress=status)
+            train_controllers(tmp, seed=seed, budget=budget, progress=status, sb3=sb3)
     report = json.loads((out / "training.json").read_text())
     for key, rep in report.items():
         err_console.print(f"{key}: held-out episode cost {rep['heldout_cost_init']:.2f} (init: {rep['init']}) -> "

@@ -431,7 +431,6 @@ class EnergyEstimator:
     def _nodes(self, v: np.ndarray, ang: np.ndarray, pe: np.ndarray, qe: np.ndarray) -> np.ndarray:
         """Node phasors (nt, ng + nb) from PMU voltages at the PMU buses and machine terminal P, Q."""
         fn = self.fn
-        nt = v.shape[0]
         Vk = v * np.exp(1j * ang)
         V = _reconstruct(np.ascontiguousarray(Vk), self._k, self._u, self._Yuk, self._Yuu_inv,
                          self._ld_bus, self._y_ld, fn.load, _SWEEPS, fn.nb)

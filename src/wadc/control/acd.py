@@ -48,7 +48,6 @@ lambda(s'). Learning is online (every decision, ``learn_online``) and in pre-tra
 from __future__ import annotations
 
 import functools
-import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path

@@ -28,6 +28,23 @@ from wadc.sim.results import atomic_write, umask_mode
 MANIFEST = "manifest.json"
 
 
+def _finite_or_null(obj):
+    if isinstance(obj, float):
+        return obj if obj == obj and abs(obj) != float("inf") else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_null(v) for v in obj]
+    return obj
+
+
+def write_json(path: str | Path, obj) -> Path:
+    """Strict JSON (any reader parses it), written atomically: a NaN or infinite number becomes null, its
+    meaning carried by the fields beside it (e.g. ``settled: false`` next to ``settling_time_s: null``)."""
+    text = json.dumps(_finite_or_null(obj), indent=1, allow_nan=False)
+    return atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
+
+
 def sha256_file(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:

@@ -35,7 +35,6 @@ run among the baselines (:data:`BASELINES`, the controller itself excluded).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -43,13 +42,14 @@ import shutil
 import tempfile
 import time
 import zlib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from wadc.errors import SimulationDiverged, WadcError
+from wadc.io.output import write_json
 from wadc.sim.events import BranchTrip, BusFault, InputPulse, InputSeries, InputStep, ParameterChange
 from wadc.studies.runner import Runner, worker_cache
 
@@ -564,7 +564,7 @@ def write(ev: Evaluation, out: str | Path, notes: list[str] = (), weights_from: 
         df.to_csv(tmp / "runs.csv", index=False)
         summary = summarise(ev)
         summary["notes"] = list(notes)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=1))
+        write_json(tmp / "summary.json", summary)
         figs = _figures(df, ev.controllers, tmp / "figures")
         (tmp / "summary.md").write_text(_markdown(summary, figs))
         old = None
@@ -656,6 +656,14 @@ def _per_run(summary: dict) -> str:
 
 
 # ---- end to end (the CLI's entry) ------------------------------------------------------------------------------
+def _have_sb3() -> bool:
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: int, quick: bool,
                         scratch: Path, note: Callable[[str], None]) -> tuple[list[str], Path | None]:
     """Give the study the trained weights the requested controllers need: from ``weights_dir``
@@ -667,12 +675,22 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
     if "sb3" in missing and weights_dir is not None and (Path(weights_dir) / "sb3.npz").exists():
         study.baselines.load_sb3(Path(weights_dir) / "sb3.npz")
         notes.append(f"`sb3`: policy {Path(weights_dir) / 'sb3.npz'}")
+    elif "sb3" in missing and "sb3" in keys and weights_dir is None and _have_sb3():
+        from wadc.studies.reproduce import train_sb3_baseline
+        budget = "quick" if quick else "full"
+        note(f"training sb3 ({budget} budget)")
+        t0 = time.perf_counter()
+        scratch.mkdir(parents=True, exist_ok=True)
+        study.baselines.load_sb3(train_sb3_baseline(scratch, seed, budget, note))
+        notes.append(f"no --weights: `sb3` (PPO) trained here on the adaptive critic's '{budget}' budget of simulated "
+                     f"seconds in {time.perf_counter() - t0:.0f} s; policy in weights/sb3.npz")
     elif "sb3" in missing and "sb3" in keys:
-        notes.append("`sb3` is not trained by wadc evaluate (wadc.control.sb3_baseline.train_sb3 writes sb3.npz; "
-                     "pass its folder as --weights)")
+        notes.append("`sb3`: no policy (train one with `wadc train --sb3`, which needs the 'rl' extra, and pass its "
+                     "folder as --weights)")
     need = [k for k, why in missing.items() if "weights" in why]
+    trained_here = scratch if (scratch / "sb3.npz").exists() else None
     if not need:
-        return notes, None
+        return notes, trained_here
     if weights_dir is not None:
         for key in need:
             path = Path(weights_dir) / f"{key}.npz"

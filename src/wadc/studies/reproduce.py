@@ -23,6 +23,7 @@ from wadc.analysis.damping import ATOL, RTOL
 from wadc.case.loader import load_case
 from wadc.control.acd import AdaptiveCriticWAC
 from wadc.errors import WeightsError
+from wadc.io.output import write_json
 from wadc.io.weights import case_fingerprint
 from wadc.control.training import BUDGETS, SystemCache, train
 from wadc.sim.results import atomic_write
@@ -35,9 +36,10 @@ TRAINED = {"full": ACD_KEYS, "quick": ("wac", "wac-no-wind")}
 
 
 def train_controllers(out: Path, seed: int = 0, budget: str = "full",
-                      progress: Callable[[str], None] | None = None) -> dict[str, AdaptiveCriticWAC]:
+                      progress: Callable[[str], None] | None = None, sb3: bool = False) -> dict[str, AdaptiveCriticWAC]:
     """Pre-train the adaptive critics (the quick budget only `wac` and `wac-no-wind`); save the weights, the
-    training report ``training.json`` and the training curves ``training_curves.png``."""
+    training report ``training.json`` and the training curves ``training_curves.png``. With ``sb3`` also the
+    Stable-Baselines3 baseline (``sb3.npz``, report ``sb3_training.json``) on the same simulated seconds."""
     note = progress or (lambda msg: None)
     cache = SystemCache()
     ctrls, reports = {}, {}
@@ -54,9 +56,25 @@ def train_controllers(out: Path, seed: int = 0, budget: str = "full",
         ctrls[key] = ctrl
         reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0, "run_id": run_id,
                         "beats_init": bool(rep.heldout_cost_trained < rep.heldout_cost_init)}
-    atomic_write(out / "training.json", lambda tmp: Path(tmp).write_text(json.dumps(reports, indent=1)))
+    write_json(out / "training.json", reports)
     training_figure(reports, out / "training_curves.png")
+    if sb3:
+        train_sb3_baseline(out, seed, budget, note)
     return ctrls
+
+
+def train_sb3_baseline(out: Path, seed: int, budget: str, note: Callable[[str], None]) -> Path:
+    """The SB3 baseline with the adaptive critic's pre-training budget in simulated seconds (``rl`` extra)."""
+    from wadc.control.sb3_baseline import train_sb3
+    from wadc.control.training import pretraining_simulated_seconds
+    seconds = pretraining_simulated_seconds(**TRAINING[budget])
+    t0 = time.perf_counter()
+    train_sb3(out / "sb3.npz", seed=seed, simulated_seconds=seconds,
+              progress=lambda done, total: note(f"training sb3: {done:.0f}/{total:.0f} simulated s"))
+    report = {"algorithm": "ppo", "simulated_s": seconds, "budget": budget, "seed": seed,
+              "wall_s": time.perf_counter() - t0}
+    write_json(out / "sb3_training.json", report)
+    return out / "sb3.npz"
 
 
 def training_figure(reports: dict[str, dict], path: Path) -> Path:
@@ -262,7 +280,7 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
             r.results.save(path)
     note("writing figures and report")
     figs = _figures(runs, study, out / "figures")
-    atomic_write(out / "metrics.json", lambda tmp: Path(tmp).write_text(json.dumps(metrics, indent=1)))
+    write_json(out / "metrics.json", metrics)
     training = training_report(out, weights, ctrls)
     report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
                      time.perf_counter() - t0)
