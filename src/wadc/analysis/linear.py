@@ -90,7 +90,7 @@ def dae_jacobian(system: System, z: np.ndarray | None = None, w: np.ndarray | No
     """Central-difference Jacobian of [f; g] with respect to z = [x, Re V, Im V]."""
     z = system.z0() if z is None else z.copy()
     w = system.w0.copy() if w is None else w.copy()
-    Y = system.ybus() if Y is None else Y
+    Y = system.ybus_csr() if Y is None else Y
     n = z.size
     J = np.empty((n, n))
     d = _steps(z)
@@ -146,7 +146,7 @@ def linearize(system: System, inputs: list[str] = (), outputs: list[str] = (),
     """Linear model at (z, w), by default the initial operating point."""
     z = system.z0() if z is None else z
     w = system.w0.copy() if w is None else w
-    Y = system.ybus()
+    Y = system.ybus_csr()
     nx = system.nx
     J = dae_jacobian(system, z, w, Y)
     active = np.setdiff1d(np.arange(nx), system.inactive)

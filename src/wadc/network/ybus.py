@@ -38,6 +38,21 @@ class Branches:
             Y[j, j] += self.ytt[k]
         return Y
 
+    def stamp_sparse(self, nbus: int, in_service: np.ndarray | None = None, diag: np.ndarray | None = None):
+        """The same matrix in CSR form plus ``diag`` per-bus admittances, with every branch's entries and the
+        whole diagonal present (zero when out of service): one pattern for every switching state."""
+        import scipy.sparse as sp
+        on = self.in_service if in_service is None else in_service
+        m = np.where(on, 1.0, 0.0)
+        rows = np.concatenate([self.f, self.f, self.t, self.t, np.arange(nbus)])
+        cols = np.concatenate([self.f, self.t, self.f, self.t, np.arange(nbus)])
+        vals = np.concatenate([self.yff * m, self.yft * m, self.ytf * m, self.ytt * m,
+                               np.zeros(nbus, dtype=complex) if diag is None else diag])
+        Y = sp.csr_matrix((vals, (rows, cols)), shape=(nbus, nbus), dtype=complex)
+        Y.sum_duplicates()
+        Y.sort_indices()
+        return Y
+
     def flows(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Complex power leaving each end, S_from and S_to (pu, system base); V may be (nbus,) or (nt, nbus)."""
         Vf = V[..., self.f]

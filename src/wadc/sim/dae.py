@@ -1,9 +1,11 @@
-"""The compiled core: DAE residual, trapezoidal integration with Newton, dense LU.
+"""The compiled core: DAE residual, trapezoidal integration with Newton, dense or sparse LU.
 
 The unknowns are ``z = [x, Re V, Im V]``: device states, then bus voltages (pu, system base). The DAE is
 
     dx/dt = f(x, V, w)          (device kernels)
     0     = Y V - I(x, V, w)    (network: admittance matrix with machine Nortons and impedance loads)
+
+``Y`` is a CSR triple (indptr, indices, data) whose pattern never changes in a run.
 
 Each step solves the trapezoidal rule
 
@@ -13,6 +15,11 @@ by Newton's method with a Jacobian (finite differences, rebuilt only after event
 size, or when convergence slows), so a step usually costs one or two residual evaluations and LU solves.
 The trapezoidal rule is A-stable and has no numerical damping, so the damping of electromechanical modes
 in a simulation is the model's own.
+
+The linear algebra is one of two, chosen by the ``lin`` tuple (see :func:`dense_lin`, :func:`sparse_lin`):
+dense (forward differences column by column, LU with partial pivoting: fastest for small systems), or
+sparse (forward differences over coloured column groups, LU refactorised on a fixed pivot sequence,
+wadc.sim.sparse). Both solve the same equations; they differ only in rounding.
 """
 
 from __future__ import annotations
@@ -51,13 +58,14 @@ from wadc.models.loads import zipload_deriv, zipload_output
 from wadc.models.machines import gencls_deriv, gencls_output, genrou_deriv, genrou_output
 from wadc.models.pss import ieeest_deriv, ieeest_output
 from wadc.models.wind import dfig_deriv, dfig_output
+from wadc.sim import sparse as _sp
 
 # Order of the device tables in ``tabs``; must match wadc.models.registry.TABLES.
 TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD", "DFIG")
 
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
-OK, DIVERGED, BUFFER_FULL = 0, 1, 2
+OK, DIVERGED, BUFFER_FULL, NEED_ANALYSIS = 0, 1, 2, 3
 
 
 @njit(cache=True)
@@ -83,18 +91,18 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     tgreheat_deriv(tabs[6][0], tabs[6][1], x, V, w, dx)
     zipload_deriv(tabs[7][0], tabs[7][1], x, V, w, dx)
     dfig_deriv(tabs[8][0], tabs[8][1], x, V, w, dx)
-    nb = V.shape[0]
-    for i in range(nb):
+    yp, yj, yx = Y
+    for i in range(V.shape[0]):
         acc = 0j
-        for j in range(nb):
-            acc += Y[i, j] * V[j]
+        for p in range(yp[i], yp[i + 1]):
+            acc += yx[p] * V[yj[p]]
         mis[i] = acc - Iinj[i]
 
 
 @njit(cache=True)
 def dae_rhs(z, nx, w, tabs, Y, out, Vc, dx, Iinj, mis):
     """out = [f(z); Re g(z); Im g(z)]."""
-    nb = Y.shape[0]
+    nb = Y[0].shape[0] - 1
     for i in range(nb):
         Vc[i] = complex(z[nx + i], z[nx + nb + i])
     evaluate(z[:nx], Vc, w, tabs, Y, dx, Iinj, mis)
@@ -159,7 +167,7 @@ def lu_solve(LU, piv, b):
 def rhs_jacobian(z, nx, w, tabs, Y, J, work):
     """Forward-difference Jacobian of [f; g] with respect to z (J is n x n)."""
     n = z.shape[0]
-    nb = Y.shape[0]
+    nb = Y[0].shape[0] - 1
     Vc = np.empty(nb, dtype=np.complex128)
     dx = np.empty(nx)
     Iinj = np.empty(nb, dtype=np.complex128)
@@ -178,8 +186,73 @@ def rhs_jacobian(z, nx, w, tabs, Y, J, work):
 
 
 @njit(cache=True)
-def _iteration_matrix(z, nx, h, w, tabs, Y, J, piv, work):
-    """J <- LU of [[I - h/2 fx, -h/2 fy], [gx, gy]]; h = 0 gives the algebraic-only matrix."""
+def rhs_jacobian_sparse(z, nx, w, tabs, Y, jp, ji, cptr, corder, jval, work):
+    """Forward-difference Jacobian on a structural pattern (CSC jp, ji): one residual evaluation per
+    colour group of columns, ``jval`` in the pattern's order."""
+    n = z.shape[0]
+    nb = Y[0].shape[0] - 1
+    Vc = np.empty(nb, dtype=np.complex128)
+    dx = np.empty(nx)
+    Iinj = np.empty(nb, dtype=np.complex128)
+    mis = np.empty(nb, dtype=np.complex128)
+    f0 = np.empty(n)
+    zsave = z.copy()
+    dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
+    for c in range(cptr.shape[0] - 1):
+        for q in range(cptr[c], cptr[c + 1]):
+            j = corder[q]
+            z[j] = zsave[j] + 1e-7 * max(1.0, abs(zsave[j]))
+        dae_rhs(z, nx, w, tabs, Y, work, Vc, dx, Iinj, mis)
+        for q in range(cptr[c], cptr[c + 1]):
+            j = corder[q]
+            d = z[j] - zsave[j]
+            z[j] = zsave[j]
+            for p in range(jp[j], jp[j + 1]):
+                i = ji[p]
+                jval[p] = (work[i] - f0[i]) / d
+    dae_rhs(z, nx, w, tabs, Y, work, Vc, dx, Iinj, mis)  # leave w consistent with z
+
+
+def dense_lin(n: int) -> tuple:
+    """Linear-algebra workspace of the dense path: n x n matrix and pivots (sparse arrays empty)."""
+    ei, ef = np.zeros(1, dtype=np.int64), np.zeros(0)
+    return (np.empty((n, n)), np.zeros(n, dtype=np.int64), ei, ei, ei, ei, ef, ei, ei, ei, ef, ei, ei, ei, ei, ef)
+
+
+def sparse_lin(pattern: "_sp.Pattern", lu: "_sp.SparseLU") -> tuple:
+    """Linear-algebra workspace of the sparse path (the dense matrix is empty)."""
+    return (np.empty((0, 0)), np.zeros(0, dtype=np.int64), pattern.jp, pattern.ji, pattern.cptr, pattern.corder,
+            np.zeros(pattern.nnz), lu.lp, lu.lj, lu.ldiag, lu.lval, lu.perm_r, lu.perm_c, lu.dest, lu.ddest, lu.wv)
+
+
+@njit(cache=True)
+def iteration_values(nx, h, jval, ji, jp, out):
+    """Entries of [[I - h/2 fx, -h/2 fy], [gx, gy]] in the pattern's CSC order from the Jacobian ``jval``
+    (h = 0: rows of x become identity rows)."""
+    n = jp.shape[0] - 1
+    for j in range(n):
+        for p in range(jp[j], jp[j + 1]):
+            i = ji[p]
+            if i < nx:
+                v = (1.0 if i == j else 0.0) if h == 0.0 else -0.5 * h * jval[p] + (1.0 if i == j else 0.0)
+            else:
+                v = jval[p]
+            out[p] = v
+
+
+@njit(cache=True)
+def _iteration_matrix(z, nx, h, w, tabs, Y, lin, work):
+    """Factorise [[I - h/2 fx, -h/2 fy], [gx, gy]] into ``lin``; h = 0 gives the algebraic-only matrix.
+
+    Returns False if the matrix is singular (dense) or the pivot sequence no longer suits it (sparse)."""
+    J, piv, jp, ji, cptr, corder, jval, lp, lj, ldiag, lval, perm_r, perm_c, dest, ddest, wv = lin
+    if jp.shape[0] > 1:
+        rhs_jacobian_sparse(z, nx, w, tabs, Y, jp, ji, cptr, corder, jval, work)
+        iteration_values(nx, h, jval, ji, jp, jval)
+        lval[:] = 0.0
+        for p in range(dest.shape[0]):
+            lval[dest[p]] += jval[p]
+        return _sp.refactor(lp, lj, ldiag, lval, wv)
     rhs_jacobian(z, nx, w, tabs, Y, J, work)
     n = z.shape[0]
     for i in range(nx):
@@ -196,7 +269,31 @@ def _iteration_matrix(z, nx, h, w, tabs, Y, J, piv, work):
 
 
 @njit(cache=True)
-def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
+def _solve(lin, b):
+    J, piv, jp, ji, cptr, corder, jval, lp, lj, ldiag, lval, perm_r, perm_c, dest, ddest, wv = lin
+    if jp.shape[0] > 1:
+        _sp.solve(lp, lj, ldiag, lval, perm_r, perm_c, wv, b)
+    else:
+        lu_solve(J, piv, b)
+
+
+@njit(cache=True)
+def max_abs(v, lo, hi):
+    """Largest |v[i]| for lo <= i < hi and where; a non-finite entry counts as infinite (divergence)."""
+    err = 0.0
+    worst = lo
+    for i in range(lo, hi):
+        a = abs(v[i])
+        if not a < np.inf:          # NaN or inf: nothing finite may hide it
+            return np.inf, i
+        if a > err:
+            err = a
+            worst = i
+    return err, worst
+
+
+@njit(cache=True)
+def solve_algebraic(z, nx, w, tabs, Y, lin, f_out, tol, max_iter):
     """Re-solve the network with states frozen (after an event); returns the final max mismatch.
 
     Full Newton with a backtracking line search: an event can move the voltages far (a bolted fault),
@@ -204,7 +301,7 @@ def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
     derivative the next step starts from.
     """
     n = z.shape[0]
-    nb = Y.shape[0]
+    nb = Y[0].shape[0] - 1
     work = np.empty(n)
     trial = np.empty(n)
     Vc = np.empty(nb, dtype=np.complex128)
@@ -212,28 +309,24 @@ def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
     Iinj = np.empty(nb, dtype=np.complex128)
     mis = np.empty(nb, dtype=np.complex128)
     dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
-    err = 0.0
-    for i in range(nx, n):
-        err = max(err, abs(f_out[i]))
+    err = max_abs(f_out, nx, n)[0]
     for it in range(max_iter):
         if err < tol:
             return err
-        if not _iteration_matrix(z, nx, 0.0, w, tabs, Y, J, piv, work):
-            return np.inf
+        if not _iteration_matrix(z, nx, 0.0, w, tabs, Y, lin, work):
+            return -1.0 if lin[2].shape[0] > 1 else np.inf
         for i in range(nx):
             work[i] = 0.0
         for i in range(nx, n):
             work[i] = -f_out[i]
-        lu_solve(J, piv, work)
+        _solve(lin, work)
         lam = 1.0
         accepted = False
         for ls in range(12):
             for i in range(n):
                 trial[i] = z[i] + lam * work[i]
             dae_rhs(trial, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
-            e2 = 0.0
-            for i in range(nx, n):
-                e2 = max(e2, abs(f_out[i]))
+            e2 = max_abs(f_out, nx, n)[0]
             if e2 < err or ls == 11:
                 accepted = e2 < err
                 break
@@ -244,14 +337,11 @@ def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
             break
         err = e2
     dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
-    err = 0.0
-    for i in range(nx, n):
-        err = max(err, abs(f_out[i]))
-    return err
+    return max_abs(f_out, nx, n)[0]
 
 
 @njit(cache=True)
-def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, clamp_idx, clamp_lo, clamp_hi,
+def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp_idx, clamp_lo, clamp_hi,
               tol, max_iter, rec_t, rec_z, rec_w, rec_pos, info):
     """Advance z from t to t_end with steps of at most h; record every step.
 
@@ -262,7 +352,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
     and counts of steps, Jacobian builds and Newton iterations.
     """
     n = z.shape[0]
-    nb = Y.shape[0]
+    nb = Y[0].shape[0] - 1
     F = np.empty(n)
     g = np.empty(n)
     work = np.empty(n)
@@ -283,7 +373,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
         if t + hs > t_end - 1e-9 * h:
             hs = t_end - t
         if jac_state[0] == 0.0 or abs(hs - jac_state[1]) > 0.25 * jac_state[1]:
-            if not _iteration_matrix(z, nx, hs, w, tabs, Y, J, piv, work):
+            if not _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work):
+                if lin[2].shape[0] > 1:
+                    info[INFO_STATUS] = NEED_ANALYSIS
+                    info[INFO_T] = t
+                    info[INFO_RES] = hs
+                    return t
                 info[INFO_STATUS] = DIVERGED
                 info[INFO_T] = t
                 info[INFO_WORST] = -1
@@ -319,13 +414,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
                     i = clamp_idx[k]
                     if (z[i] >= clamp_hi[k] and g[i] >= 0.0) or (z[i] <= clamp_lo[k] and g[i] <= 0.0):
                         F[i] = 0.0
-                err = 0.0
-                worst = 0
-                for i in range(n):
-                    a = abs(F[i])
-                    if not a <= err:      # also catches NaN
-                        err = a
-                        worst = i
+                err, worst = max_abs(F, 0, n)
                 info[INFO_ITER] += 1
                 if err < tol:
                     converged = True
@@ -338,7 +427,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
                 last = err
                 for i in range(n):
                     work[i] = -F[i]
-                lu_solve(J, piv, work)
+                _solve(lin, work)
                 step = 0.0
                 for i in range(n):
                     z[i] += work[i]
@@ -358,7 +447,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             # slow or failed: rebuild the iteration matrix at the step start and try once more
             z[:] = z0
             if attempt == 0:
-                if not _iteration_matrix(z, nx, hs, w, tabs, Y, J, piv, work):
+                if not _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work):
+                    if lin[2].shape[0] > 1:
+                        info[INFO_STATUS] = NEED_ANALYSIS
+                        info[INFO_T] = t
+                        info[INFO_RES] = hs
+                        return t
                     break
                 jac_state[0] = 1.0
                 jac_state[1] = hs
@@ -406,3 +500,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             rec_pos[0] = p + 1
         info[INFO_STEPS] += 1
     return t
+
+
+def analyse(z, nx, h, w, tabs, Y, pattern: "_sp.Pattern") -> "_sp.SparseLU":
+    """Choose the sparse pivot sequence on the iteration matrix at (z, w) for step h (0: algebraic)."""
+    jval = np.empty(pattern.nnz)
+    rhs_jacobian_sparse(z.copy(), nx, w.copy(), tabs, Y, pattern.jp, pattern.ji, pattern.cptr, pattern.corder,
+                        jval, np.empty(z.shape[0]))
+    iteration_values(nx, h, jval, pattern.ji, pattern.jp, jval)
+    return _sp.SparseLU(pattern, jval)

@@ -29,7 +29,7 @@ from wadc.sim.system import System
 
 class Simulator:
     def __init__(self, system: System, step: float = 0.005, tol: float = 1e-6, max_iter: int = 12,
-                 record: bool = True):
+                 record: bool = True, sparse: bool | None = None):
         if not (math.isfinite(step) and step > 0):
             raise ValueError(f"step must be a positive time in seconds, got {step}")
         self.system = system
@@ -45,11 +45,12 @@ class Simulator:
         # (first recorded row, branch status from then on): flows of open branches are zero
         self._branch_history: list[tuple[int, np.ndarray]] = [(0, self._branch_on.copy())]
         self._extra_shunt = np.zeros(system.nb, dtype=complex)
-        self.Y = system.ybus()
+        self.Y = system.ybus_csr()
         n = system.n
         self.f0 = np.empty(n)
-        self._J = np.empty((n, n))
-        self._piv = np.zeros(n, dtype=np.int64)
+        # linear algebra: dense for small systems, sparse (pivot sequence chosen on demand) for large ones
+        self.sparse = system.sparse if sparse is None else bool(sparse)
+        self._lin = None if self.sparse else dae.dense_lin(n)
         self._jac = np.zeros(3)       # [iteration matrix valid, its step size, predictor valid]
         self._dz = np.zeros(2 * n)    # last two step increments, for the predictor
         self._info = np.zeros(8)
@@ -85,7 +86,7 @@ class Simulator:
         self._rebuild_y()
 
     def _rebuild_y(self) -> None:
-        self.Y = self.system.ybus(branch_on=self._branch_on, extra=self._extra_shunt)
+        self.Y = self.system.ybus_csr(branch_on=self._branch_on, extra=self._extra_shunt)
         self._invalidate()
 
     def parameter_cell(self, device: str, param: str) -> tuple[np.ndarray, int, int]:
@@ -183,9 +184,27 @@ class Simulator:
         self._rec_w[p] = self.w
         self._rec_pos[0] = p + 1
 
+    def _analyse(self, h: float) -> None:
+        """(Sparse path) choose a pivot sequence on the iteration matrix at the current point."""
+        s = self.system
+        self._lin = dae.sparse_lin(s.jacobian_pattern(),
+                                   dae.analyse(self.z, s.nx, h, self.w, self.tabs, self.Y, s.jacobian_pattern()))
+        self.stats["analyses"] = self.stats.get("analyses", 0) + 1
+
     def _resolve(self, record_point: bool) -> None:
-        err = dae.solve_algebraic(self.z, self.system.nx, self.w, self.tabs, self.Y, self._J, self._piv,
-                                  self.f0, 1e-10, 30)
+        fresh = False
+        if self._lin is None:
+            self._analyse(0.0)
+            fresh = True
+        while True:
+            err = dae.solve_algebraic(self.z, self.system.nx, self.w, self.tabs, self.Y, self._lin,
+                                      self.f0, 1e-10, 30)
+            if err != -1.0 or fresh:
+                break
+            self._analyse(0.0)
+            fresh = True
+        if err == -1.0:
+            err = np.inf
         self._invalidate()
         if not err < 1e-6:
             self._diverged(self.t, int(np.argmax(np.abs(self.f0[self.system.nx:]))) + self.system.nx, err)
@@ -195,6 +214,7 @@ class Simulator:
     def _integrate(self, t_end: float) -> None:
         cidx, clo, chi = self._clamp
         info = self._info
+        fresh_at = None
         while t_end > self.t + 1e-12:
             if self.record:
                 self._ensure_capacity(int(math.ceil((t_end - self.t) / self.h - 1e-9)) + 1)
@@ -203,12 +223,18 @@ class Simulator:
                 rec_t, rec_z, rec_w, pos = _EMPTY_T, _EMPTY_Z, _EMPTY_Z, _NO_POS
             info[:] = 0.0
             self.t = dae.integrate(self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w,
-                                   self.tabs, self.Y, self._J, self._piv, self._jac, cidx, clo, chi, self.tol,
+                                   self.tabs, self.Y, self._lin, self._jac, cidx, clo, chi, self.tol,
                                    self.max_iter, rec_t, rec_z, rec_w, pos, info)
             self.stats["steps"] += int(info[dae.INFO_STEPS])
             self.stats["jacobians"] += int(info[dae.INFO_JAC])
             self.stats["iterations"] += int(info[dae.INFO_ITER])
             self.stats["relaxed_steps"] += int(info[dae.INFO_RELAXED])
+            if info[dae.INFO_STATUS] == dae.NEED_ANALYSIS:
+                if fresh_at == self.t:      # a new pivot sequence did not help: the matrix is singular
+                    self._diverged(self.t, -1, np.inf)
+                fresh_at = self.t
+                self._analyse(info[dae.INFO_RES])
+                continue
             if info[dae.INFO_STATUS] == dae.DIVERGED:
                 self._diverged(info[dae.INFO_T], int(info[dae.INFO_WORST]), info[dae.INFO_RES])
             if info[dae.INFO_STATUS] == dae.OK:

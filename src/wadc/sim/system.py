@@ -18,6 +18,10 @@ from wadc.models.registry import TABLES, lookup
 from wadc.network.powerflow import PowerFlowResult, solve_power_flow
 from wadc.network.ybus import Branches, build_branches, shunt_admittance
 from wadc.sim import dae
+from wadc.sim.sparse import Pattern
+
+#: number of unknowns from which the sparse path is the default (measured crossover, docs/benchmarks.md)
+SPARSE_FROM = 150
 
 ROLE_ORDER = ("machine", "pss", "exciter", "governor")
 ROLE_SUFFIX = {"machine": "", "pss": ".pss", "exciter": ".exc", "governor": ".gov"}
@@ -48,6 +52,13 @@ class System:
     bus_ids: list[int] = field(default_factory=list)
     frequency_hz: float = 60.0
     base_mva: float = 100.0
+    _pattern: Pattern | None = field(default=None, repr=False)
+
+    @property
+    def sparse(self) -> bool:
+        """Whether the simulator uses the sparse linear algebra by default: above SPARSE_FROM unknowns it
+        measures faster (docs/benchmarks.md)."""
+        return self.n >= SPARSE_FROM
 
     @property
     def n(self) -> int:
@@ -64,6 +75,37 @@ class System:
         if extra is not None:
             Y[np.diag_indices_from(Y)] += extra
         return Y
+
+    def ybus_csr(self, branch_on: np.ndarray | None = None, extra: np.ndarray | None = None) -> tuple:
+        """:meth:`ybus` as the CSR triple (indptr, indices, data) the compiled code takes; the pattern (all
+        branches, full diagonal) is the same whatever is switched, so Jacobian patterns stay valid."""
+        diag = self.y_shunt + self.y_devices + (0.0 if extra is None else extra)
+        Y = self.branches.stamp_sparse(self.nb, branch_on, diag)
+        return (Y.indptr.astype(np.int64), Y.indices.astype(np.int64), Y.data.astype(complex))
+
+    def jacobian_pattern(self) -> Pattern:
+        """Structural pattern of d[f; g]/dz. Devices couple only through the signals of their own generator
+        and the voltage of their own bus, so each generator (or stand-alone device) with its bus forms a
+        dense block; the network adds the 2 x 2 blocks of Y's pattern."""
+        if self._pattern is None:
+            nx, nb = self.nx, self.nb
+            groups: dict[str, tuple[int, list[int]]] = {}
+            for inst in self.instances:
+                bus, states = groups.setdefault(inst.owner or "#" + inst.name, (inst.bus, []))
+                states.extend(range(inst.state0, inst.state0 + len(inst.model.states)))
+            rows, cols = [], []
+            for bus, states in groups.values():
+                idx = np.array(states + [nx + bus, nx + nb + bus], dtype=np.int64)
+                rows.append(np.repeat(idx, idx.size))
+                cols.append(np.tile(idx, idx.size))
+            yp, yj, _ = self.ybus_csr()
+            yi = np.repeat(np.arange(nb), np.diff(yp))
+            for a in (0, nb):
+                for b in (0, nb):
+                    rows.append(nx + a + yi)
+                    cols.append(nx + b + yj)
+            self._pattern = Pattern(self.n, np.concatenate(rows), np.concatenate(cols))
+        return self._pattern
 
     def z0(self) -> np.ndarray:
         return np.concatenate([self.x0, self.V0.real, self.V0.imag])
@@ -87,7 +129,7 @@ class System:
     def rhs(self, z: np.ndarray, w: np.ndarray | None = None, Y: np.ndarray | None = None) -> np.ndarray:
         """[f; g] at z (w defaults to the initial signals and is updated in place)."""
         w = self.w0.copy() if w is None else w
-        Y = self.ybus() if Y is None else Y
+        Y = self.ybus_csr() if Y is None else Y
         out = np.empty(self.n)
         nb = self.nb
         dae.dae_rhs(z, self.nx, w, self.tabs(), Y, out, np.empty(nb, complex), np.empty(self.nx),
