@@ -37,9 +37,10 @@ def test_duplicate_bus_id(raw):
     assert "bus 1" in msg and "duplicate" in msg
 
 
-def test_non_positive_reactance(raw):
-    msg = _err(raw, lambda d: d["line"][2].update({"x": 0.0}))
-    assert "line #3 (L7-8a)" in msg and "field 'x'" in msg and "greater than 0" in msg
+def test_zero_impedance(raw):
+    # negative r, x, b are legal (series compensation); a zero series impedance is not
+    msg = _err(raw, lambda d: d["line"][2].update({"x": 0.0, "r": 0.0}))
+    assert "line #3 (L7-8a)" in msg and "field 'x'" in msg and "zero series impedance" in msg
 
 
 def test_non_positive_inertia(raw):

@@ -40,27 +40,45 @@ class Bus(_Strict):
     area: int | None = None
 
 
+def _nonzero_impedance(x, info):
+    if x == 0.0 and info.data.get("r", 0.0) == 0.0:
+        raise ValueError("r and x are both zero: a zero series impedance has no admittance")
+    return x
+
+
 class Line(_Strict):
     id: str | None = None
     from_bus: int = Field(alias="from")
     to_bus: int = Field(alias="to")
-    r: float = Field(0.0, ge=0, description="series resistance per circuit, pu on system base")
-    x: float = Field(gt=0, description="series reactance per circuit, pu on system base")
-    b: float = Field(0.0, ge=0, description="total line charging per circuit, pu on system base")
+    r: float = Field(0.0, description="series resistance per circuit, pu on system base")
+    x: float = Field(description="series reactance per circuit, pu on system base (negative: series "
+                                 "compensation)")
+    b: float = Field(0.0, description="total line charging per circuit, pu on system base")
     circuits: int = Field(1, ge=1, description="identical parallel circuits")
     in_service: bool = True
+
+    @field_validator("x")
+    @classmethod
+    def _nonzero_impedance(cls, x, info):
+        return _nonzero_impedance(x, info)
 
 
 class Transformer(_Strict):
     id: str | None = None
     from_bus: int = Field(alias="from", description="winding-1 (tap) side")
     to_bus: int = Field(alias="to")
-    r: float = Field(0.0, ge=0, description="resistance, pu on mva_base")
-    x: float = Field(gt=0, description="leakage reactance, pu on mva_base")
+    r: float = Field(0.0, description="resistance, pu on mva_base")
+    x: float = Field(description="leakage reactance, pu on mva_base (negative in some 3-winding equivalents)")
+    b: float = Field(0.0, description="charging of the branch (MATPOWER/ANDES pi model), pu on system base")
     mva_base: float | None = Field(None, gt=0, description="base of r and x; system base if omitted")
     ratio: float = Field(1.0, gt=0, description="off-nominal turns ratio (from side)")
     phase_deg: float = 0.0
     in_service: bool = True
+
+    @field_validator("x")
+    @classmethod
+    def _nonzero_impedance(cls, x, info):
+        return _nonzero_impedance(x, info)
 
 
 class Shunt(_Strict):

@@ -107,9 +107,7 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
         common = {"id": str(ln["idx"]), "from": ids[ln["bus1"]], "to": ids[ln["bus2"]], "r": _num(ln["r"]),
                   "x": _num(ln["x"]), "in_service": _num(ln["u"], 1.0) == 1.0}
         if is_xf:
-            if abs(_num(ln["b"])) > 0:
-                problems.append(f"{label}: a transformer with line charging b is not supported")
-            raw["transformer"].append({**common, "ratio": _num(ln["tap"], 1.0),
+            raw["transformer"].append({**common, "b": _num(ln["b"]), "ratio": _num(ln["tap"], 1.0),
                                        "phase_deg": math.degrees(_num(ln["phi"]))})
         else:
             raw["line"].append({**common, "b": _num(ln["b"])})

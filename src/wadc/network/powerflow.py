@@ -1,18 +1,23 @@
 """Newton-Raphson power flow in polar coordinates (slack, PV and PQ buses, optional reactive limits).
 
+Sparse throughout (admittance matrix, Jacobian, LU): the 2,224-bus GB network solves in well under a second.
+
 Loads are constant power here; their voltage dependence only matters in dynamics, where each load is
 converted to its ZIP form at the solved voltage.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import MatrixRankWarning, spsolve
 
 from wadc.case.schema import Case
 from wadc.errors import CaseError, PowerFlowError
-from wadc.network.ybus import build_ybus
+from wadc.network.ybus import build_ybus_sparse
 
 SLACK, PV, PQ = 0, 1, 2
 
@@ -43,15 +48,15 @@ class PowerFlowResult:
         return pd.DataFrame({"bus": self.bus_ids, "v_pu": self.vm, "angle_deg": self.va_deg}).set_index("bus")
 
 
-def _jacobian(Y: np.ndarray, V: np.ndarray):
-    """dS/dVa and dS/dVm (MATPOWER's dSbus_dV)."""
+def _jacobian(Y, V: np.ndarray):
+    """dS/dVa and dS/dVm (MATPOWER's dSbus_dV), sparse (Y is a scipy CSR matrix)."""
     Ibus = Y @ V
-    diagV = np.diag(V)
-    diagI = np.diag(Ibus)
-    diagVn = np.diag(V / np.abs(V))
-    dS_dVa = 1j * diagV @ np.conj(diagI - Y @ diagV)
-    dS_dVm = diagV @ np.conj(Y @ diagVn) + np.conj(diagI) @ diagVn
-    return dS_dVa, dS_dVm
+    diagV = sp.diags(V)
+    diagI = sp.diags(Ibus)
+    diagVn = sp.diags(V / np.abs(V))
+    dS_dVa = 1j * diagV @ (diagI - Y @ diagV).conj()
+    dS_dVm = diagV @ (Y @ diagVn).conj() + diagI.conj() @ diagVn
+    return dS_dVa.tocsr(), dS_dVm.tocsr()
 
 
 def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
@@ -64,7 +69,7 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
     bidx = case.bus_index()
     nb = len(case.bus)
     sbase = case.system.base_mva
-    Y = build_ybus(case)
+    Y = build_ybus_sparse(case)
 
     btype = np.full(nb, PQ)
     vset = np.array([b.v0 for b in case.bus])
@@ -158,11 +163,15 @@ def _newton(Y, V, btype, Pspec, Qspec, tol, max_iter):
         if worst < tol or it == max_iter or not np.isfinite(worst):
             return V, it, worst, int(rows[worst_i]) if F.size else 0
         dVa, dVm = _jacobian(Y, V)
-        J = np.block([[dVa.real[np.ix_(pv_pq, pv_pq)], dVm.real[np.ix_(pv_pq, pq)]],
-                      [dVa.imag[np.ix_(pq, pv_pq)], dVm.imag[np.ix_(pq, pq)]]])
-        try:
-            dx = np.linalg.solve(J, -F)
-        except np.linalg.LinAlgError:
+        J = sp.bmat([[dVa.real[pv_pq][:, pv_pq], dVm.real[pv_pq][:, pq]],
+                     [dVa.imag[pq][:, pv_pq], dVm.imag[pq][:, pq]]], format="csc")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", MatrixRankWarning)
+            try:
+                dx = spsolve(J, -F)
+            except (MatrixRankWarning, RuntimeError):
+                return V, it, worst, int(rows[worst_i])
+        if not np.all(np.isfinite(dx)):
             return V, it, worst, int(rows[worst_i])
         va[pv_pq] += dx[:pv_pq.size]
         vm[pq] += dx[pv_pq.size:]

@@ -1,8 +1,9 @@
 """Bus admittance matrix and branch stamps, in per unit on the system base.
 
 Branches use the standard pi model: a line's charging ``b`` is split half to each end, a transformer with
-complex ratio ``t = ratio * exp(j phase)`` on the from side has Y_ff = y/|t|^2, Y_ft = -y/conj(t),
-Y_tf = -y/t, Y_tt = y (MATPOWER's convention).
+complex ratio ``t = ratio * exp(j phase)`` on the from side has Y_ff = (y + jb/2)/|t|^2, Y_ft = -y/conj(t),
+Y_tf = -y/t, Y_tt = y + jb/2 (MATPOWER's convention; b is usually zero). Negative r, x or b are accepted
+(series compensation, star-point branches of three-winding equivalents): only a zero impedance is refused.
 """
 
 from __future__ import annotations
@@ -87,14 +88,15 @@ def build_branches(case: Case) -> Branches:
     for k, tr in enumerate(case.transformer):
         scale = sbase / (tr.mva_base or sbase)
         y = 1.0 / (complex(tr.r, tr.x) * scale)
+        bc = 0.5j * tr.b
         tap = tr.ratio * np.exp(1j * np.deg2rad(tr.phase_deg))
         names.append(tr.id or f"xfmr{k + 1}:{tr.from_bus}-{tr.to_bus}")
         f.append(bidx[tr.from_bus])
         t.append(bidx[tr.to_bus])
-        yff.append(y / abs(tap) ** 2)
+        yff.append((y + bc) / abs(tap) ** 2)
         yft.append(-y / np.conj(tap))
         ytf.append(-y / tap)
-        ytt.append(y)
+        ytt.append(y + bc)
         on.append(tr.in_service)
     return Branches(names, np.array(f, dtype=np.int64), np.array(t, dtype=np.int64),
                     np.array(yff, dtype=complex), np.array(yft, dtype=complex),
@@ -115,3 +117,8 @@ def build_ybus(case: Case) -> np.ndarray:
     Y = build_branches(case).stamp(len(case.bus))
     Y[np.diag_indices_from(Y)] += shunt_admittance(case)
     return Y
+
+
+def build_ybus_sparse(case: Case):
+    """:func:`build_ybus` as a scipy CSR matrix."""
+    return build_branches(case).stamp_sparse(len(case.bus), diag=shunt_admittance(case))
