@@ -3,8 +3,9 @@
 ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported ANDES models map as
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
-    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEST, TGOV1;
-    Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq (a measurement) is skipped.
+    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, IEEEST, TGOV1,
+    TGOV1N; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is an error naming it. Machine and control parameters are taken
 as entered (machine base); network values in per unit on the system base.
@@ -18,10 +19,12 @@ from typing import Any
 
 from wadc.errors import CaseError, WadcError
 
-SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEST", "TGOV1",
-             "Toggle", "Fault", "Area", "Zone"}
-# measurement devices without effect on the dynamics unless a supported model reads them
-PASSIVE = {"BusFreq"}
+SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "IEEEST",
+             "TGOV1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+EXCITERS = ("EXDC2", "IEEEX1")
+GOVERNORS = ("TGOV1", "TGOV1N")
+# measurement devices without effect on the dynamics unless a supported model reads them (none does)
+PASSIVE = {"BusFreq", "ACEc"}
 
 
 def _andes():
@@ -136,8 +139,8 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
     for mname in ("GENROU", "GENCLS"):
         for m in _rows(getattr(ss, mname)):
             machines[m["idx"]] = (mname, m)
-    exciters = {e["syn"]: ("EXDC2", e) for e in _rows(ss.EXDC2)}
-    govs = {g["syn"]: ("TGOV1", g) for g in _rows(ss.TGOV1)}
+    exciters = {e["syn"]: (name, e) for name in EXCITERS for e in _rows(getattr(ss, name))}
+    govs = {g["syn"]: (name, g) for name in GOVERNORS for g in _rows(getattr(ss, name))}
     pss_by_avr = {p["avr"]: ("IEEEST", p) for p in _rows(ss.IEEEST)}
     for _, p in pss_by_avr.values():
         if _num(p["MODE"]) not in (1.0, 3.0):
@@ -171,8 +174,8 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
                 if b["id"] == ids[m["bus"]]:
                     b["angle0_deg"] = math.degrees(_num(st["a0"]))
         if midx in exciters:
-            _, e = exciters.pop(midx)
-            gen["exciter"] = {"model": "EXDC2", **{k: _num(e[k]) for k in (
+            ename, e = exciters.pop(midx)
+            gen["exciter"] = {"model": ename, **{k: _num(e[k]) for k in (
                 "TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2")}}
             if e["idx"] in pss_by_avr:
                 _, p = pss_by_avr.pop(e["idx"])
@@ -180,10 +183,10 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
                     "MODE", "A1", "A2", "A3", "A4", "A5", "A6", "T1", "T2", "T3", "T4", "T5", "T6", "KS",
                     "LSMAX", "LSMIN", "VCU", "VCL")}}
         if midx in govs:
-            _, g = govs.pop(midx)
+            gname, g = govs.pop(midx)
             if abs(_num(g.get("wref0"), 1.0) - 1.0) > 1e-12:
-                problems.append(f"TGOV1 {g['idx']}: wref0 other than 1 is not supported")
-            gen["governor"] = {"model": "TGOV1", **{k: _num(g[k]) for k in ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt")}}
+                problems.append(f"{gname} {g['idx']}: wref0 other than 1 is not supported")
+            gen["governor"] = {"model": gname, **{k: _num(g[k]) for k in ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt")}}
         raw["generator"].append(gen)
     for idx, st in statics.items():
         if idx not in used_static:
@@ -192,10 +195,12 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
         for key, (name, row) in left.items():
             problems.append(f"{name} {row['idx']}: {what} attached to unknown device {key}")
 
-    events = []
+    events, omitted = [], []
     for tg in _rows(ss.Toggle):
         if tg["model"] != "Line":
-            problems.append(f"Toggle {tg['idx']}: only Line toggles are supported (got {tg['model']})")
+            # an event, not a device: the case's dynamics are complete without it, so it is left out of
+            # the scenario and named in the scenario's description rather than failing the import
+            omitted.append(f"Toggle {tg['idx']} of {tg['model']} {tg['dev']} at t = {_num(tg['t']):g} s")
             continue
         line_on = next((ln["in_service"] for ln in raw["line"] + raw["transformer"] if ln["id"] == str(tg["dev"])), True)
         if line_on:
@@ -203,8 +208,9 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
     for f in _rows(ss.Fault):
         events.append({"type": "bus_fault", "bus": ids[f["bus"]], "t_on": _num(f["tf"]), "t_off": _num(f["tc"]),
                        "r": _num(f["rf"]), "x": max(_num(f["xf"]), 1e-8)})
-    if events:
-        raw["scenarios"]["andes-events"] = {"description": "the disturbances defined in the ANDES case",
+    if events or omitted:
+        note = f" (not representable, left out: {'; '.join(omitted)})" if omitted else ""
+        raw["scenarios"]["andes-events"] = {"description": "the disturbances defined in the ANDES case" + note,
                                             "t_end": 20.0, "events": events}
     if problems:
         raise CaseError(source, problems)

@@ -1,4 +1,4 @@
-"""Excitation systems: IEEE DC1A, EXDC2 (as ANDES defines it) and IEEE ST1A.
+"""Excitation systems: IEEE DC1A, EXDC2 and IEEEX1 (as ANDES defines them) and IEEE ST1A.
 
 Per unit on the machine base. Every exciter's summing junction is
 
@@ -16,6 +16,12 @@ DC1A and EXDC2 share one kernel (IEEE 421.5 DC1A structure):
     TE dEfd/dt = VR - (KE Efd + SE(Efd))
     DC1A:  SE(Efd) = AEX exp(BEX Efd) Efd                  (Kundur's Example 12.6 form)
     EXDC2: SE(Efd) = B (Efd - A)^2 for Efd > A, A and B through (E1, SE1), (E2, SE2); output omega*Efd
+    IEEEX1: EXDC2's parameters and saturation, regulator limits scaled by the terminal voltage,
+            VR in [VRMIN Vt, VRMAX Vt] (ANDES IEEEX1: LA limits VRMAX*v, VRMIN*v), output Efd (no omega)
+
+The IEEEX1 limits move with Vt: the kernel publishes Vt (output ``vt``) and the integrator's non-windup
+clamp multiplies VRMIN/VRMAX by it at the start of each step (``limit_scale``), so within a step the
+state obeys x = limit exactly as with fixed limits; the limit lags Vt by one step (5 ms).
 
 ST1A (static exciter, Kundur's thyristor exciter; rate feedback taken from VA, so KF > 0 needs TA > 0):
 
@@ -34,7 +40,7 @@ from wadc.models.base import COL_BUS, COL_IN, COL_OUT, COL_STATE, ModelType, Par
 from wadc.models.machines import quad_saturation
 
 _DC_LAYOUT = ("TR", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF",
-              "sat_kind", "sat1", "sat2", "omega_mult")
+              "sat_kind", "sat1", "sat2", "omega_mult", "vt_limits")
 SAT_NONE, SAT_EXP, SAT_QUAD = 0.0, 1.0, 2.0
 
 
@@ -43,7 +49,7 @@ class _DCExciter(ModelType):
     table = "DCEXC"
     layout = _DC_LAYOUT
     states = ("vm", "xll", "vr", "efd", "xf")
-    outputs = ("efd", "vr", "vi", "vll", "vm")
+    outputs = ("efd", "vr", "vi", "vll", "vm", "vt")
     inputs = ("vref", "vs", "vaux", "omega")
     wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "omega": ("machine", "omega")}
     limited_states = {"vr": ("VRMIN", "VRMAX")}
@@ -67,10 +73,10 @@ class _DCExciter(ModelType):
         efd0 = w[inst.output("efd")]
         sefd = cls.saturation(c, efd0)
         vr0 = c["KE"] * efd0 + sefd
-        if not c["VRMIN"] <= vr0 <= c["VRMAX"]:
+        lo, hi = (c["VRMIN"] * abs(V), c["VRMAX"] * abs(V)) if c["vt_limits"] else (c["VRMIN"], c["VRMAX"])
+        if not lo <= vr0 <= hi:
             raise InitializationError(f"{inst.name}: {inst.model.name} regulator output VR = {vr0:.4f} needed "
-                                      f"for Efd = {efd0:.4f} is outside [VRMIN, VRMAX] = "
-                                      f"[{c['VRMIN']:g}, {c['VRMAX']:g}]")
+                                      f"for Efd = {efd0:.4f} is outside its limits [{lo:g}, {hi:g}]")
         if c["KA"] <= 0:
             raise InitializationError(f"{inst.name}: KA must be > 0 to hold Efd = {efd0:.4f}")
         vll0 = vr0 / c["KA"]
@@ -106,7 +112,7 @@ class DC1A(_DCExciter):
     @classmethod
     def canonical(cls, v, ctx):
         return {**v, "sat_kind": SAT_EXP if v["AEX"] > 0 else SAT_NONE, "sat1": v["AEX"], "sat2": v["BEX"],
-                "omega_mult": 0.0}
+                "omega_mult": 0.0, "vt_limits": 0.0}
 
 
 class EXDC2(_DCExciter):
@@ -133,11 +139,27 @@ class EXDC2(_DCExciter):
     def canonical(cls, v, ctx):
         A, B = quad_saturation(v["E1"], v["SE1"], v["E2"], v["SE2"])
         return {**v, "TF": v["TF1"], "KF": v["KF1"], "sat_kind": SAT_QUAD if B > 0 else SAT_NONE,
-                "sat1": A, "sat2": B, "omega_mult": 1.0}
+                "sat1": A, "sat2": B, "omega_mult": 1.0, "vt_limits": 0.0}
+
+
+class IEEEX1(EXDC2):
+    name = "IEEEX1"
+    limit_scale = {"vr": "vt"}
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        return {**super().canonical(v, ctx), "omega_mult": 0.0, "vt_limits": 1.0}
 
 
 (D_TR, D_TC, D_TB, D_KA, D_TA, D_VRMAX, D_VRMIN, D_KE, D_TE, D_KF, D_TF, D_SATK, D_SAT1, D_SAT2,
- D_OMEGA) = range(len(_DC_LAYOUT))
+ D_OMEGA, D_VTLIM) = range(len(_DC_LAYOUT))
+
+
+@njit(cache=True, inline="always")
+def _vr_limits(P, k, vt):
+    if P[k, D_VTLIM] > 0.0:
+        return P[k, D_VRMIN] * vt, P[k, D_VRMAX] * vt
+    return P[k, D_VRMIN], P[k, D_VRMAX]
 
 
 @njit(cache=True)
@@ -150,15 +172,17 @@ def dcexc_output(P, I, x, V, w, Iinj):
         vf = P[k, D_KF] / P[k, D_TF] * (efd - x[s + 4]) if P[k, D_KF] > 0.0 else 0.0
         vi = vref - vm + vs + vaux - vf
         vll = leadlag_out(vi, x[s + 1], P[k, D_TC], P[k, D_TB])
+        lo, hi = _vr_limits(P, k, abs(V[I[k, COL_BUS]]))
         if P[k, D_TA] > 0.0:
             vr = x[s + 2]
         else:
-            vr = clip(P[k, D_KA] * vll, P[k, D_VRMIN], P[k, D_VRMAX])
+            vr = clip(P[k, D_KA] * vll, lo, hi)
         w[o] = efd * omega if P[k, D_OMEGA] > 0.0 else efd
         w[o + 1] = vr
         w[o + 2] = vi
         w[o + 3] = vll
         w[o + 4] = vm
+        w[o + 5] = abs(V[I[k, COL_BUS]])
 
 
 @njit(cache=True)
@@ -172,7 +196,8 @@ def dcexc_deriv(P, I, x, V, w, dx):
         if P[k, D_TB] > 0.0:
             dx[s + 1] = (vi - x[s + 1]) / P[k, D_TB]
         if P[k, D_TA] > 0.0:
-            dx[s + 2] = antiwindup_rhs((P[k, D_KA] * vll - vr) / P[k, D_TA], vr, P[k, D_VRMIN], P[k, D_VRMAX])
+            lo, hi = _vr_limits(P, k, abs(V[I[k, COL_BUS]]))
+            dx[s + 2] = antiwindup_rhs((P[k, D_KA] * vll - x[s + 2]) / P[k, D_TA], x[s + 2], lo, hi)
         kind = P[k, D_SATK]
         if kind == 1.0:
             se = P[k, D_SAT1] * math.exp(P[k, D_SAT2] * efd) * efd

@@ -76,12 +76,14 @@ class GENROU(ModelType):
         p = []
         if abs(v["xd2"] - v["xq2"]) > 1e-9:
             p.append(f"{where}, field 'xq2': GENROU needs xq2 = xd2 (got {v['xq2']:g} and {v['xd2']:g})")
-        if not v["xl"] < v["xd2"] <= v["xd1"] < v["xd"]:
-            p.append(f"{where}: GENROU needs xl < xd2 <= xd1 < xd (got xl={v['xl']:g}, xd2={v['xd2']:g}, "
-                     f"xd1={v['xd1']:g}, xd={v['xd']:g})")
-        if not v["xl"] < v["xq2"] <= v["xq1"] <= v["xq"]:
-            p.append(f"{where}: GENROU needs xl < xq2 <= xq1 <= xq (got xl={v['xl']:g}, xq2={v['xq2']:g}, "
-                     f"xq1={v['xq1']:g}, xq={v['xq']:g})")
+        # the flux equations divide by x'd - xl, x'q - xl and xd - xl only: any xl below x'd and x'q works,
+        # also xl >= x''d (negative gd1, as PSS/E and ANDES accept; ANDES's ieee39 has such machines)
+        if not (0.0 < v["xd2"] <= v["xd1"] < v["xd"] and v["xl"] < v["xd1"]):
+            p.append(f"{where}: GENROU needs 0 < xd2 <= xd1 < xd and xl < xd1 (got xl={v['xl']:g}, "
+                     f"xd2={v['xd2']:g}, xd1={v['xd1']:g}, xd={v['xd']:g})")
+        if not (0.0 < v["xq2"] <= v["xq1"] <= v["xq"] and v["xl"] < v["xq1"]):
+            p.append(f"{where}: GENROU needs 0 < xq2 <= xq1 <= xq and xl < xq1 (got xl={v['xl']:g}, "
+                     f"xq2={v['xq2']:g}, xq1={v['xq1']:g}, xq={v['xq']:g})")
         if v["S12"] and v["S10"] and v["S12"] <= v["S10"]:
             p.append(f"{where}, field 'S12': must exceed S10 for a saturation curve (got {v['S12']:g})")
         return p

@@ -346,7 +346,9 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
     """Advance z from t to t_end with steps of at most h; record every step.
 
     ``f0`` holds [f; g] at the current point and is updated; ``dz_prev`` the last step's increment, for
-    the predictor. ``jac_state`` = [matrix valid (0/1), h it was built for, predictor valid (0/1)]: the
+    the predictor. ``clamp_idx`` rows are (state, scale slot): the state's limits are clamp_lo/hi times
+    w[scale slot] at the step start (limits that move with a signal, e.g. IEEEX1's VRMAX Vt), or constant
+    if the slot is -1. ``jac_state`` = [matrix valid (0/1), h it was built for, predictor valid (0/1)]: the
     factorised iteration matrix and the predictor carry over between calls (events reset both).
     Returns the time reached; ``info`` reports status, failure time, worst equation and its residual,
     and counts of steps, Jacobian builds and Newton iterations.
@@ -362,6 +364,8 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
     dx = np.empty(nx)
     Iinj = np.empty(nb, dtype=np.complex128)
     mis = np.empty(nb, dtype=np.complex128)
+    lo_eff = clamp_lo.copy()
+    hi_eff = clamp_hi.copy()
     info[INFO_STATUS] = OK
     shrink = 0          # the step is h / 2**shrink; it shrinks when Newton fails (limiters switching)
     good = 0
@@ -388,6 +392,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             jac_state[1] = hs
             info[INFO_JAC] += 1
         z0[:] = z
+        # limits of this step; a limit that moves with a signal (scale slot) is taken at the step start, so
+        # within a step every limit is fixed and the clamp is exact (the limit lags its signal by one step)
+        for k in range(clamp_idx.shape[0]):
+            sc = 1.0 if clamp_idx[k, 1] < 0 else w[clamp_idx[k, 1]]
+            lo_eff[k] = clamp_lo[k] * sc
+            hi_eff[k] = clamp_hi[k] * sc
         full = abs(hs - h) <= 1e-9 * h
         if full and jac_state[2] >= 2.0:
             # quadratic extrapolation through the last three points: first residual O(h^3)
@@ -411,8 +421,8 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                 # a state at its limit whose kernel holds it there (derivative not pointing back
                 # inside) obeys x = limit instead of the trapezoidal rule: it reached the limit in this step
                 for k in range(clamp_idx.shape[0]):
-                    i = clamp_idx[k]
-                    if (z[i] >= clamp_hi[k] and g[i] >= 0.0) or (z[i] <= clamp_lo[k] and g[i] <= 0.0):
+                    i = clamp_idx[k, 0]
+                    if (z[i] >= hi_eff[k] and g[i] >= 0.0) or (z[i] <= lo_eff[k] and g[i] <= 0.0):
                         F[i] = 0.0
                 err, worst = max_abs(F, 0, n)
                 info[INFO_ITER] += 1
@@ -433,11 +443,11 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                     z[i] += work[i]
                     step = max(step, abs(work[i]))
                 for k in range(clamp_idx.shape[0]):
-                    i = clamp_idx[k]
-                    if z[i] > clamp_hi[k]:
-                        z[i] = clamp_hi[k]
-                    elif z[i] < clamp_lo[k]:
-                        z[i] = clamp_lo[k]
+                    i = clamp_idx[k, 0]
+                    if z[i] > hi_eff[k]:
+                        z[i] = hi_eff[k]
+                    elif z[i] < lo_eff[k]:
+                        z[i] = lo_eff[k]
                 if step < tol:
                     # converged on the increment; g (hence w and f0) lags z by less than tol
                     converged = True

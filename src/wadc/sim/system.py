@@ -324,14 +324,16 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
 
 
 def _clamps(instances: list[Instance], tables) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """States held within limits by non-windup limiters (clamped after each step)."""
+    """States held within limits by non-windup limiters (clamped after each step): rows (state, scale
+    slot or -1) and the limits; a model's ``limit_scale`` names the output its limits are multiplied by."""
     idx, lo, hi = [], [], []
     for inst in instances:
         limited = getattr(inst.model, "limited_states", {})
+        scale = getattr(inst.model, "limit_scale", {})
         row = tables[inst.model.table][0][inst.row]
         for state, (lo_name, hi_name) in limited.items():
-            idx.append(inst.state(state))
+            idx.append((inst.state(state), inst.output(scale[state]) if state in scale else -1))
             lo.append(row[inst.model.col(lo_name)])
             hi.append(row[inst.model.col(hi_name)])
-    return (np.array(idx, dtype=np.int64), np.array(lo, dtype=np.float64), np.array(hi, dtype=np.float64))
-
+    return (np.array(idx, dtype=np.int64).reshape(-1, 2), np.array(lo, dtype=np.float64),
+            np.array(hi, dtype=np.float64))
