@@ -16,6 +16,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
+from threadpoolctl import threadpool_limits
 
 from wadc.sim.system import System
 
@@ -85,22 +88,36 @@ def _steps(v: np.ndarray) -> np.ndarray:
     return 1e-6 * np.maximum(1.0, np.abs(v))
 
 
-def dae_jacobian(system: System, z: np.ndarray | None = None, w: np.ndarray | None = None,
-                 Y: np.ndarray | None = None) -> np.ndarray:
-    """Central-difference Jacobian of [f; g] with respect to z = [x, Re V, Im V]."""
-    z = system.z0() if z is None else z.copy()
-    w = system.w0.copy() if w is None else w.copy()
+def sparse_jacobian(system: System, z: np.ndarray | None = None, w: np.ndarray | None = None,
+                    Y: tuple | None = None) -> sp.csc_matrix:
+    """Central-difference Jacobian of [f; g] with respect to z = [x, Re V, Im V], sparse.
+
+    Columns that share no row of the structural pattern are perturbed together (one pair of residual
+    evaluations per colour): each entry gets exactly the two evaluations it would get column by column.
+    """
+    z = system.z0() if z is None else z
+    w = system.w0 if w is None else w
     Y = system.ybus_csr() if Y is None else Y
-    n = z.size
-    J = np.empty((n, n))
+    pat = system.jacobian_pattern()
     d = _steps(z)
-    for j in range(n):
-        zp = z.copy()
-        zp[j] += d[j]
-        zm = z.copy()
-        zm[j] -= d[j]
-        J[:, j] = (system.rhs(zp, w.copy(), Y) - system.rhs(zm, w.copy(), Y)) / (2 * d[j])
-    return J
+    vals = np.empty(pat.nnz)
+    for c in range(pat.ncolours):
+        cols = pat.corder[pat.cptr[c]:pat.cptr[c + 1]]
+        zp, zm = z.copy(), z.copy()
+        zp[cols] += d[cols]
+        zm[cols] -= d[cols]
+        fp, fm = system.rhs(zp, w.copy(), Y), system.rhs(zm, w.copy(), Y)
+        for j in cols:
+            sl = slice(pat.jp[j], pat.jp[j + 1])
+            rows = pat.ji[sl]
+            vals[sl] = (fp[rows] - fm[rows]) / (2 * d[j])
+    return sp.csc_matrix((vals, pat.ji, pat.jp), shape=(pat.n, pat.n))
+
+
+def dae_jacobian(system: System, z: np.ndarray | None = None, w: np.ndarray | None = None,
+                 Y: tuple | None = None) -> np.ndarray:
+    """:func:`sparse_jacobian` as a dense array."""
+    return sparse_jacobian(system, z, w, Y).toarray()
 
 
 def _output_fn(system: System, spec: str):
@@ -148,10 +165,10 @@ def linearize(system: System, inputs: list[str] = (), outputs: list[str] = (),
     w = system.w0.copy() if w is None else w
     Y = system.ybus_csr()
     nx = system.nx
-    J = dae_jacobian(system, z, w, Y)
+    J = sparse_jacobian(system, z, w, Y)
     active = np.setdiff1d(np.arange(nx), system.inactive)
-    fx, fy = J[:nx, :nx], J[:nx, nx:]
-    gx, gy = J[nx:, :nx], J[nx:, nx:]
+    fx, fy = J[:nx, :nx].toarray(), J[:nx, nx:]
+    gx, gy = J[nx:, :nx].toarray(), splu(J[nx:, nx:].tocsc())
 
     for name in inputs:
         if name not in system.input_slots:
@@ -167,8 +184,8 @@ def linearize(system: System, inputs: list[str] = (), outputs: list[str] = (),
         col = (system.rhs(z, wp, Y) - system.rhs(z, wm, Y)) / (2 * d)
         fu[:, j], gu[:, j] = col[:nx], col[nx:]
 
-    gy_inv_gx = np.linalg.solve(gy, gx)
-    gy_inv_gu = np.linalg.solve(gy, gu) if slots else gu
+    gy_inv_gx = gy.solve(gx)
+    gy_inv_gu = gy.solve(gu) if slots else gu
     A = fx - fy @ gy_inv_gx
     B = fu - fy @ gy_inv_gu
 
@@ -233,4 +250,91 @@ def electromechanical_modes(modes: list[Mode], fmin: float = 0.1, fmax: float = 
         mech = sum(v for k, v in m.participation.items() if k.endswith((".omega", ".delta")))
         if mech >= threshold:
             out.append(m)
+    return out
+
+
+def _descriptor(system: System, J: sp.csc_matrix, active: np.ndarray):
+    """Blocks of the linearised DAE restricted to active states: (fx, fy, gx, gy), sparse."""
+    nx = system.nx
+    J = J.tocsr()
+    rows_x = J[active]
+    fx = rows_x[:, active]
+    fy = rows_x[:, nx:]
+    g = J[nx:]
+    return fx.tocsc(), fy.tocsc(), g[:, active].tocsc(), g[:, nx:].tocsc()
+
+
+def search_modes(system: System, fmin: float = 0.1, fmax: float = 2.5, zeta_max: float = 0.3,
+                 shifts: int | None = None, per_shift: int | None = None,
+                 z: np.ndarray | None = None, w: np.ndarray | None = None) -> list[Mode]:
+    """Oscillatory modes with fmin <= f <= fmax and damping ratio below ``zeta_max``, found by sparse
+    shift-and-invert Arnoldi on the DAE without forming A.
+
+    For a shift s, (A - s I)^-1 v is the x-part of the sparse solve
+    [[fx - s I, fy], [gx, gy]] [u; y] = [v; 0]  (A = fx - fy gy^-1 gx is never built), so each shift costs
+    one sparse LU; ARPACK then returns the eigenvalues nearest s. Shifts are spread over the band on the
+    imaginary axis (default: one per 0.25 Hz) with enough eigenvalues per shift for a mode per machine.
+    Left eigenvectors come from two steps of inverse iteration on the transposed pencil at each mode, for
+    participation factors (normalised as :func:`modes_of`) and mode shapes (right eigenvectors).
+    Use :meth:`LinearModel.modes` (dense, all modes) for small systems; this is for large ones.
+    """
+    z = system.z0() if z is None else z
+    w = system.w0.copy() if w is None else w
+    active = np.setdiff1d(np.arange(system.nx), system.inactive)
+    fx, fy, gx, gy = _descriptor(system, sparse_jacobian(system, z, w), active)
+    with threadpool_limits(1, user_api="blas"):
+        # ARPACK works on vectors of a few thousand entries: BLAS threads only add synchronisation
+        # (15x slower on npcc with two busy cores)
+        return _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift)
+
+
+def _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift) -> list[Mode]:
+    from scipy.sparse.linalg import LinearOperator, eigs
+
+    na, ny = active.size, gy.shape[0]
+    eye = sp.identity(na, format="csc")
+    states = [system.state_names[i] for i in active]
+
+    def pencil(s: complex) -> sp.csc_matrix:
+        return sp.bmat([[fx - s * eye, fy], [gx, gy]], format="csc").astype(complex)
+
+    n_mach = sum(1 for inst in system.instances if inst.model.role == "machine")
+    # ARPACK's cost grows with the square of the eigenvalues wanted per shift: many shifts, few each
+    shifts = shifts or max(2, int(math.ceil((fmax - fmin) / 0.25)), int(math.ceil(n_mach / 8)))
+    per_shift = per_shift or min(na - 2, int(math.ceil(2.0 * n_mach / shifts)) + 8)
+    found: list[complex] = []
+    vecs: list[np.ndarray] = []
+    for f in np.linspace(fmin, fmax, shifts):
+        s = 2j * math.pi * f
+        lu = splu(pencil(s))
+
+        def op(v, lu=lu):
+            return lu.solve(np.concatenate([np.asarray(v, dtype=complex).ravel(), np.zeros(ny, dtype=complex)]))[:na]
+        nu, U = eigs(LinearOperator((na, na), matvec=op, dtype=complex), k=per_shift, which="LM",
+                     ncv=min(na, 2 * per_shift + 16), tol=1e-12)
+        for k in range(nu.size):
+            lam = s + 1.0 / nu[k]
+            if lam.imag <= 0 or any(abs(lam - o) <= 1e-6 * max(1.0, abs(lam)) for o in found):
+                continue
+            found.append(lam)
+            vecs.append(U[:, k])
+    out = []
+    for lam, phi in zip(found, vecs):
+        m = Mode(complex(lam), {}, {})
+        if not (fmin <= m.frequency_hz <= fmax and m.damping_ratio < zeta_max):
+            continue
+        luT = splu(pencil(lam * (1 + 1e-9) + 1e-12).T.tocsc())
+        psi = np.ones(na, dtype=complex)
+        for _ in range(2):
+            psi = luT.solve(np.concatenate([psi, np.zeros(ny, dtype=complex)]))[:na]
+            psi /= np.linalg.norm(psi)
+        # the left vector of A solves (A - lam I)^T psi = 0: p_k = phi_k psi_k / (psi . phi)
+        p = np.abs(phi * psi)
+        p = p / p.sum() if p.sum() > 0 else p
+        order = np.argsort(-p)
+        ref = phi[np.argmax(np.abs(phi))]
+        m.participation = {states[i]: float(p[i]) for i in order}
+        m.shape = {states[i]: complex(phi[i] / ref) for i in order}
+        out.append(m)
+    out.sort(key=lambda m: (m.frequency_hz, m.eigenvalue.real))
     return out

@@ -196,15 +196,27 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
             problems.append(f"{name} {row['idx']}: {what} attached to unknown device {key}")
 
     events, omitted = [], []
+    toggles: dict[str, list] = {}
     for tg in _rows(ss.Toggle):
         if tg["model"] != "Line":
             # an event, not a device: the case's dynamics are complete without it, so it is left out of
             # the scenario and named in the scenario's description rather than failing the import
             omitted.append(f"Toggle {tg['idx']} of {tg['model']} {tg['dev']} at t = {_num(tg['t']):g} s")
             continue
-        line_on = next((ln["in_service"] for ln in raw["line"] + raw["transformer"] if ln["id"] == str(tg["dev"])), True)
-        if line_on:
-            events.append({"type": "branch_trip", "branch": str(tg["dev"]), "t": _num(tg["t"])})
+        # a Toggle flips the branch's status: trips and recloses alternate, from its status in the case
+        dev = str(tg["dev"])
+        line_on = next((ln["in_service"] for ln in raw["line"] + raw["transformer"] if ln["id"] == dev), True)
+        toggles.setdefault(dev, [line_on, []])[1].append(_num(tg["t"]))
+    for dev, (line_on, times) in toggles.items():
+        times.sort()
+        if not line_on:
+            omitted.append(f"Toggle of {dev} closing a branch out of service in the case at t = {times[0]:g} s")
+            times = times[1:]
+        for k in range(0, len(times), 2):
+            ev = {"type": "branch_trip", "branch": dev, "t": times[k]}
+            if k + 1 < len(times):
+                ev["t_reclose"] = times[k + 1]
+            events.append(ev)
     for f in _rows(ss.Fault):
         events.append({"type": "bus_fault", "bus": ids[f["bus"]], "t_on": _num(f["tf"]), "t_off": _num(f["tc"]),
                        "r": _num(f["rf"]), "x": max(_num(f["xf"]), 1e-8)})

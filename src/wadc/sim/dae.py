@@ -240,21 +240,32 @@ def iteration_values(nx, h, jval, ji, jp, out):
             out[p] = v
 
 
+MATRIX_OK, MATRIX_FAILED = -2, -1
+
+
 @njit(cache=True)
 def _iteration_matrix(z, nx, h, w, tabs, Y, lin, work):
     """Factorise [[I - h/2 fx, -h/2 fy], [gx, gy]] into ``lin``; h = 0 gives the algebraic-only matrix.
 
-    Returns False if the matrix is singular (dense) or the pivot sequence no longer suits it (sparse)."""
+    Returns MATRIX_OK; MATRIX_FAILED if the matrix is singular (dense) or the pivot sequence no longer
+    suits it (sparse); or the row (equation) of a derivative that is not finite."""
     J, piv, jp, ji, cptr, corder, jval, lp, lj, ldiag, lval, perm_r, perm_c, dest, ddest, wv = lin
     if jp.shape[0] > 1:
         rhs_jacobian_sparse(z, nx, w, tabs, Y, jp, ji, cptr, corder, jval, work)
+        for p in range(jval.shape[0]):
+            if not np.isfinite(jval[p]):
+                return ji[p]
         iteration_values(nx, h, jval, ji, jp, jval)
         lval[:] = 0.0
         for p in range(dest.shape[0]):
             lval[dest[p]] += jval[p]
-        return _sp.refactor(lp, lj, ldiag, lval, wv)
+        return MATRIX_OK if _sp.refactor(lp, lj, ldiag, lval, wv) else MATRIX_FAILED
     rhs_jacobian(z, nx, w, tabs, Y, J, work)
     n = z.shape[0]
+    for i in range(n):
+        for j in range(n):
+            if not np.isfinite(J[i, j]):
+                return i
     for i in range(nx):
         for j in range(n):
             J[i, j] *= -0.5 * h
@@ -265,7 +276,7 @@ def _iteration_matrix(z, nx, h, w, tabs, Y, lin, work):
             for j in range(n):
                 J[i, j] = 0.0
             J[i, i] = 1.0
-    return lu_factor(J, piv)
+    return MATRIX_OK if lu_factor(J, piv) else MATRIX_FAILED
 
 
 @njit(cache=True)
@@ -313,8 +324,9 @@ def solve_algebraic(z, nx, w, tabs, Y, lin, f_out, tol, max_iter):
     for it in range(max_iter):
         if err < tol:
             return err
-        if not _iteration_matrix(z, nx, 0.0, w, tabs, Y, lin, work):
-            return -1.0 if lin[2].shape[0] > 1 else np.inf
+        r = _iteration_matrix(z, nx, 0.0, w, tabs, Y, lin, work)
+        if r != MATRIX_OK:
+            return -1.0 if r == MATRIX_FAILED and lin[2].shape[0] > 1 else np.inf
         for i in range(nx):
             work[i] = 0.0
         for i in range(nx, n):
@@ -377,15 +389,16 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
         if t + hs > t_end - 1e-9 * h:
             hs = t_end - t
         if jac_state[0] == 0.0 or abs(hs - jac_state[1]) > 0.25 * jac_state[1]:
-            if not _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work):
-                if lin[2].shape[0] > 1:
+            r = _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work)
+            if r != MATRIX_OK:
+                if r == MATRIX_FAILED and lin[2].shape[0] > 1:
                     info[INFO_STATUS] = NEED_ANALYSIS
                     info[INFO_T] = t
                     info[INFO_RES] = hs
                     return t
                 info[INFO_STATUS] = DIVERGED
                 info[INFO_T] = t
-                info[INFO_WORST] = -1
+                info[INFO_WORST] = r          # the non-finite equation, or -1: singular
                 info[INFO_RES] = np.inf
                 return t
             jac_state[0] = 1.0
@@ -457,8 +470,9 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             # slow or failed: rebuild the iteration matrix at the step start and try once more
             z[:] = z0
             if attempt == 0:
-                if not _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work):
-                    if lin[2].shape[0] > 1:
+                r = _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work)
+                if r != MATRIX_OK:
+                    if r == MATRIX_FAILED and lin[2].shape[0] > 1:
                         info[INFO_STATUS] = NEED_ANALYSIS
                         info[INFO_T] = t
                         info[INFO_RES] = hs
@@ -513,9 +527,15 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
 
 
 def analyse(z, nx, h, w, tabs, Y, pattern: "_sp.Pattern") -> "_sp.SparseLU":
-    """Choose the sparse pivot sequence on the iteration matrix at (z, w) for step h (0: algebraic)."""
+    """Choose the sparse pivot sequence on the iteration matrix at (z, w) for step h (0: algebraic).
+
+    Raises FloatingPointError(row) if an entry is not finite (row: its equation), RuntimeError if the
+    matrix is singular."""
     jval = np.empty(pattern.nnz)
     rhs_jacobian_sparse(z.copy(), nx, w.copy(), tabs, Y, pattern.jp, pattern.ji, pattern.cptr, pattern.corder,
                         jval, np.empty(z.shape[0]))
     iteration_values(nx, h, jval, pattern.ji, pattern.jp, jval)
+    bad = np.flatnonzero(~np.isfinite(jval))
+    if bad.size:
+        raise FloatingPointError(int(pattern.ji[bad[0]]))
     return _sp.SparseLU(pattern, jval)

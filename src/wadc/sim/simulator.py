@@ -187,8 +187,13 @@ class Simulator:
     def _analyse(self, h: float) -> None:
         """(Sparse path) choose a pivot sequence on the iteration matrix at the current point."""
         s = self.system
-        self._lin = dae.sparse_lin(s.jacobian_pattern(),
-                                   dae.analyse(self.z, s.nx, h, self.w, self.tabs, self.Y, s.jacobian_pattern()))
+        try:
+            lu = dae.analyse(self.z, s.nx, h, self.w, self.tabs, self.Y, s.jacobian_pattern())
+        except FloatingPointError as exc:         # a non-finite derivative: name its equation
+            self._diverged(self.t, exc.args[0], np.inf)
+        except RuntimeError:                       # SuperLU: exactly singular
+            self._diverged(self.t, -1, np.inf)
+        self._lin = dae.sparse_lin(s.jacobian_pattern(), lu)
         self.stats["analyses"] = self.stats.get("analyses", 0) + 1
 
     def _resolve(self, record_point: bool) -> None:
