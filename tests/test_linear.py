@@ -39,3 +39,24 @@ def test_residues_reconstruct_transfer_function(textbook):
     direct = lm.transfer(sk)
     from_res = sum(r / (sk - lam) for lam, r in lm.residues()) + lm.D[0, 0]
     assert abs(direct - from_res) < 1e-8 * max(1.0, abs(direct))
+
+
+def test_sparse_mode_search_finds_the_dense_modes_on_ieee39():
+    """Shift-and-invert Arnoldi on the DAE pencil against the full dense eigen-analysis of A, on the
+    bundled 39-bus system: every lightly damped electromechanical-band mode, its participation factors
+    and its mode shape."""
+    from wadc.analysis.linear import search_modes
+    from wadc.case.loader import load_case
+    from wadc.sim.system import build_system
+    s = build_system(load_case("ieee39"))
+    dense = [m for m in linearize(s).modes() if 0.1 <= m.frequency_hz <= 2.5 and m.damping_ratio < 0.3]
+    found = search_modes(s, fmin=0.1, fmax=2.5, zeta_max=0.3)
+    assert len(dense) >= 9 and len(found) == len(dense)
+    for m in dense:
+        q = min(found, key=lambda q: abs(q.eigenvalue - m.eigenvalue))
+        assert abs(q.eigenvalue - m.eigenvalue) < 1e-6 * abs(m.eigenvalue)
+        for state, p in m.dominant(3):
+            assert abs(q.participation[state] - p) < 1e-6
+        top = m.dominant(1)[0][0]
+        # shapes are normalised to their largest entry: equal up to that (shared) reference
+        assert abs(q.shape[top] - m.shape[top]) < 1e-6

@@ -68,8 +68,18 @@ def test_structural_pattern_covers_every_jacobian_entry(name, variant):
     s = build_system(load_case(name, variant=variant))
     pat = s.jacobian_pattern()
     P = sp.csc_matrix((np.ones(pat.nnz), pat.ji, pat.jp), shape=(s.n, s.n)).toarray()
-    J = dae_jacobian(s)
+    # column by column, independently of the pattern (wadc's own Jacobian uses it)
+    z0, n = s.z0(), s.n
+    J = np.empty((n, n))
+    for j in range(n):
+        d = 1e-6 * max(1.0, abs(z0[j]))
+        zp, zm = z0.copy(), z0.copy()
+        zp[j] += d
+        zm[j] -= d
+        J[:, j] = (s.rhs(zp) - s.rhs(zm)) / (2 * d)
+    assert np.count_nonzero(J) > 0.5 * s.n
     assert np.count_nonzero((np.abs(J) > 0) & (P == 0)) == 0
+    assert np.allclose(dae_jacobian(s), J, rtol=0, atol=1e-9)
     assert pat.nnz < 0.25 * s.n ** 2 and pat.ncolours < s.n / 3
 
 

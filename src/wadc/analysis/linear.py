@@ -84,6 +84,18 @@ class LinearModel:
         return list(zip(lam, res))
 
 
+def _one_blas_thread(fn):
+    """Run fn with one BLAS thread. The matrices here (up to ~1,000 states) are too small for threads to
+    pay on a shared machine: with two busy cores, GB's linearisation took 43 s threaded and 3.5 s not."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with threadpool_limits(1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return run
+
+
 def _steps(v: np.ndarray) -> np.ndarray:
     return 1e-6 * np.maximum(1.0, np.abs(v))
 
@@ -158,6 +170,7 @@ def _output_fn(system: System, spec: str):
                    f"branch:<name>.p/.q (differences as 'A - B')")
 
 
+@_one_blas_thread
 def linearize(system: System, inputs: list[str] = (), outputs: list[str] = (),
               z: np.ndarray | None = None, w: np.ndarray | None = None) -> LinearModel:
     """Linear model at (z, w), by default the initial operating point."""
@@ -219,6 +232,7 @@ def linearize(system: System, inputs: list[str] = (), outputs: list[str] = (),
                        outputs=list(outputs))
 
 
+@_one_blas_thread
 def modes_of(A: np.ndarray, states: list[str]) -> list[Mode]:
     """All modes of A (one per complex pair, upper half-plane kept), sorted by frequency."""
     lam, R = np.linalg.eig(A)
@@ -264,6 +278,7 @@ def _descriptor(system: System, J: sp.csc_matrix, active: np.ndarray):
     return fx.tocsc(), fy.tocsc(), g[:, active].tocsc(), g[:, nx:].tocsc()
 
 
+@_one_blas_thread
 def search_modes(system: System, fmin: float = 0.1, fmax: float = 2.5, zeta_max: float = 0.3,
                  shifts: int | None = None, per_shift: int | None = None,
                  z: np.ndarray | None = None, w: np.ndarray | None = None) -> list[Mode]:
@@ -282,10 +297,7 @@ def search_modes(system: System, fmin: float = 0.1, fmax: float = 2.5, zeta_max:
     w = system.w0.copy() if w is None else w
     active = np.setdiff1d(np.arange(system.nx), system.inactive)
     fx, fy, gx, gy = _descriptor(system, sparse_jacobian(system, z, w), active)
-    with threadpool_limits(1, user_api="blas"):
-        # ARPACK works on vectors of a few thousand entries: BLAS threads only add synchronisation
-        # (15x slower on npcc with two busy cores)
-        return _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift)
+    return _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift)
 
 
 def _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift) -> list[Mode]:
