@@ -99,13 +99,16 @@ def test_dense_and_sparse_paths_agree(name, variant, bus, t_end):
 
 
 @pytest.mark.parametrize("sparse", [False, True])
-def test_nan_in_a_kernel_is_divergence_not_convergence(sparse):
-    # a NaN parameter makes one derivative NaN; it must not hide behind the finite residuals after it
+@pytest.mark.parametrize("rebuild", [False, True])
+def test_nan_in_a_kernel_is_divergence_not_convergence(sparse, rebuild):
+    """A NaN parameter makes one derivative NaN. Seen first by the Newton residual (iteration matrix kept)
+    or by a Jacobian rebuild, it must stop the run naming its device, not hide behind finite residuals."""
     s = build_system(load_case("kundur-textbook", variant="st1a-pss+governors"))
     sim = Simulator(s, sparse=sparse)
     sim.advance(0.5)
     P, r, c = sim.parameter_cell("G1.gov", "Ts")
     P[r, c] = float("nan")
-    sim._invalidate()
+    if rebuild:
+        sim._invalidate()
     with pytest.raises(SimulationDiverged, match="G1.gov"):
         sim.advance(1.0)
