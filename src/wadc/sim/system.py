@@ -20,8 +20,10 @@ from wadc.network.ybus import Branches, build_branches, shunt_admittance
 from wadc.sim import dae
 from wadc.sim.sparse import Pattern
 
-#: number of unknowns from which the sparse path is the default (measured crossover, docs/benchmarks.md)
-SPARSE_FROM = 150
+#: number of unknowns from which the sparse path is the default. Measured (docs/benchmarks.md): sparse is
+#: faster at every size tried, from Kundur's 72 unknowns (continuous 1.3x, stepped 1.5x) to npcc (9.5x);
+#: the dense path stays as the independent reference (``Simulator(..., sparse=False)``)
+SPARSE_FROM = 0
 
 ROLE_ORDER = ("machine", "pss", "exciter", "governor")
 ROLE_SUFFIX = {"machine": "", "pss": ".pss", "exciter": ".exc", "governor": ".gov"}
@@ -56,8 +58,7 @@ class System:
 
     @property
     def sparse(self) -> bool:
-        """Whether the simulator uses the sparse linear algebra by default: above SPARSE_FROM unknowns it
-        measures faster (docs/benchmarks.md)."""
+        """Whether the simulator uses the sparse linear algebra by default (from SPARSE_FROM unknowns)."""
         return self.n >= SPARSE_FROM
 
     @property
