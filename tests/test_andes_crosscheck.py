@@ -188,3 +188,40 @@ def test_ieee39_agrees_with_andes():
         q = min(theirs, key=lambda q: abs(q - m.eigenvalue))
         assert abs(m.frequency_hz - q.imag / (2 * np.pi)) < 0.01 * m.frequency_hz
         assert abs(m.damping_ratio + q.real / abs(q)) < 0.005
+
+
+def _fault_side_by_side(path, bus, t_end, system=None):
+    """Max speed difference / peak deviation and max relative-angle difference (deg) against ANDES at
+    1/120 s, for a 0.1 s bolted fault at ``bus`` from 1.0 s (the case's own events disabled)."""
+    andes.config_logger(stream_level=40)
+    ss = andes.load(andes.get_case(path), setup=False, no_output=True, default_config=True)
+    ss.add("Fault", {"bus": bus, "tf": 1.0, "tc": 1.1, "xf": 1e-4, "rf": 0.0})
+    ss.setup()
+    if ss.Toggle.n:
+        ss.Toggle.u.v[:] = 0
+    ss.PFlow.run()
+    ss.TDS.config.tf = t_end
+    ss.TDS.config.tstep = 1 / 120
+    ss.TDS.config.no_tqdm = 1
+    ss.TDS.run()
+    ts = ss.dae.ts
+    om, de = ts.x[:, ss.GENROU.omega.a], ts.x[:, ss.GENROU.delta.a]
+    s = system or build_system(case_from_dict(import_andes(andes.get_case(path)), path))
+    sim = Simulator(s)
+    sim.add(BusFault(bus, 1.0, 1.1, 0.0, 1e-4))
+    res = sim.run(t_end)
+    names = list(ss.GENROU.name.v)
+    w = np.column_stack([np.interp(ts.t, res.t, res[f"{g}.omega"]) for g in names])
+    d = np.column_stack([np.interp(ts.t, res.t, res[f"{g}.delta"]) for g in names])
+    return (np.abs(w - om).max() / np.abs(om - 1).max(),
+            np.degrees(np.abs((d - d[:, :1]) - (de - de[:, :1])).max()), ss, res)
+
+
+def test_exst1_agrees_with_andes():
+    """EXST1 on ANDES's kundur_exst1.xlsx (four EXST1 exciters): bus-8 fault, 10 s; and the exciter
+    outputs themselves (measured: speeds 0.05 % of the peak, angles 0.02 deg, Efd 1.3 % of its swing)."""
+    speed, angle, ss, res = _fault_side_by_side("kundur/kundur_exst1.xlsx", 8, 10.0)
+    assert speed < 0.02 and angle < 1.0
+    vout = ss.dae.ts.y[:, ss.EXST1.vout.a]
+    ours = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{g}.exc.efd"]) for g in ss.GENROU.name.v])
+    assert np.abs(ours - vout).max() < 0.03 * np.abs(vout - vout[0]).max()

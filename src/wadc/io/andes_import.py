@@ -3,7 +3,7 @@
 ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported ANDES models map as
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
-    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, IEEEST, TGOV1,
+    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEEST, TGOV1,
     TGOV1N; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
@@ -19,9 +19,14 @@ from typing import Any
 
 from wadc.errors import CaseError, WadcError
 
-SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "IEEEST",
+SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEEST",
              "TGOV1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
-EXCITERS = ("EXDC2", "IEEEX1")
+EXCITERS = ("EXDC2", "IEEEX1", "EXST1")
+EXCITER_PARAMS = {
+    "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
+    "EXST1": ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC", "KF", "TF"),
+}
+EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
 GOVERNORS = ("TGOV1", "TGOV1N")
 # measurement devices without effect on the dynamics unless a supported model reads them (none does)
 PASSIVE = {"BusFreq", "ACEc"}
@@ -175,8 +180,7 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
                     b["angle0_deg"] = math.degrees(_num(st["a0"]))
         if midx in exciters:
             ename, e = exciters.pop(midx)
-            gen["exciter"] = {"model": ename, **{k: _num(e[k]) for k in (
-                "TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2")}}
+            gen["exciter"] = {"model": ename, **{k: _num(e[k]) for k in EXCITER_PARAMS[ename]}}
             if e["idx"] in pss_by_avr:
                 _, p = pss_by_avr.pop(e["idx"])
                 gen["pss"] = {"model": "IEEEST", **{k: _num(p[k]) for k in (

@@ -27,6 +27,11 @@ ST1A (static exciter, Kundur's thyristor exciter; rate feedback taken from VA, s
 
     Verr clipped to [VIMIN, VIMAX]; lead-lag (TC, TB); VA = KA/(1 + s TA) within [VAMIN, VAMAX]
     Efd = clip(VA, Vt VRMIN, Vt VRMAX - KC XadIfd)
+
+EXST1 (IEEE ST1 / PSS/E EXST1 as ANDES writes it) shares ST1A's kernel: no VA limits, and output limits
+not scaled by Vt, Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd) (ANDES's vfmin/vfmax). ANDES
+decides that limiter on the rate-feedback signal WF_y while passing VA; wadc limits VA itself, as the
+block diagram does. The two agree while the limiter is not reached.
 """
 
 from __future__ import annotations
@@ -239,6 +244,11 @@ class ST1A(ModelType):
     inputs = ("vref", "vs", "vaux", "ifd")
     wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "ifd": ("machine", "XadIfd")}
     limited_states = {"va": ("VAMIN", "VAMAX")}
+    derived = ("vt_scale",)         # 1: output limits times Vt (ST1A); 0: not (EXST1)
+
+    @classmethod
+    def derive(cls, v, ctx):
+        return {"vt_scale": 1.0}
 
     @classmethod
     def check(cls, v, where):
@@ -252,15 +262,16 @@ class ST1A(ModelType):
         c = dict(zip(cls.columns(), row))
         efd0 = w[inst.output("efd")]
         vt = abs(V)
-        hi = vt * c["VRMAX"] - c["KC"] * w[inst.inputs["ifd"]]
-        lo = vt * c["VRMIN"]
+        sc = vt if c["vt_scale"] else 1.0
+        hi = sc * c["VRMAX"] - c["KC"] * w[inst.inputs["ifd"]]
+        lo = sc * c["VRMIN"] - (0.0 if c["vt_scale"] else c["KC"] * w[inst.inputs["ifd"]])
         lim_lo, lim_hi = (lo, hi) if c["TA"] <= 0 else (max(lo, c["VAMIN"]), min(hi, c["VAMAX"]))
         if not (lim_lo <= efd0 <= lim_hi and c["VAMIN"] <= efd0 <= c["VAMAX"]):
-            raise InitializationError(f"{inst.name}: ST1A cannot hold Efd = {efd0:.4f} within its limits "
+            raise InitializationError(f"{inst.name}: {cls.name} cannot hold Efd = {efd0:.4f} within its limits "
                                       f"[{max(lo, c['VAMIN']):.4f}, {min(hi, c['VAMAX']):.4f}]")
         vll0 = efd0 / c["KA"]
         if not c["VIMIN"] <= vll0 <= c["VIMAX"]:
-            raise InitializationError(f"{inst.name}: ST1A error signal {vll0:.4f} is outside [VIMIN, VIMAX]")
+            raise InitializationError(f"{inst.name}: {cls.name} error signal {vll0:.4f} is outside [VIMIN, VIMAX]")
         s = inst.state0
         x[s:s + 4] = (vt, vll0, efd0, efd0)
         w[inst.inputs["vref"]] = vll0 + vt - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
@@ -271,8 +282,36 @@ class ST1A(ModelType):
         return inactive
 
 
+class EXST1(ST1A):
+    name = "EXST1"
+    layout = tuple(ST1A.params) + ST1A.derived
+    params = {k: v for k, v in ST1A.params.items() if k not in ("VAMAX", "VAMIN")}
+    params.update({
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "VIMAX": Param(0.2, "maximum error signal", "pu"),
+        "VIMIN": Param(0.0, "minimum error signal", "pu"),
+        "TC": Param(1.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "TB": Param(1.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "KA": Param(80.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.05, "regulator time constant", "s", positive=True),
+        "VRMAX": Param(8.0, "maximum field voltage", "pu"),
+        "VRMIN": Param(-3.0, "minimum field voltage", "pu"),
+        "KC": Param(0.2, "rectifier loading factor", "pu", nonnegative=True),
+        "KF": Param(0.1, "rate feedback gain", "pu", nonnegative=True),
+        "TF": Param(1.0, "rate feedback time constant", "s", positive=True),
+    })
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("VIMIN", "VIMAX"), ("VRMIN", "VRMAX"))
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        return {**v, "VAMAX": 1e30, "VAMIN": -1e30, "vt_scale": 0.0}
+
+
 (S_TR, S_VIMAX, S_VIMIN, S_TC, S_TB, S_KA, S_TA, S_VAMAX, S_VAMIN, S_VRMAX, S_VRMIN, S_KC, S_KF,
- S_TF) = range(len(ST1A.params))
+ S_TF, S_VTSCALE) = range(len(ST1A.columns()))
 
 
 @njit(cache=True)
@@ -289,7 +328,9 @@ def st1a_output(P, I, x, V, w, Iinj):
             va = x[s + 2]
         else:
             va = clip(P[k, S_KA] * vll, P[k, S_VAMIN], P[k, S_VAMAX])
-        w[o] = clip(va, vt * P[k, S_VRMIN], vt * P[k, S_VRMAX] - P[k, S_KC] * ifd)
+        sc = vt if P[k, S_VTSCALE] > 0.0 else 1.0
+        lo = sc * P[k, S_VRMIN] - (0.0 if P[k, S_VTSCALE] > 0.0 else P[k, S_KC] * ifd)
+        w[o] = clip(va, lo, sc * P[k, S_VRMAX] - P[k, S_KC] * ifd)
         w[o + 1] = va
         w[o + 2] = verr
         w[o + 3] = vll
