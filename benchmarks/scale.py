@@ -34,8 +34,9 @@ CASES = {
 }
 
 
-#: fault buses fixed where the default would be a different study (kundur_full: bus 8, as vs_andes.py)
-FAULT_BUS = {"kundur_full": 8}
+#: fault buses fixed where the default would be a different study: kundur_full bus 8, as vs_andes.py;
+#: GBnetwork bus 500 (a fault at the default bus 474 separates the GENCLS machines: ANDES stops at 2.3 s)
+FAULT_BUS = {"kundur_full": 8, "GBnetwork": 500}
 
 
 def fault_bus(ss, name: str) -> object:
