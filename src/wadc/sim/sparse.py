@@ -3,8 +3,8 @@
 The iteration matrix of a large network is more than 99 % zeros, and its pattern never changes during a
 run (branches out of service keep their entries, as zeros). So, as KLU does for ANDES:
 
-- the pivot sequence is chosen once, by SuperLU (scipy; COLAMD column order, threshold partial
-  pivoting) on a numeric matrix: ``B = Pr M Pc`` with ``B[perm_r[i], perm_c[j]] = M[i, j]``;
+- the pivot sequence is chosen once, by SuperLU (scipy; minimum-degree order on M + M', threshold
+  pivoting preferring the diagonal) on a numeric matrix: ``B = Pr M Pc`` with ``B[perm_r[i], perm_c[j]] = M[i, j]``;
 - the pattern of L + U for that sequence is computed once (symbolic elimination of B, no pivoting);
 - every rebuild refactorises numerically in compiled code on that pattern (row-by-row, IKJ order) and a
   solve is two compiled triangular sweeps. A pivot that became tiny (an event changed the matrix a lot)
@@ -199,7 +199,10 @@ class SparseLU:
     def __init__(self, pattern: Pattern, values: np.ndarray):
         n = pattern.n
         M = sp.csc_matrix((values, pattern.ji, pattern.jp), shape=(n, n))
-        lu = splu(M, permc_spec="COLAMD", diag_pivot_thresh=0.1)
+        # minimum degree on A + A' (the pattern is structurally symmetric) and a diagonal preferred unless
+        # 100x smaller than the column's largest entry: half the fill of COLAMD with partial pivoting on
+        # npcc (10.0k against 19.3k entries in L + U); the refactorisation refuses pivots that grew tiny
+        lu = splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.01)
         self.perm_r = lu.perm_r.astype(np.int64)
         self.perm_c = lu.perm_c.astype(np.int64)
         B = sp.csr_matrix((np.ones(pattern.nnz), (self.perm_r[pattern.ji],
