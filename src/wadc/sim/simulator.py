@@ -187,12 +187,18 @@ class Simulator:
     def _analyse(self, h: float) -> None:
         """(Sparse path) choose a pivot sequence on the iteration matrix at the current point."""
         s = self.system
+        if h == 0.0 and self.t == 0.0 and s._lu0 is not None:
+            # every simulator of a system starts from the same point: reuse the first one's choice
+            self._lin = dae.sparse_lin(s.jacobian_pattern(), s._lu0.fresh())
+            return
         try:
             lu = dae.analyse(self.z, s.nx, h, self.w, self.tabs, self.Y, s.jacobian_pattern())
         except FloatingPointError as exc:         # a non-finite derivative: name its equation
             self._diverged(self.t, exc.args[0], np.inf)
         except RuntimeError:                       # SuperLU: exactly singular
             self._diverged(self.t, -1, np.inf)
+        if h == 0.0 and self.t == 0.0:
+            s._lu0 = lu.fresh()
         self._lin = dae.sparse_lin(s.jacobian_pattern(), lu)
         self.stats["analyses"] = self.stats.get("analyses", 0) + 1
 

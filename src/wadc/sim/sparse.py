@@ -16,6 +16,8 @@ share no row can be perturbed together (greedy distance-2 colouring of the struc
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import scipy.sparse as sp
 from numba import njit
@@ -218,3 +220,10 @@ class SparseLU:
     @property
     def nnz(self) -> int:
         return int(self.lj.size)
+
+    def fresh(self) -> "SparseLU":
+        """The same pivot sequence and pattern with value and work arrays of its own (another simulator)."""
+        other = copy.copy(self)
+        other.lval = np.zeros_like(self.lval)
+        other.wv = np.zeros_like(self.wv)
+        return other

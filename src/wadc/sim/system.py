@@ -55,6 +55,7 @@ class System:
     frequency_hz: float = 60.0
     base_mva: float = 100.0
     _pattern: Pattern | None = field(default=None, repr=False)
+    _lu0: object = field(default=None, repr=False)     # sparse pivot sequence at the initial point
 
     @property
     def sparse(self) -> bool:
