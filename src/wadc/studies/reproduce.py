@@ -13,41 +13,92 @@ from __future__ import annotations
 import json
 import math
 import time
+import uuid
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from wadc.analysis.damping import ATOL, RTOL
+from wadc.case.loader import load_case
 from wadc.control.acd import AdaptiveCriticWAC
+from wadc.errors import WeightsError
+from wadc.io.weights import case_fingerprint
 from wadc.control.training import SystemCache, train
 from wadc.sim.results import atomic_write
-from wadc.studies.paper import CASES, METRIC_KEYS, Run, Study, acd_config
+from wadc.studies.paper import ACD_KEYS, CASES, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config
 
 LABELS = {"none": "No control", "pss": "PSS", "conv-wac": "Conv. WAC", "wac": "Prop. WAC (with wind)",
           "wac-no-wind": "Prop. WAC (no wind)"}
-TRAINING = {"full": dict(n_identify=40, n_adapt=60, n_eval=10), "quick": dict(n_identify=6, n_adapt=6, n_eval=3)}
+TRAINING = {"full": dict(n_identify=30, n_iter=10, episodes_per_iter=6, n_eval=10, n_val=6),
+            "quick": dict(n_identify=4, n_iter=2, episodes_per_iter=3, n_eval=2, n_val=2, actor_steps=5)}
+TRAINED = {"full": ACD_KEYS, "quick": ("wac", "wac-no-wind")}
 
 
 def train_controllers(out: Path, seed: int = 0, budget: str = "full",
                       progress: Callable[[str], None] | None = None) -> dict[str, AdaptiveCriticWAC]:
-    """Pre-train the with-wind and generator-only controllers; save weights and the training report."""
+    """Pre-train the adaptive critics (the quick budget only `wac` and `wac-no-wind`); save the weights, the
+    training report ``training.json`` and the training curves ``training_curves.png``."""
     note = progress or (lambda msg: None)
     cache = SystemCache()
     ctrls, reports = {}, {}
-    for key in ("wac", "wac-no-wind"):
+    run_id = uuid.uuid4().hex          # ties the two weights files and training.json of one training run
+    fingerprint = case_fingerprint(load_case(STUDY_CASE))
+    for key in TRAINED[budget]:
         t0 = time.perf_counter()
-        ctrl, rep = train(acd_config(key, seed), seed=seed, cache=cache,
+        config, init = acd_config(key, seed)
+        ctrl, rep = train(config, init=init, seed=seed, cache=cache,
                           progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
                           **TRAINING[budget])
-        ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget})
+        ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget, "run_id": run_id}, label=key,
+                  fingerprint=fingerprint)
         ctrls[key] = ctrl
-        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0}
+        reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0, "run_id": run_id,
+                        "beats_init": bool(rep.heldout_cost_trained < rep.heldout_cost_init)}
     atomic_write(out / "training.json", lambda tmp: Path(tmp).write_text(json.dumps(reports, indent=1)))
+    training_figure(reports, out / "training_curves.png")
     return ctrls
 
 
+def training_figure(reports: dict[str, dict], path: Path) -> Path:
+    """Held-out cost against training episodes, one line per controller (the initial weights at 0)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, rep in reports.items():
+        ep = [p["episodes"] for p in rep["curve"]]
+        ax.plot(ep, [p["heldout_cost"] for p in rep["curve"]], marker="o", ms=3,
+                label=f"{key} (init: {rep['init']}, {rep['mode'].upper()})")
+        if math.isfinite(rep.get("heldout_cost_teacher", math.nan)) and key == "wac":
+            ax.axhline(rep["heldout_cost_teacher"], color="k", ls=":", lw=0.8, label="teacher law")
+            ax.axhline(rep["heldout_cost_none"], color="k", ls="--", lw=0.8, label="PSS alone")
+    ax.set_xlabel("training episodes (critic iterations)")
+    ax.set_ylabel("mean held-out episode cost")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Adaptive-critic training: held-out cost (learning off, 50 ms latency)")
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png", bbox_inches="tight"))
+    plt.close(fig)
+    return path
+
+
 def load_controllers(folder: Path) -> dict[str, AdaptiveCriticWAC]:
-    return {key: AdaptiveCriticWAC.load(folder / f"{key}.npz") for key in ("wac", "wac-no-wind")}
+    """Every trained adaptive critic of one training run in the folder (`wac` and `wac-no-wind` at least), each
+    checked against its key, channels and the study system."""
+    fingerprint = case_fingerprint(load_case(STUDY_CASE))
+    ctrls = {}
+    for key in ACD_KEYS:
+        if key in ("wac", "wac-no-wind") or (folder / f"{key}.npz").exists():
+            expected = AdaptiveCriticWAC(acd_config(key)[0]).active_channels
+            ctrls[key] = AdaptiveCriticWAC.load(folder / f"{key}.npz", label=key, fingerprint=fingerprint,
+                                                channels=expected)
+    runs = {key: c.meta.get("run_id") for key, c in ctrls.items()}
+    if len(set(runs.values())) != 1:
+        raise WeightsError(f"{folder}: the weights files come from different training runs {runs}; "
+                           f"retrain them together with: wadc train")
+    return ctrls
 
 
 def _tie(res) -> np.ndarray:
@@ -134,24 +185,28 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
     for g in ("G1", "G2", "G3", "G4"):
         ax[0].plot(t, res[f"{g}.pss.vss"], lw=0.8, label=f"{g} PSS ($\\Delta V_t$)")
-    ax[0].plot(t, res["WF.ploc"] - res["WF.ploc"][0], "k--", label="Wind $\\Delta P_{loc}$")
-    ax[0].plot(t, res["WF.qloc"] - res["WF.qloc"][0], "k:", label="Wind $\\Delta Q_{loc}$")
+    # the farm's control as it reaches the grid: its voltage-support reference asks for up to 1.7 pu
+    # during the fault, the current-limited converter delivers about half of that (farm base); what it
+    # delivers includes the wide-area share of panel (b)
+    ax[0].plot(t, res["WF.P"] - res["WF.P"][0], "k--", label="Wind $\\Delta P$ delivered (local + WAC)")
+    ax[0].plot(t, res["WF.Q"] - res["WF.Q"][0], "k:", label="Wind $\\Delta Q$ delivered (local + WAC)")
     ax[0].set_ylabel("$u_{loc}$ (pu)")
     for j, c in enumerate(log.channels):
         ax[1].step(log.t, log.u_applied[:, j], where="post", lw=0.8, label=c)
     ax[1].set_ylabel("$u_{wac}$ (pu)")
     actual, est = study.energy(r)
-    after = t > 1.5
-
-    def norm(tt, y, sel):
-        y = y - y[-1]
-        return y / max(np.abs(y[sel]).max(), 1e-12)
-    ax[2].plot(t, norm(t, actual.V_G, after), label="Actual energy function $V_G$ (simulator state)")
-    ax[2].plot(est.t, norm(est.t, est.V_G, est.t > 1.5), label="Estimated $V_G$ from PMU frames")
+    # both as they are, on one axis: the estimate's own zero is the operator's pre-disturbance power flow
+    ax[2].plot(actual.t, actual.total, label="Actual $V$ (simulator state)")
+    ax[2].plot(est.t, est.total, "--", label="Estimated $V$ (PMU frames)")
+    after = actual.t > r.extra["disturbance_end"]
+    top = 1.3 * max(np.abs(actual.total[after]).max(), np.abs(est.total[est.t > r.extra["disturbance_end"]]).max())
+    ax[2].set_ylim(-0.3 * top, top)          # the fault-on values run off the scale
+    ax[2].set_ylabel("V (pu s)")
     if r.J is not None and len(r.J):
-        ax[2].plot(r.J[:, 0], norm(r.J[:, 0], r.J[:, 1], r.J[:, 0] > 1.5), label="Critic J")
-    ax[2].set_ylim(-1.5, 1.5)
-    ax[2].set_ylabel("J (normalised)")
+        axj = ax[2].twinx()
+        axj.plot(r.J[:, 0], r.J[:, 1], color="0.6", lw=0.8, label="Critic J (right axis)")
+        axj.set_ylabel("critic J")
+        axj.legend(fontsize=7, loc="lower right")
     ax[2].set_xlabel("t (s)")
     for a in ax:
         a.grid(alpha=0.3)
@@ -161,14 +216,20 @@ def _figures(runs: dict[tuple[str, str], Run], study: Study, out: Path) -> list[
     return written
 
 
-def _fmt(v: float) -> str:
-    if isinstance(v, float) and math.isnan(v):
+def _fmt(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
         return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    if isinstance(v, str):
+        return v
+    if isinstance(v, float) and math.isinf(v):
+        return "not settled"
     return f"{v:.4g}"
 
 
 def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0, budget: str = "full",
-              progress: Callable[[str], None] | None = None) -> dict:
+              progress: Callable[[str], None] | None = None, evaluation: str | Path | None = None) -> dict:
     out = Path(out)
     note = progress or (lambda msg: None)
     t0 = time.perf_counter()
@@ -196,20 +257,49 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
                 per_frame.append((time.perf_counter() - t1) / max(1, len(r.log.t)))
             runs[(case, key)] = r
             metrics[case][key] = {k: r.metrics[k] for k in METRIC_KEYS}
+            if (case, key) == ("case2-fault", "wac"):
+                metrics[case][key]["energy_estimate"] = study.energy_estimate(r)
             path = out / "timeseries" / f"{case}__{key}.parquet"
             r.results.save(path)
     note("writing figures and report")
     figs = _figures(runs, study, out / "figures")
     atomic_write(out / "metrics.json", lambda tmp: Path(tmp).write_text(json.dumps(metrics, indent=1)))
-    training = {}
-    if (out / "weights" / "training.json").exists():
-        training = json.loads((out / "weights" / "training.json").read_text())
-    elif weights is not None and (Path(weights) / "training.json").exists():
-        training = json.loads((Path(weights) / "training.json").read_text())
+    training = training_report(out, weights, ctrls)
     report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
                      time.perf_counter() - t0)
+    report += _evaluation_link(out, Path(evaluation) if evaluation is not None else out.parent / "evaluate")
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(report))
     return {"metrics": metrics, "figures": figs, "wall_s": time.perf_counter() - t0, "train_s": t_train}
+
+
+def training_report(out: Path, weights: str | Path | None, ctrls: dict[str, AdaptiveCriticWAC]) -> dict:
+    """The training report of the weights used: X's own training.json with --weights X, never OUT's."""
+    source = Path(weights) if weights is not None else Path(out) / "weights"
+    if not (source / "training.json").exists():
+        return {}
+    training = json.loads((source / "training.json").read_text())
+    run_id = next(iter(ctrls.values())).meta.get("run_id") if weights is not None else None
+    if run_id is not None and any(rep.get("run_id") != run_id for rep in training.values()):
+        raise WeightsError(f"{source / 'training.json'} belongs to another training run than its weights")
+    return training
+
+
+def _evaluation_link(out: Path, folder: Path) -> str:
+    """A section pointing at the generalisation benchmark (wadc evaluate) when its summary exists."""
+    summary = folder / "summary.json"
+    if not summary.exists():
+        return ""
+    import os
+    s = json.loads(summary.read_text())
+    rel = os.path.relpath(folder / "summary.md", out)
+    lines = ["## Generalisation benchmark", "",
+             f"Beyond the paper's two cases: [{rel}]({rel}) ({s['suite']['runs']} runs on held-out disturbances "
+             "and communication conditions). Runs better than PSS alone / than the best other baseline:", ""]
+    for key, p in s["controllers"].items():
+        lines.append(f"- `{key}`: {p['better_than_pss'] if p['better_than_pss'] is not None else 'n/a'} / "
+                     f"{p['better_than_best_baseline'] if p['better_than_best_baseline'] is not None else 'n/a'} "
+                     f"of {p['runs']}, {p['unstable']} unstable")
+    return "\n".join(lines + ["", s["definition"], ""])
 
 
 def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool, t_train: float, wall: float) -> str:
@@ -218,13 +308,19 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
               f"{study.pmu.latency * 1e3:g} ms, jitter {study.pmu.jitter * 1e3:g} ms, loss {study.pmu.loss:g}. "
               f"Integration step 1/240 s. Wide-area outputs limited to +-0.1 pu by the supervisor.", ""]
     lines += ["## Metrics", "",
-              "Damping ratio and frequency: matrix pencil on omega_31 from 0.5 s after the disturbance; settling: "
-              "2 % band of delta_31; IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
-    head = "| case | controller | " + " | ".join(METRIC_KEYS) + " |"
-    lines += [head, "|" + "---|" * (len(METRIC_KEYS) + 2)]
+              "Damping ratio and frequency of the 0.2-0.9 Hz swing of omega_31 from 0.5 s after the disturbance, "
+              "by two methods (`wadc.analysis.damping`): `damping_ratio` by the method named in `damping_method` "
+              "(matrix pencil, modes ranked by energy in the window), `damping_ratio_peaks` by the log decrement "
+              "of successive extrema; `damping_agree` says whether they agree within "
+              f"{ATOL:g} + {RTOL:g} max|zeta| (a **no** means read both; notes in metrics.json). Settling: 2 % band of "
+              "delta_31 around its final mean, \"not settled\" when it is still outside the band at the end; "
+              "IAE: integral of |omega_31| (pu s); control effort: peak applied u_wac.", ""]
+    cols = [k for k in METRIC_KEYS if k != "damping_notes"]
+    head = "| case | controller | " + " | ".join(cols) + " |"
+    lines += [head, "|" + "---|" * (len(cols) + 2)]
     for case, per in metrics.items():
         for key, m in per.items():
-            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in METRIC_KEYS) + " |")
+            lines.append(f"| {case} | {LABELS[key]} | " + " | ".join(_fmt(m[k]) for k in cols) + " |")
     lines += ["", "Whichever controller comes out ahead, these are the numbers this run measured.", ""]
     lines += ["## Figures", ""] + [f"![{f}](figures/{f})" for f in figs] + [""]
     lines += ["## Conventional WAC design", "", "```", pod_text, "```", ""]
@@ -232,11 +328,16 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
     lines.append(f"{'Trained in this run' if trained_here else 'Weights loaded'}; training wall time "
                  f"{t_train:.1f} s; total run {wall:.1f} s.")
     for key, rep in training.items():
-        lines += ["", f"- `{key}`: identifier held-out RMSE {rep['identifier_rmse_heldout']:.4f} "
-                  f"(persistence {rep['persistence_rmse_heldout']:.4f}); mean held-out episode cost: untrained "
-                  f"{rep['cost_untrained']:.1f}, energy-based teacher {rep['cost_teacher']:.1f}, trained "
-                  f"{rep['cost_trained']:.1f}; {rep['episodes']} adaptation episodes (weights kept from "
-                  f"episode {rep['kept_after_episode']}, validation costs {[round(v, 1) for v in rep['validation']]}), "
+        change = (rep["heldout_cost_trained"] / rep["heldout_cost_init"] - 1) * 100
+        lines += ["", f"- `{key}` (init: {rep['init']}, {rep['mode'].upper()}): identifier held-out RMSE "
+                  f"{rep['identifier_rmse_heldout']:.4f} (persistence {rep['persistence_rmse_heldout']:.4f}); mean "
+                  f"held-out episode cost: PSS alone {rep['heldout_cost_none']:.2f}, teacher law "
+                  f"{rep['heldout_cost_teacher']:.2f}, initial weights {rep['heldout_cost_init']:.2f}, "
+                  f"critic-trained {rep['heldout_cost_trained']:.2f} ({change:+.1f} % against its initialisation"
+                  f"{'' if rep['heldout_cost_trained'] < rep['heldout_cost_init'] else ': training did NOT beat it'}); "
+                  f"{rep['episodes']} training episodes, weights kept from iteration {rep['kept_iteration']}, "
                   f"{len(rep.get('skipped', []))} skipped (lost stability)."]
+    if training:
+        lines += ["", "![training curves](weights/training_curves.png)"]
     lines.append("")
     return "\n".join(lines)
