@@ -38,6 +38,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -57,9 +58,13 @@ T_END = 10.0                   # simulated time per run, s (the paper's cases)
 T_END_QUICK = 6.0
 MARGIN = 0.01                  # "better": at least 1 % lower IAE
 BASELINES = ("pss", "conv-wac", "conv-wac-mc", "lqr", "sb3")
-# every controller key Study.controller may know; the ones it does not build are skipped with the reason
-KNOWN_CONTROLLERS = ("none", "pss", "conv-wac", "conv-wac-mc", "lqr", "sb3", "teacher", "wac", "wac-no-wind",
-                     "wac-scratch", "wac-frozen")
+
+
+def registered_controllers() -> tuple[str, ...]:
+    """Every controller key Study.controller knows (the default of ``wadc evaluate``)."""
+    from wadc.control.baselines import BASELINES as fair
+    from wadc.studies.paper import ACD_KEYS
+    return ("none", "pss", "conv-wac", *fair, "teacher", *ACD_KEYS, "wac-frozen")
 
 
 # ---- disturbances ------------------------------------------------------------------------------------
@@ -340,7 +345,7 @@ def _fallbacks(log) -> dict:
     asked = ~np.all(log.u_cmd == 0, axis=1)          # NaN rows (no answer / bad shape) count as asking
     refused = asked & np.all(log.u_applied == 0, axis=1)
     episodes = int(refused[0]) + int(np.sum(refused[1:] & ~refused[:-1]))
-    reasons = sorted({r.split(" (")[0] for _, r in log.fallbacks})
+    reasons = sorted({re.split(r" \(|:", r)[0] for _, r in log.fallbacks})    # the kind, without the numbers
     return {"fallbacks": episodes, "fallback_frames": int(refused.sum()), "fallback_reasons": "; ".join(reasons)}
 
 
@@ -401,7 +406,7 @@ def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: in
     """Run the suite for the given controller keys (default: every key this build knows)."""
     from wadc.studies.paper import Study
     t0 = time.perf_counter()
-    keys = list(controllers or KNOWN_CONTROLLERS)
+    keys = list(controllers or registered_controllers())
     study = study or Study(case_name=case_name)
     study.weights.update(weights or {})
     ok, skipped, local = controller_notes(study, keys)
@@ -534,11 +539,21 @@ def _count(rows, key) -> dict:
 
 
 # ---- writing ----------------------------------------------------------------------------------------------------
+def check_output(out: Path) -> None:
+    """``out`` is replaced as a whole: refuse anything but a new folder, an empty one or an earlier evaluation."""
+    if out.exists() and not out.is_dir():
+        raise WadcError(f"--out {out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "summary.json").exists():
+        raise WadcError(f"--out {out}: a non-empty folder that is not an earlier wadc evaluate output "
+                        "(it would be replaced); choose another folder")
+
+
 def write(ev: Evaluation, out: str | Path, notes: list[str] = (), weights_from: Path | None = None) -> dict:
     """runs.parquet, runs.csv, summary.json, summary.md and figures/ written into a temporary folder next
     to ``out`` and renamed into place (a previous ``out`` is replaced only once everything is written)."""
     import pandas as pd
     out = Path(out)
+    check_output(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
@@ -607,7 +622,7 @@ def _figures(df, controllers, folder: Path) -> list[str]:
 def _markdown(summary: dict, figs: list[str]) -> str:
     s = summary["suite"]
     lines = ["# wadc evaluate: generalisation benchmark", "",
-             f"{s['runs']} runs ({s['simulations']} simulations of {summary_t(summary)}; groups "
+             f"{s['runs']} runs ({s['simulations']} simulations of {_per_run(summary)}; groups "
              f"{', '.join(f'{k} {v}' for k, v in s['groups'].items())}) in {s['wall_s']:.0f} s on "
              f"{s['workers']} worker(s); no disturbance of the suite is in the training domain "
              "(docs/evaluate.md).", "", "## Headline", "", summary["definition"], "",
@@ -634,7 +649,7 @@ def _markdown(summary: dict, figs: list[str]) -> str:
     return "\n".join(lines)
 
 
-def summary_t(summary: dict) -> str:
+def _per_run(summary: dict) -> str:
     s = summary["suite"]
     per = s["simulated_s"] / max(s["simulations"], 1)
     return f"{per:g} s"
@@ -664,8 +679,8 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
             if path.exists():     # a malformed file is an error the user must see, not a skip
                 study.weights[key] = AdaptiveCriticWAC.load(path)
                 notes.append(f"`{key}`: weights {path}")
-            else:
-                notes.append(f"`{key}`: no {path}")
+        _, still, _ = controller_notes(study, need)       # some keys share weights (wac-frozen: wac's)
+        notes += [f"`{key}`: no {Path(weights_dir) / (key + '.npz')}" for key in still]
         return notes, None
     from wadc.studies.reproduce import TRAINING, train_controllers
     budget = "quick" if quick else "full"
@@ -685,11 +700,12 @@ def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick:
     """``wadc evaluate``: prepare the controllers, run the suite on the runner, write DIR atomically."""
     from wadc.studies.paper import Study
     note = note or (lambda msg: None)
+    check_output(Path(out))
     if controllers is not None:
         unknown = [k for k in controllers if not k]
         if unknown or not controllers:
             raise WadcError("--controllers: give a comma-separated list of controller keys, e.g. pss,conv-wac")
-    keys = list(controllers or KNOWN_CONTROLLERS)
+    keys = list(controllers or registered_controllers())
     note("building the study system")
     study = Study()
     with tempfile.TemporaryDirectory(prefix="wadc-evaluate-weights-") as scratch:
