@@ -340,6 +340,8 @@ class Simulator:
 
     def _diverged(self, t: float, worst: int, residual: float) -> None:
         eq = self.system.equation_name(worst)
+        if worst >= 0 and not math.isfinite(residual):
+            eq += " (not finite)"      # a NaN or inf residual or derivative, named where it appeared
         raise SimulationDiverged(float(t), eq, float(residual), results=self.results())
 
     def advance(self, t_target: float) -> None:
