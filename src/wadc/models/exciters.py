@@ -1,4 +1,4 @@
-"""Excitation systems: IEEE DC1A, EXDC2 (as ANDES defines it) and IEEE ST1A.
+"""Excitation systems: IEEE DC1A, EXDC2 and IEEEX1 (as ANDES defines them) and IEEE ST1A.
 
 Per unit on the machine base. Every exciter's summing junction is
 
@@ -16,11 +16,22 @@ DC1A and EXDC2 share one kernel (IEEE 421.5 DC1A structure):
     TE dEfd/dt = VR - (KE Efd + SE(Efd))
     DC1A:  SE(Efd) = AEX exp(BEX Efd) Efd                  (Kundur's Example 12.6 form)
     EXDC2: SE(Efd) = B (Efd - A)^2 for Efd > A, A and B through (E1, SE1), (E2, SE2); output omega*Efd
+    IEEEX1: EXDC2's parameters and saturation, regulator limits scaled by the terminal voltage,
+            VR in [VRMIN Vt, VRMAX Vt] (ANDES IEEEX1: LA limits VRMAX*v, VRMIN*v), output Efd (no omega)
+
+The IEEEX1 limits move with Vt: the kernel publishes Vt (output ``vt``) and the integrator's non-windup
+clamp multiplies VRMIN/VRMAX by it at the start of each step (``limit_scale``), so within a step the
+state obeys x = limit exactly as with fixed limits; the limit lags Vt by one step (5 ms).
 
 ST1A (static exciter, Kundur's thyristor exciter; rate feedback taken from VA, so KF > 0 needs TA > 0):
 
     Verr clipped to [VIMIN, VIMAX]; lead-lag (TC, TB); VA = KA/(1 + s TA) within [VAMIN, VAMAX]
     Efd = clip(VA, Vt VRMIN, Vt VRMAX - KC XadIfd)
+
+EXST1 (IEEE ST1 / PSS/E EXST1 as ANDES writes it) shares ST1A's kernel: no VA limits, and output limits
+not scaled by Vt, Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd) (ANDES's vfmin/vfmax). ANDES
+decides that limiter on the rate-feedback signal WF_y while passing VA; wadc limits VA itself, as the
+block diagram does. The two agree while the limiter is not reached.
 """
 
 from __future__ import annotations
@@ -34,7 +45,7 @@ from wadc.models.base import COL_BUS, COL_IN, COL_OUT, COL_STATE, ModelType, Par
 from wadc.models.machines import quad_saturation
 
 _DC_LAYOUT = ("TR", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF",
-              "sat_kind", "sat1", "sat2", "omega_mult")
+              "sat_kind", "sat1", "sat2", "omega_mult", "vt_limits")
 SAT_NONE, SAT_EXP, SAT_QUAD = 0.0, 1.0, 2.0
 
 
@@ -43,7 +54,7 @@ class _DCExciter(ModelType):
     table = "DCEXC"
     layout = _DC_LAYOUT
     states = ("vm", "xll", "vr", "efd", "xf")
-    outputs = ("efd", "vr", "vi", "vll", "vm")
+    outputs = ("efd", "vr", "vi", "vll", "vm", "vt")
     inputs = ("vref", "vs", "vaux", "omega")
     wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "omega": ("machine", "omega")}
     limited_states = {"vr": ("VRMIN", "VRMAX")}
@@ -67,10 +78,10 @@ class _DCExciter(ModelType):
         efd0 = w[inst.output("efd")]
         sefd = cls.saturation(c, efd0)
         vr0 = c["KE"] * efd0 + sefd
-        if not c["VRMIN"] <= vr0 <= c["VRMAX"]:
+        lo, hi = (c["VRMIN"] * abs(V), c["VRMAX"] * abs(V)) if c["vt_limits"] else (c["VRMIN"], c["VRMAX"])
+        if not lo <= vr0 <= hi:
             raise InitializationError(f"{inst.name}: {inst.model.name} regulator output VR = {vr0:.4f} needed "
-                                      f"for Efd = {efd0:.4f} is outside [VRMIN, VRMAX] = "
-                                      f"[{c['VRMIN']:g}, {c['VRMAX']:g}]")
+                                      f"for Efd = {efd0:.4f} is outside its limits [{lo:g}, {hi:g}]")
         if c["KA"] <= 0:
             raise InitializationError(f"{inst.name}: KA must be > 0 to hold Efd = {efd0:.4f}")
         vll0 = vr0 / c["KA"]
@@ -106,7 +117,7 @@ class DC1A(_DCExciter):
     @classmethod
     def canonical(cls, v, ctx):
         return {**v, "sat_kind": SAT_EXP if v["AEX"] > 0 else SAT_NONE, "sat1": v["AEX"], "sat2": v["BEX"],
-                "omega_mult": 0.0}
+                "omega_mult": 0.0, "vt_limits": 0.0}
 
 
 class EXDC2(_DCExciter):
@@ -133,11 +144,27 @@ class EXDC2(_DCExciter):
     def canonical(cls, v, ctx):
         A, B = quad_saturation(v["E1"], v["SE1"], v["E2"], v["SE2"])
         return {**v, "TF": v["TF1"], "KF": v["KF1"], "sat_kind": SAT_QUAD if B > 0 else SAT_NONE,
-                "sat1": A, "sat2": B, "omega_mult": 1.0}
+                "sat1": A, "sat2": B, "omega_mult": 1.0, "vt_limits": 0.0}
+
+
+class IEEEX1(EXDC2):
+    name = "IEEEX1"
+    limit_scale = {"vr": "vt"}
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        return {**super().canonical(v, ctx), "omega_mult": 0.0, "vt_limits": 1.0}
 
 
 (D_TR, D_TC, D_TB, D_KA, D_TA, D_VRMAX, D_VRMIN, D_KE, D_TE, D_KF, D_TF, D_SATK, D_SAT1, D_SAT2,
- D_OMEGA) = range(len(_DC_LAYOUT))
+ D_OMEGA, D_VTLIM) = range(len(_DC_LAYOUT))
+
+
+@njit(cache=True, inline="always")
+def _vr_limits(P, k, vt):
+    if P[k, D_VTLIM] > 0.0:
+        return P[k, D_VRMIN] * vt, P[k, D_VRMAX] * vt
+    return P[k, D_VRMIN], P[k, D_VRMAX]
 
 
 @njit(cache=True)
@@ -150,15 +177,17 @@ def dcexc_output(P, I, x, V, w, Iinj):
         vf = P[k, D_KF] / P[k, D_TF] * (efd - x[s + 4]) if P[k, D_KF] > 0.0 else 0.0
         vi = vref - vm + vs + vaux - vf
         vll = leadlag_out(vi, x[s + 1], P[k, D_TC], P[k, D_TB])
+        lo, hi = _vr_limits(P, k, abs(V[I[k, COL_BUS]]))
         if P[k, D_TA] > 0.0:
             vr = x[s + 2]
         else:
-            vr = clip(P[k, D_KA] * vll, P[k, D_VRMIN], P[k, D_VRMAX])
+            vr = clip(P[k, D_KA] * vll, lo, hi)
         w[o] = efd * omega if P[k, D_OMEGA] > 0.0 else efd
         w[o + 1] = vr
         w[o + 2] = vi
         w[o + 3] = vll
         w[o + 4] = vm
+        w[o + 5] = abs(V[I[k, COL_BUS]])
 
 
 @njit(cache=True)
@@ -172,7 +201,8 @@ def dcexc_deriv(P, I, x, V, w, dx):
         if P[k, D_TB] > 0.0:
             dx[s + 1] = (vi - x[s + 1]) / P[k, D_TB]
         if P[k, D_TA] > 0.0:
-            dx[s + 2] = antiwindup_rhs((P[k, D_KA] * vll - vr) / P[k, D_TA], vr, P[k, D_VRMIN], P[k, D_VRMAX])
+            lo, hi = _vr_limits(P, k, abs(V[I[k, COL_BUS]]))
+            dx[s + 2] = antiwindup_rhs((P[k, D_KA] * vll - x[s + 2]) / P[k, D_TA], x[s + 2], lo, hi)
         kind = P[k, D_SATK]
         if kind == 1.0:
             se = P[k, D_SAT1] * math.exp(P[k, D_SAT2] * efd) * efd
@@ -214,6 +244,11 @@ class ST1A(ModelType):
     inputs = ("vref", "vs", "vaux", "ifd")
     wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "ifd": ("machine", "XadIfd")}
     limited_states = {"va": ("VAMIN", "VAMAX")}
+    derived = ("vt_scale",)         # 1: output limits times Vt (ST1A); 0: not (EXST1)
+
+    @classmethod
+    def derive(cls, v, ctx):
+        return {"vt_scale": 1.0}
 
     @classmethod
     def check(cls, v, where):
@@ -227,15 +262,16 @@ class ST1A(ModelType):
         c = dict(zip(cls.columns(), row))
         efd0 = w[inst.output("efd")]
         vt = abs(V)
-        hi = vt * c["VRMAX"] - c["KC"] * w[inst.inputs["ifd"]]
-        lo = vt * c["VRMIN"]
+        sc = vt if c["vt_scale"] else 1.0
+        hi = sc * c["VRMAX"] - c["KC"] * w[inst.inputs["ifd"]]
+        lo = sc * c["VRMIN"] - (0.0 if c["vt_scale"] else c["KC"] * w[inst.inputs["ifd"]])
         lim_lo, lim_hi = (lo, hi) if c["TA"] <= 0 else (max(lo, c["VAMIN"]), min(hi, c["VAMAX"]))
         if not (lim_lo <= efd0 <= lim_hi and c["VAMIN"] <= efd0 <= c["VAMAX"]):
-            raise InitializationError(f"{inst.name}: ST1A cannot hold Efd = {efd0:.4f} within its limits "
+            raise InitializationError(f"{inst.name}: {cls.name} cannot hold Efd = {efd0:.4f} within its limits "
                                       f"[{max(lo, c['VAMIN']):.4f}, {min(hi, c['VAMAX']):.4f}]")
         vll0 = efd0 / c["KA"]
         if not c["VIMIN"] <= vll0 <= c["VIMAX"]:
-            raise InitializationError(f"{inst.name}: ST1A error signal {vll0:.4f} is outside [VIMIN, VIMAX]")
+            raise InitializationError(f"{inst.name}: {cls.name} error signal {vll0:.4f} is outside [VIMIN, VIMAX]")
         s = inst.state0
         x[s:s + 4] = (vt, vll0, efd0, efd0)
         w[inst.inputs["vref"]] = vll0 + vt - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
@@ -246,8 +282,36 @@ class ST1A(ModelType):
         return inactive
 
 
+class EXST1(ST1A):
+    name = "EXST1"
+    layout = tuple(ST1A.params) + ST1A.derived
+    params = {k: v for k, v in ST1A.params.items() if k not in ("VAMAX", "VAMIN")}
+    params.update({
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "VIMAX": Param(0.2, "maximum error signal", "pu"),
+        "VIMIN": Param(0.0, "minimum error signal", "pu"),
+        "TC": Param(1.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "TB": Param(1.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "KA": Param(80.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.05, "regulator time constant", "s", positive=True),
+        "VRMAX": Param(8.0, "maximum field voltage", "pu"),
+        "VRMIN": Param(-3.0, "minimum field voltage", "pu"),
+        "KC": Param(0.2, "rectifier loading factor", "pu", nonnegative=True),
+        "KF": Param(0.1, "rate feedback gain", "pu", nonnegative=True),
+        "TF": Param(1.0, "rate feedback time constant", "s", positive=True),
+    })
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("VIMIN", "VIMAX"), ("VRMIN", "VRMAX"))
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        return {**v, "VAMAX": 1e30, "VAMIN": -1e30, "vt_scale": 0.0}
+
+
 (S_TR, S_VIMAX, S_VIMIN, S_TC, S_TB, S_KA, S_TA, S_VAMAX, S_VAMIN, S_VRMAX, S_VRMIN, S_KC, S_KF,
- S_TF) = range(len(ST1A.params))
+ S_TF, S_VTSCALE) = range(len(ST1A.columns()))
 
 
 @njit(cache=True)
@@ -264,7 +328,9 @@ def st1a_output(P, I, x, V, w, Iinj):
             va = x[s + 2]
         else:
             va = clip(P[k, S_KA] * vll, P[k, S_VAMIN], P[k, S_VAMAX])
-        w[o] = clip(va, vt * P[k, S_VRMIN], vt * P[k, S_VRMAX] - P[k, S_KC] * ifd)
+        sc = vt if P[k, S_VTSCALE] > 0.0 else 1.0
+        lo = sc * P[k, S_VRMIN] - (0.0 if P[k, S_VTSCALE] > 0.0 else P[k, S_KC] * ifd)
+        w[o] = clip(va, lo, sc * P[k, S_VRMAX] - P[k, S_KC] * ifd)
         w[o + 1] = va
         w[o + 2] = verr
         w[o + 3] = vll

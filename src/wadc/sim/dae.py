@@ -1,9 +1,11 @@
-"""The compiled core: DAE residual, trapezoidal integration with Newton, dense LU.
+"""The compiled core: DAE residual, trapezoidal integration with Newton, dense or sparse LU.
 
 The unknowns are ``z = [x, Re V, Im V]``: device states, then bus voltages (pu, system base). The DAE is
 
     dx/dt = f(x, V, w)          (device kernels)
     0     = Y V - I(x, V, w)    (network: admittance matrix with machine Nortons and impedance loads)
+
+``Y`` is a CSR triple (indptr, indices, data) whose pattern never changes in a run.
 
 Each step solves the trapezoidal rule
 
@@ -13,6 +15,11 @@ by Newton's method with a Jacobian (finite differences, rebuilt only after event
 size, or when convergence slows), so a step usually costs one or two residual evaluations and LU solves.
 The trapezoidal rule is A-stable and has no numerical damping, so the damping of electromechanical modes
 in a simulation is the model's own.
+
+The linear algebra is one of two, chosen by the ``lin`` tuple (see :func:`dense_lin`, :func:`sparse_lin`):
+dense (forward differences column by column, LU with partial pivoting: fastest for small systems), or
+sparse (forward differences over coloured column groups, LU refactorised on a fixed pivot sequence,
+wadc.sim.sparse). Both solve the same equations; they differ only in rounding.
 """
 
 from __future__ import annotations
@@ -51,13 +58,14 @@ from wadc.models.loads import zipload_deriv, zipload_output
 from wadc.models.machines import gencls_deriv, gencls_output, genrou_deriv, genrou_output
 from wadc.models.pss import ieeest_deriv, ieeest_output
 from wadc.models.wind import dfig_deriv, dfig_output
+from wadc.sim import sparse as _sp
 
 # Order of the device tables in ``tabs``; must match wadc.models.registry.TABLES.
 TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD", "DFIG")
 
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
-OK, DIVERGED, BUFFER_FULL = 0, 1, 2
+OK, DIVERGED, BUFFER_FULL, NEED_ANALYSIS = 0, 1, 2, 3
 
 
 @njit(cache=True)
@@ -83,18 +91,18 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     tgreheat_deriv(tabs[6][0], tabs[6][1], x, V, w, dx)
     zipload_deriv(tabs[7][0], tabs[7][1], x, V, w, dx)
     dfig_deriv(tabs[8][0], tabs[8][1], x, V, w, dx)
-    nb = V.shape[0]
-    for i in range(nb):
+    yp, yj, yx = Y
+    for i in range(V.shape[0]):
         acc = 0j
-        for j in range(nb):
-            acc += Y[i, j] * V[j]
+        for p in range(yp[i], yp[i + 1]):
+            acc += yx[p] * V[yj[p]]
         mis[i] = acc - Iinj[i]
 
 
 @njit(cache=True)
 def dae_rhs(z, nx, w, tabs, Y, out, Vc, dx, Iinj, mis):
     """out = [f(z); Re g(z); Im g(z)]."""
-    nb = Y.shape[0]
+    nb = Y[0].shape[0] - 1
     for i in range(nb):
         Vc[i] = complex(z[nx + i], z[nx + nb + i])
     evaluate(z[:nx], Vc, w, tabs, Y, dx, Iinj, mis)
@@ -159,7 +167,7 @@ def lu_solve(LU, piv, b):
 def rhs_jacobian(z, nx, w, tabs, Y, J, work):
     """Forward-difference Jacobian of [f; g] with respect to z (J is n x n)."""
     n = z.shape[0]
-    nb = Y.shape[0]
+    nb = Y[0].shape[0] - 1
     Vc = np.empty(nb, dtype=np.complex128)
     dx = np.empty(nx)
     Iinj = np.empty(nb, dtype=np.complex128)
@@ -178,10 +186,86 @@ def rhs_jacobian(z, nx, w, tabs, Y, J, work):
 
 
 @njit(cache=True)
-def _iteration_matrix(z, nx, h, w, tabs, Y, J, piv, work):
-    """J <- LU of [[I - h/2 fx, -h/2 fy], [gx, gy]]; h = 0 gives the algebraic-only matrix."""
+def rhs_jacobian_sparse(z, nx, w, tabs, Y, jp, ji, cptr, corder, jval, work):
+    """Forward-difference Jacobian on a structural pattern (CSC jp, ji): one residual evaluation per
+    colour group of columns, ``jval`` in the pattern's order."""
+    n = z.shape[0]
+    nb = Y[0].shape[0] - 1
+    Vc = np.empty(nb, dtype=np.complex128)
+    dx = np.empty(nx)
+    Iinj = np.empty(nb, dtype=np.complex128)
+    mis = np.empty(nb, dtype=np.complex128)
+    f0 = np.empty(n)
+    zsave = z.copy()
+    dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
+    for c in range(cptr.shape[0] - 1):
+        for q in range(cptr[c], cptr[c + 1]):
+            j = corder[q]
+            z[j] = zsave[j] + 1e-7 * max(1.0, abs(zsave[j]))
+        dae_rhs(z, nx, w, tabs, Y, work, Vc, dx, Iinj, mis)
+        for q in range(cptr[c], cptr[c + 1]):
+            j = corder[q]
+            d = z[j] - zsave[j]
+            z[j] = zsave[j]
+            for p in range(jp[j], jp[j + 1]):
+                i = ji[p]
+                jval[p] = (work[i] - f0[i]) / d
+    dae_rhs(z, nx, w, tabs, Y, work, Vc, dx, Iinj, mis)  # leave w consistent with z
+
+
+def dense_lin(n: int) -> tuple:
+    """Linear-algebra workspace of the dense path: n x n matrix and pivots (sparse arrays empty)."""
+    ei, ef = np.zeros(1, dtype=np.int64), np.zeros(0)
+    return (np.empty((n, n)), np.zeros(n, dtype=np.int64), ei, ei, ei, ei, ef, ei, ei, ei, ef, ei, ei, ei, ei, ef)
+
+
+def sparse_lin(pattern: "_sp.Pattern", lu: "_sp.SparseLU") -> tuple:
+    """Linear-algebra workspace of the sparse path (the dense matrix is empty)."""
+    return (np.empty((0, 0)), np.zeros(0, dtype=np.int64), pattern.jp, pattern.ji, pattern.cptr, pattern.corder,
+            np.zeros(pattern.nnz), lu.lp, lu.lj, lu.ldiag, lu.lval, lu.perm_r, lu.perm_c, lu.dest, lu.ddest, lu.wv)
+
+
+@njit(cache=True)
+def iteration_values(nx, h, jval, ji, jp, out):
+    """Entries of [[I - h/2 fx, -h/2 fy], [gx, gy]] in the pattern's CSC order from the Jacobian ``jval``
+    (h = 0: rows of x become identity rows)."""
+    n = jp.shape[0] - 1
+    for j in range(n):
+        for p in range(jp[j], jp[j + 1]):
+            i = ji[p]
+            if i < nx:
+                v = (1.0 if i == j else 0.0) if h == 0.0 else -0.5 * h * jval[p] + (1.0 if i == j else 0.0)
+            else:
+                v = jval[p]
+            out[p] = v
+
+
+MATRIX_OK, MATRIX_FAILED = -2, -1
+
+
+@njit(cache=True)
+def _iteration_matrix(z, nx, h, w, tabs, Y, lin, work):
+    """Factorise [[I - h/2 fx, -h/2 fy], [gx, gy]] into ``lin``; h = 0 gives the algebraic-only matrix.
+
+    Returns MATRIX_OK; MATRIX_FAILED if the matrix is singular (dense) or the pivot sequence no longer
+    suits it (sparse); or the row (equation) of a derivative that is not finite."""
+    J, piv, jp, ji, cptr, corder, jval, lp, lj, ldiag, lval, perm_r, perm_c, dest, ddest, wv = lin
+    if jp.shape[0] > 1:
+        rhs_jacobian_sparse(z, nx, w, tabs, Y, jp, ji, cptr, corder, jval, work)
+        for p in range(jval.shape[0]):
+            if not np.isfinite(jval[p]):
+                return ji[p]
+        iteration_values(nx, h, jval, ji, jp, jval)
+        lval[:] = 0.0
+        for p in range(dest.shape[0]):
+            lval[dest[p]] += jval[p]
+        return MATRIX_OK if _sp.refactor(lp, lj, ldiag, lval, wv) else MATRIX_FAILED
     rhs_jacobian(z, nx, w, tabs, Y, J, work)
     n = z.shape[0]
+    for i in range(n):
+        for j in range(n):
+            if not np.isfinite(J[i, j]):
+                return i
     for i in range(nx):
         for j in range(n):
             J[i, j] *= -0.5 * h
@@ -192,11 +276,35 @@ def _iteration_matrix(z, nx, h, w, tabs, Y, J, piv, work):
             for j in range(n):
                 J[i, j] = 0.0
             J[i, i] = 1.0
-    return lu_factor(J, piv)
+    return MATRIX_OK if lu_factor(J, piv) else MATRIX_FAILED
 
 
 @njit(cache=True)
-def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
+def _solve(lin, b):
+    J, piv, jp, ji, cptr, corder, jval, lp, lj, ldiag, lval, perm_r, perm_c, dest, ddest, wv = lin
+    if jp.shape[0] > 1:
+        _sp.solve(lp, lj, ldiag, lval, perm_r, perm_c, wv, b)
+    else:
+        lu_solve(J, piv, b)
+
+
+@njit(cache=True)
+def max_abs(v, lo, hi):
+    """Largest |v[i]| for lo <= i < hi and where; a non-finite entry counts as infinite (divergence)."""
+    err = 0.0
+    worst = lo
+    for i in range(lo, hi):
+        a = abs(v[i])
+        if not a < np.inf:          # NaN or inf: nothing finite may hide it
+            return np.inf, i
+        if a > err:
+            err = a
+            worst = i
+    return err, worst
+
+
+@njit(cache=True)
+def solve_algebraic(z, nx, w, tabs, Y, lin, f_out, tol, max_iter):
     """Re-solve the network with states frozen (after an event); returns the final max mismatch.
 
     Full Newton with a backtracking line search: an event can move the voltages far (a bolted fault),
@@ -204,7 +312,7 @@ def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
     derivative the next step starts from.
     """
     n = z.shape[0]
-    nb = Y.shape[0]
+    nb = Y[0].shape[0] - 1
     work = np.empty(n)
     trial = np.empty(n)
     Vc = np.empty(nb, dtype=np.complex128)
@@ -212,28 +320,25 @@ def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
     Iinj = np.empty(nb, dtype=np.complex128)
     mis = np.empty(nb, dtype=np.complex128)
     dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
-    err = 0.0
-    for i in range(nx, n):
-        err = max(err, abs(f_out[i]))
+    err = max_abs(f_out, nx, n)[0]
     for it in range(max_iter):
         if err < tol:
             return err
-        if not _iteration_matrix(z, nx, 0.0, w, tabs, Y, J, piv, work):
-            return np.inf
+        r = _iteration_matrix(z, nx, 0.0, w, tabs, Y, lin, work)
+        if r != MATRIX_OK:
+            return -1.0 if r == MATRIX_FAILED and lin[2].shape[0] > 1 else np.inf
         for i in range(nx):
             work[i] = 0.0
         for i in range(nx, n):
             work[i] = -f_out[i]
-        lu_solve(J, piv, work)
+        _solve(lin, work)
         lam = 1.0
         accepted = False
         for ls in range(12):
             for i in range(n):
                 trial[i] = z[i] + lam * work[i]
             dae_rhs(trial, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
-            e2 = 0.0
-            for i in range(nx, n):
-                e2 = max(e2, abs(f_out[i]))
+            e2 = max_abs(f_out, nx, n)[0]
             if e2 < err or ls == 11:
                 accepted = e2 < err
                 break
@@ -244,25 +349,24 @@ def solve_algebraic(z, nx, w, tabs, Y, J, piv, f_out, tol, max_iter):
             break
         err = e2
     dae_rhs(z, nx, w, tabs, Y, f_out, Vc, dx, Iinj, mis)
-    err = 0.0
-    for i in range(nx, n):
-        err = max(err, abs(f_out[i]))
-    return err
+    return max_abs(f_out, nx, n)[0]
 
 
 @njit(cache=True)
-def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, clamp_idx, clamp_lo, clamp_hi,
+def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp_idx, clamp_lo, clamp_hi,
               tol, max_iter, rec_t, rec_z, rec_w, rec_pos, info):
     """Advance z from t to t_end with steps of at most h; record every step.
 
     ``f0`` holds [f; g] at the current point and is updated; ``dz_prev`` the last step's increment, for
-    the predictor. ``jac_state`` = [matrix valid (0/1), h it was built for, predictor valid (0/1)]: the
+    the predictor. ``clamp_idx`` rows are (state, scale slot): the state's limits are clamp_lo/hi times
+    w[scale slot] at the step start (limits that move with a signal, e.g. IEEEX1's VRMAX Vt), or constant
+    if the slot is -1. ``jac_state`` = [matrix valid (0/1), h it was built for, predictor valid (0/1)]: the
     factorised iteration matrix and the predictor carry over between calls (events reset both).
     Returns the time reached; ``info`` reports status, failure time, worst equation and its residual,
     and counts of steps, Jacobian builds and Newton iterations.
     """
     n = z.shape[0]
-    nb = Y.shape[0]
+    nb = Y[0].shape[0] - 1
     F = np.empty(n)
     g = np.empty(n)
     work = np.empty(n)
@@ -272,6 +376,8 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
     dx = np.empty(nx)
     Iinj = np.empty(nb, dtype=np.complex128)
     mis = np.empty(nb, dtype=np.complex128)
+    lo_eff = clamp_lo.copy()
+    hi_eff = clamp_hi.copy()
     info[INFO_STATUS] = OK
     shrink = 0          # the step is h / 2**shrink; it shrinks when Newton fails (limiters switching)
     good = 0
@@ -283,16 +389,28 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
         if t + hs > t_end - 1e-9 * h:
             hs = t_end - t
         if jac_state[0] == 0.0 or abs(hs - jac_state[1]) > 0.25 * jac_state[1]:
-            if not _iteration_matrix(z, nx, hs, w, tabs, Y, J, piv, work):
+            r = _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work)
+            if r != MATRIX_OK:
+                if r == MATRIX_FAILED and lin[2].shape[0] > 1:
+                    info[INFO_STATUS] = NEED_ANALYSIS
+                    info[INFO_T] = t
+                    info[INFO_RES] = hs
+                    return t
                 info[INFO_STATUS] = DIVERGED
                 info[INFO_T] = t
-                info[INFO_WORST] = -1
+                info[INFO_WORST] = r          # the non-finite equation, or -1: singular
                 info[INFO_RES] = np.inf
                 return t
             jac_state[0] = 1.0
             jac_state[1] = hs
             info[INFO_JAC] += 1
         z0[:] = z
+        # limits of this step; a limit that moves with a signal (scale slot) is taken at the step start, so
+        # within a step every limit is fixed and the clamp is exact (the limit lags its signal by one step)
+        for k in range(clamp_idx.shape[0]):
+            sc = 1.0 if clamp_idx[k, 1] < 0 else w[clamp_idx[k, 1]]
+            lo_eff[k] = clamp_lo[k] * sc
+            hi_eff[k] = clamp_hi[k] * sc
         full = abs(hs - h) <= 1e-9 * h
         if full and jac_state[2] >= 2.0:
             # quadratic extrapolation through the last three points: first residual O(h^3)
@@ -316,16 +434,10 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
                 # a state at its limit whose kernel holds it there (derivative not pointing back
                 # inside) obeys x = limit instead of the trapezoidal rule: it reached the limit in this step
                 for k in range(clamp_idx.shape[0]):
-                    i = clamp_idx[k]
-                    if (z[i] >= clamp_hi[k] and g[i] >= 0.0) or (z[i] <= clamp_lo[k] and g[i] <= 0.0):
+                    i = clamp_idx[k, 0]
+                    if (z[i] >= hi_eff[k] and g[i] >= 0.0) or (z[i] <= lo_eff[k] and g[i] <= 0.0):
                         F[i] = 0.0
-                err = 0.0
-                worst = 0
-                for i in range(n):
-                    a = abs(F[i])
-                    if not a <= err:      # also catches NaN
-                        err = a
-                        worst = i
+                err, worst = max_abs(F, 0, n)
                 info[INFO_ITER] += 1
                 if err < tol:
                     converged = True
@@ -338,17 +450,17 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
                 last = err
                 for i in range(n):
                     work[i] = -F[i]
-                lu_solve(J, piv, work)
+                _solve(lin, work)
                 step = 0.0
                 for i in range(n):
                     z[i] += work[i]
                     step = max(step, abs(work[i]))
                 for k in range(clamp_idx.shape[0]):
-                    i = clamp_idx[k]
-                    if z[i] > clamp_hi[k]:
-                        z[i] = clamp_hi[k]
-                    elif z[i] < clamp_lo[k]:
-                        z[i] = clamp_lo[k]
+                    i = clamp_idx[k, 0]
+                    if z[i] > hi_eff[k]:
+                        z[i] = hi_eff[k]
+                    elif z[i] < lo_eff[k]:
+                        z[i] = lo_eff[k]
                 if step < tol:
                     # converged on the increment; g (hence w and f0) lags z by less than tol
                     converged = True
@@ -358,7 +470,13 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             # slow or failed: rebuild the iteration matrix at the step start and try once more
             z[:] = z0
             if attempt == 0:
-                if not _iteration_matrix(z, nx, hs, w, tabs, Y, J, piv, work):
+                r = _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work)
+                if r != MATRIX_OK:
+                    if r == MATRIX_FAILED and lin[2].shape[0] > 1:
+                        info[INFO_STATUS] = NEED_ANALYSIS
+                        info[INFO_T] = t
+                        info[INFO_RES] = hs
+                        return t
                     break
                 jac_state[0] = 1.0
                 jac_state[1] = hs
@@ -406,3 +524,18 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, J, piv, jac_state, cl
             rec_pos[0] = p + 1
         info[INFO_STEPS] += 1
     return t
+
+
+def analyse(z, nx, h, w, tabs, Y, pattern: "_sp.Pattern") -> "_sp.SparseLU":
+    """Choose the sparse pivot sequence on the iteration matrix at (z, w) for step h (0: algebraic).
+
+    Raises FloatingPointError(row) if an entry is not finite (row: its equation), RuntimeError if the
+    matrix is singular."""
+    jval = np.empty(pattern.nnz)
+    rhs_jacobian_sparse(z.copy(), nx, w.copy(), tabs, Y, pattern.jp, pattern.ji, pattern.cptr, pattern.corder,
+                        jval, np.empty(z.shape[0]))
+    iteration_values(nx, h, jval, pattern.ji, pattern.jp, jval)
+    bad = np.flatnonzero(~np.isfinite(jval))
+    if bad.size:
+        raise FloatingPointError(int(pattern.ji[bad[0]]))
+    return _sp.SparseLU(pattern, jval)
