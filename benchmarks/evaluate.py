@@ -76,7 +76,7 @@ def main() -> None:
     if len(ns) > 1:
         report["speedup"] = round(report["runs"][ns[0]]["wall_s"] / report["runs"][ns[-1]]["wall_s"], 2)
     if args.out is not None:
-        summary = E.write(last, args.out, notes)
+        summary = E.write(last, args.out, notes, force=True)
         report["headline"] = {k: {f: p[f] for f in ("runs", "better_than_pss", "better_than_best_baseline",
                                                      "unstable")} for k, p in summary["controllers"].items()}
     print(json.dumps(report) if args.json else json.dumps(report, indent=1))

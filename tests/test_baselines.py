@@ -265,3 +265,38 @@ def test_malformed_policy_files_are_clear_errors(tiny_policy, tmp_path):
         assert str(p) in str(err.value)
     with pytest.raises(WeightsError, match="no such policy file"):
         SB3Controller.load(tmp_path / "absent.npz")
+
+
+def _frame(t: float, w1: float):
+    from wadc.measurements.pmu import WideAreaState
+    return WideAreaState(t=t + 0.05, timestamp=t, x_G=np.zeros(4), x_w=np.zeros(2),
+                         raw={"G1.omega": 1.0 + w1, "G3.omega": 1.0})
+
+
+def _pod(K: float = 30.0):
+    from wadc.control.pod import PODDesign
+    return PODDesign("G1.omega - G3.omega", "WF.dp_wac", complex(-0.1, 4.0), complex(1.0, 0.0), 40.0, 2,
+                     0.4, 0.3, 0.12, 10.0, K, 0.02, 0.25, 0.25, complex(-1.0, 4.0))
+
+
+def test_conventional_damper_saturates_at_the_actuator_limit():
+    """A large swing drives the lead-lag to its +-0.1 pu limit (not past the supervisor's 10x refusal)."""
+    from wadc.control.pod import ConventionalWAC
+    ctrl = ConventionalWAC(_pod(), 1 / 60)
+    u = [float(ctrl.act(_frame(k / 60, 0.02 * np.sin(4.0 * k / 60)))[0]) for k in range(120)]
+    assert max(np.abs(u)) == pytest.approx(0.1) and min(u) == pytest.approx(-0.1)
+
+
+def test_conventional_damper_keeps_the_clock_through_lost_frames():
+    """A lost frame advances the filter one period on the held input: the output after a gap equals a
+    run that received the held value at that instant, and differs from a run on a compressed clock."""
+    from wadc.control.pod import ConventionalWAC
+    p = 1 / 60
+    y = [1e-4 * np.sin(4.0 * k * p) for k in range(12)]
+    lossy, held, compressed = (ConventionalWAC(_pod(1.0), p) for _ in range(3))
+    frames_lossy = [(k, y[k]) for k in range(12) if k not in (5, 6)]
+    out_lossy = [float(lossy.act(_frame(k * p, v))[0]) for k, v in frames_lossy]
+    out_held = [float(held.act(_frame(k * p, y[4] if k in (5, 6) else y[k]))[0]) for k in range(12)]
+    out_comp = [float(compressed.act(_frame(i * p, v))[0]) for i, (_, v) in enumerate(frames_lossy)]
+    assert out_lossy[-1] == pytest.approx(out_held[-1], rel=1e-12, abs=1e-15)
+    assert abs(out_lossy[-1] - out_comp[-1]) > 1e-3 * abs(out_lossy[-1])

@@ -164,13 +164,20 @@ def test_reproduce_report_links_the_evaluation(tmp_path):
     (["--serial", "--workers", "2"], "--serial"),
     (["--workers", "0"], "--workers must be >= 1"),
     (["--weights", "{missing}"], "not a folder"),
-    (["--out", "{other}"], "not an earlier wadc evaluate output"),
+    (["--out", "{other}"], "already holds results; pass --force"),
+    (["--seed", "-1"], "--seed must be an integer"),
+    (["--controllers", "wac", "--weights", "{swapped}"], "needs 'wac' weights"),
 ])
 def test_bad_options_are_clear_errors(tmp_path, args, message):
+    from wadc.control.acd import AdaptiveCriticWAC
+    from wadc.studies.paper import acd_config
+    (tmp_path / "swapped").mkdir()          # the generator-only controller's weights under the name wac.npz
+    AdaptiveCriticWAC(acd_config("wac-no-wind")[0]).save(tmp_path / "swapped" / "wac.npz", label="wac-no-wind")
     (tmp_path / "empty").mkdir()
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "precious.txt").write_text("keep me")
-    args = [a.format(empty=tmp_path / "empty", missing=tmp_path / "missing", other=tmp_path / "other") for a in args]
+    args = [a.format(empty=tmp_path / "empty", missing=tmp_path / "missing", other=tmp_path / "other",
+                     swapped=tmp_path / "swapped") for a in args]
     res = CliRunner().invoke(app, ["evaluate", "--out", str(tmp_path / "ev"), "--quick", *args])
     assert res.exit_code == 2 and message in " ".join(res.output.split()), res.output
     assert not (tmp_path / "ev").exists() and (tmp_path / "other" / "precious.txt").exists()

@@ -347,10 +347,12 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
              controllers: Optional[str] = typer.Option(None, help="comma-separated keys (default: all registered)"),
              weights: Optional[Path] = typer.Option(None, help="folder of trained weights (DIR/wac.npz ...); "
                                                    "default: train the controllers that need them first"),
-             seed: int = typer.Option(0, help="seed of the PMU realisations (and of training)")) -> None:
+             seed: int = typer.Option(0, help="seed of the PMU realisations (and of training)"),
+             force: bool = typer.Option(False, "--force", help="replace an existing --out folder")) -> None:
     """The generalisation benchmark: every controller on disturbances none is trained on, crossed with
     latency, frame loss, jitter and noise."""
     from wadc.studies.evaluate import run_evaluation
+    _seed(seed)
     if workers is not None and workers < 1:
         raise WadcError(f"--workers must be >= 1, got {workers}")
     if serial and (workers is not None or scheduler is not None):
@@ -371,7 +373,7 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
                         description=f"{done}/{total} simulations, last: {row['controller']} {row['scenario']}")
         summary = run_evaluation(out, keys, quick=quick, workers=workers, scheduler=scheduler,
                                  weights_dir=weights, seed=seed, serial=serial, progress=step,
-                                 note=lambda msg: prog.update(bar, description=msg))
+                                 note=lambda msg: prog.update(bar, description=msg), force=force)
     t = Table(title=f"evaluation headline ({summary['suite']['runs']} runs; see {out}/summary.md)")
     for col in ("controller", "runs", "better than PSS", "better than best baseline", "unstable"):
         t.add_column(col)

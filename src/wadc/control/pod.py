@@ -142,12 +142,17 @@ def design_pod(system, actuator: str = "WF.dp_wac", signal: str = "G1.omega - G3
 
 
 class ConventionalWAC:
-    """Runs a :class:`PODDesign` at the PMU rate on measured signals (Tustin discretisation)."""
+    """Runs a :class:`PODDesign` at the PMU rate on measured signals (Tustin discretisation).
 
-    def __init__(self, design: PODDesign, period: float):
+    The output saturates at ``u_max`` (the actuator limit every wide-area controller gets), so a large
+    swing drives the damper to its limit instead of past the supervisor's out-of-range refusal. The filter
+    keeps the measurement clock: a lost frame still advances it one period, on the last input received."""
+
+    def __init__(self, design: PODDesign, period: float, u_max: float = 0.1):
         self.design = design
         self.channels = [design.actuator]
         self.period = period
+        self.u_max = u_max
         Ac, Bc, Cc, Dc = design.state_space()
         self.Ad, self.Bd, self.Cd, self.Dd, _ = cont2discrete((Ac, Bc, Cc, Dc), period, method="bilinear")
         self._signal = signal_reader(design.input_signal)
@@ -155,17 +160,21 @@ class ConventionalWAC:
 
     def reset(self) -> None:
         self.xc = np.zeros(self.Ad.shape[0])
-        self._y0 = None
+        self._y_last = 0.0
         self._last = None
 
     def act(self, state: WideAreaState) -> np.ndarray:
         y = self._signal(state)
         if self._last == state.timestamp:          # no new frame: hold the output
             return self._u
-        self._last = state.timestamp
+        if self._last is not None:
+            missed = int(round((state.timestamp - self._last) / self.period)) - 1
+            for _ in range(max(missed, 0)):       # frames lost in between: the clock runs on, input held
+                self.xc = self.Ad @ self.xc + self.Bd[:, 0] * self._y_last
+        self._last, self._y_last = state.timestamp, y
         u = float((self.Cd @ self.xc + self.Dd[:, 0] * y)[0])
         self.xc = self.Ad @ self.xc + self.Bd[:, 0] * y
-        self._u = np.array([u])
+        self._u = np.array([min(max(u, -self.u_max), self.u_max)])
         return self._u
 
 
@@ -387,11 +396,11 @@ def design_multichannel_pod(system=None, target_damping: float = 0.25, stages: i
 class MultiChannelWAC:
     """A :class:`MultiChannelPOD` at the PMU rate: one :class:`ConventionalWAC` filter per actuator."""
 
-    def __init__(self, design: MultiChannelPOD, period: float):
+    def __init__(self, design: MultiChannelPOD, period: float, u_max: float = 0.1):
         self.design = design
         parts = sorted(design.channels, key=lambda d: WAC_CHANNELS.index(d.actuator)
                        if d.actuator in WAC_CHANNELS else len(WAC_CHANNELS))
-        self.parts = [ConventionalWAC(d, period) for d in parts]
+        self.parts = [ConventionalWAC(d, period, u_max) for d in parts]
         self.channels = [d.actuator for d in parts]
 
     def reset(self) -> None:

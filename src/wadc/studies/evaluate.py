@@ -48,7 +48,7 @@ from typing import Callable
 
 import numpy as np
 
-from wadc.errors import SimulationDiverged, WadcError
+from wadc.errors import SimulationDiverged, WadcError, WeightsError
 from wadc.io.output import write_json
 from wadc.sim.events import BranchTrip, BusFault, InputPulse, InputSeries, InputStep, ParameterChange
 from wadc.studies.runner import Runner, worker_cache
@@ -539,24 +539,15 @@ def _count(rows, key) -> dict:
 
 
 # ---- writing ----------------------------------------------------------------------------------------------------
-def check_output(out: Path) -> None:
-    """``out`` is replaced as a whole: refuse anything but a new folder, an empty one or an earlier evaluation."""
-    if out.exists() and not out.is_dir():
-        raise WadcError(f"--out {out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "summary.json").exists():
-        raise WadcError(f"--out {out}: a non-empty folder that is not an earlier wadc evaluate output "
-                        "(it would be replaced); choose another folder")
-
-
-def write(ev: Evaluation, out: str | Path, notes: list[str] = (), weights_from: Path | None = None) -> dict:
-    """runs.parquet, runs.csv, summary.json, summary.md and figures/ written into a temporary folder next
-    to ``out`` and renamed into place (a previous ``out`` is replaced only once everything is written)."""
+def write(ev: Evaluation, out: str | Path, notes: list[str] = (), weights_from: Path | None = None,
+          force: bool = False, options: dict | None = None, inputs: list[Path] = ()) -> dict:
+    """runs.parquet, runs.csv, summary.json, summary.md and figures/ built in a temporary folder next to
+    ``out`` and renamed into place with a manifest (:class:`wadc.io.output.OutputFolder`): an existing
+    result is replaced only with ``force``, an interrupted run leaves it intact."""
     import pandas as pd
-    out = Path(out)
-    check_output(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    from wadc.io.output import OutputFolder
+    options = options or {}
+    with OutputFolder(Path(out), "evaluate", options, seed=options.get("seed"), inputs=inputs, force=force) as tmp:
         if weights_from is not None:
             shutil.copytree(weights_from, tmp / "weights")
         df = pd.DataFrame(ev.rows)
@@ -567,16 +558,6 @@ def write(ev: Evaluation, out: str | Path, notes: list[str] = (), weights_from: 
         write_json(tmp / "summary.json", summary)
         figs = _figures(df, ev.controllers, tmp / "figures")
         (tmp / "summary.md").write_text(_markdown(summary, figs))
-        old = None
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            os.replace(out, old)
-        os.replace(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return summary
 
 
@@ -692,11 +673,21 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
     if not need:
         return notes, trained_here
     if weights_dir is not None:
+        from wadc.case.loader import load_case
+        from wadc.io.weights import case_fingerprint
+        from wadc.studies.paper import STUDY_CASE, acd_config
+        fingerprint = case_fingerprint(load_case(STUDY_CASE))
         for key in need:
             path = Path(weights_dir) / f"{key}.npz"
-            if path.exists():     # a malformed file is an error the user must see, not a skip
-                study.weights[key] = AdaptiveCriticWAC.load(path)
+            if path.exists():     # a malformed or mismatched file is an error the user must see, not a skip
+                study.weights[key] = AdaptiveCriticWAC.load(
+                    path, label=key, fingerprint=fingerprint,
+                    channels=AdaptiveCriticWAC(acd_config(key)[0]).active_channels)
                 notes.append(f"`{key}`: weights {path}")
+        runs = {k: c.meta.get("run_id") for k, c in study.weights.items() if k in need}
+        if len(set(runs.values())) > 1:
+            raise WeightsError(f"--weights {weights_dir}: the weights files come from different training runs "
+                               f"{runs}; retrain them together with: wadc train")
         _, still, _ = controller_notes(study, need)       # some keys share weights (wac-frozen: wac's)
         notes += [f"`{key}`: no {Path(weights_dir) / (key + '.npz')}" for key in still]
         return notes, None
@@ -714,11 +705,13 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
 def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick: bool = False,
                    workers: int | None = None, scheduler: str | None = None, weights_dir: Path | None = None,
                    seed: int = 0, serial: bool = False, progress: Callable[[int, int, dict], None] | None = None,
-                   note: Callable[[str], None] | None = None) -> dict:
-    """``wadc evaluate``: prepare the controllers, run the suite on the runner, write DIR atomically."""
+                   note: Callable[[str], None] | None = None, force: bool = False) -> dict:
+    """``wadc evaluate``: prepare the controllers, run the suite on the runner, write DIR atomically
+    (an existing DIR is replaced only with ``force``)."""
+    from wadc.io.output import check_dir_target
     from wadc.studies.paper import Study
     note = note or (lambda msg: None)
-    check_output(Path(out))
+    check_dir_target(Path(out), force)
     if controllers is not None:
         unknown = [k for k in controllers if not k]
         if unknown or not controllers:
@@ -731,4 +724,7 @@ def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick:
         note("starting the workers")
         with Runner(n_workers=workers, scheduler=scheduler, serial=serial) as runner:
             ev = evaluate(controllers, quick=quick, seed=seed, runner=runner, progress=progress, study=study)
-        return write(ev, out, notes, weights_from=trained)
+        options = {"controllers": keys, "quick": quick, "workers": workers, "scheduler": scheduler,
+                   "weights": weights_dir, "seed": seed, "serial": serial}
+        return write(ev, out, notes, weights_from=trained, force=force, options=options,
+                     inputs=[weights_dir] if weights_dir is not None else [])
