@@ -289,6 +289,9 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
         err_console.print(f"{key}: held-out episode cost {rep['heldout_cost_init']:.2f} (init: {rep['init']}) -> "
                           f"{rep['heldout_cost_trained']:.2f} (trained); identifier RMSE {rep['identifier_rmse_heldout']:.4f} "
                           f"vs {rep['persistence_rmse_heldout']:.4f} persistence; {rep['wall_s']:.1f} s")
+        if not rep.get("beats_init", True) or rep.get("kept_iteration") == 0:
+            err_console.print(f"[yellow]warning[/]: {key} did not improve on its initialisation ({rep['init']}) on "
+                              f"held-out disturbances: the weights written are the initial ones")
     err_console.print(f"weights written to {escape(str(out))}")
 
 

@@ -51,8 +51,9 @@ class Weights:
 
 def case_fingerprint(case) -> str:
     """sha256 of a case's system data (buses, branches, loads, devices), not its scenarios or variants:
-    two cases that simulate the same plant share a fingerprint."""
-    data = case.model_dump(mode="json", by_alias=True, exclude={"scenarios", "variants"})
+    two cases that simulate the same plant share a fingerprint. Fields at their defaults are left out, so a
+    new optional field of the case schema does not orphan weights trained before it existed."""
+    data = case.model_dump(mode="json", by_alias=True, exclude={"scenarios", "variants"}, exclude_defaults=True)
     data.get("system", {}).pop("description", None)
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
