@@ -49,6 +49,20 @@ def test_reporting_rate_and_jitter_bounds():
     assert np.nanmin(age) >= 0.02 - 1e-9
 
 
+def test_jitter_spreads_the_delays_as_a_half_normal():
+    """Delay = latency + |N(0, jitter)|: mean latency + jitter sqrt(2/pi), spread jitter sqrt(1 - 2/pi)."""
+    stream = PMUStream(["y"], PMUConfig(rate=60.0, latency=0.05, jitter=0.02, seed=7))
+    delays = []
+    for k in range(2000):
+        stream.measure(k / 60, lambda c: 0.0)
+        delays.append(stream.in_flight[-1].arrival - stream.in_flight[-1].timestamp)
+        stream.in_flight.clear()
+    delays = np.array(delays)
+    assert delays.min() >= 0.05 - 1e-12
+    assert np.mean(delays) == pytest.approx(0.05 + 0.02 * np.sqrt(2 / np.pi), rel=0.03)
+    assert np.std(delays) == pytest.approx(0.02 * np.sqrt(1 - 2 / np.pi), rel=0.1)
+
+
 def test_lost_frames_are_not_replaced_by_fresh_data():
     stream = PMUStream(["y"], PMUConfig(rate=60.0, latency=0.0, loss=0.3, seed=1))
     rec = _drive(stream, lambda t: t, 5.0)
@@ -138,7 +152,7 @@ def test_conventional_wac_damps_the_fault_ringdown(wind):
         res = sim.results()
         keep = res.t > 2.0
         iae[name] = np.trapezoid(np.abs(res["G1.omega"] - res["G3.omega"])[keep], res.t[keep])
-    assert iae["conv"] < iae["pss"]
+    assert iae["conv"] < 0.9 * iae["pss"]
 
 
 def test_declared_extra_channels_reach_the_controller(wind):
