@@ -289,7 +289,8 @@ def _designs(study) -> dict:
     return {k: v for k, v in out.items() if v is not None}
 
 
-ROW_METRICS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "frequency_hz", "settling_time_s",
+ROW_METRICS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "damping_agree", "frequency_hz",
+               "settling_time_s",
                "peak_delta31_deg", "iae_omega31", "peak_control_pu", "peak_dfig_speed_pu")
 
 
@@ -315,7 +316,7 @@ def run_task(task: Task, ctx: Context) -> dict:
                         events=d.events(system), operating_point=op, disturbance_end=d.end)
     except SimulationDiverged as exc:
         row.update({k: math.nan for k in ROW_METRICS})
-        row.update(damping_method="", control_effort=math.nan, stable=False,
+        row.update(damping_method="", damping_agree=None, control_effort=math.nan, stable=False,
                    instability=str(exc).split(" (results")[0], fallbacks=-1,
                    fallback_frames=-1, fallback_reasons="",
                    wac_active_frac=math.nan, wall_s=time.perf_counter() - t0)
