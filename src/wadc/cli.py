@@ -252,7 +252,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
         _warn(w)
     if out is not None:
         _save_results(res, out, options, inputs)
-        err_console.print(f"saved {len(res)} rows x {res.to_pandas().shape[1]} columns to {escape(str(out))}")
+        err_console.print(f"saved {len(res)} rows x {len(res.columns())} columns to {escape(str(out))}")
 
 
 def _save_results(res, out: Path, options: dict, inputs: list, partial: bool = False) -> None:
@@ -474,6 +474,42 @@ def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx
     write_file_with_manifest(out, lambda p: write_case(raw, p), "import-andes", {"path": path, "dyr": dyr},
                              inputs=[p for p in (path, dyr) if p is not None])
     err_console.print(f"wrote {escape(str(out))}: {len(raw['bus'])} buses, {len(raw['generator'])} generators")
+
+
+# cases whose builds between them call every numba kernel of the simulator (each model, dense and sparse)
+WARMUP_CASES = (("kundur-textbook", "st1a-pss+governors"), ("kundur-textbook", "dc1a"), ("kundur-wind", None),
+                ("ieee39", None))
+
+
+@app.command()
+@_friendly
+def warmup() -> None:
+    """Compile the simulator's numba kernels once and cache them (the first run after an install or an
+    upgrade; later runs load the cache in about a second)."""
+    import time
+    t0 = time.perf_counter()
+    from wadc.sim import dae
+    if dae.CACHE_REBUILT:
+        err_console.print("model sources changed since the kernels were cached: the stale cache was dropped")
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+    err_console.print(f"compiling the simulator's numba kernels (cached in {escape(str(_kernel_cache_dir()))}); "
+                      f"the first time this takes up to a minute, afterwards a few seconds")
+    for name, variant in WARMUP_CASES:
+        t1 = time.perf_counter()
+        sim = Simulator(build_system(_load(name, variant)), step=0.005)
+        sim.advance(0.02)
+        label = f"{name}" + (f" ({variant})" if variant else "")
+        err_console.print(f"  {escape(label)}: {time.perf_counter() - t1:.1f} s")
+    err_console.print(f"kernels ready in {time.perf_counter() - t0:.1f} s")
+
+
+def _kernel_cache_dir() -> Path:
+    """Where numba keeps the kernels: NUMBA_CACHE_DIR if set, else beside the sources (__pycache__)."""
+    import os
+    from wadc.sim import dae
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    return Path(env) if env else Path(dae.__file__).parent / "__pycache__"
 
 
 def main() -> None:  # pragma: no cover

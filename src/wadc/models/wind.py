@@ -50,6 +50,7 @@ frequency f = 1 + (dtheta_m/dt)/wb, for the droop and the control frame.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -66,15 +67,17 @@ def cp_curve(lam: float, beta: float) -> float:
     return 0.22 * (116.0 / li - 0.4 * beta - 5.0) * math.exp(-12.5 / li)
 
 
+@functools.lru_cache(maxsize=None)
 def cp_optimum() -> tuple[float, float]:
-    """(lambda_opt, Cp_max) of the curve at beta = 0."""
+    """(lambda_opt, Cp_max) of the curve at beta = 0.
+
+    Computed on first use, not at import: scipy.optimize costs most of a second to import, and a case
+    without wind never needs it."""
     from scipy.optimize import minimize_scalar
     r = minimize_scalar(lambda lam: -cp_curve(lam, 0.0), bounds=(2.0, 15.0), method="bounded",
                         options={"xatol": 1e-10})
     return float(r.x), float(-r.fun)
 
-
-_LAMBDA_OPT, _CP_MAX = cp_optimum()
 
 
 class DFIG(ModelType):
@@ -148,7 +151,7 @@ class DFIG(ModelType):
         return {"Xss": Xss, "Xrr": Xrr, "Xp": Xss - v["Xm"] ** 2 / Xrr, "sXrr": sXrr,
                 "Kp_i": sXrr / (wb * v["tau_i"]), "Ki_i": v["Rr"] / v["tau_i"],
                 "Ki_p": 0.0, "Ki_q": 0.0,            # set at initialisation from the operating point
-                "k_opt": v["p_max"] / v["omega_rated"] ** 3, "lam_opt": _LAMBDA_OPT, "cp_max": _CP_MAX,
+                "k_opt": v["p_max"] / v["omega_rated"] ** 3, "lam_opt": cp_optimum()[0], "cp_max": cp_optimum()[1],
                 "p_loc0": 0.0, "SnSb": ctx["SnSb"], "wb": wb, "zero": 0.0, "neg_imax": -v["Imax"]}
 
     @classmethod

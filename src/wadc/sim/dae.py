@@ -31,7 +31,7 @@ import numpy as np
 from numba import njit
 
 
-def _drop_stale_cache() -> None:
+def _drop_stale_cache() -> bool:
     """Numba keys a cached function on its own file only; the kernels it calls live in wadc/models.
     Drop this module's cache when any model source changed, so an edited model is never run stale."""
     here = Path(__file__)
@@ -41,16 +41,18 @@ def _drop_stale_cache() -> None:
         cache = here.parent / "__pycache__"
         stamp = cache / "dae.models.sha1"
         if stamp.exists() and stamp.read_text() == digest:
-            return
-        for f in cache.glob("dae.*.nb[ic]"):
+            return False
+        stale = list(cache.glob("dae.*.nb[ic]"))
+        for f in stale:
             f.unlink()
         cache.mkdir(exist_ok=True)
         stamp.write_text(digest)
+        return bool(stale)
     except OSError:
-        pass
+        return False
 
 
-_drop_stale_cache()
+CACHE_REBUILT = _drop_stale_cache()   # reported by ``wadc warmup``
 
 from wadc.models.exciters import dcexc_deriv, dcexc_output, st1a_deriv, st1a_output
 from wadc.models.governors import tgov1_deriv, tgov1_output, tgreheat_deriv, tgreheat_output

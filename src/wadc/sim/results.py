@@ -50,6 +50,7 @@ class Results:
         self.W = W
         self.events = events
         self._df = None
+        self._cols = None
 
     def __len__(self) -> int:
         return self.t.size
@@ -72,12 +73,15 @@ class Results:
             return self.signal(name)
         if name in s.state_names:
             return self.state(name)
-        return self.to_pandas()[name].to_numpy()
+        cols = self.columns()
+        if name not in cols:
+            raise KeyError(name)
+        return cols[name]
 
-    def to_pandas(self):
-        import pandas as pd
-        if self._df is not None:
-            return self._df
+    def columns(self) -> dict[str, np.ndarray]:
+        """Every recorded quantity by name: states, signals, bus voltages, branch flows (built once)."""
+        if self._cols is not None:
+            return self._cols
         s = self.system
         cols: dict[str, np.ndarray] = {}
         for j, name in enumerate(s.state_names):
@@ -95,15 +99,29 @@ class Results:
         for k, name in enumerate(br.names):
             cols[f"{name}.p_mw"] = sf[:, k].real * s.base_mva
             cols[f"{name}.q_mvar"] = sf[:, k].imag * s.base_mva
-        self._df = pd.DataFrame(cols, index=pd.Index(self.t, name="t"))
+        self._cols = cols
+        return cols
+
+    def to_pandas(self):
+        import pandas as pd
+        if self._df is None:
+            self._df = pd.DataFrame(self.columns(), index=pd.Index(self.t, name="t"))
         return self._df
 
     def save(self, path: str | Path) -> Path:
         """Save as Parquet (.parquet) or CSV (.csv), atomically."""
         path = Path(path)
-        df = self.to_pandas().reset_index()
         if path.suffix == ".parquet":
-            return atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))
+            # straight through pyarrow from the float buffers: pandas (which pa.array/pa.table import
+            # to check their argument) costs a CLI run about a second, more than the simulation
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+            cols = {"t": self.t, **self.columns()}
+            arrays = [pa.Array.from_buffers(pa.float64(), len(self), [None, pa.py_buffer(
+                np.ascontiguousarray(c, dtype=np.float64))]) for c in cols.values()]
+            table = pa.Table.from_arrays(arrays, names=list(cols))
+            return atomic_write(path, lambda tmp: pq.write_table(table, tmp))
         if path.suffix == ".csv":
+            df = self.to_pandas().reset_index()
             return atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
         raise ValueError(f"cannot save results as '{path.suffix}': use .parquet or .csv")
