@@ -461,7 +461,11 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
 def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx, json, raw+dyr)"),
                  out: Path = typer.Option(..., help="wadc case file to write (.toml or .json)"),
                  dyr: Optional[Path] = typer.Option(None, help="PSS/E dyr file to go with a raw file"),
-                 force: bool = typer.Option(False, "--force", help="replace an existing --out file")) -> None:
+                 force: bool = typer.Option(False, "--force", help="replace an existing --out file"),
+                 skip_unsupported: bool = typer.Option(
+                     False, "--skip-unsupported",
+                     help="leave out devices of models the importer cannot map (named in the case description)")
+                 ) -> None:
     """Convert a case through ANDES's own parser (needs the 'andes' extra)."""
     from wadc.io.output import check_file_target
     check_file_target(out, (".toml", ".json"), force)
@@ -470,8 +474,11 @@ def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx
             raise UsageError(f"{name} '{p}': no such file")
     from wadc.io.andes_import import import_andes as do_import, write_case
     from wadc.io.output import write_file_with_manifest
-    raw = do_import(path, dyr=dyr)
-    write_file_with_manifest(out, lambda p: write_case(raw, p), "import-andes", {"path": path, "dyr": dyr},
+    raw = do_import(path, dyr=dyr, skip_unsupported=skip_unsupported)
+    if "; left out: " in raw["system"]["description"]:
+        _warn(raw["system"]["description"].split("; left out: ", 1)[1])
+    write_file_with_manifest(out, lambda p: write_case(raw, p), "import-andes",
+                             {"path": path, "dyr": dyr, "skip_unsupported": skip_unsupported},
                              inputs=[p for p in (path, dyr) if p is not None])
     err_console.print(f"wrote {escape(str(out))}: {len(raw['bus'])} buses, {len(raw['generator'])} generators")
 

@@ -7,8 +7,15 @@ ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported
     TGOV1N; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
-Any other model present in the case is an error naming it. Machine and control parameters are taken
-as entered (machine base); network values in per unit on the system base.
+Any other model present in the case is refused in one message listing every such model (how many
+devices, and what leaving it out means); ``skip_unsupported=True`` (``wadc import-andes
+--skip-unsupported``) imports the case without them and names them in the case description. Metadata
+sheets (``Summary``) are not devices and are ignored. Every in-service flag ``u`` is honoured: an
+out-of-service load, shunt, machine (with its controllers), exciter, governor or stabiliser is left
+out (ANDES then holds the machine's field voltage / mechanical power at their initial values, as the
+case without that controller does in wadc), and a disabled Toggle or Fault is not an event. What was
+left out is named in the case description. Machine and control parameters are taken as entered
+(machine base); network values in per unit on the system base.
 """
 
 from __future__ import annotations
@@ -30,6 +37,14 @@ EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
 GOVERNORS = ("TGOV1", "TGOV1N")
 # measurement devices without effect on the dynamics unless a supported model reads them (none does)
 PASSIVE = {"BusFreq", "ACEc"}
+# sheets that describe the case rather than hold devices
+METADATA = {"Summary"}
+# what leaving out a device of an unsupported model means, by its ANDES group
+_SKIP_MEANS = {
+    "Exciter": "its machine would keep a constant field voltage",
+    "TurbineGov": "its machine would keep a constant mechanical power",
+    "PSS": "its exciter would run without the stabiliser signal",
+}
 
 
 def _andes():
@@ -68,17 +83,44 @@ def _num(v, default=0.0) -> float:
     return float(v)
 
 
-def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, Any]:
-    """Return a wadc case (plain data, validated) built from an ANDES-readable case."""
+def _on(row) -> bool:
+    return _num(row.get("u"), 1.0) != 0.0
+
+
+def _unsupported(ss) -> tuple[list[tuple[str, int, str]], set]:
+    """(model, in-service count, why) of every ANDES model in service in the case that the importer
+    cannot map, and the idx of all their devices (so that controllers attached to them are known)."""
+    out, ids = [], set()
+    for name, model in ss.models.items():
+        if model.n > 0 and name not in SUPPORTED | PASSIVE | METADATA:
+            ids |= set(model.idx.v)
+            u = getattr(model, "u", None)
+            n_on = model.n if u is None else sum(1 for x in u.v if _num(x, 1.0) != 0.0)
+            if n_on:
+                group = getattr(model, "group", "")
+                why = _SKIP_MEANS.get(group, f"no wadc model of the ANDES group {group or '(none)'}")
+                out.append((name, n_on, why))
+    return out, ids
+
+
+def import_andes(path: str | Path, dyr: str | Path | None = None,
+                 skip_unsupported: bool = False) -> dict[str, Any]:
+    """Return a wadc case (plain data, validated) built from an ANDES-readable case.
+
+    With ``skip_unsupported`` the devices of models the importer cannot map are left out (and named in
+    the case description) instead of refusing the case."""
     ss = load_andes_system(path, dyr)
     source = str(path)
     problems = []
-    for name, model in ss.models.items():
-        if model.n > 0 and name not in SUPPORTED | PASSIVE:
-            problems.append(f"ANDES model {name} ({model.n} device{'s' if model.n > 1 else ''}) is not supported "
-                            f"by the importer")
-    if problems:
+    unsupported, skipped_idx = _unsupported(ss)
+    if unsupported and not skip_unsupported:
+        problems = [f"ANDES model {name} ({n} device{'s' if n > 1 else ''}) is not supported by the importer"
+                    f" (left out, {why})" for name, n, why in unsupported]
+        problems.append("to import the case without them, pass --skip-unsupported "
+                        "(import_andes(..., skip_unsupported=True))")
         raise CaseError(source, problems)
+    left_out = [f"{name} x{n} (unsupported: {why})" for name, n, why in unsupported]
+    off_idx: set = set()      # devices out of service in the source; their controllers go with them
 
     sbase = float(ss.config.mva)
     freq = float(ss.config.freq)
@@ -121,6 +163,9 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
             raw["line"].append({**common, "b": _num(ln["b"])})
 
     for sh in _rows(ss.Shunt, vin=False):
+        if not _on(sh):
+            left_out.append(f"Shunt {sh['idx']} (out of service)")
+            continue
         raw["shunt"].append({"id": str(sh["idx"]), "bus": ids[sh["bus"]], "g_mw": _num(sh["g"]) * sbase,
                              "b_mvar": _num(sh["b"]) * sbase})
 
@@ -132,6 +177,9 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
         pzip = {"z": 0.0, "i": 0.0, "p": 1.0}
         qzip = {"z": 0.0, "i": 0.0, "p": 1.0}
     for ld in _rows(ss.PQ, vin=False):
+        if not _on(ld):
+            left_out.append(f"PQ {ld['idx']} (out of service)")
+            continue
         raw["load"].append({"id": str(ld["idx"]), "bus": ids[ld["bus"]], "p_mw": _num(ld["p0"]) * sbase,
                             "q_mvar": _num(ld["q0"]) * sbase, "p_zip": pzip, "q_zip": qzip})
 
@@ -140,13 +188,33 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
         for g in _rows(getattr(ss, kind), vin=False):
             statics[g["idx"]] = {"kind": kind, **g}
 
+    def in_service(kind: str, rows: list) -> list:
+        for r in rows:
+            if not _on(r):
+                off_idx.add(r["idx"])
+                left_out.append(f"{kind} {r['idx']} (out of service)")
+        return [r for r in rows if _on(r)]
+
     machines = {}
     for mname in ("GENROU", "GENCLS"):
-        for m in _rows(getattr(ss, mname)):
+        for m in in_service(mname, _rows(getattr(ss, mname))):
             machines[m["idx"]] = (mname, m)
-    exciters = {e["syn"]: (name, e) for name in EXCITERS for e in _rows(getattr(ss, name))}
-    govs = {g["syn"]: (name, g) for name in GOVERNORS for g in _rows(getattr(ss, name))}
-    pss_by_avr = {p["avr"]: ("IEEEST", p) for p in _rows(ss.IEEEST)}
+    for kind in ("PV", "Slack"):
+        for g in _rows(getattr(ss, kind)):
+            if not _on(g):
+                if kind == "Slack":
+                    problems.append(f"Slack {g['idx']}: an out-of-service slack generator is not supported")
+                off_idx.add(g["idx"])
+                statics.pop(g["idx"], None)
+                left_out.append(f"{kind} {g['idx']} (out of service)")
+    for midx, (mname, m) in list(machines.items()):
+        if m["gen"] in off_idx:       # a machine on a static generator that is off is off too
+            del machines[midx]
+            off_idx.add(midx)
+            left_out.append(f"{mname} {midx} (its generator {m['gen']} is out of service)")
+    exciters = {e["syn"]: (name, e) for name in EXCITERS for e in in_service(name, _rows(getattr(ss, name)))}
+    govs = {g["syn"]: (name, g) for name in GOVERNORS for g in in_service(name, _rows(getattr(ss, name)))}
+    pss_by_avr = {p["avr"]: ("IEEEST", p) for p in in_service("IEEEST", _rows(ss.IEEEST))}
     for _, p in pss_by_avr.values():
         if _num(p["MODE"]) not in (1.0, 3.0):
             problems.append(f"IEEEST {p['idx']}, field 'MODE': input mode {p['MODE']:g} is not supported "
@@ -197,11 +265,20 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
             problems.append(f"{st['kind']} {idx}: static generators without a dynamic machine are not supported")
     for left, what in ((exciters, "exciter"), (govs, "governor"), (pss_by_avr, "PSS")):
         for key, (name, row) in left.items():
-            problems.append(f"{name} {row['idx']}: {what} attached to unknown device {key}")
+            if key in off_idx:
+                left_out.append(f"{name} {row['idx']} (its device {key} is out of service)")
+            elif key in skipped_idx:
+                left_out.append(f"{name} {row['idx']} (its device {key} is of an unsupported model)")
+            else:
+                problems.append(f"{name} {row['idx']}: {what} attached to unknown device {key}")
 
     events, omitted = [], []
     toggles: dict[str, list] = {}
     for tg in _rows(ss.Toggle):
+        if not _on(tg):
+            # disabled in the source: not an event of the study
+            left_out.append(f"Toggle {tg['idx']} (disabled)")
+            continue
         if tg["model"] != "Line":
             # an event, not a device: the case's dynamics are complete without it, so it is left out of
             # the scenario and named in the scenario's description rather than failing the import
@@ -222,6 +299,9 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
                 ev["t_reclose"] = times[k + 1]
             events.append(ev)
     for f in _rows(ss.Fault):
+        if not _on(f):
+            left_out.append(f"Fault {f['idx']} (disabled)")
+            continue
         events.append({"type": "bus_fault", "bus": ids[f["bus"]], "t_on": _num(f["tf"]), "t_off": _num(f["tc"]),
                        "r": _num(f["rf"]), "x": max(_num(f["xf"]), 1e-8)})
     if events or omitted:
@@ -230,6 +310,8 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
                                             "t_end": 20.0, "events": events}
     if problems:
         raise CaseError(source, problems)
+    if left_out:
+        raw["system"]["description"] += f"; left out: {'; '.join(left_out)}"
 
     from wadc.case.loader import case_from_dict
     case_from_dict(raw, source)   # validate now so that a bad import fails here, with its source named

@@ -1,0 +1,107 @@
+"""The ANDES importer honours in-service flags, reads metadata sheets and reports what it cannot map.
+
+Stock ANDES cases (``andes.get_case``), modified through ANDES itself and written back as xlsx, so the
+flags are exactly what ANDES reads. The side-by-side test runs ANDES on the same file: a disabled
+Toggle or Fault imported as an event, or a disabled exciter/governor imported as active, changes the
+trajectories far beyond the tolerance (5 % of the peak speed deviation, as in test_andes_crosscheck).
+"""
+
+import numpy as np
+import pytest
+
+andes = pytest.importorskip("andes")
+
+from andes.io import xlsx  # noqa: E402
+
+from wadc.case.loader import case_from_dict  # noqa: E402
+from wadc.errors import CaseError  # noqa: E402
+from wadc.io.andes_import import import_andes  # noqa: E402
+
+pytestmark = pytest.mark.andes
+T_END = 5.0
+
+
+def _modified_kundur(tmp_path, on: bool):
+    """kundur_full with a second, disabled fault; its Toggle (line trip at 2 s), G1's exciter, G2's
+    governor and one load switched by ``on``."""
+    andes.config_logger(stream_level=40)
+    ss = andes.load(andes.get_case("kundur/kundur_full.xlsx"), setup=False, no_output=True, default_config=True)
+    ss.add("Fault", {"bus": 8, "tf": 1.0, "tc": 1.1, "xf": 1e-4, "rf": 0.0})
+    ss.add("Fault", {"bus": 7, "tf": 1.5, "tc": 1.6, "xf": 1e-4, "rf": 0.0, "u": 0})
+    u = 1 if on else 0
+    ss.Toggle.u.v[0] = u
+    ss.EXDC2.u.v[0] = u
+    ss.TGOV1.u.v[1] = u
+    path = tmp_path / f"kundur_{'on' if on else 'off'}.xlsx"
+    xlsx.write(ss, str(path), overwrite=True)
+    return path, ss
+
+
+def test_disabled_devices_and_events_are_left_out(tmp_path):
+    path, ss = _modified_kundur(tmp_path, on=False)
+    raw = import_andes(path)
+    events = raw["scenarios"]["andes-events"]["events"]
+    assert events == [{"type": "bus_fault", "bus": 8, "t_on": 1.0, "t_off": 1.1, "r": 0.0, "x": 1e-4}]
+    g1, g2 = raw["generator"][0], raw["generator"][1]
+    assert "exciter" not in g1 and "governor" in g1
+    assert "governor" not in g2 and "exciter" in g2
+    desc = raw["system"]["description"]
+    for name in ("Toggle", "Fault", "EXDC2", "TGOV1"):
+        assert name in desc, desc
+    # the same file with the flags on imports them all: the flags, not the file, made the difference
+    raw_on = import_andes(_modified_kundur(tmp_path, on=True)[0])
+    assert [e["type"] for e in raw_on["scenarios"]["andes-events"]["events"]] == ["branch_trip", "bus_fault"]
+    assert all("exciter" in g and "governor" in g for g in raw_on["generator"])
+
+
+def test_disabled_flags_side_by_side_with_andes(tmp_path):
+    from wadc.sim.scenario import add_scenario
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+    path, _ = _modified_kundur(tmp_path, on=False)
+    ss = andes.load(str(path), no_output=True, default_config=True)
+    ss.PFlow.run()
+    ss.TDS.config.tf = T_END
+    ss.TDS.config.tstep = 1 / 120
+    ss.TDS.config.no_tqdm = 1
+    ss.TDS.run()
+    om = ss.dae.ts.x[:, ss.GENROU.omega.a]
+    s = build_system(case_from_dict(import_andes(path), str(path)))
+    sim = Simulator(s)
+    add_scenario(sim, s.case, "andes-events")
+    res = sim.run(T_END)
+    w = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{g}.omega"]) for g in ss.GENROU.name.v])
+    assert np.abs(w - om).max() < 0.05 * np.abs(om - 1).max()
+
+
+def test_metadata_sheet_is_read():
+    raw = import_andes(andes.get_case("smib/SMIB.xlsx"))
+    case = case_from_dict(raw, "SMIB")
+    # the machine and the infinite bus (a large GENCLS on the slack)
+    assert len(case.generator) == 2 and sum(g.slack for g in case.generator) == 1
+    assert raw["scenarios"]["andes-events"]["events"][0]["type"] == "bus_fault"
+
+
+def test_unsupported_models_listed_once_and_skipped_on_request():
+    path = andes.get_case("ieee14/ieee14_fault.xlsx")
+    with pytest.raises(CaseError) as err:
+        import_andes(path)
+    msg = str(err.value)
+    assert "ANDES model ESST3A (4 devices)" in msg and "constant field voltage" in msg
+    assert "--skip-unsupported" in msg
+    raw = import_andes(path, skip_unsupported=True)
+    assert sum("exciter" in g for g in raw["generator"]) == len(raw["generator"]) - 4
+    assert "ESST3A x4" in raw["system"]["description"]
+
+
+def test_cli_skip_unsupported(tmp_path):
+    from typer.testing import CliRunner
+
+    from wadc.cli import app
+    out = tmp_path / "ieee14.toml"
+    r = CliRunner().invoke(app, ["import-andes", andes.get_case("ieee14/ieee14_fault.xlsx"), "--out", str(out)])
+    assert r.exit_code == 2 and "ESST3A" in r.output and not out.exists()
+    r = CliRunner().invoke(app, ["import-andes", andes.get_case("ieee14/ieee14_fault.xlsx"), "--out", str(out),
+                                 "--skip-unsupported"])
+    assert r.exit_code == 0, r.output
+    assert "ESST3A" in r.output and out.exists()
