@@ -500,7 +500,7 @@ def warmup() -> None:
         err_console.print("model sources changed since the kernels were cached: the stale cache was dropped")
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
-    err_console.print(f"compiling the simulator's numba kernels (cached in {escape(str(_kernel_cache_dir()))}); "
+    err_console.print(f"compiling the simulator's numba kernels (cached in {escape(str(dae.CACHE_DIR))}); "
                       f"the first time this takes up to a minute, afterwards a few seconds")
     for name, variant in WARMUP_CASES:
         t1 = time.perf_counter()
@@ -511,12 +511,6 @@ def warmup() -> None:
     err_console.print(f"kernels ready in {time.perf_counter() - t0:.1f} s")
 
 
-def _kernel_cache_dir() -> Path:
-    """Where numba keeps the kernels: NUMBA_CACHE_DIR if set, else beside the sources (__pycache__)."""
-    import os
-    from wadc.sim import dae
-    env = os.environ.get("NUMBA_CACHE_DIR")
-    return Path(env) if env else Path(dae.__file__).parent / "__pycache__"
 
 
 def main() -> None:  # pragma: no cover

@@ -31,28 +31,27 @@ import numpy as np
 from numba import njit
 
 
-def _drop_stale_cache() -> bool:
+def _drop_stale_cache(cache: Path) -> bool:
     """Numba keys a cached function on its own file only; the kernels it calls live in wadc/models.
-    Drop this module's cache when any model source changed, so an edited model is never run stale."""
+    Drop this module's cache when any model source changed, so an edited model is never run stale.
+    ``cache`` is where numba keeps this module's kernels (beside the source, or under NUMBA_CACHE_DIR
+    or the user's cache folder when the package folder is read-only). True if a stale cache was dropped."""
     here = Path(__file__)
     try:
         sources = sorted((here.parent.parent / "models").glob("*.py")) + [here]
         digest = hashlib.sha1(b"".join(p.read_bytes() for p in sources)).hexdigest()
-        cache = here.parent / "__pycache__"
         stamp = cache / "dae.models.sha1"
         if stamp.exists() and stamp.read_text() == digest:
             return False
         stale = list(cache.glob("dae.*.nb[ic]"))
         for f in stale:
             f.unlink()
-        cache.mkdir(exist_ok=True)
+        cache.mkdir(parents=True, exist_ok=True)
         stamp.write_text(digest)
         return bool(stale)
     except OSError:
         return False
 
-
-CACHE_REBUILT = _drop_stale_cache()   # reported by ``wadc warmup``
 
 from wadc.models.exciters import dcexc_deriv, dcexc_output, st1a_deriv, st1a_output
 from wadc.models.governors import tgov1_deriv, tgov1_output, tgreheat_deriv, tgreheat_output
@@ -541,3 +540,9 @@ def analyse(z, nx, h, w, tabs, Y, pattern: "_sp.Pattern") -> "_sp.SparseLU":
     if bad.size:
         raise FloatingPointError(int(pattern.ji[bad[0]]))
     return _sp.SparseLU(pattern, jval)
+
+
+# numba loads a kernel from its cache on the first call, not at definition: checked here, before any call,
+# in the folder numba itself resolved for this module
+CACHE_DIR = Path(integrate._cache._cache_path)
+CACHE_REBUILT = _drop_stale_cache(CACHE_DIR)   # reported by ``wadc warmup``
