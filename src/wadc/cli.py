@@ -500,8 +500,9 @@ def warmup() -> None:
         err_console.print("model sources changed since the kernels were cached: the stale cache was dropped")
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
-    err_console.print(f"compiling the simulator's numba kernels (cached in {escape(str(dae.CACHE_DIR))}); "
-                      f"the first time this takes up to a minute, afterwards a few seconds")
+    err_console.print(f"preparing the simulator's numba kernels: compiled once and cached in "
+                      f"{escape(str(dae.CACHE_DIR))}; the first time this takes up to a minute, afterwards "
+                      f"they load in a second or two")
     for name, variant in WARMUP_CASES:
         t1 = time.perf_counter()
         sim = Simulator(build_system(_load(name, variant)), step=0.005)
