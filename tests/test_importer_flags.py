@@ -105,3 +105,9 @@ def test_cli_skip_unsupported(tmp_path):
                                  "--skip-unsupported"])
     assert r.exit_code == 0, r.output
     assert "ESST3A" in r.output and out.exists()
+
+
+def test_skipping_a_generator_model_names_the_orphaned_static_generator():
+    with pytest.raises(CaseError) as err:
+        import_andes(andes.get_case("kundur/kundur_wtdta1.xlsx"), skip_unsupported=True)
+    assert "PV 4" in str(err.value) and "unsupported models REGCA1" in str(err.value)

@@ -260,9 +260,17 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                 problems.append(f"{gname} {g['idx']}: wref0 other than 1 is not supported")
             gen["governor"] = {"model": gname, **{k: _num(g[k]) for k in ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt")}}
         raw["generator"].append(gen)
+    on_skipped: dict[Any, list[str]] = {}
+    for name, model in ss.models.items():
+        if name not in SUPPORTED:
+            for g in getattr(getattr(model, "gen", None), "v", ()):
+                on_skipped.setdefault(g, []).append(name)
     for idx, st in statics.items():
         if idx not in used_static:
-            problems.append(f"{st['kind']} {idx}: static generators without a dynamic machine are not supported")
+            why = f" (its devices of the unsupported models {', '.join(on_skipped[idx])} were left out)" \
+                if idx in on_skipped else ""
+            problems.append(f"{st['kind']} {idx}: static generators without a dynamic machine are not supported"
+                            + why)
     for left, what in ((exciters, "exciter"), (govs, "governor"), (pss_by_avr, "PSS")):
         for key, (name, row) in left.items():
             if key in off_idx:
