@@ -252,7 +252,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
         _warn(w)
     if out is not None:
         _save_results(res, out, options, inputs)
-        err_console.print(f"saved {len(res)} rows x {res.to_pandas().shape[1]} columns to {escape(str(out))}")
+        err_console.print(f"saved {len(res)} rows x {len(res.columns())} columns to {escape(str(out))}")
 
 
 def _save_results(res, out: Path, options: dict, inputs: list, partial: bool = False) -> None:
@@ -466,7 +466,11 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
 def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx, json, raw+dyr)"),
                  out: Path = typer.Option(..., help="wadc case file to write (.toml or .json)"),
                  dyr: Optional[Path] = typer.Option(None, help="PSS/E dyr file to go with a raw file"),
-                 force: bool = typer.Option(False, "--force", help="replace an existing --out file")) -> None:
+                 force: bool = typer.Option(False, "--force", help="replace an existing --out file"),
+                 skip_unsupported: bool = typer.Option(
+                     False, "--skip-unsupported",
+                     help="leave out devices of models the importer cannot map (named in the case description)")
+                 ) -> None:
     """Convert a case through ANDES's own parser (needs the 'andes' extra)."""
     from wadc.io.output import check_file_target
     check_file_target(out, (".toml", ".json"), force)
@@ -475,10 +479,44 @@ def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx
             raise UsageError(f"{name} '{p}': no such file")
     from wadc.io.andes_import import import_andes as do_import, write_case
     from wadc.io.output import write_file_with_manifest
-    raw = do_import(path, dyr=dyr)
-    write_file_with_manifest(out, lambda p: write_case(raw, p), "import-andes", {"path": path, "dyr": dyr},
+    raw = do_import(path, dyr=dyr, skip_unsupported=skip_unsupported)
+    if "; left out: " in raw["system"]["description"]:
+        _warn(raw["system"]["description"].split("; left out: ", 1)[1])
+    write_file_with_manifest(out, lambda p: write_case(raw, p), "import-andes",
+                             {"path": path, "dyr": dyr, "skip_unsupported": skip_unsupported},
                              inputs=[p for p in (path, dyr) if p is not None])
     err_console.print(f"wrote {escape(str(out))}: {len(raw['bus'])} buses, {len(raw['generator'])} generators")
+
+
+# cases whose builds between them call every numba kernel of the simulator (each model, dense and sparse)
+WARMUP_CASES = (("kundur-textbook", "st1a-pss+governors"), ("kundur-textbook", "dc1a"), ("kundur-wind", None),
+                ("ieee39", None))
+
+
+@app.command()
+@_friendly
+def warmup() -> None:
+    """Compile the simulator's numba kernels once and cache them (the first run after an install or an
+    upgrade; later runs load the cache in about a second)."""
+    import time
+    t0 = time.perf_counter()
+    from wadc.sim import dae
+    if dae.CACHE_REBUILT:
+        err_console.print("model sources changed since the kernels were cached: the stale cache was dropped")
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+    err_console.print(f"preparing the simulator's numba kernels: compiled once and cached in "
+                      f"{escape(str(dae.CACHE_DIR))}; the first time this takes up to a minute, afterwards "
+                      f"they load in a second or two")
+    for name, variant in WARMUP_CASES:
+        t1 = time.perf_counter()
+        sim = Simulator(build_system(_load(name, variant)), step=0.005)
+        sim.advance(0.02)
+        label = f"{name}" + (f" ({variant})" if variant else "")
+        err_console.print(f"  {escape(label)}: {time.perf_counter() - t1:.1f} s")
+    err_console.print(f"kernels ready in {time.perf_counter() - t0:.1f} s")
+
+
 
 
 def main() -> None:  # pragma: no cover
