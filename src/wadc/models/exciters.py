@@ -1,4 +1,4 @@
-"""Excitation systems: IEEE DC1A, EXDC2 and IEEEX1 (as ANDES defines them) and IEEE ST1A.
+"""Excitation systems: IEEE DC1A, EXDC2, IEEEX1, IEEET1 and ESDC2A (as ANDES defines them) and IEEE ST1A.
 
 Per unit on the machine base. Every exciter's summing junction is
 
@@ -22,6 +22,11 @@ DC1A and EXDC2 share one kernel (IEEE 421.5 DC1A structure):
 The IEEEX1 limits move with Vt: the kernel publishes Vt (output ``vt``) and the integrator's non-windup
 clamp multiplies VRMIN/VRMAX by it at the start of each step (``limit_scale``), so within a step the
 state obeys x = limit exactly as with fixed limits; the limit lags Vt by one step (5 ms).
+
+IEEET1 (ANDES ieeet1.py) is the DC kernel without lead-lag (TB = TC = 0): fixed limits [VRMIN, VRMAX],
+rate feedback KF s/(1 + s TF) on Efd, EXDC2's quadratic saturation, output Efd (no omega).
+ESDC2A (ANDES esdc2a.py, PSS/E ESDC2A without its HV gate, as ANDES) is IEEEX1 with the rate feedback
+named KF/TF1: limits VRMIN Vt, VRMAX Vt, output Efd. Both read VRMAX = 0 as 999 (no limit), as ANDES.
 
 ST1A (static exciter, Kundur's thyristor exciter; rate feedback taken from VA, so KF > 0 needs TA > 0):
 
@@ -154,6 +159,69 @@ class IEEEX1(EXDC2):
     @classmethod
     def canonical(cls, v, ctx):
         return {**super().canonical(v, ctx), "omega_mult": 0.0, "vt_limits": 1.0}
+
+
+def _vrmax(v):
+    """ANDES (and PSS/E) read VRMAX = 0 as 'no upper limit' and use 999."""
+    return v["VRMAX"] if v["VRMAX"] != 0 else 999.0
+
+
+_DC_SAT_PARAMS = {
+    "E1": Param(0.0, "first saturation point", "pu", nonnegative=True),
+    "SE1": Param(0.0, "saturation at E1", "pu", nonnegative=True),
+    "E2": Param(1.0, "second saturation point", "pu", nonnegative=True),
+    "SE2": Param(1.0, "saturation at E2", "pu", nonnegative=True),
+}
+
+
+class IEEET1(_DCExciter):
+    name = "IEEET1"
+    params = {
+        "TR": Param(0.02, "voltage transducer time constant", "s", nonnegative=True),
+        "KA": Param(5.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.04, "regulator time constant", "s", nonnegative=True),
+        "VRMAX": Param(7.3, "regulator maximum output (0: none, 999)", "pu"),
+        "VRMIN": Param(-7.3, "regulator minimum output", "pu"),
+        "KE": Param(1.0, "exciter field constant", "pu"),
+        "TE": Param(0.8, "exciter time constant", "s", positive=True),
+        "KF": Param(0.1, "rate feedback gain", "pu", nonnegative=True),
+        "TF": Param(1.0, "rate feedback time constant", "s", positive=True),
+        **_DC_SAT_PARAMS,
+    }
+
+    @classmethod
+    def check(cls, v, where):
+        return [] if v["VRMIN"] <= _vrmax(v) else \
+            [f"{where}, field 'VRMIN': {v['VRMIN']:g} is above VRMAX = {v['VRMAX']:g}"]
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        A, B = quad_saturation(v["E1"], v["SE1"], v["E2"], v["SE2"])
+        return {**v, "TC": 0.0, "TB": 0.0, "VRMAX": _vrmax(v), "sat_kind": SAT_QUAD if B > 0 else SAT_NONE,
+                "sat1": A, "sat2": B, "omega_mult": 0.0, "vt_limits": 0.0}
+
+
+class ESDC2A(IEEEX1):
+    name = "ESDC2A"
+    params = {
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "KA": Param(80.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.04, "regulator time constant", "s", nonnegative=True),
+        "TB": Param(1.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "TC": Param(1.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "VRMAX": Param(7.3, "regulator maximum output per unit Vt (0: none, 999)", "pu"),
+        "VRMIN": Param(-7.3, "regulator minimum output per unit Vt", "pu"),
+        "KE": Param(1.0, "exciter field constant", "pu"),
+        "TE": Param(0.8, "exciter time constant", "s", positive=True),
+        "KF": Param(0.1, "rate feedback gain", "pu", nonnegative=True),
+        "TF1": Param(1.0, "rate feedback time constant", "s", positive=True),
+        **_DC_SAT_PARAMS,
+    }
+    check = IEEET1.check
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        return {**super().canonical({**v, "KF1": v["KF"]}, ctx), "VRMAX": _vrmax(v)}
 
 
 (D_TR, D_TC, D_TB, D_KA, D_TA, D_VRMAX, D_VRMIN, D_KE, D_TE, D_KF, D_TF, D_SATK, D_SAT1, D_SAT2,
