@@ -274,3 +274,41 @@ def test_ieeet1_agrees_with_andes(tmp_path):
     path = _andes_variant(tmp_path, "kundur/kundur_full.xlsx", edit)
     speed, angle, efd, _ = _exciter_side_by_side(path, "IEEET1")
     assert speed < 0.02 and angle < 1.0 and efd < 0.1
+
+
+def _ieeeg1_side_by_side(tmp_path, rate_limit):
+    def edit(sheets):
+        g = sheets["IEEEG1"]
+        g["syn2"] = np.nan
+        for hp, lp in (("K1", "K2"), ("K3", "K4"), ("K5", "K6"), ("K7", "K8")):
+            g[hp] += g[lp]
+            g[lp] = 0.0
+        if rate_limit is not None:
+            g["UO"], g["UC"] = rate_limit, -rate_limit
+    path = _andes_variant(tmp_path, "kundur/kundur_ieeeg1.xlsx", edit)
+    speed, angle, ss, res = _fault_side_by_side(path, 8, 10.0)
+    pout = ss.dae.ts.y[:, ss.IEEEG1.pout.a]
+    rows = [ss.GENROU.idx.v.index(i) for i in ss.IEEEG1.syn.v]
+    sn = np.array([ss.GENROU.Sn.v[r] for r in rows]) / ss.config.mva
+    ours = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{ss.GENROU.name.v[r]}.gov.tm"]) for r in rows]) * sn
+    return speed, angle, np.abs(ours - pout).max() / np.abs(pout - pout[0]).max()
+
+
+def test_ieeeg1_agrees_with_andes(tmp_path):
+    """IEEEG1 on kundur_ieeeg1.xlsx, its third governor's low-pressure share moved onto its own machine
+    (the case drives generator 4 from it, ANDES's syn2, which wadc refuses by name): bus-8 fault, 10 s.
+    With the valve rate limits widened (UO = -UC = 100 pu/s, never reached) the linear governor is checked
+    tightly (measured: speeds 1.6 % of the peak deviation, angles 0.43 deg, mechanical power 1.7 % of its
+    swing, the size of the speed difference that drives it, which the EXDC2 exciters account for: 1.4 % on
+    kundur_full with TGOV1). With the case's limits (0.1 pu/s) the valve moves at its rate limit most of the
+    time, a relay whose switching instants the two integrators place up to a step apart: measured speeds 2.0 %,
+    angles 0.43 deg, mechanical power 8.9 % of its swing (agreement to 0.1 % until the first reversal at 2.6 s)."""
+    from wadc.errors import CaseError
+    with pytest.raises(CaseError, match="IEEEG1 3, field 'syn2'"):
+        import_andes(andes.get_case("kundur/kundur_ieeeg1.xlsx"))
+    speed, angle, pm = _ieeeg1_side_by_side(tmp_path, 100.0)
+    print(f"IEEEG1 linear: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}")
+    assert speed < 0.02 and angle < 1.0 and pm < 0.03
+    speed, angle, pm = _ieeeg1_side_by_side(tmp_path, None)
+    print(f"IEEEG1 limited: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}")
+    assert speed < 0.025 and angle < 1.0 and pm < 0.12

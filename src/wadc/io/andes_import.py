@@ -20,7 +20,7 @@ from typing import Any
 from wadc.errors import CaseError, WadcError
 
 SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A",
-             "IEEEST", "TGOV1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+             "IEEEST", "TGOV1", "IEEEG1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
 EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A")
 EXCITER_PARAMS = {
     "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
@@ -30,7 +30,18 @@ EXCITER_PARAMS = {
     "ESDC2A": ("TR", "KA", "TA", "TB", "TC", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF1", "E1", "SE1", "E2", "SE2"),
 }
 EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
-GOVERNORS = ("TGOV1", "TGOV1N")
+GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1")
+GOVERNOR_PARAMS = {
+    "TGOV1": ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt"),
+    "IEEEG1": ("K", "T1", "T2", "T3", "UO", "UC", "PMAX", "PMIN", "T4", "K1", "K2", "T5", "K3", "K4", "T6", "K5",
+               "K6", "T7", "K7", "K8"),
+}
+GOVERNOR_PARAMS["TGOV1N"] = GOVERNOR_PARAMS["TGOV1"]
+# IEEEG1: K, PMAX and PMIN are on its turbine base Tn (0: the machine's), wadc's on the machine base;
+# ANDES does not convert the valve rate limits UO and UC (not 'power' parameters there), so that in its
+# system-base equations they act on the system base: carried over as such, to reproduce ANDES.
+IEEEG1_POWER = ("K", "PMAX", "PMIN")
+IEEEG1_SYSTEM_BASE = ("UO", "UC")
 # measurement devices without effect on the dynamics unless a supported model reads them (none does)
 PASSIVE = {"BusFreq", "ACEc"}
 
@@ -193,7 +204,16 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
             gname, g = govs.pop(midx)
             if abs(_num(g.get("wref0"), 1.0) - 1.0) > 1e-12:
                 problems.append(f"{gname} {g['idx']}: wref0 other than 1 is not supported")
-            gen["governor"] = {"model": gname, **{k: _num(g[k]) for k in ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt")}}
+            gen["governor"] = {"model": gname, **{k: _num(g[k]) for k in GOVERNOR_PARAMS[gname]}}
+            if gname == "IEEEG1":
+                if g.get("syn2") is not None and not (isinstance(g["syn2"], float) and math.isnan(g["syn2"])):
+                    problems.append(f"IEEEG1 {g['idx']}, field 'syn2': a second machine on the low-pressure "
+                                    f"output is not supported (machine {g['syn2']})")
+                tn, sn = _num(g.get("Tn")), _num(m["Sn"])
+                for k in IEEEG1_POWER:
+                    gen["governor"][k] *= (tn if tn > 0 else sn) / sn
+                for k in IEEEG1_SYSTEM_BASE:
+                    gen["governor"][k] *= sbase / sn
         raw["generator"].append(gen)
     for idx, st in statics.items():
         if idx not in used_static:

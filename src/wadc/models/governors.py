@@ -1,4 +1,4 @@
-"""Turbine-governors: TGOV1 (PSS/E) and a reheat steam governor (Power System Toolbox ``tg``).
+"""Turbine-governors: TGOV1 (PSS/E), IEEEG1 and a reheat steam governor (Power System Toolbox ``tg``).
 
 Per unit on the machine base; ``pref`` is a power reference (set at initialisation to the dispatch) and
 ``paux`` an auxiliary input for supplementary control.
@@ -7,6 +7,14 @@ TGOV1:     Pd = pref + paux - (omega - 1)/R;  T1 dx1/dt = Pd - x1 within [VMIN, 
            Tm = (1 + s T2)/(1 + s T3) x1 - Dt (omega - 1)
 TGREHEAT:  Pin = pref + paux - (omega - 1)/R; servo Ts dx1/dt = Pin - x1 within [PMIN, PMAX];
            Tm = (1 + s T3)/(1 + s Tc) (1 + s T4)/(1 + s T5) x1   (steam chest / reheater)
+IEEEG1 (IEEE type 1 speed governor, ANDES ieeeg1.py), one machine on the high-pressure output:
+           LL  = K (1 + s T2)/(1 + s T1) (1 - omega)
+           vs  = (LL + pref + paux - P)/T3 clipped to [UC, UO]      (valve rate limits)
+           dP/dt = vs, P within [PMIN, PMAX] (non-windup)
+           L4..L7: cascaded lags 1/(1 + s T4) ... 1/(1 + s T7) from P (a zero T passes through)
+           Tm  = K1 L4 + K3 L5 + K5 L6 + K7 L7, the K's normalised to sum 1 (as ANDES)
+           The low-pressure fractions K2, K4, K6, K8 drive a second machine (ANDES syn2), which wadc
+           does not support: they must be 0.
 """
 
 from __future__ import annotations
@@ -14,7 +22,7 @@ from __future__ import annotations
 from numba import njit
 
 from wadc.errors import InitializationError
-from wadc.models.base import COL_IN, COL_OUT, COL_STATE, ModelType, Param, antiwindup_rhs, leadlag_out
+from wadc.models.base import COL_IN, COL_OUT, COL_STATE, ModelType, Param, antiwindup_rhs, clip, leadlag_out
 
 
 class _Governor(ModelType):
@@ -125,3 +133,107 @@ def tgreheat_deriv(P, I, x, V, w, dx):
 TGREHEAT.output_kernel = tgreheat_output
 TGREHEAT.deriv_kernel = tgreheat_deriv
 
+
+
+class IEEEG1(_Governor):
+    name = "IEEEG1"
+    table = "IEEEG1"
+    limit_names = ("PMIN", "PMAX")
+    params = {
+        "K": Param(20.0, "speed gain (1/droop)", "pu", positive=True),
+        "T1": Param(1.0, "governor lag time constant", "s", nonnegative=True),
+        "T2": Param(1.0, "governor lead time constant", "s", nonnegative=True),
+        "T3": Param(0.1, "valve positioner time constant", "s", positive=True),
+        "UO": Param(0.1, "maximum valve opening rate", "pu/s"),
+        "UC": Param(-0.1, "maximum valve closing rate", "pu/s"),
+        "PMAX": Param(5.0, "maximum valve opening", "pu"),
+        "PMIN": Param(0.0, "minimum valve opening", "pu"),
+        "T4": Param(0.4, "inlet piping / steam bowl time constant", "s", nonnegative=True),
+        "K1": Param(0.5, "high-pressure fraction after T4", "pu", nonnegative=True),
+        "K2": Param(0.0, "low-pressure fraction after T4 (second machine)", "pu", nonnegative=True),
+        "T5": Param(8.0, "reheater time constant", "s", nonnegative=True),
+        "K3": Param(0.5, "high-pressure fraction after T5", "pu", nonnegative=True),
+        "K4": Param(0.0, "low-pressure fraction after T5 (second machine)", "pu", nonnegative=True),
+        "T6": Param(0.5, "crossover time constant", "s", nonnegative=True),
+        "K5": Param(0.0, "high-pressure fraction after T6", "pu", nonnegative=True),
+        "K6": Param(0.0, "low-pressure fraction after T6 (second machine)", "pu", nonnegative=True),
+        "T7": Param(0.05, "double reheat time constant", "s", nonnegative=True),
+        "K7": Param(0.0, "high-pressure fraction after T7", "pu", nonnegative=True),
+        "K8": Param(0.0, "low-pressure fraction after T7 (second machine)", "pu", nonnegative=True),
+    }
+    derived = ("K1n", "K3n", "K5n", "K7n")
+    states = ("xll", "p", "l4", "l5", "l6", "l7")
+    limited_states = {"p": ("PMIN", "PMAX")}
+
+    @classmethod
+    def check(cls, v, where):
+        p = cls.limits_ordered(v, where, ("PMIN", "PMAX"), ("UC", "UO"))
+        for k in ("K2", "K4", "K6", "K8"):
+            if v[k] != 0:
+                p.append(f"{where}, field '{k}': low-pressure fractions drive a second machine, which is not "
+                         f"supported (must be 0, got {v[k]:g})")
+        if v["K1"] + v["K3"] + v["K5"] + v["K7"] <= 0:
+            p.append(f"{where}, fields 'K1', 'K3', 'K5', 'K7': at least one turbine fraction must be > 0")
+        return p
+
+    @classmethod
+    def derive(cls, v, ctx):
+        tot = v["K1"] + v["K3"] + v["K5"] + v["K7"]
+        return {f"K{j}n": v[f"K{j}"] / tot for j in (1, 3, 5, 7)}
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        inactive = super().initialize(inst, row, x, w, V, S)
+        c = dict(zip(cls.columns(), row))
+        x[inst.state("xll")] = 0.0          # speed deviation is zero in steady state
+        for name, tc in (("xll", "T1"), ("l4", "T4"), ("l5", "T5"), ("l6", "T6"), ("l7", "T7")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+(E_K, E_T1, E_T2, E_T3, E_UO, E_UC, E_PMAX, E_PMIN, E_T4, E_K1, E_K2, E_T5, E_K3, E_K4, E_T6, E_K5, E_K6,
+ E_T7, E_K7, E_K8, E_K1N, E_K3N, E_K5N, E_K7N) = range(len(IEEEG1.columns()))
+
+
+@njit(cache=True, inline="always")
+def _ieeeg1_lags(P, k, x, s):
+    y4 = x[s + 2] if P[k, E_T4] > 0.0 else x[s + 1]
+    y5 = x[s + 3] if P[k, E_T5] > 0.0 else y4
+    y6 = x[s + 4] if P[k, E_T6] > 0.0 else y5
+    y7 = x[s + 5] if P[k, E_T7] > 0.0 else y6
+    return y4, y5, y6, y7
+
+
+@njit(cache=True)
+def ieeeg1_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        y4, y5, y6, y7 = _ieeeg1_lags(P, k, x, s)
+        w[o] = P[k, E_K1N] * y4 + P[k, E_K3N] * y5 + P[k, E_K5N] * y6 + P[k, E_K7N] * y7
+
+
+@njit(cache=True)
+def ieeeg1_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s = I[k, COL_STATE]
+        omega, pref, paux = w[I[k, COL_IN]], w[I[k, COL_IN + 1]], w[I[k, COL_IN + 2]]
+        wd = 1.0 - omega
+        ll = P[k, E_K] * leadlag_out(wd, x[s], P[k, E_T2], P[k, E_T1])
+        if P[k, E_T1] > 0.0:
+            dx[s] = (wd - x[s]) / P[k, E_T1]
+        vs = clip((ll + pref + paux - x[s + 1]) / P[k, E_T3], P[k, E_UC], P[k, E_UO])
+        dx[s + 1] = antiwindup_rhs(vs, x[s + 1], P[k, E_PMIN], P[k, E_PMAX])
+        y4, y5, y6, _ = _ieeeg1_lags(P, k, x, s)
+        if P[k, E_T4] > 0.0:
+            dx[s + 2] = (x[s + 1] - x[s + 2]) / P[k, E_T4]
+        if P[k, E_T5] > 0.0:
+            dx[s + 3] = (y4 - x[s + 3]) / P[k, E_T5]
+        if P[k, E_T6] > 0.0:
+            dx[s + 4] = (y5 - x[s + 4]) / P[k, E_T6]
+        if P[k, E_T7] > 0.0:
+            dx[s + 5] = (y6 - x[s + 5]) / P[k, E_T7]
+
+
+IEEEG1.output_kernel = ieeeg1_output
+IEEEG1.deriv_kernel = ieeeg1_deriv

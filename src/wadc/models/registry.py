@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from wadc.models.base import ModelType
 from wadc.models.exciters import DC1A, ESDC2A, EXDC2, EXST1, IEEET1, IEEEX1, ST1A
-from wadc.models.governors import TGOV1, TGREHEAT
+from wadc.models.governors import IEEEG1, TGOV1, TGREHEAT
 from wadc.models.loads import ZIPLOAD
 from wadc.models.machines import GENCLS, GENROU
 from wadc.models.pss import IEEEST
@@ -28,6 +28,7 @@ TABLES: dict[str, type[ModelType]] = {
     "TGREHEAT": TGREHEAT,
     "ZIPLOAD": ZIPLOAD,
     "DFIG": DFIG,
+    "IEEEG1": IEEEG1,     # last in wadc.sim.dae.TABLE_ORDER too: governors' outputs are read only by derivatives
 }
 
 #: model name in a case file -> model class, by role
@@ -37,7 +38,7 @@ MODELS: dict[str, dict[str, type[ModelType]]] = {
                 "IEEET1": IEEET1, "ESDC2A": ESDC2A},
     "pss": {"IEEEST": IEEEST},
     # TGOV1N (ANDES): pref and paux summed after the droop gain, which is how wadc's TGOV1 is written
-    "governor": {"TGOV1": TGOV1, "TGOV1N": TGOV1, "TGREHEAT": TGREHEAT},
+    "governor": {"TGOV1": TGOV1, "TGOV1N": TGOV1, "TGREHEAT": TGREHEAT, "IEEEG1": IEEEG1},
     "wind": {"DFIG": DFIG},
 }
 
