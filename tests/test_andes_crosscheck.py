@@ -312,3 +312,20 @@ def test_ieeeg1_agrees_with_andes(tmp_path):
     speed, angle, pm = _ieeeg1_side_by_side(tmp_path, None)
     print(f"IEEEG1 limited: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}")
     assert speed < 0.025 and angle < 1.0 and pm < 0.12
+
+
+def test_exac1_agrees_with_andes(tmp_path):
+    """EXAC1 on kundur_full.xlsx with its EXDC2 exciters turned into EXAC1 (same regulator and exciter
+    constants, rectifier loading KC = 0.1 and, on one machine, demagnetisation KD = 0.05; the shipped EXAC1
+    case, ieee14_exac1, also needs ESST3A): bus-8 fault, 10 s. Measured: speeds 1.4 % of the peak deviation,
+    angles 0.30 deg, Efd 4.9 % of its swing after the fault window and 17 % during it (EXDC2 on the unedited
+    case: 5.8 % and 9.0 %)."""
+    def edit(sheets):
+        e = sheets.pop("EXDC2").rename(columns={"KF1": "KF", "TF1": "TF"})
+        e["KC"], e["KD"] = 0.1, 0.0
+        e.loc[e.index[0], "KD"] = 0.05
+        e["VRMIN"] = 0.0
+        sheets["EXAC1"] = e
+    path = _andes_variant(tmp_path, "kundur/kundur_full.xlsx", edit)
+    speed, angle, efd, efd_after = _exciter_side_by_side(path, "EXAC1")
+    assert speed < 0.02 and angle < 1.0 and efd_after < 0.06 and efd < 0.2

@@ -3,8 +3,8 @@
 ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported ANDES models map as
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
-    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, IEEEST,
-    TGOV1, TGOV1N; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, EXAC1,
+    IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2); Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is an error naming it. Machine and control parameters are taken
@@ -19,15 +19,17 @@ from typing import Any
 
 from wadc.errors import CaseError, WadcError
 
-SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A",
-             "IEEEST", "TGOV1", "IEEEG1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
-EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A")
+SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1",
+             "ESDC2A", "EXAC1", "IEEEST", "TGOV1", "IEEEG1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1")
 EXCITER_PARAMS = {
     "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
     "EXST1": ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC", "KF", "TF"),
     # their 'Switch' is unused by PSS/E and ANDES alike
     "IEEET1": ("TR", "KA", "TA", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF", "E1", "SE1", "E2", "SE2"),
     "ESDC2A": ("TR", "KA", "TA", "TB", "TC", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF1", "E1", "SE1", "E2", "SE2"),
+    "EXAC1": ("TR", "TB", "TC", "KA", "TA", "VRMAX", "VRMIN", "TE", "KF", "TF", "KC", "KD", "KE", "E1", "SE1", "E2",
+              "SE2"),
 }
 EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
 GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1")

@@ -37,6 +37,15 @@ EXST1 (IEEE ST1 / PSS/E EXST1 as ANDES writes it) shares ST1A's kernel: no VA li
 not scaled by Vt, Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd) (ANDES's vfmin/vfmax). ANDES
 decides that limiter on the rate-feedback signal WF_y while passing VA; wadc limits VA itself, as the
 block diagram does. The two agree while the limiter is not reached.
+
+EXAC1 (IEEE AC1, ANDES exac1.py): the DC1A front end (TR, Verr - VF, lead-lag TC/TB, TA regulator VR
+within [VRMIN, VRMAX], non-windup) driving an alternator-rectifier exciter:
+
+    TE dVE/dt = VR - VFE,   VFE = KE VE + SE(VE) + KD XadIfd,  SE = B (VE - A)^2 for VE > A (E1, SE1, E2, SE2)
+    VF = KF s/(1 + s TF) VFE                                   (rate feedback from VFE, as ANDES)
+    IN = KC XadIfd / VE;  FEX = 1 (IN <= 0), 1 - 0.577 IN (<= 0.433), sqrt(0.75 - IN^2) (<= 0.75),
+         1.732 (1 - IN) (<= 1), 0 beyond;            Efd = VE FEX
+VE0 is solved from VE FEX(KC XadIfd / VE) = Efd0 (the rectifier regulation curve is monotonic there).
 """
 
 from __future__ import annotations
@@ -422,3 +431,135 @@ def st1a_deriv(P, I, x, V, w, dx):
 
 ST1A.output_kernel = st1a_output
 ST1A.deriv_kernel = st1a_deriv
+
+
+class EXAC1(ModelType):
+    name = "EXAC1"
+    role = "exciter"
+    table = "EXAC1"
+    params = {
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "TB": Param(1.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "TC": Param(1.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "KA": Param(80.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.04, "regulator time constant", "s", nonnegative=True),
+        "VRMAX": Param(8.0, "regulator maximum output", "pu"),
+        "VRMIN": Param(0.0, "regulator minimum output", "pu"),
+        "TE": Param(0.8, "exciter time constant", "s", positive=True),
+        "KF": Param(0.1, "rate feedback gain", "pu", nonnegative=True),
+        "TF": Param(1.0, "rate feedback time constant", "s", positive=True),
+        "KC": Param(0.1, "rectifier loading factor", "pu", nonnegative=True),
+        "KD": Param(0.0, "demagnetising factor", "pu", nonnegative=True),
+        "KE": Param(1.0, "exciter field constant", "pu"),
+        **_DC_SAT_PARAMS,
+    }
+    derived = ("satA", "satB")
+    states = ("vm", "xll", "vr", "ve", "xf")
+    outputs = ("efd", "vr", "vi", "vll", "vm", "vfe")
+    inputs = ("vref", "vs", "vaux", "ifd")
+    wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "ifd": ("machine", "XadIfd")}
+    limited_states = {"vr": ("VRMIN", "VRMAX")}
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("VRMIN", "VRMAX"))
+
+    @classmethod
+    def derive(cls, v, ctx):
+        A, B = quad_saturation(v["E1"], v["SE1"], v["E2"], v["SE2"])
+        return {"satA": A, "satB": B}
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        c = dict(zip(cls.columns(), row))
+        efd0, ifd = w[inst.output("efd")], w[inst.inputs["ifd"]]
+        if efd0 <= 0:
+            raise InitializationError(f"{inst.name}: EXAC1 cannot hold Efd = {efd0:.4f} <= 0 (rectifier output)")
+        # VE FEX(KC ifd / VE) rises with VE: bisection between Efd0 (FEX <= 1) and a bracket found upwards
+        lo, hi = efd0, 2.0 * efd0 + 2.0 * c["KC"] * max(ifd, 0.0)
+        while _exac1_efd(hi, c["KC"] * ifd) < efd0:
+            hi *= 2.0
+            if hi > 1e6:
+                raise InitializationError(f"{inst.name}: EXAC1 finds no VE giving Efd = {efd0:.4f}")
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if _exac1_efd(mid, c["KC"] * ifd) < efd0 else (lo, mid)
+        ve0 = 0.5 * (lo + hi)
+        se = c["satB"] * (ve0 - c["satA"]) ** 2 if c["satB"] > 0 and ve0 > c["satA"] else 0.0
+        vfe0 = c["KE"] * ve0 + se + c["KD"] * ifd
+        if not c["VRMIN"] <= vfe0 <= c["VRMAX"]:
+            raise InitializationError(f"{inst.name}: EXAC1 regulator output VR = {vfe0:.4f} needed for "
+                                      f"Efd = {efd0:.4f} is outside its limits [{c['VRMIN']:g}, {c['VRMAX']:g}]")
+        vll0, vm0 = vfe0 / c["KA"], abs(V)
+        s = inst.state0
+        x[s:s + 5] = (vm0, vll0, vfe0, ve0, vfe0)
+        w[inst.inputs["vref"]] = vll0 + vm0 - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
+        inactive = set()
+        for name, tc in (("vm", "TR"), ("xll", "TB"), ("vr", "TA"), ("xf", "KF")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+@njit(cache=True, inline="always")
+def _fex(i_n):
+    if i_n <= 0.0:
+        return 1.0
+    if i_n <= 0.433:
+        return 1.0 - 0.577 * i_n
+    if i_n <= 0.75:
+        return math.sqrt(0.75 - i_n * i_n)
+    if i_n <= 1.0:
+        return 1.732 * (1.0 - i_n)
+    return 0.0
+
+
+@njit(cache=True)
+def _exac1_efd(ve, kc_ifd):
+    return ve * _fex(kc_ifd / ve) if ve > 0.0 else 0.0
+
+
+(A_TR, A_TB, A_TC, A_KA, A_TA, A_VRMAX, A_VRMIN, A_TE, A_KF, A_TF, A_KC, A_KD, A_KE, A_E1, A_SE1, A_E2, A_SE2,
+ A_SATA, A_SATB) = range(len(EXAC1.columns()))
+
+
+@njit(cache=True)
+def exac1_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vref, vs, vaux, ifd = w[I[k, COL_IN]], w[I[k, COL_IN + 1]], w[I[k, COL_IN + 2]], w[I[k, COL_IN + 3]]
+        vm = x[s] if P[k, A_TR] > 0.0 else abs(V[I[k, COL_BUS]])
+        ve = x[s + 3]
+        se = P[k, A_SATB] * (ve - P[k, A_SATA]) ** 2 if P[k, A_SATB] > 0.0 and ve > P[k, A_SATA] else 0.0
+        vfe = P[k, A_KE] * ve + se + P[k, A_KD] * ifd
+        vf = P[k, A_KF] / P[k, A_TF] * (vfe - x[s + 4]) if P[k, A_KF] > 0.0 else 0.0
+        vi = vref - vm + vs + vaux - vf
+        vll = leadlag_out(vi, x[s + 1], P[k, A_TC], P[k, A_TB])
+        vr = x[s + 2] if P[k, A_TA] > 0.0 else clip(P[k, A_KA] * vll, P[k, A_VRMIN], P[k, A_VRMAX])
+        w[o] = _exac1_efd(ve, P[k, A_KC] * ifd)
+        w[o + 1] = vr
+        w[o + 2] = vi
+        w[o + 3] = vll
+        w[o + 4] = vm
+        w[o + 5] = vfe
+
+
+@njit(cache=True)
+def exac1_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vr, vi, vll, vfe = w[o + 1], w[o + 2], w[o + 3], w[o + 5]
+        if P[k, A_TR] > 0.0:
+            dx[s] = (abs(V[I[k, COL_BUS]]) - x[s]) / P[k, A_TR]
+        if P[k, A_TB] > 0.0:
+            dx[s + 1] = (vi - x[s + 1]) / P[k, A_TB]
+        if P[k, A_TA] > 0.0:
+            dx[s + 2] = antiwindup_rhs((P[k, A_KA] * vll - x[s + 2]) / P[k, A_TA], x[s + 2],
+                                       P[k, A_VRMIN], P[k, A_VRMAX])
+        dx[s + 3] = (vr - vfe) / P[k, A_TE]
+        if P[k, A_KF] > 0.0:
+            dx[s + 4] = (vfe - x[s + 4]) / P[k, A_TF]
+
+
+EXAC1.output_kernel = exac1_output
+EXAC1.deriv_kernel = exac1_deriv
