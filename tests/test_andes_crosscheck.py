@@ -329,3 +329,10 @@ def test_exac1_agrees_with_andes(tmp_path):
     path = _andes_variant(tmp_path, "kundur/kundur_full.xlsx", edit)
     speed, angle, efd, efd_after = _exciter_side_by_side(path, "EXAC1")
     assert speed < 0.02 and angle < 1.0 and efd_after < 0.06 and efd < 0.2
+
+
+def test_esst3a_agrees_with_andes():
+    """ESST3A on ANDES's kundur_esst3a.xlsx: bus-8 fault, 10 s. Measured: speeds 0.05 % of the peak
+    deviation, angles 0.014 deg, Efd 5.8 % of its swing after the fault window and 13 % during it."""
+    speed, angle, efd, efd_after = _exciter_side_by_side("kundur/kundur_esst3a.xlsx", "ESST3A")
+    assert speed < 0.01 and angle < 0.1 and efd_after < 0.08 and efd < 0.2

@@ -4,7 +4,7 @@ ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
     shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, EXAC1,
-    IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2); Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    ESST3A, IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2); Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is an error naming it. Machine and control parameters are taken
@@ -20,8 +20,8 @@ from typing import Any
 from wadc.errors import CaseError, WadcError
 
 SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1",
-             "ESDC2A", "EXAC1", "IEEEST", "TGOV1", "IEEEG1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
-EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1")
+             "ESDC2A", "EXAC1", "ESST3A", "IEEEST", "TGOV1", "IEEEG1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1", "ESST3A")
 EXCITER_PARAMS = {
     "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
     "EXST1": ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC", "KF", "TF"),
@@ -30,6 +30,8 @@ EXCITER_PARAMS = {
     "ESDC2A": ("TR", "KA", "TA", "TB", "TC", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF1", "E1", "SE1", "E2", "SE2"),
     "EXAC1": ("TR", "TB", "TC", "KA", "TA", "VRMAX", "VRMIN", "TE", "KF", "TF", "KC", "KD", "KE", "E1", "SE1", "E2",
               "SE2"),
+    "ESST3A": ("TR", "VIMAX", "VIMIN", "KM", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KG", "KP", "KI", "VBMAX",
+               "KC", "XL", "VGMAX", "THETAP", "TM", "VMMAX", "VMMIN"),
 }
 EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
 GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1")
@@ -197,6 +199,10 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
         if midx in exciters:
             ename, e = exciters.pop(midx)
             gen["exciter"] = {"model": ename, **{k: _num(e[k]) for k in EXCITER_PARAMS[ename]}}
+            if ename == "ESST3A":
+                # ANDES forms VE from the stator current on the system base; wadc's is on the machine base
+                for k in ("KI", "XL"):
+                    gen["exciter"][k] *= _num(m["Sn"]) / sbase
             if e["idx"] in pss_by_avr:
                 _, p = pss_by_avr.pop(e["idx"])
                 gen["pss"] = {"model": "IEEEST", **{k: _num(p[k]) for k in (

@@ -46,6 +46,15 @@ within [VRMIN, VRMAX], non-windup) driving an alternator-rectifier exciter:
     IN = KC XadIfd / VE;  FEX = 1 (IN <= 0), 1 - 0.577 IN (<= 0.433), sqrt(0.75 - IN^2) (<= 0.75),
          1.732 (1 - IN) (<= 1), 0 beyond;            Efd = VE FEX
 VE0 is solved from VE FEX(KC XadIfd / VE) = Efd0 (the rectifier regulation curve is monotonic there).
+
+ESST3A (IEEE ST3A, ANDES esst3a.py; no under-excitation input, as ANDES):
+
+    Vi = clip(Verr, VIMIN, VIMAX); VA = (1 + s TC)/(1 + s TB) Vi; TA dVR/dt = KA VA - VR in [VRMIN, VRMAX]
+    VE = |KP e^{j THETAP} (vd + j vq) + j (KI + KP e^{j THETAP} XL)(Id + j Iq)|   (machine dq frame)
+    VB = min(VE FEX(KC XadIfd / VE), VBMAX)        (FEX as EXAC1)
+    VG = min(KG Efd, VGMAX);  TM dVM/dt = KM (VR - VG) - VM in [VMMIN, VMMAX];  Efd = VB VM
+ANDES forms VE with the stator current on the system base; the importer scales KI and XL by Sn/Sb so
+that wadc's machine-base current gives the same VE.
 """
 
 from __future__ import annotations
@@ -563,3 +572,119 @@ def exac1_deriv(P, I, x, V, w, dx):
 
 EXAC1.output_kernel = exac1_output
 EXAC1.deriv_kernel = exac1_deriv
+
+
+class ESST3A(ModelType):
+    name = "ESST3A"
+    role = "exciter"
+    table = "ESST3A"
+    params = {
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "VIMAX": Param(0.8, "maximum error signal", "pu"),
+        "VIMIN": Param(-0.1, "minimum error signal", "pu"),
+        "KM": Param(500.0, "forward gain of the inner loop", "pu", positive=True),
+        "TC": Param(3.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "TB": Param(15.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "KA": Param(50.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.1, "regulator time constant", "s", positive=True),
+        "VRMAX": Param(8.0, "regulator maximum output", "pu"),
+        "VRMIN": Param(0.0, "regulator minimum output", "pu"),
+        "KG": Param(1.0, "inner field regulator feedback gain", "pu", nonnegative=True),
+        "KP": Param(4.0, "potential circuit gain", "pu", positive=True),
+        "KI": Param(0.1, "potential circuit current gain", "pu", nonnegative=True),
+        "VBMAX": Param(18.0, "maximum available exciter voltage", "pu"),
+        "KC": Param(0.1, "rectifier loading factor", "pu", nonnegative=True),
+        "XL": Param(0.01, "potential source reactance", "pu", nonnegative=True),
+        "VGMAX": Param(4.0, "maximum inner loop feedback", "pu"),
+        "THETAP": Param(0.0, "potential circuit phase angle", "deg"),
+        "TM": Param(0.1, "inner loop time constant", "s", positive=True),
+        "VMMAX": Param(1.0, "maximum inner loop output", "pu"),
+        "VMMIN": Param(0.1, "minimum inner loop output", "pu"),
+    }
+    states = ("vm", "xll", "vr", "vmi")
+    outputs = ("efd", "vr", "vi", "va", "vm", "vb")
+    inputs = ("vref", "vs", "vaux", "ifd", "id", "iq", "delta")
+    wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "ifd": ("machine", "XadIfd"),
+              "id": ("machine", "Id"), "iq": ("machine", "Iq"), "delta": ("machine", "delta")}
+    limited_states = {"vr": ("VRMIN", "VRMAX"), "vmi": ("VMMIN", "VMMAX")}
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("VIMIN", "VIMAX"), ("VRMIN", "VRMAX"), ("VMMIN", "VMMAX"))
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        c = dict(zip(cls.columns(), row))
+        efd0 = w[inst.output("efd")]
+        vb0 = _esst3a_vb(c["KP"], math.radians(c["THETAP"]), c["KI"], c["XL"], c["KC"], c["VBMAX"], V,
+                         w[inst.inputs["id"]], w[inst.inputs["iq"]], w[inst.inputs["delta"]], w[inst.inputs["ifd"]])
+        if vb0 <= 0:
+            raise InitializationError(f"{inst.name}: ESST3A rectifier output VB = {vb0:.4f} cannot hold Efd")
+        vmi0 = efd0 / vb0
+        vr0 = vmi0 / c["KM"] + min(c["KG"] * efd0, c["VGMAX"])
+        va0 = vr0 / c["KA"]
+        for what, val, lo, hi in (("inner loop output VM", vmi0, "VMMIN", "VMMAX"),
+                                  ("regulator output VR", vr0, "VRMIN", "VRMAX"),
+                                  ("error signal", va0, "VIMIN", "VIMAX")):
+            if not c[lo] <= val <= c[hi]:
+                raise InitializationError(f"{inst.name}: ESST3A {what} = {val:.4f} needed for Efd = {efd0:.4f} "
+                                          f"is outside [{lo} = {c[lo]:g}, {hi} = {c[hi]:g}]")
+        vm0 = abs(V)
+        s = inst.state0
+        x[s:s + 4] = (vm0, va0, vr0, vmi0)
+        w[inst.inputs["vref"]] = va0 + vm0 - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
+        inactive = set()
+        for name, tc in (("vm", "TR"), ("xll", "TB")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+@njit(cache=True)
+def _esst3a_vb(KP, thp, KI, XL, KC, VBMAX, Vb, Id, Iq, delta, ifd):
+    rot = complex(math.sin(delta), math.cos(delta))      # the machine's rotor frame, as GENROU
+    kpc = KP * complex(math.cos(thp), math.sin(thp))
+    ve = abs(kpc * (Vb * rot) + 1j * (KI + kpc * XL) * complex(Id, Iq))
+    return min(_exac1_efd(ve, KC * ifd), VBMAX)
+
+
+(T3_TR, T3_VIMAX, T3_VIMIN, T3_KM, T3_TC, T3_TB, T3_KA, T3_TA, T3_VRMAX, T3_VRMIN, T3_KG, T3_KP, T3_KI, T3_VBMAX,
+ T3_KC, T3_XL, T3_VGMAX, T3_THETAP, T3_TM, T3_VMMAX, T3_VMMIN) = range(len(ESST3A.columns()))
+
+
+@njit(cache=True)
+def esst3a_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o, ci = I[k, COL_STATE], I[k, COL_OUT], COL_IN
+        vref, vs, vaux, ifd = w[I[k, ci]], w[I[k, ci + 1]], w[I[k, ci + 2]], w[I[k, ci + 3]]
+        Vb = V[I[k, COL_BUS]]
+        vm = x[s] if P[k, T3_TR] > 0.0 else abs(Vb)
+        vi = clip(vref - vm + vs + vaux, P[k, T3_VIMIN], P[k, T3_VIMAX])
+        va = leadlag_out(vi, x[s + 1], P[k, T3_TC], P[k, T3_TB])
+        vb = _esst3a_vb(P[k, T3_KP], math.radians(P[k, T3_THETAP]), P[k, T3_KI], P[k, T3_XL], P[k, T3_KC],
+                        P[k, T3_VBMAX], Vb, w[I[k, ci + 4]], w[I[k, ci + 5]], w[I[k, ci + 6]], ifd)
+        w[o] = vb * x[s + 3]
+        w[o + 1] = x[s + 2]
+        w[o + 2] = vi
+        w[o + 3] = va
+        w[o + 4] = vm
+        w[o + 5] = vb
+
+
+@njit(cache=True)
+def esst3a_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        efd, vr, vi, va = w[o], w[o + 1], w[o + 2], w[o + 3]
+        if P[k, T3_TR] > 0.0:
+            dx[s] = (abs(V[I[k, COL_BUS]]) - x[s]) / P[k, T3_TR]
+        if P[k, T3_TB] > 0.0:
+            dx[s + 1] = (vi - x[s + 1]) / P[k, T3_TB]
+        dx[s + 2] = antiwindup_rhs((P[k, T3_KA] * va - vr) / P[k, T3_TA], vr, P[k, T3_VRMIN], P[k, T3_VRMAX])
+        vg = min(P[k, T3_KG] * efd, P[k, T3_VGMAX])
+        dx[s + 3] = antiwindup_rhs((P[k, T3_KM] * (vr - vg) - x[s + 3]) / P[k, T3_TM], x[s + 3],
+                                   P[k, T3_VMMIN], P[k, T3_VMMAX])
+
+
+ESST3A.output_kernel = esst3a_output
+ESST3A.deriv_kernel = esst3a_deriv

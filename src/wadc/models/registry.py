@@ -7,7 +7,7 @@ quantities; stabilisers read them; exciters and governors read stabiliser output
 from __future__ import annotations
 
 from wadc.models.base import ModelType
-from wadc.models.exciters import DC1A, ESDC2A, EXAC1, EXDC2, EXST1, IEEET1, IEEEX1, ST1A
+from wadc.models.exciters import DC1A, ESDC2A, ESST3A, EXAC1, EXDC2, EXST1, IEEET1, IEEEX1, ST1A
 from wadc.models.governors import IEEEG1, TGOV1, TGREHEAT
 from wadc.models.loads import ZIPLOAD
 from wadc.models.machines import GENCLS, GENROU
@@ -30,13 +30,15 @@ TABLES: dict[str, type[ModelType]] = {
     "DFIG": DFIG,
     "IEEEG1": IEEEG1,     # last in wadc.sim.dae.TABLE_ORDER too: their outputs are read only by derivatives
     "EXAC1": EXAC1,
+    "ESST3A": ESST3A,
 }
 
 #: model name in a case file -> model class, by role
 MODELS: dict[str, dict[str, type[ModelType]]] = {
     "machine": {"GENROU": GENROU, "GENCLS": GENCLS},
     "exciter": {"DC1A": DC1A, "ESDC1A": DC1A, "IEEEX1": IEEEX1, "EXDC2": EXDC2, "ST1A": ST1A, "EXST1": EXST1,
-                "IEEET1": IEEET1, "ESDC2A": ESDC2A, "EXAC1": EXAC1},
+                "IEEET1": IEEET1, "ESDC2A": ESDC2A, "EXAC1": EXAC1,
+                "ESST3A": ESST3A},
     "pss": {"IEEEST": IEEEST},
     # TGOV1N (ANDES): pref and paux summed after the droop gain, which is how wadc's TGOV1 is written
     "governor": {"TGOV1": TGOV1, "TGOV1N": TGOV1, "TGREHEAT": TGREHEAT, "IEEEG1": IEEEG1},
