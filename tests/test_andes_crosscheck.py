@@ -336,3 +336,26 @@ def test_esst3a_agrees_with_andes():
     deviation, angles 0.014 deg, Efd 5.8 % of its swing after the fault window and 13 % during it."""
     speed, angle, efd, efd_after = _exciter_side_by_side("kundur/kundur_esst3a.xlsx", "ESST3A")
     assert speed < 0.01 and angle < 0.1 and efd_after < 0.08 and efd < 0.2
+
+
+def test_ieesgo_agrees_with_andes(tmp_path):
+    """IEESGO on kundur_full.xlsx with its TGOV1 governors turned into IEESGO (K1 = 180 on ANDES's system
+    base, 20 on the 900 MVA machine base; reheat K2 = 0.7, crossover K3 = 0.4; the shipped IEESGO cases
+    need ESST3A with TA = 0): bus-8 fault, 10 s. Measured: speeds 1.6 % of the peak deviation, angles
+    0.42 deg, mechanical power 2.5 % of its swing (the EXDC2 exciters' share, as with IEEEG1)."""
+    import pandas as pd
+
+    def edit(sheets):
+        g = sheets.pop("TGOV1")
+        sheets["IEESGO"] = pd.DataFrame({
+            "idx": g["idx"], "u": 1, "name": g["name"], "syn": g["syn"], "Tn": 0.0, "wref0": 1.0,
+            "T1": 0.1, "T2": 1.0, "T3": 2.0, "T4": 0.3, "T5": 5.0, "T6": 0.5, "K1": 180.0, "K2": 0.7,
+            "K3": 0.4, "PMAX": 1.0, "PMIN": 0.0}, index=g.index)
+    path = _andes_variant(tmp_path, "kundur/kundur_full.xlsx", edit)
+    speed, angle, ss, res = _fault_side_by_side(path, 8, 10.0)
+    pout = ss.dae.ts.y[:, ss.IEESGO.pout.a]
+    rows = [ss.GENROU.idx.v.index(i) for i in ss.IEESGO.syn.v]
+    sn = np.array([ss.GENROU.Sn.v[r] for r in rows]) / ss.config.mva
+    ours = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{ss.GENROU.name.v[r]}.gov.tm"]) for r in rows]) * sn
+    pm = np.abs(ours - pout).max() / np.abs(pout - pout[0]).max()
+    assert speed < 0.02 and angle < 1.0 and pm < 0.035

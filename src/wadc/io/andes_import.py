@@ -4,7 +4,7 @@ ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
     shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, EXAC1,
-    ESST3A, IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2); Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    ESST3A, IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is an error naming it. Machine and control parameters are taken
@@ -20,7 +20,7 @@ from typing import Any
 from wadc.errors import CaseError, WadcError
 
 SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1",
-             "ESDC2A", "EXAC1", "ESST3A", "IEEEST", "TGOV1", "IEEEG1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+             "ESDC2A", "EXAC1", "ESST3A", "IEEEST", "TGOV1", "IEEEG1", "IEESGO", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
 EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1", "ESST3A")
 EXCITER_PARAMS = {
     "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
@@ -34,11 +34,12 @@ EXCITER_PARAMS = {
                "KC", "XL", "VGMAX", "THETAP", "TM", "VMMAX", "VMMIN"),
 }
 EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
-GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1")
+GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1", "IEESGO")
 GOVERNOR_PARAMS = {
     "TGOV1": ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt"),
     "IEEEG1": ("K", "T1", "T2", "T3", "UO", "UC", "PMAX", "PMIN", "T4", "K1", "K2", "T5", "K3", "K4", "T6", "K5",
                "K6", "T7", "K7", "K8"),
+    "IEESGO": ("T1", "T2", "T3", "T4", "T5", "T6", "K1", "K2", "K3", "PMAX", "PMIN"),
 }
 GOVERNOR_PARAMS["TGOV1N"] = GOVERNOR_PARAMS["TGOV1"]
 # IEEEG1: K, PMAX and PMIN are on its turbine base Tn (0: the machine's), wadc's on the machine base;
@@ -222,6 +223,12 @@ def import_andes(path: str | Path, dyr: str | Path | None = None) -> dict[str, A
                     gen["governor"][k] *= (tn if tn > 0 else sn) / sn
                 for k in IEEEG1_SYSTEM_BASE:
                     gen["governor"][k] *= sbase / sn
+            if gname == "IEESGO":
+                # as IEEEG1's rate limits: ANDES leaves the speed gain K1 on the system base
+                tn, sn = _num(g.get("Tn")), _num(m["Sn"])
+                for k in ("PMAX", "PMIN"):
+                    gen["governor"][k] *= (tn if tn > 0 else sn) / sn
+                gen["governor"]["K1"] *= sbase / sn
         raw["generator"].append(gen)
     for idx, st in statics.items():
         if idx not in used_static:

@@ -15,6 +15,11 @@ IEEEG1 (IEEE type 1 speed governor, ANDES ieeeg1.py), one machine on the high-pr
            Tm  = K1 L4 + K3 L5 + K5 L6 + K7 L7, the K's normalised to sum 1 (as ANDES)
            The low-pressure fractions K2, K4, K6, K8 drive a second machine (ANDES syn2), which wadc
            does not support: they must be 0.
+IEESGO (IEEE standard governor, ANDES ieesgo.py):
+           F1 = K1/(1 + s T1) (omega - 1);  F2 = (1 + s T2)/(1 + s T3) F1
+           P  = clip(pref + paux - F2, PMIN, PMAX)
+           F3 = P/(1 + s T4);  F4 = K2 F3/(1 + s T5);  F5 = K3 F4/(1 + s T6)   (a zero T passes through)
+           Tm = (1 - K2) F3 + (1 - K3) F4 + F5
 """
 
 from __future__ import annotations
@@ -237,3 +242,79 @@ def ieeeg1_deriv(P, I, x, V, w, dx):
 
 IEEEG1.output_kernel = ieeeg1_output
 IEEEG1.deriv_kernel = ieeeg1_deriv
+
+
+class IEESGO(_Governor):
+    name = "IEESGO"
+    table = "IEESGO"
+    limit_names = ("PMIN", "PMAX")
+    params = {
+        "T1": Param(0.02, "controller lag", "s", nonnegative=True),
+        "T2": Param(1.0, "lead compensation", "s", nonnegative=True),
+        "T3": Param(1.0, "governor lag", "s", nonnegative=True),
+        "T4": Param(0.5, "steam inlet delay", "s", nonnegative=True),
+        "T5": Param(10.0, "reheater delay", "s", nonnegative=True),
+        "T6": Param(0.5, "crossover delay", "s", nonnegative=True),
+        "K1": Param(0.02, "speed gain (1/droop)", "pu", nonnegative=True),
+        "K2": Param(1.0, "fraction after the reheater", "pu", nonnegative=True),
+        "K3": Param(1.0, "fraction after the crossover", "pu", nonnegative=True),
+        "PMAX": Param(5.0, "maximum power", "pu"),
+        "PMIN": Param(0.0, "minimum power", "pu"),
+    }
+    states = ("f1", "f2", "f3", "f4", "f5")
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        inactive = super().initialize(inst, row, x, w, V, S)
+        c = dict(zip(cls.columns(), row))
+        tm0 = w[inst.output("tm")]
+        x[inst.state0:inst.state0 + 5] = (0.0, 0.0, tm0, c["K2"] * tm0, c["K3"] * c["K2"] * tm0)
+        for name, tc in (("f1", "T1"), ("f2", "T3"), ("f3", "T4"), ("f4", "T5"), ("f5", "T6")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+SG_T1, SG_T2, SG_T3, SG_T4, SG_T5, SG_T6, SG_K1, SG_K2, SG_K3, SG_PMAX, SG_PMIN = range(len(IEESGO.params))
+
+
+@njit(cache=True, inline="always")
+def _ieesgo_chain(P, I, k, x, w, s):
+    omega, pref, paux = w[I[k, COL_IN]], w[I[k, COL_IN + 1]], w[I[k, COL_IN + 2]]
+    u1 = P[k, SG_K1] * (omega - 1.0)
+    f1 = x[s] if P[k, SG_T1] > 0.0 else u1
+    f2 = leadlag_out(f1, x[s + 1], P[k, SG_T2], P[k, SG_T3])
+    p = clip(pref + paux - f2, P[k, SG_PMIN], P[k, SG_PMAX])
+    f3 = x[s + 2] if P[k, SG_T4] > 0.0 else p
+    f4 = x[s + 3] if P[k, SG_T5] > 0.0 else P[k, SG_K2] * f3
+    f5 = x[s + 4] if P[k, SG_T6] > 0.0 else P[k, SG_K3] * f4
+    return u1, f1, p, f3, f4, f5
+
+
+@njit(cache=True)
+def ieesgo_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        _, _, _, f3, f4, f5 = _ieesgo_chain(P, I, k, x, w, s)
+        w[o] = (1.0 - P[k, SG_K2]) * f3 + (1.0 - P[k, SG_K3]) * f4 + f5
+
+
+@njit(cache=True)
+def ieesgo_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s = I[k, COL_STATE]
+        u1, f1, p, f3, f4, _ = _ieesgo_chain(P, I, k, x, w, s)
+        if P[k, SG_T1] > 0.0:
+            dx[s] = (u1 - x[s]) / P[k, SG_T1]
+        if P[k, SG_T3] > 0.0:
+            dx[s + 1] = (f1 - x[s + 1]) / P[k, SG_T3]
+        if P[k, SG_T4] > 0.0:
+            dx[s + 2] = (p - x[s + 2]) / P[k, SG_T4]
+        if P[k, SG_T5] > 0.0:
+            dx[s + 3] = (P[k, SG_K2] * f3 - x[s + 3]) / P[k, SG_T5]
+        if P[k, SG_T6] > 0.0:
+            dx[s + 4] = (P[k, SG_K3] * f4 - x[s + 4]) / P[k, SG_T6]
+
+
+IEESGO.output_kernel = ieesgo_output
+IEESGO.deriv_kernel = ieesgo_deriv

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from wadc.models.base import ModelType
 from wadc.models.exciters import DC1A, ESDC2A, ESST3A, EXAC1, EXDC2, EXST1, IEEET1, IEEEX1, ST1A
-from wadc.models.governors import IEEEG1, TGOV1, TGREHEAT
+from wadc.models.governors import IEEEG1, IEESGO, TGOV1, TGREHEAT
 from wadc.models.loads import ZIPLOAD
 from wadc.models.machines import GENCLS, GENROU
 from wadc.models.pss import IEEEST
@@ -31,6 +31,7 @@ TABLES: dict[str, type[ModelType]] = {
     "IEEEG1": IEEEG1,     # last in wadc.sim.dae.TABLE_ORDER too: their outputs are read only by derivatives
     "EXAC1": EXAC1,
     "ESST3A": ESST3A,
+    "IEESGO": IEESGO,
 }
 
 #: model name in a case file -> model class, by role
@@ -41,7 +42,8 @@ MODELS: dict[str, dict[str, type[ModelType]]] = {
                 "ESST3A": ESST3A},
     "pss": {"IEEEST": IEEEST},
     # TGOV1N (ANDES): pref and paux summed after the droop gain, which is how wadc's TGOV1 is written
-    "governor": {"TGOV1": TGOV1, "TGOV1N": TGOV1, "TGREHEAT": TGREHEAT, "IEEEG1": IEEEG1},
+    "governor": {"TGOV1": TGOV1, "TGOV1N": TGOV1, "TGREHEAT": TGREHEAT, "IEEEG1": IEEEG1,
+                 "IEESGO": IEESGO},
     "wind": {"DFIG": DFIG},
 }
 

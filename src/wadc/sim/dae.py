@@ -54,7 +54,8 @@ _drop_stale_cache()
 
 from wadc.models.exciters import (dcexc_deriv, dcexc_output, esst3a_deriv, esst3a_output, exac1_deriv, exac1_output,
                                   st1a_deriv, st1a_output)
-from wadc.models.governors import ieeeg1_deriv, ieeeg1_output, tgov1_deriv, tgov1_output, tgreheat_deriv, tgreheat_output
+from wadc.models.governors import (ieeeg1_deriv, ieeeg1_output, ieesgo_deriv, ieesgo_output, tgov1_deriv, tgov1_output,
+                                   tgreheat_deriv, tgreheat_output)
 from wadc.models.loads import zipload_deriv, zipload_output
 from wadc.models.machines import gencls_deriv, gencls_output, genrou_deriv, genrou_output
 from wadc.models.pss import ieeest_deriv, ieeest_output
@@ -63,7 +64,7 @@ from wadc.sim import sparse as _sp
 
 # Order of the device tables in ``tabs``; must match wadc.models.registry.TABLES.
 TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD", "DFIG", "IEEEG1",
-               "EXAC1", "ESST3A")
+               "EXAC1", "ESST3A", "IEESGO")
 
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
@@ -87,6 +88,7 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     ieeeg1_output(tabs[9][0], tabs[9][1], x, V, w, Iinj)     # read only by machine derivatives, below
     exac1_output(tabs[10][0], tabs[10][1], x, V, w, Iinj)    # likewise
     esst3a_output(tabs[11][0], tabs[11][1], x, V, w, Iinj)
+    ieesgo_output(tabs[12][0], tabs[12][1], x, V, w, Iinj)
     genrou_deriv(tabs[0][0], tabs[0][1], x, V, w, dx)
     gencls_deriv(tabs[1][0], tabs[1][1], x, V, w, dx)
     ieeest_deriv(tabs[2][0], tabs[2][1], x, V, w, dx)
@@ -99,6 +101,7 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     ieeeg1_deriv(tabs[9][0], tabs[9][1], x, V, w, dx)
     exac1_deriv(tabs[10][0], tabs[10][1], x, V, w, dx)
     esst3a_deriv(tabs[11][0], tabs[11][1], x, V, w, dx)
+    ieesgo_deriv(tabs[12][0], tabs[12][1], x, V, w, dx)
     yp, yj, yx = Y
     for i in range(V.shape[0]):
         acc = 0j
