@@ -11,8 +11,8 @@ def test_turbine_fractions_are_normalised_and_second_machine_refused():
     r = IEEEG1.row(v, {})
     assert abs(r[IEEEG1.col("K1n")] - 0.25) < 1e-12 and abs(r[IEEEG1.col("K3n")] - 0.75) < 1e-12
     _, problems = IEEEG1.validate({"K4": 0.3}, "G2.gov")
-    assert problems == ["G2.gov, field 'K4': low-pressure fractions drive a second machine, which is not "
-                        "supported (must be 0, got 0.3)"]
+    assert problems == [("G2.gov, field 'K4': low-pressure fractions drive a second machine, which is not "
+                         "supported (must be 0, got 0.3)")]
     _, problems = IEEEG1.validate({"K1": 0.0, "K3": 0.0}, "G2.gov")
     assert "at least one turbine fraction must be > 0" in problems[0]
     _, problems = IEEEG1.validate({"UO": -0.2, "UC": 0.1}, "G2.gov")
