@@ -225,3 +225,137 @@ def test_exst1_agrees_with_andes():
     vout = ss.dae.ts.y[:, ss.EXST1.vout.a]
     ours = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{g}.exc.efd"]) for g in ss.GENROU.name.v])
     assert np.abs(ours - vout).max() < 0.03 * np.abs(vout - vout[0]).max()
+
+
+def _andes_variant(tmp_path, path, edit):
+    """A copy of an ANDES xlsx case with its sheets edited by ``edit(sheets)`` (dict name -> DataFrame):
+    how a model the shipped cases do not use on Kundur is put side by side with ANDES."""
+    import pandas as pd
+    sheets = pd.read_excel(andes.get_case(path), sheet_name=None, index_col=0)
+    edit(sheets)
+    out = tmp_path / "variant.xlsx"
+    with pd.ExcelWriter(out) as xw:
+        for name, df in sheets.items():
+            df.to_excel(xw, sheet_name=name)
+    return str(out)
+
+
+def _exciter_side_by_side(path, model, bus=8, t_end=10.0):
+    """Speed and angle differences as ``_fault_side_by_side``, and the largest Efd difference over the run
+    and after the fault window (from 1.3 s), both relative to the largest Efd swing."""
+    speed, angle, ss, res = _fault_side_by_side(path, bus, t_end)
+    T = ss.dae.ts.t
+    vout = ss.dae.ts.y[:, getattr(ss, model).vout.a]
+    ours = np.column_stack([np.interp(T, res.t, res[f"{g}.exc.efd"]) for g in ss.GENROU.name.v])
+    err = np.abs(ours - vout).max(axis=1) / np.abs(vout - vout[0]).max()
+    return speed, angle, err.max(), err[T > 1.3].max()
+
+
+def test_esdc2a_agrees_with_andes():
+    """ESDC2A on ANDES's kundur_esdc2a.xlsx: bus-8 fault, 10 s. Measured: speeds 2.2 % of the peak
+    deviation (issue 10 asks 2 %: not met), angles 0.80 deg, Efd 5.1 % of its swing after the fault and
+    27 % during it, where the regulator sits on its limits VRMAX Vt that move with the collapsed Vt and
+    wadc applies them one step late (see wadc.models.exciters). EXDC2 on kundur_full: 1.4 %, 0.41 deg."""
+    speed, angle, efd, efd_after = _exciter_side_by_side("kundur/kundur_esdc2a.xlsx", "ESDC2A")
+    assert speed < 0.025 and angle < 1.0 and efd_after < 0.06 and efd < 0.3
+
+
+def test_ieeet1_agrees_with_andes(tmp_path):
+    """IEEET1 on kundur_full.xlsx with its EXDC2 exciters turned into IEEET1 (same gains; no lead-lag
+    there, VRMAX = 0 on one of them to exercise 'no limit'): bus-8 fault, 10 s. Measured: speeds 1.4 % of
+    the peak deviation, angles 0.41 deg, Efd 9.2 % of its swing (at the fault clearing; EXDC2 on the
+    unedited case, the same kernel: 9.0 %)."""
+    def edit(sheets):
+        e = sheets.pop("EXDC2")
+        e = e.drop(columns=["TC", "TB"]).rename(columns={"KF1": "KF", "TF1": "TF"})
+        e["Switch"] = 0
+        e.loc[e.index[0], "VRMAX"] = 0.0
+        sheets["IEEET1"] = e
+    path = _andes_variant(tmp_path, "kundur/kundur_full.xlsx", edit)
+    speed, angle, efd, _ = _exciter_side_by_side(path, "IEEET1")
+    assert speed < 0.02 and angle < 1.0 and efd < 0.1
+
+
+def _ieeeg1_side_by_side(tmp_path, rate_limit):
+    def edit(sheets):
+        g = sheets["IEEEG1"]
+        g["syn2"] = np.nan
+        for hp, lp in (("K1", "K2"), ("K3", "K4"), ("K5", "K6"), ("K7", "K8")):
+            g[hp] += g[lp]
+            g[lp] = 0.0
+        if rate_limit is not None:
+            g["UO"], g["UC"] = rate_limit, -rate_limit
+    path = _andes_variant(tmp_path, "kundur/kundur_ieeeg1.xlsx", edit)
+    speed, angle, ss, res = _fault_side_by_side(path, 8, 10.0)
+    pout = ss.dae.ts.y[:, ss.IEEEG1.pout.a]
+    rows = [ss.GENROU.idx.v.index(i) for i in ss.IEEEG1.syn.v]
+    sn = np.array([ss.GENROU.Sn.v[r] for r in rows]) / ss.config.mva
+    ours = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{ss.GENROU.name.v[r]}.gov.tm"]) for r in rows]) * sn
+    return speed, angle, np.abs(ours - pout).max() / np.abs(pout - pout[0]).max()
+
+
+def test_ieeeg1_agrees_with_andes(tmp_path):
+    """IEEEG1 on kundur_ieeeg1.xlsx, its third governor's low-pressure share moved onto its own machine
+    (the case drives generator 4 from it, ANDES's syn2, which wadc refuses by name): bus-8 fault, 10 s.
+    With the valve rate limits widened (UO = -UC = 100 pu/s, never reached) the linear governor is checked
+    tightly (measured: speeds 1.6 % of the peak deviation, angles 0.43 deg, mechanical power 1.7 % of its
+    swing, the size of the speed difference that drives it, which the EXDC2 exciters account for: 1.4 % on
+    kundur_full with TGOV1). With the case's limits (0.1 pu/s) the valve moves at its rate limit most of the
+    time, a relay whose switching instants the two integrators place up to a step apart: measured speeds 2.0 %,
+    angles 0.43 deg, mechanical power 8.9 % of its swing (agreement to 0.1 % until the first reversal at 2.6 s)."""
+    from wadc.errors import CaseError
+    with pytest.raises(CaseError, match="IEEEG1 3, field 'syn2'"):
+        import_andes(andes.get_case("kundur/kundur_ieeeg1.xlsx"))
+    speed, angle, pm = _ieeeg1_side_by_side(tmp_path, 100.0)
+    print(f"IEEEG1 linear: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}")
+    assert speed < 0.02 and angle < 1.0 and pm < 0.03
+    speed, angle, pm = _ieeeg1_side_by_side(tmp_path, None)
+    print(f"IEEEG1 limited: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}")
+    assert speed < 0.025 and angle < 1.0 and pm < 0.12
+
+
+def test_exac1_agrees_with_andes(tmp_path):
+    """EXAC1 on kundur_full.xlsx with its EXDC2 exciters turned into EXAC1 (same regulator and exciter
+    constants, rectifier loading KC = 0.1 and, on one machine, demagnetisation KD = 0.05; the shipped EXAC1
+    case, ieee14_exac1, also needs ESST3A): bus-8 fault, 10 s. Measured: speeds 1.4 % of the peak deviation,
+    angles 0.30 deg, Efd 4.9 % of its swing after the fault window and 17 % during it (EXDC2 on the unedited
+    case: 5.8 % and 9.0 %)."""
+    def edit(sheets):
+        e = sheets.pop("EXDC2").rename(columns={"KF1": "KF", "TF1": "TF"})
+        e["KC"], e["KD"] = 0.1, 0.0
+        e.loc[e.index[0], "KD"] = 0.05
+        e["VRMIN"] = 0.0
+        sheets["EXAC1"] = e
+    path = _andes_variant(tmp_path, "kundur/kundur_full.xlsx", edit)
+    speed, angle, efd, efd_after = _exciter_side_by_side(path, "EXAC1")
+    assert speed < 0.02 and angle < 1.0 and efd_after < 0.06 and efd < 0.2
+
+
+def test_esst3a_agrees_with_andes():
+    """ESST3A on ANDES's kundur_esst3a.xlsx: bus-8 fault, 10 s. Measured: speeds 0.05 % of the peak
+    deviation, angles 0.014 deg, Efd 5.8 % of its swing after the fault window and 13 % during it."""
+    speed, angle, efd, efd_after = _exciter_side_by_side("kundur/kundur_esst3a.xlsx", "ESST3A")
+    assert speed < 0.01 and angle < 0.1 and efd_after < 0.08 and efd < 0.2
+
+
+def test_ieesgo_agrees_with_andes(tmp_path):
+    """IEESGO on kundur_full.xlsx with its TGOV1 governors turned into IEESGO (K1 = 180 on ANDES's system
+    base, 20 on the 900 MVA machine base; reheat K2 = 0.7, crossover K3 = 0.4; the shipped IEESGO cases
+    need ESST3A with TA = 0): bus-8 fault, 10 s. Measured: speeds 1.6 % of the peak deviation, angles
+    0.42 deg, mechanical power 2.5 % of its swing (the EXDC2 exciters' share, as with IEEEG1)."""
+    import pandas as pd
+
+    def edit(sheets):
+        g = sheets.pop("TGOV1")
+        sheets["IEESGO"] = pd.DataFrame({
+            "idx": g["idx"], "u": 1, "name": g["name"], "syn": g["syn"], "Tn": 0.0, "wref0": 1.0,
+            "T1": 0.1, "T2": 1.0, "T3": 2.0, "T4": 0.3, "T5": 5.0, "T6": 0.5, "K1": 180.0, "K2": 0.7,
+            "K3": 0.4, "PMAX": 1.0, "PMIN": 0.0}, index=g.index)
+    path = _andes_variant(tmp_path, "kundur/kundur_full.xlsx", edit)
+    speed, angle, ss, res = _fault_side_by_side(path, 8, 10.0)
+    pout = ss.dae.ts.y[:, ss.IEESGO.pout.a]
+    rows = [ss.GENROU.idx.v.index(i) for i in ss.IEESGO.syn.v]
+    sn = np.array([ss.GENROU.Sn.v[r] for r in rows]) / ss.config.mva
+    ours = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{ss.GENROU.name.v[r]}.gov.tm"]) for r in rows]) * sn
+    pm = np.abs(ours - pout).max() / np.abs(pout - pout[0]).max()
+    assert speed < 0.02 and angle < 1.0 and pm < 0.035

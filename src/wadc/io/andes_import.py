@@ -3,8 +3,8 @@
 ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported ANDES models map as
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
-    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEEST, TGOV1,
-    TGOV1N; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, EXAC1,
+    ESST3A, IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is refused in one message listing every such model (how many
@@ -26,15 +26,34 @@ from typing import Any
 
 from wadc.errors import CaseError, WadcError
 
-SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEEST",
-             "TGOV1", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
-EXCITERS = ("EXDC2", "IEEEX1", "EXST1")
+SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1",
+             "ESDC2A", "EXAC1", "ESST3A", "IEEEST", "TGOV1", "IEEEG1", "IEESGO", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1", "ESST3A")
 EXCITER_PARAMS = {
     "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
     "EXST1": ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC", "KF", "TF"),
+    # their 'Switch' is unused by PSS/E and ANDES alike
+    "IEEET1": ("TR", "KA", "TA", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF", "E1", "SE1", "E2", "SE2"),
+    "ESDC2A": ("TR", "KA", "TA", "TB", "TC", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF1", "E1", "SE1", "E2", "SE2"),
+    "EXAC1": ("TR", "TB", "TC", "KA", "TA", "VRMAX", "VRMIN", "TE", "KF", "TF", "KC", "KD", "KE", "E1", "SE1", "E2",
+              "SE2"),
+    "ESST3A": ("TR", "VIMAX", "VIMIN", "KM", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KG", "KP", "KI", "VBMAX",
+               "KC", "XL", "VGMAX", "THETAP", "TM", "VMMAX", "VMMIN"),
 }
 EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
-GOVERNORS = ("TGOV1", "TGOV1N")
+GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1", "IEESGO")
+GOVERNOR_PARAMS = {
+    "TGOV1": ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt"),
+    "IEEEG1": ("K", "T1", "T2", "T3", "UO", "UC", "PMAX", "PMIN", "T4", "K1", "K2", "T5", "K3", "K4", "T6", "K5",
+               "K6", "T7", "K7", "K8"),
+    "IEESGO": ("T1", "T2", "T3", "T4", "T5", "T6", "K1", "K2", "K3", "PMAX", "PMIN"),
+}
+GOVERNOR_PARAMS["TGOV1N"] = GOVERNOR_PARAMS["TGOV1"]
+# IEEEG1: K, PMAX and PMIN are on its turbine base Tn (0: the machine's), wadc's on the machine base;
+# ANDES does not convert the valve rate limits UO and UC (not 'power' parameters there), so that in its
+# system-base equations they act on the system base: carried over as such, to reproduce ANDES.
+IEEEG1_POWER = ("K", "PMAX", "PMIN")
+IEEEG1_SYSTEM_BASE = ("UO", "UC")
 # measurement devices without effect on the dynamics unless a supported model reads them (none does)
 PASSIVE = {"BusFreq", "ACEc"}
 # sheets that describe the case rather than hold devices
@@ -249,6 +268,10 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
         if midx in exciters:
             ename, e = exciters.pop(midx)
             gen["exciter"] = {"model": ename, **{k: _num(e[k]) for k in EXCITER_PARAMS[ename]}}
+            if ename == "ESST3A":
+                # ANDES forms VE from the stator current on the system base; wadc's is on the machine base
+                for k in ("KI", "XL"):
+                    gen["exciter"][k] *= _num(m["Sn"]) / sbase
             if e["idx"] in pss_by_avr:
                 _, p = pss_by_avr.pop(e["idx"])
                 gen["pss"] = {"model": "IEEEST", **{k: _num(p[k]) for k in (
@@ -258,7 +281,22 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
             gname, g = govs.pop(midx)
             if abs(_num(g.get("wref0"), 1.0) - 1.0) > 1e-12:
                 problems.append(f"{gname} {g['idx']}: wref0 other than 1 is not supported")
-            gen["governor"] = {"model": gname, **{k: _num(g[k]) for k in ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt")}}
+            gen["governor"] = {"model": gname, **{k: _num(g[k]) for k in GOVERNOR_PARAMS[gname]}}
+            if gname == "IEEEG1":
+                if g.get("syn2") is not None and not (isinstance(g["syn2"], float) and math.isnan(g["syn2"])):
+                    problems.append(f"IEEEG1 {g['idx']}, field 'syn2': a second machine on the low-pressure "
+                                    f"output is not supported (machine {g['syn2']})")
+                tn, sn = _num(g.get("Tn")), _num(m["Sn"])
+                for k in IEEEG1_POWER:
+                    gen["governor"][k] *= (tn if tn > 0 else sn) / sn
+                for k in IEEEG1_SYSTEM_BASE:
+                    gen["governor"][k] *= sbase / sn
+            if gname == "IEESGO":
+                # as IEEEG1's rate limits: ANDES leaves the speed gain K1 on the system base
+                tn, sn = _num(g.get("Tn")), _num(m["Sn"])
+                for k in ("PMAX", "PMIN"):
+                    gen["governor"][k] *= (tn if tn > 0 else sn) / sn
+                gen["governor"]["K1"] *= sbase / sn
         raw["generator"].append(gen)
     on_skipped: dict[Any, list[str]] = {}
     for name, model in ss.models.items():

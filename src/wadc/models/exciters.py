@@ -1,4 +1,4 @@
-"""Excitation systems: IEEE DC1A, EXDC2 and IEEEX1 (as ANDES defines them) and IEEE ST1A.
+"""Excitation systems: IEEE DC1A, EXDC2, IEEEX1, IEEET1 and ESDC2A (as ANDES defines them) and IEEE ST1A.
 
 Per unit on the machine base. Every exciter's summing junction is
 
@@ -23,6 +23,11 @@ The IEEEX1 limits move with Vt: the kernel publishes Vt (output ``vt``) and the 
 clamp multiplies VRMIN/VRMAX by it at the start of each step (``limit_scale``), so within a step the
 state obeys x = limit exactly as with fixed limits; the limit lags Vt by one step (5 ms).
 
+IEEET1 (ANDES ieeet1.py) is the DC kernel without lead-lag (TB = TC = 0): fixed limits [VRMIN, VRMAX],
+rate feedback KF s/(1 + s TF) on Efd, EXDC2's quadratic saturation, output Efd (no omega).
+ESDC2A (ANDES esdc2a.py, PSS/E ESDC2A without its HV gate, as ANDES) is IEEEX1 with the rate feedback
+named KF/TF1: limits VRMIN Vt, VRMAX Vt, output Efd. Both read VRMAX = 0 as 999 (no limit), as ANDES.
+
 ST1A (static exciter, Kundur's thyristor exciter; rate feedback taken from VA, so KF > 0 needs TA > 0):
 
     Verr clipped to [VIMIN, VIMAX]; lead-lag (TC, TB); VA = KA/(1 + s TA) within [VAMIN, VAMAX]
@@ -32,6 +37,24 @@ EXST1 (IEEE ST1 / PSS/E EXST1 as ANDES writes it) shares ST1A's kernel: no VA li
 not scaled by Vt, Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd) (ANDES's vfmin/vfmax). ANDES
 decides that limiter on the rate-feedback signal WF_y while passing VA; wadc limits VA itself, as the
 block diagram does. The two agree while the limiter is not reached.
+
+EXAC1 (IEEE AC1, ANDES exac1.py): the DC1A front end (TR, Verr - VF, lead-lag TC/TB, TA regulator VR
+within [VRMIN, VRMAX], non-windup) driving an alternator-rectifier exciter:
+
+    TE dVE/dt = VR - VFE,   VFE = KE VE + SE(VE) + KD XadIfd,  SE = B (VE - A)^2 for VE > A (E1, SE1, E2, SE2)
+    VF = KF s/(1 + s TF) VFE                                   (rate feedback from VFE, as ANDES)
+    IN = KC XadIfd / VE;  FEX = 1 (IN <= 0), 1 - 0.577 IN (<= 0.433), sqrt(0.75 - IN^2) (<= 0.75),
+         1.732 (1 - IN) (<= 1), 0 beyond;            Efd = VE FEX
+VE0 is solved from VE FEX(KC XadIfd / VE) = Efd0 (the rectifier regulation curve is monotonic there).
+
+ESST3A (IEEE ST3A, ANDES esst3a.py; no under-excitation input, as ANDES):
+
+    Vi = clip(Verr, VIMIN, VIMAX); VA = (1 + s TC)/(1 + s TB) Vi; TA dVR/dt = KA VA - VR in [VRMIN, VRMAX]
+    VE = |KP e^{j THETAP} (vd + j vq) + j (KI + KP e^{j THETAP} XL)(Id + j Iq)|   (machine dq frame)
+    VB = min(VE FEX(KC XadIfd / VE), VBMAX)        (FEX as EXAC1)
+    VG = min(KG Efd, VGMAX);  TM dVM/dt = KM (VR - VG) - VM in [VMMIN, VMMAX];  Efd = VB VM
+ANDES forms VE with the stator current on the system base; the importer scales KI and XL by Sn/Sb so
+that wadc's machine-base current gives the same VE.
 """
 
 from __future__ import annotations
@@ -154,6 +177,69 @@ class IEEEX1(EXDC2):
     @classmethod
     def canonical(cls, v, ctx):
         return {**super().canonical(v, ctx), "omega_mult": 0.0, "vt_limits": 1.0}
+
+
+def _vrmax(v):
+    """ANDES (and PSS/E) read VRMAX = 0 as 'no upper limit' and use 999."""
+    return v["VRMAX"] if v["VRMAX"] != 0 else 999.0
+
+
+_DC_SAT_PARAMS = {
+    "E1": Param(0.0, "first saturation point", "pu", nonnegative=True),
+    "SE1": Param(0.0, "saturation at E1", "pu", nonnegative=True),
+    "E2": Param(1.0, "second saturation point", "pu", nonnegative=True),
+    "SE2": Param(1.0, "saturation at E2", "pu", nonnegative=True),
+}
+
+
+class IEEET1(_DCExciter):
+    name = "IEEET1"
+    params = {
+        "TR": Param(0.02, "voltage transducer time constant", "s", nonnegative=True),
+        "KA": Param(5.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.04, "regulator time constant", "s", nonnegative=True),
+        "VRMAX": Param(7.3, "regulator maximum output (0: none, 999)", "pu"),
+        "VRMIN": Param(-7.3, "regulator minimum output", "pu"),
+        "KE": Param(1.0, "exciter field constant", "pu"),
+        "TE": Param(0.8, "exciter time constant", "s", positive=True),
+        "KF": Param(0.1, "rate feedback gain", "pu", nonnegative=True),
+        "TF": Param(1.0, "rate feedback time constant", "s", positive=True),
+        **_DC_SAT_PARAMS,
+    }
+
+    @classmethod
+    def check(cls, v, where):
+        return [] if v["VRMIN"] <= _vrmax(v) else \
+            [f"{where}, field 'VRMIN': {v['VRMIN']:g} is above VRMAX = {v['VRMAX']:g}"]
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        A, B = quad_saturation(v["E1"], v["SE1"], v["E2"], v["SE2"])
+        return {**v, "TC": 0.0, "TB": 0.0, "VRMAX": _vrmax(v), "sat_kind": SAT_QUAD if B > 0 else SAT_NONE,
+                "sat1": A, "sat2": B, "omega_mult": 0.0, "vt_limits": 0.0}
+
+
+class ESDC2A(IEEEX1):
+    name = "ESDC2A"
+    params = {
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "KA": Param(80.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.04, "regulator time constant", "s", nonnegative=True),
+        "TB": Param(1.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "TC": Param(1.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "VRMAX": Param(7.3, "regulator maximum output per unit Vt (0: none, 999)", "pu"),
+        "VRMIN": Param(-7.3, "regulator minimum output per unit Vt", "pu"),
+        "KE": Param(1.0, "exciter field constant", "pu"),
+        "TE": Param(0.8, "exciter time constant", "s", positive=True),
+        "KF": Param(0.1, "rate feedback gain", "pu", nonnegative=True),
+        "TF1": Param(1.0, "rate feedback time constant", "s", positive=True),
+        **_DC_SAT_PARAMS,
+    }
+    check = IEEET1.check
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        return {**super().canonical({**v, "KF1": v["KF"]}, ctx), "VRMAX": _vrmax(v)}
 
 
 (D_TR, D_TC, D_TB, D_KA, D_TA, D_VRMAX, D_VRMIN, D_KE, D_TE, D_KF, D_TF, D_SATK, D_SAT1, D_SAT2,
@@ -354,3 +440,251 @@ def st1a_deriv(P, I, x, V, w, dx):
 
 ST1A.output_kernel = st1a_output
 ST1A.deriv_kernel = st1a_deriv
+
+
+class EXAC1(ModelType):
+    name = "EXAC1"
+    role = "exciter"
+    table = "EXAC1"
+    params = {
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "TB": Param(1.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "TC": Param(1.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "KA": Param(80.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.04, "regulator time constant", "s", nonnegative=True),
+        "VRMAX": Param(8.0, "regulator maximum output", "pu"),
+        "VRMIN": Param(0.0, "regulator minimum output", "pu"),
+        "TE": Param(0.8, "exciter time constant", "s", positive=True),
+        "KF": Param(0.1, "rate feedback gain", "pu", nonnegative=True),
+        "TF": Param(1.0, "rate feedback time constant", "s", positive=True),
+        "KC": Param(0.1, "rectifier loading factor", "pu", nonnegative=True),
+        "KD": Param(0.0, "demagnetising factor", "pu", nonnegative=True),
+        "KE": Param(1.0, "exciter field constant", "pu"),
+        **_DC_SAT_PARAMS,
+    }
+    derived = ("satA", "satB")
+    states = ("vm", "xll", "vr", "ve", "xf")
+    outputs = ("efd", "vr", "vi", "vll", "vm", "vfe")
+    inputs = ("vref", "vs", "vaux", "ifd")
+    wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "ifd": ("machine", "XadIfd")}
+    limited_states = {"vr": ("VRMIN", "VRMAX")}
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("VRMIN", "VRMAX"))
+
+    @classmethod
+    def derive(cls, v, ctx):
+        A, B = quad_saturation(v["E1"], v["SE1"], v["E2"], v["SE2"])
+        return {"satA": A, "satB": B}
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        c = dict(zip(cls.columns(), row))
+        efd0, ifd = w[inst.output("efd")], w[inst.inputs["ifd"]]
+        if efd0 <= 0:
+            raise InitializationError(f"{inst.name}: EXAC1 cannot hold Efd = {efd0:.4f} <= 0 (rectifier output)")
+        # VE FEX(KC ifd / VE) rises with VE: bisection between Efd0 (FEX <= 1) and a bracket found upwards
+        lo, hi = efd0, 2.0 * efd0 + 2.0 * c["KC"] * max(ifd, 0.0)
+        while _exac1_efd(hi, c["KC"] * ifd) < efd0:
+            hi *= 2.0
+            if hi > 1e6:
+                raise InitializationError(f"{inst.name}: EXAC1 finds no VE giving Efd = {efd0:.4f}")
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if _exac1_efd(mid, c["KC"] * ifd) < efd0 else (lo, mid)
+        ve0 = 0.5 * (lo + hi)
+        se = c["satB"] * (ve0 - c["satA"]) ** 2 if c["satB"] > 0 and ve0 > c["satA"] else 0.0
+        vfe0 = c["KE"] * ve0 + se + c["KD"] * ifd
+        if not c["VRMIN"] <= vfe0 <= c["VRMAX"]:
+            raise InitializationError(f"{inst.name}: EXAC1 regulator output VR = {vfe0:.4f} needed for "
+                                      f"Efd = {efd0:.4f} is outside its limits [{c['VRMIN']:g}, {c['VRMAX']:g}]")
+        vll0, vm0 = vfe0 / c["KA"], abs(V)
+        s = inst.state0
+        x[s:s + 5] = (vm0, vll0, vfe0, ve0, vfe0)
+        w[inst.inputs["vref"]] = vll0 + vm0 - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
+        inactive = set()
+        for name, tc in (("vm", "TR"), ("xll", "TB"), ("vr", "TA"), ("xf", "KF")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+@njit(cache=True, inline="always")
+def _fex(i_n):
+    if i_n <= 0.0:
+        return 1.0
+    if i_n <= 0.433:
+        return 1.0 - 0.577 * i_n
+    if i_n <= 0.75:
+        return math.sqrt(0.75 - i_n * i_n)
+    if i_n <= 1.0:
+        return 1.732 * (1.0 - i_n)
+    return 0.0
+
+
+@njit(cache=True)
+def _exac1_efd(ve, kc_ifd):
+    return ve * _fex(kc_ifd / ve) if ve > 0.0 else 0.0
+
+
+(A_TR, A_TB, A_TC, A_KA, A_TA, A_VRMAX, A_VRMIN, A_TE, A_KF, A_TF, A_KC, A_KD, A_KE, A_E1, A_SE1, A_E2, A_SE2,
+ A_SATA, A_SATB) = range(len(EXAC1.columns()))
+
+
+@njit(cache=True)
+def exac1_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vref, vs, vaux, ifd = w[I[k, COL_IN]], w[I[k, COL_IN + 1]], w[I[k, COL_IN + 2]], w[I[k, COL_IN + 3]]
+        vm = x[s] if P[k, A_TR] > 0.0 else abs(V[I[k, COL_BUS]])
+        ve = x[s + 3]
+        se = P[k, A_SATB] * (ve - P[k, A_SATA]) ** 2 if P[k, A_SATB] > 0.0 and ve > P[k, A_SATA] else 0.0
+        vfe = P[k, A_KE] * ve + se + P[k, A_KD] * ifd
+        vf = P[k, A_KF] / P[k, A_TF] * (vfe - x[s + 4]) if P[k, A_KF] > 0.0 else 0.0
+        vi = vref - vm + vs + vaux - vf
+        vll = leadlag_out(vi, x[s + 1], P[k, A_TC], P[k, A_TB])
+        vr = x[s + 2] if P[k, A_TA] > 0.0 else clip(P[k, A_KA] * vll, P[k, A_VRMIN], P[k, A_VRMAX])
+        w[o] = _exac1_efd(ve, P[k, A_KC] * ifd)
+        w[o + 1] = vr
+        w[o + 2] = vi
+        w[o + 3] = vll
+        w[o + 4] = vm
+        w[o + 5] = vfe
+
+
+@njit(cache=True)
+def exac1_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vr, vi, vll, vfe = w[o + 1], w[o + 2], w[o + 3], w[o + 5]
+        if P[k, A_TR] > 0.0:
+            dx[s] = (abs(V[I[k, COL_BUS]]) - x[s]) / P[k, A_TR]
+        if P[k, A_TB] > 0.0:
+            dx[s + 1] = (vi - x[s + 1]) / P[k, A_TB]
+        if P[k, A_TA] > 0.0:
+            dx[s + 2] = antiwindup_rhs((P[k, A_KA] * vll - x[s + 2]) / P[k, A_TA], x[s + 2],
+                                       P[k, A_VRMIN], P[k, A_VRMAX])
+        dx[s + 3] = (vr - vfe) / P[k, A_TE]
+        if P[k, A_KF] > 0.0:
+            dx[s + 4] = (vfe - x[s + 4]) / P[k, A_TF]
+
+
+EXAC1.output_kernel = exac1_output
+EXAC1.deriv_kernel = exac1_deriv
+
+
+class ESST3A(ModelType):
+    name = "ESST3A"
+    role = "exciter"
+    table = "ESST3A"
+    params = {
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "VIMAX": Param(0.8, "maximum error signal", "pu"),
+        "VIMIN": Param(-0.1, "minimum error signal", "pu"),
+        "KM": Param(500.0, "forward gain of the inner loop", "pu", positive=True),
+        "TC": Param(3.0, "lead-lag lead time constant", "s", nonnegative=True),
+        "TB": Param(15.0, "lead-lag lag time constant", "s", nonnegative=True),
+        "KA": Param(50.0, "regulator gain", "pu", positive=True),
+        "TA": Param(0.1, "regulator time constant", "s", positive=True),
+        "VRMAX": Param(8.0, "regulator maximum output", "pu"),
+        "VRMIN": Param(0.0, "regulator minimum output", "pu"),
+        "KG": Param(1.0, "inner field regulator feedback gain", "pu", nonnegative=True),
+        "KP": Param(4.0, "potential circuit gain", "pu", positive=True),
+        "KI": Param(0.1, "potential circuit current gain", "pu", nonnegative=True),
+        "VBMAX": Param(18.0, "maximum available exciter voltage", "pu"),
+        "KC": Param(0.1, "rectifier loading factor", "pu", nonnegative=True),
+        "XL": Param(0.01, "potential source reactance", "pu", nonnegative=True),
+        "VGMAX": Param(4.0, "maximum inner loop feedback", "pu"),
+        "THETAP": Param(0.0, "potential circuit phase angle", "deg"),
+        "TM": Param(0.1, "inner loop time constant", "s", positive=True),
+        "VMMAX": Param(1.0, "maximum inner loop output", "pu"),
+        "VMMIN": Param(0.1, "minimum inner loop output", "pu"),
+    }
+    states = ("vm", "xll", "vr", "vmi")
+    outputs = ("efd", "vr", "vi", "va", "vm", "vb")
+    inputs = ("vref", "vs", "vaux", "ifd", "id", "iq", "delta")
+    wiring = {"vref": None, "vs": ("pss", "vss"), "vaux": None, "ifd": ("machine", "XadIfd"),
+              "id": ("machine", "Id"), "iq": ("machine", "Iq"), "delta": ("machine", "delta")}
+    limited_states = {"vr": ("VRMIN", "VRMAX"), "vmi": ("VMMIN", "VMMAX")}
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("VIMIN", "VIMAX"), ("VRMIN", "VRMAX"), ("VMMIN", "VMMAX"))
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        c = dict(zip(cls.columns(), row))
+        efd0 = w[inst.output("efd")]
+        vb0 = _esst3a_vb(c["KP"], math.radians(c["THETAP"]), c["KI"], c["XL"], c["KC"], c["VBMAX"], V,
+                         w[inst.inputs["id"]], w[inst.inputs["iq"]], w[inst.inputs["delta"]], w[inst.inputs["ifd"]])
+        if vb0 <= 0:
+            raise InitializationError(f"{inst.name}: ESST3A rectifier output VB = {vb0:.4f} cannot hold Efd")
+        vmi0 = efd0 / vb0
+        vr0 = vmi0 / c["KM"] + min(c["KG"] * efd0, c["VGMAX"])
+        va0 = vr0 / c["KA"]
+        for what, val, lo, hi in (("inner loop output VM", vmi0, "VMMIN", "VMMAX"),
+                                  ("regulator output VR", vr0, "VRMIN", "VRMAX"),
+                                  ("error signal", va0, "VIMIN", "VIMAX")):
+            if not c[lo] <= val <= c[hi]:
+                raise InitializationError(f"{inst.name}: ESST3A {what} = {val:.4f} needed for Efd = {efd0:.4f} "
+                                          f"is outside [{lo} = {c[lo]:g}, {hi} = {c[hi]:g}]")
+        vm0 = abs(V)
+        s = inst.state0
+        x[s:s + 4] = (vm0, va0, vr0, vmi0)
+        w[inst.inputs["vref"]] = va0 + vm0 - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
+        inactive = set()
+        for name, tc in (("vm", "TR"), ("xll", "TB")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+@njit(cache=True)
+def _esst3a_vb(KP, thp, KI, XL, KC, VBMAX, Vb, Id, Iq, delta, ifd):
+    rot = complex(math.sin(delta), math.cos(delta))      # the machine's rotor frame, as GENROU
+    kpc = KP * complex(math.cos(thp), math.sin(thp))
+    ve = abs(kpc * (Vb * rot) + 1j * (KI + kpc * XL) * complex(Id, Iq))
+    return min(_exac1_efd(ve, KC * ifd), VBMAX)
+
+
+(T3_TR, T3_VIMAX, T3_VIMIN, T3_KM, T3_TC, T3_TB, T3_KA, T3_TA, T3_VRMAX, T3_VRMIN, T3_KG, T3_KP, T3_KI, T3_VBMAX,
+ T3_KC, T3_XL, T3_VGMAX, T3_THETAP, T3_TM, T3_VMMAX, T3_VMMIN) = range(len(ESST3A.columns()))
+
+
+@njit(cache=True)
+def esst3a_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o, ci = I[k, COL_STATE], I[k, COL_OUT], COL_IN
+        vref, vs, vaux, ifd = w[I[k, ci]], w[I[k, ci + 1]], w[I[k, ci + 2]], w[I[k, ci + 3]]
+        Vb = V[I[k, COL_BUS]]
+        vm = x[s] if P[k, T3_TR] > 0.0 else abs(Vb)
+        vi = clip(vref - vm + vs + vaux, P[k, T3_VIMIN], P[k, T3_VIMAX])
+        va = leadlag_out(vi, x[s + 1], P[k, T3_TC], P[k, T3_TB])
+        vb = _esst3a_vb(P[k, T3_KP], math.radians(P[k, T3_THETAP]), P[k, T3_KI], P[k, T3_XL], P[k, T3_KC],
+                        P[k, T3_VBMAX], Vb, w[I[k, ci + 4]], w[I[k, ci + 5]], w[I[k, ci + 6]], ifd)
+        w[o] = vb * x[s + 3]
+        w[o + 1] = x[s + 2]
+        w[o + 2] = vi
+        w[o + 3] = va
+        w[o + 4] = vm
+        w[o + 5] = vb
+
+
+@njit(cache=True)
+def esst3a_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        efd, vr, vi, va = w[o], w[o + 1], w[o + 2], w[o + 3]
+        if P[k, T3_TR] > 0.0:
+            dx[s] = (abs(V[I[k, COL_BUS]]) - x[s]) / P[k, T3_TR]
+        if P[k, T3_TB] > 0.0:
+            dx[s + 1] = (vi - x[s + 1]) / P[k, T3_TB]
+        dx[s + 2] = antiwindup_rhs((P[k, T3_KA] * va - vr) / P[k, T3_TA], vr, P[k, T3_VRMIN], P[k, T3_VRMAX])
+        vg = min(P[k, T3_KG] * efd, P[k, T3_VGMAX])
+        dx[s + 3] = antiwindup_rhs((P[k, T3_KM] * (vr - vg) - x[s + 3]) / P[k, T3_TM], x[s + 3],
+                                   P[k, T3_VMMIN], P[k, T3_VMMAX])
+
+
+ESST3A.output_kernel = esst3a_output
+ESST3A.deriv_kernel = esst3a_deriv
