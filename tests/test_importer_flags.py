@@ -83,15 +83,15 @@ def test_metadata_sheet_is_read():
 
 
 def test_unsupported_models_listed_once_and_skipped_on_request():
-    path = andes.get_case("ieee14/ieee14_fault.xlsx")
+    path = andes.get_case("ieee14/ieee14_esst4b.xlsx")      # ESST4B has no wadc model (yet)
     with pytest.raises(CaseError) as err:
         import_andes(path)
     msg = str(err.value)
-    assert "ANDES model ESST3A (4 devices)" in msg and "constant field voltage" in msg
+    assert "ANDES model ESST4B (1 device)" in msg and "constant field voltage" in msg
     assert "--skip-unsupported" in msg
     raw = import_andes(path, skip_unsupported=True)
-    assert sum("exciter" in g for g in raw["generator"]) == len(raw["generator"]) - 4
-    assert "ESST3A x4" in raw["system"]["description"]
+    assert sum("exciter" in g for g in raw["generator"]) == len(raw["generator"]) - 1
+    assert "ESST4B x1" in raw["system"]["description"]
 
 
 def test_cli_skip_unsupported(tmp_path):
@@ -99,12 +99,12 @@ def test_cli_skip_unsupported(tmp_path):
 
     from wadc.cli import app
     out = tmp_path / "ieee14.toml"
-    r = CliRunner().invoke(app, ["import-andes", andes.get_case("ieee14/ieee14_fault.xlsx"), "--out", str(out)])
-    assert r.exit_code == 2 and "ESST3A" in r.output and not out.exists()
-    r = CliRunner().invoke(app, ["import-andes", andes.get_case("ieee14/ieee14_fault.xlsx"), "--out", str(out),
+    r = CliRunner().invoke(app, ["import-andes", andes.get_case("ieee14/ieee14_esst4b.xlsx"), "--out", str(out)])
+    assert r.exit_code == 2 and "ESST4B" in r.output and not out.exists()
+    r = CliRunner().invoke(app, ["import-andes", andes.get_case("ieee14/ieee14_esst4b.xlsx"), "--out", str(out),
                                  "--skip-unsupported"])
     assert r.exit_code == 0, r.output
-    assert "ESST3A" in r.output and out.exists()
+    assert "ESST4B" in r.output and out.exists()
 
 
 def test_skipping_a_generator_model_names_the_orphaned_static_generator():
