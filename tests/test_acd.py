@@ -194,6 +194,9 @@ def test_training_report_and_reproducibility(trained):
     # the teacher imitation damps: better than no wide-area signal on the held-out disturbances
     assert rep.heldout_cost_init < rep.heldout_cost_none
     assert rep.kept_iteration >= 1 and np.isfinite(rep.heldout_cost_trained)
+    # the kept iteration is one the validation set preferred to the initial weights (the acceptance rule)
+    kept = rep.curve[rep.kept_iteration]
+    assert kept["episodes"] > 0 and kept["validation_cost"] < rep.curve[0]["validation_cost"]
     again, rep2 = train(ACDConfig(seed=0), init="teacher", seed=0, cache=SystemCache(), **TINY)
     assert rep2.heldout_cost_trained == rep.heldout_cost_trained
     for k, v in ctrl.state_dict().items():
