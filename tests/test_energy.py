@@ -174,6 +174,17 @@ def test_estimate_tracks_actual_on_case2():
     assert np.ptp(actual.total[actual.t > 1.3]) > 0.5 * np.abs(actual.total[actual.t > 1.3]).max()
 
 
+def test_estimate_tracks_actual_under_realistic_pmus():
+    """Same case 2 with PSS, but 30 frames/s, 150 ms latency, 10 % frame loss and 1e-4 measurement noise on
+    every channel: the estimate (from what arrives) still follows the simulator's energy after clearing."""
+    from wadc.measurements.pmu import PMUConfig
+    study = Study()
+    run = study.run("case2-fault", "pss", pmu=PMUConfig(rate=30.0, latency=0.15, loss=0.1, noise=1e-4, seed=4))
+    actual, est = study.energy(run)
+    m = agreement(actual, est, 1.3)
+    assert m["corr"] >= 0.95 and m["rms_frac"] <= 0.10, m
+
+
 def test_zip_load_work_is_the_straight_line_integral():
     # against quadrature of int_0^1 [P_L(V(x)) dth + Q_L(V(x)) / V(x) dV] dx on the straight line
     from scipy.integrate import quad
