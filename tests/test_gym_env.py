@@ -19,7 +19,7 @@ def test_episode_runs_and_rewards_damping():
     """Reward = minus the cost of eq. 19: never positive without control, and higher for the energy-based
     damping law than for the same law with its sign flipped (which feeds the oscillation)."""
     from wadc.control.acd import TeacherLaw
-    env = WideAreaDampingEnv(t_end=3.0, seed=2)
+    env = WideAreaDampingEnv(t_end=3.0, seed=2, randomize_comms=False)   # the damping law assumes ~50 ms
     law = TeacherLaw()
 
     def teacher(sign):
@@ -57,7 +57,7 @@ def test_env_and_closed_loop_present_the_same_problem():
     cfg = {"format": FORMAT, "version": VERSION, "hidden": [16], "activation": "tanh", "u_max": 0.1,
            "channels": AdaptiveCriticWAC().channels, "speed_scale": 0.004, "edot_scale": 0.5}
     policy = SB3Controller(layers, head, cfg)
-    env = WideAreaDampingEnv(t_end=3.0, seed=4)
+    env = WideAreaDampingEnv(t_end=3.0, seed=4, randomize_comms=False)
     assert env.channels == AdaptiveCriticWAC().channels
     studies = Study().pmu
     assert (env.pmu.rate, env.pmu.latency, env.config.u_max) == (studies.rate, studies.latency, 0.1)
@@ -75,3 +75,20 @@ def test_env_and_closed_loop_present_the_same_problem():
     U = np.array(applied)
     assert np.abs(U).max() > 0.01                      # the policy acts
     assert np.allclose(log.u_applied[:len(U)], U, atol=1e-12)
+
+
+def test_env_randomises_communication_as_the_critics_pretraining():
+    """Each episode draws latency, jitter and loss like training.sample_comms, with the pre-training
+    supervisor (stale limit above every latency drawn, no harm detector); off, the nominal PMU stays."""
+    from wadc.control.training import TRAIN_STALE_AFTER
+    env = WideAreaDampingEnv(t_end=0.2, seed=3)
+    latencies = set()
+    for _ in range(4):
+        env.reset()
+        latencies.add(env.pmu.latency)
+        assert 0.0 <= env.pmu.latency <= 0.3 and env.supervisor.stale_after == TRAIN_STALE_AFTER
+        assert env.supervisor.harm is None
+    assert len(latencies) == 4
+    fixed = WideAreaDampingEnv(t_end=0.2, seed=3, randomize_comms=False)
+    fixed.reset()
+    assert fixed.pmu.latency == 0.05 and fixed.supervisor.stale_after != TRAIN_STALE_AFTER

@@ -9,8 +9,11 @@ One step is one PMU frame (60 frames/s by default). Observation: the wide-area s
 sees, [x(t), x(t-1)] scaled (12 values: COI speeds of G1..G4, the farm's frequency against the COI and
 its Edot/E, two taps). Action: six values in [-1, 1], scaled by 0.1 pu onto the exciters' dVt and the
 farm's dP, dQ (the supervisor still applies). Reward: minus the utility of eq. 19. Each episode draws a
-training disturbance (never the paper's two test scenarios); an episode that loses stability terminates
-with a penalty. Needs the optional dependency ``gymnasium`` (``pip install wadc[rl]``).
+training disturbance (never the paper's two test scenarios) and, with ``randomize_comms`` (default), the
+same randomised communication as the adaptive critic's pre-training (latency 0-300 ms, jitter, frame loss;
+`training.sample_comms`) under the same supervisor settings (stale limit above every latency drawn, no harm
+detector), so an agent trained here gets the critic's conditions; ``randomize_comms=False`` keeps ``pmu``.
+An episode that loses stability terminates with a penalty. Needs the optional dependency ``gymnasium`` (``pip install wadc[rl]``).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ except ImportError as exc:  # pragma: no cover
 
 from wadc.control.acd import GEN_CHANNELS, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC
 from wadc.control.loop import Supervisor
-from wadc.control.training import SystemCache, sample_disturbances
+from wadc.control.training import TRAIN_STALE_AFTER, SystemCache, sample_comms, sample_disturbances
 from wadc.errors import SimulationDiverged
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
 from wadc.sim.simulator import Simulator
@@ -35,9 +38,12 @@ class WideAreaDampingEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, t_end: float = 8.0, pmu: PMUConfig | None = None, config: ACDConfig | None = None,
-                 seed: int = 0, step: float = 1 / 240, cache: SystemCache | None = None):
+                 seed: int = 0, step: float = 1 / 240, cache: SystemCache | None = None,
+                 randomize_comms: bool = True):
         self.t_end = t_end
-        self.pmu = pmu or PMUConfig(rate=60.0, latency=0.05)
+        self.nominal_pmu = pmu or PMUConfig(rate=60.0, latency=0.05)
+        self.pmu = self.nominal_pmu
+        self.randomize_comms = randomize_comms
         self.config = config or ACDConfig()
         self._scaler = AdaptiveCriticWAC(self.config)     # scaling and utility of the paper's controller
         self.h = step
@@ -66,8 +72,14 @@ class WideAreaDampingEnv(gym.Env):
         system = self.cache.get(dist.wind, dist.load)
         self.sim = Simulator(system, step=self.h)
         self.sim.add(*dist.events())
+        if self.randomize_comms:
+            rng = np.random.default_rng([self._seed, self._episode])
+            self.pmu = sample_comms(rng)
+            self.supervisor = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
+        else:
+            self.pmu = self.nominal_pmu
+            self.supervisor = Supervisor()
         self.meas = wide_area_measurements(system, self.pmu)
-        self.supervisor = Supervisor()
         self.base = {c: self.sim.get(c) for c in self.channels}
         self._x_prev = np.zeros(N_X)
         self.meas.measure(0.0, self.sim.get)
