@@ -48,7 +48,7 @@ from typing import Callable
 
 import numpy as np
 
-from wadc.errors import SimulationDiverged, WadcError, WeightsError
+from wadc.errors import SimulationDiverged, WadcError
 from wadc.io.output import write_json
 from wadc.sim.events import BranchTrip, BusFault, InputPulse, InputSeries, InputStep, ParameterChange
 from wadc.studies.runner import Runner, worker_cache
@@ -651,7 +651,6 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
     """Give the study the trained weights the requested controllers need: from ``weights_dir``
     (DIR/<key>.npz as ``wadc train`` writes them), or, without one, trained here into ``scratch`` with the
     stated budget. Returns (notes for the summary, folder of weights trained here or None)."""
-    from wadc.control.acd import AdaptiveCriticWAC
     _, missing, _ = controller_notes(study, keys)
     notes: list[str] = []
     if "sb3" in missing and weights_dir is not None and (Path(weights_dir) / "sb3.npz").exists():
@@ -674,21 +673,12 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
     if not need:
         return notes, trained_here
     if weights_dir is not None:
-        from wadc.case.loader import load_case
-        from wadc.io.weights import case_fingerprint
-        from wadc.studies.paper import STUDY_CASE, acd_config
-        fingerprint = case_fingerprint(load_case(STUDY_CASE))
-        for key in need:
-            path = Path(weights_dir) / f"{key}.npz"
-            if path.exists():     # a malformed or mismatched file is an error the user must see, not a skip
-                study.weights[key] = AdaptiveCriticWAC.load(
-                    path, label=key, fingerprint=fingerprint,
-                    channels=AdaptiveCriticWAC(acd_config(key)[0]).active_channels)
-                notes.append(f"`{key}`: weights {path}")
-        runs = {k: c.meta.get("run_id") for k, c in study.weights.items() if k in need}
-        if len(set(runs.values())) > 1:
-            raise WeightsError(f"--weights {weights_dir}: the weights files come from different training runs "
-                               f"{runs}; retrain them together with: wadc train")
+        from wadc.studies.paper import ACD_KEYS
+        from wadc.studies.reproduce import load_controllers
+        # a malformed or mismatched file is an error the user must see, not a skip
+        loaded = load_controllers(Path(weights_dir), keys=tuple(k for k in need if k in ACD_KEYS), required=())
+        study.weights.update(loaded)
+        notes += [f"`{key}`: weights {Path(weights_dir) / (key + '.npz')}" for key in loaded]
         _, still, _ = controller_notes(study, need)       # some keys share weights (wac-frozen: wac's)
         notes += [f"`{key}`: no {Path(weights_dir) / (key + '.npz')}" for key in still]
         return notes, None

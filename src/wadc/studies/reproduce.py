@@ -101,18 +101,19 @@ def training_figure(reports: dict[str, dict], path: Path) -> Path:
     return path
 
 
-def load_controllers(folder: Path) -> dict[str, AdaptiveCriticWAC]:
-    """Every trained adaptive critic of one training run in the folder (`wac` and `wac-no-wind` at least), each
-    checked against its key, channels and the study system."""
+def load_controllers(folder: Path, keys: tuple[str, ...] = ACD_KEYS,
+                     required: tuple[str, ...] = ("wac", "wac-no-wind")) -> dict[str, AdaptiveCriticWAC]:
+    """The trained adaptive critics of one training run in the folder: every key of ``required`` and those
+    of ``keys`` that have a file, each checked against its key, channels and the study system."""
     fingerprint = case_fingerprint(load_case(STUDY_CASE))
     ctrls = {}
-    for key in ACD_KEYS:
-        if key in ("wac", "wac-no-wind") or (folder / f"{key}.npz").exists():
+    for key in dict.fromkeys((*required, *keys)):
+        if key in required or (folder / f"{key}.npz").exists():
             expected = AdaptiveCriticWAC(acd_config(key)[0]).active_channels
             ctrls[key] = AdaptiveCriticWAC.load(folder / f"{key}.npz", label=key, fingerprint=fingerprint,
                                                 channels=expected)
     runs = {key: c.meta.get("run_id") for key, c in ctrls.items()}
-    if len(set(runs.values())) != 1:
+    if len(set(runs.values())) > 1:
         raise WeightsError(f"{folder}: the weights files come from different training runs {runs}; "
                            f"retrain them together with: wadc train")
     return ctrls
