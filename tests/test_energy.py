@@ -150,6 +150,25 @@ def test_zero_at_the_equilibrium_for_actual_and_estimate():
     assert abs(est(common).kinetic) < 1e-15
 
 
+def test_the_reference_is_a_strict_local_minimum_of_the_estimate():
+    """At the equilibrium it is referenced to, V has no linear term: each part (network potential, the
+    farm's negative-load work) changes linearly when one measured angle moves, and only their sum is the
+    Lyapunov function, positive and quadratic both ways (V(2d) = 4 V(d)). A reference off the
+    equilibrium, or a term with the wrong sign, leaves a linear part that breaks the symmetry."""
+    system = build_system(load_case("kundur-wind"))
+    sim = Simulator(system, step=1 / 240)
+    est = EnergyEstimator(system)
+    frame = {c: sim.get(c) for c in est.channels}
+    est.reset(frame)
+    d = 0.01
+    for ch in [c for c in est.channels if c.endswith(".angle")]:
+        v = {k: est(dict(frame, **{ch: frame[ch] + k * d})).total for k in (-2, -1, 1, 2)}
+        assert v[1] > 0 and v[-1] > 0, (ch, v)
+        assert abs(v[1] - v[-1]) < 0.05 * v[1], (ch, v)       # no linear term
+        assert 3.8 < v[2] / v[1] < 4.2, (ch, v)                 # quadratic to 5 %
+        assert 3.8 < v[-2] / v[-1] < 4.2, (ch, v)
+
+
 def test_estimator_rejects_a_placement_that_misses_a_source_and_frames_without_its_channels():
     system = build_system(load_case("kundur-wind"))
     with pytest.raises(ValueError, match=r"buses \[3, 4, 14\] carry a machine or wind farm"):
