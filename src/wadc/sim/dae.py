@@ -372,8 +372,9 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
     ``f0`` holds [f; g] at the current point and is updated; ``dz_prev`` the last step's increment, for
     the predictor. ``clamp_idx`` rows are (state, scale slot): the state's limits are clamp_lo/hi times
     w[scale slot] at the step start (limits that move with a signal, e.g. IEEEX1's VRMAX Vt), or constant
-    if the slot is -1. ``jac_state`` = [matrix valid (0/1), h it was built for, predictor valid (0/1)]: the
-    factorised iteration matrix and the predictor carry over between calls (events reset both).
+    if the slot is -1. ``jac_state`` = [matrix valid (0/1), h it was built for, predictor valid (0/1), contraction
+    rate of Newton with that matrix (-1: unknown), rate-test factor (0: off)]: the factorised iteration
+    matrix, its rate and the predictor carry over between calls (events reset matrix and predictor).
     Returns the time reached; ``info`` reports status, failure time, worst equation and its residual,
     and counts of steps, Jacobian builds and Newton iterations.
     """
@@ -415,6 +416,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                 return t
             jac_state[0] = 1.0
             jac_state[1] = hs
+            jac_state[3] = -1.0
             info[INFO_JAC] += 1
         z0[:] = z
         # limits of this step; a limit that moves with a signal (scale slot) is taken at the step start, so
@@ -433,9 +435,11 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             for i in range(n):
                 z[i] += dz_prev[i]
         converged = False
+        consistent = True       # g (hence w and f0) evaluated at the accepted z, to within tol
         best = np.inf
         for attempt in range(2):
             last = np.inf
+            prev_step = -1.0
             for it in range(max_iter):
                 dae_rhs(z, nx, w, tabs, Y, g, Vc, dx, Iinj, mis)
                 for i in range(n):
@@ -477,6 +481,18 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                     # converged on the increment; g (hence w and f0) lags z by less than tol
                     converged = True
                     break
+                # convergence-rate test (simplified Newton as in Hairer & Wanner's RADAU5): with a
+                # contraction rate theta the error left after this update is about theta / (1 - theta)
+                # times its size. theta is measured from successive increments; on the first iteration
+                # that of the last steps with the same matrix stands in (unknown, -1, after a rebuild)
+                theta = step / prev_step if prev_step > 0.0 else jac_state[3]
+                if prev_step > 0.0:
+                    jac_state[3] = theta
+                prev_step = step
+                if 0.0 <= theta < 0.5 and theta / (1.0 - theta) * step < jac_state[4] * tol:
+                    converged = True
+                    consistent = False
+                    break
             if converged:
                 break
             # slow or failed: rebuild the iteration matrix at the step start and try once more
@@ -492,6 +508,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                     break
                 jac_state[0] = 1.0
                 jac_state[1] = hs
+                jac_state[3] = -1.0
                 info[INFO_JAC] += 1
         if not converged and shrink < 6:
             shrink += 1
@@ -511,8 +528,13 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             info[INFO_T] = t + hs
             info[INFO_WORST] = worst
             info[INFO_RES] = err
+            z[:] = z0            # back to the last accepted point, from which the caller may retry
             dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
             return t
+        if not consistent:
+            # accepted on the rate test: the last update is larger than tol, so g, the signals w and the
+            # derivative f0 the next step starts from are evaluated at the accepted point (no solve)
+            dae_rhs(z, nx, w, tabs, Y, g, Vc, dx, Iinj, mis)
         f0[:] = g
         for i in range(n):
             dz_prev[n + i] = dz_prev[i]

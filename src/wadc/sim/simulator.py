@@ -9,8 +9,9 @@
 
 Default step: 5 ms (0.3 cycle at 60 Hz, a quarter cycle at 50 Hz). The trapezoidal rule's phase error
 on a mode of frequency f is about (2 pi f h)^2 / 12: 1e-4 relative for the 1.1 Hz local modes.
-Newton stops when the largest increment is below ``tol`` (1e-6 in pu/rad by default); a quadratic
-predictor through the last three points makes one or two iterations per step the rule. Tighten ``tol``
+Newton stops when the largest increment is below ``tol`` (1e-6 in pu/rad by default), or when the error
+left after an increment, estimated from Newton's contraction rate, is (``rate_test``, on by default); a
+quadratic predictor through the last three points makes one or two iterations per step the rule. Tighten ``tol``
 for responses to disturbances much smaller than 1e-3 pu.
 
 Nothing non-finite passes silently: ``set`` refuses NaN/inf, every recorded point is checked, and a
@@ -36,10 +37,16 @@ from wadc.sim.events import Event
 from wadc.sim.results import Results
 from wadc.sim.system import System
 
+#: Newton's convergence-rate test accepts an iterate when the error left, estimated from the contraction
+#: rate, is below RATE_TOL * tol (wadc.sim.dae.integrate; 0 turns the test off). Measured on ieee39 and
+#: npcc (docs/benchmarks.md): 12-40 % fewer Newton iterations, trajectories unchanged to 1e-4 of the peak
+RATE_TOL = 1.0
+
 
 class Simulator:
     def __init__(self, system: System, step: float = 0.005, tol: float = 1e-6, max_iter: int = 12,
-                 record: bool = True, max_angle_deg: float | None = 180.0, sparse: bool | None = None):
+                 record: bool = True, max_angle_deg: float | None = 180.0, sparse: bool | None = None,
+                 rate_test: bool = True):
         if not (math.isfinite(step) and step > 0):
             raise ValueError(f"step must be a positive time in seconds, got {step}")
         if not (math.isfinite(tol) and tol > 0):
@@ -66,7 +73,11 @@ class Simulator:
         # linear algebra: dense for small systems, sparse (pivot sequence chosen on demand) for large ones
         self.sparse = system.sparse if sparse is None else bool(sparse)
         self._lin = None if self.sparse else dae.dense_lin(n)
-        self._jac = np.zeros(3)       # [iteration matrix valid, its step size, predictor valid]
+        # the sparse iteration matrix is built on the probed pattern of the Jacobian; the structural one
+        # (dense generator blocks) is the fall-back when a step fails or a parameter changes
+        self._pattern_kind = "probed"
+        # [iteration matrix valid, its step size, predictor valid, contraction rate (-1: unknown), rate-test factor]
+        self._jac = np.array([0.0, 0.0, 0.0, -1.0, RATE_TOL if rate_test else 0.0])
         self._dz = np.zeros(2 * n)    # last two step increments, for the predictor
         self._info = np.zeros(8)
         self.stats = {"steps": 0, "jacobians": 0, "iterations": 0, "relaxed_steps": 0}
@@ -143,6 +154,7 @@ class Simulator:
             self._tables[table] = (self._tables[table][0].copy(), self._tables[table][1])
             self.tabs = tuple(self._tables[name] for name in dae.TABLE_ORDER)
         P, r, _ = self.parameter_cell(device, param)
+        self._full_pattern()        # the probed pattern holds for the parameters it was probed with
         ctx = _device_context(self.system, inst)
         old = inst.model.canonical(self._values.get(device, inst.values), ctx)
         new = inst.model.canonical(values, ctx)
@@ -238,41 +250,62 @@ class Simulator:
         self._rec_w[p] = self.w
         self._rec_pos[0] = p + 1
 
+    def _pattern(self):
+        s = self.system
+        return s.probed_pattern() if self._pattern_kind == "probed" else s.jacobian_pattern()
+
     def _analyse(self, h: float) -> None:
         """(Sparse path) choose a pivot sequence on the iteration matrix at the current point."""
         s = self.system
-        if self._lin is None and h == 0.0 and self.t == 0.0 and s._lu0 is not None:
+        kind = self._pattern_kind
+        if self._lin is None and h == 0.0 and self.t == 0.0 and kind in s._lu0:
             # every simulator of a system starts from the same point: reuse the first one's choice
-            self._lin = dae.sparse_lin(s.jacobian_pattern(), s._lu0.fresh())
+            self._lin = dae.sparse_lin(self._pattern(), s._lu0[kind].fresh())
             return
         try:
-            lu = dae.analyse(self.z, s.nx, h, self.w, self.tabs, self.Y, s.jacobian_pattern())
+            lu = dae.analyse(self.z, s.nx, h, self.w, self.tabs, self.Y, self._pattern())
         except FloatingPointError as exc:         # a non-finite derivative: name its equation
             self._diverged(self.t, exc.args[0], np.inf)
         except RuntimeError:                       # SuperLU: exactly singular
             self._diverged(self.t, -1, np.inf)
         if self._lin is None and h == 0.0 and self.t == 0.0:
-            s._lu0 = lu.fresh()
-        self._lin = dae.sparse_lin(s.jacobian_pattern(), lu)
+            s._lu0[kind] = lu.fresh()
+        self._lin = dae.sparse_lin(self._pattern(), lu)
         self.stats["analyses"] = self.stats.get("analyses", 0) + 1
 
-    def _resolve(self, record_point: bool) -> None:
-        fresh = False
-        if self._lin is None:
-            self._analyse(0.0)
-            fresh = True
-        while True:
-            err = dae.solve_algebraic(self.z, self.system.nx, self.w, self.tabs, self.Y, self._lin,
-                                      self.f0, 1e-10, 30)
-            if err != -1.0 or fresh:
-                break
-            self._analyse(0.0)
-            fresh = True
-        if err == -1.0:
-            err = np.inf
+    def _full_pattern(self) -> bool:
+        """Move to the structural pattern (a superset of every Jacobian the models can produce); False if
+        already there."""
+        if not self.sparse or self._pattern_kind == "structural":
+            return False
+        self._pattern_kind = "structural"
+        self._lin = None
         self._invalidate()
-        if not err < 1e-6:
-            self._diverged(self.t, int(np.argmax(np.abs(self.f0[self.system.nx:]))) + self.system.nx, err)
+        self.stats["pattern_fallbacks"] = self.stats.get("pattern_fallbacks", 0) + 1
+        return True
+
+    def _resolve(self, record_point: bool) -> None:
+        z_start = self.z.copy()
+        while True:
+            fresh = False
+            if self._lin is None:
+                self._analyse(0.0)
+                fresh = True
+            while True:
+                err = dae.solve_algebraic(self.z, self.system.nx, self.w, self.tabs, self.Y, self._lin,
+                                          self.f0, 1e-10, 30)
+                if err != -1.0 or fresh:
+                    break
+                self._analyse(0.0)
+                fresh = True
+            if err == -1.0:
+                err = np.inf
+            self._invalidate()
+            if err < 1e-6:
+                break
+            if not self._full_pattern():
+                self._diverged(self.t, int(np.argmax(np.abs(self.f0[self.system.nx:]))) + self.system.nx, err)
+            self.z[:] = z_start               # and try again on the structural pattern
         if record_point:
             self._record_now()
 
@@ -286,6 +319,8 @@ class Simulator:
                 rec_t, rec_z, rec_w, pos = self._rec_t, self._rec_z, self._rec_w, self._rec_pos
             else:
                 rec_t, rec_z, rec_w, pos = _EMPTY_T, _EMPTY_Z, _EMPTY_Z, _NO_POS
+            if self._lin is None:          # the pattern changed (fall-back): choose a pivot sequence for it
+                self._analyse(self.h)
             info[:] = 0.0
             self.t = dae.integrate(self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w,
                                    self.tabs, self.Y, self._lin, self._jac, cidx, clo, chi, self.tol,
@@ -302,9 +337,18 @@ class Simulator:
                 self._analyse(info[dae.INFO_RES])
                 continue
             if info[dae.INFO_STATUS] == dae.DIVERGED:
+                # the integrator left z at the last accepted point: retry on the structural pattern, in
+                # case the probed one missed an entry this step needed
+                if self._full_pattern():
+                    self._resolve_f0()
+                    continue
                 self._diverged(info[dae.INFO_T], int(info[dae.INFO_WORST]), info[dae.INFO_RES])
             if info[dae.INFO_STATUS] == dae.OK:
                 break
+
+    def _resolve_f0(self) -> None:
+        """[f; g] and the signals at the current point (the derivative the next step starts from)."""
+        self.f0[:] = self.system.rhs(self.z, self.w, self.Y)
 
     def _check_recorded(self) -> None:
         """Non-finite values and loss of synchronism in the points computed since the last check."""

@@ -25,6 +25,10 @@ from wadc.sim.sparse import Pattern
 #: the dense path stays as the independent reference (``Simulator(..., sparse=False)``)
 SPARSE_FROM = 0
 
+#: random points (besides the initial one) at which :meth:`System.probed_pattern` evaluates the Jacobian
+PROBE_POINTS = 12
+PROBE_SEED = 20261214
+
 ROLE_ORDER = ("machine", "pss", "exciter", "governor")
 ROLE_SUFFIX = {"machine": "", "pss": ".pss", "exciter": ".exc", "governor": ".gov"}
 
@@ -55,7 +59,8 @@ class System:
     frequency_hz: float = 60.0
     base_mva: float = 100.0
     _pattern: Pattern | None = field(default=None, repr=False)
-    _lu0: object = field(default=None, repr=False)     # sparse pivot sequence at the initial point
+    _lu0: dict = field(default_factory=dict, repr=False)   # pattern kind -> pivot sequence at the initial point
+    _probed: Pattern | None = field(default=None, repr=False)
 
     @property
     def sparse(self) -> bool:
@@ -108,6 +113,56 @@ class System:
                     cols.append(nx + b + yj)
             self._pattern = Pattern(self.n, np.concatenate(rows), np.concatenate(cols))
         return self._pattern
+
+    def probed_pattern(self) -> Pattern:
+        """The entries of d[f; g]/dz that are not zero: far fewer than :meth:`jacobian_pattern`'s dense
+        generator blocks (ieee39: 1,338 against 5,324 entries, L + U 2.0k against 8.8k), so the simulator's
+        iteration matrix is built with fewer colours and solved with a sparser LU.
+
+        Kept whatever their values: each machine's own block (its states and its bus voltage) and the
+        network's 2 x 2 blocks of Y. Elsewhere (exciter, PSS, governor, loads, and between the devices of a
+        generator) an entry is kept if the Jacobian on the structural pattern is not zero there at the
+        initial point or at one of PROBE_POINTS points with every unknown perturbed at random (seeded), so
+        that a limiter active at one point (a clipped output has no derivative) does not hide it; a
+        non-finite value counts as an entry. An entry missed all the same leaves the residual exact and
+        makes Newton slower, not wrong; a step that fails, or a parameter change, moves the simulator to
+        the structural pattern (:class:`~wadc.sim.simulator.Simulator`)."""
+        if self._probed is None:
+            full = self.jacobian_pattern()
+            n, nx, nb = self.n, self.nx, self.nb
+            keep = np.zeros(full.nnz, dtype=bool)
+            col = np.repeat(np.arange(n), np.diff(full.jp))
+            keep |= (full.ji >= nx) & (col >= nx)          # network blocks (Y), and nothing else there
+            # each machine's own block (its states and its bus voltage, both ways) whatever the values: its
+            # saturation couples the d and q axes only above a threshold (npcc: 57 such entries, a few of
+            # them missed even by 12 random points)
+            mach = np.zeros(n, dtype=bool)
+            bus_of = np.full(n, -1, dtype=np.int64)
+            own = np.full(n, -1, dtype=np.int64)
+            for k, inst in enumerate(self.instances):
+                if inst.model.role == "machine":
+                    sl = slice(inst.state0, inst.state0 + len(inst.model.states))
+                    mach[sl], bus_of[sl], own[sl] = True, inst.bus, k
+            ri, cj = full.ji, col
+            xr, xc = np.minimum(ri, nx - 1), np.minimum(cj, nx - 1)
+            net_bus = lambda i: np.where(i >= nx, (i - nx) % max(nb, 1), -2)   # noqa: E731
+            keep |= (ri < nx) & (cj < nx) & mach[xr] & (own[xr] == own[xc])
+            keep |= (ri < nx) & (cj >= nx) & mach[xr] & (bus_of[xr] == net_bus(cj))
+            keep |= (ri >= nx) & (cj < nx) & mach[xc] & (bus_of[xc] == net_bus(ri))
+            rng = np.random.default_rng(PROBE_SEED)
+            Y = self.ybus_csr()
+            z0 = self.z0()
+            jval = np.empty(full.nnz)
+            for k in range(PROBE_POINTS + 1):
+                z = z0.copy()
+                if k:
+                    z *= 1.0 + 0.5 * rng.uniform(-1.0, 1.0, n)
+                    z += 0.1 * rng.uniform(-1.0, 1.0, n)
+                dae.rhs_jacobian_sparse(z, nx, self.w0.copy(), self.tabs(), Y, full.jp, full.ji, full.cptr,
+                                        full.corder, jval, np.empty(n))
+                keep |= ~(jval == 0.0)                      # NaN and inf included
+            self._probed = Pattern(n, full.ji[keep], col[keep])
+        return self._probed
 
     def z0(self) -> np.ndarray:
         return np.concatenate([self.x0, self.V0.real, self.V0.imag])
