@@ -6,11 +6,12 @@
 Per case (ANDES's own case files, imported through wadc's importer): a three-phase fault (xf = 1e-4 pu)
 at the most connected bus without a generator from 1.0 to 1.1 s, the case's own events disabled, T s
 simulated (10 s; --t-end). Reported: buses, states, wadc build time (import excluded, reported apart),
-wall times of both engines (medians of --repeats; ANDES at its default step 1/30 s, wadc at 5 ms), the
-ratio, ms per step, and the trajectory difference between the two: max |omega_wadc - omega_ANDES| over all
-machines divided by the peak speed deviation, and the max rotor-angle difference (degrees, angles relative
-to the first machine). ANDES's own step error at 1/30 s is part of that difference (a few % of the peak on
-kundur_full); --andes-step 0.00833 compares against a finer ANDES run.
+wall and CPU (process) times of both engines (medians of --repeats; ANDES at its default step 1/30 s, wadc
+at 5 ms), their ratios, ms per step, and trajectory errors: max |omega - omega_ref| over all machines
+divided by the peak speed deviation, and the max rotor-angle difference (degrees, angles relative to the
+first machine), of wadc against ANDES at 1/30 s (``speed_diff_rel_peak``, ``angle_diff_deg``) and of both
+engines against an ANDES reference at --ref-step (1/120 s; ``wadc_vs_ref_*``, ``andes_vs_ref_*``). The
+ANDES runs and the measures are wadc.io.andes_runs, which the side-by-side tests use too.
 
 A case the importer cannot read is reported with the importer's list of what it cannot map.
 """
@@ -22,7 +23,6 @@ import json
 import statistics
 import time
 
-import numpy as np
 
 CASES = {
     "kundur_full": "kundur/kundur_full.xlsx",
@@ -39,64 +39,19 @@ CASES = {
 FAULT_BUS = {"kundur_full": 8, "GBnetwork": 500}
 
 
-def fault_bus(ss, name: str) -> object:
-    """The most connected bus without a generator (ties: first), as ANDES names it."""
-    if name in FAULT_BUS:
-        return FAULT_BUS[name]
-    gen_buses = set(ss.PV.bus.v) | set(ss.Slack.bus.v)
-    count: dict = {}
-    for a, b in zip(ss.Line.bus1.v, ss.Line.bus2.v):
-        for x in (a, b):
-            count[x] = count.get(x, 0) + 1
-    return max((b for b in ss.Bus.idx.v if b not in gen_buses), key=lambda b: (count.get(b, 0), -ss.Bus.idx.v.index(b)))
-
-
-def machine_tracks(ss):
-    """(names, omega columns, delta columns) of every synchronous machine in ANDES's state matrix."""
-    names, om, de = [], [], []
-    for mname in ("GENROU", "GENCLS"):
-        m = getattr(ss, mname)
-        if m.n:
-            names += [str(n) for n in m.name.v]
-            om += list(m.omega.a)
-            de += list(m.delta.a)
-    return names, om, de
-
-
-def run_andes(andes, name: str, path: str, t_end: float, step: float | None):
-    ss = andes.load(andes.get_case(path), setup=True, no_output=True, default_config=True)
-    bus = fault_bus(ss, name)
-    ss = andes.load(andes.get_case(path), setup=False, no_output=True, default_config=True)
-    ss.add("Fault", {"bus": bus, "tf": 1.0, "tc": 1.1, "xf": 1e-4, "rf": 0.0})
-    ss.setup()
-    if ss.Toggle.n:
-        ss.Toggle.u.v[:] = 0
-    ss.PFlow.run()
-    ss.TDS.config.tf = t_end
-    ss.TDS.config.no_tqdm = 1
-    if step is not None:
-        ss.TDS.config.tstep = step
-    t0 = time.perf_counter()
-    ss.TDS.run()
-    wall = time.perf_counter() - t0
-    names, om, de = machine_tracks(ss)
-    ts = ss.dae.ts
-    return wall, bus, names, ts.t, ts.x[:, om], ts.x[:, de]
-
-
 def run_wadc(system, bus_id: int, t_end: float, step: float):
     from wadc.sim.events import BusFault
     from wadc.sim.simulator import Simulator
     sim = Simulator(system, step=step)
     sim.add(BusFault(bus_id, 1.0, 1.1, 0.0, 1e-4))
-    t0 = time.perf_counter()
+    w0, c0 = time.perf_counter(), time.process_time()
     sim.advance(t_end)
-    wall = time.perf_counter() - t0
-    return wall, sim
+    return time.perf_counter() - w0, time.process_time() - c0, sim
 
 
 def one_case(andes, name: str, path: str, args) -> dict:
     from wadc.case.loader import case_from_dict
+    from wadc.io.andes_runs import andes_error, fault_run, wadc_error
     from wadc.errors import CaseError
     from wadc.io.andes_import import import_andes
     from wadc.sim.system import build_system
@@ -114,31 +69,34 @@ def one_case(andes, name: str, path: str, args) -> dict:
     out["wadc_build_s"] = time.perf_counter() - t0
     out.update(buses=system.nb, states=system.nx, unknowns=system.n, sparse=system.sparse)
 
-    a_walls = []
-    for _ in range(args.repeats):
-        wall, bus, names, ta, oma, dea = run_andes(andes, name, path, args.t_end, args.andes_step)
-        a_walls.append(wall)
+    med = statistics.median
+    runs = [fault_run(path, FAULT_BUS.get(name), args.t_end, args.andes_step) for _ in range(args.repeats)]
+    bus = runs[0].bus
     bus_id = int(bus) if float(bus).is_integer() else bus
     run_wadc(system, bus_id, min(args.t_end, 1.2), args.step)        # warm-up (numba cache load)
-    w_walls = []
-    for _ in range(args.repeats):
-        wall, sim = run_wadc(system, bus_id, args.t_end, args.step)
-        w_walls.append(wall)
+    w = [run_wadc(system, bus_id, args.t_end, args.step) for _ in range(args.repeats)]
+    sim = w[-1][2]
     res = sim.results()
-    om = np.column_stack([np.interp(ta, res.t, res[f"{g}.omega"]) for g in names])
-    de = np.column_stack([np.interp(ta, res.t, res[f"{g}.delta"]) for g in names])
-    peak = float(np.abs(oma - 1.0).max())
-    rel_w = (de - de[:, :1]) - (dea - dea[:, :1])
-    med = statistics.median
+    a_wall, a_cpu = med(r.wall_s for r in runs), med(r.cpu_s for r in runs)
+    w_wall, w_cpu = med(x[0] for x in w), med(x[1] for x in w)
+    speed, angle = wadc_error(runs[0], res)
     out.update({
         "fault_bus": bus_id, "t_end_s": args.t_end, "repeats": args.repeats,
-        "andes_step_s": args.andes_step or 1 / 30, "wadc_step_s": args.step,
-        "andes_s": med(a_walls), "wadc_s": med(w_walls), "speedup": med(a_walls) / med(w_walls),
-        "wadc_ms_per_step": med(w_walls) / max(sim.stats["steps"], 1) * 1e3,
+        "andes_step_s": runs[0].step, "wadc_step_s": args.step,
+        "andes_s": a_wall, "wadc_s": w_wall, "speedup": a_wall / w_wall,
+        "andes_cpu_s": a_cpu, "wadc_cpu_s": w_cpu, "speedup_cpu": a_cpu / w_cpu,
+        "wadc_ms_per_step": w_wall / max(sim.stats["steps"], 1) * 1e3,
         "wadc_steps": sim.stats["steps"], "wadc_jacobians": sim.stats["jacobians"],
-        "speed_diff_rel_peak": float(np.abs(om - oma).max() / peak) if peak > 0 else 0.0,
-        "angle_diff_deg": float(np.degrees(np.abs(rel_w).max())),
+        "wadc_iterations": sim.stats["iterations"],
+        "speed_diff_rel_peak": speed, "angle_diff_deg": angle,
     })
+    if args.ref_step > 0:
+        # both engines against a fine ANDES run: the step error of each, not their difference
+        ref = fault_run(path, bus, args.t_end, args.ref_step)
+        ws, wa = wadc_error(ref, res)
+        as_, aa = andes_error(ref, runs[0])
+        out.update({"ref_step_s": ref.step, "wadc_vs_ref_speed": ws, "wadc_vs_ref_angle_deg": wa,
+                    "andes_vs_ref_speed": as_, "andes_vs_ref_angle_deg": aa})
     return out
 
 
@@ -150,6 +108,8 @@ def main() -> None:
     ap.add_argument("--t-end", type=float, default=10.0)
     ap.add_argument("--step", type=float, default=0.005, help="wadc step, s")
     ap.add_argument("--andes-step", type=float, default=None, help="ANDES step, s (default: ANDES's 1/30)")
+    ap.add_argument("--ref-step", type=float, default=1 / 120,
+                    help="step of the ANDES reference both engines are measured against, s (0: none)")
     args = ap.parse_args()
     import andes
     andes.config_logger(stream_level=40)

@@ -14,6 +14,7 @@ andes = pytest.importorskip("andes")
 from wadc.analysis.linear import electromechanical_modes, linearize  # noqa: E402
 from wadc.case.loader import case_from_dict  # noqa: E402
 from wadc.io.andes_import import import_andes  # noqa: E402
+from wadc.io.andes_runs import fault_run, wadc_error  # noqa: E402
 from wadc.sim.events import BranchTrip, BusFault  # noqa: E402
 from wadc.sim.simulator import Simulator  # noqa: E402
 from wadc.sim.system import build_system  # noqa: E402
@@ -149,34 +150,36 @@ def test_ieeest_with_torsional_filter_agrees_with_andes():
 
 
 def test_ieee39_agrees_with_andes():
-    """IEEEX1 (limits scaled by Vt), TGOV1N, IEEEST and GENROU with xl > x''d, side by side with ANDES on
-    its ieee39_full.xlsx, through the bundled (converted) ieee39 case: bus-16 fault 1.0-1.1 s, ANDES at
-    1/120 s. Speeds within 2 % of the peak deviation (issue 10); angles within 1.5 deg (issue 10 asks 1 deg:
-    measured 1.3 deg, not met); electromechanical modes within 1 % in frequency and 0.005 in damping of
-    ANDES's eigenvalue analysis."""
-    from wadc.case.loader import load_case
-    andes.config_logger(stream_level=40)
-    ss = andes.load(andes.get_case("ieee39/ieee39_full.xlsx"), setup=False, no_output=True, default_config=True)
-    ss.add("Fault", {"bus": 16, "tf": 1.0, "tc": 1.1, "xf": 1e-4, "rf": 0.0})
-    ss.setup()
-    ss.Toggle.u.v[:] = 0
-    ss.PFlow.run()
-    ss.TDS.config.tf = 4.0
-    ss.TDS.config.tstep = 1 / 120
-    ss.TDS.config.no_tqdm = 1
-    ss.TDS.run()
-    ts = ss.dae.ts
-    om, de = ts.x[:, ss.GENROU.omega.a], ts.x[:, ss.GENROU.delta.a]
-    s = build_system(load_case("ieee39"))
-    sim = Simulator(s)
-    sim.add(BusFault(16, 1.0, 1.1, 0.0, 1e-4))
-    res = sim.run(4.0)
-    names = list(ss.GENROU.name.v)
-    w = np.column_stack([np.interp(ts.t, res.t, res[f"{g}.omega"]) for g in names])
-    d = np.column_stack([np.interp(ts.t, res.t, res[f"{g}.delta"]) for g in names])
-    assert np.abs(w - om).max() < 0.02 * np.abs(om - 1).max()
-    assert np.degrees(np.abs((d - d[:, :1]) - (de - de[:, :1])).max()) < 1.5
+    """IEEEX1, TGOV1N, IEEEST and GENROU with xl > x''d, side by side with ANDES on its ieee39_full.xlsx,
+    through the bundled (converted) ieee39 case: bus-16 fault 1.0-1.1 s, 4 s, ANDES at 1/120 s; and the
+    electromechanical modes within 1 % in frequency and 0.005 in damping of ANDES's eigenvalue analysis.
 
+    ANDES 2.0's IEEEX1 means to scale its regulator limits by the terminal voltage (services VRTMAX =
+    VRMAX v, VRTMIN = VRMIN v assigned to its LagAntiWindup's bounds), but the block's limiter was built
+    before the assignment and keeps VRMAX and VRMIN: ANDES integrates IEEEX1 with constant limits (checked
+    below, so that this test says so when ANDES changes). During the fault Vt falls to 0.54-0.63 pu and
+    wadc's IEEEX1 holds VR at VRMAX Vt while ANDES's rises to VRMAX: measured speeds 1.85 % of the peak
+    deviation and angles 1.32 deg apart (issue 10 asks 1 deg). The same exciters with constant limits
+    (wadc's EXDC2 kernel, the same parameters: what ANDES integrates) agree to 0.31 % and 0.15 deg."""
+    from wadc.case.loader import load_case
+    ref = fault_run("ieee39/ieee39_full.xlsx", 16, 4.0, 1 / 120)
+    lim = ref.system.IEEEX1.LA.lim
+    assert (lim.upper.name, lim.lower.name) == ("VRMAX", "VRMIN")
+    speeds = {}
+    for limits in ("scaled", "constant"):
+        case = load_case("ieee39")
+        for g in case.generator:
+            if limits == "constant" and g.exciter and g.exciter["model"] == "IEEEX1":
+                g.exciter["model"] = "EXDC2"
+        sim = Simulator(build_system(case))
+        sim.add(BusFault(16, 1.0, 1.1, 0.0, 1e-4))
+        speeds[limits] = wadc_error(ref, sim.run(4.0))
+    speed, angle = speeds["constant"]
+    assert speed < 0.01 and angle < 0.5
+    speed, angle = speeds["scaled"]
+    assert speed < 0.02 and angle < 1.5
+
+    s = build_system(load_case("ieee39"))
     ss2 = andes.load(andes.get_case("ieee39/ieee39_full.xlsx"), setup=True, no_output=True, default_config=True)
     ss2.PFlow.run()
     ss2.EIG.run()
@@ -193,28 +196,13 @@ def test_ieee39_agrees_with_andes():
 def _fault_side_by_side(path, bus, t_end, system=None):
     """Max speed difference / peak deviation and max relative-angle difference (deg) against ANDES at
     1/120 s, for a 0.1 s bolted fault at ``bus`` from 1.0 s (the case's own events disabled)."""
-    andes.config_logger(stream_level=40)
-    ss = andes.load(andes.get_case(path), setup=False, no_output=True, default_config=True)
-    ss.add("Fault", {"bus": bus, "tf": 1.0, "tc": 1.1, "xf": 1e-4, "rf": 0.0})
-    ss.setup()
-    if ss.Toggle.n:
-        ss.Toggle.u.v[:] = 0
-    ss.PFlow.run()
-    ss.TDS.config.tf = t_end
-    ss.TDS.config.tstep = 1 / 120
-    ss.TDS.config.no_tqdm = 1
-    ss.TDS.run()
-    ts = ss.dae.ts
-    om, de = ts.x[:, ss.GENROU.omega.a], ts.x[:, ss.GENROU.delta.a]
+    ref = fault_run(path, bus, t_end, 1 / 120)
     s = system or build_system(case_from_dict(import_andes(andes.get_case(path)), path))
     sim = Simulator(s)
     sim.add(BusFault(bus, 1.0, 1.1, 0.0, 1e-4))
     res = sim.run(t_end)
-    names = list(ss.GENROU.name.v)
-    w = np.column_stack([np.interp(ts.t, res.t, res[f"{g}.omega"]) for g in names])
-    d = np.column_stack([np.interp(ts.t, res.t, res[f"{g}.delta"]) for g in names])
-    return (np.abs(w - om).max() / np.abs(om - 1).max(),
-            np.degrees(np.abs((d - d[:, :1]) - (de - de[:, :1])).max()), ss, res)
+    speed, angle = wadc_error(ref, res)
+    return speed, angle, ref.system, res
 
 
 def test_exst1_agrees_with_andes():
