@@ -23,6 +23,8 @@ import json
 import statistics
 import time
 
+import numpy as np
+
 
 CASES = {
     "kundur_full": "kundur/kundur_full.xlsx",
@@ -58,19 +60,31 @@ def one_case(andes, name: str, path: str, args) -> dict:
 
     out: dict = {"case": name, "andes_case": path}
     t0 = time.perf_counter()
+    skipped: tuple[str, ...] = ()
     try:
         raw = import_andes(andes.get_case(path))
     except CaseError as exc:
         out["unsupported"] = exc.problems if hasattr(exc, "problems") else str(exc)
-        return out
+        if not args.skip_unsupported:
+            return out
+        # both engines without those devices: wadc's importer leaves them out, ANDES takes them out of service
+        from wadc.io.andes_import import _unsupported, load_andes_system
+        skipped = tuple(m for m, _, _ in _unsupported(load_andes_system(andes.get_case(path)))[0])
+        raw = import_andes(andes.get_case(path), skip_unsupported=True)
+        out["out_of_service_in_both"] = list(skipped)
     out["import_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    system = build_system(case_from_dict(raw, name))
+    try:
+        system = build_system(case_from_dict(raw, name))
+    except CaseError as exc:
+        out["not_buildable"] = exc.problems if hasattr(exc, "problems") else str(exc)
+        return out
     out["wadc_build_s"] = time.perf_counter() - t0
     out.update(buses=system.nb, states=system.nx, unknowns=system.n, sparse=system.sparse)
 
     med = statistics.median
-    runs = [fault_run(path, FAULT_BUS.get(name), args.t_end, args.andes_step) for _ in range(args.repeats)]
+    runs = [fault_run(path, FAULT_BUS.get(name), args.t_end, args.andes_step, out_of_service=skipped)
+            for _ in range(args.repeats)]
     bus = runs[0].bus
     bus_id = int(bus) if float(bus).is_integer() else bus
     run_wadc(system, bus_id, min(args.t_end, 1.2), args.step)        # warm-up (numba cache load)
@@ -92,7 +106,7 @@ def one_case(andes, name: str, path: str, args) -> dict:
     })
     if args.ref_step > 0:
         # both engines against a fine ANDES run: the step error of each, not their difference
-        ref = fault_run(path, bus, args.t_end, args.ref_step)
+        ref = fault_run(path, bus, args.t_end, args.ref_step, out_of_service=skipped)
         ws, wa = wadc_error(ref, res)
         as_, aa = andes_error(ref, runs[0])
         out.update({"ref_step_s": ref.step, "wadc_vs_ref_speed": ws, "wadc_vs_ref_angle_deg": wa,
@@ -108,17 +122,54 @@ def main() -> None:
     ap.add_argument("--t-end", type=float, default=10.0)
     ap.add_argument("--step", type=float, default=0.005, help="wadc step, s")
     ap.add_argument("--andes-step", type=float, default=None, help="ANDES step, s (default: ANDES's 1/30)")
+    ap.add_argument("--plot", default=None, help="write the cost-per-step figure (PNG) here")
+    ap.add_argument("--from-json", default=None,
+                    help="plot the rows of an earlier --json run (a file of JSON lines) instead of running")
+    ap.add_argument("--skip-unsupported", action="store_true",
+                    help="run a case with models wadc cannot map without them, in both engines")
     ap.add_argument("--ref-step", type=float, default=1 / 120,
                     help="step of the ANDES reference both engines are measured against, s (0: none)")
     args = ap.parse_args()
+    if args.from_json:
+        with open(args.from_json) as fh:
+            plot([json.loads(line) for line in fh if line.strip()], args.plot or "scale.png")
+        return
     import andes
     andes.config_logger(stream_level=40)
+    rows = []
     for name in args.cases:
         r = one_case(andes, name, CASES[name], args)
+        rows.append(r)
         if args.json:
             print(json.dumps(r), flush=True)
         else:
             print(r, flush=True)
+    if args.plot:
+        plot(rows, args.plot)
+
+
+def plot(rows: list[dict], path: str) -> None:
+    """Cost per step against the number of buses, both engines (log-log), with a line of slope one."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = [r for r in rows if "wadc_s" in r]
+    nb = np.array([r["buses"] for r in rows], dtype=float)
+    w = np.array([r["wadc_cpu_s"] / r["wadc_steps"] * 1e3 for r in rows])
+    a = np.array([r["andes_cpu_s"] / (r["t_end_s"] / r["andes_step_s"]) * 1e3 for r in rows])
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    ax.loglog(nb, w, "o-", label=f"wadc, {rows[0]['wadc_step_s'] * 1e3:g} ms step")
+    ax.loglog(nb, a, "s-", label="ANDES 2.0, 1/30 s step")
+    ax.loglog(nb, w[0] * nb / nb[0], "k:", lw=0.8, label="proportional to buses")
+    for r, x, y in zip(rows, nb, w):
+        ax.annotate(r["case"], (x, y), textcoords="offset points", xytext=(4, -10), fontsize=7)
+    ax.set_xlabel("buses")
+    ax.set_ylabel("CPU time per step, ms")
+    ax.set_title("Cost per step, 10 s with a bus fault")
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 if __name__ == "__main__":

@@ -66,9 +66,12 @@ def most_connected_bus(ss) -> object:
 
 
 def fault_run(case: str, bus: object | None, t_end: float, step: float | None, t_on: float = 1.0,
-              t_off: float = 1.1, xf: float = 1e-4, addfile: str | None = None) -> AndesRun:
+              t_off: float = 1.1, xf: float = 1e-4, addfile: str | None = None,
+              out_of_service: tuple[str, ...] = ()) -> AndesRun:
     """ANDES's simulation of ``case`` (a path, or a name in ANDES's case library) with a bus fault;
-    ``bus=None`` faults :func:`most_connected_bus`."""
+    ``bus=None`` faults :func:`most_connected_bus`. Every device of the models named in
+    ``out_of_service`` is taken out of service (the models wadc's importer left out with
+    ``skip_unsupported``, so that both engines simulate the same system)."""
     andes = _andes()
     path = andes.get_case(case) if not _exists(case) else case
     kw = {"addfile": addfile} if addfile else {}
@@ -79,6 +82,8 @@ def fault_run(case: str, bus: object | None, t_end: float, step: float | None, t
     ss.setup()
     if ss.Toggle.n:
         ss.Toggle.u.v[:] = 0
+    for name in out_of_service:
+        getattr(ss, name).u.v[:] = 0
     ss.PFlow.run()
     ss.TDS.config.tf = t_end
     ss.TDS.config.no_tqdm = 1
