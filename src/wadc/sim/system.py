@@ -116,7 +116,7 @@ class System:
 
     def probed_pattern(self) -> Pattern:
         """The entries of d[f; g]/dz that are not zero: far fewer than :meth:`jacobian_pattern`'s dense
-        generator blocks (ieee39: 1,338 against 5,324 entries, L + U 2.0k against 8.8k), so the simulator's
+        generator blocks (ieee39: 1,474 against 5,324 entries, L + U 2.0k against 8.8k), so the simulator's
         iteration matrix is built with fewer colours and solved with a sparser LU.
 
         Kept whatever their values: each machine's own block (its states and its bus voltage) and the
