@@ -38,9 +38,11 @@ from wadc.sim.results import Results
 from wadc.sim.system import System
 
 #: Newton's convergence-rate test accepts an iterate when the error left, estimated from the contraction
-#: rate, is below RATE_TOL * tol (wadc.sim.dae.integrate; 0 turns the test off). Measured on ieee39 and
-#: npcc (docs/benchmarks.md): 12-40 % fewer Newton iterations, trajectories unchanged to 1e-4 of the peak
-RATE_TOL = 1.0
+#: rate, is below RATE_TOL * tol (wadc.sim.dae.integrate; 0 turns the test off). Measured (10-20 s, bus
+#: faults): npcc 3,576 -> 2,040 iterations, ieee39 86 -> 62 Jacobian rebuilds, kundur_full's speed error
+#: against ANDES at 1/480 s unchanged (0.44 % of the peak); RATE_TOL = 1 saves more on ieee39 (3,140
+#: iterations) but moves that error to 0.59 %
+RATE_TOL = 0.3
 
 
 class Simulator:
