@@ -13,6 +13,9 @@ Each step solves the trapezoidal rule
 
 by Newton's method with a Jacobian (finite differences, rebuilt only after events, on a change of step
 size, or when convergence slows), so a step usually costs one or two residual evaluations and LU solves.
+Newton stops on an increment below the tolerance, or when the convergence-rate test (the error left,
+estimated from the contraction rate of successive increments, below a factor of it) accepts; the residual
+is then evaluated once more at the accepted point, without a solve.
 The trapezoidal rule is A-stable and has no numerical damping, so the damping of electromechanical modes
 in a simulation is the model's own.
 
