@@ -187,7 +187,7 @@ def test_rate_test_records_signals_of_the_accepted_state():
     """An iterate accepted on Newton's convergence-rate test is followed by one residual evaluation at it,
     so that the recorded signals (and the derivative the next step starts from) belong to the recorded
     state. Measured on ieee39 (bus-16 fault, 3 s): signals recomputed from the recorded states differ by
-    2.8e-4 at most with the test, 3.2e-4 without it (an IEEEX1 regulator's gain on a 1e-6 lag), 2.7e-2 if
+    3.6e-4 at most with the test, 3.2e-4 without it (an IEEEX1 regulator's gain on a 1e-6 lag), 2.6e-2 if
     the evaluation is skipped."""
     s = build_system(load_case("ieee39"))
     Y = s.ybus_csr()
