@@ -124,6 +124,30 @@ def test_rollout_gradient_matches_finite_differences(horizon):
             assert grads[name].flat[i] == pytest.approx((fp - fm) / 2e-6, abs=1e-7, rel=1e-5), name
 
 
+@pytest.mark.parametrize("mode", ["hdp", "dhp"])
+def test_compiled_online_update_equals_the_numpy_reference(mode):
+    """The per-decision update (identifier, critic, rollout action step proximal to the run's anchor) in
+    compiled code does the arithmetic of the batched numpy `learn`, and it moves every network."""
+    import copy
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode=mode, online_horizon=3))
+    for net in (ctrl.identifier, ctrl.critic, ctrl.action):
+        net.W2 *= 30.0
+    rng = np.random.default_rng(0)
+    ctrl.anchor.W2 += rng.normal(size=ctrl.anchor.W2.shape) * 0.1     # the anchor term must count
+    s, s1 = rng.normal(size=ctrl.n_s) * 0.5, rng.normal(size=ctrl.n_s) * 0.5
+    u = rng.uniform(-0.5, 0.5, ctrl.n_u)
+    ref, before = copy.deepcopy(ctrl), copy.deepcopy(ctrl.state_dict())
+    u_out = np.empty(ctrl.n_u)
+    J = ctrl._learn_compiled(s, u, s1, u_out)
+    ref.learn(s[None], u[None], s1[None])
+    for k, v in ctrl.state_dict().items():
+        assert np.abs(v - before[k]).max() > 1e-6, k
+        assert np.allclose(v, ref.state_dict()[k], rtol=0, atol=1e-13), k
+    assert np.allclose(u_out, ref.policy(s1[None])[0][0], atol=1e-13)
+    if mode == "hdp":
+        assert J == pytest.approx(float(ref.J(s1[None])[0][0]), abs=1e-12)
+
+
 def test_weights_round_trip_and_validation(tmp_path):
     ctrl = AdaptiveCriticWAC(ACDConfig(seed=3, mode="dhp", wind=False))
     path = ctrl.save(tmp_path / "w.npz")

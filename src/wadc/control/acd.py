@@ -53,6 +53,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import WideAreaState
@@ -113,6 +114,12 @@ class MLP:
         scale = lr * (clip / norm if norm > clip else 1.0)
         for k, g in grads.items():
             getattr(self, k)[...] -= scale * g
+
+    def copy(self) -> "MLP":
+        new = MLP.__new__(MLP)
+        for k in self.PARAMS:
+            setattr(new, k, getattr(self, k).copy())
+        return new
 
     def copy_from(self, other: "MLP") -> None:
         for k in self.PARAMS:
@@ -197,7 +204,9 @@ class ACDConfig:
     u_taps: int = 6                   # past decisions in the information state (actions in flight)
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
-    lr_action: float = 0.0005
+    lr_action: float = 0.002          # online action step (gradient norm clipped to 1: at most this per step)
+    online_horizon: int = 8           # decisions of the identifier rollout in the online action step (400 ms)
+    online_rho: float = 1.0           # proximal weight: |u - u_anchor|^2, the policy at the start of the run
     learn_online: bool = True
     seed: int = 0
 
@@ -212,6 +221,10 @@ class ACDConfig:
             raise ValueError(f"decide_every must be a positive whole number of frames, got {self.decide_every}")
         if int(self.u_taps) != self.u_taps or self.u_taps < 1:
             raise ValueError(f"u_taps must be a positive whole number, got {self.u_taps}")
+        if int(self.online_horizon) != self.online_horizon or self.online_horizon < 1:
+            raise ValueError(f"online_horizon must be a positive whole number of decisions, got {self.online_horizon}")
+        if min(self.lr_identifier, self.lr_critic, self.lr_action, self.online_rho) < 0:
+            raise ValueError("learning rates and online_rho must be >= 0")
         if len(self.hidden) != 3 or min(self.hidden) < 1:
             raise ValueError(f"hidden must be three positive sizes (identifier, action, critic), got {self.hidden}")
 
@@ -255,6 +268,8 @@ class AdaptiveCriticWAC:
         self.last_u = np.zeros(self.n_u)
         self.J_trace: list[tuple[float, float]] = []
         self.cost_sum = 0.0
+        # online learning stays proximal to the policy the run started with
+        self.anchor = self.action.copy()
         if self.record is not None:
             self.record.append(None)         # episode boundary
 
@@ -303,16 +318,19 @@ class AdaptiveCriticWAC:
             return self.last_u * self.config.u_max            # between decisions: hold
         x = self.scale_x(state)
         s = self.info_state(x, self.s, self.last_u, state.age)
+        us = np.empty(self.n_u)
+        hdp = self.config.mode == "hdp"
+        a, c = self.action, self.critic
         if self.learning and self.decisions >= 1:
-            self.learn(self.s[None], self.last_u[None], s[None], online=True)
+            J = self._learn_compiled(self.s, self.last_u, s, us)
+        else:
+            J = _decide(a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, us, hdp)
         if self.behaviour is not None:     # pre-training: another law drives the plant, the taps record it
             us = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
-        else:
-            us, _, _ = self.policy(s)
         if self.exploration > 0:
             us = np.clip(us + self.rng.normal(0.0, self.exploration, self.n_u), -1, 1)
-        if self.config.mode == "hdp":
-            self.J_trace.append((state.t, float(self.J(s)[0])))
+        if hdp:
+            self.J_trace.append((state.t, J))
         self.cost_sum += float(self.utility(x, us))
         if self.record is not None:
             self.record.append((s, us.copy()))
@@ -326,42 +344,6 @@ class AdaptiveCriticWAC:
         z = np.concatenate([s, u], axis=-1)
         d, h = self.identifier.forward(z)
         return s[..., :self.n_x] + d, h, z
-
-    def action_gradient(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """dQ/du at u = pi(s) for rows of S, Q(s, u) = c(x, u) + gamma J(s'(s, u)); with u, h, y of the policy."""
-        cfg, nx, nu = self.config, self.n_x, self.n_u
-        U, Ha, Ya = self.policy(S)
-        X = S[:, :nx]
-        xhat, hm, _ = self.predict(S, U)
-        S1 = self.shift(S, xhat, U)
-        _, dc_du = self.utility_grads(X, U)
-        dxhat_du_rows = slice(self.n_s, self.n_s + nu)
-        utap = slice(2 * nx, 2 * nx + nu)
-        if cfg.mode == "hdp":
-            _, hc = self.J(S1)
-            gJ = self.critic.input_grad(hc, np.ones((len(S), 1)))
-        else:
-            gJ, _ = self.J(S1)
-        through_model = self.identifier.input_grad(hm, gJ[:, :nx])[:, dxhat_du_rows]
-        return dc_du + cfg.gamma * (through_model + gJ[:, utap]), U, Ha, Ya
-
-    def step_action(self, S: np.ndarray, lr: float | None = None, opt: Adam | None = None,
-                    anchor: np.ndarray | None = None, rho: float = 0.0) -> None:
-        """One descent step of the action network on mean Q over the rows of S; with ``anchor`` (the previous
-        policy's outputs on S) a proximal term rho |u - anchor|^2 keeps each batch improvement a small step, so
-        the policy stays where the identifier and critic were fitted."""
-        G, U, Ha, Ya = self.action_gradient(S)
-        if anchor is not None:
-            G = G + 2.0 * rho * (U - anchor)
-        G = G / len(S)
-        grads = self.action.param_grads(S, Ha, G * (1 - np.tanh(Ya) ** 2))
-        y0, h0 = self.action.forward(self._zero_s)
-        g0 = self.action.param_grads(self._zero_s, h0, G.sum(0) * (1 - np.tanh(y0) ** 2))
-        grads = {k: grads[k] - g0[k] for k in grads}
-        if opt is not None:
-            opt.step(grads)
-        else:
-            self.action.step(grads, lr if lr is not None else self.config.lr_action)
 
     def rollout_gradient(self, S: np.ndarray, horizon: int, anchor: np.ndarray | None = None,
                          rho: float = 0.0) -> tuple[dict[str, np.ndarray], float]:
@@ -445,8 +427,12 @@ class AdaptiveCriticWAC:
         return (dc_ds + (dc_du[:, None, :] @ du_ds)[:, 0]
                 + cfg.gamma * (lam1[:, None, :] @ total)[:, 0])
 
-    def learn(self, S: np.ndarray, U: np.ndarray, S1: np.ndarray, online: bool = False) -> dict[str, float]:
-        """One update of the three networks from transitions (s_k, u_k) -> s_{k+1} (rows)."""
+    def learn(self, S: np.ndarray, U: np.ndarray, S1: np.ndarray) -> dict[str, float]:
+        """One online update from transitions (s_k, u_k) -> s_{k+1} (rows; the numpy reference of the compiled
+        per-decision update): a clipped step of the identifier on its prediction error, of the critic on its
+        TD error (HDP) or costate error (DHP), and of the action network down the ``online_horizon``-step
+        rollout objective at s_{k+1} (the state of the decision about to be made), with the proximal term
+        ``online_rho`` |u - u_anchor(s_{k+1})|^2 towards the policy the run started with."""
         cfg, nx = self.config, self.n_x
         xhat, hm, z = self.predict(S, U)
         e_m = xhat - S1[:, :nx]
@@ -455,8 +441,20 @@ class AdaptiveCriticWAC:
         out, hc = self.critic.forward(S)
         e_c = out - target
         self.critic.step(self.critic.param_grads(S, hc, e_c / len(S)), cfg.lr_critic)
-        self.step_action(S)
+        ya, _ = self.anchor.forward(S1)
+        anchor = np.clip(np.tanh(ya) - np.tanh(self.anchor.at_zero()), -1.0, 1.0)
+        grads, _ = self.rollout_gradient(S1, cfg.online_horizon, anchor, cfg.online_rho)
+        self.action.step(grads, cfg.lr_action)
         return {"identifier": float(np.vdot(e_m, e_m)) / e_m.size, "critic": float(np.vdot(e_c, e_c)) / e_c.size}
+
+    def _learn_compiled(self, s: np.ndarray, u: np.ndarray, s1: np.ndarray, u_out: np.ndarray) -> float:
+        """:meth:`learn` for one transition in compiled code; u_out = the updated policy at s1; returns J(s1)
+        (HDP) after the update."""
+        cfg, i, a, c, p = self.config, self.identifier, self.action, self.critic, self.anchor
+        return _online_update(cfg.mode == "dhp", s, u, s1, self.n_x, self.n_u, cfg.u_taps, cfg.gamma, self.q,
+                              cfg.R, cfg.lr_identifier, cfg.lr_critic, cfg.lr_action, cfg.online_horizon,
+                              cfg.online_rho, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2,
+                              c.b2, p.W1, p.b1, p.W2, p.b2, u_out)
 
     # -- weights ---------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -525,6 +523,221 @@ class AdaptiveCriticWAC:
         ctrl.meta = dict(w.meta)
         ctrl.label = w.label
         return ctrl
+
+
+# -- compiled online update (one decision, batch of one) ---------------------------------------------------
+# The numpy methods above are the reference (batched, used in pre-training and in the tests); these kernels
+# do the same arithmetic for a single row without allocating numpy temporaries per operation, so that a
+# decision with learning fits the 0.2 ms budget (benchmarks/controller.py). tests/test_acd.py checks them
+# against the numpy reference.
+
+@njit(cache=True)
+def _fwd(W1, b1, W2, b2, x, h, y):
+    nh, ni = W1.shape
+    for i in range(nh):
+        a = b1[i]
+        for j in range(ni):
+            a += W1[i, j] * x[j]
+        h[i] = math.tanh(a)
+    for i in range(W2.shape[0]):
+        a = b2[i]
+        for j in range(nh):
+            a += W2[i, j] * h[j]
+        y[i] = a
+
+
+@njit(cache=True)
+def _back(W1, W2, h, dy, da, dx):
+    """da = (W2' dy) (1 - h^2) and dx = W1' da (the gradient of dy . y at the hidden layer and the input)."""
+    nh = W1.shape[0]
+    for i in range(nh):
+        a = 0.0
+        for k in range(W2.shape[0]):
+            a += W2[k, i] * dy[k]
+        da[i] = a * (1.0 - h[i] * h[i])
+    for j in range(W1.shape[1]):
+        a = 0.0
+        for i in range(nh):
+            a += W1[i, j] * da[i]
+        dx[j] = a
+
+
+@njit(cache=True)
+def _accumulate(gW1, gb1, gW2, gb2, x, h, da, dy, sign):
+    for i in range(gW2.shape[0]):
+        gb2[i] += sign * dy[i]
+        for j in range(gW2.shape[1]):
+            gW2[i, j] += sign * dy[i] * h[j]
+    for i in range(gW1.shape[0]):
+        gb1[i] += sign * da[i]
+        for j in range(gW1.shape[1]):
+            gW1[i, j] += sign * da[i] * x[j]
+
+
+@njit(cache=True)
+def _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip):
+    """MLP.step: a gradient step with the norm of the whole gradient clipped."""
+    n = np.sum(gW1 * gW1) + np.sum(gb1 * gb1) + np.sum(gW2 * gW2) + np.sum(gb2 * gb2)
+    n = math.sqrt(n)
+    scale = lr * (clip / n if n > clip else 1.0)
+    W1 -= scale * gW1
+    b1 -= scale * gb1
+    W2 -= scale * gW2
+    b2 -= scale * gb2
+
+
+@njit(cache=True)
+def _param_step(W1, b1, W2, b2, x, h, dy, lr, clip):
+    """One clipped step on dy . y(x) (a single row: dy is the output error)."""
+    da = np.empty(W1.shape[0])
+    dx = np.empty(W1.shape[1])
+    _back(W1, W2, h, dy, da, dx)
+    gW1, gb1 = np.zeros_like(W1), np.zeros_like(b1)
+    gW2, gb2 = np.zeros_like(W2), np.zeros_like(b2)
+    _accumulate(gW1, gb1, gW2, gb2, x, h, da, dy, 1.0)
+    _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip)
+
+
+@njit(cache=True)
+def _policy(aW1, ab1, aW2, ab2, s, ha, ya, t0, u):
+    _fwd(aW1, ab1, aW2, ab2, s, ha, ya)
+    for i in range(u.size):
+        u[i] = min(1.0, max(-1.0, math.tanh(ya[i]) - t0[i]))
+
+
+@njit(cache=True)
+def _at_zero(aW2, ab1, ab2):
+    h0 = np.tanh(ab1)
+    return h0, aW2 @ h0 + ab2
+
+
+@njit(cache=True)
+def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, rho,
+                   iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, u_out):
+    """AdaptiveCriticWAC.learn for one transition (s, u) -> s1, in place; u_out = the updated policy at s1.
+    Returns J(s1) after the update (HDP; 0 for DHP)."""
+    ns = s.size
+    hi, ha_n, hc = iW1.shape[0], aW1.shape[0], cW1.shape[0]
+    nc = cW2.shape[0]
+    # 1. identifier: one step on the newest transition
+    z = np.empty(ns + nu)
+    z[:ns] = s
+    z[ns:] = u
+    hm = np.empty(hi)
+    d = np.empty(nx)
+    _fwd(iW1, ib1, iW2, ib2, z, hm, d)
+    e = s[:nx] + d - s1[:nx]
+    _param_step(iW1, ib1, iW2, ib2, z, hm, e, lr_i, 1.0)
+    # 2. critic: TD(0) (HDP) or the costate recursion (DHP)
+    x = s[:nx]
+    hcv = np.empty(hc)
+    out1 = np.empty(nc)
+    _fwd(cW1, cb1, cW2, cb2, s1, hcv, out1)
+    target = np.empty(nc)
+    if not dhp:
+        c = np.sum(q * x * x) + R * np.sum(u * u)
+        target[0] = c + gamma * out1[0]
+    else:
+        lam1 = out1
+        h0, y0 = _at_zero(aW2, ab1, ab2)
+        t0 = np.tanh(y0)
+        hav, yav, up = np.empty(ha_n), np.empty(nu), np.empty(nu)
+        _policy(aW1, ab1, aW2, ab2, s, hav, yav, t0, up)
+        # du/ds = diag(1 - tanh(y)^2) W2 diag(1 - h^2) W1
+        du_ds = ((aW2 * (1.0 - hav * hav)) @ aW1) * (1.0 - np.tanh(yav) ** 2).reshape(nu, 1)
+        _fwd(iW1, ib1, iW2, ib2, z, hm, d)                       # the identifier after its step
+        dm = (iW2 * (1.0 - hm * hm)) @ iW1                      # nx x (ns + nu)
+        lx = lam1[:nx]
+        ld = lx @ dm
+        r = ld[:ns].copy()                                       # lam1' ds'/ds
+        r[:nx] += lx + lam1[nx:2 * nx]
+        r[2 * nx:2 * nx + (L - 1) * nu] += lam1[2 * nx + nu:2 * nx + L * nu]
+        r[ns - 1] += lam1[ns - 1]
+        w = ld[ns:] + lam1[2 * nx:2 * nx + nu]                  # lam1' ds'/du
+        target[:] = (2.0 * R * u + gamma * w) @ du_ds + gamma * r
+        target[:nx] += 2.0 * q * x
+    out = np.empty(nc)
+    _fwd(cW1, cb1, cW2, cb2, s, hcv, out)
+    _param_step(cW1, cb1, cW2, cb2, s, hcv, out - target, lr_c, 1.0)
+    # 3. action: the H-step rollout gradient at s1, proximal to the anchor policy (pW) at s1
+    ph0, py0 = _at_zero(pW2, pb1, pb2)
+    pt0 = np.tanh(py0)
+    anchor = np.empty(nu)
+    _policy(pW1, pb1, pW2, pb2, s1, np.empty(ha_n), np.empty(nu), pt0, anchor)
+    h0, y0 = _at_zero(aW2, ab1, ab2)
+    t0 = np.tanh(y0)
+    Ss = np.empty((H + 1, ns))
+    Ys, Hs, Us = np.empty((H, nu)), np.empty((H, ha_n)), np.empty((H, nu))
+    Zs, Ms = np.empty((H, ns + nu)), np.empty((H, hi))
+    Ss[0] = s1
+    for j in range(H):
+        sj = Ss[j]
+        _policy(aW1, ab1, aW2, ab2, sj, Hs[j], Ys[j], t0, Us[j])
+        Zs[j, :ns] = sj
+        Zs[j, ns:] = Us[j]
+        _fwd(iW1, ib1, iW2, ib2, Zs[j], Ms[j], d)
+        nxt = Ss[j + 1]
+        nxt[:nx] = sj[:nx] + d
+        nxt[nx:2 * nx] = sj[:nx]
+        nxt[2 * nx:2 * nx + nu] = Us[j]
+        nxt[2 * nx + nu:2 * nx + L * nu] = sj[2 * nx:2 * nx + (L - 1) * nu]
+        nxt[ns - 1] = sj[ns - 1]
+    gH = gamma ** H
+    a = np.empty(ns)
+    _fwd(cW1, cb1, cW2, cb2, Ss[H], hcv, out)
+    if not dhp:
+        dac = np.empty(hc)
+        _back(cW1, cW2, hcv, np.ones(1), dac, a)
+        a *= gH
+    else:
+        a[:] = gH * out
+    gW1, gb1 = np.zeros_like(aW1), np.zeros_like(ab1)
+    gW2, gb2 = np.zeros_like(aW2), np.zeros_like(ab2)
+    gy0 = np.zeros(nu)
+    a_z, dam = np.empty(ns + nu), np.empty(hi)
+    a_y, daa, a_sa = np.empty(nu), np.empty(ha_n), np.empty(ns)
+    for j in range(H - 1, -1, -1):
+        sj, uj = Ss[j], Us[j]
+        gj = gamma ** j
+        _back(iW1, iW2, Ms[j], a[:nx], dam, a_z)
+        a_s = a_z[:ns].copy()
+        a_s[:nx] += a[:nx] + a[nx:2 * nx] + gj * 2.0 * q * sj[:nx]
+        a_s[2 * nx:2 * nx + (L - 1) * nu] += a[2 * nx + nu:2 * nx + L * nu]
+        a_s[ns - 1] += a[ns - 1]
+        a_u = a_z[ns:] + a[2 * nx:2 * nx + nu] + gj * 2.0 * R * uj
+        if j == 0:
+            a_u += 2.0 * rho * (uj - anchor)
+        for i in range(nu):
+            th = math.tanh(Ys[j, i])
+            a_y[i] = a_u[i] * (1.0 - th * th)
+        _back(aW1, aW2, Hs[j], a_y, daa, a_sa)
+        _accumulate(gW1, gb1, gW2, gb2, sj, Hs[j], daa, a_y, 1.0)
+        gy0 += a_u
+        a[:] = a_s + a_sa
+    dy0 = gy0 * (1.0 - t0 * t0)
+    da0 = np.empty(ha_n)
+    _back(aW1, aW2, h0, dy0, da0, a_sa)
+    _accumulate(gW1, gb1, gW2, gb2, np.zeros(ns), h0, da0, dy0, -1.0)
+    _sgd(aW1, ab1, aW2, ab2, gW1, gb1, gW2, gb2, lr_a, 1.0)
+    # the decision at s1 with the updated weights, and J(s1) for the trace
+    h0, y0 = _at_zero(aW2, ab1, ab2)
+    _policy(aW1, ab1, aW2, ab2, s1, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
+    if dhp:
+        return 0.0
+    _fwd(cW1, cb1, cW2, cb2, s1, hcv, out)
+    return out[0]
+
+
+@njit(cache=True)
+def _decide(aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, s, u_out, want_J):
+    """The policy at s (and J(s) when want_J): a decision without learning."""
+    h0, y0 = _at_zero(aW2, ab1, ab2)
+    _policy(aW1, ab1, aW2, ab2, s, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
+    if not want_J:
+        return 0.0
+    out = np.empty(cW2.shape[0])
+    _fwd(cW1, cb1, cW2, cb2, s, np.empty(cW1.shape[0]), out)
+    return out[0]
 
 
 @dataclass
