@@ -286,3 +286,29 @@ def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
     assert sum(seen) - held_out == pytest.approx(training.pretraining_simulated_seconds(**budget))
     from wadc.studies.reproduce import TRAINING
     assert training.pretraining_simulated_seconds(**TRAINING["full"]) == 1248.0
+
+
+def test_stage_cost_terms_are_the_energy_function_in_cost_units():
+    """Known answer: with the farm term off and a silent controller, the episode cost is energy_scale x the
+    integral of the kinetic energy of analysis.energy; q_potential adds energy_scale x its potential, field
+    and farm terms (clipped at 0), so the stage cost is the energy function in one unit."""
+    from wadc.analysis.energy import energy_from_results
+    from wadc.control.loop import Supervisor
+    from wadc.control.training import Disturbance, energy_scale, episode_cost, run_episode
+    from wadc.measurements.pmu import PMUConfig
+    cache = SystemCache()
+    d = Disturbance("fault", "7", 0.5, 0.08, 0.01, 10.5, 1.0)
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=0, q_wind=0.0, learn_online=False))
+    ctrl.action.W2[...] = 0.0                                      # silent: u = 0
+    sim, log = run_episode(cache.get(10.5, 1.0), d, ctrl, 4.0, PMUConfig(latency=0.05), supervisor=Supervisor())
+    tr = energy_from_results(sim.results())
+    td = log.t[::3]
+    dt = 3 * (log.t[1] - log.t[0])
+    keep = np.concatenate([[True], np.diff(tr.t) > 0])
+    k = energy_scale(ctrl, 100.0)
+    ke = np.interp(td, tr.t[keep], tr.kinetic[keep])
+    assert episode_cost(sim, log, ctrl) == pytest.approx(k * ke.sum() * dt, rel=1e-3)
+    ctrl.config.q_potential = 2.0
+    pot = np.maximum(np.interp(td, tr.t[keep], (tr.potential + tr.field + tr.wind)[keep]), 0.0)
+    assert pot.max() > 0.1 * ke.max()
+    assert episode_cost(sim, log, ctrl) == pytest.approx(k * (ke.sum() + 2.0 * pot.sum()) * dt, rel=1e-3)

@@ -196,6 +196,7 @@ class ACDConfig:
     decide_every: int = 3             # PMU frames per decision (20 Hz at 60 frames/s)
     gamma: float = 0.97               # per decision: horizon decide_every/rate/(1 - gamma) = 1.7 s
     q_wind: float = 0.5               # weight of the farms' frequency deviation in the stage cost
+    q_potential: float = 0.0          # weight of the true potential energy in the pre-training stage cost
     R: float = 0.05                   # weight of every scaled channel (wind P and Q included)
     u_max: float = 0.1                # pu, the paper's Fig. 9 range
     speed_scale: float = 0.004        # pu speed that maps to 1 in the networks
@@ -215,8 +216,8 @@ class ACDConfig:
             raise ValueError(f"ACD mode must be 'hdp' or 'dhp', got {self.mode!r}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
-        if self.R <= 0 or self.q_wind < 0:
-            raise ValueError("R must be positive and q_wind >= 0 (the stage cost is bounded below by 0)")
+        if self.R <= 0 or self.q_wind < 0 or self.q_potential < 0:
+            raise ValueError("R must be positive, q_wind and q_potential >= 0 (the stage cost is bounded below by 0)")
         if int(self.decide_every) != self.decide_every or self.decide_every < 1:
             raise ValueError(f"decide_every must be a positive whole number of frames, got {self.decide_every}")
         if int(self.u_taps) != self.u_taps or self.u_taps < 1:
@@ -333,7 +334,7 @@ class AdaptiveCriticWAC:
             self.J_trace.append((state.t, J))
         self.cost_sum += float(self.utility(x, us))
         if self.record is not None:
-            self.record.append((s, us.copy()))
+            self.record.append((s, us.copy(), state.t))
         self.s = s
         self.decisions += 1
         self.last_u = us

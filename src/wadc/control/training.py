@@ -125,9 +125,31 @@ def run_episode(system: System, disturbance: Disturbance, controller, t_end: flo
     return sim, log
 
 
+def energy_scale(ctrl: AdaptiveCriticWAC, base_mva: float) -> float:
+    """Cost units per unit of energy (pu on the system base x s): the stage cost's kinetic term
+    sum_i (M_i / mean M) (omega~_i / s_w)^2 is this factor times KE = 1/2 sum_i M_i omega~_i^2."""
+    return 2.0 * base_mva / (float(np.mean(ctrl.spec.inertia)) * ctrl.config.speed_scale ** 2)
+
+
+def potential_cost(sim: Simulator, ctrl: AdaptiveCriticWAC, t: np.ndarray) -> np.ndarray:
+    """q_potential x the true energy function minus its kinetic part (potential, field and farm terms of
+    :mod:`wadc.analysis.energy`) at the instants t, in cost units and clipped at 0 (the stage cost stays
+    >= 0 where the lossy path terms dip below the equilibrium's value). Zeros when q_potential = 0."""
+    q = ctrl.config.q_potential
+    if q == 0:
+        return np.zeros(len(t))
+    from wadc.analysis.energy import energy_from_results
+    res = sim.results()
+    tr = energy_from_results(res)
+    keep = np.concatenate([[True], np.diff(tr.t) > 0])
+    pot = (tr.potential + tr.field + tr.wind)[keep]
+    return q * energy_scale(ctrl, res.system.base_mva) * np.maximum(np.interp(t, tr.t[keep], pot), 0.0)
+
+
 def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> float:
-    """The stage cost on the simulator's true state (COI speeds, farm frequency) and the applied signals,
-    integrated over the episode (summed over the decision instants times the decision interval)."""
+    """The stage cost on the simulator's true state (COI speeds, farm frequency; the potential part of the
+    true energy function when ``q_potential`` > 0) and the applied signals, integrated over the episode
+    (summed over the decision instants times the decision interval)."""
     res = sim.results()
     spec, cfg = ctrl.spec, ctrl.config
     td = log.t[::cfg.decide_every]
@@ -146,7 +168,8 @@ def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> fl
         U[:, ctrl.channels.index(c)] = log.u_applied[::cfg.decide_every, j] / cfg.u_max
     # per second of the episode (sum x decision interval), so that decision rates compare
     period = float(log.t[1] - log.t[0]) if len(log.t) > 1 else 1.0
-    return float(np.sum(ctrl.utility(X, U)) * period * cfg.decide_every)
+    c = ctrl.utility(X, U) + potential_cost(sim, ctrl, td)
+    return float(np.sum(c) * period * cfg.decide_every)
 
 
 class PRBSController:
@@ -169,15 +192,16 @@ class PRBSController:
         return self.u
 
 
-def episodes_to_rows(record: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per episode: (S, U, S1) of consecutive decisions from a controller's record."""
+def episodes_to_rows(record: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per episode: (S, U, S1, t) of consecutive decisions from a controller's record (t: decision times)."""
     out, cur = [], []
     for item in record + [None]:
         if item is None:
             if len(cur) > 2:
-                S = np.array([s for s, _ in cur])
-                U = np.array([u for _, u in cur])
-                out.append((S[:-1], U[:-1], S[1:]))
+                S = np.array([s for s, _, _ in cur])
+                U = np.array([u for _, u, _ in cur])
+                t = np.array([tk for _, _, tk in cur])
+                out.append((S[:-1], U[:-1], S[1:], t[:-1]))
             cur = []
         else:
             cur.append(item)
@@ -205,10 +229,11 @@ def fit(net: MLP, inputs: np.ndarray, targets: np.ndarray, epochs: int, lr: floa
     return float(np.mean((out - targets) ** 2))
 
 
-def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, lam: float) -> np.ndarray:
-    """TD(lambda) targets along one episode: G_k = c_k + gamma [(1 - lam) J(s_{k+1}) + lam G_{k+1}]."""
+def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, extra, lam: float) -> np.ndarray:
+    """TD(lambda) targets along one episode: G_k = c_k + gamma [(1 - lam) J(s_{k+1}) + lam G_{k+1}];
+    c_k = the stage cost of (x_k, u_k) plus ``extra`` (the potential part from the true state)."""
     g = ctrl.config.gamma
-    c = ctrl.utility(S[:, :ctrl.n_x], U)
+    c = ctrl.utility(S[:, :ctrl.n_x], U) + extra
     J1 = ctrl.J(S1)[0]
     G = np.empty(len(c))
     nxt = J1[-1]
@@ -290,12 +315,14 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             return None
 
     def collect(disturbances, behaviour, stage):
-        ctrl.record, ctrl.learning = [], False
+        """Rows (S, U, S1, potential cost) of the episodes; a diverged episode's are dropped."""
+        ctrl.learning, rows = False, []
         for k, d in enumerate(disturbances):
-            ctrl.behaviour = behaviour(k)
-            run(d, ctrl, sample_comms(rng))
+            ctrl.record, ctrl.behaviour = [], behaviour(k)
+            out = run(d, ctrl, sample_comms(rng))
+            if out is not None:
+                rows += [(S, U, S1, potential_cost(out[0], ctrl, t)) for S, U, S1, t in episodes_to_rows(ctrl.record)]
             note(stage, k + 1, len(disturbances))
-        rows = episodes_to_rows(ctrl.record)
         ctrl.record, ctrl.behaviour = None, None
         return rows
 
@@ -323,10 +350,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     id_opt = Adam(ctrl.identifier, 3e-3)
 
     def fit_identifier(epochs):
-        S, U, S1 = stack(data)
+        S, U, S1, _ = stack(data)
         return fit(ctrl.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], epochs, 3e-3, seed, opt=id_opt)
     report.identifier_mse_train = fit_identifier(40)
-    S, U, S1 = stack(check_rows)
+    S, U, S1, _ = stack(check_rows)
     pred = ctrl.predict(S, U)[0]
     report.identifier_rmse_heldout = float(np.sqrt(np.mean((pred - S1[:, :nx]) ** 2)))
     report.persistence_rmse_heldout = float(np.sqrt(np.mean((S[:, :nx] - S1[:, :nx]) ** 2)))
@@ -364,10 +391,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         data.extend(new)
         recent = (recent + new)[-3 * episodes_per_iter:]
         fit_identifier(5)
-        S, U, S1 = stack(recent)
+        S, U, S1, _ = stack(recent)
         for sweep in range(4):
             if config.mode == "hdp":
-                target = np.concatenate([lambda_returns(ctrl, *r, lam) for r in recent])[:, None]
+                target = np.concatenate([lambda_returns(ctrl, *r, lam=lam) for r in recent])[:, None]
             else:
                 target = ctrl.critic_targets(S, U, S1)
             fit(ctrl.critic, S, target, 3, 2e-3, seed + 100 * it + sweep, opt=critic_opt)
