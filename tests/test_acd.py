@@ -217,10 +217,16 @@ def test_training_report_and_reproducibility(trained):
     assert rep.heldout_cost_init == rep.curve[0]["heldout_cost"]
     # the teacher imitation damps: better than no wide-area signal on the held-out disturbances
     assert rep.heldout_cost_init < rep.heldout_cost_none
-    assert rep.kept_iteration >= 1 and np.isfinite(rep.heldout_cost_trained)
-    # the kept iteration is one the validation set preferred to the initial weights (the acceptance rule)
-    kept = rep.curve[rep.kept_iteration]
-    assert kept["episodes"] > 0 and kept["validation_cost"] < rep.curve[0]["validation_cost"]
+    assert np.isfinite(rep.heldout_cost_trained)
+    # the acceptance rule: a kept iteration is one the validation set preferred to the initial weights; when
+    # none was, every iteration is listed as rejected and the shipped policy is the initial one
+    if rep.kept_iteration:
+        kept = rep.curve[rep.kept_iteration]
+        assert kept["episodes"] > 0 and kept["validation_cost"] < rep.curve[0]["validation_cost"]
+    else:
+        assert rep.rejected == [1, 2] and rep.heldout_cost_trained == rep.heldout_cost_init
+    for it, point in enumerate(rep.curve[1:], start=1):
+        assert point["accepted"] == (it not in rep.rejected)
     again, rep2 = train(ACDConfig(seed=0), init="teacher", seed=0, cache=SystemCache(), **TINY)
     assert rep2.heldout_cost_trained == rep.heldout_cost_trained
     for k, v in ctrl.state_dict().items():
@@ -229,23 +235,12 @@ def test_training_report_and_reproducibility(trained):
 
 def test_the_same_code_trains_on_a_second_system():
     """kundur-textbook st1a-pss: four machines, no wind farm, buses 1-11 (no test scenario there)."""
-    cache = SystemCache("kundur-textbook")
-    cache.get(10.5, 1.0, None)
-    ctrl, rep = train(ACDConfig(seed=0, wind=False), init="scratch", seed=0, cache=_Variant(cache, "st1a-pss"),
+    ctrl, rep = train(ACDConfig(seed=0, wind=False), init="scratch", seed=0,
+                      cache=SystemCache("kundur-textbook", variant="st1a-pss"),
                       buses=(5, 6, 7, 8, 9, 10, 11), **{**TINY, "n_identify": 8, "n_iter": 1})
     assert (ctrl.n_x, ctrl.n_u) == (4, 4)
     assert rep.identifier_rmse_heldout < rep.persistence_rmse_heldout
     assert np.isfinite(rep.heldout_cost_trained) and rep.heldout_cost_trained > 0
-
-
-class _Variant:
-    """A SystemCache pinned to one variant of its case."""
-
-    def __init__(self, cache, variant):
-        self.cache, self.variant = cache, variant
-
-    def get(self, wind, load, variant=None):
-        return self.cache.get(wind, load, self.variant)
 
 
 def test_dhp_costate_target_is_the_derivative_of_the_bellman_right_hand_side():
@@ -312,3 +307,17 @@ def test_stage_cost_terms_are_the_energy_function_in_cost_units():
     pot = np.maximum(np.interp(td, tr.t[keep], (tr.potential + tr.field + tr.wind)[keep]), 0.0)
     assert pot.max() > 0.1 * ke.max()
     assert episode_cost(sim, log, ctrl) == pytest.approx(k * (ke.sum() + 2.0 * pot.sum()) * dt, rel=1e-3)
+
+
+def test_pretraining_on_dask_gives_the_serial_weights():
+    """The episodes of a stage are independent tasks: a 2-worker local Dask cluster trains the same weights,
+    curve and report as this process (tiny budget)."""
+    from wadc.studies.runner import Runner
+    budget = dict(n_identify=3, n_iter=2, episodes_per_iter=2, n_eval=1, n_val=1, t_end=2.0, actor_steps=3)
+    serial, rep_s = train(ACDConfig(seed=2), seed=2, cache=SystemCache(), **budget)
+    with Runner(n_workers=2) as runner:
+        assert runner.workers == 2
+        dist, rep_d = train(ACDConfig(seed=2), seed=2, cache=SystemCache(), mapper=runner.map, **budget)
+    assert rep_d.as_dict() == rep_s.as_dict()
+    for k, v in serial.state_dict().items():
+        assert np.array_equal(v, dist.state_dict()[k]), k

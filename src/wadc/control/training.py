@@ -90,14 +90,24 @@ def sample_comms(rng: np.random.Generator, max_latency: float = 0.3) -> PMUConfi
 
 
 class SystemCache:
-    """A case built once per (wind speed, load level, variant)."""
+    """A case built once per (wind speed, load level, variant); ``variant`` pins the default one. Pickles as
+    its description only (a Dask worker rebuilds the systems it needs)."""
 
-    def __init__(self, case_name: str = "kundur-wind"):
+    def __init__(self, case_name: str = "kundur-wind", variant: str | None = None):
         self.case_name = case_name
+        self.variant = variant
         self._raw = {}
         self._systems: dict[tuple, System] = {}
 
+    def __getstate__(self) -> dict:
+        return {"case_name": self.case_name, "variant": self.variant}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["case_name"], state["variant"])
+        self.unpickled = True
+
     def get(self, wind: float, load: float, variant: str | None = None) -> System:
+        variant = variant or self.variant
         key = (wind, load, variant)
         if key not in self._systems:
             if variant not in self._raw:
@@ -113,6 +123,17 @@ class SystemCache:
                 f["wind_speed"] = wind
             self._systems[key] = build_system(case_from_dict(raw, f"{self.case_name} (wind {wind}, load {load})"))
         return self._systems[key]
+
+
+_PROCESS_CACHES: dict[tuple, SystemCache] = {}
+
+
+def _process_cache(cache: SystemCache) -> SystemCache:
+    """A cache that arrived pickled (on a worker, empty) is replaced by this process's one of the same case,
+    so that systems are built once per worker, not once per stage."""
+    if not getattr(cache, "unpickled", False):
+        return cache
+    return _PROCESS_CACHES.setdefault((cache.case_name, cache.variant), cache)
 
 
 def run_episode(system: System, disturbance: Disturbance, controller, t_end: float = 8.0,
@@ -244,6 +265,61 @@ def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, extra, lam: float) -> np.n
 
 
 @dataclass
+class EpisodeTask:
+    """One pre-training episode, self-contained (picklable: it may run on another process)."""
+
+    disturbance: Disturbance
+    controller: object                   # the controller that acts (a copy)
+    pmu: PMUConfig
+    t_end: float
+    yardstick: AdaptiveCriticWAC | None = None   # set: the episode's cost under this controller's stage cost
+    record: bool = False                 # return the decisions' rows (the controller must be the critic)
+    exploration: float = 0.0
+    explore_seed: int = 0
+    behaviour: object = None             # a law that drives the plant while the critic records
+
+
+@dataclass
+class EpisodeResult:
+    rows: list = field(default_factory=list)
+    cost: float = math.nan
+    skipped: str | None = None           # why the episode did not complete (diverged)
+
+
+def run_episode_task(task: EpisodeTask, cache: SystemCache) -> EpisodeResult:
+    """Run one :class:`EpisodeTask` (module level, so that a Dask worker can); learning off. The controller
+    acts at every latency drawn and is judged (and recorded) without the harm detector."""
+    ctrl, d = task.controller, task.disturbance
+    cache = _process_cache(cache)
+    if isinstance(ctrl, AdaptiveCriticWAC):
+        ctrl.learning, ctrl.exploration = False, task.exploration
+        ctrl.rng = np.random.default_rng(task.explore_seed)
+        ctrl.behaviour = task.behaviour
+        ctrl.record = [] if task.record else None
+    sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
+    try:
+        sim, log = run_episode(cache.get(d.wind, d.load), d, ctrl, task.t_end, task.pmu, supervisor=sup)
+    except SimulationDiverged as exc:
+        return EpisodeResult(skipped=f"{d}: {exc}")
+    out = EpisodeResult()
+    if task.record:
+        out.rows = [(S, U, S1, potential_cost(sim, ctrl, t)) for S, U, S1, t in episodes_to_rows(ctrl.record)]
+    if task.yardstick is not None:
+        out.cost = episode_cost(sim, log, task.yardstick)
+    return out
+
+
+def serial_map(fn: Callable, tasks, progress: Callable | None = None, context=None) -> list:
+    """``[fn(task, context) for task in tasks]`` in this process (the signature of ``Runner.map``)."""
+    out = []
+    for k, task in enumerate(tasks):
+        out.append(fn(task, context))
+        if progress is not None:
+            progress(k + 1, len(tasks), out[-1])
+    return out
+
+
+@dataclass
 class TrainingReport:
     init: str = "teacher"
     mode: str = "hdp"
@@ -283,8 +359,13 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           progress: Callable[[str, int, int], None] | None = None, cache: SystemCache | None = None,
           spec: ACDSpec | None = None, buses: tuple[int, ...] = TRAIN_FAULT_BUSES,
           gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
-          exploration: float = 0.15) -> tuple[AdaptiveCriticWAC, TrainingReport]:
-    """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher"."""
+          exploration: float = 0.15, mapper: Callable | None = None) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+    """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher".
+
+    ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
+    :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
+    communication and exploration seed, so the weights do not depend on where or in which order the
+    episodes run."""
     if init not in ("scratch", "teacher"):
         raise ValueError(f"init must be 'scratch' or 'teacher', got {init!r}")
     config = config or ACDConfig(seed=seed)
@@ -305,38 +386,26 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     d_val = sample(n_val, seed + 7919)
     d_eval = sample(n_eval, seed + 104729)
 
-    def run(d, controller, pmu):
-        # the controller acts at every latency drawn, and is judged (and recorded) without the harm detector
-        sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
-        try:
-            return run_episode(cache.get(d.wind, d.load), d, controller, t_end, pmu, supervisor=sup)
-        except SimulationDiverged as exc:
-            report.skipped.append(f"{d}: {exc}")
-            return None
+    mapper = mapper or serial_map
+
+    def run_tasks(tasks: list[EpisodeTask], stage: str) -> list[EpisodeResult]:
+        results = mapper(run_episode_task, tasks, progress=lambda done, total, _r: note(stage, done, total),
+                         context=cache)
+        report.skipped.extend(r.skipped for r in results if r.skipped)
+        return results
 
     def collect(disturbances, behaviour, stage):
         """Rows (S, U, S1, potential cost) of the episodes; a diverged episode's are dropped."""
-        ctrl.learning, rows = False, []
-        for k, d in enumerate(disturbances):
-            ctrl.record, ctrl.behaviour = [], behaviour(k)
-            out = run(d, ctrl, sample_comms(rng))
-            if out is not None:
-                rows += [(S, U, S1, potential_cost(out[0], ctrl, t)) for S, U, S1, t in episodes_to_rows(ctrl.record)]
-            note(stage, k + 1, len(disturbances))
-        ctrl.record, ctrl.behaviour = None, None
-        return rows
+        ctrl.learning = False
+        tasks = [EpisodeTask(d, copy.deepcopy(ctrl), sample_comms(rng), t_end, record=True,
+                             exploration=ctrl.exploration, explore_seed=int(rng.integers(1 << 31)),
+                             behaviour=behaviour(k))
+                 for k, d in enumerate(disturbances)]
+        return [row for r in run_tasks(tasks, stage) for row in r.rows]
 
     def mean_cost(controller, disturbances):
-        saved = (getattr(controller, "learning", None), getattr(controller, "exploration", None))
-        if saved[0] is not None:
-            controller.learning, controller.exploration = False, 0.0
-        costs = []
-        for d in disturbances:
-            out = run(d, controller, nominal)
-            if out is not None:
-                costs.append(episode_cost(out[0], out[1], ctrl))
-        if saved[0] is not None:
-            controller.learning, controller.exploration = saved
+        tasks = [EpisodeTask(d, copy.deepcopy(controller), nominal, t_end, yardstick=ctrl) for d in disturbances]
+        costs = [r.cost for r in run_tasks(tasks, "evaluate") if r.skipped is None]
         return float(np.mean(costs)) if costs else math.inf
 
     # 1. identification under PRBS excitation (half the episodes held out for the check)

@@ -107,7 +107,8 @@ class Runner:
             return out
         from distributed import as_completed
         client = self._connect()
-        ctx = client.scatter(context, broadcast=True) if context is not None else None
+        # hash=False: a fresh key per call, or a context scattered again races with the release of the last
+        ctx = client.scatter(context, broadcast=True, hash=False) if context is not None else None
         futures = client.map(_call, [fn] * total, tasks, [ctx] * total, pure=False)
         index = {f.key: k for k, f in enumerate(futures)}
         out: list = [None] * total
