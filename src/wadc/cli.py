@@ -267,12 +267,22 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
           quick: bool = typer.Option(False, help="a reduced training budget (for smoke tests)"),
           force: bool = typer.Option(False, "--force", help="replace an existing --out folder"),
           sb3: bool = typer.Option(False, "--sb3", help="also train the Stable-Baselines3 baseline (sb3.npz; "
-                                   "needs the 'rl' extra) on the same simulated seconds")) -> None:
+                                   "needs the 'rl' extra) on the same simulated seconds"),
+          workers: Optional[int] = typer.Option(None, help="run the episodes on a local Dask cluster of this many "
+                                                "worker processes (default: in this process)"),
+          scheduler: Optional[str] = typer.Option(None, help="run the episodes on an existing Dask scheduler, "
+                                                  "tcp://...")) -> None:
     """Pre-train the adaptive-critic controllers (with and without the wind channels) over randomised
-    disturbances that exclude the paper's two test scenarios."""
+    disturbances that exclude the paper's two test scenarios. The weights do not depend on --workers or
+    --scheduler (every episode is a self-contained task)."""
     _seed(seed)
     from wadc.io.output import OutputFolder, check_dir_target
     from wadc.studies.reproduce import train_controllers
+    from wadc.studies.runner import Runner
+    if workers is not None and workers < 1:
+        raise WadcError(f"--workers must be >= 1, got {workers}")
+    if workers is not None and scheduler is not None:
+        raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
     check_dir_target(out, force)
     if sb3:
         try:
@@ -280,10 +290,11 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
         except ImportError:
             raise UsageError("--sb3 needs the 'rl' extra: pip install 'wadc[rl]' (CPU torch first)") from None
     budget = "quick" if quick else "full"
-    with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget, "sb3": sb3}, seed=seed,
-                      force=force) as tmp:
-        with _status() as status:
-            train_controllers(tmp, seed=seed, budget=budget, progress=status, sb3=sb3)
+    with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget, "sb3": sb3, "workers": workers,
+                                     "scheduler": scheduler}, seed=seed, force=force) as tmp:
+        with _status() as status, Runner(n_workers=workers, scheduler=scheduler,
+                                         serial=workers is None and scheduler is None) as runner:
+            train_controllers(tmp, seed=seed, budget=budget, progress=status, sb3=sb3, mapper=runner.map)
     report = json.loads((out / "training.json").read_text())
     for key, rep in report.items():
         err_console.print(f"{key}: held-out episode cost {rep['heldout_cost_init']:.2f} (init: {rep['init']}) -> "

@@ -36,10 +36,12 @@ TRAINED = {"full": ACD_KEYS, "quick": ("wac", "wac-no-wind")}
 
 
 def train_controllers(out: Path, seed: int = 0, budget: str = "full",
-                      progress: Callable[[str], None] | None = None, sb3: bool = False) -> dict[str, AdaptiveCriticWAC]:
+                      progress: Callable[[str], None] | None = None, sb3: bool = False,
+                      mapper: Callable | None = None) -> dict[str, AdaptiveCriticWAC]:
     """Pre-train the adaptive critics (the quick budget only `wac` and `wac-no-wind`); save the weights, the
     training report ``training.json`` and the training curves ``training_curves.png``. With ``sb3`` also the
-    Stable-Baselines3 baseline (``sb3.npz``, report ``sb3_training.json``) on the same simulated seconds."""
+    Stable-Baselines3 baseline (``sb3.npz``, report ``sb3_training.json``) on the same simulated seconds.
+    ``mapper``: where the episodes run (:func:`wadc.control.training.train`; e.g. ``Runner.map``)."""
     note = progress or (lambda msg: None)
     cache = SystemCache()
     ctrls, reports = {}, {}
@@ -50,7 +52,7 @@ def train_controllers(out: Path, seed: int = 0, budget: str = "full",
         config, init = acd_config(key, seed)
         ctrl, rep = train(config, init=init, seed=seed, cache=cache,
                           progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
-                          **TRAINING[budget])
+                          mapper=mapper, **TRAINING[budget])
         ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget, "run_id": run_id}, label=key,
                   fingerprint=fingerprint)
         ctrls[key] = ctrl
