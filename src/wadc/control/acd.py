@@ -29,20 +29,28 @@ Departures from the paper, and why (docs/control.md, "Adaptive critic"):
   lower bound and the wind channels can "earn" cost by pushing. Here
 
       c_k = sum_i (M_i / mean M) (omega~_i / s_w)^2 + q_w sum_farms (omega~_j / s_w)^2 + R sum_channels u_s^2
+            [+ q_p k_E max(PE + FE + V_w, 0)   in pre-training, from the simulator's true state]
 
-  the kinetic energy about the centre of inertia (the kinetic part of the energy function of eqs. 9-11,
-  normalised by 1/2 mean(M) s_w^2), the farm's frequency deviation (the kinetic-like term of the farm seen as
-  a negative load, eqs. 12-13) and a quadratic cost on *every* channel, wind P and Q included. c >= 0,
-  c = 0 only at rest with u = 0. The potential part of the energy function is not in c: its rate is the
-  kinetic part's with the sign flipped, so over a horizon of a period the discounted kinetic energy already
-  measures the oscillation.
+  the kinetic energy about the centre of inertia (the kinetic part of the energy function of eqs. 9-11:
+  exactly k_E KE with k_E = 2 S_b / (mean M s_w^2), :func:`wadc.control.training.energy_scale`), the farm's
+  frequency deviation (the kinetic-like term of the farm seen as a negative load, eqs. 12-13) and a quadratic
+  cost on *every* channel, wind P and Q included. c >= 0, c = 0 only at rest with u = 0. The rest of the
+  energy function (potential, field and farm terms of :mod:`wadc.analysis.energy`) is not a function of what
+  the controller measures; ``q_potential`` adds it, from the true state, to the pre-training costs (the
+  critic's targets and the held-out yardstick). Default 0: in the ablation of docs/control.md it did not
+  lower the held-out energy (not even the full-energy yardstick) and made pre-training 2.5x slower; most of
+  that part is the slow recovery of the voltages and the farm after the disturbance, which a damper neither
+  can nor should remove, so the kinetic part is what measures the oscillation.
 
 HDP: critic e_c = J(s_k) - c_k - gamma J(s_{k+1}); action gradient
 dQ/du = dc/du + gamma [(dx^/du)' dJ/dx' + dJ/du_tap'] through the identifier and the shifted taps.
 DHP: the critic outputs lambda = dJ/ds with target dc/ds + (du/ds)' dc/du + gamma (ds'/ds + ds'/du du/ds)'
-lambda(s'). Learning is online (every decision, ``learn_online``) and in pre-training
-(:mod:`wadc.control.training`, batched). Weights are saved in the identity-carrying container of
-:mod:`wadc.io.weights` (plain arrays, ``allow_pickle=False``), with the channel spec in the header.
+lambda(s'). Learning is online (every decision, ``learn_online``: one clipped step of the identifier on its
+prediction error, of the critic on its TD error, and of the action network down the ``online_horizon``-step
+rollout objective at the new state with the proximal term ``online_rho`` |u - u_anchor|^2 towards the policy
+the run started with; compiled, :func:`_online_update`) and in pre-training (:mod:`wadc.control.training`,
+batched). Weights are saved in the identity-carrying container of :mod:`wadc.io.weights` (plain arrays,
+``allow_pickle=False``), with the channel spec in the header.
 """
 
 from __future__ import annotations

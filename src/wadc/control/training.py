@@ -23,7 +23,14 @@ Schedule (:func:`train`):
    step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
 
 The yardstick (:func:`episode_cost`) is the controller's stage cost evaluated on the *simulator's* state
-(true COI speeds and farm frequency), not on the delayed frames, summed over the decisions.
+(true COI speeds and farm frequency; with ``q_potential`` > 0 also the potential part of the true energy
+function, :func:`potential_cost`), not on the delayed frames, summed over the decisions. HDP's critic
+targets carry the potential part too; DHP's costate targets cannot (it is not a function of s).
+
+The episodes of a stage are independent: each is a self-contained :class:`EpisodeTask` (controller copy,
+communication, exploration seed), run through ``mapper`` (serial here, or ``studies.runner.Runner.map`` on
+Dask, passed in by the caller: this layer does not import the studies), so the weights do not depend on
+where the episodes ran.
 """
 
 from __future__ import annotations
