@@ -4,7 +4,8 @@
 
 Feeds a controller of kundur-wind's size (Table I hidden sizes, information state with 6 delay taps) with
 wide-area states and times ``act`` with online learning on (identifier, critic and action updates at every
-decision), HDP and DHP. Reports the median per decision (every ``decide_every`` = 3 frames: the call that
+decision, the action step through the ``online_horizon``-decision identifier rollout; one compiled kernel),
+HDP and DHP. The first 30 frames (numba's cache load or compilation) are not timed. Reports the median per decision (every ``decide_every`` = 3 frames: the call that
 learns and decides) and per frame (all calls). Target (issue 8): at most 0.2 ms per decision.
 """
 
