@@ -321,3 +321,14 @@ def test_pretraining_on_dask_gives_the_serial_weights():
     assert rep_d.as_dict() == rep_s.as_dict()
     for k, v in serial.state_dict().items():
         assert np.array_equal(v, dist.state_dict()[k]), k
+
+
+def test_train_command_refuses_contradictory_runner_options(tmp_path):
+    from typer.testing import CliRunner
+    from wadc.cli import app
+    out = tmp_path / "w"
+    r = CliRunner().invoke(app, ["train", "--out", str(out), "--workers", "0"])
+    assert r.exit_code == 2 and "--workers must be >= 1" in r.output
+    r = CliRunner().invoke(app, ["train", "--out", str(out), "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"])
+    assert r.exit_code == 2 and "--scheduler" in r.output
+    assert not out.exists()
