@@ -42,9 +42,10 @@ Departures from the paper, and why (docs/control.md, "Adaptive critic"):
   that part is the slow recovery of the voltages and the farm after the disturbance, which a damper neither
   can nor should remove, so the kinetic part is what measures the oscillation.
 
-HDP: critic e_c = J(s_k) - c_k - gamma J(s_{k+1}); action gradient
-dQ/du = dc/du + gamma [(dx^/du)' dJ/dx' + dJ/du_tap'] through the identifier and the shifted taps.
-DHP: the critic outputs lambda = dJ/ds with target dc/ds + (du/ds)' dc/du + gamma (ds'/ds + ds'/du du/ds)'
+HDP: critic e_c = J(s_k) - c_k - gamma J(s_{k+1}); the action network descends
+Q_H(s) = sum_{j<H} gamma^j c(x^_j, u_j) + gamma^H J(s^_H) along an H-decision rollout of the identifier with the
+policy acting at every step (:meth:`AdaptiveCriticWAC.rollout_gradient`; the actions in flight reach the
+predicted frames only after the latency, so H must span it). DHP: the critic outputs lambda = dJ/ds with target dc/ds + (du/ds)' dc/du + gamma (ds'/ds + ds'/du du/ds)'
 lambda(s'). Learning is online (every decision, ``learn_online``: one clipped step of the identifier on its
 prediction error, of the critic on its TD error, and of the action network down the ``online_horizon``-step
 rollout objective at the new state with the proximal term ``online_rho`` |u - u_anchor|^2 towards the policy
