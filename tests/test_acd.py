@@ -129,7 +129,7 @@ def test_compiled_online_update_equals_the_numpy_reference(mode):
     """The per-decision update (identifier, critic, rollout action step proximal to the run's anchor) in
     compiled code does the arithmetic of the batched numpy `learn`, and it moves every network."""
     import copy
-    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode=mode, online_horizon=3))
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode=mode, online_horizon=3, lr_action=0.002))
     for net in (ctrl.identifier, ctrl.critic, ctrl.action):
         net.W2 *= 30.0
     rng = np.random.default_rng(0)
@@ -146,6 +146,22 @@ def test_compiled_online_update_equals_the_numpy_reference(mode):
     assert np.allclose(u_out, ref.policy(s1[None])[0][0], atol=1e-13)
     if mode == "hdp":
         assert J == pytest.approx(float(ref.J(s1[None])[0][0]), abs=1e-12)
+
+
+def test_online_action_step_is_on_for_dhp_and_off_for_hdp_by_default():
+    """docs/control.md: online HDP action steps made the evaluation suite worse, DHP's better. By default an
+    HDP critic adapts its identifier and critic online but not its policy; DHP adapts all three."""
+    rng = np.random.default_rng(3)
+    for mode, moves in (("hdp", False), ("dhp", True)):
+        ctrl = AdaptiveCriticWAC(ACDConfig(seed=2, mode=mode))
+        ctrl.action.W2 *= 30.0
+        before = {k: v.copy() for k, v in ctrl.state_dict().items()}
+        for k in range(12):
+            ctrl.act(WideAreaState(k / 60, k / 60 - 0.05, rng.normal(size=4) * 2e-3, rng.normal(size=2) * 2e-3, {}))
+        moved = {k: not np.array_equal(v, before[k]) for k, v in ctrl.state_dict().items()}
+        assert moved["identifier.W1"] and moved["critic.W1"], mode
+        assert moved["action.W1"] == moves, mode
+    assert ACDConfig(lr_action=0.001).lr_action == 0.001
 
 
 def test_weights_round_trip_and_validation(tmp_path):

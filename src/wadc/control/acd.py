@@ -214,11 +214,17 @@ class ACDConfig:
     u_taps: int = 6                   # past decisions in the information state (actions in flight)
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
-    lr_action: float = 0.002          # online action step (gradient norm clipped to 1: at most this per step)
+    # online action step (gradient norm clipped to 1: at most this per step); None: the mode's default, DHP 0.002,
+    # HDP 0 (online HDP action steps made the evaluation suite worse, DHP's better: docs/control.md)
+    lr_action: float | None = None
     online_horizon: int = 8           # decisions of the identifier rollout in the online action step (400 ms)
     online_rho: float = 1.0           # proximal weight: |u - u_anchor|^2, the policy at the start of the run
     learn_online: bool = True
     seed: int = 0
+
+    def __post_init__(self):
+        if self.lr_action is None:
+            self.lr_action = 0.002 if self.mode == "dhp" else 0.0
 
     def validate(self) -> None:
         if self.mode not in ("hdp", "dhp"):
@@ -670,6 +676,27 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     _fwd(cW1, cb1, cW2, cb2, s, hcv, out)
     _param_step(cW1, cb1, cW2, cb2, s, hcv, out - target, lr_c, 1.0)
     # 3. action: the H-step rollout gradient at s1, proximal to the anchor policy (pW) at s1
+    if lr_a > 0.0:
+        _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2,
+                     cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2)
+    # the decision at s1 with the updated weights, and J(s1) for the trace
+    h0, y0 = _at_zero(aW2, ab1, ab2)
+    _policy(aW1, ab1, aW2, ab2, s1, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
+    if dhp:
+        return 0.0
+    _fwd(cW1, cb1, cW2, cb2, s1, hcv, out)
+    return out[0]
+
+
+@njit(cache=True)
+def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2,
+                 cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2):
+    """One clipped step of the action network down the H-step rollout objective at s1 (rollout_gradient for
+    one row), with the proximal term towards the anchor policy (pW)."""
+    ns = s1.size
+    hi, ha_n, hc = iW1.shape[0], aW1.shape[0], cW1.shape[0]
+    d = np.empty(nx)
+    hcv, out = np.empty(hc), np.empty(cW2.shape[0])
     ph0, py0 = _at_zero(pW2, pb1, pb2)
     pt0 = np.tanh(py0)
     anchor = np.empty(nu)
@@ -729,13 +756,6 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     _back(aW1, aW2, h0, dy0, da0, a_sa)
     _accumulate(gW1, gb1, gW2, gb2, np.zeros(ns), h0, da0, dy0, -1.0)
     _sgd(aW1, ab1, aW2, ab2, gW1, gb1, gW2, gb2, lr_a, 1.0)
-    # the decision at s1 with the updated weights, and J(s1) for the trace
-    h0, y0 = _at_zero(aW2, ab1, ab2)
-    _policy(aW1, ab1, aW2, ab2, s1, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
-    if dhp:
-        return 0.0
-    _fwd(cW1, cb1, cW2, cb2, s1, hcv, out)
-    return out[0]
 
 
 @njit(cache=True)
