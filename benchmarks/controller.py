@@ -22,9 +22,10 @@ from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
 from wadc.measurements.pmu import WideAreaState
 
 
-def timings(mode: str, frames: int) -> tuple[float, float]:
-    """(median s per decision, mean s per frame) of ``act`` with online learning on."""
-    ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0))
+def timings(mode: str, frames: int, lr_action: float | None = None) -> tuple[float, float]:
+    """(median s per decision, mean s per frame) of ``act`` with online learning on (``lr_action`` None: the
+    mode's default, which for HDP has no online action step)."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action))
     rng = np.random.default_rng(0)
     decide, every = [], []
     for k in range(frames + 30):
@@ -45,10 +46,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=5000)
     args = ap.parse_args()
     out = {}
-    for mode in ("hdp", "dhp"):
-        d, f = timings(mode, args.frames)
-        out[f"{mode}_ms_per_decision"] = d * 1e3
-        out[f"{mode}_ms_per_frame"] = f * 1e3
+    for name, mode, lr in (("hdp", "hdp", None), ("hdp_action_step", "hdp", 0.002), ("dhp", "dhp", None)):
+        d, f = timings(mode, args.frames, lr)
+        out[f"{name}_ms_per_decision"] = d * 1e3
+        out[f"{name}_ms_per_frame"] = f * 1e3
     print(json.dumps(out) if args.json else "\n".join(f"{k:25s} {v:.4f}" for k, v in out.items()))
 
 

@@ -49,7 +49,8 @@ predicted frames only after the latency, so H must span it). DHP: the critic out
 lambda(s'). Learning is online (every decision, ``learn_online``: one clipped step of the identifier on its
 prediction error, of the critic on its TD error, and of the action network down the ``online_horizon``-step
 rollout objective at the new state with the proximal term ``online_rho`` |u - u_anchor|^2 towards the policy
-the run started with; compiled, :func:`_online_update`) and in pre-training (:mod:`wadc.control.training`,
+the run started with, for DHP by default: HDP's online action steps made the evaluation worse, so its
+``lr_action`` defaults to 0; compiled, :func:`_online_update`) and in pre-training (:mod:`wadc.control.training`,
 batched). Weights are saved in the identity-carrying container of :mod:`wadc.io.weights` (plain arrays,
 ``allow_pickle=False``), with the channel spec in the header.
 """
