@@ -218,7 +218,7 @@ TINY = dict(n_identify=6, n_iter=2, episodes_per_iter=3, n_eval=3, n_val=2, acto
 
 @pytest.fixture(scope="module")
 def trained():
-    return train(ACDConfig(seed=0), init="teacher", seed=0, cache=SystemCache(), **TINY)
+    return train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), **TINY)
 
 
 def test_identifier_predicts_better_than_persistence(trained):
@@ -234,16 +234,14 @@ def test_training_report_and_reproducibility(trained):
     # the teacher imitation damps: better than no wide-area signal on the held-out disturbances
     assert rep.heldout_cost_init < rep.heldout_cost_none
     assert np.isfinite(rep.heldout_cost_trained)
-    # the acceptance rule: a kept iteration is one the validation set preferred to the initial weights; when
-    # none was, every iteration is listed as rejected and the shipped policy is the initial one
-    if rep.kept_iteration:
-        kept = rep.curve[rep.kept_iteration]
-        assert kept["episodes"] > 0 and kept["validation_cost"] < rep.curve[0]["validation_cost"]
-    else:
-        assert rep.rejected == [1, 2] and rep.heldout_cost_trained == rep.heldout_cost_init
+    # the kept iteration is one the validation set preferred to the initial weights (the acceptance rule;
+    # seed 2 of this budget accepts a step)
+    assert rep.kept_iteration >= 1
+    kept = rep.curve[rep.kept_iteration]
+    assert kept["episodes"] > 0 and kept["validation_cost"] < rep.curve[0]["validation_cost"]
     for it, point in enumerate(rep.curve[1:], start=1):
         assert point["accepted"] == (it not in rep.rejected)
-    again, rep2 = train(ACDConfig(seed=0), init="teacher", seed=0, cache=SystemCache(), **TINY)
+    again, rep2 = train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), **TINY)
     assert rep2.heldout_cost_trained == rep.heldout_cost_trained
     for k, v in ctrl.state_dict().items():
         assert np.array_equal(v, again.state_dict()[k])
