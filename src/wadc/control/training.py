@@ -23,7 +23,14 @@ Schedule (:func:`train`):
    step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
 
 The yardstick (:func:`episode_cost`) is the controller's stage cost evaluated on the *simulator's* state
-(true COI speeds and farm frequency), not on the delayed frames, summed over the decisions.
+(true COI speeds and farm frequency; with ``q_potential`` > 0 also the potential part of the true energy
+function, :func:`potential_cost`), not on the delayed frames, summed over the decisions. HDP's critic
+targets carry the potential part too; DHP's costate targets cannot (it is not a function of s).
+
+The episodes of a stage are independent: each is a self-contained :class:`EpisodeTask` (controller copy,
+communication, exploration seed), run through ``mapper`` (serial here, or ``studies.runner.Runner.map`` on
+Dask, passed in by the caller: this layer does not import the studies), so the weights do not depend on
+where the episodes ran.
 """
 
 from __future__ import annotations
@@ -90,14 +97,24 @@ def sample_comms(rng: np.random.Generator, max_latency: float = 0.3) -> PMUConfi
 
 
 class SystemCache:
-    """A case built once per (wind speed, load level, variant)."""
+    """A case built once per (wind speed, load level, variant); ``variant`` pins the default one. Pickles as
+    its description only (a Dask worker rebuilds the systems it needs)."""
 
-    def __init__(self, case_name: str = "kundur-wind"):
+    def __init__(self, case_name: str = "kundur-wind", variant: str | None = None):
         self.case_name = case_name
+        self.variant = variant
         self._raw = {}
         self._systems: dict[tuple, System] = {}
 
+    def __getstate__(self) -> dict:
+        return {"case_name": self.case_name, "variant": self.variant}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["case_name"], state["variant"])
+        self.unpickled = True
+
     def get(self, wind: float, load: float, variant: str | None = None) -> System:
+        variant = variant or self.variant
         key = (wind, load, variant)
         if key not in self._systems:
             if variant not in self._raw:
@@ -115,6 +132,17 @@ class SystemCache:
         return self._systems[key]
 
 
+_PROCESS_CACHES: dict[tuple, SystemCache] = {}
+
+
+def _process_cache(cache: SystemCache) -> SystemCache:
+    """A cache that arrived pickled (on a worker, empty) is replaced by this process's one of the same case,
+    so that systems are built once per worker, not once per stage."""
+    if not getattr(cache, "unpickled", False):
+        return cache
+    return _PROCESS_CACHES.setdefault((cache.case_name, cache.variant), cache)
+
+
 def run_episode(system: System, disturbance: Disturbance, controller, t_end: float = 8.0,
                 pmu: PMUConfig | None = None, step: float = 1 / 240,
                 supervisor: Supervisor | None = None) -> tuple[Simulator, EpisodeLog]:
@@ -125,9 +153,31 @@ def run_episode(system: System, disturbance: Disturbance, controller, t_end: flo
     return sim, log
 
 
+def energy_scale(ctrl: AdaptiveCriticWAC, base_mva: float) -> float:
+    """Cost units per unit of energy (pu on the system base x s): the stage cost's kinetic term
+    sum_i (M_i / mean M) (omega~_i / s_w)^2 is this factor times KE = 1/2 sum_i M_i omega~_i^2."""
+    return 2.0 * base_mva / (float(np.mean(ctrl.spec.inertia)) * ctrl.config.speed_scale ** 2)
+
+
+def potential_cost(sim: Simulator, ctrl: AdaptiveCriticWAC, t: np.ndarray) -> np.ndarray:
+    """q_potential x the true energy function minus its kinetic part (potential, field and farm terms of
+    :mod:`wadc.analysis.energy`) at the instants t, in cost units and clipped at 0 (the stage cost stays
+    >= 0 where the lossy path terms dip below the equilibrium's value). Zeros when q_potential = 0."""
+    q = ctrl.config.q_potential
+    if q == 0:
+        return np.zeros(len(t))
+    from wadc.analysis.energy import energy_from_results
+    res = sim.results()
+    tr = energy_from_results(res)
+    keep = np.concatenate([[True], np.diff(tr.t) > 0])
+    pot = (tr.potential + tr.field + tr.wind)[keep]
+    return q * energy_scale(ctrl, res.system.base_mva) * np.maximum(np.interp(t, tr.t[keep], pot), 0.0)
+
+
 def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> float:
-    """The stage cost on the simulator's true state (COI speeds, farm frequency) and the applied signals,
-    integrated over the episode (summed over the decision instants times the decision interval)."""
+    """The stage cost on the simulator's true state (COI speeds, farm frequency; the potential part of the
+    true energy function when ``q_potential`` > 0) and the applied signals, integrated over the episode
+    (summed over the decision instants times the decision interval)."""
     res = sim.results()
     spec, cfg = ctrl.spec, ctrl.config
     td = log.t[::cfg.decide_every]
@@ -146,7 +196,8 @@ def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> fl
         U[:, ctrl.channels.index(c)] = log.u_applied[::cfg.decide_every, j] / cfg.u_max
     # per second of the episode (sum x decision interval), so that decision rates compare
     period = float(log.t[1] - log.t[0]) if len(log.t) > 1 else 1.0
-    return float(np.sum(ctrl.utility(X, U)) * period * cfg.decide_every)
+    c = ctrl.utility(X, U) + potential_cost(sim, ctrl, td)
+    return float(np.sum(c) * period * cfg.decide_every)
 
 
 class PRBSController:
@@ -169,15 +220,16 @@ class PRBSController:
         return self.u
 
 
-def episodes_to_rows(record: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per episode: (S, U, S1) of consecutive decisions from a controller's record."""
+def episodes_to_rows(record: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per episode: (S, U, S1, t) of consecutive decisions from a controller's record (t: decision times)."""
     out, cur = [], []
     for item in record + [None]:
         if item is None:
             if len(cur) > 2:
-                S = np.array([s for s, _ in cur])
-                U = np.array([u for _, u in cur])
-                out.append((S[:-1], U[:-1], S[1:]))
+                S = np.array([s for s, _, _ in cur])
+                U = np.array([u for _, u, _ in cur])
+                t = np.array([tk for _, _, tk in cur])
+                out.append((S[:-1], U[:-1], S[1:], t[:-1]))
             cur = []
         else:
             cur.append(item)
@@ -205,10 +257,11 @@ def fit(net: MLP, inputs: np.ndarray, targets: np.ndarray, epochs: int, lr: floa
     return float(np.mean((out - targets) ** 2))
 
 
-def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, lam: float) -> np.ndarray:
-    """TD(lambda) targets along one episode: G_k = c_k + gamma [(1 - lam) J(s_{k+1}) + lam G_{k+1}]."""
+def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, extra, lam: float) -> np.ndarray:
+    """TD(lambda) targets along one episode: G_k = c_k + gamma [(1 - lam) J(s_{k+1}) + lam G_{k+1}];
+    c_k = the stage cost of (x_k, u_k) plus ``extra`` (the potential part from the true state)."""
     g = ctrl.config.gamma
-    c = ctrl.utility(S[:, :ctrl.n_x], U)
+    c = ctrl.utility(S[:, :ctrl.n_x], U) + extra
     J1 = ctrl.J(S1)[0]
     G = np.empty(len(c))
     nxt = J1[-1]
@@ -216,6 +269,61 @@ def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, lam: float) -> np.ndarray:
         nxt = c[k] + g * ((1 - lam) * J1[k] + lam * nxt)
         G[k] = nxt
     return G
+
+
+@dataclass
+class EpisodeTask:
+    """One pre-training episode, self-contained (picklable: it may run on another process)."""
+
+    disturbance: Disturbance
+    controller: object                   # the controller that acts (a copy)
+    pmu: PMUConfig
+    t_end: float
+    yardstick: AdaptiveCriticWAC | None = None   # set: the episode's cost under this controller's stage cost
+    record: bool = False                 # return the decisions' rows (the controller must be the critic)
+    exploration: float = 0.0
+    explore_seed: int = 0
+    behaviour: object = None             # a law that drives the plant while the critic records
+
+
+@dataclass
+class EpisodeResult:
+    rows: list = field(default_factory=list)
+    cost: float = math.nan
+    skipped: str | None = None           # why the episode did not complete (diverged)
+
+
+def run_episode_task(task: EpisodeTask, cache: SystemCache) -> EpisodeResult:
+    """Run one :class:`EpisodeTask` (module level, so that a Dask worker can); learning off. The controller
+    acts at every latency drawn and is judged (and recorded) without the harm detector."""
+    ctrl, d = task.controller, task.disturbance
+    cache = _process_cache(cache)
+    if isinstance(ctrl, AdaptiveCriticWAC):
+        ctrl.learning, ctrl.exploration = False, task.exploration
+        ctrl.rng = np.random.default_rng(task.explore_seed)
+        ctrl.behaviour = task.behaviour
+        ctrl.record = [] if task.record else None
+    sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
+    try:
+        sim, log = run_episode(cache.get(d.wind, d.load), d, ctrl, task.t_end, task.pmu, supervisor=sup)
+    except SimulationDiverged as exc:
+        return EpisodeResult(skipped=f"{d}: {exc}")
+    out = EpisodeResult()
+    if task.record:
+        out.rows = [(S, U, S1, potential_cost(sim, ctrl, t)) for S, U, S1, t in episodes_to_rows(ctrl.record)]
+    if task.yardstick is not None:
+        out.cost = episode_cost(sim, log, task.yardstick)
+    return out
+
+
+def serial_map(fn: Callable, tasks, progress: Callable | None = None, context=None) -> list:
+    """``[fn(task, context) for task in tasks]`` in this process (the signature of ``Runner.map``)."""
+    out = []
+    for k, task in enumerate(tasks):
+        out.append(fn(task, context))
+        if progress is not None:
+            progress(k + 1, len(tasks), out[-1])
+    return out
 
 
 @dataclass
@@ -258,8 +366,13 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           progress: Callable[[str, int, int], None] | None = None, cache: SystemCache | None = None,
           spec: ACDSpec | None = None, buses: tuple[int, ...] = TRAIN_FAULT_BUSES,
           gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
-          exploration: float = 0.15) -> tuple[AdaptiveCriticWAC, TrainingReport]:
-    """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher"."""
+          exploration: float = 0.15, mapper: Callable | None = None) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+    """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher".
+
+    ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
+    :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
+    communication and exploration seed, so the weights do not depend on where or in which order the
+    episodes run."""
     if init not in ("scratch", "teacher"):
         raise ValueError(f"init must be 'scratch' or 'teacher', got {init!r}")
     config = config or ACDConfig(seed=seed)
@@ -280,36 +393,26 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     d_val = sample(n_val, seed + 7919)
     d_eval = sample(n_eval, seed + 104729)
 
-    def run(d, controller, pmu):
-        # the controller acts at every latency drawn, and is judged (and recorded) without the harm detector
-        sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
-        try:
-            return run_episode(cache.get(d.wind, d.load), d, controller, t_end, pmu, supervisor=sup)
-        except SimulationDiverged as exc:
-            report.skipped.append(f"{d}: {exc}")
-            return None
+    mapper = mapper or serial_map
+
+    def run_tasks(tasks: list[EpisodeTask], stage: str) -> list[EpisodeResult]:
+        results = mapper(run_episode_task, tasks, progress=lambda done, total, _r: note(stage, done, total),
+                         context=cache)
+        report.skipped.extend(r.skipped for r in results if r.skipped)
+        return results
 
     def collect(disturbances, behaviour, stage):
-        ctrl.record, ctrl.learning = [], False
-        for k, d in enumerate(disturbances):
-            ctrl.behaviour = behaviour(k)
-            run(d, ctrl, sample_comms(rng))
-            note(stage, k + 1, len(disturbances))
-        rows = episodes_to_rows(ctrl.record)
-        ctrl.record, ctrl.behaviour = None, None
-        return rows
+        """Rows (S, U, S1, potential cost) of the episodes; a diverged episode's are dropped."""
+        ctrl.learning = False
+        tasks = [EpisodeTask(d, copy.deepcopy(ctrl), sample_comms(rng), t_end, record=True,
+                             exploration=ctrl.exploration, explore_seed=int(rng.integers(1 << 31)),
+                             behaviour=behaviour(k))
+                 for k, d in enumerate(disturbances)]
+        return [row for r in run_tasks(tasks, stage) for row in r.rows]
 
     def mean_cost(controller, disturbances):
-        saved = (getattr(controller, "learning", None), getattr(controller, "exploration", None))
-        if saved[0] is not None:
-            controller.learning, controller.exploration = False, 0.0
-        costs = []
-        for d in disturbances:
-            out = run(d, controller, nominal)
-            if out is not None:
-                costs.append(episode_cost(out[0], out[1], ctrl))
-        if saved[0] is not None:
-            controller.learning, controller.exploration = saved
+        tasks = [EpisodeTask(d, copy.deepcopy(controller), nominal, t_end, yardstick=ctrl) for d in disturbances]
+        costs = [r.cost for r in run_tasks(tasks, "evaluate") if r.skipped is None]
         return float(np.mean(costs)) if costs else math.inf
 
     # 1. identification under PRBS excitation (half the episodes held out for the check)
@@ -323,10 +426,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     id_opt = Adam(ctrl.identifier, 3e-3)
 
     def fit_identifier(epochs):
-        S, U, S1 = stack(data)
+        S, U, S1, _ = stack(data)
         return fit(ctrl.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], epochs, 3e-3, seed, opt=id_opt)
     report.identifier_mse_train = fit_identifier(40)
-    S, U, S1 = stack(check_rows)
+    S, U, S1, _ = stack(check_rows)
     pred = ctrl.predict(S, U)[0]
     report.identifier_rmse_heldout = float(np.sqrt(np.mean((pred - S1[:, :nx]) ** 2)))
     report.persistence_rmse_heldout = float(np.sqrt(np.mean((S[:, :nx] - S1[:, :nx]) ** 2)))
@@ -364,10 +467,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         data.extend(new)
         recent = (recent + new)[-3 * episodes_per_iter:]
         fit_identifier(5)
-        S, U, S1 = stack(recent)
+        S, U, S1, _ = stack(recent)
         for sweep in range(4):
             if config.mode == "hdp":
-                target = np.concatenate([lambda_returns(ctrl, *r, lam) for r in recent])[:, None]
+                target = np.concatenate([lambda_returns(ctrl, *r, lam=lam) for r in recent])[:, None]
             else:
                 target = ctrl.critic_targets(S, U, S1)
             fit(ctrl.critic, S, target, 3, 2e-3, seed + 100 * it + sweep, opt=critic_opt)
