@@ -1,16 +1,21 @@
-"""Whole-process times of the ``wadc`` command line, paired with ``andes run`` in the same run.
+"""Whole-process times of the ``wadc`` command line, paired with ANDES in the same run.
 
-    python benchmarks/startup.py --json [--repeats 5]
+    python benchmarks/startup.py --json [--repeats 5] [--first-runs 1]
 
-What a user meets: one process per call, start-up and output included. Measured (median of --repeats,
-each command run once first so that the numba cache and the OS file cache are warm for both tools):
+What a user meets: one process per call, start-up and output included. Measured (medians of --repeats
+paired runs, commands interleaved, each run once first so that the numba cache, ANDES's generated code
+and the OS file cache are warm for both tools; the ratio is the median of the paired ratios):
 
-- ``wadc --help`` and ``wadc cases``;
+- ``wadc --help`` (with ``andes --help``) and ``wadc cases`` (no ANDES counterpart);
 - ``wadc simulate`` on ANDES's kundur_full (imported once with ``wadc import-andes``, its Toggle
   disabled), 10 s with a three-phase fault at bus 8 (xf = 1e-4 pu, 1.0-1.1 s), time series saved
   to parquet;
 - ``andes run -r tds --tf 10`` on the same case (ANDES's xlsx with the same Fault added and the
-  Toggle out of service), with its default outputs (the .lst/.npz time series) written.
+  Toggle out of service), with its default outputs (the .lst/.npz time series) written;
+- the first run: the same two commands with nothing compiled (wadc: an empty ``NUMBA_CACHE_DIR``, so
+  every numba kernel is compiled; ANDES: an empty ``HOME``, so it generates its code again).
+
+Each command gets its target of issue 11 and whether it is met.
 """
 
 from __future__ import annotations
@@ -50,50 +55,80 @@ def prepare(work: Path) -> tuple[Path, Path]:
     return case, xl
 
 
-def wall(cmd: list[str], cwd: Path) -> float:
+def wall(cmd: list[str], cwd: Path, env: dict | None = None) -> float:
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.run(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     dt = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
     return dt
 
 
+def first_run_env(tool: str, root: Path) -> dict:
+    """An environment in which the tool finds none of its compiled code: wadc's numba kernels go to an
+    empty NUMBA_CACHE_DIR; ANDES generates its code (~/.andes/pycode) under an empty HOME."""
+    root.mkdir(parents=True)
+    return {**os.environ, "NUMBA_CACHE_DIR": str(root)} if tool == "wadc" else {**os.environ, "HOME": str(root)}
+
+
+BUDGET = {"help": ("wadc_s", 0.5), "cases": ("wadc_s", 0.5), "first_run": ("wadc_s", 15.0),
+          "simulate": ("ratio", 5.0)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print one line of JSON")
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=5, help="paired repeats of the warm commands")
+    ap.add_argument("--first-runs", type=int, default=1, help="paired first runs (each compiles everything)")
     args = ap.parse_args()
 
     bindir = Path(sys.executable).parent
     wadc = [sys.executable, "-m", "wadc"]
     andes_cli = [str(bindir / "andes")] if (bindir / "andes").exists() else [sys.executable, "-m", "andes"]
+    runs: dict[str, dict[str, list[float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         case, xl = prepare(work)
-        cmds = {
-            "wadc_help": wadc + ["--help"],
-            "wadc_cases": wadc + ["cases"],
-            "wadc_simulate": wadc + ["simulate", str(case), "--scenario", "fault-bus8", "--t-end", str(T_END),
-                                     "--out", str(work / "run.parquet"), "--force", "--quiet"],
-            "andes_run_tds": andes_cli + ["run", str(xl), "-r", "tds", "--tf", str(T_END), "-o", str(work)],
-        }
-        times: dict[str, list[float]] = {k: [] for k in cmds}
-        for cmd in cmds.values():         # warm: numba cache, ANDES's generated code, OS file cache
-            wall(cmd, work)
-        for _ in range(args.repeats):     # interleaved, so that load on the machine hits all alike
-            for k, cmd in cmds.items():
-                times[k].append(wall(cmd, work))
-    med = {k: statistics.median(v) for k, v in times.items()}
+        simulate = wadc + ["simulate", str(case), "--scenario", "fault-bus8", "--t-end", str(T_END),
+                           "--out", str(work / "run.parquet"), "--force", "--quiet"]
+        andes_tds = andes_cli + ["run", str(xl), "-r", "tds", "--tf", str(T_END), "-o", str(work)]
+        pairs = {"help": (wadc + ["--help"], andes_cli + ["--help"]),
+                 "cases": (wadc + ["cases"], None),          # ANDES has no listing of its cases
+                 "simulate": (simulate, andes_tds)}
+        for w, a in pairs.values():       # warm: numba cache, ANDES's generated code, OS file cache
+            wall(w, work)
+            if a:
+                wall(a, work)
+        runs = {k: {"wadc": [], "andes": []} for k in pairs}
+        for _ in range(args.repeats):     # interleaved, so that load on the machine hits both alike
+            for k, (w, a) in pairs.items():
+                runs[k]["wadc"].append(wall(w, work))
+                if a:
+                    runs[k]["andes"].append(wall(a, work))
+        runs["first_run"] = {"wadc": [], "andes": []}
+        for i in range(args.first_runs):
+            runs["first_run"]["wadc"].append(wall(simulate, work, first_run_env("wadc", work / f"numba{i}")))
+            runs["first_run"]["andes"].append(wall(andes_tds, work, first_run_env("andes", work / f"home{i}")))
+    commands = {}
+    for k, r in runs.items():
+        row = {"wadc_s": statistics.median(r["wadc"]), "wadc_runs_s": r["wadc"]}
+        if r["andes"]:
+            row |= {"andes_s": statistics.median(r["andes"]), "andes_runs_s": r["andes"],
+                    "ratio": statistics.median(a / w for w, a in zip(r["wadc"], r["andes"]))}
+        what, limit = BUDGET[k]
+        row["target"] = f"{what} {'>=' if what == 'ratio' else '<'} {limit:g}"
+        row["met"] = row[what] >= limit if what == "ratio" else row[what] < limit
+        commands[k] = row
     out = {"case": "kundur_full", "disturbance": "bus 8 fault 1.0-1.1 s", "t_end_s": T_END,
-           "repeats": args.repeats, "cpu_count": os.cpu_count(),
-           **{f"{k}_s": v for k, v in med.items()},
-           "speedup_simulate_vs_andes": med["andes_run_tds"] / med["wadc_simulate"]}
+           "repeats": args.repeats, "first_runs": args.first_runs, "cpu_count": os.cpu_count(),
+           "load_average": os.getloadavg(), "commands": commands}
     if args.json:
         print(json.dumps(out))
     else:
-        for k, v in out.items():
-            print(f"{k:32s} {v}")
+        for k, row in commands.items():
+            andes = f"andes {row['andes_s']:6.2f} s  ratio {row['ratio']:5.2f}" if "andes_s" in row else ""
+            print(f"{k:10s} wadc {row['wadc_s']:6.2f} s  {andes:32s} target {row['target']}: "
+                  f"{'met' if row['met'] else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -47,27 +47,73 @@ def test_parquet_without_pandas_matches_dataframe(tmp_path):
     pd.testing.assert_frame_equal(back, res.to_pandas().reset_index())
 
 
-def _cache_state(env: dict) -> tuple[bool, str]:
-    code = "from wadc.sim import dae; print(dae.CACHE_REBUILT, dae.CACHE_DIR)"
+def _cache_state(env: dict) -> tuple[bool, str, str]:
+    """(stale cache dropped, the DAE kernels' cache folder, the model kernels' one), as numba resolves them."""
+    code = ("from wadc.sim import dae\nfrom wadc.models import machines\n"
+            "print(dae.CACHE_REBUILT, dae.CACHE_DIR, machines.genrou_output._cache._cache_path, sep='\\n')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
-    rebuilt, where = out.stdout.split(maxsplit=1)
-    return rebuilt == "True", where.strip()
+    rebuilt, where, models = out.stdout.strip().splitlines()
+    return rebuilt == "True", where, models
 
 
 def test_stale_kernel_cache_is_found_where_numba_keeps_it_and_dropped(tmp_path):
     import os
     from pathlib import Path
+
+    from wadc.sim.kernel_cache import STAMP
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
-    rebuilt, where = _cache_state(env)
-    cache = Path(where)
+    rebuilt, where, models = _cache_state(env)
+    cache, models = Path(where), Path(models)
     assert not rebuilt and cache.is_relative_to(tmp_path)      # numba's folder, not the source tree's
-    # a kernel cached against other model sources
-    (cache / "dae.models.sha1").write_text("digest of older model sources")
-    stale = cache / "dae.integrate-1.py311.nbi"
-    stale.write_bytes(b"old")
-    assert _cache_state(env)[0] and not stale.exists()
-    stale.write_bytes(b"compiled against the current sources")
-    assert not _cache_state(env)[0] and stale.exists()           # a current cache is kept
+    models.mkdir(parents=True, exist_ok=True)
+    # kernels cached against other sources: the DAE's own and a model's (numba would still load both)
+    (cache / STAMP).write_text("digest of older model sources")
+    stale = [cache / "dae.integrate-1.py311.nbi", models / "exciters.st1a_output-1.py311.nbc"]
+    foreign = models / "notwadc.f-1.py311.nbi"                # not a wadc kernel module: left alone
+    for f in stale + [foreign]:
+        f.write_bytes(b"old")
+    assert _cache_state(env)[0]
+    assert not any(f.exists() for f in stale) and foreign.exists()
+    for f in stale:
+        f.write_bytes(b"compiled against the current sources")
+    assert not _cache_state(env)[0] and all(f.exists() for f in stale)   # a current cache is kept
+
+
+def test_kernel_digest_covers_every_linked_source():
+    # the DAE kernels link the model kernels and the sparse LU; the model kernels inline base.py's and
+    # machines.py's helpers: an edit of any of them must invalidate the cache
+    from wadc.sim import dae, kernel_cache
+    names = {m.__name__ for m in kernel_cache.kernel_modules()}
+    linked = {getattr(v, "__module__", "") for v in vars(dae).values() if hasattr(v, "py_func")}
+    assert linked - {"wadc.sim.dae"} and linked <= names
+    assert {"wadc.models.base", "wadc.models.machines", "wadc.sim.sparse", "wadc.sim.dae"} <= names
+
+
+def test_cached_kernel_is_recognised(tmp_path):
+    import os
+    code = ("import numpy as np\nfrom wadc.sim import dae, kernel_cache as k\nbefore = k.is_cached(dae.max_abs)\n"
+            "dae.max_abs(np.ones(3), 0, 3)\nprint(before, k.is_cached(dae.max_abs))")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.split() == ["False", "True"]
+    out = subprocess.run([sys.executable, "-c", "from wadc.sim import dae, kernel_cache as k; "
+                          "print(k.is_cached(dae.max_abs))"], capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.strip() == "True"          # found by the next process
+
+
+def test_simulate_says_when_it_compiles(monkeypatch):
+    from typer.testing import CliRunner
+
+    from wadc.cli import app
+    from wadc.sim import kernel_cache
+    args = ["simulate", "kundur-textbook", "--t-end", "0.05", "--quiet"]
+    monkeypatch.setattr(kernel_cache, "is_cached", lambda *d: False)
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert "compiling the simulator's numba kernels" in r.output and "wadc warmup" in r.output
+    monkeypatch.setattr(kernel_cache, "is_cached", lambda *d: True)
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0 and "compiling" not in r.output
 
 
 def test_warmup_compiles_every_warmup_case():
@@ -79,3 +125,11 @@ def test_warmup_compiles_every_warmup_case():
     assert "numba kernels" in r.output and "kernels ready in" in r.output
     for name, _ in WARMUP_CASES:
         assert name in r.output
+
+
+def test_python_m_wadc_is_the_command():
+    run = [sys.executable, "-m", "wadc"]
+    r = subprocess.run(run + ["--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "simulate" in r.stdout and "warmup" in r.stdout
+    r = subprocess.run(run + ["simulate", "no-such-case"], capture_output=True, text=True)
+    assert r.returncode == 2 and "error:" in r.stderr and "no-such-case" in r.stderr and "Traceback" not in r.stderr

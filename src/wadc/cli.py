@@ -33,6 +33,7 @@ _options = {"debug": False}
 CONTROLLERS = ("none", "pss", "conv-wac", "wac", "wac-no-wind")
 RESULT_SUFFIXES = (".parquet", ".csv")
 MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is refused up front
+COMPILE_TIME = "about a minute on two cores, more on a busy machine"   # measured, docs/benchmarks.md
 
 
 @app.callback()
@@ -101,6 +102,18 @@ def _check_record_size(system, t_end: float, step: float) -> None:
                          f"(limit {MAX_RECORD_BYTES / 1024 ** 3:g} GiB); shorten the run or take a longer step")
 
 
+def _announce_compile(kernels: tuple = ("integrate", "solve_algebraic", "rhs_jacobian_sparse")) -> None:
+    """A command about to run the simulator tells the user when its kernels will be compiled rather than
+    loaded (the first run after an install, an upgrade or an edit of a model): otherwise a minute of
+    silence looks like a hang."""
+    from wadc.sim import dae, kernel_cache
+    if kernel_cache.is_cached(*(getattr(dae, k) for k in kernels)) is False:
+        why = "the model sources changed since they were cached; " if dae.CACHE_REBUILT else ""
+        err_console.print(f"compiling the simulator's numba kernels ({why}once per installation, {COMPILE_TIME}; "
+                          f"later runs load them from {escape(str(dae.CACHE_DIR))} in about a second; "
+                          f"'wadc warmup' does this ahead)")
+
+
 def _load(case: str, variant: Optional[str]):
     from wadc.case.loader import load_case
     from wadc.sim.system import validate_case_devices
@@ -166,6 +179,7 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
     from wadc.analysis.linear import linearize
     from wadc.sim.system import build_system
     c = _load(case, variant)
+    _announce_compile(("dae_rhs",))
     lm = linearize(build_system(c))
     # oscillatory: a complex pair that is not a numerically split real pair (the rigid-body zero modes)
     modes = [m for m in lm.modes() if m.frequency_hz >= 0.005 and m.damping_ratio < 0.999 and m.frequency_hz <= fmax]
@@ -218,6 +232,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
     c = _load(case, variant)
+    _announce_compile()
     system = build_system(c)
     step = step if step is not None else 0.005
     sim = Simulator(system, step=step, max_angle_deg=max_angle)
@@ -446,6 +461,7 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
     if ends and horizon < max(ends) + 1.0:
         raise UsageError(f"--t-end {horizon:g} s: the metrics of '{scenario}' are measured from 0.5 s after its "
                          f"disturbance ends ({max(ends):g} s); run to at least {max(ends) + 1.0:g} s")
+    _announce_compile()
     study = Study()
     _check_record_size(study.system, horizon, STEP)
     if ctrl is not None:
@@ -506,8 +522,8 @@ def warmup() -> None:
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
     err_console.print(f"preparing the simulator's numba kernels: compiled once and cached in "
-                      f"{escape(str(dae.CACHE_DIR))}; the first time this takes up to a minute, afterwards "
-                      f"they load in a second or two")
+                      f"{escape(str(dae.CACHE_DIR))}; the first time this takes {COMPILE_TIME}, afterwards "
+                      f"they load in about a second")
     for name, variant in WARMUP_CASES:
         t1 = time.perf_counter()
         sim = Simulator(build_system(_load(name, variant)), step=0.005)

@@ -24,34 +24,8 @@ wadc.sim.sparse). Both solve the same equations; they differ only in rounding.
 
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
-
 import numpy as np
 from numba import njit
-
-
-def _drop_stale_cache(cache: Path) -> bool:
-    """Numba keys a cached function on its own file only; the kernels it calls live in wadc/models.
-    Drop this module's cache when any model source changed, so an edited model is never run stale.
-    ``cache`` is where numba keeps this module's kernels (beside the source, or under NUMBA_CACHE_DIR
-    or the user's cache folder when the package folder is read-only). True if a stale cache was dropped."""
-    here = Path(__file__)
-    try:
-        sources = sorted((here.parent.parent / "models").glob("*.py")) + [here]
-        digest = hashlib.sha1(b"".join(p.read_bytes() for p in sources)).hexdigest()
-        stamp = cache / "dae.models.sha1"
-        if stamp.exists() and stamp.read_text() == digest:
-            return False
-        stale = list(cache.glob("dae.*.nb[ic]"))
-        for f in stale:
-            f.unlink()
-        cache.mkdir(parents=True, exist_ok=True)
-        stamp.write_text(digest)
-        return bool(stale)
-    except OSError:
-        return False
-
 
 from wadc.models.exciters import (dcexc_deriv, dcexc_output, esst3a_deriv, esst3a_output, exac1_deriv, exac1_output,
                                   st1a_deriv, st1a_output)
@@ -61,6 +35,7 @@ from wadc.models.loads import zipload_deriv, zipload_output
 from wadc.models.machines import gencls_deriv, gencls_output, genrou_deriv, genrou_output
 from wadc.models.pss import ieeest_deriv, ieeest_output
 from wadc.models.wind import dfig_deriv, dfig_output
+from wadc.sim import kernel_cache as _kernel_cache
 from wadc.sim import sparse as _sp
 
 # Order of the device tables in ``tabs``; must match wadc.models.registry.TABLES.
@@ -554,6 +529,5 @@ def analyse(z, nx, h, w, tabs, Y, pattern: "_sp.Pattern") -> "_sp.SparseLU":
 
 
 # numba loads a kernel from its cache on the first call, not at definition: checked here, before any call,
-# in the folder numba itself resolved for this module
-CACHE_DIR = Path(integrate._cache._cache_path)
-CACHE_REBUILT = _drop_stale_cache(CACHE_DIR)   # reported by ``wadc warmup``
+# against the sources of every kernel linked in (wadc.sim.kernel_cache)
+CACHE_DIR, CACHE_REBUILT = _kernel_cache.drop_stale(integrate)   # reported by ``wadc warmup``

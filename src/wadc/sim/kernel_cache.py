@@ -1,0 +1,76 @@
+"""Numba's on-disk kernel cache, kept honest across the modules the simulator's kernels come from.
+
+Numba keys a cached function on its own source file and bytecode only. The DAE kernels (sim/dae.py)
+link the model kernels (models/*.py) and the sparse LU (sim/sparse.py), and the model kernels inline
+helpers of models/base.py and machines.py: an edit of any of those files leaves caches that numba
+still considers fresh. So one digest of all kernel sources is kept next to the DAE kernels' cache;
+when it differs, every cached kernel of those modules is dropped before anything is loaded, and they
+are compiled again on first use (``wadc warmup`` does that ahead and reports it).
+
+The cache lives where numba puts it: beside the sources (``__pycache__``), under ``NUMBA_CACHE_DIR``
+when set, or in the user's cache folder when the package folder is read-only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from pathlib import Path
+from types import ModuleType
+
+STAMP = "wadc-kernels.sha1"
+# packages whose modules hold cached kernels that the simulator links together
+KERNEL_PACKAGES = ("wadc.models.", "wadc.sim.")
+
+
+def _cached_dispatchers(module: ModuleType) -> list:
+    return [v for v in vars(module).values()
+            if getattr(v, "__module__", None) == module.__name__ and hasattr(getattr(v, "_cache", None), "_cache_path")]
+
+
+def kernel_modules() -> list[ModuleType]:
+    """The imported wadc modules that define cached numba kernels (models and simulator)."""
+    mods = [m for name, m in sorted(sys.modules.items())
+            if m is not None and name.startswith(KERNEL_PACKAGES) and getattr(m, "__file__", None)]
+    return [m for m in mods if _cached_dispatchers(m)]
+
+
+def source_digest(modules: list[ModuleType]) -> str:
+    h = hashlib.sha1()
+    for m in sorted(modules, key=lambda m: m.__name__):
+        h.update(m.__name__.encode() + b"\0" + Path(m.__file__).read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def drop_stale(anchor) -> tuple[Path, bool]:
+    """Check the kernel cache against the current sources, before any kernel is loaded.
+
+    ``anchor`` is a cached dispatcher whose cache folder keeps the stamp (the DAE integrator). Returns the
+    folder and whether a stale cache was dropped."""
+    where = Path(anchor._cache._cache_path)
+    try:
+        modules = kernel_modules()
+        digest = source_digest(modules)
+        stamp = where / STAMP
+        if stamp.exists() and stamp.read_text() == digest:
+            return where, False
+        stale = []
+        for m in modules:
+            folder = Path(_cached_dispatchers(m)[0]._cache._cache_path)
+            stale += folder.glob(f"{Path(m.__file__).stem}.*.nb[ic]")
+        for f in stale:
+            f.unlink(missing_ok=True)
+        where.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(digest)
+        return where, bool(stale)
+    except OSError:              # a read-only cache: numba then compiles in memory, nothing to drop
+        return where, False
+
+
+def is_cached(*dispatchers) -> bool | None:
+    """True if every dispatcher has a cache entry for its current source (numba will load rather than
+    compile it); None when numba's cache index cannot be read (then nothing is claimed)."""
+    try:
+        return all(bool(d._cache._cache_file._load_index()) for d in dispatchers)
+    except Exception:            # numba's private index format changed: say nothing rather than guess
+        return None
