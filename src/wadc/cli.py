@@ -108,7 +108,7 @@ def _announce_compile(kernels: tuple = ("integrate", "solve_algebraic", "rhs_jac
     silence looks like a hang."""
     from wadc.sim import dae, kernel_cache
     if kernel_cache.is_cached(*(getattr(dae, k) for k in kernels)) is False:
-        why = "the model sources changed since they were cached; " if dae.CACHE_REBUILT else ""
+        why = "the kernel sources changed since they were cached; " if dae.CACHE_REBUILT else ""
         err_console.print(f"compiling the simulator's numba kernels ({why}once per installation, {COMPILE_TIME}; "
                           f"later runs load them from {escape(str(dae.CACHE_DIR))} in about a second; "
                           f"'wadc warmup' does this ahead)")
@@ -518,7 +518,7 @@ def warmup() -> None:
     t0 = time.perf_counter()
     from wadc.sim import dae
     if dae.CACHE_REBUILT:
-        err_console.print("model sources changed since the kernels were cached: the stale cache was dropped")
+        err_console.print("the kernel sources changed since the kernels were cached: the stale cache was dropped")
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
     err_console.print(f"preparing the simulator's numba kernels: compiled once and cached in "
