@@ -133,3 +133,19 @@ def test_python_m_wadc_is_the_command():
     assert r.returncode == 0 and "simulate" in r.stdout and "warmup" in r.stdout
     r = subprocess.run(run + ["simulate", "no-such-case"], capture_output=True, text=True)
     assert r.returncode == 2 and "error:" in r.stderr and "no-such-case" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cases_lists_what_the_validated_cases_hold():
+    from typer.testing import CliRunner
+
+    from wadc.case.loader import bundled_cases, load_case
+    from wadc.cli import app
+    r = CliRunner().invoke(app, ["cases"])
+    assert r.exit_code == 0, r.output
+    expected = []
+    for name in bundled_cases():
+        c = load_case(name)
+        expected.append(f"{name}: {c.system.description}")
+        expected += [f"  variant  {v}: {spec.description}" for v, spec in c.variants.items()]
+        expected += [f"  scenario {s}: {spec.description}" for s, spec in c.scenarios.items()]
+    assert r.output.split() == " ".join(expected).split()       # rich wraps long lines at the terminal width
