@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 HEAVY = ("matplotlib", "pandas", "dask", "torch", "scipy.optimize", "andes", "pyarrow")
 
 
@@ -101,12 +103,13 @@ def test_cached_kernel_is_recognised(tmp_path):
     assert out.stdout.strip() == "True"          # found by the next process
 
 
-def test_simulate_says_when_it_compiles(monkeypatch):
+@pytest.mark.parametrize("args", [["simulate", "kundur-textbook", "--t-end", "0.05", "--quiet"],
+                                  ["eig", "kundur-textbook", "--fmax", "0.1"]])
+def test_commands_say_when_they_compile(monkeypatch, args):
     from typer.testing import CliRunner
 
     from wadc.cli import app
     from wadc.sim import kernel_cache
-    args = ["simulate", "kundur-textbook", "--t-end", "0.05", "--quiet"]
     monkeypatch.setattr(kernel_cache, "is_cached", lambda *d: False)
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output

@@ -295,6 +295,7 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
         except ImportError:
             raise UsageError("--sb3 needs the 'rl' extra: pip install 'wadc[rl]' (CPU torch first)") from None
     budget = "quick" if quick else "full"
+    _announce_compile()
     with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget, "sb3": sb3}, seed=seed,
                       force=force) as tmp:
         with _status() as status:
@@ -339,6 +340,7 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
     seed = 0 if seed is None else seed
     budget = "quick" if quick else "full"
     options = {"out": out, "weights": weights, "seed": seed, "budget": budget}
+    _announce_compile()
     with OutputFolder(out, "reproduce", options, seed=None if weights else seed, inputs=inputs, force=force) as tmp:
         with _status() as status:
             summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status)
@@ -380,6 +382,7 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
     if weights is not None and not weights.is_dir():
         raise WadcError(f"--weights {weights}: not a folder")
     keys = [k.strip() for k in controllers.split(",")] if controllers is not None else None
+    _announce_compile()
     # one live display (rich allows one at a time): preparation messages, then the runs as they finish
     with Progress(TextColumn("[bold]evaluate"), BarColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn(), console=err_console, transient=True,
