@@ -6,7 +6,10 @@ speed deviation and every rotor angle relative to the first machine within 1 deg
 Measured (10 s runs, 2026-12-14): kundur_aw 0.93 % / 0.42 deg (EXDC2 exciters whose regulators reach
 their limits), kundur_exdc2_zero_tb 0.01 % / 0.011 deg (EXDC2 with TB = 0, the lead-lag a pass-through),
 kundur_full.json 0.01 % / 0.011 deg (ANDES's JSON format), wecc_gencls 0.05 % / 0.015 deg (179 buses,
-29 GENCLS), npcc 0.11 % / 0.17 deg (140 buses; GENROU, GENCLS, IEEEX1, TGOV1N; a trip and reclose).
+29 GENCLS), npcc 0.11 % / 0.17 deg (140 buses; GENROU, GENCLS, IEEEX1, TGOV1N; a trip and reclose),
+kundur_gentrip 0.035 % / 0.05 deg on G2-G4 (its Line_11 trip islands G1, 700 MW lost: ANDES then
+freezes G1, wadc lets it drift, so G1 is left out of the comparison and of the loss-of-synchronism
+check, which would otherwise stop the run at 1.52 s, see docs/benchmarks.md).
 The cases of ANDES's library that do not import, and why, are listed in docs/benchmarks.md.
 """
 
@@ -24,8 +27,10 @@ from wadc.sim.simulator import Simulator  # noqa: E402
 from wadc.sim.system import build_system  # noqa: E402
 
 
-def _side_by_side(path: str, t_end: float) -> tuple[float, float, int]:
-    """(max speed difference / largest speed deviation, max relative-angle difference in deg, machines)."""
+def _side_by_side(path: str, t_end: float, islanded: int = 0) -> tuple[float, float, int]:
+    """(max speed difference / largest speed deviation, max relative-angle difference in deg, machines
+    compared); the first ``islanded`` machines are left out of the comparison and of the
+    loss-of-synchronism check (islanded by the case's event, they drift freely)."""
     andes.config_logger(stream_level=40)
     ss = andes.load(andes.get_case(path), no_output=True, default_config=True)
     ss.PFlow.run()
@@ -41,11 +46,11 @@ def _side_by_side(path: str, t_end: float) -> tuple[float, float, int]:
             names += list(model.name.v)
             om.append(ts.x[:, model.omega.a])
             de.append(ts.x[:, model.delta.a])
-    om, de = np.hstack(om), np.hstack(de)
+    names, om, de = names[islanded:], np.hstack(om)[:, islanded:], np.hstack(de)[:, islanded:]
 
     raw = import_andes(andes.get_case(path))         # unmodified: the importer refuses what it cannot map
     system = build_system(case_from_dict(raw, path))
-    sim = Simulator(system)
+    sim = Simulator(system, max_angle_deg=1e9 if islanded else 180.0)
     add_scenario(sim, system.case, "andes-events")
     res = sim.run(t_end)
     w = np.column_stack([np.interp(ts.t, res.t, res[f"{g}.omega"]) for g in names])
@@ -56,15 +61,16 @@ def _side_by_side(path: str, t_end: float) -> tuple[float, float, int]:
             len(names))
 
 
-@pytest.mark.parametrize("path, t_end, machines", [
-    ("kundur/kundur_aw.xlsx", 8.0, 4),
-    ("kundur/kundur_exdc2_zero_tb.xlsx", 8.0, 4),
-    ("kundur/kundur_full.json", 8.0, 4),
-    ("wecc/wecc_gencls.xlsx", 4.0, 29),
-    ("npcc/npcc.xlsx", 4.0, 48),
+@pytest.mark.parametrize("path, t_end, machines, islanded", [
+    ("kundur/kundur_aw.xlsx", 8.0, 4, 0),
+    ("kundur/kundur_exdc2_zero_tb.xlsx", 8.0, 4, 0),
+    ("kundur/kundur_full.json", 8.0, 4, 0),
+    ("kundur/kundur_gentrip.xlsx", 8.0, 3, 1),
+    ("wecc/wecc_gencls.xlsx", 4.0, 29, 0),
+    ("npcc/npcc.xlsx", 4.0, 48, 0),
 ])
-def test_stock_case_agrees_with_andes(path, t_end, machines):
-    speed, angle, n = _side_by_side(path, t_end)
+def test_stock_case_agrees_with_andes(path, t_end, machines, islanded):
+    speed, angle, n = _side_by_side(path, t_end, islanded)
     assert n == machines
     assert speed < 0.02, f"{path}: speeds differ by {100 * speed:.2f} % of the peak deviation"
     assert angle < 1.0, f"{path}: rotor angles differ by {angle:.3f} deg"
