@@ -12,6 +12,8 @@ and the OS file cache are warm for both tools; the ratio is the median of the pa
   to parquet;
 - ``andes run -r tds --tf 10`` on the same case (ANDES's xlsx with the same Fault added and the
   Toggle out of service), with its default outputs (the .lst/.npz time series) written;
+- ``wadc simulate kundur-wind --scenario case2-fault`` (the paper's system with its wind farm; no
+  ANDES counterpart): simulated seconds per wall second of the whole process;
 - the first run: the same two commands with nothing compiled (wadc: an empty ``NUMBA_CACHE_DIR``, so
   every numba kernel is compiled; ANDES: an empty ``HOME``, so it generates its code again).
 
@@ -73,6 +75,7 @@ def first_run_env(tool: str, root: Path) -> dict:
 
 BUDGET = {"help": ("wadc_s", 0.5), "cases": ("wadc_s", 0.5), "first_run": ("wadc_s", 15.0),
           "simulate": ("ratio", 5.0)}
+WIND_SCENARIO = "case2-fault"
 
 
 def main() -> None:
@@ -94,7 +97,9 @@ def main() -> None:
         andes_tds = andes_cli + ["run", str(xl), "-r", "tds", "--tf", str(T_END), "-o", str(work)]
         pairs = {"help": (wadc + ["--help"], andes_cli + ["--help"]),
                  "cases": (wadc + ["cases"], None),          # ANDES has no listing of its cases
-                 "simulate": (simulate, andes_tds)}
+                 "simulate": (simulate, andes_tds),
+                 # the paper's system through the CLI (DFIG farm, its own scenario; no ANDES counterpart)
+                 "simulate_wind": (wadc + ["simulate", "kundur-wind", "--scenario", WIND_SCENARIO, "--quiet"], None)}
         for w, a in pairs.values():       # warm: numba cache, ANDES's generated code, OS file cache
             wall(w, work)
             if a:
@@ -111,14 +116,20 @@ def main() -> None:
             runs["first_run"]["andes"].append(wall(andes_tds, work, first_run_env("andes", work / f"home{i}")))
     commands = {}
     for k, r in runs.items():
+        if not r["wadc"]:              # --first-runs 0
+            continue
         row = {"wadc_s": statistics.median(r["wadc"]), "wadc_runs_s": r["wadc"]}
         if r["andes"]:
             row |= {"andes_s": statistics.median(r["andes"]), "andes_runs_s": r["andes"],
                     "ratio": statistics.median(a / w for w, a in zip(r["wadc"], r["andes"]))}
-        what, limit = BUDGET[k]
-        row["target"] = f"{what} {'>=' if what == 'ratio' else '<'} {limit:g}"
-        row["met"] = row[what] >= limit if what == "ratio" else row[what] < limit
+        if k in BUDGET:
+            what, limit = BUDGET[k]
+            row["target"] = f"{what} {'>=' if what == 'ratio' else '<'} {limit:g}"
+            row["met"] = row[what] >= limit if what == "ratio" else row[what] < limit
         commands[k] = row
+    from wadc.case.loader import load_case
+    horizon = load_case("kundur-wind").scenarios[WIND_SCENARIO].t_end
+    commands["simulate_wind"]["simulated_s_per_wall_s"] = horizon / commands["simulate_wind"]["wadc_s"]
     out = {"case": "kundur_full", "disturbance": "bus 8 fault 1.0-1.1 s", "t_end_s": T_END,
            "repeats": args.repeats, "first_runs": args.first_runs, "cpu_count": os.cpu_count(),
            "load_average": os.getloadavg(), "commands": commands}
@@ -127,8 +138,9 @@ def main() -> None:
     else:
         for k, row in commands.items():
             andes = f"andes {row['andes_s']:6.2f} s  ratio {row['ratio']:5.2f}" if "andes_s" in row else ""
-            print(f"{k:10s} wadc {row['wadc_s']:6.2f} s  {andes:32s} target {row['target']}: "
-                  f"{'met' if row['met'] else 'NOT met'}")
+            verdict = f"target {row['target']}: {'met' if row['met'] else 'NOT met'}" if "target" in row else \
+                f"{row['simulated_s_per_wall_s']:.1f} simulated s per wall s"
+            print(f"{k:13s} wadc {row['wadc_s']:6.2f} s  {andes:32s} {verdict}")
 
 
 if __name__ == "__main__":
