@@ -84,11 +84,22 @@ def test_stale_kernel_cache_is_found_where_numba_keeps_it_and_dropped(tmp_path):
 def test_kernel_digest_covers_every_linked_source():
     # the DAE kernels link the model kernels and the sparse LU; the model kernels inline base.py's and
     # machines.py's helpers: an edit of any of them must invalidate the cache
+    import inspect
+    from pathlib import Path
+
     from wadc.sim import dae, kernel_cache
-    names = {m.__name__ for m in kernel_cache.kernel_modules()}
-    linked = {getattr(v, "__module__", "") for v in vars(dae).values() if hasattr(v, "py_func")}
-    assert linked - {"wadc.sim.dae"} and linked <= names
-    assert {"wadc.models.base", "wadc.models.machines", "wadc.sim.sparse", "wadc.sim.dae"} <= names
+    sources = {p.resolve() for p in kernel_cache.kernel_sources()}
+    linked = {Path(inspect.getfile(v.py_func)).resolve() for v in vars(dae).values() if hasattr(v, "py_func")}
+    assert len(linked) > 5 and linked <= sources
+    assert {"base.py", "machines.py", "sparse.py", "dae.py"} <= {p.name for p in sources}
+    assert {m.__name__ for m in kernel_cache.kernel_modules()} >= {"wadc.models.base", "wadc.sim.sparse"}
+
+
+def test_kernel_digest_is_the_same_whatever_was_imported_first():
+    code = "import {}\nfrom wadc.sim import kernel_cache\nprint(kernel_cache.source_digest())"
+    digests = {subprocess.run([sys.executable, "-c", code.format(m)], capture_output=True, text=True,
+                              check=True).stdout.strip() for m in ("wadc.models.registry", "wadc.sim.sparse")}
+    assert len(digests) == 1
 
 
 def test_cached_kernel_is_recognised(tmp_path):

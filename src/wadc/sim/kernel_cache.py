@@ -19,8 +19,14 @@ from pathlib import Path
 from types import ModuleType
 
 STAMP = "wadc-kernels.sha1"
-# packages whose modules hold cached kernels that the simulator links together
-KERNEL_PACKAGES = ("wadc.models.", "wadc.sim.")
+_ROOT = Path(__file__).resolve().parent.parent          # the wadc package
+
+
+def kernel_sources() -> list[Path]:
+    """Every source file whose edit can change a compiled simulator kernel: the model package (kernels and
+    the helpers they inline), the DAE kernels and the sparse LU. A fixed list of files, not the modules
+    imported so far, so that every process computes the same digest whatever it imported first."""
+    return sorted((_ROOT / "models").glob("*.py")) + [_ROOT / "sim" / "dae.py", _ROOT / "sim" / "sparse.py"]
 
 
 def _cached_dispatchers(module: ModuleType) -> list:
@@ -29,16 +35,17 @@ def _cached_dispatchers(module: ModuleType) -> list:
 
 
 def kernel_modules() -> list[ModuleType]:
-    """The imported wadc modules that define cached numba kernels (models and simulator)."""
-    mods = [m for name, m in sorted(sys.modules.items())
-            if m is not None and name.startswith(KERNEL_PACKAGES) and getattr(m, "__file__", None)]
+    """The imported modules defined by :func:`kernel_sources` that hold cached numba kernels."""
+    files = {p.resolve() for p in kernel_sources()}
+    mods = [m for _, m in sorted(sys.modules.items())
+            if m is not None and getattr(m, "__file__", None) and Path(m.__file__).resolve() in files]
     return [m for m in mods if _cached_dispatchers(m)]
 
 
-def source_digest(modules: list[ModuleType]) -> str:
+def source_digest() -> str:
     h = hashlib.sha1()
-    for m in sorted(modules, key=lambda m: m.__name__):
-        h.update(m.__name__.encode() + b"\0" + Path(m.__file__).read_bytes() + b"\0")
+    for p in kernel_sources():
+        h.update(p.relative_to(_ROOT).as_posix().encode() + b"\0" + p.read_bytes() + b"\0")
     return h.hexdigest()
 
 
@@ -49,15 +56,14 @@ def drop_stale(anchor) -> tuple[Path, bool]:
     folder and whether a stale cache was dropped."""
     where = Path(anchor._cache._cache_path)
     try:
-        modules = kernel_modules()
-        digest = source_digest(modules)
+        digest = source_digest()
         stamp = where / STAMP
         if stamp.exists() and stamp.read_text() == digest:
             return where, False
-        stale = []
-        for m in modules:
-            folder = Path(_cached_dispatchers(m)[0]._cache._cache_path)
-            stale += folder.glob(f"{Path(m.__file__).stem}.*.nb[ic]")
+        # numba keeps each source folder's kernels in a folder of its own (models, sim)
+        folders = {Path(_cached_dispatchers(m)[0]._cache._cache_path) for m in kernel_modules()}
+        stems = {p.stem for p in kernel_sources()}
+        stale = [f for folder in folders for stem in stems for f in folder.glob(f"{stem}.*.nb[ic]")]
         for f in stale:
             f.unlink(missing_ok=True)
         where.mkdir(parents=True, exist_ok=True)
