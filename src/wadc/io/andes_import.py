@@ -4,7 +4,7 @@ ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
     shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, EXAC1,
-    ESST3A, IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    ESST3A, EXAC4, ESST4B, IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is refused in one message listing every such model (how many
@@ -27,8 +27,8 @@ from typing import Any
 from wadc.errors import CaseError, WadcError
 
 SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1",
-             "ESDC2A", "EXAC1", "ESST3A", "IEEEST", "TGOV1", "IEEEG1", "IEESGO", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
-EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1", "ESST3A")
+             "ESDC2A", "EXAC1", "ESST3A", "EXAC4", "ESST4B", "IEEEST", "TGOV1", "IEEEG1", "IEESGO", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1", "ESST3A", "EXAC4", "ESST4B")
 EXCITER_PARAMS = {
     "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
     "EXST1": ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC", "KF", "TF"),
@@ -39,6 +39,9 @@ EXCITER_PARAMS = {
               "SE2"),
     "ESST3A": ("TR", "VIMAX", "VIMIN", "KM", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KG", "KP", "KI", "VBMAX",
                "KC", "XL", "VGMAX", "THETAP", "TM", "VMMAX", "VMMIN"),
+    "EXAC4": ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC"),
+    "ESST4B": ("TR", "KPR", "KIR", "VRMAX", "VRMIN", "TA", "KPM", "KIM", "VMMAX", "VMMIN", "KG", "KP", "KI", "VBMAX",
+               "KC", "XL", "THETAP", "VGMAX"),
 }
 EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
 GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1", "IEESGO")
@@ -268,7 +271,7 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
         if midx in exciters:
             ename, e = exciters.pop(midx)
             gen["exciter"] = {"model": ename, **{k: _num(e[k]) for k in EXCITER_PARAMS[ename]}}
-            if ename == "ESST3A":
+            if ename in ("ESST3A", "ESST4B"):
                 # ANDES forms VE from the stator current on the system base; wadc's is on the machine base
                 for k in ("KI", "XL"):
                     gen["exciter"][k] *= _num(m["Sn"]) / sbase

@@ -33,6 +33,9 @@ ST1A (static exciter, Kundur's thyristor exciter; rate feedback taken from VA, s
     Verr clipped to [VIMIN, VIMAX]; lead-lag (TC, TB); VA = KA/(1 + s TA) within [VAMIN, VAMAX]
     Efd = clip(VA, Vt VRMIN, Vt VRMAX - KC XadIfd)
 
+EXAC4 (IEEE AC4, ANDES exac4.py) is EXST1 without rate feedback (KF = 0) and with TA = 0 allowed:
+VA = KA/(1 + s TA) of the lead-lag output, unlimited; Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd).
+
 EXST1 (IEEE ST1 / PSS/E EXST1 as ANDES writes it) shares ST1A's kernel: no VA limits, and output limits
 not scaled by Vt, Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd) (ANDES's vfmin/vfmax). ANDES
 decides that limiter on the rate-feedback signal WF_y while passing VA; wadc limits VA itself, as the
@@ -50,11 +53,19 @@ VE0 is solved from VE FEX(KC XadIfd / VE) = Efd0 (the rectifier regulation curve
 ESST3A (IEEE ST3A, ANDES esst3a.py; no under-excitation input, as ANDES):
 
     Vi = clip(Verr, VIMIN, VIMAX); VA = (1 + s TC)/(1 + s TB) Vi; TA dVR/dt = KA VA - VR in [VRMIN, VRMAX]
+         (TA = 0, as in ANDES's ieee14 cases: VR = clip(KA VA, VRMIN, VRMAX))
     VE = |KP e^{j THETAP} (vd + j vq) + j (KI + KP e^{j THETAP} XL)(Id + j Iq)|   (machine dq frame)
     VB = min(VE FEX(KC XadIfd / VE), VBMAX)        (FEX as EXAC1)
     VG = min(KG Efd, VGMAX);  TM dVM/dt = KM (VR - VG) - VM in [VMMIN, VMMAX];  Efd = VB VM
 ANDES forms VE with the stator current on the system base; the importer scales KI and XL by Sn/Sb so
 that wadc's machine-base current gives the same VE.
+
+ESST4B (IEEE ST4B, ANDES esst4b.py; no OEL/UEL gates, as ANDES): two PI controllers with tracking
+anti-windup (ANDES PITrackAW: ys = KP u + x, y = clip(ys), dx/dt = KI (u - KS (ys - y)), KS = 2):
+
+    Vi = Vref - Vm + Vs + Vaux;  VR = PI(KPR, KIR) of Vi within [VRMIN, VRMAX];  TA dLA/dt = VR - LA
+    VB as ESST3A;  VG = min(KG Efd, VGMAX);  VM = PI(KPM, KIM) of (LA - VG) within [VMMIN, VMMAX]
+    Efd = VB VM          (the loop through VG is algebraic; the kernel solves it in closed form)
 """
 
 from __future__ import annotations
@@ -396,6 +407,22 @@ class EXST1(ST1A):
         return {**v, "VAMAX": 1e30, "VAMIN": -1e30, "vt_scale": 0.0}
 
 
+class EXAC4(EXST1):
+    name = "EXAC4"
+    params = {k: v for k, v in EXST1.params.items() if k not in ("KF", "TF")}
+    params.update({
+        "VIMAX": Param(5.0, "maximum error signal", "pu"),
+        "VIMIN": Param(-0.1, "minimum error signal", "pu"),
+        "TA": Param(0.04, "regulator time constant (0: pass-through)", "s", nonnegative=True),
+        "VRMIN": Param(0.0, "minimum field voltage", "pu"),
+        "KC": Param(0.0, "rectifier loading factor", "pu", nonnegative=True),
+    })
+
+    @classmethod
+    def canonical(cls, v, ctx):
+        return {**super().canonical(v, ctx), "KF": 0.0, "TF": 1.0}
+
+
 (S_TR, S_VIMAX, S_VIMIN, S_TC, S_TB, S_KA, S_TA, S_VAMAX, S_VAMIN, S_VRMAX, S_VRMIN, S_KC, S_KF,
  S_TF, S_VTSCALE) = range(len(ST1A.columns()))
 
@@ -586,7 +613,8 @@ class ESST3A(ModelType):
         "TC": Param(3.0, "lead-lag lead time constant", "s", nonnegative=True),
         "TB": Param(15.0, "lead-lag lag time constant", "s", nonnegative=True),
         "KA": Param(50.0, "regulator gain", "pu", positive=True),
-        "TA": Param(0.1, "regulator time constant", "s", positive=True),
+        "TA": Param(0.1, "regulator time constant (0: VR = clip(KA VA), as ANDES's lag with T = 0)", "s",
+                    nonnegative=True),
         "VRMAX": Param(8.0, "regulator maximum output", "pu"),
         "VRMIN": Param(0.0, "regulator minimum output", "pu"),
         "KG": Param(1.0, "inner field regulator feedback gain", "pu", nonnegative=True),
@@ -634,7 +662,7 @@ class ESST3A(ModelType):
         x[s:s + 4] = (vm0, va0, vr0, vmi0)
         w[inst.inputs["vref"]] = va0 + vm0 - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
         inactive = set()
-        for name, tc in (("vm", "TR"), ("xll", "TB")):
+        for name, tc in (("vm", "TR"), ("xll", "TB"), ("vr", "TA")):
             if c[tc] <= 0:
                 inactive.add(inst.state(name))
         return inactive
@@ -664,7 +692,7 @@ def esst3a_output(P, I, x, V, w, Iinj):
         vb = _esst3a_vb(P[k, T3_KP], math.radians(P[k, T3_THETAP]), P[k, T3_KI], P[k, T3_XL], P[k, T3_KC],
                         P[k, T3_VBMAX], Vb, w[I[k, ci + 4]], w[I[k, ci + 5]], w[I[k, ci + 6]], ifd)
         w[o] = vb * x[s + 3]
-        w[o + 1] = x[s + 2]
+        w[o + 1] = x[s + 2] if P[k, T3_TA] > 0.0 else clip(P[k, T3_KA] * va, P[k, T3_VRMIN], P[k, T3_VRMAX])
         w[o + 2] = vi
         w[o + 3] = va
         w[o + 4] = vm
@@ -680,7 +708,8 @@ def esst3a_deriv(P, I, x, V, w, dx):
             dx[s] = (abs(V[I[k, COL_BUS]]) - x[s]) / P[k, T3_TR]
         if P[k, T3_TB] > 0.0:
             dx[s + 1] = (vi - x[s + 1]) / P[k, T3_TB]
-        dx[s + 2] = antiwindup_rhs((P[k, T3_KA] * va - vr) / P[k, T3_TA], vr, P[k, T3_VRMIN], P[k, T3_VRMAX])
+        if P[k, T3_TA] > 0.0:
+            dx[s + 2] = antiwindup_rhs((P[k, T3_KA] * va - vr) / P[k, T3_TA], vr, P[k, T3_VRMIN], P[k, T3_VRMAX])
         vg = min(P[k, T3_KG] * efd, P[k, T3_VGMAX])
         dx[s + 3] = antiwindup_rhs((P[k, T3_KM] * (vr - vg) - x[s + 3]) / P[k, T3_TM], x[s + 3],
                                    P[k, T3_VMMIN], P[k, T3_VMMAX])
@@ -688,3 +717,124 @@ def esst3a_deriv(P, I, x, V, w, dx):
 
 ESST3A.output_kernel = esst3a_output
 ESST3A.deriv_kernel = esst3a_deriv
+
+
+class ESST4B(ModelType):
+    name = "ESST4B"
+    role = "exciter"
+    table = "ESST4B"
+    params = {
+        "TR": Param(0.01, "voltage transducer time constant", "s", nonnegative=True),
+        "KPR": Param(1.0, "voltage regulator proportional gain", "pu", nonnegative=True),
+        "KIR": Param(0.0, "voltage regulator integral gain", "1/s", nonnegative=True),
+        "VRMAX": Param(8.0, "regulator maximum output", "pu"),
+        "VRMIN": Param(0.0, "regulator minimum output", "pu"),
+        "TA": Param(0.1, "regulator lag time constant (0: pass-through)", "s", nonnegative=True),
+        "KPM": Param(1.0, "inner loop proportional gain", "pu", nonnegative=True),
+        "KIM": Param(0.0, "inner loop integral gain", "1/s", nonnegative=True),
+        "VMMAX": Param(8.0, "maximum inner loop output", "pu"),
+        "VMMIN": Param(0.0, "minimum inner loop output", "pu"),
+        "KG": Param(1.0, "inner field regulator feedback gain", "pu", nonnegative=True),
+        "KP": Param(4.0, "potential circuit gain", "pu", positive=True),
+        "KI": Param(0.1, "potential circuit current gain", "pu", nonnegative=True),
+        "VBMAX": Param(18.0, "maximum available exciter voltage", "pu"),
+        "KC": Param(0.1, "rectifier loading factor", "pu", nonnegative=True),
+        "XL": Param(0.01, "potential source reactance", "pu", nonnegative=True),
+        "THETAP": Param(0.0, "potential circuit phase angle", "deg"),
+        "VGMAX": Param(20.0, "maximum inner loop feedback", "pu"),
+        "KSR": Param(2.0, "anti-windup tracking gain of the regulator PI (ANDES config ksr)", "pu", nonnegative=True),
+        "KSM": Param(2.0, "anti-windup tracking gain of the inner PI (ANDES config ksm)", "pu", nonnegative=True),
+    }
+    states = ("vm", "xr", "la", "xm")
+    outputs = ("efd", "vr", "vi", "vmi", "vb", "vg", "ysr", "ysm")
+    inputs = ("vref", "vs", "vaux", "ifd", "id", "iq", "delta")
+    wiring = ESST3A.wiring
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("VRMIN", "VRMAX"), ("VMMIN", "VMMAX"))
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        c = dict(zip(cls.columns(), row))
+        efd0 = w[inst.output("efd")]
+        vb0 = _esst3a_vb(c["KP"], math.radians(c["THETAP"]), c["KI"], c["XL"], c["KC"], c["VBMAX"], V,
+                         w[inst.inputs["id"]], w[inst.inputs["iq"]], w[inst.inputs["delta"]], w[inst.inputs["ifd"]])
+        if vb0 <= 0:
+            raise InitializationError(f"{inst.name}: ESST4B rectifier output VB = {vb0:.4f} cannot hold Efd")
+        vm0 = efd0 / vb0
+        vr0 = min(c["KG"] * efd0, c["VGMAX"])     # the inner loop's input LA - VG is zero in steady state
+        for what, val, lo, hi in (("inner loop output VM", vm0, "VMMIN", "VMMAX"),
+                                  ("regulator output VR", vr0, "VRMIN", "VRMAX")):
+            if not c[lo] <= val <= c[hi]:
+                raise InitializationError(f"{inst.name}: ESST4B {what} = {val:.4f} needed for Efd = {efd0:.4f} "
+                                          f"is outside [{lo} = {c[lo]:g}, {hi} = {c[hi]:g}]")
+        if c["KIM"] <= 0 and c["KPM"] <= 0:
+            raise InitializationError(f"{inst.name}: ESST4B needs KPM > 0 or KIM > 0 to drive its inner loop")
+        s = inst.state0
+        x[s:s + 4] = (abs(V), vr0, vr0, vm0)
+        w[inst.inputs["vref"]] = abs(V) - w[inst.inputs["vs"]] - w[inst.inputs["vaux"]]
+        inactive = set()
+        for name, off in (("vm", c["TR"] <= 0), ("la", c["TA"] <= 0), ("xr", c["KIR"] <= 0),
+                          ("xm", c["KIM"] <= 0)):
+            if off:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+(F4_TR, F4_KPR, F4_KIR, F4_VRMAX, F4_VRMIN, F4_TA, F4_KPM, F4_KIM, F4_VMMAX, F4_VMMIN, F4_KG, F4_KP, F4_KI, F4_VBMAX,
+ F4_KC, F4_XL, F4_THETAP, F4_VGMAX, F4_KSR, F4_KSM) = range(len(ESST4B.columns()))
+
+
+@njit(cache=True)
+def esst4b_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o, ci = I[k, COL_STATE], I[k, COL_OUT], COL_IN
+        vref, vs, vaux, ifd = w[I[k, ci]], w[I[k, ci + 1]], w[I[k, ci + 2]], w[I[k, ci + 3]]
+        Vb = V[I[k, COL_BUS]]
+        vm = x[s] if P[k, F4_TR] > 0.0 else abs(Vb)
+        vi = vref - vm + vs + vaux
+        ysr = P[k, F4_KPR] * vi + x[s + 1]
+        vr = clip(ysr, P[k, F4_VRMIN], P[k, F4_VRMAX])
+        la = x[s + 2] if P[k, F4_TA] > 0.0 else vr
+        vb = _esst3a_vb(P[k, F4_KP], math.radians(P[k, F4_THETAP]), P[k, F4_KI], P[k, F4_XL], P[k, F4_KC],
+                        P[k, F4_VBMAX], Vb, w[I[k, ci + 4]], w[I[k, ci + 5]], w[I[k, ci + 6]], ifd)
+        # Efd = VB VM with VM = clip(KPM (LA - VG) + xm) and VG = min(KG Efd, VGMAX): solved in closed form,
+        # VG off its limit first, then on it; the output limit last
+        kpm, kg, xm = P[k, F4_KPM], P[k, F4_KG], x[s + 3]
+        efd = vb * (kpm * la + xm) / (1.0 + vb * kpm * kg)
+        vg = kg * efd
+        if vg > P[k, F4_VGMAX]:
+            vg = P[k, F4_VGMAX]
+        ysm = kpm * (la - vg) + xm
+        vmi = clip(ysm, P[k, F4_VMMIN], P[k, F4_VMMAX])
+        if vmi != ysm:
+            vg = min(kg * vb * vmi, P[k, F4_VGMAX])
+            ysm = kpm * (la - vg) + xm
+        w[o] = vb * vmi
+        w[o + 1] = vr
+        w[o + 2] = vi
+        w[o + 3] = vmi
+        w[o + 4] = vb
+        w[o + 5] = vg
+        w[o + 6] = ysr
+        w[o + 7] = ysm
+
+
+@njit(cache=True)
+def esst4b_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vr, vi, vmi, vg, ysr, ysm = w[o + 1], w[o + 2], w[o + 3], w[o + 5], w[o + 6], w[o + 7]
+        if P[k, F4_TR] > 0.0:
+            dx[s] = (abs(V[I[k, COL_BUS]]) - x[s]) / P[k, F4_TR]
+        # PI with tracking anti-windup (ANDES PITrackAW): the integrator is pulled back by KS (ys - y)
+        dx[s + 1] = P[k, F4_KIR] * (vi - P[k, F4_KSR] * (ysr - vr))
+        la = x[s + 2] if P[k, F4_TA] > 0.0 else vr
+        if P[k, F4_TA] > 0.0:
+            dx[s + 2] = (vr - x[s + 2]) / P[k, F4_TA]
+        dx[s + 3] = P[k, F4_KIM] * (la - vg - P[k, F4_KSM] * (ysm - vmi))
+
+
+ESST4B.output_kernel = esst4b_output
+ESST4B.deriv_kernel = esst4b_deriv

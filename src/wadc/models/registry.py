@@ -7,7 +7,7 @@ quantities; stabilisers read them; exciters and governors read stabiliser output
 from __future__ import annotations
 
 from wadc.models.base import ModelType
-from wadc.models.exciters import DC1A, ESDC2A, ESST3A, EXAC1, EXDC2, EXST1, IEEET1, IEEEX1, ST1A
+from wadc.models.exciters import DC1A, ESDC2A, ESST3A, ESST4B, EXAC1, EXAC4, EXDC2, EXST1, IEEET1, IEEEX1, ST1A
 from wadc.models.governors import IEEEG1, IEESGO, TGOV1, TGREHEAT
 from wadc.models.loads import ZIPLOAD
 from wadc.models.machines import GENCLS, GENROU
@@ -32,6 +32,7 @@ TABLES: dict[str, type[ModelType]] = {
     "EXAC1": EXAC1,
     "ESST3A": ESST3A,
     "IEESGO": IEESGO,
+    "ESST4B": ESST4B,
 }
 
 #: model name in a case file -> model class, by role
@@ -39,7 +40,7 @@ MODELS: dict[str, dict[str, type[ModelType]]] = {
     "machine": {"GENROU": GENROU, "GENCLS": GENCLS},
     "exciter": {"DC1A": DC1A, "ESDC1A": DC1A, "IEEEX1": IEEEX1, "EXDC2": EXDC2, "ST1A": ST1A, "EXST1": EXST1,
                 "IEEET1": IEEET1, "ESDC2A": ESDC2A, "EXAC1": EXAC1,
-                "ESST3A": ESST3A},
+                "ESST3A": ESST3A, "EXAC4": EXAC4, "ESST4B": ESST4B},
     "pss": {"IEEEST": IEEEST},
     # TGOV1N (ANDES): pref and paux summed after the droop gain, which is how wadc's TGOV1 is written
     "governor": {"TGOV1": TGOV1, "TGOV1N": TGOV1, "TGREHEAT": TGREHEAT, "IEEEG1": IEEEG1,

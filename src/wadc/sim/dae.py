@@ -53,8 +53,8 @@ def _drop_stale_cache(cache: Path) -> bool:
         return False
 
 
-from wadc.models.exciters import (dcexc_deriv, dcexc_output, esst3a_deriv, esst3a_output, exac1_deriv, exac1_output,
-                                  st1a_deriv, st1a_output)
+from wadc.models.exciters import (dcexc_deriv, dcexc_output, esst3a_deriv, esst3a_output, esst4b_deriv, esst4b_output,
+                                  exac1_deriv, exac1_output, st1a_deriv, st1a_output)
 from wadc.models.governors import (ieeeg1_deriv, ieeeg1_output, ieesgo_deriv, ieesgo_output, tgov1_deriv, tgov1_output,
                                    tgreheat_deriv, tgreheat_output)
 from wadc.models.loads import zipload_deriv, zipload_output
@@ -65,7 +65,7 @@ from wadc.sim import sparse as _sp
 
 # Order of the device tables in ``tabs``; must match wadc.models.registry.TABLES.
 TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD", "DFIG", "IEEEG1",
-               "EXAC1", "ESST3A", "IEESGO")
+               "EXAC1", "ESST3A", "IEESGO", "ESST4B")
 
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
@@ -90,6 +90,7 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     exac1_output(tabs[10][0], tabs[10][1], x, V, w, Iinj)    # likewise
     esst3a_output(tabs[11][0], tabs[11][1], x, V, w, Iinj)
     ieesgo_output(tabs[12][0], tabs[12][1], x, V, w, Iinj)
+    esst4b_output(tabs[13][0], tabs[13][1], x, V, w, Iinj)
     genrou_deriv(tabs[0][0], tabs[0][1], x, V, w, dx)
     gencls_deriv(tabs[1][0], tabs[1][1], x, V, w, dx)
     ieeest_deriv(tabs[2][0], tabs[2][1], x, V, w, dx)
@@ -103,6 +104,7 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     exac1_deriv(tabs[10][0], tabs[10][1], x, V, w, dx)
     esst3a_deriv(tabs[11][0], tabs[11][1], x, V, w, dx)
     ieesgo_deriv(tabs[12][0], tabs[12][1], x, V, w, dx)
+    esst4b_deriv(tabs[13][0], tabs[13][1], x, V, w, dx)
     yp, yj, yx = Y
     for i in range(V.shape[0]):
         acc = 0j
@@ -390,6 +392,14 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
     mis = np.empty(nb, dtype=np.complex128)
     lo_eff = clamp_lo.copy()
     hi_eff = clamp_hi.copy()
+    # whether each clamped state was held at its limit at the end of the last step: a matrix built while
+    # a state is held has a finite-difference column taken across the limit (a derivative jump over eps),
+    # which freezes the state long after its input has turned back inside; it is rebuilt on a change
+    held = np.zeros(clamp_idx.shape[0], dtype=np.bool_)
+    hold = np.zeros(clamp_idx.shape[0], dtype=np.int64)   # in this iteration: 1 at its maximum, -1 minimum
+    for k in range(clamp_idx.shape[0]):
+        i = clamp_idx[k, 0]
+        held[k] = f0[i] == 0.0 and (z[i] >= clamp_hi[k] or z[i] <= clamp_lo[k])
     info[INFO_STATUS] = OK
     shrink = 0          # the step is h / 2**shrink; it shrinks when Newton fails (limiters switching)
     good = 0
@@ -432,6 +442,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             # linear extrapolation: first residual O(h^2) instead of O(h)
             for i in range(n):
                 z[i] += dz_prev[i]
+        for k in range(clamp_idx.shape[0]):
+            # a state held at its limit is predicted to stay there (extrapolating its last move off the
+            # limit would start Newton on the wrong side of it)
+            i = clamp_idx[k, 0]
+            if held[k] or z[i] > hi_eff[k] or z[i] < lo_eff[k]:
+                z[i] = min(max(z0[i], lo_eff[k]), hi_eff[k]) if held[k] else min(max(z[i], lo_eff[k]), hi_eff[k])
         converged = False
         best = np.inf
         for attempt in range(2):
@@ -447,7 +463,9 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                 # inside) obeys x = limit instead of the trapezoidal rule: it reached the limit in this step
                 for k in range(clamp_idx.shape[0]):
                     i = clamp_idx[k, 0]
-                    if (z[i] >= hi_eff[k] and g[i] >= 0.0) or (z[i] <= lo_eff[k] and g[i] <= 0.0):
+                    hold[k] = 1 if z[i] >= hi_eff[k] and g[i] >= 0.0 else (-1 if z[i] <= lo_eff[k] and g[i] <= 0.0
+                                                                           else 0)
+                    if hold[k] != 0:
                         F[i] = 0.0
                 err, worst = max_abs(F, 0, n)
                 info[INFO_ITER] += 1
@@ -463,6 +481,10 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                 for i in range(n):
                     work[i] = -F[i]
                 _solve(lin, work)
+                for k in range(clamp_idx.shape[0]):
+                    if hold[k] != 0:
+                        # a held state stays on its limit whatever the (chord) matrix row says
+                        work[clamp_idx[k, 0]] = 0.0
                 step = 0.0
                 for i in range(n):
                     z[i] += work[i]
@@ -514,6 +536,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
             return t
         f0[:] = g
+        for k in range(clamp_idx.shape[0]):
+            i = clamp_idx[k, 0]
+            now = (z[i] >= hi_eff[k] and g[i] >= 0.0) or (z[i] <= lo_eff[k] and g[i] <= 0.0)
+            if now != held[k]:
+                held[k] = now
+                jac_state[0] = 0.0
         for i in range(n):
             dz_prev[n + i] = dz_prev[i]
             dz_prev[i] = z[i] - z0[i]
