@@ -4,7 +4,7 @@ ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
     shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, EXAC1,
-    ESST3A, EXAC4, ESST4B, IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    ESST3A, EXAC4, ESST4B, IEEEST, ST2CUT (inputs 1 speed, 3 power, 5 voltage; local bus), TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is refused in one message listing every such model (how many
@@ -25,9 +25,10 @@ from pathlib import Path
 from typing import Any
 
 from wadc.errors import CaseError, WadcError
+from wadc.models.pss import ST2CUT_MODES
 
 SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1",
-             "ESDC2A", "EXAC1", "ESST3A", "EXAC4", "ESST4B", "IEEEST", "TGOV1", "IEEEG1", "IEESGO", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+             "ESDC2A", "EXAC1", "ESST3A", "EXAC4", "ESST4B", "IEEEST", "ST2CUT", "TGOV1", "IEEEG1", "IEESGO", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
 EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1", "ESST3A", "EXAC4", "ESST4B")
 EXCITER_PARAMS = {
     "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
@@ -44,6 +45,12 @@ EXCITER_PARAMS = {
                "KC", "XL", "THETAP", "VGMAX"),
 }
 EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
+PSS_PARAMS = {
+    "IEEEST": ("MODE", "A1", "A2", "A3", "A4", "A5", "A6", "T1", "T2", "T3", "T4", "T5", "T6", "KS", "LSMAX", "LSMIN",
+               "VCU", "VCL"),
+    "ST2CUT": ("MODE", "MODE2", "K1", "K2", "T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8", "T9", "T10", "LSMAX",
+               "LSMIN", "VCU", "VCL"),
+}
 GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1", "IEESGO")
 GOVERNOR_PARAMS = {
     "TGOV1": ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt"),
@@ -241,6 +248,18 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
         if _num(p["MODE"]) not in (1.0, 3.0):
             problems.append(f"IEEEST {p['idx']}, field 'MODE': input mode {p['MODE']:g} is not supported "
                             f"(1 speed, 3 power)")
+    for p in in_service("ST2CUT", _rows(ss.ST2CUT)):
+        if p["avr"] in pss_by_avr:
+            problems.append(f"ST2CUT {p['idx']}: exciter {p['avr']} has a second stabiliser "
+                            f"({pss_by_avr[p['avr']][0]} {pss_by_avr[p['avr']][1]['idx']})")
+        pss_by_avr[p["avr"]] = ("ST2CUT", p)
+        for mode, busr in (("MODE", "busr"), ("MODE2", "busr2")):
+            m = _num(p[mode])           # ANDES reads a blank mode as 'no input'
+            if m not in ST2CUT_MODES:
+                problems.append(f"ST2CUT {p['idx']}, field '{mode}': input mode {m:g} is not supported "
+                                f"(0 none, 1 speed, 3 electrical power, 5 bus voltage)")
+            if p.get(busr) is not None and not (isinstance(p[busr], float) and math.isnan(p[busr])):
+                problems.append(f"ST2CUT {p['idx']}, field '{busr}': a remote input bus is not supported")
 
     used_static = set()
     for midx, (mname, m) in machines.items():
@@ -276,10 +295,8 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                 for k in ("KI", "XL"):
                     gen["exciter"][k] *= _num(m["Sn"]) / sbase
             if e["idx"] in pss_by_avr:
-                _, p = pss_by_avr.pop(e["idx"])
-                gen["pss"] = {"model": "IEEEST", **{k: _num(p[k]) for k in (
-                    "MODE", "A1", "A2", "A3", "A4", "A5", "A6", "T1", "T2", "T3", "T4", "T5", "T6", "KS",
-                    "LSMAX", "LSMIN", "VCU", "VCL")}}
+                pname, p = pss_by_avr.pop(e["idx"])
+                gen["pss"] = {"model": pname, **{k: _num(p[k]) for k in PSS_PARAMS[pname]}}
         if midx in govs:
             gname, g = govs.pop(midx)
             if abs(_num(g.get("wref0"), 1.0) - 1.0) > 1e-12:

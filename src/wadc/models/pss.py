@@ -1,4 +1,5 @@
-"""Power system stabiliser IEEEST (PSS/E), which carries Kundur's Example 12.6 stabiliser.
+"""Power system stabilisers IEEEST (PSS/E), which carries Kundur's Example 12.6 stabiliser, and the
+dual-input ST2CUT (equations in its class docstring).
 
     Vss = KS F(s) (1 + s T1)/(1 + s T2) (1 + s T3)/(1 + s T4) s T5/(1 + s T6) * input
     F(s) = (1 + A5 s + A6 s^2) / ((1 + A1 s + A2 s^2)(1 + A3 s + A4 s^2))     (torsional filter)
@@ -147,3 +148,145 @@ def ieeest_deriv(P, I, x, V, w, dx):
 
 IEEEST.output_kernel = ieeest_output
 IEEEST.deriv_kernel = ieeest_deriv
+
+
+# ST2CUT input signals (ANDES st2cut.py MODE / MODE2): 0 none, 1 rotor speed deviation, 3 electrical power
+# (machine base), 5 bus voltage magnitude. 2 (bus frequency through ANDES's BusFreq filter), 4 (accelerating
+# power) and 6 (voltage derivative) are not modelled.
+ST2CUT_MODES = (0.0, 1.0, 3.0, 5.0)
+
+
+class ST2CUT(ModelType):
+    """Dual-input stabiliser (PSS/E ST2CUT, ANDES st2cut.py):
+
+        IN  = K1/(1 + s T1) sig1 + K2/(1 + s T2) sig2          (a zero T passes through)
+        WO  = T3 s/(1 + s T4) IN   (T3 = 0: 1/(1 + s T4) IN, ANDES's WashoutOrLag)
+        Vss = clip((1 + s T5)/(1 + s T6) (1 + s T7)/(1 + s T8) (1 + s T9)/(1 + s T10) WO, LSMIN, LSMAX)
+
+    cut to zero while the bus voltage is outside [v0 + VCL, v0 + VCU] (v0 the initial voltage; VCU = 0 reads
+    as 999 and VCL = 0 as -999, as ANDES)."""
+
+    name = "ST2CUT"
+    role = "pss"
+    table = "ST2CUT"
+    params = {
+        "MODE": Param(1.0, "first input: 0 none, 1 speed deviation, 3 electrical power, 5 bus voltage",
+                      choices=ST2CUT_MODES),
+        "MODE2": Param(0.0, "second input (as MODE)", choices=ST2CUT_MODES),
+        "K1": Param(1.0, "first input gain", "pu"),
+        "K2": Param(1.0, "second input gain", "pu"),
+        "T1": Param(1.0, "first input lag", "s", nonnegative=True),
+        "T2": Param(1.0, "second input lag", "s", nonnegative=True),
+        "T3": Param(1.0, "washout gain (0: lag)", "s", nonnegative=True),
+        "T4": Param(0.2, "washout time constant", "s", positive=True),
+        "T5": Param(1.0, "first lead-lag lead", "s", nonnegative=True),
+        "T6": Param(0.5, "first lead-lag lag", "s", nonnegative=True),
+        "T7": Param(1.0, "second lead-lag lead", "s", nonnegative=True),
+        "T8": Param(1.0, "second lead-lag lag", "s", nonnegative=True),
+        "T9": Param(1.0, "third lead-lag lead", "s", nonnegative=True),
+        "T10": Param(0.2, "third lead-lag lag", "s", nonnegative=True),
+        "LSMAX": Param(0.3, "maximum output", "pu"),
+        "LSMIN": Param(-0.3, "minimum output", "pu"),
+        "VCU": Param(0.0, "upper voltage cut-off above the initial voltage (0: none)", "pu"),
+        "VCL": Param(0.0, "lower voltage cut-off below the initial voltage (0: none)", "pu"),
+    }
+    derived = ("vcu", "vcl")        # absolute cut-off voltages, set at initialisation from v0
+    states = ("l1", "l2", "wo", "ll1", "ll2", "ll3")
+    outputs = ("vss", "sig1", "sig2")
+    inputs = ("signal1", "signal2")
+
+    @classmethod
+    def check(cls, v, where):
+        return cls.limits_ordered(v, where, ("LSMIN", "LSMAX"))
+
+    @classmethod
+    def derive(cls, v, ctx):
+        return {"vcu": 0.0, "vcl": 0.0}
+
+    @classmethod
+    def sources(cls, v):
+        src = {1.0: ("machine", "omega"), 3.0: ("machine", "Te")}
+        return {"signal1": src.get(v["MODE"]), "signal2": src.get(v["MODE2"])}
+
+    @classmethod
+    def initialize(cls, inst, row, x, w, V, S):
+        c = dict(zip(cls.columns(), row))
+        # the table row is the model's own: the cut-off band is fixed around the initial voltage
+        row[cls.col("vcu")] = abs(V) + (c["VCU"] if c["VCU"] != 0 else 999.0)
+        row[cls.col("vcl")] = abs(V) + (c["VCL"] if c["VCL"] != 0 else -999.0)
+        s1 = _st2cut_signal(c["MODE"], w[inst.inputs["signal1"]], abs(V))
+        s2 = _st2cut_signal(c["MODE2"], w[inst.inputs["signal2"]], abs(V))
+        l1, l2 = c["K1"] * s1, c["K2"] * s2
+        u = l1 + l2
+        y = 0.0 if c["T3"] > 0 else u
+        x[inst.state0:inst.state0 + 6] = (l1, l2, u, y, y, y)
+        w[inst.output("vss")] = min(max(y, c["LSMIN"]), c["LSMAX"])
+        inactive = set()
+        for name, tc in (("l1", "T1"), ("l2", "T2"), ("ll1", "T6"), ("ll2", "T8"), ("ll3", "T10")):
+            if c[tc] <= 0:
+                inactive.add(inst.state(name))
+        return inactive
+
+
+(C_MODE, C_MODE2, C_K1, C_K2, C_T1, C_T2, C_T3, C_T4, C_T5, C_T6, C_T7, C_T8, C_T9, C_T10, C_LSMAX, C_LSMIN, C_VCU,
+ C_VCL, C_VCUA, C_VCLA) = range(len(ST2CUT.columns()))
+
+
+@njit(cache=True, inline="always")
+def _st2cut_signal(mode, u, vt):
+    if mode == 1.0:
+        return u - 1.0
+    if mode == 3.0:
+        return u
+    if mode == 5.0:
+        return vt
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def _st2cut_chain(P, k, x, s, sig1, sig2):
+    l1 = x[s] if P[k, C_T1] > 0.0 else P[k, C_K1] * sig1
+    l2 = x[s + 1] if P[k, C_T2] > 0.0 else P[k, C_K2] * sig2
+    u = l1 + l2
+    wo = P[k, C_T3] / P[k, C_T4] * (u - x[s + 2]) if P[k, C_T3] > 0.0 else x[s + 2]
+    y1 = leadlag_out(wo, x[s + 3], P[k, C_T5], P[k, C_T6])
+    y2 = leadlag_out(y1, x[s + 4], P[k, C_T7], P[k, C_T8])
+    y3 = leadlag_out(y2, x[s + 5], P[k, C_T9], P[k, C_T10])
+    return u, wo, y1, y2, y3
+
+
+@njit(cache=True)
+def st2cut_output(P, I, x, V, w, Iinj):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        vt = abs(V[I[k, COL_BUS]])
+        sig1 = _st2cut_signal(P[k, C_MODE], w[I[k, COL_IN]], vt)
+        sig2 = _st2cut_signal(P[k, C_MODE2], w[I[k, COL_IN + 1]], vt)
+        _, _, _, _, y3 = _st2cut_chain(P, k, x, s, sig1, sig2)
+        vss = clip(y3, P[k, C_LSMIN], P[k, C_LSMAX])
+        w[o] = vss if P[k, C_VCLA] <= vt <= P[k, C_VCUA] else 0.0
+        w[o + 1] = sig1
+        w[o + 2] = sig2
+
+
+@njit(cache=True)
+def st2cut_deriv(P, I, x, V, w, dx):
+    for k in range(P.shape[0]):
+        s, o = I[k, COL_STATE], I[k, COL_OUT]
+        sig1, sig2 = w[o + 1], w[o + 2]
+        u, wo, y1, y2, _ = _st2cut_chain(P, k, x, s, sig1, sig2)
+        if P[k, C_T1] > 0.0:
+            dx[s] = (P[k, C_K1] * sig1 - x[s]) / P[k, C_T1]
+        if P[k, C_T2] > 0.0:
+            dx[s + 1] = (P[k, C_K2] * sig2 - x[s + 1]) / P[k, C_T2]
+        dx[s + 2] = (u - x[s + 2]) / P[k, C_T4]
+        if P[k, C_T6] > 0.0:
+            dx[s + 3] = (wo - x[s + 3]) / P[k, C_T6]
+        if P[k, C_T8] > 0.0:
+            dx[s + 4] = (y1 - x[s + 4]) / P[k, C_T8]
+        if P[k, C_T10] > 0.0:
+            dx[s + 5] = (y2 - x[s + 5]) / P[k, C_T10]
+
+
+ST2CUT.output_kernel = st2cut_output
+ST2CUT.deriv_kernel = st2cut_deriv

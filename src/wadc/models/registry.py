@@ -11,7 +11,7 @@ from wadc.models.exciters import DC1A, ESDC2A, ESST3A, ESST4B, EXAC1, EXAC4, EXD
 from wadc.models.governors import IEEEG1, IEESGO, TGOV1, TGREHEAT
 from wadc.models.loads import ZIPLOAD
 from wadc.models.machines import GENCLS, GENROU
-from wadc.models.pss import IEEEST
+from wadc.models.pss import IEEEST, ST2CUT
 from wadc.models.wind import DFIG
 
 GENROU.table = "GENROU"
@@ -33,6 +33,7 @@ TABLES: dict[str, type[ModelType]] = {
     "ESST3A": ESST3A,
     "IEESGO": IEESGO,
     "ESST4B": ESST4B,
+    "ST2CUT": ST2CUT,     # its output is evaluated with IEEEST's, before the exciters that read it
 }
 
 #: model name in a case file -> model class, by role
@@ -41,7 +42,7 @@ MODELS: dict[str, dict[str, type[ModelType]]] = {
     "exciter": {"DC1A": DC1A, "ESDC1A": DC1A, "IEEEX1": IEEEX1, "EXDC2": EXDC2, "ST1A": ST1A, "EXST1": EXST1,
                 "IEEET1": IEEET1, "ESDC2A": ESDC2A, "EXAC1": EXAC1,
                 "ESST3A": ESST3A, "EXAC4": EXAC4, "ESST4B": ESST4B},
-    "pss": {"IEEEST": IEEEST},
+    "pss": {"IEEEST": IEEEST, "ST2CUT": ST2CUT},
     # TGOV1N (ANDES): pref and paux summed after the droop gain, which is how wadc's TGOV1 is written
     "governor": {"TGOV1": TGOV1, "TGOV1N": TGOV1, "TGREHEAT": TGREHEAT, "IEEEG1": IEEEG1,
                  "IEESGO": IEESGO},

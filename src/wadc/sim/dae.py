@@ -59,13 +59,13 @@ from wadc.models.governors import (ieeeg1_deriv, ieeeg1_output, ieesgo_deriv, ie
                                    tgreheat_deriv, tgreheat_output)
 from wadc.models.loads import zipload_deriv, zipload_output
 from wadc.models.machines import gencls_deriv, gencls_output, genrou_deriv, genrou_output
-from wadc.models.pss import ieeest_deriv, ieeest_output
+from wadc.models.pss import ieeest_deriv, ieeest_output, st2cut_deriv, st2cut_output
 from wadc.models.wind import dfig_deriv, dfig_output
 from wadc.sim import sparse as _sp
 
 # Order of the device tables in ``tabs``; must match wadc.models.registry.TABLES.
 TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT", "ZIPLOAD", "DFIG", "IEEEG1",
-               "EXAC1", "ESST3A", "IEESGO", "ESST4B")
+               "EXAC1", "ESST3A", "IEESGO", "ESST4B", "ST2CUT")
 
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
@@ -80,6 +80,7 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     genrou_output(tabs[0][0], tabs[0][1], x, V, w, Iinj)
     gencls_output(tabs[1][0], tabs[1][1], x, V, w, Iinj)
     ieeest_output(tabs[2][0], tabs[2][1], x, V, w, Iinj)
+    st2cut_output(tabs[14][0], tabs[14][1], x, V, w, Iinj)   # stabilisers before the exciters
     dcexc_output(tabs[3][0], tabs[3][1], x, V, w, Iinj)
     st1a_output(tabs[4][0], tabs[4][1], x, V, w, Iinj)
     tgov1_output(tabs[5][0], tabs[5][1], x, V, w, Iinj)
@@ -105,6 +106,7 @@ def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     esst3a_deriv(tabs[11][0], tabs[11][1], x, V, w, dx)
     ieesgo_deriv(tabs[12][0], tabs[12][1], x, V, w, dx)
     esst4b_deriv(tabs[13][0], tabs[13][1], x, V, w, dx)
+    st2cut_deriv(tabs[14][0], tabs[14][1], x, V, w, dx)
     yp, yj, yx = Y
     for i in range(V.shape[0]):
         acc = 0j
