@@ -262,6 +262,7 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                 problems.append(f"ST2CUT {p['idx']}, field '{busr}': a remote input bus is not supported")
 
     used_static = set()
+    esdc2a_tr: list[str] = []
     for midx, (mname, m) in machines.items():
         label = f"{mname} {midx}"
         st = statics.get(m["gen"])
@@ -290,6 +291,11 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
         if midx in exciters:
             ename, e = exciters.pop(midx)
             gen["exciter"] = {"model": ename, **{k: _num(e[k]) for k in EXCITER_PARAMS[ename]}}
+            if ename == "ESDC2A" and gen["exciter"]["TR"] != 0:
+                # ANDES 2.0's ESDC2A builds the TR sensing lag but its error signal reads the bus voltage
+                # itself (esdc2a.py: vi = vref - v - WF_y): reproduced, and said in the description
+                gen["exciter"]["TR"] = 0.0
+                esdc2a_tr.append(str(e["idx"]))
             if ename in ("ESST3A", "ESST4B"):
                 # ANDES forms VE from the stator current on the system base; wadc's is on the machine base
                 for k in ("KI", "XL"):
@@ -306,6 +312,14 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                 if g.get("syn2") is not None and not (isinstance(g["syn2"], float) and math.isnan(g["syn2"])):
                     problems.append(f"IEEEG1 {g['idx']}, field 'syn2': a second machine on the low-pressure "
                                     f"output is not supported (machine {g['syn2']})")
+                elif any(_num(g[k]) != 0 for k in ("K2", "K4", "K6", "K8")):
+                    lp = sum(_num(g[k]) for k in ("K2", "K4", "K6", "K8"))
+                    hp = sum(_num(g[k]) for k in ("K1", "K3", "K5", "K7"))
+                    problems.append(f"IEEEG1 {g['idx']}, fields 'K2', 'K4', 'K6', 'K8': low-pressure fractions "
+                                    f"(sum {lp:g}) with no second machine (syn2): ANDES normalises by the sum of "
+                                    f"all eight, so its output starts at {hp / (hp + lp):.3f} of the machine's "
+                                    f"power and its own initialisation fails; move them to K1, K3, K5, K7 or "
+                                    f"set them to 0")
                 tn, sn = _num(g.get("Tn")), _num(m["Sn"])
                 for k in IEEEG1_POWER:
                     gen["governor"][k] *= (tn if tn > 0 else sn) / sn
@@ -338,6 +352,12 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
             else:
                 problems.append(f"{name} {row['idx']}: {what} attached to unknown device {key}")
 
+    # ANDES numbers each model's devices on its own (pjm5bus: PQ 0 and GENROU 0); wadc's device names share
+    # one namespace, so a load whose idx a machine already uses is named after its model
+    gen_ids = {g["id"] for g in raw["generator"]}
+    for ld in raw["load"]:
+        if ld["id"] in gen_ids:
+            ld["id"] = f"PQ_{ld['id']}"
     events, omitted = [], []
     toggles: dict[str, list] = {}
     for tg in _rows(ss.Toggle):
@@ -376,6 +396,9 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                                             "t_end": 20.0, "events": events}
     if problems:
         raise CaseError(source, problems)
+    if esdc2a_tr:
+        raw["system"]["description"] += (f"; ESDC2A {', '.join(esdc2a_tr)}: TR taken as 0, as ANDES 2.0 simulates "
+                                         f"it (its sensing lag feeds nothing)")
     if left_out:
         raw["system"]["description"] += f"; left out: {'; '.join(left_out)}"
 

@@ -81,8 +81,9 @@ class GENROU(ModelType):
         if not (0.0 < v["xd2"] <= v["xd1"] < v["xd"] and v["xl"] < v["xd1"]):
             p.append(f"{where}: GENROU needs 0 < xd2 <= xd1 < xd and xl < xd1 (got xl={v['xl']:g}, "
                      f"xd2={v['xd2']:g}, xd1={v['xd1']:g}, xd={v['xd']:g})")
-        if not (0.0 < v["xq2"] <= v["xq1"] <= v["xq"] and v["xl"] < v["xq1"]):
-            p.append(f"{where}: GENROU needs 0 < xq2 <= xq1 <= xq and xl < xq1 (got xl={v['xl']:g}, "
+        # x''q above x'q (EI_33's GENROU_80: 0.0545 > 0.0538) only makes the q-axis share exceed 1, as ANDES runs it
+        if not (0.0 < v["xq2"] and v["xq1"] <= v["xq"] and v["xl"] < v["xq1"]):
+            p.append(f"{where}: GENROU needs 0 < xq2, xq1 <= xq and xl < xq1 (got xl={v['xl']:g}, "
                      f"xq2={v['xq2']:g}, xq1={v['xq1']:g}, xq={v['xq']:g})")
         if v["S12"] and v["S10"] and v["S12"] <= v["S10"]:
             p.append(f"{where}, field 'S12': must exceed S10 for a saturation curve (got {v['S12']:g})")
