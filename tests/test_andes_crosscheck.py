@@ -190,7 +190,7 @@ def test_ieee39_agrees_with_andes():
         assert abs(m.damping_ratio + q.real / abs(q)) < 0.005
 
 
-def _fault_side_by_side(path, bus, t_end, system=None):
+def _fault_side_by_side(path, bus, t_end, system=None, tstep=1 / 120):
     """Max speed difference / peak deviation and max relative-angle difference (deg) against ANDES at
     1/120 s, for a 0.1 s bolted fault at ``bus`` from 1.0 s (the case's own events disabled)."""
     andes.config_logger(stream_level=40)
@@ -201,7 +201,7 @@ def _fault_side_by_side(path, bus, t_end, system=None):
         ss.Toggle.u.v[:] = 0
     ss.PFlow.run()
     ss.TDS.config.tf = t_end
-    ss.TDS.config.tstep = 1 / 120
+    ss.TDS.config.tstep = tstep
     ss.TDS.config.no_tqdm = 1
     ss.TDS.run()
     ts = ss.dae.ts
@@ -240,10 +240,10 @@ def _andes_variant(tmp_path, path, edit):
     return str(out)
 
 
-def _exciter_side_by_side(path, model, bus=8, t_end=10.0):
+def _exciter_side_by_side(path, model, bus=8, t_end=10.0, tstep=1 / 120):
     """Speed and angle differences as ``_fault_side_by_side``, and the largest Efd difference over the run
     and after the fault window (from 1.3 s), both relative to the largest Efd swing."""
-    speed, angle, ss, res = _fault_side_by_side(path, bus, t_end)
+    speed, angle, ss, res = _fault_side_by_side(path, bus, t_end, tstep=tstep)
     T = ss.dae.ts.t
     vout = ss.dae.ts.y[:, getattr(ss, model).vout.a]
     ours = np.column_stack([np.interp(T, res.t, res[f"{g}.exc.efd"]) for g in ss.GENROU.name.v])
@@ -252,12 +252,26 @@ def _exciter_side_by_side(path, model, bus=8, t_end=10.0):
 
 
 def test_esdc2a_agrees_with_andes():
-    """ESDC2A on ANDES's kundur_esdc2a.xlsx: bus-8 fault, 10 s. Measured: speeds 2.2 % of the peak
-    deviation (issue 10 asks 2 %: not met), angles 0.80 deg, Efd 5.1 % of its swing after the fault and
-    27 % during it, where the regulator sits on its limits VRMAX Vt that move with the collapsed Vt and
-    wadc applies them one step late (see wadc.models.exciters). EXDC2 on kundur_full: 1.4 %, 0.41 deg."""
-    speed, angle, efd, efd_after = _exciter_side_by_side("kundur/kundur_esdc2a.xlsx", "ESDC2A")
-    assert speed < 0.025 and angle < 1.0 and efd_after < 0.06 and efd < 0.3
+    """ESDC2A on ANDES's kundur_esdc2a.xlsx: bus-8 fault, 5 s, ANDES at 1/480 s. ANDES 2.0's ESDC2A feeds the
+    bus voltage itself, not its TR sensing lag, to the error signal, and the importer reproduces that (TR = 0).
+    At ANDES's 1/120 s the comparison measures ANDES's own step error (its non-windup limiter is applied after
+    each step's solve, so the exciter integrates the unlimited regulator output within it): speeds 3.4 % there,
+    1.0 % at 1/480 s (measured: angles 0.27 deg, Efd 8.0 % of its swing during the fault, where VRMAX Vt moves
+    with the collapsed Vt and wadc applies it one 5 ms step late, 1.4 % after it)."""
+    speed, angle, efd, efd_after = _exciter_side_by_side("kundur/kundur_esdc2a.xlsx", "ESDC2A", t_end=5.0,
+                                                          tstep=1 / 480)
+    assert speed < 0.02 and angle < 1.0 and efd_after < 0.03 and efd < 0.12
+
+
+def test_exdc2_efd_gap_is_andes_step_error():
+    """EXDC2 on kundur_full: Efd differs 9.0 % of its swing from ANDES at 1/120 s, all of it while the
+    regulator sits on VRMAX during the fault: ANDES applies its anti-windup limit after each step's solve,
+    so within the step its exciter integrates the unlimited VR (its Efd rises 17 % faster than its own
+    equation with VR = VRMAX gives). The gap shrinks with ANDES's step (measured 9.0 %, 2.9 %, 1.2 % at
+    1/120, 1/480, 1/1920 s; speeds 1.4 %, 0.44 %, 0.20 %), wadc's does not move. At 1/480 s, 5 s:
+    speeds 0.44 %, angles 0.13 deg, Efd 2.9 %."""
+    speed, angle, efd, _ = _exciter_side_by_side("kundur/kundur_full.xlsx", "EXDC2", t_end=5.0, tstep=1 / 480)
+    assert speed < 0.01 and angle < 0.3 and efd < 0.04
 
 
 def test_ieeet1_agrees_with_andes(tmp_path):
@@ -359,3 +373,60 @@ def test_ieesgo_agrees_with_andes(tmp_path):
     ours = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{ss.GENROU.name.v[r]}.gov.tm"]) for r in rows]) * sn
     pm = np.abs(ours - pout).max() / np.abs(pout - pout[0]).max()
     assert speed < 0.02 and angle < 1.0 and pm < 0.035
+
+
+def _output_error(ss, res, model, out, ours, events=(1.0, 1.1)):
+    """Largest difference of a device output (ANDES ``model.out`` against wadc's ``<machine>.<ours>``)
+    relative to its largest swing, away from the event instants (which the two record differently)."""
+    m = getattr(ss, model)
+    T = ss.dae.ts.t
+    keep = np.all([np.abs(T - te) > 2e-3 for te in events], axis=0)
+    names = dict(zip(ss.GENROU.idx.v, ss.GENROU.name.v))
+    syn = list(m.syn.v) if hasattr(m, "syn") else None
+    if syn is None:      # a stabiliser: through its exciter
+        exc = {i: s_ for mdl in ss.models.values() if getattr(mdl, "group", "") == "Exciter" and mdl.n
+               for i, s_ in zip(mdl.idx.v, mdl.syn.v)}
+        syn = [exc[a] for a in m.avr.v]
+    theirs = ss.dae.ts.y[:, getattr(m, out).a]
+    mine = np.column_stack([np.interp(T, res.t, res[f"{names[k]}.{ours}"]) for k in syn])
+    swing = np.abs(theirs - theirs[0]).max()
+    return np.abs(mine - theirs)[keep].max() / swing, swing
+
+
+# ANDES's stock ieee14 dynamic cases, imported unmodified: ESST3A with TA = 0 and TGOV1 valves on their VMIN
+# (ieee14_full), ST2CUT and IEEEST stabilisers (ieee14.json), ESST4B, EXAC4, EXAC1, IEESGO. Bus-9 fault,
+# 1.0-1.1 s, 4 s. Issue-10 targets: speeds within 2 % of the peak deviation, angles within 1 deg. Measured
+# (this session): speeds 0.06-0.37 %, angles 0.01-0.10 deg; before the limiter fix in wadc.sim.dae (a state
+# held at its limit by a matrix built across it) ieee14_full's speeds were 6.3 % off.
+IEEE14_STOCK = {
+    "ieee14/ieee14_full.xlsx": None,
+    "ieee14/ieee14.json": ("ST2CUT", "vsout", "pss.vss", 0.05),
+    "ieee14/ieee14_esst4b.xlsx": ("ESST4B", "vout", "exc.efd", 0.01),
+    # EXAC4's Efd swings 6.5 pu onto its output limit during the fault: 5.8 % there, 0.15 % after 1.3 s
+    "ieee14/ieee14_exac4.xlsx": ("EXAC4", "vout", "exc.efd", 0.08),
+    "ieee14/ieee14_exac1.xlsx": None,
+    "ieee14/ieee14_ieesgo.xlsx": None,
+}
+
+
+@pytest.mark.parametrize("path", list(IEEE14_STOCK))
+def test_ieee14_stock_cases_agree_with_andes(path):
+    speed, angle, ss, res = _fault_side_by_side(path, 9, 4.0)
+    print(f"{path}: speed {speed:.4f} angle {angle:.3f} deg")
+    assert speed < 0.02 and angle < 1.0
+    check = IEEE14_STOCK[path]
+    if check is not None:
+        model, out, ours, tol = check
+        err, swing = _output_error(ss, res, model, out, ours)
+        print(f"  {model}.{out}: {err:.4f} of its swing {swing:.4f}")
+        assert swing > 1e-3 and err < tol
+
+
+def test_st2cut_agrees_with_andes():
+    """ST2CUT (speed input, three lead-lags) on ANDES's kundur_st2cut.xlsx with its EXDC2 exciters: bus-8
+    fault, 5 s, ANDES at 1/480 s (the EXDC2 step error above). Measured: the stabiliser output within 1 %
+    of its peak, speeds 0.4 %."""
+    speed, angle, ss, res = _fault_side_by_side("kundur/kundur_st2cut.xlsx", 8, 5.0, tstep=1 / 480)
+    err, swing = _output_error(ss, res, "ST2CUT", "vsout", "pss.vss")
+    print(f"ST2CUT: speed {speed:.4f} angle {angle:.3f} vss {err:.4f} of {swing:.4f}")
+    assert speed < 0.01 and angle < 0.3 and swing > 1e-3 and err < 0.02
