@@ -83,28 +83,42 @@ def test_metadata_sheet_is_read():
 
 
 def test_unsupported_models_listed_once_and_skipped_on_request():
-    path = andes.get_case("ieee14/ieee14_esst4b.xlsx")      # ESST4B has no wadc model (yet)
+    """pjm5bus: four TG2 governors (no wadc model) listed once with their count and meaning; skipped on
+    request, and its loads numbered like its machines (PQ 0 and GENROU 0) get distinct names."""
+    path = andes.get_case("5bus/pjm5bus.xlsx")
     with pytest.raises(CaseError) as err:
         import_andes(path)
     msg = str(err.value)
-    assert "ANDES model ESST4B (1 device)" in msg and "constant field voltage" in msg
-    assert "--skip-unsupported" in msg
+    assert msg.count("ANDES model TG2 (4 devices)") == 1 and "constant mechanical power" in msg
+    assert "--skip-unsupported" in msg and msg.count("ANDES model") == 1
     raw = import_andes(path, skip_unsupported=True)
-    assert sum("exciter" in g for g in raw["generator"]) == len(raw["generator"]) - 1
-    assert "ESST4B x1" in raw["system"]["description"]
+    assert not any("governor" in g for g in raw["generator"])
+    assert "TG2 x4" in raw["system"]["description"]
+    ids = [g["id"] for g in raw["generator"]] + [ld["id"] for ld in raw["load"]]
+    assert len(ids) == len(set(ids)) and "PQ_0" in ids
+    case_from_dict(raw, "pjm5bus")
+
+
+def test_ieeeg1_low_pressure_share_without_second_machine_is_explained():
+    """EI_33's IEEEG1_9 has K6 = 0.42 and no syn2: ANDES's own initialisation of the case fails there."""
+    with pytest.raises(CaseError) as err:
+        import_andes(andes.get_case("ei/EI_33.xlsx"))
+    msg = str(err.value)
+    assert "IEEEG1 IEEEG1_9, fields 'K2', 'K4', 'K6', 'K8'" in msg and "0.704 of the machine's power" in msg
+    assert msg.count("  - ") == 1       # the only problem of the stock case
 
 
 def test_cli_skip_unsupported(tmp_path):
     from typer.testing import CliRunner
 
     from wadc.cli import app
-    out = tmp_path / "ieee14.toml"
-    r = CliRunner().invoke(app, ["import-andes", andes.get_case("ieee14/ieee14_esst4b.xlsx"), "--out", str(out)])
-    assert r.exit_code == 2 and "ESST4B" in r.output and not out.exists()
-    r = CliRunner().invoke(app, ["import-andes", andes.get_case("ieee14/ieee14_esst4b.xlsx"), "--out", str(out),
-                                 "--skip-unsupported"])
+    out = tmp_path / "pjm5bus.toml"
+    case = andes.get_case("5bus/pjm5bus.xlsx")
+    r = CliRunner().invoke(app, ["import-andes", case, "--out", str(out)])
+    assert r.exit_code == 2 and "TG2" in r.output and not out.exists()
+    r = CliRunner().invoke(app, ["import-andes", case, "--out", str(out), "--skip-unsupported"])
     assert r.exit_code == 0, r.output
-    assert "ESST4B" in r.output and out.exists()
+    assert "TG2" in r.output and out.exists()
 
 
 def test_skipping_a_generator_model_names_the_orphaned_static_generator():
