@@ -330,8 +330,8 @@ def test_ieeeg1_agrees_with_andes(tmp_path):
 
 def test_exac1_agrees_with_andes(tmp_path):
     """EXAC1 on kundur_full.xlsx with its EXDC2 exciters turned into EXAC1 (same regulator and exciter
-    constants, rectifier loading KC = 0.1 and, on one machine, demagnetisation KD = 0.05; the shipped EXAC1
-    case, ieee14_exac1, also needs ESST3A): bus-8 fault, 10 s. Measured: speeds 1.4 % of the peak deviation,
+    constants, rectifier loading KC = 0.1 and, on one machine, demagnetisation KD = 0.05; the shipped
+    ieee14_exac1 runs in test_ieee14_stock_cases_agree_with_andes): bus-8 fault, 10 s. Measured: speeds 1.4 % of the peak deviation,
     angles 0.30 deg, Efd 4.9 % of its swing after the fault window and 17 % during it (EXDC2 on the unedited
     case: 5.8 % and 9.0 %)."""
     def edit(sheets):

@@ -27,19 +27,21 @@ IEEET1 (ANDES ieeet1.py) is the DC kernel without lead-lag (TB = TC = 0): fixed 
 rate feedback KF s/(1 + s TF) on Efd, EXDC2's quadratic saturation, output Efd (no omega).
 ESDC2A (ANDES esdc2a.py, PSS/E ESDC2A without its HV gate, as ANDES) is IEEEX1 with the rate feedback
 named KF/TF1: limits VRMIN Vt, VRMAX Vt, output Efd. Both read VRMAX = 0 as 999 (no limit), as ANDES.
+ANDES 2.0's ESDC2A computes its TR lag but feeds the bus voltage itself to the error signal; the
+importer reproduces that with TR = 0 (and says so in the case description).
 
 ST1A (static exciter, Kundur's thyristor exciter; rate feedback taken from VA, so KF > 0 needs TA > 0):
 
     Verr clipped to [VIMIN, VIMAX]; lead-lag (TC, TB); VA = KA/(1 + s TA) within [VAMIN, VAMAX]
     Efd = clip(VA, Vt VRMIN, Vt VRMAX - KC XadIfd)
 
-EXAC4 (IEEE AC4, ANDES exac4.py) is EXST1 without rate feedback (KF = 0) and with TA = 0 allowed:
-VA = KA/(1 + s TA) of the lead-lag output, unlimited; Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd).
-
 EXST1 (IEEE ST1 / PSS/E EXST1 as ANDES writes it) shares ST1A's kernel: no VA limits, and output limits
 not scaled by Vt, Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd) (ANDES's vfmin/vfmax). ANDES
 decides that limiter on the rate-feedback signal WF_y while passing VA; wadc limits VA itself, as the
 block diagram does. The two agree while the limiter is not reached.
+
+EXAC4 (IEEE AC4, ANDES exac4.py) is EXST1 without rate feedback (KF = 0) and with TA = 0 allowed:
+VA = KA/(1 + s TA) of the lead-lag output, unlimited; Efd = clip(VA, VRMIN - KC XadIfd, VRMAX - KC XadIfd).
 
 EXAC1 (IEEE AC1, ANDES exac1.py): the DC1A front end (TR, Verr - VF, lead-lag TC/TB, TA regulator VR
 within [VRMIN, VRMAX], non-windup) driving an alternator-rectifier exciter:
