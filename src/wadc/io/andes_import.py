@@ -4,7 +4,7 @@ ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
     shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, EXAC1,
-    ESST3A, IEEEST, TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    ESST3A, EXAC4, ESST4B, IEEEST, ST2CUT (inputs 1 speed, 3 power, 5 voltage; local bus), TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is refused in one message listing every such model (how many
@@ -25,10 +25,11 @@ from pathlib import Path
 from typing import Any
 
 from wadc.errors import CaseError, WadcError
+from wadc.models.pss import ST2CUT_MODES
 
 SUPPORTED = {"Bus", "Line", "PQ", "Shunt", "PV", "Slack", "GENROU", "GENCLS", "EXDC2", "IEEEX1", "EXST1", "IEEET1",
-             "ESDC2A", "EXAC1", "ESST3A", "IEEEST", "TGOV1", "IEEEG1", "IEESGO", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
-EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1", "ESST3A")
+             "ESDC2A", "EXAC1", "ESST3A", "EXAC4", "ESST4B", "IEEEST", "ST2CUT", "TGOV1", "IEEEG1", "IEESGO", "TGOV1N", "Toggle", "Fault", "Area", "Zone"}
+EXCITERS = ("EXDC2", "IEEEX1", "EXST1", "IEEET1", "ESDC2A", "EXAC1", "ESST3A", "EXAC4", "ESST4B")
 EXCITER_PARAMS = {
     "EXDC2": ("TR", "TA", "TC", "TB", "TE", "TF1", "KF1", "KA", "KE", "VRMAX", "VRMIN", "E1", "SE1", "E2", "SE2"),
     "EXST1": ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC", "KF", "TF"),
@@ -39,8 +40,17 @@ EXCITER_PARAMS = {
               "SE2"),
     "ESST3A": ("TR", "VIMAX", "VIMIN", "KM", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KG", "KP", "KI", "VBMAX",
                "KC", "XL", "VGMAX", "THETAP", "TM", "VMMAX", "VMMIN"),
+    "EXAC4": ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC"),
+    "ESST4B": ("TR", "KPR", "KIR", "VRMAX", "VRMIN", "TA", "KPM", "KIM", "VMMAX", "VMMIN", "KG", "KP", "KI", "VBMAX",
+               "KC", "XL", "THETAP", "VGMAX"),
 }
 EXCITER_PARAMS["IEEEX1"] = EXCITER_PARAMS["EXDC2"]
+PSS_PARAMS = {
+    "IEEEST": ("MODE", "A1", "A2", "A3", "A4", "A5", "A6", "T1", "T2", "T3", "T4", "T5", "T6", "KS", "LSMAX", "LSMIN",
+               "VCU", "VCL"),
+    "ST2CUT": ("MODE", "MODE2", "K1", "K2", "T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8", "T9", "T10", "LSMAX",
+               "LSMIN", "VCU", "VCL"),
+}
 GOVERNORS = ("TGOV1", "TGOV1N", "IEEEG1", "IEESGO")
 GOVERNOR_PARAMS = {
     "TGOV1": ("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt"),
@@ -238,8 +248,21 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
         if _num(p["MODE"]) not in (1.0, 3.0):
             problems.append(f"IEEEST {p['idx']}, field 'MODE': input mode {p['MODE']:g} is not supported "
                             f"(1 speed, 3 power)")
+    for p in in_service("ST2CUT", _rows(ss.ST2CUT)):
+        if p["avr"] in pss_by_avr:
+            problems.append(f"ST2CUT {p['idx']}: exciter {p['avr']} has a second stabiliser "
+                            f"({pss_by_avr[p['avr']][0]} {pss_by_avr[p['avr']][1]['idx']})")
+        pss_by_avr[p["avr"]] = ("ST2CUT", p)
+        for mode, busr in (("MODE", "busr"), ("MODE2", "busr2")):
+            m = _num(p[mode])           # ANDES reads a blank mode as 'no input'
+            if m not in ST2CUT_MODES:
+                problems.append(f"ST2CUT {p['idx']}, field '{mode}': input mode {m:g} is not supported "
+                                f"(0 none, 1 speed, 3 electrical power, 5 bus voltage)")
+            if p.get(busr) is not None and not (isinstance(p[busr], float) and math.isnan(p[busr])):
+                problems.append(f"ST2CUT {p['idx']}, field '{busr}': a remote input bus is not supported")
 
     used_static = set()
+    esdc2a_tr: list[str] = []
     for midx, (mname, m) in machines.items():
         label = f"{mname} {midx}"
         st = statics.get(m["gen"])
@@ -268,15 +291,18 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
         if midx in exciters:
             ename, e = exciters.pop(midx)
             gen["exciter"] = {"model": ename, **{k: _num(e[k]) for k in EXCITER_PARAMS[ename]}}
-            if ename == "ESST3A":
+            if ename == "ESDC2A" and gen["exciter"]["TR"] != 0:
+                # ANDES 2.0's ESDC2A builds the TR sensing lag but its error signal reads the bus voltage
+                # itself (esdc2a.py: vi = vref - v - WF_y): reproduced, and said in the description
+                gen["exciter"]["TR"] = 0.0
+                esdc2a_tr.append(str(e["idx"]))
+            if ename in ("ESST3A", "ESST4B"):
                 # ANDES forms VE from the stator current on the system base; wadc's is on the machine base
                 for k in ("KI", "XL"):
                     gen["exciter"][k] *= _num(m["Sn"]) / sbase
             if e["idx"] in pss_by_avr:
-                _, p = pss_by_avr.pop(e["idx"])
-                gen["pss"] = {"model": "IEEEST", **{k: _num(p[k]) for k in (
-                    "MODE", "A1", "A2", "A3", "A4", "A5", "A6", "T1", "T2", "T3", "T4", "T5", "T6", "KS",
-                    "LSMAX", "LSMIN", "VCU", "VCL")}}
+                pname, p = pss_by_avr.pop(e["idx"])
+                gen["pss"] = {"model": pname, **{k: _num(p[k]) for k in PSS_PARAMS[pname]}}
         if midx in govs:
             gname, g = govs.pop(midx)
             if abs(_num(g.get("wref0"), 1.0) - 1.0) > 1e-12:
@@ -286,6 +312,14 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                 if g.get("syn2") is not None and not (isinstance(g["syn2"], float) and math.isnan(g["syn2"])):
                     problems.append(f"IEEEG1 {g['idx']}, field 'syn2': a second machine on the low-pressure "
                                     f"output is not supported (machine {g['syn2']})")
+                elif any(_num(g[k]) != 0 for k in ("K2", "K4", "K6", "K8")):
+                    lp = sum(_num(g[k]) for k in ("K2", "K4", "K6", "K8"))
+                    hp = sum(_num(g[k]) for k in ("K1", "K3", "K5", "K7"))
+                    problems.append(f"IEEEG1 {g['idx']}, fields 'K2', 'K4', 'K6', 'K8': low-pressure fractions "
+                                    f"(sum {lp:g}) with no second machine (syn2): ANDES normalises by the sum of "
+                                    f"all eight, so its output starts at {hp / (hp + lp):.3f} of the machine's "
+                                    f"power and its own initialisation fails; move them to K1, K3, K5, K7 or "
+                                    f"set them to 0")
                 tn, sn = _num(g.get("Tn")), _num(m["Sn"])
                 for k in IEEEG1_POWER:
                     gen["governor"][k] *= (tn if tn > 0 else sn) / sn
@@ -318,6 +352,12 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
             else:
                 problems.append(f"{name} {row['idx']}: {what} attached to unknown device {key}")
 
+    # ANDES numbers each model's devices on its own (pjm5bus: PQ 0 and GENROU 0); wadc's device names share
+    # one namespace, so a load whose idx a machine already uses is named after its model
+    gen_ids = {g["id"] for g in raw["generator"]}
+    for ld in raw["load"]:
+        if ld["id"] in gen_ids:
+            ld["id"] = f"PQ_{ld['id']}"
     events, omitted = [], []
     toggles: dict[str, list] = {}
     for tg in _rows(ss.Toggle):
@@ -356,6 +396,9 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                                             "t_end": 20.0, "events": events}
     if problems:
         raise CaseError(source, problems)
+    if esdc2a_tr:
+        raw["system"]["description"] += (f"; ESDC2A {', '.join(esdc2a_tr)}: TR taken as 0, as ANDES 2.0 simulates "
+                                         f"it (its sensing lag feeds nothing)")
     if left_out:
         raw["system"]["description"] += f"; left out: {'; '.join(left_out)}"
 
