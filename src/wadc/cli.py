@@ -351,6 +351,8 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
              weights: Optional[Path] = typer.Option(None, help="folder of trained weights (DIR/wac.npz ...); "
                                                    "default: train the controllers that need them first"),
              seed: int = typer.Option(0, help="seed of the PMU realisations (and of training)"),
+             latency_schedule: bool = typer.Option(True, help="wide-area gains scheduled on the frame age, "
+                                                   "certified on the linear plant (docs/control.md)"),
              force: bool = typer.Option(False, "--force", help="replace an existing --out folder")) -> None:
     """The generalisation benchmark: every controller on disturbances none is trained on, crossed with
     latency, frame loss, jitter and noise."""
@@ -376,7 +378,8 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
                         description=f"{done}/{total} simulations, last: {row['controller']} {row['scenario']}")
         summary = run_evaluation(out, keys, quick=quick, workers=workers, scheduler=scheduler,
                                  weights_dir=weights, seed=seed, serial=serial, progress=step,
-                                 note=lambda msg: prog.update(bar, description=msg), force=force)
+                                 note=lambda msg: prog.update(bar, description=msg), force=force,
+                                 schedule=latency_schedule)
     t = Table(title=f"evaluation headline ({summary['suite']['runs']} runs; see {out}/summary.md)")
     for col in ("controller", "runs", "better than PSS", "better than best baseline", "unstable"):
         t.add_column(col)

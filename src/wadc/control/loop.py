@@ -67,12 +67,22 @@ class HarmDetector:
     hold: float = 3.0             # s without growth before re-admission (doubled after each trip)
     settle: float = 0.3           # s after the onset before the first window that is compared (the fault itself is not judged)
     max_trips: int = 2            # after this many trips the WAC stays out for the rest of the run
+    local_decay: float | None = None   # 1/s: decay rate of the envelope under local control alone (2 sigma of PSS
+                                       # alone's inter-area mode; the Supervisor sets it from its latency schedule)
+    slower: float = 0.5           # harm also when the envelope decays at less than this share of local_decay
+    significant: float = 0.05     # ... judged while the envelope is above this share of the swing's peak (speeds
+                                  # above ~22 % of their peak): a finished ringdown is left to its local modes
 
     def __post_init__(self):
         for name in ("window", "growth", "ramp", "hold", "settle"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"HarmDetector.{name} must be a positive number, got {v}")
+        if self.local_decay is not None and not (math.isfinite(self.local_decay) and self.local_decay > 0):
+            raise ValueError(f"HarmDetector.local_decay must be a positive decay rate (1/s) or None, got {self.local_decay}")
+        if not 0 < self.slower < 1 or not 0 <= self.significant < 1:
+            raise ValueError(f"HarmDetector.slower must be in (0, 1) and significant in [0, 1), got {self.slower}, "
+                             f"{self.significant}")
         if self.growth < 0.5:
             raise ValueError(f"HarmDetector.growth must be >= 0.5 (a ratio of energy envelopes over one window; "
                              f"a well-damped swing gives about 0.3), got {self.growth}")
@@ -87,6 +97,15 @@ class HarmDetector:
         self.acted = False
         self.onset: float | None = None
         self.quiet_since: float | None = -math.inf
+        self.peak = 0.0
+
+    def bound(self) -> float:
+        """Envelope ratio between consecutive windows above which the WAC counts as harmful: the growth bound,
+        or, with a local-control reference, the ratio that decays ``slower`` times as fast as local control
+        alone would (whichever is stricter)."""
+        if self.local_decay is None:
+            return self.growth
+        return min(self.growth, math.exp(-self.slower * self.local_decay * self.window))
 
     def envelopes(self, now: float) -> tuple[float, float]:
         cur = [e for t, e in self.history if t > now - self.window]
@@ -110,17 +129,27 @@ class HarmDetector:
             else:
                 if self.quiet_since is not None and (self.onset is None or now - self.quiet_since >= self.window):
                     self.onset = now
+                    self.peak = 0.0
                 self.quiet_since = None
         cur, prev = self.envelopes(now)
         judged = self.onset is not None and now - self.onset >= self.settle + 2 * self.window
-        growing = judged and prev > self.floor and cur > self.growth * prev
+        if self.onset is not None and now - self.onset >= self.settle:
+            self.peak = max(self.peak, cur)
+        bound = self.bound()
+        if bound < self.growth:       # the stricter (local-control) bound only while the swing is sizeable
+            growing = judged and prev > self.floor and (cur > self.growth * prev or
+                                                        (cur > bound * prev and cur >= self.significant * self.peak))
+        else:
+            growing = judged and prev > self.floor and cur > self.growth * prev
         if self.admitted:
             if growing and self.acted:
                 self.admitted = False
                 self.trips += 1
                 self.calm_since = None
                 final = "; it stays out for the rest of the run" if self.trips >= self.max_trips else ""
-                note(t, f"harm detector: oscillation energy x{cur / prev:.2f} in {self.window:g} s (bound {self.growth:g}) under "
+                what = (f"bound {self.growth:g}" if cur > self.growth * prev else
+                        f"bound {bound:.2f}: decaying slower than local control alone")
+                note(t, f"harm detector: oscillation energy x{cur / prev:.2f} in {self.window:g} s ({what}) under "
                         f"wide-area action; ramping the WAC out, local control only{final}")
         else:
             if growing or not fresh:
@@ -147,7 +176,13 @@ class Supervisor:
       It is a setting of the deployment, not of the controller: set it above the communication latency
       for the wide-area level to act at all (the evaluation and pre-training do);
     * ``harm`` (a :class:`HarmDetector`, or None to switch it off): ramps the wide-area level out when the
-      oscillation grows under it and back in when it recovers.
+      oscillation grows under it, or decays slower than under local control alone, and back in when it
+      recovers;
+    * ``schedule`` (a :class:`wadc.control.certify.LatencySchedule` of this controller, or None to switch it
+      off): the gain alpha(frame age) certified on the linear plant; the frame age is the median over the
+      last ``age_window`` seconds of control instants (robust to jitter and lost frames) and the gain ramps
+      to its new value over ``ramp`` seconds. With a schedule, the harm detector's local-control yardstick
+      (``HarmDetector.local_decay``) is the schedule's PSS-alone inter-area decay unless set.
     Every fall-back and re-admission is logged with its time and reason.
     """
 
@@ -157,17 +192,60 @@ class Supervisor:
     harm: HarmDetector | None = field(default_factory=HarmDetector)
     weights: np.ndarray | None = None        # harm detector: weights of the machines' speeds (None: equal)
     log: list[tuple[float, str]] = field(default_factory=list)
+    schedule: object | None = None           # LatencySchedule (control/certify.py)
+    age_window: float = 0.5                  # s of control instants in the median frame age
+    ramp: float = 0.5                        # s for the scheduled gain to move by 1
 
     def __post_init__(self):
         if not (math.isfinite(self.stale_after) and self.stale_after > 0):
             raise ValueError(f"Supervisor.stale_after must be a positive number of seconds, got {self.stale_after}")
+        for name in ("age_window", "ramp"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"Supervisor.{name} must be a positive number of seconds, got {v}")
+        if self.schedule is not None and not hasattr(self.schedule, "alpha"):
+            raise ValueError(f"Supervisor.schedule must be a LatencySchedule (control/certify.py), got "
+                             f"{type(self.schedule).__name__}")
+        if self.schedule is not None and self.harm is not None and self.harm.local_decay is None:
+            self.harm.local_decay = self.schedule.local_decay
         self._t_last: float | None = None
+        self._ages: list[tuple[float, float]] = []
+        self.alpha: float | None = None          # the scheduled gain now (None before the first frame)
+        self._alpha_target: float | None = None
 
     def reset(self) -> None:
         self.log.clear()
         self._t_last = None
+        self._ages = []
+        self.alpha = None
+        self._alpha_target = None
         if self.harm is not None:
             self.harm.reset()
+
+    def _scheduled(self, t: float, state: WideAreaState, dt: float) -> float:
+        """The latency schedule's gain at this instant (ramped), logging every change of its target."""
+        self._ages.append((t, state.age))
+        while self._ages and self._ages[0][0] <= t - self.age_window:
+            self._ages.pop(0)
+        age = float(np.median([a for _, a in self._ages]))
+        target = float(self.schedule.alpha(age))
+        if target != self._alpha_target:
+            rng = self.schedule.certified_range()
+            if target == 0.0:
+                within = (f"beyond the {rng:.2f} s this controller is certified for" if rng >= 0 else
+                          "and this controller is not certified at any latency")
+                self._note(t, f"latency schedule: frame age {age:.2f} s {within}; local control only")
+            elif target < 1.0:
+                self._note(t, f"latency schedule: frame age {age:.2f} s, wide-area gain x{target:.2f} (certified on "
+                              f"the linear plant)")
+            elif self._alpha_target is not None:
+                self._note(t, f"latency schedule: frame age {age:.2f} s, full wide-area gain")
+            self._alpha_target = target
+        if self.alpha is None:
+            self.alpha = target
+        step = dt / self.ramp
+        self.alpha = min(target, self.alpha + step) if target > self.alpha else max(target, self.alpha - step)
+        return self.alpha
 
     def limits(self, channels: list[str]) -> np.ndarray:
         if isinstance(self.limit, dict):
@@ -184,6 +262,8 @@ class Supervisor:
         scale = 1.0
         if self.harm is not None and channels:
             scale = self.harm.update(t, state, self.weights, dt, fresh, self._note)
+        if self.schedule is not None and channels:
+            scale *= self._scheduled(t, state, dt)
         if not fresh:
             self._note(t, f"stale measurements (age {state.age * 1e3:.0f} ms > {self.stale_after * 1e3:.0f} ms)")
             return np.zeros(len(channels))

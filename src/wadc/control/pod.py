@@ -14,12 +14,12 @@ linearised system until the mode reaches the target damping.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.signal import cont2discrete
 
-from wadc.analysis.linear import LinearModel, electromechanical_modes, linearize, modes_of
+from wadc.analysis.linear import LinearModel, _output_fn, electromechanical_modes, linearize, modes_of
 from wadc.measurements.pmu import WideAreaState
 
 
@@ -214,9 +214,10 @@ WAC_SIGNALS = ["G1.omega - COI", "G2.omega - COI", "G3.omega - COI", "G4.omega -
 class WideAreaLinearModel:
     """The linearised plant seen from the wide-area level: the six actuators in, PMU speeds out."""
 
-    lm: LinearModel                 # inputs: the actuators; outputs: machine speeds, then farm frequencies
+    lm: LinearModel                 # inputs: the actuators; outputs: machine speeds, farm frequencies, farm bus voltages
     machines: list[str]
     inertia: np.ndarray             # 2 H S per machine (MW s), the COI weights of the PMU layer
+    v0: np.ndarray = field(default_factory=lambda: np.zeros(0))   # farm bus voltages at the operating point (pu)
 
     def signal_row(self, spec: str) -> np.ndarray:
         """C row of a wide-area signal (same grammar as :func:`signal_reader`) on the plant's states."""
@@ -242,11 +243,15 @@ def linearize_wide_area(system, channels: list[str] = tuple(WAC_CHANNELS)) -> Wi
     machines = [i.name for i in system.instances if i.model.role == "machine"]
     inertia = np.array([i.values["H"] * 2 * g.mva_base for i in system.instances if i.model.role == "machine"
                         for g in system.case.generator if g.id == i.name])
-    outputs = [f"{m}.omega" for m in machines] + [f"{f.id}.f" for f in system.case.wind_farm]
-    lm = linearize(system, inputs=list(channels), outputs=outputs)
+    speeds = [f"{m}.omega" for m in machines] + [f"{f.id}.f" for f in system.case.wind_farm]
+    # the farm's terminal voltage: the PMU layer's Edot/E (latency certification, control/certify.py)
+    volts = [f"bus{f.bus}.v" for f in system.case.wind_farm]
+    lm = linearize(system, inputs=list(channels), outputs=speeds + volts)
     if np.any(np.abs(lm.D) > 1e-9):
-        raise ValueError("a PMU speed responds instantly to an actuator (D != 0): not a damping design problem")
-    return WideAreaLinearModel(lm, machines, inertia)
+        raise ValueError("a PMU speed or voltage responds instantly to an actuator (D != 0): not a damping design "
+                         "problem")
+    v0 = np.array([_output_fn(system, v)(system.z0(), system.w0) for v in volts])
+    return WideAreaLinearModel(lm, machines, inertia, v0)
 
 
 def _inter_area_mode(A: np.ndarray, states: list[str]) -> complex:

@@ -267,6 +267,7 @@ class Context:
     weights: dict = field(default_factory=dict)     # key -> controller object, as Study.weights holds them
     designs: dict = field(default_factory=dict)     # controller designs made once in the main process
     token: str = ""                                 # names this context in the worker cache
+    schedules: dict = field(default_factory=dict)   # key -> LatencySchedule (control/certify.py), made here once
 
 
 def _study(ctx: Context):
@@ -302,7 +303,7 @@ def run_task(task: Task, ctx: Context) -> dict:
     study = worker_cache(("evaluate-study", ctx.token), lambda: _study(ctx))
     c = task.comms
     pmu = PMUConfig(rate=RATE, latency=c.latency, jitter=c.jitter, loss=c.loss, noise=c.noise, seed=task.pmu_seed)
-    sup = Supervisor(stale_after=stale_limit(c))
+    sup = Supervisor(stale_after=stale_limit(c), schedule=ctx.schedules.get(task.controller))
     op = None if task.operating_point == NOMINAL_OP else task.operating_point
     d = task.disturbance
     row = {"controller": task.controller, "scenario": d.name, "kind": d.kind, "group": task.group,
@@ -319,7 +320,7 @@ def run_task(task: Task, ctx: Context) -> dict:
         row.update(damping_method="", damping_agree=None, control_effort=math.nan, stable=False,
                    instability=str(exc).split(" (results")[0], fallbacks=-1,
                    fallback_frames=-1, fallback_reasons="",
-                   wac_active_frac=math.nan, wall_s=time.perf_counter() - t0)
+                   wac_active_frac=math.nan, latency_gain=_gain(sup), wall_s=time.perf_counter() - t0)
         return row
     m = run.metrics
     for k in ROW_METRICS:
@@ -334,8 +335,36 @@ def run_task(task: Task, ctx: Context) -> dict:
     after = log.t >= d.end
     active = np.any(np.abs(log.u_applied) > 0, axis=1) if log.u_applied.shape[1] else np.zeros(len(log.t), bool)
     row["wac_active_frac"] = float(active[after].mean()) if log.u_applied.shape[1] and after.any() else 0.0
+    row["latency_gain"] = _gain(sup)
     row["wall_s"] = time.perf_counter() - t0
     return row
+
+
+def _gain(sup) -> float:
+    """The latency schedule's gain at the end of the run (NaN without a schedule or wide-area channels)."""
+    return math.nan if sup.schedule is None or sup.alpha is None else float(sup.alpha)
+
+
+def latency_schedules(study, keys, cases: list[Case]) -> tuple[dict, list[str]]:
+    """Certify every wide-area controller of ``keys`` on the study's linear plant (control/certify.py):
+    the standard grid plus the delays of the suite's latencies. Returns ({key: schedule}, notes)."""
+    from wadc.control.certify import latency_schedule
+    period = 1.0 / RATE
+    extra = sorted({int(math.ceil(c.comms.latency / period - 1e-6)) for c in cases})
+    out, notes = {}, []
+    for key in keys:
+        ctrl = study.controller(key)
+        if not list(getattr(ctrl, "channels", [])):
+            continue
+        sched = latency_schedule(ctrl, study.baselines.model, period, label=key)
+        for d in extra:
+            sched.certify(d)
+        out[key] = sched
+        table = ", ".join(f"{d * period * 1e3:.0f} ms {c.alpha:.2f}" for d, c in sorted(sched.certificates.items()))
+        rng = sched.certified_range()
+        notes.append(f"`{key}` latency schedule (alpha by frame age; certified up to "
+                     f"{'no latency' if rng < 0 else f'{rng:.2f} s'}): {table}")
+    return out, notes
 
 
 def _fallbacks(log) -> dict:
@@ -383,6 +412,7 @@ class Evaluation:
     wall_s: float
     workers: int
     simulated_s: float
+    notes: list[str] = field(default_factory=list)    # how the controllers were supervised (latency schedules)
 
 
 def controller_notes(study, keys) -> tuple[list[str], dict[str, str], set[str]]:
@@ -403,8 +433,10 @@ def controller_notes(study, keys) -> tuple[list[str], dict[str, str], set[str]]:
 def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: int = 0,
              weights: dict | None = None, runner: Runner | None = None, case_name: str = "kundur-wind",
              progress: Callable[[int, int, dict], None] | None = None, study=None,
-             cases: list[Case] | None = None) -> Evaluation:
-    """Run the suite for the given controller keys (default: every key this build knows)."""
+             cases: list[Case] | None = None, schedule: bool = True) -> Evaluation:
+    """Run the suite for the given controller keys (default: every key this build knows). ``schedule``:
+    every wide-area controller runs under its latency schedule (control/certify.py; False: ungoverned, as
+    before the schedule existed)."""
     from wadc.studies.paper import Study
     t0 = time.perf_counter()
     keys = list(controllers or registered_controllers())
@@ -435,8 +467,9 @@ def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: in
             else:
                 slots.append((len(tasks), case, key))
                 tasks.append(Task(key, case.disturbance, case.comms, case.operating_point, case.group, seed, t_end))
+    schedules, sched_notes = latency_schedules(study, ok, cases) if schedule else ({}, [])
     ctx = Context(case_name, dict(study.weights), _designs(study),
-                  token=f"{case_name}|{seed}|{os.getpid()}|{time.time_ns()}")
+                  token=f"{case_name}|{seed}|{os.getpid()}|{time.time_ns()}", schedules=schedules)
     own = runner is None
     runner = runner or Runner()
     if runner.serial:       # this process is the worker: it has the study already
@@ -458,7 +491,8 @@ def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: in
         else:
             row["shared_run"] = False
         rows.append(row)
-    return Evaluation(rows, skipped, ok, time.perf_counter() - t0, workers, float(len(tasks) * t_end))
+    return Evaluation(rows, skipped, ok, time.perf_counter() - t0, workers, float(len(tasks) * t_end),
+                      sched_notes if schedule else ["latency schedule off (--no-latency-schedule)"])
 
 
 # ---- summary -------------------------------------------------------------------------------------------------
@@ -555,7 +589,7 @@ def write(ev: Evaluation, out: str | Path, notes: list[str] = (), weights_from: 
         df.to_parquet(tmp / "runs.parquet", index=False)
         df.to_csv(tmp / "runs.csv", index=False)
         summary = summarise(ev)
-        summary["notes"] = list(notes)
+        summary["notes"] = list(notes) + list(ev.notes)
         write_json(tmp / "summary.json", summary)
         figs = _figures(df, ev.controllers, tmp / "figures")
         (tmp / "summary.md").write_text(_markdown(summary, figs))
@@ -696,7 +730,7 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
 def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick: bool = False,
                    workers: int | None = None, scheduler: str | None = None, weights_dir: Path | None = None,
                    seed: int = 0, serial: bool = False, progress: Callable[[int, int, dict], None] | None = None,
-                   note: Callable[[str], None] | None = None, force: bool = False) -> dict:
+                   note: Callable[[str], None] | None = None, force: bool = False, schedule: bool = True) -> dict:
     """``wadc evaluate``: prepare the controllers, run the suite on the runner, write DIR atomically
     (an existing DIR is replaced only with ``force``)."""
     from wadc.io.output import check_dir_target
@@ -714,8 +748,9 @@ def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick:
         notes, trained = prepare_controllers(study, keys, weights_dir, seed, quick, Path(scratch), note)
         note("starting the workers")
         with Runner(n_workers=workers, scheduler=scheduler, serial=serial) as runner:
-            ev = evaluate(controllers, quick=quick, seed=seed, runner=runner, progress=progress, study=study)
+            ev = evaluate(controllers, quick=quick, seed=seed, runner=runner, progress=progress, study=study,
+                          schedule=schedule)
         options = {"controllers": keys, "quick": quick, "workers": workers, "scheduler": scheduler,
-                   "weights": weights_dir, "seed": seed, "serial": serial}
+                   "weights": weights_dir, "seed": seed, "serial": serial, "latency_schedule": schedule}
         return write(ev, out, notes, weights_from=trained, force=force, options=options,
                      inputs=[weights_dir] if weights_dir is not None else [])
