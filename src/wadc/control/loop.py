@@ -69,9 +69,11 @@ class HarmDetector:
     max_trips: int = 2            # after this many trips the WAC stays out for the rest of the run
     local_decay: float | None = None   # 1/s: decay rate of the envelope under local control alone (2 sigma of PSS
                                        # alone's inter-area mode; the Supervisor sets it from its latency schedule)
-    slower: float = 0.5           # harm also when the envelope decays at less than this share of local_decay
-    significant: float = 0.05     # ... judged while the envelope is above this share of the swing's peak (speeds
-                                  # above ~22 % of their peak): a finished ringdown is left to its local modes
+    slower: float = 0.8           # harm also when e decays at less than this share of local_decay: on case 2, PSS
+                                  # alone's fitted rate is 1.03-1.10/s against the linear 1.08/s
+    span: float = 3.0             # s of e's peaks in the decay-rate fit (4 peaks of e at 0.64 Hz)
+    significant: float = 0.01     # ... judged while the envelope is above this share of the swing's peak (speeds
+                                  # above ~10 % of their peak): a finished ringdown is left to its local modes
 
     def __post_init__(self):
         for name in ("window", "growth", "ramp", "hold", "settle"):
@@ -98,14 +100,20 @@ class HarmDetector:
         self.onset: float | None = None
         self.quiet_since: float | None = -math.inf
         self.peak = 0.0
+        self.long: list[tuple[float, float]] = []
 
-    def bound(self) -> float:
-        """Envelope ratio between consecutive windows above which the WAC counts as harmful: the growth bound,
-        or, with a local-control reference, the ratio that decays ``slower`` times as fast as local control
-        alone would (whichever is stricter)."""
-        if self.local_decay is None:
-            return self.growth
-        return min(self.growth, math.exp(-self.slower * self.local_decay * self.window))
+    def decay_rate(self) -> float | None:
+        """Decay rate (1/s) of e from a least-squares fit of log e at its local maxima over the last ``span``
+        seconds (e peaks twice per cycle, at unequal heights: one window's maximum against the previous one's
+        is too noisy to compare with a rate); None with fewer than 4 peaks."""
+        if len(self.long) < 3:
+            return None
+        t = np.array([a for a, _ in self.long])
+        e = np.array([b for _, b in self.long])
+        k = np.flatnonzero((e[1:-1] >= e[:-2]) & (e[1:-1] > e[2:])) + 1
+        if k.size < 4 or t[k[-1]] - t[k[0]] < 0.5 * self.span or np.any(e[k] <= 0):
+            return None
+        return float(-np.polyfit(t[k], np.log(e[k]), 1)[0])
 
     def envelopes(self, now: float) -> tuple[float, float]:
         cur = [e for t, e in self.history if t > now - self.window]
@@ -123,6 +131,10 @@ class HarmDetector:
             self.history.append((now, e))
             while self.history and self.history[0][0] < now - 2 * self.window:
                 self.history.pop(0)
+            if self.local_decay is not None:
+                self.long.append((now, e))
+                while self.long and self.long[0][0] < now - self.span:
+                    self.long.pop(0)
             if e < self.floor:
                 if self.quiet_since is None:
                     self.quiet_since = now
@@ -135,22 +147,27 @@ class HarmDetector:
         judged = self.onset is not None and now - self.onset >= self.settle + 2 * self.window
         if self.onset is not None and now - self.onset >= self.settle:
             self.peak = max(self.peak, cur)
-        bound = self.bound()
-        if bound < self.growth:       # the stricter (local-control) bound only while the swing is sizeable
-            growing = judged and prev > self.floor and (cur > self.growth * prev or
-                                                        (cur > bound * prev and cur >= self.significant * self.peak))
-        else:
-            growing = judged and prev > self.floor and cur > self.growth * prev
+        growing = judged and prev > self.floor and cur > self.growth * prev
+        slow = None
+        if (self.local_decay is not None and not growing and self.onset is not None and self.acted
+                and now - self.onset >= self.settle + self.span and cur > self.floor
+                and cur >= self.significant * self.peak):
+            rate = self.decay_rate()      # only while the swing is sizeable, over windows wholly after the onset
+            if rate is not None and rate < self.slower * self.local_decay:
+                slow = rate
         if self.admitted:
-            if growing and self.acted:
+            if (growing or slow is not None) and self.acted:
                 self.admitted = False
                 self.trips += 1
                 self.calm_since = None
                 final = "; it stays out for the rest of the run" if self.trips >= self.max_trips else ""
-                what = (f"bound {self.growth:g}" if cur > self.growth * prev else
-                        f"bound {bound:.2f}: decaying slower than local control alone")
-                note(t, f"harm detector: oscillation energy x{cur / prev:.2f} in {self.window:g} s ({what}) under "
-                        f"wide-area action; ramping the WAC out, local control only{final}")
+                if growing:
+                    note(t, f"harm detector: oscillation energy x{cur / prev:.2f} in {self.window:g} s (bound "
+                            f"{self.growth:g}) under wide-area action; ramping the WAC out, local control only{final}")
+                else:
+                    note(t, f"harm detector: oscillation energy decaying at {slow:.2f}/s, slower than {self.slower:g} x "
+                            f"the {self.local_decay:.2f}/s of local control alone, under wide-area action; ramping the "
+                            f"WAC out, local control only{final}")
         else:
             if growing or not fresh:
                 self.calm_since = None
