@@ -223,3 +223,67 @@ def test_supervisor_settings_are_checked():
         Supervisor(stale_after=-1.0)
     with pytest.raises(ValueError, match="growth"):
         HarmDetector(growth=0.2)
+
+
+def test_harm_detector_catches_a_damper_merely_worse_than_local_control(wind, pss_alone):
+    """A weak, wrong-signed damper (the teacher law at K = -3) never makes the oscillation grow: the growth
+    bound alone does not see it, although it is 1.3 x PSS alone's IAE. Against the decay local control alone
+    gives (2 sigma of PSS alone's inter-area mode on the linear plant, 1.08/s), its swing decays at about
+    0.77/s and the detector ramps it out; the good teacher law (decaying at 1.5-2.5/s) is left alone."""
+    from wadc.control.acd import TeacherLaw
+    from wadc.control.certify import latency_schedule
+    from wadc.control.loop import HarmDetector
+    from wadc.control.pod import linearize_wide_area
+    local = latency_schedule(TeacherLaw(), linearize_wide_area(wind), 1 / 60, delays=[]).local_decay
+    assert 1.0 < local < 1.2
+    weak = TeacherLaw(K_G=-3.0, K_P=-3.0, K_Q=-0.006)
+    iae_pss, end_pss, _ = pss_alone
+    iae_old, end_old, log_old = _case2(wind, weak, Supervisor(stale_after=1.0, harm=HarmDetector()))
+    assert iae_old > 1.2 * iae_pss and not log_old.fallbacks            # worse than PSS, never "growing"
+    iae_new, end_new, log = _case2(wind, weak, Supervisor(stale_after=1.0, harm=HarmDetector(local_decay=local)))
+    trips = [(t, r) for t, r in log.fallbacks if "slower than 0.8 x" in r]
+    assert trips and trips[0][0] < 5.0
+    assert iae_new < 0.97 * iae_old and end_new < 0.75 * end_old
+    iae_good, _, log_good = _case2(wind, TeacherLaw(), Supervisor(stale_after=1.0,
+                                                                 harm=HarmDetector(local_decay=local)))
+    assert not log_good.fallbacks and iae_good < 0.7 * iae_pss
+
+
+class _Schedule:
+    """A latency schedule with a known answer: full gain below 0.2 s, half below 0.4 s, none beyond."""
+
+    local_decay = 1.0
+
+    def alpha(self, age):
+        return 1.0 if age < 0.2 else (0.5 if age < 0.4 else 0.0)
+
+    def certified_range(self):
+        return 0.35
+
+
+def test_supervisor_schedules_the_gain_on_the_median_frame_age():
+    from wadc.measurements.pmu import WideAreaState
+    T = 1 / 60
+    sup = Supervisor(stale_after=1.0, harm=None, schedule=_Schedule(), age_window=0.5, ramp=0.5)
+    sup.reset()
+
+    def out(k, age):
+        t = k * T
+        return sup.filter(t, ["a"], np.array([0.05]), WideAreaState(t, t - age, np.zeros(2), np.zeros(0), {}))[0]
+    u = [out(k, 0.1) for k in range(60)]
+    assert u == [0.05] * 60 and not sup.log
+    u = [out(k, 0.6 if k % 10 == 0 else 0.1) for k in range(60, 120)]   # every tenth frame late: the median holds
+    assert u == [0.05] * 60 and not sup.log
+    u = np.array([out(k, 0.5) for k in range(120, 240)])               # the link slows down to 0.5 s
+    assert np.all(np.diff(u) <= 1e-15) and u[-1] == 0.0
+    assert np.max(-np.diff(u)) <= 0.05 * T / 0.5 + 1e-12               # ramped, never a jump
+    k0 = int(np.argmax(u < 0.05))
+    assert k0 * T <= 0.5 / 2 + 2 * T                                   # the median moves after half the window
+    assert any("frame age 0.50 s beyond the 0.35 s this controller is certified for; local control only" in r
+               for _, r in sup.log)
+    u = [out(k, 0.3) for k in range(240, 330)]
+    assert u[-1] == pytest.approx(0.025) and "wide-area gain x0.50" in sup.log[-1][1]
+    with pytest.raises(ValueError, match="schedule"):
+        Supervisor(schedule=object())
+    with pytest.raises(ValueError, match="age_window"):
+        Supervisor(age_window=0.0)
