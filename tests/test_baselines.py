@@ -205,7 +205,8 @@ def test_tiny_sb3_training_loads_back_with_identical_actions(tiny_policy):
     path, ctrl = tiny_policy
     loaded = SB3Controller.load(path)
     assert loaded.config["simulated_seconds"] == pytest.approx(4.0, abs=1 / 60)
-    obs = np.random.default_rng(0).uniform(-3, 3, (50, 12))
+    assert loaded.config["frame_age"] is True            # the observation has the frame age, as the critic's
+    obs = np.random.default_rng(0).uniform(-3, 3, (50, 13))
     a = np.array([ctrl.policy(o) for o in obs])
     assert np.array_equal(a, np.array([loaded.policy(o) for o in obs]))
     sb3 = ctrl.model.predict(obs.astype(np.float32), deterministic=True)[0]
@@ -224,7 +225,7 @@ def test_exported_policy_acts_as_sb3_predicts(algo, tmp_path):
     ctrl = export_policy(model, env)
     ctrl.save(tmp_path / "p.npz")
     loaded = SB3Controller.load(tmp_path / "p.npz")
-    obs = np.random.default_rng(1).uniform(-5, 5, (40, 12))
+    obs = np.random.default_rng(1).uniform(-5, 5, (40, 13))
     ours = np.array([loaded.policy(o) for o in obs])
     theirs = model.predict(obs.astype(np.float32), deterministic=True)[0]
     assert loaded.config["squash"] == ("tanh" if algo == "SAC" else "none")
@@ -300,3 +301,22 @@ def test_conventional_damper_keeps_the_clock_through_lost_frames():
     out_comp = [float(compressed.act(_frame(i * p, v))[0]) for i, (_, v) in enumerate(frames_lossy)]
     assert out_lossy[-1] == pytest.approx(out_held[-1], rel=1e-12, abs=1e-15)
     assert abs(out_lossy[-1] - out_comp[-1]) > 1e-3 * abs(out_lossy[-1])
+
+
+def test_policies_saved_without_the_frame_age_still_load_and_act(tmp_path):
+    """A policy from before the frame age was observed (12 inputs, no 'frame_age') runs as it was trained;
+    a 'frame_age' that is not a boolean is refused."""
+    from wadc.control.acd import AdaptiveCriticWAC
+    from wadc.control.sb3_baseline import FORMAT, VERSION, SB3Controller
+    rng = np.random.default_rng(2)
+    cfg = {"format": FORMAT, "version": VERSION, "hidden": [8], "activation": "tanh", "u_max": 0.1,
+           "channels": AdaptiveCriticWAC().channels, "speed_scale": 0.004, "edot_scale": 0.5}
+    old = SB3Controller([(rng.normal(0, 0.5, (8, 12)), np.zeros(8))], (rng.normal(0, 0.5, (6, 8)), np.zeros(6)), cfg)
+    old.save(tmp_path / "old.npz")
+    loaded = SB3Controller.load(tmp_path / "old.npz")
+    st = WideAreaState(1.0, 0.7, np.full(4, 1e-3), np.array([1e-3, 0.0]), {})
+    assert np.array_equal(loaded.act(st), old.fresh().act(st))
+    bad = SB3Controller(old.layers, old.head, {**cfg, "frame_age": "yes"})
+    bad.save(tmp_path / "bad.npz")
+    with pytest.raises(WeightsError, match="frame_age"):
+        SB3Controller.load(tmp_path / "bad.npz")

@@ -30,7 +30,7 @@ def test_episode_runs_and_rewards_damping():
     totals = []
     for policy in (lambda obs: np.zeros(6), teacher(1.0), teacher(-1.0)):
         obs, info = env.reset(seed=2)
-        assert obs.shape == (12,) and "disturbance" in info
+        assert obs.shape == (13,) and obs[12] == pytest.approx(env.pmu.latency / 0.3) and "disturbance" in info
         done, rewards = False, []
         while not done:
             obs, r, term, trunc, _ = env.step(policy(obs))
@@ -52,10 +52,10 @@ def test_env_and_closed_loop_present_the_same_problem():
     from wadc.studies.paper import Study
 
     rng = np.random.default_rng(5)
-    layers = [(rng.normal(0, 0.5, (16, 12)), rng.normal(0, 0.1, 16))]
+    layers = [(rng.normal(0, 0.5, (16, 13)), rng.normal(0, 0.1, 16))]     # 13: the frame age observed
     head = (rng.normal(0, 0.5, (6, 16)), rng.normal(0, 0.05, 6))
     cfg = {"format": FORMAT, "version": VERSION, "hidden": [16], "activation": "tanh", "u_max": 0.1,
-           "channels": AdaptiveCriticWAC().channels, "speed_scale": 0.004, "edot_scale": 0.5}
+           "channels": AdaptiveCriticWAC().channels, "speed_scale": 0.004, "edot_scale": 0.5, "frame_age": True}
     policy = SB3Controller(layers, head, cfg)
     env = WideAreaDampingEnv(t_end=3.0, seed=4, randomize_comms=False)
     assert env.channels == AdaptiveCriticWAC().channels

@@ -7,7 +7,8 @@
 
 One step is one PMU frame (60 frames/s by default). Observation: the wide-area state the adaptive critic
 sees, [x(t), x(t-1)] scaled (12 values: COI speeds of G1..G4, the farm's frequency against the COI and
-its Edot/E, two taps). Action: six values in [-1, 1], scaled by 0.1 pu onto the exciters' dVt and the
+its Edot/E, two taps), and with ``frame_age`` (default) the newest frame's age / 0.3 s as the 13th, as in the
+critic's information state (without it the agent cannot tell a 50 ms from a 300 ms link). Action: six values in [-1, 1], scaled by 0.1 pu onto the exciters' dVt and the
 farm's dP, dQ (the supervisor still applies). Reward: minus the utility of eq. 19. Each episode draws a
 training disturbance (never the paper's two test scenarios) and, with ``randomize_comms`` (default), the
 same randomised communication as the adaptive critic's pre-training (latency 0-300 ms, jitter, frame loss;
@@ -26,7 +27,7 @@ try:
 except ImportError as exc:  # pragma: no cover
     raise ImportError("the Gymnasium environment needs gymnasium: pip install 'wadc[rl]'") from exc
 
-from wadc.control.acd import GEN_CHANNELS, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC
+from wadc.control.acd import AGE_SCALE, GEN_CHANNELS, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC
 from wadc.control.loop import Supervisor
 from wadc.control.training import TRAIN_STALE_AFTER, SystemCache, sample_comms, sample_disturbances
 from wadc.errors import SimulationDiverged
@@ -39,8 +40,9 @@ class WideAreaDampingEnv(gym.Env):
 
     def __init__(self, t_end: float = 8.0, pmu: PMUConfig | None = None, config: ACDConfig | None = None,
                  seed: int = 0, step: float = 1 / 240, cache: SystemCache | None = None,
-                 randomize_comms: bool = True):
+                 randomize_comms: bool = True, frame_age: bool = True):
         self.t_end = t_end
+        self.frame_age = frame_age        # the newest frame's age in the observation, as the critic has it
         self.nominal_pmu = pmu or PMUConfig(rate=60.0, latency=0.05)
         self.pmu = self.nominal_pmu
         self.randomize_comms = randomize_comms
@@ -49,7 +51,7 @@ class WideAreaDampingEnv(gym.Env):
         self.h = step
         self.cache = cache or SystemCache()
         self.channels = GEN_CHANNELS + WIND_CHANNELS
-        self.observation_space = spaces.Box(-5.0, 5.0, shape=(2 * N_X,), dtype=np.float64)
+        self.observation_space = spaces.Box(-5.0, 5.0, shape=(2 * N_X + int(frame_age),), dtype=np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(N_U,), dtype=np.float64)
         self._seed = seed
         self._episode = 0
@@ -59,6 +61,9 @@ class WideAreaDampingEnv(gym.Env):
         state = self.meas.state(self.sim.t)
         x = self._scaler.scale_x(state) if state is not None else np.zeros(N_X)
         obs = np.concatenate([x, self._x_prev])
+        if self.frame_age:     # before the first frame arrives its age is unknown: the latency it will have
+            age = state.age if state is not None else self.pmu.latency
+            obs = np.concatenate([obs, [min(age / AGE_SCALE, 5.0)]])
         self._x_prev = x
         self._state = state
         return obs
@@ -98,7 +103,9 @@ class WideAreaDampingEnv(gym.Env):
         try:
             self.sim.advance(t_next)
         except SimulationDiverged as exc:
-            return np.concatenate([xs, xs]), reward - 100.0, True, False, {"lost_stability": str(exc)}
+            obs = np.concatenate([xs, xs] + ([[min(self._state.age / AGE_SCALE, 5.0) if self._state is not None
+                                                else 0.0]] if self.frame_age else []))
+            return obs, reward - 100.0, True, False, {"lost_stability": str(exc)}
         self.meas.measure(t_next, self.sim.get)
         obs = self._observe()
         truncated = t_next >= self.t_end - 1e-9

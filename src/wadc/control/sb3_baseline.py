@@ -3,7 +3,8 @@
 PPO (SB3's defaults, tanh MLP 64-64 for the policy and the value function; SAC with ``algorithm="sac"``)
 is trained on
 :class:`wadc.control.gym_env.WideAreaDampingEnv`: the adaptive critic's observation ([x(t), x(t-1)] scaled
-as the critic scales it), its six channels at +-0.1 pu, its utility (eq. 19) as minus the reward, the
+as the critic scales it, and the newest frame's age; policies saved before the age was observed have
+``frame_age`` false in their configuration and are run without it), its six channels at +-0.1 pu, its utility (eq. 19) as minus the reward, the
 same PMU configuration (60 frames/s, 50 ms latency) and the same training disturbances. The budget is
 counted in simulated seconds and defaults to what the adaptive critic's full pre-training simulates
 (:func:`wadc.control.training.pretraining_simulated_seconds` of ``BUDGETS["full"]``: 1248 s, 74 880
@@ -26,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from wadc.control.acd import GEN_CHANNELS, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC
+from wadc.control.acd import AGE_SCALE, GEN_CHANNELS, N_U, N_X, WIND_CHANNELS, ACDConfig, AdaptiveCriticWAC
 from wadc.control.training import BUDGETS, pretraining_simulated_seconds
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import PMUConfig, WideAreaState
@@ -74,6 +75,8 @@ class SB3Controller:
         # the environment's observation: the scaled state now and at the previous control instant
         x = self._scaler.scale_x(state)
         obs = np.concatenate([x, self._x_prev])
+        if self.config.get("frame_age", False):     # policies trained with the frame age in the observation
+            obs = np.concatenate([obs, [min(state.age / AGE_SCALE, 5.0)]])
         self._x_prev = x
         return self.policy(obs) * self.u_max
 
@@ -127,7 +130,9 @@ class SB3Controller:
                                    f"{GEN_CHANNELS + WIND_CHANNELS}")
             if not (math.isfinite(cfg["u_max"]) and 0 < cfg["u_max"] <= 1.0):
                 raise WeightsError(f"{path}: u_max {cfg['u_max']} outside (0, 1] pu")
-            sizes = [2 * N_X] + [int(h) for h in cfg["hidden"]]
+            if not isinstance(cfg.get("frame_age", False), bool):
+                raise WeightsError(f"{path}: config field 'frame_age' must be true or false")
+            sizes = [2 * N_X + int(cfg.get("frame_age", False))] + [int(h) for h in cfg["hidden"]]
 
             def array(name, shape):
                 if name not in data.files:
@@ -168,7 +173,7 @@ def export_policy(model, env, meta: dict | None = None) -> SB3Controller:
            "hidden": [int(W.shape[0]) for W, _ in layers], "activation": names[next(iter(acts))],
            "squash": squash, "u_max": float(env.config.u_max), "channels": list(env.channels),
            "speed_scale": float(env.config.speed_scale), "edot_scale": float(env.config.edot_scale),
-           "pmu": {"rate": env.pmu.rate, "latency": env.pmu.latency}, **(meta or {})}
+           "frame_age": bool(getattr(env, "frame_age", False)), "pmu": {"rate": env.pmu.rate, "latency": env.pmu.latency}, **(meta or {})}
     return SB3Controller(layers, head, cfg)
 
 
