@@ -17,7 +17,7 @@ from wadc.studies.runner import Runner
 
 CONTRACT = ("controller", "scenario", "latency_s", "loss", "jitter_s", "noise", "iae_omega31", "damping_ratio",
             "damping_ratio_peaks", "damping_method", "settling_time_s", "peak_delta31_deg", "control_effort",
-            "stable", "fallbacks")
+            "stable", "fallbacks", "latency_gain")
 
 
 def test_quick_end_to_end_through_the_cli(tmp_path):
@@ -40,6 +40,12 @@ def test_quick_end_to_end_through_the_cli(tmp_path):
     conv = df[(df["controller"] == "conv-wac") & (df["scenario"] == "fault-b9-bolted-200ms")]
     assert conv["iae_omega31"].nunique() == 3            # it does see the latency and the losses
     assert (conv["stale_after_s"] > conv["latency_s"]).all()
+    # the latency schedule (on by default): full gain at 50 ms; at 300 ms the residue damper is not certified,
+    # so it is local control alone, exactly PSS's run, and the reason is logged
+    at = conv.set_index("latency_s")
+    assert at.loc[0.05, "latency_gain"].min() == 1.0 and at.loc[0.3, "latency_gain"] == 0.0
+    assert at.loc[0.3, "iae_omega31"] == fault["iae_omega31"].iloc[0]
+    assert "latency schedule" in at.loc[0.3, "fallback_reasons"]
     s = json.loads((out / "summary.json").read_text())
     assert "better" in s["definition"]
     assert set(s["controllers"]) == {"pss", "conv-wac"}
@@ -51,6 +57,7 @@ def test_quick_end_to_end_through_the_cli(tmp_path):
     p = pss.set_index(list(E.RUN_KEY))["iae_omega31"].reindex(c.index)
     assert s["controllers"]["conv-wac"]["better_than_pss"] == int((c <= 0.99 * p).sum())
     assert "wac" in s["skipped"] and "weights" in s["skipped"]["wac"]
+    assert any(n.startswith("`conv-wac` latency schedule") for n in s["notes"])
     md = (out / "summary.md").read_text()
     assert "figures/vs_latency.png" in md and "figures/vs_loss.png" in md and "Skipped" in md
     assert (out / "figures" / "vs_latency.png").stat().st_size > 1000
