@@ -359,6 +359,9 @@ def latency_schedules(study, keys, cases: list[Case]) -> tuple[dict, list[str]]:
         sched = latency_schedule(ctrl, study.baselines.model, period, label=key)
         for d in extra:
             sched.certify(d)
+        # what the workers get (no controller: between certified delays the smaller gain), here too, so that
+        # the serial runner and any number of workers give the same runs
+        sched.controller = None
         out[key] = sched
         table = ", ".join(f"{d * period * 1e3:.0f} ms {c.alpha:.2f}" for d, c in sorted(sched.certificates.items()))
         rng = sched.certified_range()
