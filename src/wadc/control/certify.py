@@ -424,7 +424,7 @@ class LatencySchedule:
                                    f"less than {ZETA_GAIN:g} above PSS alone's {loc.zeta_inter_area:.3f}")
             else:
                 cert = Certificate(delay, best, m, "certified" if best == 1.0 and passing[-1] == 1.0 else
-                                   (f"most inter-area damping of the certified gains" if passing[-1] == 1.0 else
+                                   ("most inter-area damping of the certified gains" if passing[-1] == 1.0 else
                                     f"above x{passing[-1]:.2f}: {ok(ALPHAS[len(passing)])[2]}"))
         self.certificates[delay] = cert
         return cert
