@@ -346,3 +346,16 @@ def test_train_command_refuses_contradictory_runner_options(tmp_path):
     r = CliRunner().invoke(app, ["train", "--out", str(out), "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"])
     assert r.exit_code == 2 and "--scheduler" in r.output
     assert not out.exists()
+
+
+def test_frozen_ablations_run_their_base_weights_with_learning_off(trained):
+    from wadc.studies.paper import FROZEN, Study
+    ctrl, _ = trained
+    study = Study()
+    study.weights.update({base: ctrl for base in FROZEN.values()})
+    for key, base in FROZEN.items():
+        frozen, learning = study.controller(key), study.controller(base)
+        assert frozen.learning is False and learning.learning is True, key
+        assert frozen is not ctrl and learning is not ctrl          # each run starts from a copy
+        for k, v in ctrl.state_dict().items():
+            assert np.array_equal(v, frozen.state_dict()[k]), (key, k)

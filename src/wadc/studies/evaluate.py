@@ -63,8 +63,8 @@ BASELINES = ("pss", "conv-wac", "conv-wac-mc", "lqr", "sb3")
 def registered_controllers() -> tuple[str, ...]:
     """Every controller key Study.controller knows (the default of ``wadc evaluate``)."""
     from wadc.control.baselines import BASELINES as fair
-    from wadc.studies.paper import ACD_KEYS
-    return ("none", "pss", "conv-wac", *fair, "teacher", *ACD_KEYS, "wac-frozen")
+    from wadc.studies.paper import ACD_KEYS, FROZEN
+    return ("none", "pss", "conv-wac", *fair, "teacher", *ACD_KEYS, *FROZEN)
 
 
 # ---- disturbances ------------------------------------------------------------------------------------
@@ -706,17 +706,18 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
         notes.append("`sb3`: no policy (train one with `wadc train --sb3`, which needs the 'rl' extra, and pass its "
                      "folder as --weights)")
     need = [k for k, why in missing.items() if "weights" in why]
+    from wadc.studies.paper import ACD_KEYS, FROZEN
+    weight_keys = {FROZEN.get(k, k) for k in need} & set(ACD_KEYS)    # a frozen ablation runs its base's weights
     trained_here = scratch if (scratch / "sb3.npz").exists() else None
     if not need:
         return notes, trained_here
     if weights_dir is not None:
-        from wadc.studies.paper import ACD_KEYS
         from wadc.studies.reproduce import load_controllers
         # a malformed or mismatched file is an error the user must see, not a skip
-        loaded = load_controllers(Path(weights_dir), keys=tuple(k for k in need if k in ACD_KEYS), required=())
+        loaded = load_controllers(Path(weights_dir), keys=tuple(k for k in ACD_KEYS if k in weight_keys), required=())
         study.weights.update(loaded)
         notes += [f"`{key}`: weights {Path(weights_dir) / (key + '.npz')}" for key in loaded]
-        _, still, _ = controller_notes(study, need)       # some keys share weights (wac-frozen: wac's)
+        _, still, _ = controller_notes(study, need)       # frozen ablations share their base's weights
         notes += [f"`{key}`: no {Path(weights_dir) / (key + '.npz')}" for key in still]
         return notes, None
     from wadc.studies.reproduce import TRAINING, train_controllers
@@ -724,7 +725,7 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
     note(f"training {', '.join(need)} ({budget} budget)")
     t0 = time.perf_counter()
     trained = train_controllers(scratch, seed=seed, budget=budget, progress=note)
-    study.weights.update({k: v for k, v in trained.items() if k in need})
+    study.weights.update({k: v for k, v in trained.items() if k in weight_keys})
     notes.append(f"no --weights: {', '.join(sorted(trained))} trained here (budget '{budget}': "
                  f"{TRAINING[budget]}, seed {seed}) in {time.perf_counter() - t0:.0f} s; weights in weights/")
     return notes, scratch

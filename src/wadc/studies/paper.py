@@ -7,9 +7,11 @@ Controllers, by key (the keys of metrics.json):
     conv-wac     PSS + the residue-designed lead-lag damper on the farm's P reference, input omega_1 - omega_3
     conv-wac-mc, lqr, sb3   PSS + the fair baselines on all six channels (control/baselines.py)
     wac          PSS + the adaptive-critic WAC on all six channels (exciters and the farm's P and Q),
-                 warm-started from the teacher, critic-trained (HDP), learning online during the run
+                 warm-started from the teacher, critic-trained (HDP); online, its identifier and critic adapt,
+                 its action step is off by default (control/acd.py: it made HDP worse, docs/control.md)
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
     wac-frozen   the `wac` weights with online learning off (ablation)
+    wac-dhp-frozen  the `wac-dhp` weights with online learning off (ablation: DHP learns online by default)
     wac-scratch  PSS + the adaptive critic trained from a random initialisation, no imitation (ablation)
     wac-dhp      PSS + the adaptive critic trained with DHP instead of HDP (ablation)
     teacher      PSS + the energy-based proportional law the warm start imitates (ablation)
@@ -122,15 +124,15 @@ class Study:
             return self.baselines.controller(key)
         if key == "teacher":
             return TeacherLaw()
-        if key in ACD_KEYS or key == "wac-frozen":
-            base = self.weights.get("wac" if key == "wac-frozen" else key)
+        if key in ACD_KEYS or key in FROZEN:
+            base = self.weights.get(FROZEN.get(key, key))
             if base is None:
                 raise KeyError(f"no trained weights for '{key}': train first (wadc train) or pass --weights")
             ctrl = copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
-            ctrl.learning = key != "wac-frozen"
+            ctrl.learning = key not in FROZEN
             return ctrl
         raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, teacher, "
-                       f"wac-frozen, "
+                       f"{', '.join(FROZEN)}, "
                        f"{', '.join(ACD_KEYS)}")
 
     def system_for(self, key: str, operating_point: tuple[float, float] | None = None):
@@ -188,6 +190,7 @@ class Study:
 
 
 ACD_KEYS = ("wac", "wac-no-wind", "wac-scratch", "wac-dhp")     # controllers with trained weights
+FROZEN = {"wac-frozen": "wac", "wac-dhp-frozen": "wac-dhp"}     # ablations: these weights, online learning off
 
 
 def acd_config(key: str, seed: int = 0) -> tuple[ACDConfig, str]:
