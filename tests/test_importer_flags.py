@@ -99,13 +99,27 @@ def test_unsupported_models_listed_once_and_skipped_on_request():
     case_from_dict(raw, "pjm5bus")
 
 
+def test_an_event_wadc_cannot_apply_is_refused_not_dropped():
+    """kundur_motor: a Toggle switches the (disabled) Motor5 on at 2 s; wadc has no motor model, and
+    dropping the event silently would change the study. Refused with the event named; imported without
+    it only on request, and then named in the scenario's description."""
+    path = andes.get_case("kundur/kundur_motor.xlsx")
+    with pytest.raises(CaseError) as err:
+        import_andes(path)
+    msg = str(err.value)
+    assert "Toggle 1 of Motor5 1 at t = 2 s" in msg and "--skip-unsupported" in msg
+    raw = import_andes(path, skip_unsupported=True)
+    assert "Motor5" in raw["scenarios"]["andes-events"]["description"]
+
+
 def test_ieeeg1_low_pressure_share_without_second_machine_is_explained():
     """EI_33's IEEEG1_9 has K6 = 0.42 and no syn2: ANDES's own initialisation of the case fails there."""
     with pytest.raises(CaseError) as err:
         import_andes(andes.get_case("ei/EI_33.xlsx"))
     msg = str(err.value)
     assert "IEEEG1 IEEEG1_9, fields 'K2', 'K4', 'K6', 'K8'" in msg and "0.704 of the machine's power" in msg
-    assert msg.count("  - ") == 1       # the only problem of the stock case
+    # with its load-shedding Toggle (no wadc event switches a load), one list of every problem of the case
+    assert "Toggle 1 of PQ PQ_537" in msg and msg.count("  - ") == 3
 
 
 def test_cli_skip_unsupported(tmp_path):

@@ -366,8 +366,8 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
             left_out.append(f"Toggle {tg['idx']} (disabled)")
             continue
         if tg["model"] != "Line":
-            # an event, not a device: the case's dynamics are complete without it, so it is left out of
-            # the scenario and named in the scenario's description rather than failing the import
+            # an event wadc cannot apply (e.g. switching a machine or motor on): dropping it silently would
+            # change the study, so it is refused unless the user asks to import without it
             omitted.append(f"Toggle {tg['idx']} of {tg['model']} {tg['dev']} at t = {_num(tg['t']):g} s")
             continue
         # a Toggle flips the branch's status: trips and recloses alternate, from its status in the case
@@ -390,6 +390,11 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
             continue
         events.append({"type": "bus_fault", "bus": ids[f["bus"]], "t_on": _num(f["tf"]), "t_off": _num(f["tc"]),
                        "r": _num(f["rf"]), "x": max(_num(f["xf"]), 1e-8)})
+    if omitted and not skip_unsupported:
+        problems += [f"{what}: not representable as a wadc event" for what in omitted]
+        problems.append("to import the case without these events, pass --skip-unsupported "
+                        "(import_andes(..., skip_unsupported=True)); they are then named in the scenario "
+                        "andes-events' description")
     if events or omitted:
         note = f" (not representable, left out: {'; '.join(omitted)})" if omitted else ""
         raw["scenarios"]["andes-events"] = {"description": "the disturbances defined in the ANDES case" + note,
