@@ -1,5 +1,7 @@
 """The adaptive-critic controller: objective, gradients, delay taps, weights files, training (issues 4 and 8)."""
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -359,3 +361,43 @@ def test_frozen_ablations_run_their_base_weights_with_learning_off(trained):
         assert frozen is not ctrl and learning is not ctrl          # each run starts from a copy
         for k, v in ctrl.state_dict().items():
             assert np.array_equal(v, frozen.state_dict()[k]), (key, k)
+
+
+class _HalfGain:
+    """A latency schedule that lets half of every decision through, at any frame age."""
+
+    local_decay = 1.0
+
+    def alpha(self, age):
+        return 0.5
+
+    def certified_range(self):
+        return 1.0
+
+
+def test_online_learning_skips_transitions_the_supervisor_changed(trained):
+    """Online updates treat decision-to-decision steps as transitions under the decided action: with the
+    supervisor passing the decisions unchanged the critic and identifier learn; with it halving them
+    (latency schedule) no update may use them, and the weights stay as loaded."""
+    from wadc.control.loop import Supervisor, run_closed_loop
+    from wadc.measurements.pmu import PMUConfig
+    from wadc.sim.scenario import add_scenario
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+    from wadc.case.loader import load_case
+    base, _ = trained
+    system = build_system(load_case("kundur-wind"))
+    runs = {}
+    for name, sup in (("as decided", Supervisor(harm=None)),
+                      ("halved", Supervisor(harm=None, schedule=_HalfGain()))):
+        ctrl = copy.deepcopy(base)
+        ctrl.learning = True
+        sim = Simulator(system, step=1 / 240)
+        add_scenario(sim, system.case, "case2-fault")
+        run_closed_loop(sim, ctrl, 2.0, pmu=PMUConfig(latency=0.05), supervisor=sup)
+        moved = max(float(np.abs(v - base.state_dict()[k]).max()) for k, v in ctrl.state_dict().items())
+        runs[name] = (ctrl.decisions, ctrl.skipped_updates, moved)
+    decisions, skipped, moved = runs["as decided"]
+    assert decisions > 30 and skipped <= 1 and moved > 0, runs      # the first frames come before the first decision
+    decisions, skipped, moved = runs["halved"]
+    assert skipped == decisions - 1 and moved == 0.0, runs

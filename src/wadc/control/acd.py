@@ -283,6 +283,8 @@ class AdaptiveCriticWAC:
         self.calls = 0
         self.decisions = 0
         self.last_u = np.zeros(self.n_u)
+        self.applied_as_decided = True       # the plant got the last decision unchanged (see observe_applied)
+        self.skipped_updates = 0
         self.J_trace: list[tuple[float, float]] = []
         self.cost_sum = 0.0
         # online learning stays proximal to the policy the run started with
@@ -338,9 +340,10 @@ class AdaptiveCriticWAC:
         us = np.empty(self.n_u)
         hdp = self.config.mode == "hdp"
         a, c = self.action, self.critic
-        if self.learning and self.decisions >= 1:
+        if self.learning and self.decisions >= 1 and self.applied_as_decided:
             J = self._learn_compiled(self.s, self.last_u, s, us)
         else:
+            self.skipped_updates += self.learning and self.decisions >= 1
             J = _decide(a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, us, hdp)
         if self.behaviour is not None:     # pre-training: another law drives the plant, the taps record it
             us = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
@@ -354,7 +357,16 @@ class AdaptiveCriticWAC:
         self.s = s
         self.decisions += 1
         self.last_u = us
+        self.applied_as_decided = True
         return us * self.config.u_max
+
+    def observe_applied(self, applied: np.ndarray, commanded: np.ndarray | None) -> None:
+        """What the supervisor let through to the plant this frame. Online learning treats the step from one
+        decision to the next as a transition under the decided action; when the supervisor scaled it
+        (latency schedule, harm detector's ramp), clipped it or switched the WAC off, that transition is not
+        one, and the update at the next decision is skipped (counted in ``skipped_updates``)."""
+        if commanded is None or not np.allclose(applied, commanded, rtol=1e-9, atol=1e-12):
+            self.applied_as_decided = False
 
     # -- learning --------------------------------------------------------------------------------------
     def predict(self, s: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -349,6 +349,9 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
         state = meas.state(t)
         u = controller.act(state) if state is not None else None
         applied = sup.filter(t, channels, u, state)
+        observe = getattr(controller, "observe_applied", None)
+        if observe is not None:           # a learning controller must know what actually reached the plant
+            observe(applied, u)
         for c, v in zip(channels, applied):
             sim.set(c, base[c] + v)
         if state is not None and nx is None:
