@@ -25,8 +25,9 @@ Among the gains of :data:`ALPHAS` that are certified together with every smaller
 through them), alpha(d) is the one that damps the inter-area mode most; it is admitted only if that adds at
 least :data:`ZETA_GAIN` (0.01, the damping yardstick's resolution) to PSS alone's inter-area damping, so a
 controller whose phase the delay has spoilt is not kept on for a gain no measurement could confirm. Else
-alpha = 0: local control only. Nothing is tuned per case: the
-thresholds are those of the target (issue 8), the model is the plant's own linearisation. What the linear
+alpha = 0: local control only. The thresholds are those of the target (issue 8) and the model is the
+plant's own nominal linearisation: that is model knowledge given to every controller alike, the model-free
+critics included, and the choice of the most-damping gain retunes a controller's gain on it, not only gates it. What the linear
 check cannot see (saturation, operating points far from the linearised one, frame loss) is left to the harm
 detector (``loop.HarmDetector``), which uses :attr:`LatencySchedule.local_decay` as its yardstick.
 """
