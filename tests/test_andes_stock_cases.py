@@ -3,11 +3,12 @@
 scenario), ANDES at 1/120 s, wadc at its default 5 ms. Every machine's speed within 2 % of the largest
 speed deviation and every rotor angle relative to the first machine within 1 deg.
 
-Measured (10 s runs, 2026-12-14): kundur_aw 0.93 % / 0.42 deg (EXDC2 exciters whose regulators reach
-their limits), kundur_exdc2_zero_tb 0.01 % / 0.011 deg (EXDC2 with TB = 0, the lead-lag a pass-through),
-kundur_full.json 0.01 % / 0.011 deg (ANDES's JSON format), wecc_gencls 0.05 % / 0.015 deg (179 buses,
-29 GENCLS), npcc 0.11 % / 0.17 deg (140 buses; GENROU, GENCLS, IEEEX1, TGOV1N; a trip and reclose),
-kundur_gentrip 0.035 % / 0.05 deg on G2-G4 (its Line_11 trip islands G1, 700 MW lost: ANDES then
+Measured (the runs below, 2026-12-15, after the limiter rule of the model library): kundur_aw 0.015 % /
+0.011 deg (EXDC2 exciters whose regulators reach their limits; 0.93 % / 0.42 deg before that rule),
+kundur_exdc2_zero_tb 0.015 % / 0.011 deg (EXDC2 with TB = 0, the lead-lag a pass-through),
+kundur_full.json 0.015 % / 0.011 deg (ANDES's JSON format), wecc_gencls 0.052 % / 0.015 deg (179 buses,
+29 GENCLS), npcc 0.107 % / 0.167 deg (140 buses; GENROU, GENCLS, IEEEX1, TGOV1N; a trip and reclose),
+kundur_gentrip 0.034 % / 0.047 deg on G2-G4 (its Line_11 trip islands G1, 700 MW lost: ANDES then
 freezes G1, wadc lets it drift, so G1 is left out of the comparison and of the loss-of-synchronism
 check, which would otherwise stop the run at 1.52 s, see docs/benchmarks.md).
 The cases of ANDES's library that do not import, and why, are listed in docs/benchmarks.md.
@@ -61,16 +62,18 @@ def _side_by_side(path: str, t_end: float, islanded: int = 0) -> tuple[float, fl
             len(names))
 
 
-@pytest.mark.parametrize("path, t_end, machines, islanded", [
-    ("kundur/kundur_aw.xlsx", 8.0, 4, 0),
-    ("kundur/kundur_exdc2_zero_tb.xlsx", 8.0, 4, 0),
-    ("kundur/kundur_full.json", 8.0, 4, 0),
-    ("kundur/kundur_gentrip.xlsx", 8.0, 3, 1),
-    ("wecc/wecc_gencls.xlsx", 4.0, 29, 0),
-    ("npcc/npcc.xlsx", 4.0, 48, 0),
+# per case: (speed, angle) bounds at about 3x the values measured on 2026-12-15 (module docstring), so a
+# regression far inside issue 10's 2 % / 1 deg targets still fails; the targets are asserted as well
+@pytest.mark.parametrize("path, t_end, machines, islanded, bound", [
+    ("kundur/kundur_aw.xlsx", 8.0, 4, 0, (5e-4, 0.035)),
+    ("kundur/kundur_exdc2_zero_tb.xlsx", 8.0, 4, 0, (5e-4, 0.035)),
+    ("kundur/kundur_full.json", 8.0, 4, 0, (5e-4, 0.035)),
+    ("kundur/kundur_gentrip.xlsx", 8.0, 3, 1, (1e-3, 0.15)),
+    ("wecc/wecc_gencls.xlsx", 4.0, 29, 0, (1.5e-3, 0.05)),
+    ("npcc/npcc.xlsx", 4.0, 48, 0, (3.5e-3, 0.5)),
 ])
-def test_stock_case_agrees_with_andes(path, t_end, machines, islanded):
+def test_stock_case_agrees_with_andes(path, t_end, machines, islanded, bound):
     speed, angle, n = _side_by_side(path, t_end, islanded)
     assert n == machines
-    assert speed < 0.02, f"{path}: speeds differ by {100 * speed:.2f} % of the peak deviation"
-    assert angle < 1.0, f"{path}: rotor angles differ by {angle:.3f} deg"
+    assert speed < min(0.02, bound[0]), f"{path}: speeds differ by {100 * speed:.3f} % of the peak deviation"
+    assert angle < min(1.0, bound[1]), f"{path}: rotor angles differ by {angle:.4f} deg"

@@ -152,5 +152,9 @@ def test_shipped_schedule_interpolates_conservatively(system, wa):
     assert shipped.controller is None
     a3, a9 = sched.certify(3).alpha, sched.certify(9).alpha
     assert shipped.alpha(6 * T) == min(a3, a9)
+    # conservative, not only the smaller neighbour: the certified gains at a delay are a prefix of ALPHAS
+    # (every smaller gain passes), so a shipped gain at or below the certificate's is itself certified there
+    for d in range(4, 9):
+        assert shipped.alpha(d * T) <= sched.certify(d).alpha + 1e-12, d
     assert shipped.alpha(20 * T) == 0.0                 # beyond what was certified: local control
     assert math.isclose(shipped.alpha(3 * T), a3)
