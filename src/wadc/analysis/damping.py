@@ -44,7 +44,6 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.signal import butter, sosfiltfilt
 
 from wadc.analysis.ringdown import PencilFit, pencil_fit, uniform
 
@@ -124,6 +123,7 @@ def log_decrement(t: np.ndarray, y: np.ndarray, band: tuple[float, float] = INTE
         return PeakDecrement(math.nan, math.nan, math.nan, 0, (),
                              f"window {tu[-1] - tu[0]:.3g} s is shorter than one period of {fmax} Hz")
     fc = min(lowpass_hz or fmax, fmax)
+    from scipy.signal import butter, sosfiltfilt    # here: scipy.signal pulls in stats and optimize (seconds)
     sos = butter(filter_order, fc / nyq, output="sos")
     # odd extension over two periods of the corner: the filter's edge transient stays outside the window
     x = sosfiltfilt(sos, yu - yu.mean(), padlen=min(yu.size - 1, int(round(2.0 / (fc * dt)))))

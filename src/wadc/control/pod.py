@@ -17,7 +17,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.signal import cont2discrete
 
 from wadc.analysis.linear import LinearModel, _output_fn, electromechanical_modes, linearize, modes_of
 from wadc.measurements.pmu import WideAreaState
@@ -154,6 +153,7 @@ class ConventionalWAC:
         self.period = period
         self.u_max = u_max
         Ac, Bc, Cc, Dc = design.state_space()
+        from scipy.signal import cont2discrete    # here: scipy.signal pulls in stats and optimize
         self.Ad, self.Bd, self.Cd, self.Dd, _ = cont2discrete((Ac, Bc, Cc, Dc), period, method="bilinear")
         self._signal = signal_reader(design.input_signal)
         self.reset()
