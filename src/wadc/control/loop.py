@@ -7,7 +7,9 @@ reporting instant the loop measures, hands the controller the newest wide-area s
 passes its answer through the :class:`Supervisor` and sets the actuators.
 
 A controller is any object with ``channels`` (actuator input names), ``reset()`` and
-``act(state) -> array`` (one value per channel); it sees only :class:`WideAreaState` objects.
+``act(state) -> array`` (one value per channel); it sees only :class:`WideAreaState` objects, and, if it
+has ``observe_applied(applied, commanded)``, what the supervisor let through to the plant (a learning
+controller must not learn from actions that never reached it).
 """
 
 from __future__ import annotations
