@@ -9,8 +9,8 @@ kundur_exdc2_zero_tb 0.015 % / 0.011 deg (EXDC2 with TB = 0, the lead-lag a pass
 kundur_full.json 0.015 % / 0.011 deg (ANDES's JSON format), wecc_gencls 0.052 % / 0.015 deg (179 buses,
 29 GENCLS), npcc 0.107 % / 0.167 deg (140 buses; GENROU, GENCLS, IEEEX1, TGOV1N; a trip and reclose),
 kundur_gentrip 0.034 % / 0.047 deg on G2-G4 (its Line_11 trip islands G1, 700 MW lost: ANDES then
-freezes G1, wadc lets it drift, so G1 is left out of the comparison and of the loss-of-synchronism
-check, which would otherwise stop the run at 1.52 s, see docs/benchmarks.md).
+freezes G1, wadc lets it drift, so G1 is left out of the comparison; the loss-of-synchronism check
+judges each island on its own, see docs/benchmarks.md).
 The cases of ANDES's library that do not import, and why, are listed in docs/benchmarks.md.
 """
 
@@ -30,8 +30,8 @@ from wadc.sim.system import build_system  # noqa: E402
 
 def _side_by_side(path: str, t_end: float, islanded: int = 0) -> tuple[float, float, int]:
     """(max speed difference / largest speed deviation, max relative-angle difference in deg, machines
-    compared); the first ``islanded`` machines are left out of the comparison and of the
-    loss-of-synchronism check (islanded by the case's event, they drift freely)."""
+    compared); the first ``islanded`` machines are left out of the comparison (islanded by the case's event
+    they drift freely in wadc, while ANDES freezes them)."""
     andes.config_logger(stream_level=40)
     ss = andes.load(andes.get_case(path), no_output=True, default_config=True)
     ss.PFlow.run()
@@ -51,7 +51,7 @@ def _side_by_side(path: str, t_end: float, islanded: int = 0) -> tuple[float, fl
 
     raw = import_andes(andes.get_case(path))         # unmodified: the importer refuses what it cannot map
     system = build_system(case_from_dict(raw, path))
-    sim = Simulator(system, max_angle_deg=1e9 if islanded else 180.0)
+    sim = Simulator(system)      # an islanded machine is not judged against the rest (its own island)
     add_scenario(sim, system.case, "andes-events")
     res = sim.run(t_end)
     w = np.column_stack([np.interp(ts.t, res.t, res[f"{g}.omega"]) for g in names])

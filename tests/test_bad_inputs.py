@@ -18,7 +18,7 @@ from wadc.control.acd import AdaptiveCriticWAC
 from wadc.errors import CaseError, LossOfSynchronism, OutputError, SimulationDiverged, WeightsError
 from wadc.io.output import OutputFolder
 from wadc.io.weights import Weights, case_fingerprint, load_weights, save_weights
-from wadc.sim.events import BusFault, ParameterChange
+from wadc.sim.events import BranchTrip, BusFault, ParameterChange
 from wadc.sim.simulator import Simulator
 from wadc.sim.system import build_system
 from wadc.studies.paper import STUDY_CASE, acd_config
@@ -435,3 +435,24 @@ def test_result_files_follow_the_umask_and_carry_a_manifest(tmp_path):
         assert json.loads((tmp_path / "run.csv.manifest.json").read_text())["options"]["t_end"] == 0.2
     finally:
         os.umask(old)
+
+
+def test_loss_of_synchronism_is_judged_within_each_island(pss):
+    """Tripping T1 islands G1 with no load (ANDES's kundur_gentrip does the same to its G1): G1 then
+    accelerates freely, hundreds of degrees away from the others within seconds, which is not a loss of
+    synchronism of the system; G2-G4 stay together and the run must go on, naming the islands. The same
+    swing of G1 with T1 in service would be one."""
+    sim = Simulator(pss)
+    sim.add(BranchTrip("T1", 1.0))
+    res = sim.run(6.0)
+    assert res.t[-1] == 6.0
+    assert any("islands" in w and "G1 |" in w for w in sim.warnings), sim.warnings
+    d1 = np.degrees(res["G1.delta"] - res["G2.delta"])
+    assert np.abs(d1).max() > 180          # the islanded machine did drift past the limit
+    # G2-G4 against their own centre of inertia stay well inside it
+    d = np.degrees(np.column_stack([res[f"G{i}.delta"] for i in (2, 3, 4)]))
+    assert np.abs(d - d.mean(axis=1, keepdims=True)).max() < 90
+    # reclosed onto one network again, the whole system is checked against one centre of inertia
+    again = Simulator(pss)
+    again.add(BranchTrip("T1", 1.0, 1.1))
+    assert again.run(2.0).t[-1] == 2.0 and not any("islands" in w for w in again.warnings[1:])

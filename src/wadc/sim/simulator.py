@@ -17,8 +17,9 @@ for responses to disturbances much smaller than 1e-3 pu.
 Nothing non-finite passes silently: ``set`` refuses NaN/inf, every recorded point is checked, and a
 non-finite state or signal stops the run with :class:`~wadc.errors.SimulationDiverged` naming it.
 Loss of synchronism: when a machine's rotor angle is more than ``max_angle_deg`` (default 180 deg, half a
-pole pitch: the machine has slipped against the rest of the system) from the centre of inertia
-(angles weighted by M_i = 2 H_i S_i), the run stops with :class:`~wadc.errors.LossOfSynchronism` (a
+pole pitch: the machine has slipped against the rest of the system) from the centre of inertia of its
+island (angles weighted by M_i = 2 H_i S_i; one island unless a switching splits the network, named then in
+``warnings``; a machine alone in its island is not checked), the run stops with :class:`~wadc.errors.LossOfSynchronism` (a
 ``SimulationDiverged``) carrying the results so far. ``max_angle_deg=None`` turns the check off.
 Parameter changes are validated by the device model's own rules (as in the case file) and update the
 constants derived from the parameter. Actions still pending when ``run`` ends (events after its end)
@@ -96,7 +97,11 @@ class Simulator:
         self._values: dict[str, dict[str, float]] = {}    # device -> parameters after changes
         self._checked = 0                                 # recorded rows already checked
         self.max_angle_deg = max_angle_deg
-        self._delta, self._coi_w, self._machines = _coi_weights(system)
+        self._delta, self._m, self._machines, self._gen_bus = _coi_weights(system)
+        # deviation of each rotor angle from the centre of inertia of its island: rows of I - P, P the
+        # island-wise inertia weights (one island at the start: the loader refuses islanded cases)
+        n = self._delta.size
+        self._coi_dev = np.eye(n) - np.tile(self._m / self._m.sum(), (n, 1)) if n else np.zeros((0, 0))
         self._resolve(record_point=True)
 
     # ---- events ------------------------------------------------------------------------------------
@@ -117,6 +122,34 @@ class Simulator:
         self._branch_on[k] = on
         self._branch_history.append((int(self._rec_pos[0]), self._branch_on.copy()))
         self._rebuild_y()
+        self._island_coi()
+
+    def _island_coi(self) -> None:
+        """A switching that splits the network into islands leaves no synchronising torque between them:
+        each island's machines are then checked for loss of synchronism against the centre of inertia of
+        their own island (a machine islanded alone drifts freely and is not checked), named in
+        ``warnings``."""
+        n = self._delta.size
+        if n < 2:
+            return
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+        b, on, nb = self.system.branches, self._branch_on, self.system.nb
+        graph = coo_matrix((np.ones(int(on.sum())), (b.f[on], b.t[on])), shape=(nb, nb))
+        _, label = connected_components(graph, directed=False)
+        island = label[self._gen_bus]
+        same = island[:, None] == island[None, :]
+        P = same * self._m[None, :]
+        self._coi_dev = np.eye(n) - P / P.sum(axis=1, keepdims=True)
+        if np.unique(island).size > 1:
+            groups = {}
+            for name, i in zip(self._machines, island):
+                groups.setdefault(int(i), []).append(name)
+            note = (f"t = {self.t:g} s: the network is split into islands with machines "
+                    f"{' | '.join(', '.join(g) for g in groups.values())}; loss of synchronism is checked within "
+                    f"each island (a machine alone in its island is not checked)")
+            if note not in self.warnings:
+                self.warnings.append(note)
 
     def _rebuild_y(self) -> None:
         self.Y = self.system.ybus_csr(branch_on=self._branch_on, extra=self._extra_shunt)
@@ -376,9 +409,9 @@ class Simulator:
         # and the first crossing is looked up only then (keeps the per-call cost of advance small)
         last = Z[-1, self._delta]
         limit = math.radians(self.max_angle_deg)
-        if np.abs(last - last @ self._coi_w).max() > limit:
+        if np.abs(self._coi_dev @ last).max() > limit:
             D = Z[:, self._delta]
-            dev = D - (D @ self._coi_w)[:, None]
+            dev = D @ self._coi_dev.T
             k = int(np.argmax(np.abs(dev).max(axis=1) > limit))
             j = int(np.argmax(np.abs(dev[k])))
             raise LossOfSynchronism(float(T[k]), self._machines[j], math.degrees(dev[k, j]), self.max_angle_deg,
@@ -426,17 +459,19 @@ class Simulator:
                        list(self.log), branch_on=on)
 
 
-def _coi_weights(system: System) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Rotor-angle states of the synchronous machines and their COI weights M_i = 2 H_i S_i (normalised)."""
-    idx, weights, names = [], [], []
+def _coi_weights(system: System) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
+    """Rotor-angle states of the synchronous machines, their COI weights M_i = 2 H_i S_i, names and bus
+    positions."""
+    idx, weights, names, buses = [], [], [], []
     gens = {g.id: g for g in system.case.generator}
     for inst in system.instances:
         if inst.model.role == "machine" and "delta" in inst.model.states and inst.name in gens:
             idx.append(inst.state("delta"))
             weights.append(2.0 * inst.values.get("H", 1.0) * gens[inst.name].mva_base)
             names.append(inst.name)
-    w = np.array(weights, dtype=float)
-    return np.array(idx, dtype=np.int64), w / w.sum() if w.size else w, names
+            buses.append(system.bus_position(gens[inst.name].bus))
+    return (np.array(idx, dtype=np.int64), np.array(weights, dtype=float), names,
+            np.array(buses, dtype=np.int64))
 
 
 def _network_share(model, row: np.ndarray) -> complex:
