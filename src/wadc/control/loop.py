@@ -329,6 +329,7 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
     """Run sim to t_end with the controller acting at every PMU reporting instant."""
     meas = measurements or wide_area_measurements(sim.system, pmu)
     sup = supervisor or Supervisor()
+    observe = getattr(controller, "observe_applied", None)    # a learning controller must know what reached the plant
     sup.reset()
     controller.reset()
     channels = list(controller.channels)
@@ -351,8 +352,7 @@ def run_closed_loop(sim: Simulator, controller: Controller, t_end: float,
         state = meas.state(t)
         u = controller.act(state) if state is not None else None
         applied = sup.filter(t, channels, u, state)
-        observe = getattr(controller, "observe_applied", None)
-        if observe is not None:           # a learning controller must know what actually reached the plant
+        if observe is not None:
             observe(applied, u)
         for c, v in zip(channels, applied):
             sim.set(c, base[c] + v)

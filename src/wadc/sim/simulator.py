@@ -98,10 +98,8 @@ class Simulator:
         self._checked = 0                                 # recorded rows already checked
         self.max_angle_deg = max_angle_deg
         self._delta, self._m, self._machines, self._gen_bus = _coi_weights(system)
-        # deviation of each rotor angle from the centre of inertia of its island: rows of I - P, P the
-        # island-wise inertia weights (one island at the start: the loader refuses islanded cases)
-        n = self._delta.size
-        self._coi_dev = np.eye(n) - np.tile(self._m / self._m.sum(), (n, 1)) if n else np.zeros((0, 0))
+        # the island of each machine (one at the start: the loader refuses islanded cases)
+        self._island = np.zeros(self._delta.size, dtype=np.int64)
         self._resolve(record_point=True)
 
     # ---- events ------------------------------------------------------------------------------------
@@ -137,10 +135,7 @@ class Simulator:
         b, on, nb = self.system.branches, self._branch_on, self.system.nb
         graph = coo_matrix((np.ones(int(on.sum())), (b.f[on], b.t[on])), shape=(nb, nb))
         _, label = connected_components(graph, directed=False)
-        island = label[self._gen_bus]
-        same = island[:, None] == island[None, :]
-        P = same * self._m[None, :]
-        self._coi_dev = np.eye(n) - P / P.sum(axis=1, keepdims=True)
+        island = self._island = label[self._gen_bus]
         if np.unique(island).size > 1:
             groups = {}
             for name, i in zip(self._machines, island):
@@ -150,6 +145,14 @@ class Simulator:
                     f"each island (a machine alone in its island is not checked)")
             if note not in self.warnings:
                 self.warnings.append(note)
+
+    def _coi_deviation(self, delta: np.ndarray) -> np.ndarray:
+        """Rotor angles (last axis: machines) against the centre of inertia of each one's island; zero for a
+        machine alone in its island."""
+        isl, m = self._island, self._m
+        mass = np.bincount(isl, m)
+        coi = np.stack([np.bincount(isl, m * row) for row in np.atleast_2d(delta)]) / mass
+        return (delta - coi[:, isl].reshape(delta.shape)) * (np.bincount(isl)[isl] > 1)
 
     def _rebuild_y(self) -> None:
         self.Y = self.system.ybus_csr(branch_on=self._branch_on, extra=self._extra_shunt)
@@ -409,9 +412,8 @@ class Simulator:
         # and the first crossing is looked up only then (keeps the per-call cost of advance small)
         last = Z[-1, self._delta]
         limit = math.radians(self.max_angle_deg)
-        if np.abs(self._coi_dev @ last).max() > limit:
-            D = Z[:, self._delta]
-            dev = D @ self._coi_dev.T
+        if np.abs(self._coi_deviation(last)).max() > limit:
+            dev = self._coi_deviation(Z[:, self._delta])
             k = int(np.argmax(np.abs(dev).max(axis=1) > limit))
             j = int(np.argmax(np.abs(dev[k])))
             raise LossOfSynchronism(float(T[k]), self._machines[j], math.degrees(dev[k, j]), self.max_angle_deg,
