@@ -1,7 +1,13 @@
+import os
+
 import pytest
 
 from wadc.case.loader import load_case
 from wadc.sim.system import build_system
+
+# one compile of the complete set of simulator kernels serves every case of the suite (the default, a set
+# per case's device models, would compile some twenty sets); tests of the per-case sets ask for them
+os.environ.setdefault("WADC_KERNELS", "complete")
 
 
 @pytest.fixture(scope="session")

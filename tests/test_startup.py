@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 HEAVY = ("matplotlib", "pandas", "dask", "torch", "scipy.optimize", "andes", "pyarrow")
@@ -163,3 +165,126 @@ def test_cases_lists_what_the_validated_cases_hold():
         expected += [f"  variant  {v}: {spec.description}" for v, spec in c.variants.items()]
         expected += [f"  scenario {s}: {spec.description}" for s, spec in c.scenarios.items()]
     assert r.output.split() == " ".join(expected).split()       # rich wraps long lines at the terminal width
+
+
+# a case run on its own set of kernels: the textbook case (GENROU and ZIPLOAD tables only), a bus fault
+_CASE_RUN = """
+import json, os, sys
+from wadc.case.loader import load_case
+from wadc.models import exciters, machines, wind
+from wadc.sim import dae, kernel_cache
+from wadc.sim.events import BusFault
+from wadc.sim.simulator import Simulator
+from wadc.sim.system import build_system
+system = build_system(load_case("kundur-textbook"))
+mod = dae.kernels(system.tabs(), system.sparse)
+cached = kernel_cache.is_cached(*(getattr(mod, k) for k in dae.ENTRIES))
+sim = Simulator(system, step=0.01)
+sim.add(BusFault(bus=8, t_on=0.05, t_off=0.1))
+sim.advance(0.3)
+print(json.dumps({"module": mod.__name__, "file": mod.__file__, "cached_before": cached,
+                  "compiled": {k.py_func.__name__: len(k.signatures) for k in (
+                      machines.genrou_output, exciters.st1a_output, exciters.dcexc_deriv, wind.dfig_output,
+                      mod.rhs_jacobian, mod.lu_factor, mod.rhs_jacobian_sparse)},
+                  "z": sim.z.tolist(), "w": sim.w.tolist(), "stats": sim.stats}))
+"""
+
+
+def _case_run(env: dict) -> dict:
+    out = subprocess.run([sys.executable, "-c", _CASE_RUN], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_a_case_compiles_only_its_models_and_runs_as_on_the_complete_set(tmp_path):
+    import os
+
+    import numpy as np
+
+    from wadc.case.loader import load_case
+    from wadc.sim import dae
+    from wadc.sim.events import BusFault
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path), "WADC_KERNELS": "case"}
+    first = _case_run(env)
+    assert first["module"].startswith(dae.SUBSET_PREFIX) and first["module"].endswith("s")   # sparse path
+    assert not first["cached_before"]
+    # the case's own models and the sparse path are compiled; other models and the dense LU are not
+    assert first["compiled"] == {"genrou_output": 1, "st1a_output": 0, "dcexc_deriv": 0, "dfig_output": 0,
+                                 "rhs_jacobian": 0, "lu_factor": 0, "rhs_jacobian_sparse": 1}
+    src = Path(first["file"]).read_text()
+    assert "genrou_deriv(tabs[0]" in src and "st1a_deriv(tabs" not in src and "SPARSE_ONLY = True" in src
+    second = _case_run(env)                   # the next process loads them: not compiled again
+    assert second["cached_before"] and second["module"] == first["module"]
+    # the same run on the complete set (this process, WADC_KERNELS=complete): the same numbers, bit for bit
+    system = build_system(load_case("kundur-textbook"))
+    assert dae.kernels(system.tabs(), system.sparse) is dae
+    sim = Simulator(system, step=0.01)
+    sim.add(BusFault(bus=8, t_on=0.05, t_off=0.1))
+    sim.advance(0.3)
+    assert np.array_equal(sim.z, first["z"]) and np.array_equal(sim.w, first["w"])
+    assert sim.stats == first["stats"] == second["stats"]
+
+
+def test_generated_kernels_follow_the_sources_and_old_ones_are_removed(tmp_path, monkeypatch):
+    from wadc.sim import dae, kernel_cache
+    monkeypatch.setattr(dae, "CACHE_DIR", tmp_path)
+    present = tuple(name in ("GENROU", "ZIPLOAD") for name in dae.TABLE_ORDER)
+    names = []
+    try:
+        for digest in ("a" * 40, "b" * 40):     # the kernel sources before and after an edit
+            monkeypatch.setattr(kernel_cache, "source_digest", lambda d=digest: d)
+            mod = dae._subset(present, True)
+            names.append(mod.__name__)
+            cache = Path(mod.integrate._cache._cache_path)
+            cache.mkdir(parents=True, exist_ok=True)
+            (cache / f"{mod.__name__}.integrate-1.py311.nbi").write_bytes(b"index")
+        old, new = names
+        assert old != new and new.startswith(dae.SUBSET_PREFIX + "b" * 16)
+        left = {p.name for p in (tmp_path / "generated").glob(f"{dae.SUBSET_PREFIX}*")} | \
+            {p.name for p in cache.glob(f"{dae.SUBSET_PREFIX}*")}
+        assert left == {f"{new}.py", f"{new}.integrate-1.py311.nbi"}     # the old sources' module is gone
+    finally:
+        for n in names:
+            sys.modules.pop(n, None)
+
+
+def test_which_kernels_a_case_runs_on(tmp_path, monkeypatch):
+    from wadc.sim import dae, kernel_cache
+    monkeypatch.setattr(dae, "CACHE_DIR", tmp_path)
+    monkeypatch.setenv("WADC_KERNELS", "case")
+    present = tuple(name in ("GENROU", "ZIPLOAD") for name in dae.TABLE_ORDER)
+    tabs = [((np.zeros((1 if p else 0, 2))), None) for p in present]
+    ready = set()
+    monkeypatch.setattr(kernel_cache, "is_cached", lambda *d: all(f.__module__ in ready for f in d))
+
+    def choice():
+        monkeypatch.setattr(dae, "_chosen", {})
+        return dae.kernels(tabs, True)
+    sub = dae._subset(present, True)
+    assert choice() is sub                      # nothing compiled: only this case's models
+    ready.add(dae.__name__)
+    assert choice() is dae                      # after wadc warmup: load the complete set
+    ready.add(sub.__name__)
+    assert choice() is sub                      # both: the smaller
+    with dae.complete_kernels():
+        assert dae.kernels(tabs, True) is dae
+    monkeypatch.setenv("WADC_KERNELS", "complete")
+    assert choice() is dae
+    assert dae.kernels([(np.zeros((1, 2)), None)] * len(present), False) is dae     # every model
+    monkeypatch.setenv("WADC_KERNELS", "some")
+    with pytest.raises(ValueError, match="WADC_KERNELS='some'"):
+        choice()
+
+
+def test_generator_refuses_an_evaluate_it_cannot_read(tmp_path, monkeypatch):
+    from wadc.sim import dae
+    src = Path(dae.__file__).read_text()
+    bad = tmp_path / "dae.py"
+    # two kernel calls on one line: the generator could not drop one without the other
+    bad.write_text(src.replace("tgov1_output(tabs[5][0], tabs[5][1], x, V, w, Iinj)\n    ",
+                               "tgov1_output(tabs[5][0], tabs[5][1], x, V, w, Iinj); "))
+    monkeypatch.setattr(dae, "__file__", str(bad))
+    with pytest.raises(RuntimeError, match="evaluate must call each table's output and deriv kernel once"):
+        dae.subset_source((True,) * len(dae.TABLE_ORDER), True)

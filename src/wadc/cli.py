@@ -33,7 +33,9 @@ _options = {"debug": False}
 CONTROLLERS = ("none", "pss", "conv-wac", "wac", "wac-no-wind")
 RESULT_SUFFIXES = (".parquet", ".csv")
 MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is refused up front
-COMPILE_TIME = "about a minute on two cores, more on a busy machine"   # measured, docs/benchmarks.md
+# measured, docs/benchmarks.md
+COMPILE_TIME = "30-60 s on two cores, more on a busy machine"
+SUBSET_COMPILE_TIME = "10-20 s on two cores, more on a busy machine"
 
 
 @app.callback()
@@ -102,16 +104,38 @@ def _check_record_size(system, t_end: float, step: float) -> None:
                          f"(limit {MAX_RECORD_BYTES / 1024 ** 3:g} GiB); shorten the run or take a longer step")
 
 
-def _announce_compile(kernels: tuple = ("integrate", "solve_algebraic", "rhs_jacobian_sparse")) -> None:
-    """A command about to run the simulator tells the user when its kernels will be compiled rather than
-    loaded (the first run after an install, an upgrade or an edit of a model): otherwise a minute of
-    silence looks like a hang."""
+def _announce_compile(*systems) -> None:
+    """A command about to run the simulator on ``systems`` (System objects, or None for the paper's study
+    systems) tells the user when their kernels will be compiled rather than loaded (the first run after an
+    install, an upgrade or an edit of a model): otherwise seconds of silence look like a hang."""
     from wadc.sim import dae, kernel_cache
-    if kernel_cache.is_cached(*(getattr(dae, k) for k in kernels)) is False:
-        why = "the kernel sources changed since they were cached; " if dae.CACHE_REBUILT else ""
-        err_console.print(f"compiling the simulator's numba kernels ({why}once per installation, {COMPILE_TIME}; "
-                          f"later runs load them from {escape(str(dae.CACHE_DIR))} in about a second; "
-                          f"'wadc warmup' does this ahead)")
+    if not systems or None in systems:
+        systems = [s for s in systems if s is not None] + _study_systems()
+    todo = {}
+    for system in systems:
+        mod = dae.kernels(system.tabs(), system.sparse)
+        if kernel_cache.is_cached(*(getattr(mod, k) for k in dae.ENTRIES)) is False:
+            todo[mod.__name__] = (mod, system)
+    if not todo:
+        return
+    why = "the kernel sources changed since they were cached; " if dae.CACHE_REBUILT else ""
+    for mod, system in todo.values():
+        if mod is dae:
+            what, when = "for every model", COMPILE_TIME
+        else:
+            models = ", ".join(dae.tables_of(dae.present_tables(system.tabs())))
+            what, when = f"for the models of {system.case.system.name}: {models}", SUBSET_COMPILE_TIME
+        err_console.print(f"compiling the simulator's numba kernels {escape(what)} ({why}once, {when}; later runs "
+                          f"load them from {escape(str(dae.CACHE_DIR))} in about a second; 'wadc warmup' compiles "
+                          f"them for every model at once, {COMPILE_TIME})")
+
+
+def _study_systems() -> list:
+    """The paper's study systems (with and without PSS), whose kernels train, reproduce and evaluate run."""
+    from wadc.case.loader import load_case
+    from wadc.sim.system import build_system
+    from wadc.studies.paper import STUDY_CASE
+    return [build_system(load_case(STUDY_CASE, variant=v)) for v in (None, "no-pss")]
 
 
 def _load(case: str, variant: Optional[str]):
@@ -179,8 +203,9 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
     from wadc.analysis.linear import linearize
     from wadc.sim.system import build_system
     c = _load(case, variant)
-    _announce_compile(("dae_rhs",))
-    lm = linearize(build_system(c))
+    system = build_system(c)
+    _announce_compile(system)
+    lm = linearize(system)
     # oscillatory: a complex pair that is not a numerically split real pair (the rigid-body zero modes)
     modes = [m for m in lm.modes() if m.frequency_hz >= 0.005 and m.damping_ratio < 0.999 and m.frequency_hz <= fmax]
     if as_json:
@@ -232,8 +257,8 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
     c = _load(case, variant)
-    _announce_compile()
     system = build_system(c)
+    _announce_compile(system)
     step = step if step is not None else 0.005
     sim = Simulator(system, step=step, max_angle_deg=max_angle)
     horizon = 10.0
@@ -305,7 +330,7 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
         except ImportError:
             raise UsageError("--sb3 needs the 'rl' extra: pip install 'wadc[rl]' (CPU torch first)") from None
     budget = "quick" if quick else "full"
-    _announce_compile()
+    _announce_compile(None)
     with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget, "sb3": sb3, "workers": workers,
                                      "scheduler": scheduler}, seed=seed, force=force) as tmp:
         with _status() as status, Runner(n_workers=workers, scheduler=scheduler,
@@ -351,7 +376,7 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
     seed = 0 if seed is None else seed
     budget = "quick" if quick else "full"
     options = {"out": out, "weights": weights, "seed": seed, "budget": budget}
-    _announce_compile()
+    _announce_compile(None)
     with OutputFolder(out, "reproduce", options, seed=None if weights else seed, inputs=inputs, force=force) as tmp:
         with _status() as status:
             summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status)
@@ -395,7 +420,7 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
     if weights is not None and not weights.is_dir():
         raise WadcError(f"--weights {weights}: not a folder")
     keys = [k.strip() for k in controllers.split(",")] if controllers is not None else None
-    _announce_compile()
+    _announce_compile(None)
     # one live display (rich allows one at a time): preparation messages, then the runs as they finish
     with Progress(TextColumn("[bold]evaluate"), BarColumn(), TextColumn("{task.description}"),
                   TimeElapsedColumn(), console=err_console, transient=True,
@@ -478,8 +503,8 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
     if ends and horizon < max(ends) + 1.0:
         raise UsageError(f"--t-end {horizon:g} s: the metrics of '{scenario}' are measured from 0.5 s after its "
                          f"disturbance ends ({max(ends):g} s); run to at least {max(ends) + 1.0:g} s")
-    _announce_compile()
     study = Study()
+    _announce_compile(study.system, study.system_no_pss)
     _check_record_size(study.system, horizon, STEP)
     if ctrl is not None:
         study.weights[controller] = ctrl
@@ -529,8 +554,8 @@ WARMUP_CASES = (("kundur-textbook", "st1a-pss+governors"), ("kundur-textbook", "
 @app.command()
 @_friendly
 def warmup() -> None:
-    """Compile the simulator's numba kernels once and cache them (the first run after an install or an
-    upgrade; later runs load the cache in about a second)."""
+    """Compile the simulator's numba kernels for every model once and cache them (the first run after an
+    install or an upgrade; later runs load the cache in about a second)."""
     import time
     t0 = time.perf_counter()
     from wadc.sim import dae
@@ -538,18 +563,17 @@ def warmup() -> None:
         err_console.print("the kernel sources changed since the kernels were cached: the stale cache was dropped")
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
-    err_console.print(f"preparing the simulator's numba kernels: compiled once and cached in "
+    err_console.print(f"preparing the simulator's numba kernels for every model: compiled once and cached in "
                       f"{escape(str(dae.CACHE_DIR))}; the first time this takes {COMPILE_TIME}, afterwards "
                       f"they load in about a second")
-    for name, variant in WARMUP_CASES:
-        t1 = time.perf_counter()
-        sim = Simulator(build_system(_load(name, variant)), step=0.005)
-        sim.advance(0.02)
-        label = f"{name}" + (f" ({variant})" if variant else "")
-        err_console.print(f"  {escape(label)}: {time.perf_counter() - t1:.1f} s")
+    with dae.complete_kernels():
+        for name, variant in WARMUP_CASES:
+            t1 = time.perf_counter()
+            sim = Simulator(build_system(_load(name, variant)), step=0.005)
+            sim.advance(0.02)
+            label = f"{name}" + (f" ({variant})" if variant else "")
+            err_console.print(f"  {escape(label)}: {time.perf_counter() - t1:.1f} s")
     err_console.print(f"kernels ready in {time.perf_counter() - t0:.1f} s")
-
-
 
 
 def main() -> None:  # pragma: no cover

@@ -27,6 +27,13 @@ wadc.sim.sparse). Both solve the same equations; they differ only in rounding.
 
 from __future__ import annotations
 
+import importlib.util
+import os
+from contextlib import contextmanager
+import re
+import sys
+from pathlib import Path
+
 import numpy as np
 from numba import njit
 
@@ -48,6 +55,20 @@ TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
 OK, DIVERGED, BUFFER_FULL, NEED_ANALYSIS = 0, 1, 2, 3
+
+# The linear algebra the kernels are compiled for: both here (chosen at run time by the ``lin`` tuple);
+# a generated set for one case sets one flag, and numba's dead-branch pruning leaves the other path's
+# kernels out of its compile (wadc.sim.dae.kernels)
+DENSE_ONLY = False
+SPARSE_ONLY = False
+
+
+@njit(cache=True, inline="always")
+def _copy(dst, src):
+    """dst[:] = src (same length). Not a slice assignment: numba's shape check of one compiles the string
+    formatting of its error message, about 2 s of every first compile."""
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
 
 
 @njit(cache=True)
@@ -100,7 +121,7 @@ def dae_rhs(z, nx, w, tabs, Y, out, Vc, dx, Iinj, mis):
     for i in range(nb):
         Vc[i] = complex(z[nx + i], z[nx + nb + i])
     evaluate(z[:nx], Vc, w, tabs, Y, dx, Iinj, mis)
-    out[:nx] = dx
+    _copy(out, dx)
     for i in range(nb):
         out[nx + i] = mis[i].real
         out[nx + nb + i] = mis[i].imag
@@ -244,7 +265,7 @@ def _iteration_matrix(z, nx, h, w, tabs, Y, lin, work):
     Returns MATRIX_OK; MATRIX_FAILED if the matrix is singular (dense) or the pivot sequence no longer
     suits it (sparse); or the row (equation) of a derivative that is not finite."""
     J, piv, jp, ji, cptr, corder, jval, lp, lj, ldiag, lval, perm_r, perm_c, dest, ddest, wv = lin
-    if jp.shape[0] > 1:
+    if not DENSE_ONLY and (SPARSE_ONLY or jp.shape[0] > 1):
         rhs_jacobian_sparse(z, nx, w, tabs, Y, jp, ji, cptr, corder, jval, work)
         for p in range(jval.shape[0]):
             if not np.isfinite(jval[p]):
@@ -276,7 +297,7 @@ def _iteration_matrix(z, nx, h, w, tabs, Y, lin, work):
 @njit(cache=True)
 def _solve(lin, b):
     J, piv, jp, ji, cptr, corder, jval, lp, lj, ldiag, lval, perm_r, perm_c, dest, ddest, wv = lin
-    if jp.shape[0] > 1:
+    if not DENSE_ONLY and (SPARSE_ONLY or jp.shape[0] > 1):
         _sp.solve(lp, lj, ldiag, lval, perm_r, perm_c, wv, b)
     else:
         lu_solve(J, piv, b)
@@ -337,7 +358,7 @@ def solve_algebraic(z, nx, w, tabs, Y, lin, f_out, tol, max_iter):
                 accepted = e2 < err
                 break
             lam *= 0.5
-        z[:] = trial
+        _copy(z, trial)
         if not accepted and e2 >= err:
             err = e2
             break
@@ -408,7 +429,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             jac_state[1] = hs
             jac_state[3] = -1.0
             info[INFO_JAC] += 1
-        z0[:] = z
+        _copy(z0, z)
         # limits of this step; a limit that moves with a signal (scale slot) is taken at the step start, so
         # within a step every limit is fixed and the clamp is exact (the limit lags its signal by one step)
         for k in range(clamp_idx.shape[0]):
@@ -458,7 +479,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                     break
                 if err < best:
                     best = err
-                    zbest[:] = z
+                    _copy(zbest, z)
                 if not np.isfinite(err) or (it > 3 and err > 0.5 * last):
                     break
                 last = err
@@ -498,7 +519,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             if converged:
                 break
             # slow or failed: rebuild the iteration matrix at the step start and try once more
-            z[:] = z0
+            _copy(z, z0)
             if attempt == 0:
                 r = _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work)
                 if r != MATRIX_OK:
@@ -521,7 +542,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
         if not converged and best < 100.0 * tol:
             # a limiter chattering at the smallest step: the residual is tiny but will not go below tol;
             # accept the best iterate (counted) rather than stop the run
-            z[:] = zbest
+            _copy(z, zbest)
             dae_rhs(z, nx, w, tabs, Y, g, Vc, dx, Iinj, mis)
             info[INFO_RELAXED] += 1
             converged = True
@@ -530,14 +551,14 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             info[INFO_T] = t + hs
             info[INFO_WORST] = worst
             info[INFO_RES] = err
-            z[:] = z0            # back to the last accepted point, from which the caller may retry
+            _copy(z, z0)         # back to the last accepted point, from which the caller may retry
             dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
             return t
         if not consistent:
             # accepted on the rate test: the last update is larger than tol, so g, the signals w and the
             # derivative f0 the next step starts from are evaluated at the accepted point (no solve)
             dae_rhs(z, nx, w, tabs, Y, g, Vc, dx, Iinj, mis)
-        f0[:] = g
+        _copy(f0, g)
         for k in range(clamp_idx.shape[0]):
             i = clamp_idx[k, 0]
             now = (z[i] >= hi_eff[k] and g[i] >= 0.0) or (z[i] <= lo_eff[k] and g[i] <= 0.0)
@@ -561,8 +582,8 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
         p = rec_pos[0]
         if p < rec_t.shape[0]:
             rec_t[p] = t
-            rec_z[p, :] = z
-            rec_w[p, :] = w
+            _copy(rec_z[p], z)
+            _copy(rec_w[p], w)
             rec_pos[0] = p + 1
         info[INFO_STEPS] += 1
     return t
@@ -583,6 +604,148 @@ def analyse(z, nx, h, w, tabs, Y, pattern: "_sp.Pattern") -> "_sp.SparseLU":
     return _sp.SparseLU(pattern, jval)
 
 
-# numba loads a kernel from its cache on the first call, not at definition: checked here, before any call,
-# against the sources of every kernel linked in (wadc.sim.kernel_cache)
-CACHE_DIR, CACHE_REBUILT = _kernel_cache.drop_stale(integrate)   # reported by ``wadc warmup``
+# --- which compiled kernels a case runs on -------------------------------------------------------------
+# numba links a callee's whole module into each caller and optimises it again there, so every model kernel
+# that ``evaluate`` calls is optimised once per layer above it (evaluate, dae_rhs, the two Jacobians,
+# _iteration_matrix, solve_algebraic, integrate): on a first run most of the compile time is model code
+# the case does not use (docs/benchmarks.md). A case therefore runs on kernels compiled from this file's own
+# source with the calls of its absent device tables left out of ``evaluate`` (those calls loop over zero
+# rows: the numerics are the same), written beside numba's cache so that cache=True holds, named by the
+# digest of every kernel source (an edit gives a new module, never a stale one) and the set of tables.
+# The kernels of this module itself are the complete set (every model), compiled by ``wadc warmup``.
+
+#: the entry points called from Python; a set of kernels is ready when all are in numba's cache
+ENTRIES = ("integrate", "solve_algebraic", "rhs_jacobian_sparse", "dae_rhs", "iteration_values")
+#: WADC_KERNELS=case (default): a case's own set of kernels, the complete set when only that one is cached;
+#: WADC_KERNELS=complete: always the complete set (one compile for every case: the test suite, warm-up)
+KERNELS_ENV = "WADC_KERNELS"
+SUBSET_PREFIX = "wadc_dae_"
+_CALL = re.compile(r"^\s+\w+_(?:output|deriv)\(tabs\[(\d+)\]\[0\], tabs\[\1\]\[1\], ")
+_chosen: dict = {}
+_force_complete = [False]
+
+
+def present_tables(tabs) -> tuple[bool, ...]:
+    """Which device tables of ``tabs`` (in TABLE_ORDER) have rows."""
+    return tuple(t[0].shape[0] > 0 for t in tabs)
+
+
+def kernel_mode() -> str:
+    mode = os.environ.get(KERNELS_ENV, "case")
+    if mode not in ("case", "complete"):
+        raise ValueError(f"environment variable {KERNELS_ENV}={mode!r}: expected 'case' (kernels compiled for "
+                         f"each case's device models, the default) or 'complete' (every model, one compile)")
+    return mode
+
+
+def subset_source(present: tuple[bool, ...], sparse: bool) -> str:
+    """This file's source with ``evaluate`` calling only the kernels of the present tables, and its kernels
+    compiled for one linear-algebra path."""
+    src = Path(__file__).read_text()
+    flags = "DENSE_ONLY = False\nSPARSE_ONLY = False\n"
+    if src.count(flags) != 1:
+        raise RuntimeError("wadc.sim.dae must define DENSE_ONLY and SPARSE_ONLY (in that order, once): the "
+                           "generated kernels depend on it")
+    src = src.replace(flags, f"DENSE_ONLY = {not sparse}\nSPARSE_ONLY = {sparse}\n")
+    start = src.index("\ndef evaluate(")
+    end = src.index("\n    yp, yj, yx = Y", start)
+    lines = src[start:end].splitlines(keepends=True)
+    calls = [int(m.group(1)) for ln in lines if (m := _CALL.match(ln))]
+    if sorted(calls) != sorted(2 * list(range(len(TABLE_ORDER)))):
+        raise RuntimeError("wadc.sim.dae.evaluate must call each table's output and deriv kernel once, one call "
+                           "per line as 'kernel(tabs[k][0], tabs[k][1], ...)': the generated kernels depend on it")
+    kept = [ln for ln in lines if not ((m := _CALL.match(ln)) and not present[int(m.group(1))])]
+    used = ", ".join(tables_of(present)) or "none"
+    header = (f"# Generated by wadc.sim.dae.kernels from wadc/sim/dae.py for the device tables {used}, "
+              f"{'sparse' if sparse else 'dense'} linear algebra.\n"
+              f"# Do not edit: named by the digest of the kernel sources, replaced when they change.\n")
+    return header + src[:start] + "".join(kept) + src[end:]
+
+
+def _subset(present: tuple[bool, ...], sparse: bool):
+    """The generated module of kernels for ``present`` and the path (written once, imported), or None if it
+    cannot be written (a read-only cache: then numba could not cache it either, and the complete set serves)."""
+    mask = sum(1 << i for i, p in enumerate(present) if p)
+    name = f"{SUBSET_PREFIX}{_kernel_cache.source_digest()[:16]}_{mask:04x}{'s' if sparse else 'd'}"
+    if name in sys.modules:
+        return sys.modules[name]
+    folder = Path(CACHE_DIR) / "generated"
+    path = folder / f"{name}.py"
+    try:
+        if not path.exists():
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = folder / f".{name}.{os.getpid()}.tmp"
+            tmp.write_text(subset_source(present, sparse))
+            try:
+                # created once, never replaced: numba's cache index is keyed on the file's time stamp, and
+                # parallel workers generating the same module must not invalidate each other's caches
+                os.link(tmp, path)
+            except FileExistsError:
+                pass
+            finally:
+                tmp.unlink(missing_ok=True)
+    except OSError:
+        return None
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    _prune_generated(folder, Path(mod.integrate._cache._cache_path), name[:len(SUBSET_PREFIX) + 16])
+    return mod
+
+
+def _prune_generated(folder: Path, cache: Path, current: str) -> None:
+    """Generated kernels of older sources (another digest), and numba's caches of them, are never loaded
+    again: removed when a current one is first used."""
+    for where in {folder, cache}:
+        for f in where.glob(f"{SUBSET_PREFIX}*"):
+            if not f.name.startswith(current):
+                f.unlink(missing_ok=True)
+
+
+def kernels(tabs, sparse: bool):
+    """The compiled entry points (``integrate``, ``solve_algebraic``, ``analyse``, ``rhs_jacobian_sparse``,
+    ``dae_rhs``, ...) to run device tables ``tabs`` on with the sparse (or dense) linear algebra: a module
+    with this module's functions."""
+    key = (present_tables(tabs), sparse)
+    mod = _chosen.get(key)
+    if mod is None:
+        mod = _chosen[key] = _choose(*key)
+    return mod
+
+
+def _choose(present: tuple[bool, ...], sparse: bool):
+    me = sys.modules[__name__]
+    if all(present) or _force_complete[0] or kernel_mode() == "complete":
+        return me
+    sub = _subset(present, sparse)
+    if sub is None:
+        return me
+    if _kernel_cache.is_cached(*(getattr(sub, k) for k in ENTRIES)) is False and \
+            _kernel_cache.is_cached(*(getattr(me, k) for k in ENTRIES)):
+        return me            # the complete set is compiled (wadc warmup) and this case's is not: load it
+    return sub
+
+
+@contextmanager
+def complete_kernels():
+    """Within this context every case runs on the complete set of kernels (what ``wadc warmup`` compiles)."""
+    saved = dict(_chosen)
+    _chosen.clear()
+    _force_complete[0] = True
+    try:
+        yield
+    finally:
+        _force_complete[0] = False
+        _chosen.clear()
+        _chosen.update(saved)
+
+
+def tables_of(present: tuple[bool, ...]) -> list[str]:
+    return [name for name, p in zip(TABLE_ORDER, present) if p]
+
+
+if __name__ == "wadc.sim.dae":      # not in the generated copies
+    # numba loads a kernel from its cache on the first call, not at definition: checked here, before any
+    # call, against the sources of every kernel linked in (wadc.sim.kernel_cache)
+    CACHE_DIR, CACHE_REBUILT = _kernel_cache.drop_stale(integrate)   # reported by ``wadc warmup``

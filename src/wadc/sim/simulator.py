@@ -301,7 +301,8 @@ class Simulator:
             self._lin = dae.sparse_lin(self._pattern(), s._lu0[kind].fresh())
             return
         try:
-            lu = dae.analyse(self.z, s.nx, h, self.w, self.tabs, self.Y, self._pattern())
+            lu = dae.kernels(self.tabs, self.sparse).analyse(self.z, s.nx, h, self.w, self.tabs, self.Y,
+                                                             self._pattern())
         except FloatingPointError as exc:         # a non-finite derivative: name its equation
             self._diverged(self.t, exc.args[0], np.inf)
         except RuntimeError:                       # SuperLU: exactly singular
@@ -330,8 +331,8 @@ class Simulator:
                 self._analyse(0.0)
                 fresh = True
             while True:
-                err = dae.solve_algebraic(self.z, self.system.nx, self.w, self.tabs, self.Y, self._lin,
-                                          self.f0, 1e-10, 30)
+                err = dae.kernels(self.tabs, self.sparse).solve_algebraic(self.z, self.system.nx, self.w, self.tabs,
+                                                                          self.Y, self._lin, self.f0, 1e-10, 30)
                 if err != -1.0 or fresh:
                     break
                 self._analyse(0.0)
@@ -360,9 +361,9 @@ class Simulator:
             if self._lin is None:          # the pattern changed (fall-back): choose a pivot sequence for it
                 self._analyse(self.h)
             info[:] = 0.0
-            self.t = dae.integrate(self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w,
-                                   self.tabs, self.Y, self._lin, self._jac, cidx, clo, chi, self.tol,
-                                   self.max_iter, rec_t, rec_z, rec_w, pos, info)
+            self.t = dae.kernels(self.tabs, self.sparse).integrate(
+                self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w, self.tabs, self.Y,
+                self._lin, self._jac, cidx, clo, chi, self.tol, self.max_iter, rec_t, rec_z, rec_w, pos, info)
             self.stats["steps"] += int(info[dae.INFO_STEPS])
             self.stats["jacobians"] += int(info[dae.INFO_JAC])
             self.stats["iterations"] += int(info[dae.INFO_ITER])

@@ -84,7 +84,8 @@ def symbolic_lu(n, bp, bj):
                 count += 1
         if nnz + count > lj.shape[0]:
             grown = np.empty(max(2 * lj.shape[0], nnz + count), dtype=np.int64)
-            grown[:nnz] = lj[:nnz]
+            for q in range(nnz):        # not a slice assignment: its shape check costs ~2 s of compile
+                grown[q] = lj[q]
             lj = grown
         for j in range(lo, n):
             if mark[j] == i:

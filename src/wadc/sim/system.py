@@ -153,13 +153,14 @@ class System:
             Y = self.ybus_csr()
             z0 = self.z0()
             jval = np.empty(full.nnz)
+            tabs = self.tabs()
             for k in range(PROBE_POINTS + 1):
                 z = z0.copy()
                 if k:
                     z *= 1.0 + 0.5 * rng.uniform(-1.0, 1.0, n)
                     z += 0.1 * rng.uniform(-1.0, 1.0, n)
-                dae.rhs_jacobian_sparse(z, nx, self.w0.copy(), self.tabs(), Y, full.jp, full.ji, full.cptr,
-                                        full.corder, jval, np.empty(n))
+                dae.kernels(tabs, self.sparse).rhs_jacobian_sparse(z, nx, self.w0.copy(), tabs, Y, full.jp, full.ji,
+                                                                   full.cptr, full.corder, jval, np.empty(n))
                 keep |= ~(jval == 0.0)                      # NaN and inf included
             self._probed = Pattern(n, full.ji[keep], col[keep])
         return self._probed
@@ -189,8 +190,9 @@ class System:
         Y = self.ybus_csr() if Y is None else Y
         out = np.empty(self.n)
         nb = self.nb
-        dae.dae_rhs(z, self.nx, w, self.tabs(), Y, out, np.empty(nb, complex), np.empty(self.nx),
-                    np.empty(nb, complex), np.empty(nb, complex))
+        tabs = self.tabs()
+        dae.kernels(tabs, self.sparse).dae_rhs(z, self.nx, w, tabs, Y, out, np.empty(nb, complex),
+                                               np.empty(self.nx), np.empty(nb, complex), np.empty(nb, complex))
         return out
 
 
