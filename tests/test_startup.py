@@ -288,3 +288,40 @@ def test_generator_refuses_an_evaluate_it_cannot_read(tmp_path, monkeypatch):
     monkeypatch.setattr(dae, "__file__", str(bad))
     with pytest.raises(RuntimeError, match="evaluate must call each table's output and deriv kernel once"):
         dae.subset_source((True,) * len(dae.TABLE_ORDER), True)
+
+
+def test_wind_initialisation_without_scipy_optimize_finds_what_it_found():
+    # the DFIG's Cp optimum and steady state (MPPT speed, or pitch above rated) by the model's own scalar
+    # searches, against scipy.optimize's, which they replace (scipy.optimize stays out of a wind case's start-up)
+    from scipy.optimize import brentq, minimize_scalar
+
+    from wadc.models.wind import DFIG, cp_curve, cp_optimum
+    r = minimize_scalar(lambda lam: -cp_curve(lam, 0.0), bounds=(2.0, 15.0), method="bounded",
+                        options={"xatol": 1e-10})
+    assert abs(cp_optimum()[0] - r.x) < 1e-9 and abs(cp_optimum()[1] + r.fun) < 1e-15
+    values = {k: p.default for k, p in DFIG.params.items()}
+    ctx = {"SnSb": 1.0, "fn": 60.0}
+    c = {**values, **DFIG.derive(values, ctx)}
+    V, Q = 1.02 + 0.05j, 0.1
+
+    def mismatch(om, beta, P, wind):
+        return DFIG.aero_power(c, om, beta, wind) - DFIG.electrical_state(c, V, P, Q, om)["Te"] * om
+    regions = set()
+    for wind in (8.5, 9.5, 10.5, 11.5, 12.5, 14.0, 16.0, 18.0):
+        op = DFIG.operating_point(values, ctx, V, wind, Q)
+        if op["beta"] == 0.0:
+            ref = brentq(lambda om: mismatch(om, 0.0, c["k_opt"] * om ** 3, wind), c["omega_min"], c["omega_max"],
+                         xtol=1e-13)
+            assert abs(op["omega"] - ref) < 1e-12
+            regions.add("mppt")
+        else:
+            ref = brentq(lambda b: mismatch(c["omega_max"], b, op["P"], wind), 0.0, c["beta_max"], xtol=1e-12)
+            assert abs(op["beta"] - ref) < 1e-11 and op["omega"] == c["omega_max"]
+            regions.add("pitch")
+    assert regions == {"mppt", "pitch"}
+
+
+def test_a_wind_case_starts_without_scipy_optimize():
+    loaded = _loaded_after("from wadc.case.loader import load_case\nfrom wadc.sim.system import build_system\n"
+                           "build_system(load_case('kundur-wind'))\n")
+    assert "scipy.optimize" not in loaded

@@ -69,15 +69,52 @@ def cp_curve(lam: float, beta: float) -> float:
 
 @functools.lru_cache(maxsize=None)
 def cp_optimum() -> tuple[float, float]:
-    """(lambda_opt, Cp_max) of the curve at beta = 0.
+    """(lambda_opt, Cp_max) of the curve at beta = 0 (computed on first use)."""
+    lam = golden_max(lambda lam: cp_curve(lam, 0.0), 2.0, 15.0)
+    return lam, cp_curve(lam, 0.0)
 
-    Computed on first use, not at import: scipy.optimize costs most of a second to import, and a case
-    without wind never needs it."""
-    from scipy.optimize import minimize_scalar
-    r = minimize_scalar(lambda lam: -cp_curve(lam, 0.0), bounds=(2.0, 15.0), method="bounded",
-                        options={"xatol": 1e-10})
-    return float(r.x), float(-r.fun)
 
+# The two scalar searches of the initialisation, here rather than scipy.optimize: importing that costs
+# about half a second of every wind case's start-up (docs/benchmarks.md), for a few dozen evaluations.
+def bisect(f, lo: float, hi: float, xtol: float) -> float:
+    """A root of f in [lo, hi], where f(lo) and f(hi) differ in sign, to within xtol."""
+    flo = f(lo)
+    while hi - lo > xtol:
+        mid = 0.5 * (lo + hi)
+        fm = f(mid)
+        if fm == 0.0:
+            return mid
+        if (fm > 0.0) == (flo > 0.0):
+            lo, flo = mid, fm
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def golden_max(f, lo: float, hi: float) -> float:
+    """The maximiser of a smooth unimodal f on [lo, hi]: golden-section search down to 1e-6 (at a flat top,
+    differences of f below that are rounding noise), then Newton's method on central differences of
+    step 1e-4 (the maximiser to about 1e-9, as scipy's bounded Brent search with xatol 1e-10)."""
+    r = 0.5 * (math.sqrt(5.0) - 1.0)
+    a, b = lo + (1.0 - r) * (hi - lo), lo + r * (hi - lo)
+    fa, fb = f(a), f(b)
+    while hi - lo > 1e-6:
+        if fa >= fb:
+            hi, b, fb = b, a, fa
+            a = lo + (1.0 - r) * (hi - lo)
+            fa = f(a)
+        else:
+            lo, a, fa = a, b, fb
+            b = lo + r * (hi - lo)
+            fb = f(b)
+    x, h = 0.5 * (lo + hi), 1e-4
+    for _ in range(3):
+        fm, f0, fp = f(x - h), f(x), f(x + h)
+        curvature = fp - 2.0 * f0 + fm
+        if not curvature < 0.0:
+            break
+        x = min(max(x - 0.5 * h * (fp - fm) / curvature, lo), hi)
+    return x
 
 
 class DFIG(ModelType):
@@ -196,12 +233,11 @@ class DFIG(ModelType):
             el = cls.electrical_state(c, V, P, Q, omega)
             return cls.aero_power(c, omega, beta, wind) - el["Te"] * omega
 
-        from scipy.optimize import brentq
         f = lambda om: mismatch(om, 0.0, c["k_opt"] * om ** 3)  # noqa: E731
         lo, hi = c["omega_min"], c["omega_max"]
         if f(hi) < 0:
             if f(lo) > 0:
-                omega = brentq(f, lo, hi, xtol=1e-13)
+                omega = bisect(f, lo, hi, 1e-13)
             else:
                 raise InitializationError(f"wind speed {wind:g} m/s is too low to hold the minimum rotor speed "
                                           f"{lo:g} pu on the MPPT curve")
@@ -211,7 +247,7 @@ class DFIG(ModelType):
         g = lambda b: mismatch(hi, b, P)  # noqa: E731
         if g(c["beta_max"]) > 0:
             raise InitializationError(f"wind speed {wind:g} m/s needs more pitch than beta_max {c['beta_max']:g} deg")
-        beta = brentq(g, 0.0, c["beta_max"], xtol=1e-12)
+        beta = bisect(g, 0.0, c["beta_max"], 1e-12)
         return {"omega": hi, "beta": beta, "P": P}
 
     @classmethod
