@@ -15,7 +15,9 @@ and the OS file cache are warm for both tools; the ratio is the median of the pa
 - ``wadc simulate kundur-wind --scenario case2-fault`` (the paper's system with its wind farm; no
   ANDES counterpart): simulated seconds per wall second of the whole process;
 - the first run: the same two commands with nothing compiled (wadc: an empty ``NUMBA_CACHE_DIR``, so
-  every numba kernel is compiled; ANDES: an empty ``HOME``, so it generates its code again).
+  the kernels of the case's own models are compiled; ANDES: an empty ``HOME``, so it generates its code
+  again);
+- ``wadc warmup`` with nothing compiled (every model's kernels at once; no ANDES counterpart).
 
 Each command gets its target of issue 11 and whether it is met.
 """
@@ -111,9 +113,11 @@ def main() -> None:
                 if a:
                     runs[k]["andes"].append(wall(a, work))
         runs["first_run"] = {"wadc": [], "andes": []}
+        runs["warmup"] = {"wadc": [], "andes": []}
         for i in range(args.first_runs):
             runs["first_run"]["wadc"].append(wall(simulate, work, first_run_env("wadc", work / f"numba{i}")))
             runs["first_run"]["andes"].append(wall(andes_tds, work, first_run_env("andes", work / f"home{i}")))
+            runs["warmup"]["wadc"].append(wall(wadc + ["warmup"], work, first_run_env("wadc", work / f"warm{i}")))
     commands = {}
     for k, r in runs.items():
         if not r["wadc"]:              # --first-runs 0
@@ -139,7 +143,7 @@ def main() -> None:
         for k, row in commands.items():
             andes = f"andes {row['andes_s']:6.2f} s  ratio {row['ratio']:5.2f}" if "andes_s" in row else ""
             verdict = f"target {row['target']}: {'met' if row['met'] else 'NOT met'}" if "target" in row else \
-                f"{row['simulated_s_per_wall_s']:.1f} simulated s per wall s"
+                f"{row['simulated_s_per_wall_s']:.1f} simulated s per wall s" if "simulated_s_per_wall_s" in row else ""
             print(f"{k:13s} wadc {row['wadc_s']:6.2f} s  {andes:32s} {verdict}")
 
 

@@ -104,17 +104,19 @@ def _check_record_size(system, t_end: float, step: float) -> None:
                          f"(limit {MAX_RECORD_BYTES / 1024 ** 3:g} GiB); shorten the run or take a longer step")
 
 
-def _announce_compile(*systems) -> None:
+def _announce_compile(*systems, entries: tuple | None = None) -> None:
     """A command about to run the simulator on ``systems`` (System objects, or None for the paper's study
-    systems) tells the user when their kernels will be compiled rather than loaded (the first run after an
-    install, an upgrade or an edit of a model): otherwise seconds of silence look like a hang."""
+    systems) tells the user when their kernels (``entries``, default all) will be compiled rather than
+    loaded (the first run after an install, an upgrade or an edit of a model): otherwise seconds of
+    silence look like a hang."""
     from wadc.sim import dae, kernel_cache
+    entries = dae.ENTRIES if entries is None else entries
     if not systems or None in systems:
         systems = [s for s in systems if s is not None] + _study_systems()
     todo = {}
     for system in systems:
         mod = dae.kernels(system.tabs(), system.sparse)
-        if kernel_cache.is_cached(*(getattr(mod, k) for k in dae.ENTRIES)) is False:
+        if kernel_cache.is_cached(*(getattr(mod, k) for k in entries)) is False:
             todo[mod.__name__] = (mod, system)
     if not todo:
         return
@@ -204,7 +206,7 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
     from wadc.sim.system import build_system
     c = _load(case, variant)
     system = build_system(c)
-    _announce_compile(system)
+    _announce_compile(system, entries=("dae_rhs",))
     lm = linearize(system)
     # oscillatory: a complex pair that is not a numerically split real pair (the rigid-body zero modes)
     modes = [m for m in lm.modes() if m.frequency_hz >= 0.005 and m.damping_ratio < 0.999 and m.frequency_hz <= fmax]
