@@ -29,9 +29,9 @@ from __future__ import annotations
 
 import importlib.util
 import os
-from contextlib import contextmanager
 import re
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -71,7 +71,7 @@ def _copy(dst, src):
         dst[i] = src[i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")     # into dae_rhs, its one caller: a layer less to compile (docs/benchmarks.md)
 def evaluate(x, V, w, tabs, Y, dx, Iinj, mis):
     """Device outputs (into w), derivatives (dx) and the network mismatch Y V - I (mis)."""
     dx[:] = 0.0
