@@ -682,6 +682,9 @@ def _subset(present: tuple[bool, ...], sparse: bool):
                 os.link(tmp, path)
             except FileExistsError:
                 pass
+            except OSError:             # no hard links on this file system: a rename, if still absent
+                if not path.exists():
+                    os.replace(tmp, path)
             finally:
                 tmp.unlink(missing_ok=True)
     except OSError:
