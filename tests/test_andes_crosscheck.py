@@ -278,42 +278,51 @@ def test_ieeet1_agrees_with_andes(tmp_path):
     assert speed < 0.02 and angle < 1.0 and efd < 0.1
 
 
-def _ieeeg1_side_by_side(tmp_path, rate_limit):
-    def edit(sheets):
-        g = sheets["IEEEG1"]
-        g["syn2"] = np.nan
-        for hp, lp in (("K1", "K2"), ("K3", "K4"), ("K5", "K6"), ("K7", "K8")):
-            g[hp] += g[lp]
-            g[lp] = 0.0
-        if rate_limit is not None:
-            g["UO"], g["UC"] = rate_limit, -rate_limit
-    path = _andes_variant(tmp_path, "kundur/kundur_ieeeg1.xlsx", edit)
-    speed, angle, ss, res = _fault_side_by_side(path, 8, 10.0)
+def _ieeeg1_side_by_side(tmp_path, rate_limit, tstep):
+    """kundur_ieeeg1.xlsx (IEEEG1_3 drives GENROU_3 and, from its low-pressure output, GENROU_4: ANDES's
+    syn2), unmodified or with the valve rate limits set to +-``rate_limit``: speeds, angles, and the
+    largest difference of each governor's high-pressure output and of IEEEG1_3's low-pressure one (on the
+    system base), relative to its swing."""
+    path = "kundur/kundur_ieeeg1.xlsx"
+    if rate_limit is not None:
+        def edit(sheets):
+            sheets["IEEEG1"]["UO"], sheets["IEEEG1"]["UC"] = rate_limit, -rate_limit
+        path = _andes_variant(tmp_path, path, edit)
+    speed, angle, ss, res = _fault_side_by_side(path, 8, 10.0, tstep=tstep)
+    T = ss.dae.ts.t
+    names = dict(zip(ss.GENROU.idx.v, ss.GENROU.name.v))
+    sn = dict(zip(ss.GENROU.idx.v, np.array(ss.GENROU.Sn.v) / ss.config.mva))
+    g3 = list(ss.IEEEG1.syn2.v).index(4)
+    assert ss.IEEEG1.syn2.v[g3] == 4 and names[4] not in {names[k] for k in ss.IEEEG1.syn.v}
+
+    def rel(theirs, ours):
+        return np.abs(ours - theirs).max() / np.abs(theirs - theirs[0]).max()
     pout = ss.dae.ts.y[:, ss.IEEEG1.pout.a]
-    rows = [ss.GENROU.idx.v.index(i) for i in ss.IEEEG1.syn.v]
-    sn = np.array([ss.GENROU.Sn.v[r] for r in rows]) / ss.config.mva
-    ours = np.column_stack([np.interp(ss.dae.ts.t, res.t, res[f"{ss.GENROU.name.v[r]}.gov.tm"]) for r in rows]) * sn
-    return speed, angle, np.abs(ours - pout).max() / np.abs(pout - pout[0]).max()
+    pm = max(rel(pout[:, j], np.interp(T, res.t, res[f"{names[k]}.gov.tm"]) * sn[k])
+             for j, k in enumerate(ss.IEEEG1.syn.v))
+    # the second machine's mechanical power is the low-pressure output, on its own base
+    plp = ss.dae.ts.y[:, ss.IEEEG1.PLP.a[g3]]
+    lp = rel(plp, np.interp(T, res.t, res[f"{names[ss.IEEEG1.syn.v[g3]]}.gov.tm2"]) * sn[4])
+    assert np.allclose(res[f"{names[ss.IEEEG1.syn.v[g3]]}.gov.tm2"][0], 7.0 * ss.config.mva / 900.0)
+    return speed, angle, pm, lp
 
 
-def test_ieeeg1_agrees_with_andes(tmp_path):
-    """IEEEG1 on kundur_ieeeg1.xlsx, its third governor's low-pressure share moved onto its own machine
-    (the case drives generator 4 from it, ANDES's syn2, which wadc refuses by name): bus-8 fault, 10 s.
-    With the valve rate limits widened (UO = -UC = 100 pu/s, never reached) the linear governor is checked
-    tightly (measured: speeds 1.6 % of the peak deviation, angles 0.43 deg, mechanical power 1.7 % of its
-    swing, the size of the speed difference that drives it, which the EXDC2 exciters account for: 1.4 % on
-    kundur_full with TGOV1). With the case's limits (0.1 pu/s) the valve moves at its rate limit most of the
-    time, a relay whose switching instants the two integrators place up to a step apart: measured speeds 2.0 %,
-    angles 0.43 deg, mechanical power 8.9 % of its swing (agreement to 0.1 % until the first reversal at 2.6 s)."""
-    from wadc.errors import CaseError
-    with pytest.raises(CaseError, match="IEEEG1 3, field 'syn2'"):
-        import_andes(andes.get_case("kundur/kundur_ieeeg1.xlsx"))
-    speed, angle, pm = _ieeeg1_side_by_side(tmp_path, 100.0)
-    print(f"IEEEG1 linear: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}")
-    assert speed < 0.02 and angle < 1.0 and pm < 0.03
-    speed, angle, pm = _ieeeg1_side_by_side(tmp_path, None)
-    print(f"IEEEG1 limited: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}")
-    assert speed < 0.025 and angle < 1.0 and pm < 0.12
+def test_ieeeg1_two_machines_agrees_with_andes(tmp_path):
+    """IEEEG1 on ANDES's kundur_ieeeg1.xlsx, unmodified: its third governor drives generator 3 from the
+    high-pressure fractions (K1 = 0.2, K3 = 0.3) and generator 4 from the low-pressure ones (K6 = 0.2,
+    K8 = 0.3; ANDES's syn2); bus-8 fault, 10 s. With the case's valve rate limits (0.1 pu/s on the 1800 MVA
+    turbine, reached for most of the run: a relay whose switching instants ANDES places up to a step
+    late) the difference is ANDES's step error: at 1/120 s speeds 2.0 % of the peak deviation, angles
+    0.43 deg, high-pressure outputs 9.3 %, the low-pressure output 2.6 % of their swings; at 1/480 s 0.65 %,
+    0.13 deg, 2.8 %, 0.78 % (checked here). With the rate limits widened (UO = -UC = 100 pu/s, never
+    reached) the linear governor at 1/120 s: speeds 1.5 %, angles 0.41 deg, high-pressure outputs 1.9 %,
+    low-pressure 3.0 % (EXDC2's step error, as on kundur_full with TGOV1: 1.4 %)."""
+    speed, angle, pm, lp = _ieeeg1_side_by_side(tmp_path, None, 1 / 480)
+    print(f"IEEEG1 limited, ANDES 1/480 s: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}, lp {lp:.4f}")
+    assert speed < 0.01 and angle < 0.3 and pm < 0.06 and lp < 0.02
+    speed, angle, pm, lp = _ieeeg1_side_by_side(tmp_path, 100.0, 1 / 120)
+    print(f"IEEEG1 linear, ANDES 1/120 s: speed {speed:.4f}, angle {angle:.3f} deg, pm {pm:.4f}, lp {lp:.4f}")
+    assert speed < 0.02 and angle < 1.0 and pm < 0.03 and lp < 0.045
 
 
 def test_exac1_agrees_with_andes(tmp_path):

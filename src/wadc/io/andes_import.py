@@ -4,7 +4,7 @@ ANDES (GPL-3.0) is an optional extra: ``pip install wadc[andes]``. The supported
 
     Bus, Line (transformers where Vn1 != Vn2, tap != 1 or phi != 0), PQ (with ANDES's TDS conversion
     shares p2p/p2i/p2z, q2q/q2i/q2z), Shunt, PV, Slack, GENROU, GENCLS, EXDC2, IEEEX1, EXST1, IEEET1, ESDC2A, EXAC1,
-    ESST3A, EXAC4, ESST4B, IEEEST, ST2CUT (inputs 1 speed, 3 power, 5 voltage; local bus), TGOV1, TGOV1N, IEEEG1 (one machine: no syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
+    ESST3A, EXAC4, ESST4B, IEEEST, ST2CUT (inputs 1 speed, 3 power, 5 voltage; local bus), TGOV1, TGOV1N, IEEEG1 (with its second machine syn2), IEESGO; Toggle (of a Line) and Fault become the scenario ``andes-events``; BusFreq and ACEc
     (measurements nothing in the case acts on) are skipped.
 
 Any other model present in the case is refused in one message listing every such model (how many
@@ -263,6 +263,7 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
 
     used_static = set()
     esdc2a_tr: list[str] = []
+    gen_id_of = {midx: str(m["name"] if m.get("name") else midx) for midx, (_, m) in machines.items()}
     for midx, (mname, m) in machines.items():
         label = f"{mname} {midx}"
         st = statics.get(m["gen"])
@@ -281,7 +282,7 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
         if mname == "GENROU":
             machine.update({k: _num(m[k]) for k in ("xl", "xd", "xq", "xq1", "xd2", "xq2", "Td10", "Tq10",
                                                     "Td20", "Tq20", "S10", "S12")})
-        gen = {"id": str(m["name"] if m.get("name") else midx), "bus": ids[m["bus"]],
+        gen = {"id": gen_id_of[midx], "bus": ids[m["bus"]],
                "p_mw": _num(st["p0"]) * sbase, "v_set": _num(st["v0"], 1.0), "slack": st["kind"] == "Slack",
                "mva_base": _num(m["Sn"]), "machine": machine}
         if st["kind"] == "Slack":
@@ -309,9 +310,15 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                 problems.append(f"{gname} {g['idx']}: wref0 other than 1 is not supported")
             gen["governor"] = {"model": gname, **{k: _num(g[k]) for k in GOVERNOR_PARAMS[gname]}}
             if gname == "IEEEG1":
-                if g.get("syn2") is not None and not (isinstance(g["syn2"], float) and math.isnan(g["syn2"])):
-                    problems.append(f"IEEEG1 {g['idx']}, field 'syn2': a second machine on the low-pressure "
-                                    f"output is not supported (machine {g['syn2']})")
+                sn, sn2 = _num(m["Sn"]), 0.0
+                syn2 = g.get("syn2")
+                if syn2 is not None and not (isinstance(syn2, float) and math.isnan(syn2)):
+                    if syn2 not in machines:
+                        problems.append(f"IEEEG1 {g['idx']}, field 'syn2': machine {syn2} (low-pressure output) "
+                                        f"is not an in-service GENROU/GENCLS of the case")
+                    else:
+                        gen["governor"]["syn2"] = gen_id_of[syn2]
+                        sn2 = _num(machines[syn2][1]["Sn"])
                 elif any(_num(g[k]) != 0 for k in ("K2", "K4", "K6", "K8")):
                     lp = sum(_num(g[k]) for k in ("K2", "K4", "K6", "K8"))
                     hp = sum(_num(g[k]) for k in ("K1", "K3", "K5", "K7"))
@@ -320,9 +327,10 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                                     f"all eight, so its output starts at {hp / (hp + lp):.3f} of the machine's "
                                     f"power and its own initialisation fails; move them to K1, K3, K5, K7 or "
                                     f"set them to 0")
-                tn, sn = _num(g.get("Tn")), _num(m["Sn"])
+                # turbine base: Tn, or the sum of the machines' ratings (ANDES's Sg + Sg2)
+                tn = _num(g.get("Tn")) or sn + sn2
                 for k in IEEEG1_POWER:
-                    gen["governor"][k] *= (tn if tn > 0 else sn) / sn
+                    gen["governor"][k] *= tn / sn
                 for k in IEEEG1_SYSTEM_BASE:
                     gen["governor"][k] *= sbase / sn
             if gname == "IEESGO":

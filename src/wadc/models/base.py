@@ -60,6 +60,8 @@ class ModelType:
     outputs: ClassVar[tuple[str, ...]] = ()
     inputs: ClassVar[tuple[str, ...]] = ()
     aliases: ClassVar[dict[str, str]] = {}    # accepted alternative parameter names
+    #: fields naming another generator (a string id), resolved by wadc.sim.system, not parameters
+    links: ClassVar[tuple[str, ...]] = ()
 
     # -- parameters ---------------------------------------------------------------------------------
     @classmethod
@@ -67,7 +69,7 @@ class ModelType:
         """Check a parameter table; return (values, problems). ``where`` names the component."""
         problems: list[str] = []
         values: dict[str, float] = {}
-        given = {cls.aliases.get(k, k): v for k, v in table.items() if k != "model"}
+        given = {cls.aliases.get(k, k): v for k, v in table.items() if k != "model" and k not in cls.links}
         for key in given:
             if key not in cls.params:
                 problems.append(f"{where}, field '{key}': unknown parameter of {cls.name} "

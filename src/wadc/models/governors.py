@@ -7,14 +7,18 @@ TGOV1:     Pd = pref + paux - (omega - 1)/R;  T1 dx1/dt = Pd - x1 within [VMIN, 
            Tm = (1 + s T2)/(1 + s T3) x1 - Dt (omega - 1)
 TGREHEAT:  Pin = pref + paux - (omega - 1)/R; servo Ts dx1/dt = Pin - x1 within [PMIN, PMAX];
            Tm = (1 + s T3)/(1 + s Tc) (1 + s T4)/(1 + s T5) x1   (steam chest / reheater)
-IEEEG1 (IEEE type 1 speed governor, ANDES ieeeg1.py), one machine on the high-pressure output:
-           LL  = K (1 + s T2)/(1 + s T1) (1 - omega)
+IEEEG1 (IEEE type 1 speed governor, ANDES ieeeg1.py), a high-pressure machine and an optional
+low-pressure one (ANDES's syn and syn2; the governor's ``syn2`` field names the second generator):
+           LL  = K (1 + s T2)/(1 + s T1) (1 - omega)               (omega of the first machine)
            vs  = (LL + pref + paux - P)/T3 clipped to [UC, UO]      (valve rate limits)
            dP/dt = vs, P within [PMIN, PMAX] (non-windup)
            L4..L7: cascaded lags 1/(1 + s T4) ... 1/(1 + s T7) from P (a zero T passes through)
-           Tm  = K1 L4 + K3 L5 + K5 L6 + K7 L7, the K's normalised to sum 1 (as ANDES)
-           The low-pressure fractions K2, K4, K6, K8 drive a second machine (ANDES syn2), which wadc
-           does not support: they must be 0.
+           Tm  = K1 L4 + K3 L5 + K5 L6 + K7 L7                      (first machine)
+           Tm2 = (K2 L4 + K4 L5 + K6 L6 + K8 L7) Sn1/Sn2            (second machine, on its own base)
+           the eight K's normalised to sum 1 (as ANDES). P and K, PMAX, PMIN are on the first machine's
+           base; at rest P = Tm0 + Tm20 Sn2/Sn1 and the dispatch must split as the fractions do,
+           Tm0 : Tm20 Sn2/Sn1 = (K1 + K3 + K5 + K7) : (K2 + K4 + K6 + K8) (ANDES checks the same), so
+           without a second machine the low-pressure fractions must be 0.
 IEESGO (IEEE standard governor, ANDES ieesgo.py):
            F1 = K1/(1 + s T1) (omega - 1);  F2 = (1 + s T2)/(1 + s T3) F1
            P  = clip(pref + paux - F2, PMIN, PMAX)
@@ -144,6 +148,9 @@ class IEEEG1(_Governor):
     name = "IEEEG1"
     table = "IEEEG1"
     limit_names = ("PMIN", "PMAX")
+    outputs = ("tm", "tm2")
+    #: the generator whose machine the low-pressure output drives (its ``tm`` input); see wadc.sim.system
+    links = ("syn2",)
     params = {
         "K": Param(20.0, "speed gain (1/droop)", "pu", positive=True),
         "T1": Param(1.0, "governor lag time constant", "s", nonnegative=True),
@@ -166,31 +173,49 @@ class IEEEG1(_Governor):
         "K7": Param(0.0, "high-pressure fraction after T7", "pu", nonnegative=True),
         "K8": Param(0.0, "low-pressure fraction after T7 (second machine)", "pu", nonnegative=True),
     }
-    derived = ("K1n", "K3n", "K5n", "K7n")
+    derived = ("K1n", "K3n", "K5n", "K7n", "K2n", "K4n", "K6n", "K8n", "S12")
     states = ("xll", "p", "l4", "l5", "l6", "l7")
     limited_states = {"p": ("PMIN", "PMAX")}
 
     @classmethod
     def check(cls, v, where):
         p = cls.limits_ordered(v, where, ("PMIN", "PMAX"), ("UC", "UO"))
-        for k in ("K2", "K4", "K6", "K8"):
-            if v[k] != 0:
-                p.append(f"{where}, field '{k}': low-pressure fractions drive a second machine, which is not "
-                         f"supported (must be 0, got {v[k]:g})")
         if v["K1"] + v["K3"] + v["K5"] + v["K7"] <= 0:
-            p.append(f"{where}, fields 'K1', 'K3', 'K5', 'K7': at least one turbine fraction must be > 0")
+            p.append(f"{where}, fields 'K1', 'K3', 'K5', 'K7': at least one high-pressure fraction must be > 0")
         return p
 
     @classmethod
     def derive(cls, v, ctx):
-        tot = v["K1"] + v["K3"] + v["K5"] + v["K7"]
-        return {f"K{j}n": v[f"K{j}"] / tot for j in (1, 3, 5, 7)}
+        tot = sum(v[f"K{j}"] for j in range(1, 9))
+        # S12 = Sn1/Sn2 puts the low-pressure power on the second machine's base; 0: no second machine
+        return {**{f"K{j}n": v[f"K{j}"] / tot for j in range(1, 9)}, "S12": ctx.get("Sn1Sn2", 0.0)}
 
     @classmethod
     def initialize(cls, inst, row, x, w, V, S):
-        inactive = super().initialize(inst, row, x, w, V, S)
         c = dict(zip(cls.columns(), row))
+        hp = c["K1n"] + c["K3n"] + c["K5n"] + c["K7n"]
+        tm0 = w[inst.output("tm")]
+        # the second machine initialised first and wrote its dispatch into the slot it reads
+        tm20 = w[inst.output("tm2")] / c["S12"] if c["S12"] > 0 else 0.0
+        p0 = tm0 + tm20
+        if c["S12"] == 0 and 1.0 - hp > 1e-9:
+            raise InitializationError(
+                f"{inst.name}: IEEEG1 low-pressure fractions K2 + K4 + K6 + K8 = {1 - hp:.4g} of the total "
+                f"with no second machine (syn2): its output would start at {hp:.4f} of the machine's power; "
+                f"give 'syn2' or set them to 0")
+        if abs(hp * p0 - tm0) > 1e-6 * max(1.0, abs(p0)):
+            raise InitializationError(
+                f"{inst.name}: IEEEG1 splits its power {hp:.4f} : {1 - hp:.4f} between its two machines "
+                f"(K1 + K3 + K5 + K7 : K2 + K4 + K6 + K8), but their dispatch is {tm0:.4f} : {tm20:.4f} pu "
+                f"(on the first machine's base); the turbine cannot hold both at rest")
+        lo, hi = c["PMIN"], c["PMAX"]
+        if not lo <= p0 <= hi:
+            raise InitializationError(f"{inst.name}: IEEEG1 valve position {p0:.4f} pu is outside its "
+                                      f"limits [{lo:g}, {hi:g}]")
+        x[inst.state0:inst.state0 + len(cls.states)] = p0
         x[inst.state("xll")] = 0.0          # speed deviation is zero in steady state
+        w[inst.inputs["pref"]] = p0 - w[inst.inputs["paux"]]
+        inactive = set()
         for name, tc in (("xll", "T1"), ("l4", "T4"), ("l5", "T5"), ("l6", "T6"), ("l7", "T7")):
             if c[tc] <= 0:
                 inactive.add(inst.state(name))
@@ -198,7 +223,7 @@ class IEEEG1(_Governor):
 
 
 (E_K, E_T1, E_T2, E_T3, E_UO, E_UC, E_PMAX, E_PMIN, E_T4, E_K1, E_K2, E_T5, E_K3, E_K4, E_T6, E_K5, E_K6,
- E_T7, E_K7, E_K8, E_K1N, E_K3N, E_K5N, E_K7N) = range(len(IEEEG1.columns()))
+ E_T7, E_K7, E_K8, E_K1N, E_K3N, E_K5N, E_K7N, E_K2N, E_K4N, E_K6N, E_K8N, E_S12) = range(len(IEEEG1.columns()))
 
 
 @njit(cache=True, inline="always")
@@ -216,6 +241,7 @@ def ieeeg1_output(P, I, x, V, w, Iinj):
         s, o = I[k, COL_STATE], I[k, COL_OUT]
         y4, y5, y6, y7 = _ieeeg1_lags(P, k, x, s)
         w[o] = P[k, E_K1N] * y4 + P[k, E_K3N] * y5 + P[k, E_K5N] * y6 + P[k, E_K7N] * y7
+        w[o + 1] = P[k, E_S12] * (P[k, E_K2N] * y4 + P[k, E_K4N] * y5 + P[k, E_K6N] * y6 + P[k, E_K8N] * y7)
 
 
 @njit(cache=True)

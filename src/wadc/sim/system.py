@@ -56,6 +56,8 @@ class System:
     V0: np.ndarray
     clamps: tuple[np.ndarray, np.ndarray, np.ndarray]
     bus_ids: list[int] = field(default_factory=list)
+    #: generator -> the generator whose device also drives it (IEEEG1's syn2): one Jacobian block for both
+    coupled: dict[str, str] = field(default_factory=dict)
     frequency_hz: float = 60.0
     base_mva: float = 100.0
     _pattern: Pattern | None = field(default=None, repr=False)
@@ -93,16 +95,20 @@ class System:
     def jacobian_pattern(self) -> Pattern:
         """Structural pattern of d[f; g]/dz. Devices couple only through the signals of their own generator
         and the voltage of their own bus, so each generator (or stand-alone device) with its bus forms a
-        dense block; the network adds the 2 x 2 blocks of Y's pattern."""
+        dense block (two generators one turbine drives, :attr:`coupled`, form one); the network adds the
+        2 x 2 blocks of Y's pattern."""
         if self._pattern is None:
             nx, nb = self.nx, self.nb
-            groups: dict[str, tuple[int, list[int]]] = {}
+            groups: dict[str, tuple[set[int], list[int]]] = {}
             for inst in self.instances:
-                bus, states = groups.setdefault(inst.owner or "#" + inst.name, (inst.bus, []))
+                key = self.coupled.get(inst.owner, inst.owner) or "#" + inst.name
+                buses, states = groups.setdefault(key, (set(), []))
+                buses.add(inst.bus)
                 states.extend(range(inst.state0, inst.state0 + len(inst.model.states)))
             rows, cols = [], []
-            for bus, states in groups.values():
-                idx = np.array(states + [nx + bus, nx + nb + bus], dtype=np.int64)
+            for buses, states in groups.values():
+                idx = np.array(states + [nx + b for b in sorted(buses)] + [nx + nb + b for b in sorted(buses)],
+                               dtype=np.int64)
                 rows.append(np.repeat(idx, idx.size))
                 cols.append(np.tile(idx, idx.size))
             yp, yj, _ = self.ybus_csr()
@@ -226,7 +232,38 @@ def _validate_devices(case: Case) -> tuple[list[tuple[str, str, type[ModelType],
             problems.append(f"generator {g.id}, exciter: a GENCLS machine has constant EMF and takes no exciter")
         if g.pss is not None and g.exciter is None:
             problems.append(f"generator {g.id}, pss: a PSS needs an exciter to act on")
+    problems += _device_links(case, [f for f in found if f[1] != "wind"])[1]
     return found, problems
+
+
+def _device_links(case: Case, found) -> tuple[dict[str, tuple[str, str]], list[str]]:
+    """Resolve the fields that name another generator (a model's ``links``, IEEEG1's ``syn2``): the map
+    driven generator -> (driving generator, field), and the problems (unknown or own generator, a driven
+    generator with a governor of its own, or driven twice)."""
+    gens = {g.id: g for g in case.generator}
+    driven: dict[str, tuple[str, str]] = {}
+    problems: list[str] = []
+    for gid, role, cls, _ in found:
+        if role != "governor":        # the only links: a turbine's second machine
+            continue
+        table = getattr(gens[gid], role)
+        for fld in cls.links:
+            target = table.get(fld)
+            if target is None:
+                continue
+            where = f"generator {gid}, {role}, field '{fld}'"
+            if not isinstance(target, str) or target not in gens:
+                problems.append(f"{where}: must name another generator of the case (got {target!r})")
+            elif target == gid:
+                problems.append(f"{where}: names its own generator; the second machine must be another one")
+            elif gens[target].governor is not None:
+                problems.append(f"{where}: generator {target} has a governor of its own "
+                                f"({gens[target].governor.get('model')}); a machine takes one mechanical power")
+            elif target in driven:
+                problems.append(f"{where}: generator {target} is already driven by generator {driven[target][0]}")
+            else:
+                driven[target] = (gid, role)
+    return driven, problems
 
 
 def validate_case_devices(case: Case) -> None:
@@ -301,13 +338,17 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
         signal_names += [f"{inst.name}.{o}" for o in inst.model.outputs]
     by_name = {inst.name: inst for inst in instances}
     role_of = {(inst.owner, inst.model.role): inst for inst in instances if inst.owner}
+    driven, _ = _device_links(case, [d for d in devices if d[1] != "wind"])
 
-    # inputs: an output of a sibling device, or a user slot of their own
+    # inputs: an output of a sibling device, or a user slot of their own; a machine driven by another
+    # generator's turbine (IEEEG1 syn2) takes its mechanical power from that governor's second output
     input_slots: dict[str, int] = {}
     for inst in instances:
         for inp, src in inst.model.sources(inst.values).items():
             sib = role_of.get((inst.owner, src[0])) if src else None
-            if sib is not None:
+            if inst.model.role == "machine" and inp == "tm" and inst.owner in driven:
+                inst.inputs[inp] = role_of[(driven[inst.owner][0], "governor")].output("tm2")
+            elif sib is not None:
                 inst.inputs[inp] = sib.output(src[1])
             else:
                 slot = len(signal_names)
@@ -325,6 +366,9 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
         gen = gens.get(inst.owner)
         base = gen.mva_base if gen else (farms[inst.name].mva_base if inst.name in farms else sbase)
         ctx = {"SnSb": base / sbase, "fn": fn}
+        two = [t for t, (src, _) in driven.items() if src == inst.owner and inst.model.role == "governor"]
+        if two:
+            ctx["Sn1Sn2"] = base / gens[two[0]].mva_base
         rows[table].append(inst.model.row(inst.values, ctx))
         idx[table].append([inst.state0, inst.out0, inst.bus] + [inst.inputs[i] for i in inst.model.inputs])
         members[table].append(inst)
@@ -377,7 +421,8 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
                   state_names=state_names, signal_names=signal_names, input_slots=input_slots,
                   inactive=np.array(sorted(inactive), dtype=np.int64), branches=branches,
                   y_shunt=y_shunt, y_devices=y_devices, x0=x0, w0=w0, V0=pf.V.astype(complex),
-                  clamps=clamps, bus_ids=[b.id for b in case.bus], frequency_hz=fn, base_mva=sbase)
+                  clamps=clamps, bus_ids=[b.id for b in case.bus], frequency_hz=fn, base_mva=sbase,
+                  coupled={t: src for t, (src, _) in driven.items()})
 
 
 def _clamps(instances: list[Instance], tables) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
