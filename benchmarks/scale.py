@@ -36,6 +36,23 @@ CASES = {
 }
 
 
+def _ei33_fix(sheets) -> None:
+    g = sheets["IEEEG1"]
+    g.loc[g["idx"] == "IEEEG1_9", "K6"] = 0.0
+    sheets.pop("Toggler", None)
+    sheets.pop("Toggle", None)
+
+
+#: cases run modified in both engines alike, with why: (edit of the xlsx sheets, description)
+VARIANTS = {
+    "EI_33": (_ei33_fix, "IEEEG1_9's K6 = 0.42 set to 0: it has no second machine (syn2) to drive, so ANDES, "
+                         "which normalises the eight fractions by their sum, starts its output at 1/1.42 of the "
+                         "machine's power and its own initialisation fails; K1 + K3 + K5 = 1 already, so the "
+                         "high-pressure fractions are unchanged. Its load-shedding Toggle dropped (every case's "
+                         "own events are disabled here)"),
+}
+
+
 #: fault buses fixed where the default would be a different study: kundur_full bus 8, as vs_andes.py;
 #: GBnetwork bus 500 (a fault at the default bus 474 separates the GENCLS machines: ANDES stops at 2.3 s)
 FAULT_BUS = {"kundur_full": 8, "GBnetwork": 500}
@@ -59,18 +76,27 @@ def one_case(andes, name: str, path: str, args) -> dict:
     from wadc.sim.system import build_system
 
     out: dict = {"case": name, "andes_case": path}
+    if name in VARIANTS:
+        import tempfile
+        from pathlib import Path
+
+        from wadc.io.andes_runs import andes_variant
+        edit, why = VARIANTS[name]
+        path = andes_variant(path, edit, Path(tempfile.mkdtemp(prefix="wadc-scale-")) / Path(path).name)
+        out["modified"] = why
+    src = path if name in VARIANTS else andes.get_case(path)
     t0 = time.perf_counter()
     skipped: tuple[str, ...] = ()
     try:
-        raw = import_andes(andes.get_case(path))
+        raw = import_andes(src)
     except CaseError as exc:
         out["unsupported"] = exc.problems if hasattr(exc, "problems") else str(exc)
         if not args.skip_unsupported:
             return out
         # both engines without those devices: wadc's importer leaves them out, ANDES takes them out of service
         from wadc.io.andes_import import _unsupported, load_andes_system
-        skipped = tuple(m for m, _, _ in _unsupported(load_andes_system(andes.get_case(path)))[0])
-        raw = import_andes(andes.get_case(path), skip_unsupported=True)
+        skipped = tuple(m for m, _, _ in _unsupported(load_andes_system(src))[0])
+        raw = import_andes(src, skip_unsupported=True)
         out["out_of_service_in_both"] = list(skipped)
     out["import_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()

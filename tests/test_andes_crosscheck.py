@@ -14,7 +14,7 @@ andes = pytest.importorskip("andes")
 from wadc.analysis.linear import electromechanical_modes, linearize  # noqa: E402
 from wadc.case.loader import case_from_dict  # noqa: E402
 from wadc.io.andes_import import import_andes  # noqa: E402
-from wadc.io.andes_runs import fault_run, wadc_error  # noqa: E402
+from wadc.io.andes_runs import andes_variant, fault_run, wadc_error  # noqa: E402
 from wadc.sim.events import BranchTrip, BusFault  # noqa: E402
 from wadc.sim.simulator import Simulator  # noqa: E402
 from wadc.sim.system import build_system  # noqa: E402
@@ -160,7 +160,7 @@ def test_ieee39_agrees_with_andes():
     below, so that this test says so when ANDES changes). During the fault Vt falls to 0.54-0.63 pu and
     wadc's IEEEX1 holds VR at VRMAX Vt while ANDES's rises to VRMAX: measured speeds 1.85 % of the peak
     deviation and angles 1.32 deg apart (issue 10 asks 1 deg). The same exciters with constant limits
-    (wadc's EXDC2 kernel, the same parameters: what ANDES integrates) agree to 0.31 % and 0.15 deg."""
+    (VT_LIMITS = 0: what ANDES integrates, and what the importer maps) agree to 0.31 % and 0.15 deg."""
     from wadc.case.loader import load_case
     ref = fault_run("ieee39/ieee39_full.xlsx", 16, 4.0, 1 / 120)
     lim = ref.system.IEEEX1.LA.lim
@@ -170,7 +170,7 @@ def test_ieee39_agrees_with_andes():
         case = load_case("ieee39")
         for g in case.generator:
             if limits == "constant" and g.exciter and g.exciter["model"] == "IEEEX1":
-                g.exciter["model"] = "EXDC2"
+                g.exciter["VT_LIMITS"] = 0.0
         sim = Simulator(build_system(case))
         sim.add(BusFault(16, 1.0, 1.1, 0.0, 1e-4))
         speeds[limits] = wadc_error(ref, sim.run(4.0))
@@ -218,14 +218,7 @@ def test_exst1_agrees_with_andes():
 def _andes_variant(tmp_path, path, edit):
     """A copy of an ANDES xlsx case with its sheets edited by ``edit(sheets)`` (dict name -> DataFrame):
     how a model the shipped cases do not use on Kundur is put side by side with ANDES."""
-    import pandas as pd
-    sheets = pd.read_excel(andes.get_case(path), sheet_name=None, index_col=0)
-    edit(sheets)
-    out = tmp_path / "variant.xlsx"
-    with pd.ExcelWriter(out) as xw:
-        for name, df in sheets.items():
-            df.to_excel(xw, sheet_name=name)
-    return str(out)
+    return andes_variant(path, edit, tmp_path / "variant.xlsx")
 
 
 def _exciter_side_by_side(path, model, bus=8, t_end=10.0, tstep=1 / 120):

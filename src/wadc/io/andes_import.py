@@ -263,6 +263,10 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
 
     used_static = set()
     esdc2a_tr: list[str] = []
+    # ANDES 2.0's IEEEX1 assigns VRMAX v, VRMIN v as its LagAntiWindup's bounds after the block's limiter
+    # was built with VRMAX, VRMIN, which it keeps: it integrates constant limits. Reproduced while so
+    ieeex1_constant = ss.IEEEX1.n > 0 and ss.IEEEX1.LA.lim.upper.name == "VRMAX"
+    ieeex1_fixed: list[str] = []
     gen_id_of = {midx: str(m["name"] if m.get("name") else midx) for midx, (_, m) in machines.items()}
     for midx, (mname, m) in machines.items():
         label = f"{mname} {midx}"
@@ -297,6 +301,9 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                 # itself (esdc2a.py: vi = vref - v - WF_y): reproduced, and said in the description
                 gen["exciter"]["TR"] = 0.0
                 esdc2a_tr.append(str(e["idx"]))
+            if ename == "IEEEX1" and ieeex1_constant:
+                gen["exciter"]["VT_LIMITS"] = 0.0
+                ieeex1_fixed.append(str(e["idx"]))
             if ename in ("ESST3A", "ESST4B"):
                 # ANDES forms VE from the stator current on the system base; wadc's is on the machine base
                 for k in ("KI", "XL"):
@@ -412,6 +419,10 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
     if esdc2a_tr:
         raw["system"]["description"] += (f"; ESDC2A {', '.join(esdc2a_tr)}: TR taken as 0, as ANDES 2.0 simulates "
                                          f"it (its sensing lag feeds nothing)")
+    if ieeex1_fixed:
+        raw["system"]["description"] += (f"; IEEEX1 {', '.join(ieeex1_fixed)}: constant regulator limits "
+                                         f"(VT_LIMITS = 0), as ANDES {__import__('andes').__version__} "
+                                         f"integrates them (its limiter keeps VRMAX, VRMIN)")
     if left_out:
         raw["system"]["description"] += f"; left out: {'; '.join(left_out)}"
 

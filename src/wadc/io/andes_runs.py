@@ -98,6 +98,22 @@ def fault_run(case: str, bus: object | None, t_end: float, step: float | None, t
                     bus=bus, step=float(ss.TDS.config.tstep), wall_s=wall, cpu_s=cpu, system=ss)
 
 
+def andes_variant(case: str, edit, out) -> str:
+    """A copy of an ANDES xlsx case (a path, or a name in ANDES's case library) with its sheets edited by
+    ``edit(sheets)`` (dict sheet name -> DataFrame, indexed as ANDES writes them), written to ``out``: how a
+    case is modified for both engines alike (a documented fix of its data, or a model put on a case that
+    does not use it)."""
+    import pandas as pd
+    andes = _andes()
+    path = case if _exists(case) else andes.get_case(case)
+    sheets = pd.read_excel(path, sheet_name=None, index_col=0)
+    edit(sheets)
+    with pd.ExcelWriter(out) as xw:
+        for name, df in sheets.items():
+            df.to_excel(xw, sheet_name=name)
+    return str(out)
+
+
 def trajectory_error(ref: AndesRun, t: np.ndarray, omega: np.ndarray, delta: np.ndarray) -> tuple[float, float]:
     """(max speed difference / peak speed deviation of ``ref``, max relative-angle difference in deg) of
     trajectories (t, omega, delta; columns in ``ref.names`` order) against ``ref``."""

@@ -121,6 +121,13 @@ class ModelType:
     layout: ClassVar[tuple[str, ...] | None] = None   # None: params then derived
     wiring: ClassVar[dict[str, tuple[str, str] | None]] = {}  # input -> (role, output) or None (user slot)
     limited_states: ClassVar[dict[str, tuple[str, str]]] = {}  # state -> (min column, max column)
+    #: limited state -> the output its limits are multiplied by (limits that move with a signal)
+    limit_scale: ClassVar[dict[str, str]] = {}
+
+    @classmethod
+    def limit_scales(cls, v: dict[str, float]) -> dict[str, str]:
+        """:attr:`limit_scale` of an instance with parameters ``v`` (a parameter may fix the limits)."""
+        return cls.limit_scale
 
     @classmethod
     def columns(cls) -> tuple[str, ...]:

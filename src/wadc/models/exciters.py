@@ -17,7 +17,10 @@ DC1A and EXDC2 share one kernel (IEEE 421.5 DC1A structure):
     DC1A:  SE(Efd) = AEX exp(BEX Efd) Efd                  (Kundur's Example 12.6 form)
     EXDC2: SE(Efd) = B (Efd - A)^2 for Efd > A, A and B through (E1, SE1), (E2, SE2); output omega*Efd
     IEEEX1: EXDC2's parameters and saturation, regulator limits scaled by the terminal voltage,
-            VR in [VRMIN Vt, VRMAX Vt] (ANDES IEEEX1: LA limits VRMAX*v, VRMIN*v), output Efd (no omega)
+            VR in [VRMIN Vt, VRMAX Vt] (ANDES IEEEX1: LA limits VRMAX*v, VRMIN*v), output Efd (no omega);
+            VT_LIMITS = 0 keeps them constant, [VRMIN, VRMAX]: ANDES 2.0 means to scale them, but its
+            LagAntiWindup's limiter is built with VRMAX, VRMIN before the scaled bounds are assigned and
+            keeps them, so it integrates constant limits; the importer reproduces what ANDES integrates
 
 The IEEEX1 limits move with Vt: the kernel publishes Vt (output ``vt``) and the integrator's non-windup
 clamp multiplies VRMIN/VRMAX by it at the start of each step (``limit_scale``), so within a step the
@@ -186,10 +189,17 @@ class EXDC2(_DCExciter):
 class IEEEX1(EXDC2):
     name = "IEEEX1"
     limit_scale = {"vr": "vt"}
+    params = {**EXDC2.params,
+              "VT_LIMITS": Param(1.0, "1: regulator limits VRMIN Vt, VRMAX Vt (the standard); 0: constant "
+                                      "VRMIN, VRMAX (what ANDES 2.0 integrates)", "-", choices=(0.0, 1.0))}
+
+    @classmethod
+    def limit_scales(cls, v):
+        return cls.limit_scale if v.get("VT_LIMITS", 1.0) else {}
 
     @classmethod
     def canonical(cls, v, ctx):
-        return {**super().canonical(v, ctx), "omega_mult": 0.0, "vt_limits": 1.0}
+        return {**super().canonical(v, ctx), "omega_mult": 0.0, "vt_limits": v.get("VT_LIMITS", 1.0)}
 
 
 def _vrmax(v):

@@ -431,7 +431,7 @@ def _clamps(instances: list[Instance], tables) -> tuple[np.ndarray, np.ndarray, 
     idx, lo, hi = [], [], []
     for inst in instances:
         limited = getattr(inst.model, "limited_states", {})
-        scale = getattr(inst.model, "limit_scale", {})
+        scale = inst.model.limit_scales(inst.values)
         row = tables[inst.model.table][0][inst.row]
         for state, (lo_name, hi_name) in limited.items():
             idx.append((inst.state(state), inst.output(scale[state]) if state in scale else -1))
