@@ -10,8 +10,11 @@ wall and CPU (process) times of both engines (medians of --repeats; ANDES at its
 at 5 ms), their ratios, ms per step, and trajectory errors: max |omega - omega_ref| over all machines
 divided by the peak speed deviation, and the max rotor-angle difference (degrees, angles relative to the
 first machine), of wadc against ANDES at 1/30 s (``speed_diff_rel_peak``, ``angle_diff_deg``) and of both
-engines against an ANDES reference at --ref-step (1/120 s; ``wadc_vs_ref_*``, ``andes_vs_ref_*``). The
-ANDES runs and the measures are wadc.io.andes_runs, which the side-by-side tests use too.
+engines against an ANDES reference at --ref-step (1/120 s; ``wadc_vs_ref_*``, ``andes_vs_ref_*``). wadc
+runs once more at ANDES's own step (``at_andes_step``: the same trapezoidal rule at the same step, so the
+cost of both engines for the same step error; --no-matched skips it). The ANDES runs and the measures are
+wadc.io.andes_runs, which the side-by-side tests use too. Cases in VARIANTS run modified in both engines
+alike (the modification and why: ``modified``).
 
 A case the importer cannot read is reported with the importer's list of what it cannot map.
 """
@@ -130,6 +133,20 @@ def one_case(andes, name: str, path: str, args) -> dict:
         "wadc_iterations": sim.stats["iterations"],
         "speed_diff_rel_peak": speed, "angle_diff_deg": angle,
     })
+    matched = None
+    if args.matched:
+        # wadc at ANDES's own step: the same trapezoidal rule at the same step, so the same step error
+        # (checked against the reference below); the cost of the two engines for equal accuracy
+        m = [run_wadc(system, bus_id, args.t_end, runs[0].step) for _ in range(args.repeats)]
+        msim = m[-1][2]
+        matched = msim.results()
+        m_wall, m_cpu = med(x[0] for x in m), med(x[1] for x in m)
+        ms, ma = wadc_error(runs[0], matched)
+        out["at_andes_step"] = {
+            "wadc_step_s": runs[0].step, "wadc_s": m_wall, "wadc_cpu_s": m_cpu, "speedup": a_wall / m_wall,
+            "speedup_cpu": a_cpu / m_cpu, "wadc_steps": msim.stats["steps"],
+            "wadc_jacobians": msim.stats["jacobians"], "wadc_iterations": msim.stats["iterations"],
+            "speed_diff_rel_peak": ms, "angle_diff_deg": ma}
     if args.ref_step > 0:
         # both engines against a fine ANDES run: the step error of each, not their difference
         ref = fault_run(path, bus, args.t_end, args.ref_step, out_of_service=skipped)
@@ -137,6 +154,9 @@ def one_case(andes, name: str, path: str, args) -> dict:
         as_, aa = andes_error(ref, runs[0])
         out.update({"ref_step_s": ref.step, "wadc_vs_ref_speed": ws, "wadc_vs_ref_angle_deg": wa,
                     "andes_vs_ref_speed": as_, "andes_vs_ref_angle_deg": aa})
+        if matched is not None:
+            ms, ma = wadc_error(ref, matched)
+            out["at_andes_step"].update({"wadc_vs_ref_speed": ms, "wadc_vs_ref_angle_deg": ma})
     return out
 
 
@@ -153,6 +173,8 @@ def main() -> None:
                     help="plot the rows of an earlier --json run (a file of JSON lines) instead of running")
     ap.add_argument("--skip-unsupported", action="store_true",
                     help="run a case with models wadc cannot map without them, in both engines")
+    ap.add_argument("--no-matched", dest="matched", action="store_false",
+                    help="skip wadc's runs at ANDES's own step (reported under 'at_andes_step')")
     ap.add_argument("--ref-step", type=float, default=1 / 120,
                     help="step of the ANDES reference both engines are measured against, s (0: none)")
     args = ap.parse_args()

@@ -420,3 +420,35 @@ def test_st2cut_agrees_with_andes():
     err, swing = _output_error(ss, res, "ST2CUT", "vsout", "pss.vss")
     print(f"ST2CUT: speed {speed:.4f} angle {angle:.3f} vss {err:.4f} of {swing:.4f}")
     assert speed < 0.01 and angle < 0.3 and swing > 1e-3 and err < 0.02
+
+
+def test_ei33_agrees_with_andes(tmp_path):
+    """EI_33 (528 buses, 84 machines; GENROU, GENCLS, IEEEX1, EXST1, IEEET1, EXAC1, EXAC4, ESST4B, TGOV1,
+    IEEEG1, IEESGO) with the one modification ANDES needs to initialise it (benchmarks/scale.py VARIANTS:
+    IEEEG1_9's K6 = 0.42 set to 0, its Toggle dropped): fault at its most connected bus, 4 s, ANDES at
+    1/240 s. ANDES's initialisation of the unmodified case fails on IEEEG1_9's output (checked). The
+    remaining difference is ANDES's step error: at 1/120 s its anti-windup lets IEEEX1_1's regulator
+    overshoot VRMAX within a step, and Efd rises 50 % faster than VRMAX/TE for 50 ms after the fault
+    (measured, 10 s: wadc at 5 ms against ANDES at 1/120 s 1.7 % of the peak speed deviation, 1/480 s
+    0.52 % / 0.11 deg; before the importer kept ANDES's constant IEEEX1 limits 2.3 % / 0.49 deg)."""
+    import importlib.util
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location("scale", Path(__file__).parents[1] / "benchmarks" / "scale.py")
+    scale = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scale)
+    andes.config_logger(stream_level=50)        # its own report of the failure below
+    ss = andes.load(andes.get_case("ei/EI_33.xlsx"), no_output=True, default_config=True)
+    ss.PFlow.run()
+    ss.TDS.init()
+    assert not ss.TDS.test_init()
+    assert abs(ss.dae.g[ss.IEEEG1.pout.a[list(ss.IEEEG1.idx.v).index("IEEEG1_9")]]) > 100    # 112 pu
+    andes.config_logger(stream_level=40)
+    path = andes_variant("ei/EI_33.xlsx", scale.VARIANTS["EI_33"][0], tmp_path / "EI_33.xlsx")
+    ref = fault_run(path, None, 4.0, 1 / 240)
+    s = build_system(case_from_dict(import_andes(path), path))
+    assert "IEEEX1" in s.case.system.description and "VT_LIMITS = 0" in s.case.system.description
+    sim = Simulator(s)
+    sim.add(BusFault(int(ref.bus), 1.0, 1.1, 0.0, 1e-4))
+    speed, angle = wadc_error(ref, sim.run(4.0))
+    print(f"EI_33: speed {speed:.4f} angle {angle:.3f} deg")
+    assert len(ref.names) == 84 and speed < 0.02 and angle < 1.0

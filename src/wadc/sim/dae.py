@@ -48,6 +48,11 @@ TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
 OK, DIVERGED, BUFFER_FULL, NEED_ANALYSIS = 0, 1, 2, 3
+#: a step that needed more than two Newton iterations rebuilds the iteration matrix only if Newton contracted
+#: slower than this: at 5 ms the rule rarely fires either way (ieee39: 52 rebuilds instead of 64, same
+#: trajectory); at ANDES's 1/30 s, EI_33 needs 19 rebuilds instead of 50 (8 ms each: 118 colours) for
+#: 1,119 iterations instead of 873, 0.24 s instead of 0.34 s for 10 s (docs/benchmarks.md)
+THETA_KEEP = 0.3
 
 
 @njit(cache=True)
@@ -553,7 +558,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             if good >= 4:
                 shrink -= 1
                 good = 0
-        if it > 2:
+        if it > 2 and not 0.0 <= jac_state[3] < THETA_KEEP:
             jac_state[0] = 0.0   # slow convergence: refresh the iteration matrix for the next step
         t = t + hs
         if t_end - t < 1e-9 * h:
