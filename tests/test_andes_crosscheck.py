@@ -430,7 +430,8 @@ def test_ei33_agrees_with_andes(tmp_path):
     remaining difference is ANDES's step error: at 1/120 s its anti-windup lets IEEEX1_1's regulator
     overshoot VRMAX within a step, and Efd rises 50 % faster than VRMAX/TE for 50 ms after the fault
     (measured, 10 s: wadc at 5 ms against ANDES at 1/120 s 1.7 % of the peak speed deviation, 1/480 s
-    0.52 % / 0.11 deg; before the importer kept ANDES's constant IEEEX1 limits 2.3 % / 0.49 deg)."""
+    0.52 % / 0.11 deg; before the importer kept ANDES's constant IEEEX1 limits 2.3 % / 0.49 deg). This
+    run, measured: 0.94 % / 0.20 deg (with the IEEEX1 limits scaled by Vt: 1.7 % / 0.35 deg)."""
     import importlib.util
     from pathlib import Path
     spec = importlib.util.spec_from_file_location("scale", Path(__file__).parents[1] / "benchmarks" / "scale.py")
@@ -451,4 +452,5 @@ def test_ei33_agrees_with_andes(tmp_path):
     sim.add(BusFault(int(ref.bus), 1.0, 1.1, 0.0, 1e-4))
     speed, angle = wadc_error(ref, sim.run(4.0))
     print(f"EI_33: speed {speed:.4f} angle {angle:.3f} deg")
-    assert len(ref.names) == 84 and speed < 0.02 and angle < 1.0
+    # issue 10's 2 % / 1 deg, and bounds that the scaled IEEEX1 limits fail (1.7 % / 0.35 deg, measured)
+    assert len(ref.names) == 84 and speed < 0.013 and angle < 0.28

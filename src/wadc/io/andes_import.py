@@ -15,7 +15,9 @@ out-of-service load, shunt, machine (with its controllers), exciter, governor or
 out (ANDES then holds the machine's field voltage / mechanical power at their initial values, as the
 case without that controller does in wadc), and a disabled Toggle or Fault is not an event. What was
 left out is named in the case description. Machine and control parameters are taken as entered
-(machine base); network values in per unit on the system base.
+(machine base); network values in per unit on the system base. Where ANDES 2.0 integrates a model
+otherwise than its equations say, the import reproduces what ANDES integrates and says so in the
+description: ESDC2A's TR (taken as 0) and IEEEX1's regulator limits (constant, ``VT_LIMITS = 0``).
 """
 
 from __future__ import annotations
