@@ -88,6 +88,18 @@ def test_second_machine_is_driven_by_the_low_pressure_output():
     assert np.isclose(res["G1.gov.tm"][-1], (tm1 / p0) * p_end, rtol=1e-3)
 
 
+def test_parameter_change_keeps_the_second_machine_on_its_base():
+    """A parameter change recomputes the derived constants with the same bases as the build (Sn1/Sn2)."""
+    s = build_system(case_from_dict(_two_machine_case(), "two-machine"))
+    sim = Simulator(s)
+    col = s.by_name["G1.gov"].model.col("S12")
+    sim.set_parameter("G1.gov", "T3", 0.2)
+    P, r, _ = sim.parameter_cell("G1.gov", "T3")
+    assert P[r, col] == 1.5
+    res = sim.run(1.0)
+    assert np.abs(res["G1.gov.tm2"] - res["G1.gov.tm2"][0]).max() < 1e-9      # still at rest
+
+
 def test_two_machine_refusals_are_named():
     with pytest.raises(InitializationError, match=r"G1.gov: IEEEG1 splits its power 0.6000 : 0.4000"):
         build_system(case_from_dict(_two_machine_case(split=0.4), "two-machine"))

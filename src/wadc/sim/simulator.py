@@ -36,7 +36,7 @@ from wadc.errors import LossOfSynchronism, SimulationDiverged
 from wadc.sim import dae
 from wadc.sim.events import Event
 from wadc.sim.results import Results
-from wadc.sim.system import System
+from wadc.sim.system import System, device_context
 
 #: Newton's convergence-rate test accepts an iterate when the error left, estimated from the contraction
 #: rate, is below RATE_TOL * tol (wadc.sim.dae.integrate; 0 turns the test off). Measured (10-20 s, bus
@@ -487,12 +487,7 @@ def _network_share(model, row: np.ndarray) -> complex:
 
 def _device_context(system: System, inst) -> dict[str, float]:
     """The bases a device's derived constants use (as build_system computes them)."""
-    gens = {g.id: g for g in system.case.generator}
-    farms = {f.id: f for f in system.case.wind_farm}
-    sbase = system.base_mva
-    gen = gens.get(inst.owner) or gens.get(inst.name)
-    base = gen.mva_base if gen else (farms[inst.name].mva_base if inst.name in farms else sbase)
-    return {"SnSb": base / sbase, "fn": system.frequency_hz}
+    return device_context(system.case, inst, system.coupled)
 
 
 _EMPTY_T = np.empty(0)

@@ -361,14 +361,10 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
     rows: dict[str, list] = {t: [] for t in TABLES}
     idx: dict[str, list] = {t: [] for t in TABLES}
     members: dict[str, list[Instance]] = {t: [] for t in TABLES}
+    coupled = {t: src for t, (src, _) in driven.items()}
     for inst in instances:
         table = inst.model.table
-        gen = gens.get(inst.owner)
-        base = gen.mva_base if gen else (farms[inst.name].mva_base if inst.name in farms else sbase)
-        ctx = {"SnSb": base / sbase, "fn": fn}
-        two = [t for t, (src, _) in driven.items() if src == inst.owner and inst.model.role == "governor"]
-        if two:
-            ctx["Sn1Sn2"] = base / gens[two[0]].mva_base
+        ctx = device_context(case, inst, coupled)
         rows[table].append(inst.model.row(inst.values, ctx))
         idx[table].append([inst.state0, inst.out0, inst.bus] + [inst.inputs[i] for i in inst.model.inputs])
         members[table].append(inst)
@@ -422,7 +418,24 @@ def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
                   inactive=np.array(sorted(inactive), dtype=np.int64), branches=branches,
                   y_shunt=y_shunt, y_devices=y_devices, x0=x0, w0=w0, V0=pf.V.astype(complex),
                   clamps=clamps, bus_ids=[b.id for b in case.bus], frequency_hz=fn, base_mva=sbase,
-                  coupled={t: src for t, (src, _) in driven.items()})
+                  coupled=coupled)
+
+
+def device_context(case: Case, inst: Instance, coupled: dict[str, str]) -> dict[str, float]:
+    """The bases a device's derived constants use: its machine's (or farm's) rating on the system base,
+    the frequency, and for a governor that also drives another generator (``coupled``: driven -> driver)
+    the ratio of its machine's rating to that generator's."""
+    gens = {g.id: g for g in case.generator}
+    farms = {f.id: f for f in case.wind_farm}
+    sbase = case.system.base_mva
+    gen = gens.get(inst.owner)
+    base = gen.mva_base if gen else (farms[inst.name].mva_base if inst.name in farms else sbase)
+    ctx = {"SnSb": base / sbase, "fn": case.system.frequency_hz}
+    if inst.model.role == "governor":
+        for driven, driver in coupled.items():
+            if driver == inst.owner:
+                ctx["Sn1Sn2"] = base / gens[driven].mva_base
+    return ctx
 
 
 def _clamps(instances: list[Instance], tables) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
