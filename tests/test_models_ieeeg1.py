@@ -89,7 +89,8 @@ def test_second_machine_is_driven_by_the_low_pressure_output():
 
 
 def test_parameter_change_keeps_the_second_machine_on_its_base():
-    """A parameter change recomputes the derived constants with the same bases as the build (Sn1/Sn2)."""
+    """A parameter change recomputes the derived constants with the same bases as the build (Sn1/Sn2):
+    a change that rewrote every column with the machine's base alone would zero S12 (checked by hand)."""
     s = build_system(case_from_dict(_two_machine_case(), "two-machine"))
     sim = Simulator(s)
     col = s.by_name["G1.gov"].model.col("S12")
