@@ -50,7 +50,7 @@ INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO
 OK, DIVERGED, BUFFER_FULL, NEED_ANALYSIS = 0, 1, 2, 3
 #: a step that needed more than two Newton iterations rebuilds the iteration matrix only if Newton contracted
 #: slower than this: at 5 ms the rule rarely fires either way (ieee39: 52 rebuilds instead of 64, same
-#: trajectory); at ANDES's 1/30 s, EI_33 needs 19 rebuilds instead of 50 (8 ms each: 118 colours) for
+#: trajectory); at ANDES's 1/30 s, EI_33 needs 19-25 rebuilds instead of 50 (8 ms each: 118 colours) for
 #: 1,119 iterations instead of 873, 0.24 s instead of 0.34 s for 10 s (docs/benchmarks.md)
 THETA_KEEP = 0.3
 
