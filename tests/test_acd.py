@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from wadc.case.loader import load_case
-from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC
+from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC, _decide
 from wadc.control.training import SystemCache, sample_disturbances, train
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import WideAreaState
@@ -378,7 +378,8 @@ class _HalfGain:
 def test_online_learning_skips_transitions_the_supervisor_changed(trained):
     """Online updates treat decision-to-decision steps as transitions under the decided action: with the
     supervisor passing the decisions unchanged the critic and identifier learn; with it halving them
-    (latency schedule) no update may use them, and the weights stay as loaded."""
+    (latency schedule) no update may use a step after a non-zero decision (halving changed it); a zero
+    decision at rest, before the fault, is applied as decided."""
     from wadc.control.loop import Supervisor, run_closed_loop
     from wadc.measurements.pmu import PMUConfig
     from wadc.sim.scenario import add_scenario
@@ -392,12 +393,35 @@ def test_online_learning_skips_transitions_the_supervisor_changed(trained):
                       ("halved", Supervisor(harm=None, schedule=_HalfGain()))):
         ctrl = copy.deepcopy(base)
         ctrl.learning = True
+        ctrl.record = []
         sim = Simulator(system, step=1 / 240)
         add_scenario(sim, system.case, "case2-fault")
         run_closed_loop(sim, ctrl, 2.0, pmu=PMUConfig(latency=0.05), supervisor=sup)
         moved = max(float(np.abs(v - base.state_dict()[k]).max()) for k, v in ctrl.state_dict().items())
-        runs[name] = (ctrl.decisions, ctrl.skipped_updates, moved)
-    decisions, skipped, moved = runs["as decided"]
+        # changed by halving, as the loop judges it (rtol 1e-9, atol 1e-12 pu); at rest the output is ~1e-15
+        c = [r[1] * ctrl.config.u_max for r in ctrl.record if r is not None]
+        nonzero = [not np.allclose(0.5 * v, v, rtol=1e-9, atol=1e-12) for v in c]
+        runs[name] = (ctrl.decisions, ctrl.skipped_updates, moved, sum(nonzero[:-1]))
+    decisions, skipped, moved, _ = runs["as decided"]
     assert decisions > 30 and skipped <= 1 and moved > 0, runs      # the first frames come before the first decision
-    decisions, skipped, moved = runs["halved"]
-    assert skipped == decisions - 1 and moved == 0.0, runs
+    decisions, skipped, moved, changed = runs["halved"]
+    assert changed >= 15 and skipped == changed, runs
+
+
+def test_the_policy_is_silent_at_rest_at_every_frame_age(trained):
+    """No deviation and no action in flight: no output, whatever the frame age (a wide-area damper must not
+    move the operating point); away from rest the age still shapes the output."""
+    ctrl, _ = trained
+    for age in (0.0, 0.05, 0.15, 0.3, 0.6):
+        s = np.zeros(ctrl.n_s)
+        s[-1] = age / 0.3
+        assert np.array_equal(ctrl.policy(s[None])[0][0], np.zeros(ctrl.n_u)), age
+        u = np.empty(ctrl.n_u)
+        _decide(ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1, ctrl.critic.b1,
+                ctrl.critic.W2, ctrl.critic.b2, s, u, False)
+        assert np.abs(u).max() < 1e-14, age          # compiled: the same sums in another order
+    s = np.zeros((2, ctrl.n_s))
+    s[:, 0] = 1.0
+    s[:, -1] = (0.0, 1.0)
+    u = ctrl.policy(s)[0]
+    assert np.abs(u[0]).max() > 1e-3 and not np.allclose(u[0], u[1])

@@ -6,7 +6,7 @@ Table I), on the controller's *information state* at decision k
     s_k = [x_k, x_{k-1}, u_{k-1}, ..., u_{k-L}, age_k / 0.3 s]
 
     identifier (WANNID)  [s_k, u_k]  -> 35 -> x_{k+1} - x_k     (predicts the next received frame)
-    action               s_k         -> 25 -> u_k                u = u_max (tanh y(s) - tanh y(0))
+    action               s_k         -> 25 -> u_k                u = u_max (tanh y(s) - tanh y(s0))
     critic               s_k         -> 25 -> J (HDP, scalar) or lambda = dJ/ds (DHP)
 
 x = the wide-area state of the PMU layer (COI speeds of the machines, per farm its frequency against the
@@ -101,9 +101,13 @@ class MLP:
             return {"W2": np.outer(dy, h), "b2": dy.copy(), "W1": np.outer(da, x), "b1": da}
         return {"W2": dy.T @ h, "b2": dy.sum(0), "W1": da.T @ x, "b1": da.sum(0)}
 
-    def at_zero(self) -> np.ndarray:
-        """y(0) = W2 tanh(b1) + b2 (the output at a zero input, without the W1 product)."""
-        return self.W2 @ np.tanh(self.b1) + self.b2
+    def at_rest(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(y, h, s0) at the rest state of each row of s: s0 = 0 but for the last entry (the frame age),
+        which is kept."""
+        s0 = np.zeros_like(s)
+        s0[..., -1] = s[..., -1]
+        y, h = self.forward(s0)
+        return y, h, s0
 
     def input_grad(self, h: np.ndarray, dy: np.ndarray) -> np.ndarray:
         """Gradient of dy . y with respect to the input (per row)."""
@@ -246,6 +250,13 @@ class ACDConfig:
             raise ValueError(f"hidden must be three positive sizes (identifier, action, critic), got {self.hidden}")
 
 
+def centred_policy(net: MLP, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """us = tanh(y(s)) - tanh(y(s0)) clipped to [-1, 1], with h and y at s (see AdaptiveCriticWAC.policy)."""
+    y, h = net.forward(s)
+    y0 = net.at_rest(s)[0]
+    return np.clip(np.tanh(y) - np.tanh(y0), -1.0, 1.0), h, y
+
+
 class AdaptiveCriticWAC:
     """The wide-area controller of the paper. ``act`` is called once per PMU frame; it decides every
     ``decide_every`` frames and holds its output in between."""
@@ -269,7 +280,6 @@ class AdaptiveCriticWAC:
         self.x_scale = np.array([1 / cfg.speed_scale] * nm + [1 / cfg.speed_scale, 1 / cfg.edot_scale] * nf)
         M = np.asarray(self.spec.inertia, dtype=float)
         self.q = np.concatenate([M / M.mean(), np.tile([cfg.q_wind, 0.0], nf)])   # stage-cost weights on xs^2
-        self._zero_s = np.zeros(self.n_s)
         self.exploration = 0.0
         self.rng = np.random.default_rng(cfg.seed + 1)
         self.learning = cfg.learn_online
@@ -318,12 +328,14 @@ class AdaptiveCriticWAC:
         return 2.0 * self.q * xs, 2.0 * self.config.R * us
 
     def policy(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Scaled action us = tanh(y(s)) - tanh(y(0)), with the hidden layer and y (one row or a batch).
+        """Scaled action us = tanh(y(s)) - tanh(y(s0)), with the hidden layer and y (one row or a batch);
+        s0 = the rest state at s's frame age (no deviation, no action in flight).
 
-        Centred so that the controller is silent at the equilibrium (s = 0): a wide-area damper must not
-        move the operating point."""
-        y, h = self.action.forward(s)
-        return np.clip(np.tanh(y) - np.tanh(self.action.at_zero()), -1.0, 1.0), h, y
+        Centred so that the controller is silent at the equilibrium *at every frame age*: a wide-area damper
+        must not move the operating point. (Centred at s = 0 instead, a frame age of 50 ms alone gave a
+        constant 1-2 mV on the exciters and 1 MW on the farm, which the taps fed back to a steady bias of
+        2.3 mV; on slow disturbances that bias, not the damping, decided the IAE.)"""
+        return centred_policy(self.action, s)
 
     def J(self, s: np.ndarray) -> tuple[float | np.ndarray, np.ndarray]:
         out, h = self.critic.forward(s)
@@ -383,7 +395,7 @@ class AdaptiveCriticWAC:
         action shows up in the predicted frames only after the latency: H must span it."""
         cfg, nx, nu, ns, L = self.config, self.n_x, self.n_u, self.n_s, self.config.u_taps
         g, B = cfg.gamma, len(S)
-        y0, h0 = self.action.forward(self._zero_s)
+        y0, h0, S0 = self.action.at_rest(S)          # the age is constant along the rollout
         t0 = np.tanh(y0)
         tape, s, total = [], S, 0.0
         for j in range(horizon):
@@ -402,7 +414,7 @@ class AdaptiveCriticWAC:
             lam, _ = self.J(s)
             a = g ** horizon * lam
         grads = {k: np.zeros_like(getattr(self.action, k)) for k in MLP.PARAMS}
-        gy0 = np.zeros(nu)
+        gy0 = np.zeros((B, nu))
         for j in range(horizon - 1, -1, -1):
             s, y, ha, u, z, hm = tape[j]
             a_xhat = a[:, :nx]
@@ -419,9 +431,9 @@ class AdaptiveCriticWAC:
             a_y = a_u * (1 - np.tanh(y) ** 2)
             for k, v in self.action.param_grads(s, ha, a_y).items():
                 grads[k] += v
-            gy0 += a_u.sum(0)
+            gy0 += a_u
             a = a_s + self.action.input_grad(ha, a_y)
-        for k, v in self.action.param_grads(self._zero_s, h0, gy0 * (1 - t0 ** 2)).items():
+        for k, v in self.action.param_grads(S0, h0, gy0 * (1 - t0 ** 2)).items():
             grads[k] -= v
         return {k: v / B for k, v in grads.items()}, total / B
 
@@ -436,6 +448,8 @@ class AdaptiveCriticWAC:
         lam1, _ = self.J(S1)
         Up, Ha, Ya = self.policy(S)
         du_ds = (1 - np.tanh(Ya) ** 2)[:, :, None] * self.action.input_jacobian(Ha)          # B x nu x ns
+        y0, h0, _ = self.action.at_rest(S)          # the centre moves with the frame age
+        du_ds[:, :, -1] -= (1 - np.tanh(y0) ** 2) * self.action.input_jacobian(h0)[:, :, -1]
         _, hm, _ = self.predict(S, U)
         dm = self.identifier.input_jacobian(hm)                                              # B x nx x (ns+nu)
         # ds'/ds and ds'/du: the predicted frame on top, the rest a shift of the taps
@@ -470,8 +484,7 @@ class AdaptiveCriticWAC:
         out, hc = self.critic.forward(S)
         e_c = out - target
         self.critic.step(self.critic.param_grads(S, hc, e_c / len(S)), cfg.lr_critic)
-        ya, _ = self.anchor.forward(S1)
-        anchor = np.clip(np.tanh(ya) - np.tanh(self.anchor.at_zero()), -1.0, 1.0)
+        anchor = centred_policy(self.anchor, S1)[0]
         grads, _ = self.rollout_gradient(S1, cfg.online_horizon, anchor, cfg.online_rho)
         self.action.step(grads, cfg.lr_action)
         return {"identifier": float(np.vdot(e_m, e_m)) / e_m.size, "critic": float(np.vdot(e_c, e_c)) / e_c.size}
@@ -635,8 +648,9 @@ def _policy(aW1, ab1, aW2, ab2, s, ha, ya, t0, u):
 
 
 @njit(cache=True)
-def _at_zero(aW2, ab1, ab2):
-    h0 = np.tanh(ab1)
+def _at_rest(aW1, ab1, aW2, ab2, age):
+    """MLP.at_rest for one row: the rest state is zero but for its last entry, the frame age."""
+    h0 = np.tanh(ab1 + aW1[:, -1] * age)
     return h0, aW2 @ h0 + ab2
 
 
@@ -668,12 +682,13 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         target[0] = c + gamma * out1[0]
     else:
         lam1 = out1
-        h0, y0 = _at_zero(aW2, ab1, ab2)
+        h0, y0 = _at_rest(aW1, ab1, aW2, ab2, s[ns - 1])
         t0 = np.tanh(y0)
         hav, yav, up = np.empty(ha_n), np.empty(nu), np.empty(nu)
         _policy(aW1, ab1, aW2, ab2, s, hav, yav, t0, up)
-        # du/ds = diag(1 - tanh(y)^2) W2 diag(1 - h^2) W1
+        # du/ds = diag(1 - tanh(y)^2) W2 diag(1 - h^2) W1, less the centre's dependence on the age
         du_ds = ((aW2 * (1.0 - hav * hav)) @ aW1) * (1.0 - np.tanh(yav) ** 2).reshape(nu, 1)
+        du_ds[:, ns - 1] -= ((aW2 * (1.0 - h0 * h0)) @ aW1[:, ns - 1]) * (1.0 - t0 * t0)
         _fwd(iW1, ib1, iW2, ib2, z, hm, d)                       # the identifier after its step
         dm = (iW2 * (1.0 - hm * hm)) @ iW1                      # nx x (ns + nu)
         lx = lam1[:nx]
@@ -693,7 +708,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2,
                      cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2)
     # the decision at s1 with the updated weights, and J(s1) for the trace
-    h0, y0 = _at_zero(aW2, ab1, ab2)
+    h0, y0 = _at_rest(aW1, ab1, aW2, ab2, s1[ns - 1])
     _policy(aW1, ab1, aW2, ab2, s1, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
     if dhp:
         return 0.0
@@ -710,11 +725,11 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, i
     hi, ha_n, hc = iW1.shape[0], aW1.shape[0], cW1.shape[0]
     d = np.empty(nx)
     hcv, out = np.empty(hc), np.empty(cW2.shape[0])
-    ph0, py0 = _at_zero(pW2, pb1, pb2)
+    ph0, py0 = _at_rest(pW1, pb1, pW2, pb2, s1[ns - 1])
     pt0 = np.tanh(py0)
     anchor = np.empty(nu)
     _policy(pW1, pb1, pW2, pb2, s1, np.empty(ha_n), np.empty(nu), pt0, anchor)
-    h0, y0 = _at_zero(aW2, ab1, ab2)
+    h0, y0 = _at_rest(aW1, ab1, aW2, ab2, s1[ns - 1])     # the age is constant along the rollout
     t0 = np.tanh(y0)
     Ss = np.empty((H + 1, ns))
     Ys, Hs, Us = np.empty((H, nu)), np.empty((H, ha_n)), np.empty((H, nu))
@@ -767,14 +782,16 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, i
     dy0 = gy0 * (1.0 - t0 * t0)
     da0 = np.empty(ha_n)
     _back(aW1, aW2, h0, dy0, da0, a_sa)
-    _accumulate(gW1, gb1, gW2, gb2, np.zeros(ns), h0, da0, dy0, -1.0)
+    s0 = np.zeros(ns)
+    s0[ns - 1] = s1[ns - 1]
+    _accumulate(gW1, gb1, gW2, gb2, s0, h0, da0, dy0, -1.0)
     _sgd(aW1, ab1, aW2, ab2, gW1, gb1, gW2, gb2, lr_a, 1.0)
 
 
 @njit(cache=True)
 def _decide(aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, s, u_out, want_J):
     """The policy at s (and J(s) when want_J): a decision without learning."""
-    h0, y0 = _at_zero(aW2, ab1, ab2)
+    h0, y0 = _at_rest(aW1, ab1, aW2, ab2, s[s.size - 1])
     _policy(aW1, ab1, aW2, ab2, s, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
     if not want_J:
         return 0.0
