@@ -43,10 +43,12 @@ import numpy as np
 from wadc.analysis.linear import _one_blas_thread
 from wadc.control.pod import ConventionalWAC, MultiChannelWAC, WideAreaLinearModel
 
-ALPHAS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+ALPHAS = tuple(round(0.05 * k, 2) for k in range(1, 21))   # 0.05 ... 1: the ramp's steps and the gains tried
 ZETA_MIN = 0.10          # issue 8: inter-area damping where the WAC acts
 ZETA_OTHER = 0.05        # other modes of the band (the farm's drive train, controller states): the usual 5 % floor
-GRID = tuple(0.05 * k for k in range(13))   # s: frame ages certified when a schedule is built
+GRID = tuple(0.05 * k for k in range(13))   # s: frame ages certified when a schedule is built, and below
+FINE_UNTIL = 0.3         # s (the pre-training's latency range) every frame: jitter and loss age the median
+                         # frame by a fraction of 50 ms, and between grid points the smaller gain is used
 ZETA_GAIN = 0.01         # a certified gain must add at least this to PSS alone's inter-area damping: the
                          # resolution of the damping yardstick (analysis/damping.py agrees within 0.01)
 TOL = 1e-4               # numerical tolerance on damping ratios
@@ -461,8 +463,11 @@ class LatencySchedule:
 def latency_schedule(controller, wa: WideAreaLinearModel, period: float, label: str = "",
                      delays=None) -> LatencySchedule:
     """Certify ``controller`` (fresh, at rest) on the wide-area linear model ``wa``; ``delays`` (frames,
-    default: every 50 ms up to 0.6 s, :data:`GRID`) are computed now, others on first use."""
-    delays = [int(round(g / period)) for g in GRID] if delays is None else delays
+    default: every frame up to :data:`FINE_UNTIL`, then every 50 ms up to 0.6 s, :data:`GRID`) are computed
+    now, others on first use."""
+    if delays is None:
+        fine = range(int(math.floor(FINE_UNTIL / period + 1e-6)) + 1)
+        delays = sorted(set(fine) | {int(round(g / period)) for g in GRID})
     plant = PlantModel.build(wa, period, list(controller.channels))
     local = loop_modes(plant.Ad, period, plant.rotor)
     sched = LatencySchedule(controller, plant, wa, local, label=label)
