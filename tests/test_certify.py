@@ -158,3 +158,29 @@ def test_shipped_schedule_interpolates_conservatively(system, wa):
         assert shipped.alpha(d * T) <= sched.certify(d).alpha + 1e-12, d
     assert shipped.alpha(20 * T) == 0.0                 # beyond what was certified: local control
     assert math.isclose(shipped.alpha(3 * T), a3)
+
+
+def test_teacher_on_area_signals_leaves_the_local_modes_to_the_pss(wa):
+    """The teacher law on area signals: a swing of the machines of one area against each other (a local mode)
+    gives no exciter signal, an inter-area swing the area's speed; through 150 ms of latency that law keeps
+    the local modes' damping and is certified at a higher gain than the same law on each machine's own
+    speed (on kundur-wind: x1 against x0.55), with more inter-area damping."""
+    own, area = TeacherLaw(), TeacherLaw(areas=True)
+    local = np.array([1e-3, -1e-3, 2e-3, -2e-3])          # G1 vs G2, G3 vs G4 (equal inertias within an area)
+    assert np.abs(area.law(local, np.zeros(2))[:4]).max() < 1e-15
+    assert np.abs(own.law(local, np.zeros(2))[:4]).max() > 5e-3
+    inter = np.array([1e-3, 1e-3, -1e-3, -1e-3])
+    assert np.allclose(area.law(inter, np.zeros(2))[:4], 10.0 * inter)
+    c_own = latency_schedule(own, wa, T, delays=[9]).certify(9)
+    c_area = latency_schedule(area, wa, T, delays=[9]).certify(9)
+    assert c_area.alpha > c_own.alpha + 0.2, (c_own, c_area)
+    assert c_area.modes.zeta_inter_area > c_own.modes.zeta_inter_area + 0.01
+    assert c_area.modes.zeta_rotor >= c_area.modes.zeta_inter_area - 1e-9    # the local modes are not the limit
+
+
+def test_teacher_on_area_signals_needs_two_areas():
+    from wadc.control.acd import ACDSpec
+    spec = ACDSpec(("G1", "G2"), (10.0, 10.0), (), ("G1.exc.vaux", "G2.exc.vaux"), (1, 1))
+    with pytest.raises(ValueError, match="at least two control areas"):
+        TeacherLaw(spec=spec, areas=True, wind=False)
+    assert TeacherLaw(spec=spec, wind=False).law(np.array([1e-3, -1e-3]), np.zeros(0)).any()

@@ -164,12 +164,14 @@ class ACDSpec:
 
     ``inertia`` are M_i = 2 H_i S_i (MW s), static data a WAMS operator has. ``channels`` are the actuators'
     auxiliary inputs: every machine's ``exc.vaux`` (those with an exciter), then each farm's ``dp_wac`` and
-    ``dq_wac`` when ``wind``."""
+    ``dq_wac`` when ``wind``. ``areas``: each machine's control area (of its bus; empty when the case has
+    none), the coherent groups the teacher law's area signals are formed over."""
 
     machines: tuple[str, ...]
     inertia: tuple[float, ...]
     farms: tuple[str, ...]
     channels: tuple[str, ...]
+    areas: tuple = ()
 
     @property
     def n_x(self) -> int:
@@ -183,6 +185,9 @@ class ACDSpec:
     def from_case(cls, case, wind: bool = True) -> "ACDSpec":
         gens = list(case.generator)
         machines = tuple(g.id for g in gens)
+        bus_area = {b.id: b.area for b in case.bus}
+        areas = tuple(bus_area.get(g.bus) for g in gens)
+        areas = areas if all(a is not None for a in areas) else ()
         inertia = tuple(2.0 * float(g.machine["H"]) * g.mva_base for g in gens)
         farms = tuple(f.id for f in getattr(case, "wind_farm", []) or [])
         channels = [f"{g.id}.exc.vaux" for g in gens if g.exciter is not None]
@@ -190,7 +195,7 @@ class ACDSpec:
             channels += [f"{f}.{c}" for f in farms for c in ("dp_wac", "dq_wac")]
         if not channels:
             raise ValueError(f"case '{case.name}' has no wide-area actuator (no exciter{' or farm' if wind else ''})")
-        return cls(machines, inertia, farms, tuple(channels))
+        return cls(machines, inertia, farms, tuple(channels), areas)
 
     def as_dict(self) -> dict:
         return {k: list(v) for k, v in asdict(self).items()}
@@ -217,6 +222,7 @@ class ACDConfig:
     edot_scale: float = 0.5           # 1/s of Edot/E that maps to 1
     hidden: tuple[int, int, int] = (35, 25, 25)
     u_taps: int = 6                   # past decisions in the information state (actions in flight)
+    teacher_areas: bool = True        # the warm start imitates the teacher law on area signals (TeacherLaw.areas)
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
     # online action step (gradient norm clipped to 1: at most this per step); None: the mode's default, DHP 0.002,
@@ -543,7 +549,8 @@ class AdaptiveCriticWAC:
             spec = None
             if "spec" in w.meta:
                 raw = w.meta["spec"]
-                spec = ACDSpec(**{k: tuple(raw[k]) for k in ("machines", "inertia", "farms", "channels")})
+                spec = ACDSpec(**{k: tuple(raw[k]) for k in ("machines", "inertia", "farms", "channels", "areas")
+                                  if k in raw})
         except (TypeError, ValueError, KeyError) as exc:
             raise WeightsError(f"{path}: invalid controller configuration ({exc})") from None
         ctrl = cls(config, spec)
@@ -806,6 +813,14 @@ class TeacherLaw:
 
     Makes the energy derivative of eqs. 11 and 13 more negative: dVt_i = +K_G omega~_i (the PSS sign),
     dP = -K_P omega~_j (farm against the COI), dQ = -K_Q Edot/E; channels as in the controller's spec.
+
+    ``areas``: omega~_i on exciter i is then its area's inertia-weighted speed against the COI (the
+    coherent group's, ``spec.areas``), not the machine's own. The wide-area signal then carries the
+    inter-area swing only: the local modes (machines of one area against each other) cancel in it and are
+    left to the local PSSs. Fed a machine's own speed through 100-200 ms of latency, the law lowers the
+    local modes' damping (on kundur-wind at 150 ms below PSS alone's inter-area 0.133 above x0.55 of its
+    gain), which is what limited the latency schedule there; on area signals it is certified at full gain
+    up to 200 ms (docs/control.md). Needs at least two areas (with one, the signal is zero by definition).
     """
 
     K_G: float = 10.0
@@ -815,19 +830,29 @@ class TeacherLaw:
     wind: bool = True
     spec: ACDSpec | None = None
     channels: list[str] = field(default_factory=list)
+    areas: bool = False
 
     def __post_init__(self):
         self.spec = self.spec or default_spec(self.wind)
         self.channels = list(self.spec.channels)
         self._gen = [i for i, c in enumerate(self.channels) if c.endswith(".exc.vaux")]
         self._machine = [list(self.spec.machines).index(self.channels[i].split(".")[0]) for i in self._gen]
+        n = len(self.spec.machines)
+        self._S = np.eye(n)
+        if self.areas:
+            if len(set(self.spec.areas)) < 2:
+                raise ValueError(f"teacher law on area signals: the machines {list(self.spec.machines)} need at "
+                                 f"least two control areas (their buses' 'area'), got {list(self.spec.areas)}")
+            M = np.asarray(self.spec.inertia, dtype=float)
+            a = np.asarray(self.spec.areas)
+            self._S = np.array([np.where(a == a[i], M, 0.0) / M[a == a[i]].sum() for i in range(n)])
 
     def reset(self) -> None:
         pass
 
     def law(self, x_G: np.ndarray, x_w: np.ndarray) -> np.ndarray:
         u = np.zeros(len(self.channels))
-        u[self._gen] = self.K_G * np.asarray(x_G)[self._machine]
+        u[self._gen] = self.K_G * (self._S @ np.asarray(x_G))[self._machine]
         if self.wind:
             for j, f in enumerate(self.spec.farms):
                 u[self.channels.index(f"{f}.dp_wac")] = -self.K_P * x_w[2 * j]

@@ -337,6 +337,7 @@ class TrainingReport:
     heldout_cost_trained: float = math.nan       # the kept, critic-trained weights
     heldout_cost_teacher: float = math.nan       # the teacher law itself
     heldout_cost_none: float = math.nan          # no wide-area signal
+    teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
     rejected: list[int] = field(default_factory=list)   # iterations whose action step was undone
     curve: list[dict] = field(default_factory=list)   # per iteration: episodes, heldout_cost, validation_cost
@@ -435,7 +436,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.persistence_rmse_heldout = float(np.sqrt(np.mean((S[:, :nx] - S1[:, :nx]) ** 2)))
 
     # 2. initial action network
-    teacher = TeacherLaw(wind=config.wind, spec=spec, u_max=config.u_max)
+    teacher = TeacherLaw(wind=config.wind, spec=spec, u_max=config.u_max,
+                         areas=config.teacher_areas and len(set(spec.areas)) >= 2)
+    report.teacher_law = "area signals" if teacher.areas else "own speeds"
     if init == "teacher":
         S = stack(data)[0]
         Xp = S[:, :nx] / ctrl.x_scale

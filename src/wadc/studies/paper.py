@@ -123,7 +123,7 @@ class Study:
         if key in BASELINES:
             return self.baselines.controller(key)
         if key == "teacher":
-            return TeacherLaw()
+            return TeacherLaw(areas=ACDConfig().teacher_areas)     # the critics' warm start
         if key in ACD_KEYS or key in FROZEN:
             base = self.weights.get(FROZEN.get(key, key))
             if base is None:
