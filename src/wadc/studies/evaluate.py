@@ -292,7 +292,7 @@ def _designs(study) -> dict:
 
 ROW_METRICS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "damping_agree", "frequency_hz",
                "settling_time_s",
-               "peak_delta31_deg", "iae_omega31", "peak_control_pu", "peak_dfig_speed_pu")
+               "peak_delta31_deg", "iae_omega31", "net_omega31", "peak_control_pu", "peak_dfig_speed_pu")
 
 
 def run_task(task: Task, ctx: Context) -> dict:
@@ -513,6 +513,14 @@ def _better(a: dict, b: dict | None) -> bool:
     return bool(math.isfinite(ia) and math.isfinite(ib) and ia <= (1 - MARGIN) * ib)
 
 
+def _no_swing(pss: dict) -> bool:
+    """PSS alone's omega_31 (nearly) never changed sign: its IAE is within the 1 % margin of |integral of
+    omega_31|, the net angle transit to the new operating point. A controller that reaches the same angle by
+    the end of the run cannot be 'better' there: the IAE is the transit, not a swing."""
+    net = pss.get("net_omega31", math.nan)
+    return bool(pss["stable"] and math.isfinite(net) and pss["iae_omega31"] <= (1 + MARGIN) * net)
+
+
 def summarise(ev: Evaluation) -> dict:
     by_run: dict[tuple, dict[str, dict]] = {}
     for r in ev.rows:
@@ -521,12 +529,13 @@ def summarise(ev: Evaluation) -> dict:
     per = {}
     for key in ev.controllers:
         rows = [r for r in ev.rows if r["controller"] == key]
-        n_pss = n_best = n_cmp_best = 0
+        n_pss = n_best = n_cmp_best = n_transit = 0
         iae_ratio = []
         for r in rows:
             peers = by_run[tuple(r[k] for k in RUN_KEY)]
             if key != "pss" and "pss" in peers:
                 n_pss += _better(r, peers["pss"])
+                n_transit += _no_swing(peers["pss"])
                 p = peers["pss"]["iae_omega31"]
                 if r["stable"] and peers["pss"]["stable"] and p > 0:
                     iae_ratio.append(r["iae_omega31"] / p)
@@ -540,6 +549,7 @@ def summarise(ev: Evaluation) -> dict:
             "runs": len(rows),
             "better_than_pss": n_pss if key != "pss" and "pss" in ev.controllers else None,
             "better_than_best_baseline": n_best if n_cmp_best else None,
+            "pss_without_swing": n_transit if key != "pss" and "pss" in ev.controllers else None,
             "compared_with_baselines": n_cmp_best,
             "unstable": sum(not r["stable"] for r in rows),
             "fallbacks": int(sum(max(r["fallbacks"], 0) for r in rows)),
@@ -550,7 +560,9 @@ def summarise(ev: Evaluation) -> dict:
         "definition": (f"'better' = on the same disturbance, operating point and communication condition, a "
                        f"stable run whose IAE of omega_31 is at least {MARGIN:.0%} lower than the comparator's, "
                        f"or any stable run against an unstable one. 'best baseline' = the stable lowest-IAE run "
-                       f"among the other baselines {', '.join(baselines) or '(none evaluated)'} on that run."),
+                       f"among the other baselines {', '.join(baselines) or '(none evaluated)'} on that run. "
+                       f"'pss_without_swing' = runs where PSS alone's IAE is within {MARGIN:.0%} of |integral of "
+                       f"omega_31| (a monotone move to a new operating point: no swing a damper could remove)."),
         "baselines": baselines,
         "controllers": per,
         "skipped": ev.skipped,
@@ -657,6 +669,11 @@ def _markdown(summary: dict, figs: list[str]) -> str:
                      f"{frac(p['better_than_best_baseline'], p['compared_with_baselines'])} | {p['unstable']} | "
                      f"{p['fallbacks']} | {ratio} | {zeta} |")
     lines.append("")
+    transit = {p["pss_without_swing"] for p in summary["controllers"].values() if p.get("pss_without_swing")}
+    if transit:
+        lines += [f"In {max(transit)} run(s) PSS alone's omega_31 does not swing (its IAE is within the margin of the "
+                  "net angle transit |integral of omega_31|, column `net_omega31`): there no controller that reaches "
+                  "the same operating point can be 'better'.", ""]
     if summary["skipped"]:
         lines += ["## Skipped controllers", ""] + [f"- `{k}`: {v}" for k, v in summary["skipped"].items()] + [""]
     if summary.get("notes"):

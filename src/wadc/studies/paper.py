@@ -53,7 +53,7 @@ CASES = {
     "case2-fault": ("none", "pss", "conv-wac", "wac"),
 }
 METRIC_KEYS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "damping_agree", "frequency_hz",
-               "settling_time_s", "settled", "peak_delta31_deg", "iae_omega31", "peak_control_pu",
+               "settling_time_s", "settled", "peak_delta31_deg", "iae_omega31", "net_omega31", "peak_control_pu",
                "peak_dfig_speed_pu", "damping_notes")
 STEP = 1 / 240          # a quarter cycle: four steps per 60 frames/s PMU interval
 T_END = 10.0
@@ -82,12 +82,15 @@ def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict:
     settling = settling_time(t, d31, disturbance_end, dwell=max(1.0, 1.0 / f) if f > 0 else 1.0)
     keep = np.concatenate([[True], np.diff(t) > 0])
     iae = float(np.trapezoid(np.abs(w31[keep]), t[keep]))
+    # |integral of omega_31| = the net angle transit / omega_b: a lower bound of the IAE, reached when omega_31
+    # never changes sign (a slow move to a new operating point, nothing oscillating that a damper could remove)
+    net = abs(float(np.trapezoid(w31[keep], t[keep])))
     peak_u = float(np.abs(log.u_applied).max()) if log.u_applied.size else 0.0
     speed = float(res["WF.omega_r"].max()) if "WF.omega_r" in res.system.state_names else math.nan
     return {"damping_ratio": est.zeta, "damping_ratio_peaks": est.zeta_peaks, "damping_method": est.method,
             "damping_agree": est.agree, "frequency_hz": est.frequency_hz, "settling_time_s": settling,
             "settled": math.isfinite(settling), "peak_delta31_deg": float(np.abs(d31 - d0).max()),
-            "iae_omega31": iae, "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed,
+            "iae_omega31": iae, "net_omega31": net, "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed,
             "damping_notes": list(est.notes)}
 
 
