@@ -339,8 +339,8 @@ class AdaptiveCriticWAC:
 
         Centred so that the controller is silent at the equilibrium *at every frame age*: a wide-area damper
         must not move the operating point. (Centred at s = 0 instead, a frame age of 50 ms alone gave a
-        constant 1-2 mV on the exciters and 1 MW on the farm, which the taps fed back to a steady bias of
-        2.3 mV; on slow disturbances that bias, not the damping, decided the IAE.)"""
+        constant 0.0005-0.0015 pu on the exciters and 0.0013 pu on the farm's Q, which the taps fed back to a
+        steady 0.0023 pu; on slow disturbances that bias, not the damping, decided the IAE.)"""
         return centred_policy(self.action, s)
 
     def J(self, s: np.ndarray) -> tuple[float | np.ndarray, np.ndarray]:
