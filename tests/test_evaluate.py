@@ -57,7 +57,7 @@ def test_quick_end_to_end_through_the_cli(tmp_path):
     p = pss.set_index(list(E.RUN_KEY))["iae_omega31"].reindex(c.index)
     assert s["controllers"]["conv-wac"]["better_than_pss"] == int((c <= 0.99 * p).sum())
     assert (df["net_omega31"] <= df["iae_omega31"] * (1 + 1e-12)).all()      # |integral| <= integral of |.|
-    assert s["controllers"]["conv-wac"]["pss_without_swing"] == 0            # the quick suite's all swing
+    assert s["suite"]["pss_one_signed"] == 0         # the quick suite's PSS-alone omega_31 all change sign
     assert "wac" in s["skipped"] and "weights" in s["skipped"]["wac"]
     assert any(n.startswith("`conv-wac` latency schedule") for n in s["notes"])
     md = (out / "summary.md").read_text()
@@ -192,9 +192,11 @@ def test_bad_options_are_clear_errors(tmp_path, args, message):
     assert not (tmp_path / "ev").exists() and (tmp_path / "other" / "precious.txt").exists()
 
 
-def test_a_governor_step_has_no_swing_to_damp_a_fault_has():
-    """A governor reference step moves omega_31 one way only (the IAE is the net angle transit to the new
-    operating point: no controller that gets there can beat PSS alone by the 1 % margin); a fault swings."""
+def test_a_governor_step_leaves_omega31_one_signed_with_a_damped_swing_on_it():
+    """A governor reference step moves omega_31 one way: under PSS alone it never changes sign, so its IAE is
+    the net angle change (the diagnostic flags it), yet a damped inter-area swing rides on the drift (the
+    damping estimate finds the 0.6 Hz mode at zeta about 0.13): one-signed is not "no swing", the IAE just
+    cannot see the swing's damping there. A fault's omega_31 swings through zero."""
     from wadc.studies.paper import Study
     study = Study()
     rows = {}
@@ -203,6 +205,7 @@ def test_a_governor_step_has_no_swing_to_damp_a_fault_has():
         m = study.run(name, "pss", t_end=6.0, events=d.events(study.system), disturbance_end=d.end).metrics
         rows[name] = {"stable": True, **m}
     step, fault = rows["pref-step-G1-plus0.05"], rows["fault-b9-bolted-200ms"]
-    assert step["net_omega31"] == pytest.approx(step["iae_omega31"], rel=1e-3) and E._no_swing(step)
-    assert fault["net_omega31"] < 0.5 * fault["iae_omega31"] and not E._no_swing(fault)
-    assert not E._no_swing({**step, "stable": False})
+    assert step["net_omega31"] == pytest.approx(step["iae_omega31"], rel=1e-3) and E._one_signed(step)
+    assert 0.5 < step["frequency_hz"] < 0.8 and 0.08 < step["damping_ratio"] < 0.2
+    assert fault["net_omega31"] < 0.5 * fault["iae_omega31"] and not E._one_signed(fault)
+    assert not E._one_signed({**step, "stable": False})

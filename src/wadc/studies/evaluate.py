@@ -48,6 +48,7 @@ from typing import Callable
 
 import numpy as np
 
+from wadc.analysis.metrics import one_signed
 from wadc.errors import SimulationDiverged, WadcError
 from wadc.io.output import write_json
 from wadc.sim.events import BranchTrip, BusFault, InputPulse, InputSeries, InputStep, ParameterChange
@@ -513,12 +514,12 @@ def _better(a: dict, b: dict | None) -> bool:
     return bool(math.isfinite(ia) and math.isfinite(ib) and ia <= (1 - MARGIN) * ib)
 
 
-def _no_swing(pss: dict) -> bool:
+def _one_signed(pss: dict) -> bool:
     """PSS alone's omega_31 (nearly) never changed sign: its IAE is within the 1 % margin of |integral of
-    omega_31|, the net angle transit to the new operating point. A controller that reaches the same angle by
-    the end of the run cannot be 'better' there: the IAE is the transit, not a swing."""
-    net = pss.get("net_omega31", math.nan)
-    return bool(pss["stable"] and math.isfinite(net) and pss["iae_omega31"] <= (1 + MARGIN) * net)
+    omega_31|, the net angle change over the window. That is not "no swing" (a governor step leaves PSS alone
+    a damped 0.64 Hz swing at zeta 0.13 on a one-signed drift), but the IAE cannot see the swing's damping
+    there; only the damping ratio can. A diagnostic only: 'better' is unchanged."""
+    return bool(pss["stable"] and one_signed(pss["iae_omega31"], pss.get("net_omega31", math.nan), MARGIN))
 
 
 def summarise(ev: Evaluation) -> dict:
@@ -529,13 +530,12 @@ def summarise(ev: Evaluation) -> dict:
     per = {}
     for key in ev.controllers:
         rows = [r for r in ev.rows if r["controller"] == key]
-        n_pss = n_best = n_cmp_best = n_transit = 0
+        n_pss = n_best = n_cmp_best = 0
         iae_ratio = []
         for r in rows:
             peers = by_run[tuple(r[k] for k in RUN_KEY)]
             if key != "pss" and "pss" in peers:
                 n_pss += _better(r, peers["pss"])
-                n_transit += _no_swing(peers["pss"])
                 p = peers["pss"]["iae_omega31"]
                 if r["stable"] and peers["pss"]["stable"] and p > 0:
                     iae_ratio.append(r["iae_omega31"] / p)
@@ -549,7 +549,6 @@ def summarise(ev: Evaluation) -> dict:
             "runs": len(rows),
             "better_than_pss": n_pss if key != "pss" and "pss" in ev.controllers else None,
             "better_than_best_baseline": n_best if n_cmp_best else None,
-            "pss_without_swing": n_transit if key != "pss" and "pss" in ev.controllers else None,
             "compared_with_baselines": n_cmp_best,
             "unstable": sum(not r["stable"] for r in rows),
             "fallbacks": int(sum(max(r["fallbacks"], 0) for r in rows)),
@@ -561,14 +560,17 @@ def summarise(ev: Evaluation) -> dict:
                        f"stable run whose IAE of omega_31 is at least {MARGIN:.0%} lower than the comparator's, "
                        f"or any stable run against an unstable one. 'best baseline' = the stable lowest-IAE run "
                        f"among the other baselines {', '.join(baselines) or '(none evaluated)'} on that run. "
-                       f"'pss_without_swing' = runs where PSS alone's IAE is within {MARGIN:.0%} of |integral of "
-                       f"omega_31| (a monotone move to a new operating point: no swing a damper could remove)."),
+                       f"'pss_one_signed' (suite) = runs where PSS alone's omega_31 never changes sign (its IAE "
+                       f"within {MARGIN:.0%} of |integral of omega_31|): there the IAE is the net angle change over "
+                       f"the window and cannot see a swing's damping; read the damping ratio."),
         "baselines": baselines,
         "controllers": per,
         "skipped": ev.skipped,
         "suite": {"runs": len(ev.rows), "simulations": int(round(ev.simulated_s / max(_t_end(ev), 1e-9))),
                   "simulated_s": ev.simulated_s, "wall_s": ev.wall_s, "workers": ev.workers,
-                  "groups": _count(ev.rows, "group")},
+                  "groups": _count(ev.rows, "group"),
+                  "pss_one_signed": (sum(_one_signed(r) for r in ev.rows if r["controller"] == "pss")
+                                     if "pss" in ev.controllers else None)},
     }
 
 
@@ -669,11 +671,10 @@ def _markdown(summary: dict, figs: list[str]) -> str:
                      f"{frac(p['better_than_best_baseline'], p['compared_with_baselines'])} | {p['unstable']} | "
                      f"{p['fallbacks']} | {ratio} | {zeta} |")
     lines.append("")
-    transit = {p["pss_without_swing"] for p in summary["controllers"].values() if p.get("pss_without_swing")}
-    if transit:
-        lines += [f"In {max(transit)} run(s) PSS alone's omega_31 does not swing (its IAE is within the margin of the "
-                  "net angle transit |integral of omega_31|, column `net_omega31`): there no controller that reaches "
-                  "the same operating point can be 'better'.", ""]
+    if s.get("pss_one_signed"):
+        lines += [f"In {s['pss_one_signed']} run(s) PSS alone's omega_31 never changes sign (its IAE is within the "
+                  "margin of the net angle change |integral of omega_31|, column `net_omega31`): there the IAE cannot "
+                  "see the damping of the swing riding on the drift; compare `damping_ratio` for those runs.", ""]
     if summary["skipped"]:
         lines += ["## Skipped controllers", ""] + [f"- `{k}`: {v}" for k, v in summary["skipped"].items()] + [""]
     if summary.get("notes"):

@@ -34,6 +34,7 @@ from typing import Callable
 import numpy as np
 
 from wadc.analysis.damping import estimate_damping, settling_time
+from wadc.analysis.metrics import iae as iae_of, net_transit
 from wadc.analysis.energy import (EnergyEstimator, EnergyTrace, agreement, energy_from_measurements,
                                  energy_from_results)
 from wadc.case.loader import load_case
@@ -80,11 +81,10 @@ def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict:
     # hold the band for at least one period of the swing (1 s when there is none)
     f = est.frequency_hz
     settling = settling_time(t, d31, disturbance_end, dwell=max(1.0, 1.0 / f) if f > 0 else 1.0)
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    iae = float(np.trapezoid(np.abs(w31[keep]), t[keep]))
-    # |integral of omega_31| = the net angle transit / omega_b: a lower bound of the IAE, reached when omega_31
-    # never changes sign (a slow move to a new operating point, nothing oscillating that a damper could remove)
-    net = abs(float(np.trapezoid(w31[keep], t[keep])))
+    iae = iae_of(t, w31)
+    # the net angle change over the window: the IAE's lower bound, reached when omega_31 never changes sign
+    # (then the IAE cannot see the damping of a swing riding on the drift; analysis/metrics.py)
+    net = net_transit(t, w31)
     peak_u = float(np.abs(log.u_applied).max()) if log.u_applied.size else 0.0
     speed = float(res["WF.omega_r"].max()) if "WF.omega_r" in res.system.state_names else math.nan
     return {"damping_ratio": est.zeta, "damping_ratio_peaks": est.zeta_peaks, "damping_method": est.method,
