@@ -402,6 +402,20 @@ def test_online_learning_skips_transitions_the_supervisor_changed(trained):
         c = [r[1] * ctrl.config.u_max for r in ctrl.record if r is not None]
         nonzero = [not np.allclose(0.5 * v, v, rtol=1e-9, atol=1e-12) for v in c]
         runs[name] = (ctrl.decisions, ctrl.skipped_updates, moved, sum(nonzero[:-1]))
+        if name == "halved":
+            # the same learning replayed on the unchanged transitions only, in order: the run's weights must
+            # be exactly these (a gate that counted a changed transition as skipped but learnt from it, or
+            # skipped an unchanged one, ends elsewhere)
+            recs = ctrl.record[len(ctrl.record) - 1 - ctrl.record[::-1].index(None) + 1:]
+            ref = copy.deepcopy(base)
+            ref.reset()
+            buf = np.empty(ref.n_u)
+            for k in range(len(recs) - 1):
+                if not nonzero[k]:
+                    ref._learn_compiled(recs[k][0], recs[k][1], recs[k + 1][0], buf)
+            replay = ref.state_dict()
+            for k, v in ctrl.state_dict().items():
+                assert np.array_equal(v, replay[k]), k
     decisions, skipped, moved, _ = runs["as decided"]
     assert decisions > 30 and skipped <= 1 and moved > 0, runs      # the first frames come before the first decision
     decisions, skipped, moved, changed = runs["halved"]
