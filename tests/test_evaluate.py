@@ -209,3 +209,23 @@ def test_a_governor_step_leaves_omega31_one_signed_with_a_damped_swing_on_it():
     assert 0.5 < step["frequency_hz"] < 0.8 and 0.08 < step["damping_ratio"] < 0.2
     assert fault["net_omega31"] < 0.5 * fault["iae_omega31"] and not E._one_signed(fault)
     assert not E._one_signed({**step, "stable": False})
+
+
+def test_the_teacher_row_is_the_loaded_critics_initialisation(tmp_path):
+    """`teacher` runs the law the loaded weights were warm-started on (their `teacher_areas`; weights saved
+    before that field existed imitated the own-speed law), not whatever the default is now."""
+    from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
+    from wadc.io.weights import load_weights, save_weights
+    from wadc.studies.paper import Study
+    study = Study()
+    assert study.controller("teacher").areas is ACDConfig().teacher_areas
+    own = AdaptiveCriticWAC(ACDConfig(teacher_areas=False, seed=1))
+    path = AdaptiveCriticWAC(ACDConfig(teacher_areas=True, seed=1)).save(tmp_path / "areas.npz")
+    for ctrl, areas in ((own, False), (AdaptiveCriticWAC.load(path), True)):
+        study.weights = {"wac": ctrl}
+        assert study.controller("teacher").areas is areas
+    w = load_weights(path)
+    del w.config["teacher_areas"]
+    save_weights(tmp_path / "old.npz", w)
+    study.weights = {"wac-dhp": AdaptiveCriticWAC.load(tmp_path / "old.npz")}
+    assert study.controller("teacher").areas is False

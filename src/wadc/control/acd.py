@@ -542,6 +542,8 @@ class AdaptiveCriticWAC:
             raise WeightsError(f"{path}: invalid controller configuration: {'; '.join(problems)}")
         try:
             cfg = dict(w.config)
+            # weights saved before the field existed were warm-started on the own-speed teacher law
+            cfg.setdefault("teacher_areas", False)
             if "hidden" in cfg:
                 cfg["hidden"] = tuple(cfg["hidden"])
             config = ACDConfig(**cfg)

@@ -118,6 +118,16 @@ class Study:
                                    target_damping=self.target_damping)
         return self._pod
 
+    def teacher_areas(self) -> bool:
+        """The teacher law the loaded critics were warm-started on (as pre-training applied their
+        ``teacher_areas``: area signals need two areas), so that the `teacher` row is their initialisation;
+        without loaded weights, the default's."""
+        for key in ACD_KEYS:
+            ctrl = self.weights.get(key)
+            if ctrl is not None:
+                return bool(ctrl.config.teacher_areas and len(set(ctrl.spec.areas)) >= 2)
+        return ACDConfig().teacher_areas
+
     def controller(self, key: str):
         if key in ("none", "pss"):
             return NoWideArea()
@@ -126,7 +136,7 @@ class Study:
         if key in BASELINES:
             return self.baselines.controller(key)
         if key == "teacher":
-            return TeacherLaw(areas=ACDConfig().teacher_areas)     # the critics' warm start
+            return TeacherLaw(areas=self.teacher_areas())          # the critics' warm start
         if key in ACD_KEYS or key in FROZEN:
             base = self.weights.get(FROZEN.get(key, key))
             if base is None:
