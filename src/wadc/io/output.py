@@ -2,7 +2,8 @@
 
 Every result folder (``wadc train``, ``wadc reproduce``) is built in a hidden temporary folder next to
 its destination and renamed into place only when the command has finished, with a ``manifest.json``
-(command, options, versions, seed, checksums of the inputs and of every file written, times). A run that
+(command, options, versions, the git commit and dirty flag of the source when known, seed, checksums of
+the inputs and of every file written, times). A run that
 fails or is interrupted removes its temporary folder and leaves the previous result untouched. A single
 result file (``simulate --out run.parquet``) is written through a temporary file and gets a sidecar
 ``run.parquet.manifest.json``. An existing result is replaced only with ``--force``. Files and folders
@@ -16,6 +17,7 @@ import json
 import os
 import platform
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -75,6 +77,18 @@ def versions() -> dict[str, str]:
             "scipy": scipy.__version__}
 
 
+def git_source(folder: str | Path | None = None) -> dict | None:
+    """The git commit of the code that ran (``folder``: wadc's own source) and whether the tree differed from
+    it; None outside a git checkout or without git (a result never fails for want of provenance)."""
+    folder = Path(folder) if folder is not None else Path(__file__).resolve().parent.parent
+    try:
+        run = [subprocess.run(["git", "-C", str(folder), *args], capture_output=True, text=True, timeout=10,
+                              check=True).stdout.strip() for args in (["rev-parse", "HEAD"], ["status", "--porcelain"])]
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": run[0], "dirty": bool(run[1])}
+
+
 def _probe_writable(folder: Path, what: str) -> None:
     """Create (if needed) and write-test ``folder``: a bad path fails before any work, not after it."""
     if folder.exists() and not folder.is_dir():
@@ -116,7 +130,7 @@ def check_dir_target(path: str | Path, force: bool, what: str = "--out") -> Path
 def manifest(command: str, options: dict, seed: int | None, inputs: Iterable[str | Path] = (),
              started: float | None = None) -> dict:
     return {"command": command, "argv": list(sys.argv), "options": {k: _plain(v) for k, v in options.items()},
-            "seed": seed, "versions": versions(), "inputs": checksums(inputs),
+            "seed": seed, "versions": versions(), "source": git_source(), "inputs": checksums(inputs),
             "started": _iso(started) if started else None, "finished": _iso(time.time()), "complete": True}
 
 
