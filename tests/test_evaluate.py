@@ -142,12 +142,16 @@ def test_headline_counts_on_known_rows():
     def row(ctrl, scen, iae, stable=True):
         return {"controller": ctrl, "scenario": scen, "wind_ms": 12.0, "load_scale": 1.0, "latency_s": 0.05,
                 "loss": 0.0, "jitter_s": 0.0, "noise": 0.0, "iae_omega31": iae, "stable": stable, "fallbacks": 0,
-                "damping_ratio": 0.1, "group": "nominal", "t_end_s": 10.0, "shared_run": False}
+                "damping_ratio": 0.1, "group": "nominal", "t_end_s": 10.0, "shared_run": False,
+                "net_omega31": {"a": 0.995, "c": 1.0}.get(scen, 0.3) * iae}   # PSS alone one-signed on a (c unstable)
     rows = [row("pss", "a", 1.0), row("conv-wac", "a", 0.8), row("wac", "a", 0.7),
             row("pss", "b", 1.0), row("conv-wac", "b", 0.5), row("wac", "b", 0.6),
             row("pss", "c", 1.0, stable=False), row("conv-wac", "c", 2.0), row("wac", "c", 0.995, stable=False),
             row("pss", "d", 1.0), row("conv-wac", "d", 1.0), row("wac", "d", 0.995)]   # 0.5 % is not better
-    s = E.summarise(E.Evaluation(rows, {}, ["pss", "conv-wac", "wac"], 1.0, 1, 40.0))["controllers"]
+    summary = E.summarise(E.Evaluation(rows, {}, ["pss", "conv-wac", "wac"], 1.0, 1, 40.0))
+    assert summary["suite"]["pss_one_signed"] == 1 and summary["suite"]["pss_one_signed_scenarios"] == ["a"]
+    assert "1 run(s) (a) PSS alone's omega_31 never changes sign" in E._markdown(summary, [])
+    s = summary["controllers"]
     assert s["wac"]["better_than_pss"] == 2 and s["wac"]["better_than_best_baseline"] == 1
     assert s["wac"]["unstable"] == 1
     assert s["conv-wac"]["better_than_pss"] == 3 and s["conv-wac"]["better_than_best_baseline"] == 3

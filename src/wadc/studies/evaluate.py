@@ -555,6 +555,7 @@ def summarise(ev: Evaluation) -> dict:
             "median_iae_ratio_to_pss": float(np.median(iae_ratio)) if iae_ratio else None,
             "median_damping_ratio": _median([r["damping_ratio"] for r in rows]),
         }
+    one = [r for r in ev.rows if r["controller"] == "pss" and _one_signed(r)]
     return {
         "definition": (f"'better' = on the same disturbance, operating point and communication condition, a "
                        f"stable run whose IAE of omega_31 is at least {MARGIN:.0%} lower than the comparator's, "
@@ -569,8 +570,8 @@ def summarise(ev: Evaluation) -> dict:
         "suite": {"runs": len(ev.rows), "simulations": int(round(ev.simulated_s / max(_t_end(ev), 1e-9))),
                   "simulated_s": ev.simulated_s, "wall_s": ev.wall_s, "workers": ev.workers,
                   "groups": _count(ev.rows, "group"),
-                  "pss_one_signed": (sum(_one_signed(r) for r in ev.rows if r["controller"] == "pss")
-                                     if "pss" in ev.controllers else None)},
+                  "pss_one_signed": len(one) if "pss" in ev.controllers else None,
+                  "pss_one_signed_scenarios": sorted({r["scenario"] for r in one})},
     }
 
 
@@ -672,7 +673,8 @@ def _markdown(summary: dict, figs: list[str]) -> str:
                      f"{p['fallbacks']} | {ratio} | {zeta} |")
     lines.append("")
     if s.get("pss_one_signed"):
-        lines += [f"In {s['pss_one_signed']} run(s) PSS alone's omega_31 never changes sign (its IAE is within the "
+        lines += [f"In {s['pss_one_signed']} run(s) ({', '.join(s['pss_one_signed_scenarios'])}) PSS alone's "
+                  "omega_31 never changes sign (its IAE is within the "
                   "margin of the net angle change |integral of omega_31|, column `net_omega31`): there the IAE cannot "
                   "see the damping of the swing riding on the drift; compare `damping_ratio` for those runs.", ""]
     if summary["skipped"]:
