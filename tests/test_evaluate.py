@@ -56,6 +56,8 @@ def test_quick_end_to_end_through_the_cli(tmp_path):
     c = df[df["controller"] == "conv-wac"].set_index(list(E.RUN_KEY))["iae_omega31"]
     p = pss.set_index(list(E.RUN_KEY))["iae_omega31"].reindex(c.index)
     assert s["controllers"]["conv-wac"]["better_than_pss"] == int((c <= 0.99 * p).sum())
+    assert (df["net_omega31"] <= df["iae_omega31"] * (1 + 1e-12)).all()      # |integral| <= integral of |.|
+    assert s["suite"]["pss_one_signed"] == 0         # the quick suite's PSS-alone omega_31 all change sign
     assert "wac" in s["skipped"] and "weights" in s["skipped"]["wac"]
     assert any(n.startswith("`conv-wac` latency schedule") for n in s["notes"])
     md = (out / "summary.md").read_text()
@@ -140,12 +142,16 @@ def test_headline_counts_on_known_rows():
     def row(ctrl, scen, iae, stable=True):
         return {"controller": ctrl, "scenario": scen, "wind_ms": 12.0, "load_scale": 1.0, "latency_s": 0.05,
                 "loss": 0.0, "jitter_s": 0.0, "noise": 0.0, "iae_omega31": iae, "stable": stable, "fallbacks": 0,
-                "damping_ratio": 0.1, "group": "nominal", "t_end_s": 10.0, "shared_run": False}
+                "damping_ratio": 0.1, "group": "nominal", "t_end_s": 10.0, "shared_run": False,
+                "net_omega31": {"a": 0.995, "c": 1.0}.get(scen, 0.3) * iae}   # PSS alone one-signed on a (c unstable)
     rows = [row("pss", "a", 1.0), row("conv-wac", "a", 0.8), row("wac", "a", 0.7),
             row("pss", "b", 1.0), row("conv-wac", "b", 0.5), row("wac", "b", 0.6),
             row("pss", "c", 1.0, stable=False), row("conv-wac", "c", 2.0), row("wac", "c", 0.995, stable=False),
             row("pss", "d", 1.0), row("conv-wac", "d", 1.0), row("wac", "d", 0.995)]   # 0.5 % is not better
-    s = E.summarise(E.Evaluation(rows, {}, ["pss", "conv-wac", "wac"], 1.0, 1, 40.0))["controllers"]
+    summary = E.summarise(E.Evaluation(rows, {}, ["pss", "conv-wac", "wac"], 1.0, 1, 40.0))
+    assert summary["suite"]["pss_one_signed"] == 1 and summary["suite"]["pss_one_signed_scenarios"] == ["a"]
+    assert "1 run(s) (a) PSS alone's omega_31 never changes sign" in E._markdown(summary, [])
+    s = summary["controllers"]
     assert s["wac"]["better_than_pss"] == 2 and s["wac"]["better_than_best_baseline"] == 1
     assert s["wac"]["unstable"] == 1
     assert s["conv-wac"]["better_than_pss"] == 3 and s["conv-wac"]["better_than_best_baseline"] == 3
@@ -188,3 +194,42 @@ def test_bad_options_are_clear_errors(tmp_path, args, message):
     res = CliRunner().invoke(app, ["evaluate", "--out", str(tmp_path / "ev"), "--quick", *args])
     assert res.exit_code == 2 and message in " ".join(res.output.split()), res.output
     assert not (tmp_path / "ev").exists() and (tmp_path / "other" / "precious.txt").exists()
+
+
+def test_a_governor_step_leaves_omega31_one_signed_with_a_damped_swing_on_it():
+    """A governor reference step moves omega_31 one way: under PSS alone it never changes sign, so its IAE is
+    the net angle change (the diagnostic flags it), yet a damped inter-area swing rides on the drift (the
+    damping estimate finds the 0.6 Hz mode at zeta about 0.13): one-signed is not "no swing", the IAE just
+    cannot see the swing's damping there. A fault's omega_31 swings through zero."""
+    from wadc.studies.paper import Study
+    study = Study()
+    rows = {}
+    for name in ("pref-step-G1-plus0.05", "fault-b9-bolted-200ms"):
+        d = E._BY_NAME[name]
+        m = study.run(name, "pss", t_end=6.0, events=d.events(study.system), disturbance_end=d.end).metrics
+        rows[name] = {"stable": True, **m}
+    step, fault = rows["pref-step-G1-plus0.05"], rows["fault-b9-bolted-200ms"]
+    assert step["net_omega31"] == pytest.approx(step["iae_omega31"], rel=1e-3) and E._one_signed(step)
+    assert 0.5 < step["frequency_hz"] < 0.8 and 0.08 < step["damping_ratio"] < 0.2
+    assert fault["net_omega31"] < 0.5 * fault["iae_omega31"] and not E._one_signed(fault)
+    assert not E._one_signed({**step, "stable": False})
+
+
+def test_the_teacher_row_is_the_loaded_critics_initialisation(tmp_path):
+    """`teacher` runs the law the loaded weights were warm-started on (their `teacher_areas`; weights saved
+    before that field existed imitated the own-speed law), not whatever the default is now."""
+    from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
+    from wadc.io.weights import load_weights, save_weights
+    from wadc.studies.paper import Study
+    study = Study()
+    assert study.controller("teacher").areas is ACDConfig().teacher_areas
+    own = AdaptiveCriticWAC(ACDConfig(teacher_areas=False, seed=1))
+    path = AdaptiveCriticWAC(ACDConfig(teacher_areas=True, seed=1)).save(tmp_path / "areas.npz")
+    for ctrl, areas in ((own, False), (AdaptiveCriticWAC.load(path), True)):
+        study.weights = {"wac": ctrl}
+        assert study.controller("teacher").areas is areas
+    w = load_weights(path)
+    del w.config["teacher_areas"]
+    save_weights(tmp_path / "old.npz", w)
+    study.weights = {"wac-dhp": AdaptiveCriticWAC.load(tmp_path / "old.npz")}
+    assert study.controller("teacher").areas is False

@@ -48,6 +48,7 @@ from typing import Callable
 
 import numpy as np
 
+from wadc.analysis.metrics import one_signed
 from wadc.errors import SimulationDiverged, WadcError
 from wadc.io.output import write_json
 from wadc.sim.events import BranchTrip, BusFault, InputPulse, InputSeries, InputStep, ParameterChange
@@ -292,7 +293,7 @@ def _designs(study) -> dict:
 
 ROW_METRICS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "damping_agree", "frequency_hz",
                "settling_time_s",
-               "peak_delta31_deg", "iae_omega31", "peak_control_pu", "peak_dfig_speed_pu")
+               "peak_delta31_deg", "iae_omega31", "net_omega31", "peak_control_pu", "peak_dfig_speed_pu")
 
 
 def run_task(task: Task, ctx: Context) -> dict:
@@ -513,6 +514,14 @@ def _better(a: dict, b: dict | None) -> bool:
     return bool(math.isfinite(ia) and math.isfinite(ib) and ia <= (1 - MARGIN) * ib)
 
 
+def _one_signed(pss: dict) -> bool:
+    """PSS alone's omega_31 (nearly) never changed sign: its IAE is within the 1 % margin of |integral of
+    omega_31|, the net angle change over the window. That is not "no swing" (a governor step leaves PSS alone
+    a damped 0.64 Hz swing at zeta 0.13 on a one-signed drift), but the IAE cannot see the swing's damping
+    there; only the damping ratio can. A diagnostic only: 'better' is unchanged."""
+    return bool(pss["stable"] and one_signed(pss["iae_omega31"], pss.get("net_omega31", math.nan), MARGIN))
+
+
 def summarise(ev: Evaluation) -> dict:
     by_run: dict[tuple, dict[str, dict]] = {}
     for r in ev.rows:
@@ -546,17 +555,23 @@ def summarise(ev: Evaluation) -> dict:
             "median_iae_ratio_to_pss": float(np.median(iae_ratio)) if iae_ratio else None,
             "median_damping_ratio": _median([r["damping_ratio"] for r in rows]),
         }
+    one = [r for r in ev.rows if r["controller"] == "pss" and _one_signed(r)]
     return {
         "definition": (f"'better' = on the same disturbance, operating point and communication condition, a "
                        f"stable run whose IAE of omega_31 is at least {MARGIN:.0%} lower than the comparator's, "
                        f"or any stable run against an unstable one. 'best baseline' = the stable lowest-IAE run "
-                       f"among the other baselines {', '.join(baselines) or '(none evaluated)'} on that run."),
+                       f"among the other baselines {', '.join(baselines) or '(none evaluated)'} on that run. "
+                       f"'pss_one_signed' (suite) = runs where PSS alone's omega_31 never changes sign (its IAE "
+                       f"within {MARGIN:.0%} of |integral of omega_31|): there the IAE is the net angle change over "
+                       f"the window and cannot see a swing's damping; read the damping ratio."),
         "baselines": baselines,
         "controllers": per,
         "skipped": ev.skipped,
         "suite": {"runs": len(ev.rows), "simulations": int(round(ev.simulated_s / max(_t_end(ev), 1e-9))),
                   "simulated_s": ev.simulated_s, "wall_s": ev.wall_s, "workers": ev.workers,
-                  "groups": _count(ev.rows, "group")},
+                  "groups": _count(ev.rows, "group"),
+                  "pss_one_signed": len(one) if "pss" in ev.controllers else None,
+                  "pss_one_signed_scenarios": sorted({r["scenario"] for r in one})},
     }
 
 
@@ -657,6 +672,11 @@ def _markdown(summary: dict, figs: list[str]) -> str:
                      f"{frac(p['better_than_best_baseline'], p['compared_with_baselines'])} | {p['unstable']} | "
                      f"{p['fallbacks']} | {ratio} | {zeta} |")
     lines.append("")
+    if s.get("pss_one_signed"):
+        lines += [f"In {s['pss_one_signed']} run(s) ({', '.join(s['pss_one_signed_scenarios'])}) PSS alone's "
+                  "omega_31 never changes sign (its IAE is within the "
+                  "margin of the net angle change |integral of omega_31|, column `net_omega31`): there the IAE cannot "
+                  "see the damping of the swing riding on the drift; compare `damping_ratio` for those runs.", ""]
     if summary["skipped"]:
         lines += ["## Skipped controllers", ""] + [f"- `{k}`: {v}" for k, v in summary["skipped"].items()] + [""]
     if summary.get("notes"):

@@ -34,6 +34,7 @@ from typing import Callable
 import numpy as np
 
 from wadc.analysis.damping import estimate_damping, settling_time
+from wadc.analysis.metrics import iae as iae_of, net_transit
 from wadc.analysis.energy import (EnergyEstimator, EnergyTrace, agreement, energy_from_measurements,
                                  energy_from_results)
 from wadc.case.loader import load_case
@@ -53,7 +54,7 @@ CASES = {
     "case2-fault": ("none", "pss", "conv-wac", "wac"),
 }
 METRIC_KEYS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "damping_agree", "frequency_hz",
-               "settling_time_s", "settled", "peak_delta31_deg", "iae_omega31", "peak_control_pu",
+               "settling_time_s", "settled", "peak_delta31_deg", "iae_omega31", "net_omega31", "peak_control_pu",
                "peak_dfig_speed_pu", "damping_notes")
 STEP = 1 / 240          # a quarter cycle: four steps per 60 frames/s PMU interval
 T_END = 10.0
@@ -80,14 +81,16 @@ def metrics_of(res: Results, log: EpisodeLog, disturbance_end: float) -> dict:
     # hold the band for at least one period of the swing (1 s when there is none)
     f = est.frequency_hz
     settling = settling_time(t, d31, disturbance_end, dwell=max(1.0, 1.0 / f) if f > 0 else 1.0)
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    iae = float(np.trapezoid(np.abs(w31[keep]), t[keep]))
+    iae = iae_of(t, w31)
+    # the net angle change over the window: the IAE's lower bound, reached when omega_31 never changes sign
+    # (then the IAE cannot see the damping of a swing riding on the drift; analysis/metrics.py)
+    net = net_transit(t, w31)
     peak_u = float(np.abs(log.u_applied).max()) if log.u_applied.size else 0.0
     speed = float(res["WF.omega_r"].max()) if "WF.omega_r" in res.system.state_names else math.nan
     return {"damping_ratio": est.zeta, "damping_ratio_peaks": est.zeta_peaks, "damping_method": est.method,
             "damping_agree": est.agree, "frequency_hz": est.frequency_hz, "settling_time_s": settling,
             "settled": math.isfinite(settling), "peak_delta31_deg": float(np.abs(d31 - d0).max()),
-            "iae_omega31": iae, "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed,
+            "iae_omega31": iae, "net_omega31": net, "peak_control_pu": peak_u, "peak_dfig_speed_pu": speed,
             "damping_notes": list(est.notes)}
 
 
@@ -115,6 +118,16 @@ class Study:
                                    target_damping=self.target_damping)
         return self._pod
 
+    def teacher_areas(self) -> bool:
+        """The teacher law the loaded critics were warm-started on (as pre-training applied their
+        ``teacher_areas``: area signals need two areas), so that the `teacher` row is their initialisation;
+        without loaded weights, the default's."""
+        for key in ACD_KEYS:
+            ctrl = self.weights.get(key)
+            if ctrl is not None:
+                return bool(ctrl.config.teacher_areas and len(set(ctrl.spec.areas)) >= 2)
+        return ACDConfig().teacher_areas
+
     def controller(self, key: str):
         if key in ("none", "pss"):
             return NoWideArea()
@@ -123,7 +136,7 @@ class Study:
         if key in BASELINES:
             return self.baselines.controller(key)
         if key == "teacher":
-            return TeacherLaw()
+            return TeacherLaw(areas=self.teacher_areas())          # the critics' warm start
         if key in ACD_KEYS or key in FROZEN:
             base = self.weights.get(FROZEN.get(key, key))
             if base is None:
