@@ -91,7 +91,7 @@ def one_case(andes, name: str, path: str, args) -> dict:
     t0 = time.perf_counter()
     skipped: tuple[str, ...] = ()
     try:
-        raw = import_andes(src)
+        raw = import_andes(src, andes_q_split=True)
     except CaseError as exc:
         out["unsupported"] = exc.problems if hasattr(exc, "problems") else str(exc)
         if not args.skip_unsupported:
@@ -99,7 +99,7 @@ def one_case(andes, name: str, path: str, args) -> dict:
         # both engines without those devices: wadc's importer leaves them out, ANDES takes them out of service
         from wadc.io.andes_import import _unsupported, load_andes_system
         skipped = tuple(m for m, _, _ in _unsupported(load_andes_system(src))[0])
-        raw = import_andes(src, skip_unsupported=True)
+        raw = import_andes(src, skip_unsupported=True, andes_q_split=True)
         out["out_of_service_in_both"] = list(skipped)
     out["import_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -454,3 +454,61 @@ def test_ei33_agrees_with_andes(tmp_path):
     print(f"EI_33: speed {speed:.4f} angle {angle:.3f} deg")
     # issue 10's 2 % / 1 deg, and bounds that the scaled IEEEX1 limits fail (1.7 % / 0.35 deg, measured)
     assert len(ref.names) == 84 and speed < 0.013 and angle < 0.28
+
+
+def _three_on_bus_3(sheets) -> None:
+    """Kundur's G3 (900 MVA, 7 pu) split into three machines of 100, 100 and 700 MVA on bus 3, each on its
+    own PV generator (as GB's bus 408: three PV machines holding one voltage); the new two without
+    controllers, so that they keep their field voltage and mechanical power in both engines."""
+    import pandas as pd
+    pv, gr = sheets["PV"], sheets["GENROU"]
+    k = pv.index[pv["idx"] == 3][0]
+    rows = []
+    for idx, sn, p0 in ((3, 700, 5.0), (31, 100, 1.0), (32, 100, 1.0)):
+        r = pv.loc[k].copy()
+        r["idx"], r["Sn"], r["p0"] = idx, sn, p0
+        rows.append(r)
+    sheets["PV"] = pd.concat([pv.drop(index=k), pd.DataFrame(rows)], ignore_index=True).rename_axis(pv.index.name)
+    j = gr.index[gr["idx"] == 3][0]
+    rows = []
+    for idx, sn in ((3, 700), (31, 100), (32, 100)):
+        r = gr.loc[j].copy()
+        r["idx"], r["name"], r["gen"], r["Sn"] = idx, f"GENROU_{idx}", idx, sn
+        rows.append(r)
+    sheets["GENROU"] = pd.concat([gr.drop(index=j), pd.DataFrame(rows)], ignore_index=True).rename_axis(gr.index.name)
+
+
+def test_andes_q_split_gives_andes_operating_point(tmp_path):
+    """Three PV machines on one bus: the power flow fixes only their total reactive power. wadc shares it
+    by rating, ANDES as its Newton step falls; with ``andes_q_split`` the import keeps ANDES's split and
+    every machine starts at ANDES's rotor angle, and a split given for only part of a bus is refused."""
+    from wadc.errors import CaseError
+    path = andes_variant(CASE, _three_on_bus_3, tmp_path / "three.xlsx")
+    andes.config_logger(stream_level=40)
+    ss = andes.load(path, no_output=True, default_config=True)
+    ss.PFlow.run()
+    q_andes = dict(zip(ss.PV.idx.v, ss.PV.q.v))
+    ss.TDS.init()
+    ref = {str(n): float(d) for n, d in zip(ss.GENROU.name.v, ss.GENROU.delta.v)}
+
+    def start_angles(raw):
+        s = build_system(case_from_dict(raw, path))
+        return {n: float(s.x0[s.state_names.index(f"{n}.delta")]) for n in ref}, s
+
+    raw = import_andes(path, andes_q_split=True)
+    split = {g["id"]: g.get("q_split_mvar") for g in raw["generator"]}
+    assert split["GENROU_1"] is None and split["GENROU_2"] is None        # alone on their bus
+    for idx in (3, 31, 32):
+        assert split[f"GENROU_{idx}"] == pytest.approx(q_andes[idx] * 100.0, abs=1e-6)
+    kept, s = start_angles(raw)
+    q_bus = sum(s.pf.gen_q[[g.id for g in s.case.generator].index(f"GENROU_{i}")] for i in (3, 31, 32))
+    assert q_bus == pytest.approx(sum(q_andes[i] for i in (3, 31, 32)), abs=1e-4)     # ANDES's tol 1e-6
+    assert max(abs(np.degrees(kept[n] - ref[n])) for n in ref) < 1e-3
+    by_rating, _ = start_angles(import_andes(path))
+    # without the option the split differs (by rating against ANDES's): the check above is not vacuous
+    assert max(abs(np.degrees(by_rating[n] - ref[n])) for n in ("GENROU_31", "GENROU_32")) > 1.0
+    for g in raw["generator"]:
+        if g["id"] == "GENROU_31":
+            del g["q_split_mvar"]
+    with pytest.raises(CaseError, match="bus 3, field 'q_split_mvar'.*GENROU_31"):
+        build_system(case_from_dict(raw, path))

@@ -125,6 +125,11 @@ class Generator(_Strict):
     mva_base: float = Field(gt=0, description="machine base, MVA")
     q_min_mvar: float | None = None
     q_max_mvar: float | None = None
+    q_split_mvar: float | None = Field(
+        None, description="reactive output in another engine's power flow, Mvar: only splits its bus's "
+                          "solved reactive power where several generators hold one bus (the power flow "
+                          "leaves that split undetermined; default by rating). All or none of a bus's "
+                          "generators give it")
     machine: dict[str, Any] = Field(description="machine model table, e.g. {model = 'GENROU', H = 6.5, ...}")
     exciter: dict[str, Any] | None = None
     pss: dict[str, Any] | None = None

@@ -135,11 +135,15 @@ def _unsupported(ss) -> tuple[list[tuple[str, int, str]], set]:
 
 
 def import_andes(path: str | Path, dyr: str | Path | None = None,
-                 skip_unsupported: bool = False) -> dict[str, Any]:
+                 skip_unsupported: bool = False, andes_q_split: bool = False) -> dict[str, Any]:
     """Return a wadc case (plain data, validated) built from an ANDES-readable case.
 
     With ``skip_unsupported`` the devices of models the importer cannot map are left out (and named in
-    the case description) instead of refusing the case."""
+    the case description) instead of refusing the case. With ``andes_q_split`` ANDES's own power flow is
+    run and, where several generators hold one bus's voltage, each keeps its reactive output from it
+    (``q_split_mvar``): the power flow fixes only their sum, wadc splits it by rating, ANDES's Newton
+    step as it happens to fall (GB's bus 408: equally between machines of 100 and 1,400 MVA). The same
+    operating point as ANDES, for side-by-side comparisons of the dynamics."""
     ss = load_andes_system(path, dyr)
     source = str(path)
     problems = []
@@ -269,6 +273,7 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
     # was built with VRMAX, VRMIN, which it keeps: it integrates constant limits. Reproduced while so
     ieeex1_constant = ss.IEEEX1.n > 0 and ss.IEEEX1.LA.lim.upper.name == "VRMAX"
     ieeex1_fixed: list[str] = []
+    static_of: dict[str, dict] = {}     # generator id -> its ANDES static generator (PV/Slack) row
     gen_id_of = {midx: str(m["name"] if m.get("name") else midx) for midx, (_, m) in machines.items()}
     for midx, (mname, m) in machines.items():
         label = f"{mname} {midx}"
@@ -349,6 +354,9 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
                     gen["governor"][k] *= (tn if tn > 0 else sn) / sn
                 gen["governor"]["K1"] *= sbase / sn
         raw["generator"].append(gen)
+        static_of[gen["id"]] = st
+    if andes_q_split:
+        _keep_andes_q_split(ss, raw, static_of, sbase, source)
     on_skipped: dict[Any, list[str]] = {}
     for name, model in ss.models.items():
         if name not in SUPPORTED:
@@ -431,6 +439,28 @@ def import_andes(path: str | Path, dyr: str | Path | None = None,
     from wadc.case.loader import case_from_dict
     case_from_dict(raw, source)   # validate now so that a bad import fails here, with its source named
     return raw
+
+
+def _keep_andes_q_split(ss, raw: dict[str, Any], static_of: dict[str, dict], sbase: float, source: str) -> None:
+    """``q_split_mvar`` from ANDES's power flow on every generator sharing a bus with another one."""
+    per_bus: dict[int, list[dict]] = {}
+    for gen in raw["generator"]:
+        per_bus.setdefault(gen["bus"], []).append(gen)
+    shared = [g for gl in per_bus.values() if len(gl) > 1 for g in gl]
+    if not shared:
+        return
+    ss.PFlow.run()
+    if not ss.PFlow.converged:
+        raise CaseError(source, ["andes_q_split: ANDES's power flow did not converge"])
+    q = {}
+    for kind in ("PV", "Slack"):
+        m = getattr(ss, kind)
+        q.update({i: float(v) for i, v in zip(m.idx.v, m.q.v)})
+    for g in shared:
+        g["q_split_mvar"] = q[static_of[g["id"]]["idx"]] * sbase
+    raw["system"]["description"] += (f"; reactive split of {len(shared)} generators sharing "
+                                     f"{sum(len(gl) > 1 for gl in per_bus.values())} buses as in ANDES's "
+                                     f"power flow (andes_q_split)")
 
 
 def write_case(raw: dict[str, Any], path: str | Path) -> Path:

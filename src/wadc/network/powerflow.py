@@ -132,10 +132,20 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
     for k, gl in gens_at.items():
         share = np.array([case.generator[g].mva_base for g in gl])
         share = share / share.sum()
-        for g, s in zip(gl, share):
+        # several generators holding one voltage: the solution fixes only their sum. A split given per
+        # generator (another engine's power flow) is kept, its difference to the solved sum shared by rating
+        given = [case.generator[g].q_split_mvar for g in gl]
+        if any(q is not None for q in given) and any(q is None for q in given):
+            raise CaseError(case.source, [f"bus {case.bus[k].id}, field 'q_split_mvar': given for generators "
+                                          f"{[case.generator[g].id for g, q in zip(gl, given) if q is not None]}"
+                                          f" but not for {[case.generator[g].id for g, q in zip(gl, given) if q is None]}"
+                                          f"; give it for all generators of the bus or none"])
+        q_given = np.array([q / sbase for q in given]) if given[0] is not None else np.zeros(len(gl))
+        q_bus = q_given + (Sg_bus[k].imag - q_given.sum()) * share
+        for g, s, q in zip(gl, share, q_bus):
             gen = case.generator[g]
             gen_p[g] = Sg_bus[k].real * s if btype[k] == SLACK else gen.p_mw / sbase
-            gen_q[g] = Sg_bus[k].imag * s
+            gen_q[g] = q
     return PowerFlowResult(V=V, bus_ids=[b.id for b in case.bus], bus_type=btype, gen_p=gen_p, gen_q=gen_q,
                            load_p=Pd, load_q=Qd, iterations=total_iter,
                            max_mismatch=float(np.max(np.abs(_mismatch(Y, V, btype, Pg - Pd, Qspec)), initial=0.0)),
