@@ -14,7 +14,10 @@ engines against an ANDES reference at --ref-step (1/120 s; ``wadc_vs_ref_*``, ``
 runs once more at ANDES's own step (``at_andes_step``: the same trapezoidal rule at the same step, so the
 cost of both engines for the same step error; --no-matched skips it). The ANDES runs and the measures are
 wadc.io.andes_runs, which the side-by-side tests use too. Cases in VARIANTS run modified in both engines
-alike (the modification and why: ``modified``).
+alike (the modification and why: ``modified``). Every case is imported with ``andes_q_split``: where
+several generators hold one bus (GB's bus 408, npcc's 23 and 54, EI_33's 101023 and 101054) the power
+flow leaves their reactive split undetermined, and each keeps its share from ANDES's own power flow, so
+that both engines start from the same operating point.
 
 A case the importer cannot read is reported with the importer's list of what it cannot map.
 """
