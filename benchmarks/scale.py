@@ -14,7 +14,10 @@ engines against an ANDES reference at --ref-step (1/120 s; ``wadc_vs_ref_*``, ``
 runs once more at ANDES's own step (``at_andes_step``: the same trapezoidal rule at the same step, so the
 cost of both engines for the same step error; --no-matched skips it). The ANDES runs and the measures are
 wadc.io.andes_runs, which the side-by-side tests use too. Cases in VARIANTS run modified in both engines
-alike (the modification and why: ``modified``).
+alike (the modification and why: ``modified``). Every case is imported with ``andes_q_split``: where
+several generators hold one bus (GB's bus 408, npcc's 23 and 54, EI_33's 101023 and 101054) the power
+flow leaves their reactive split undetermined, and each keeps its share from ANDES's own power flow, so
+that both engines start from the same operating point.
 
 A case the importer cannot read is reported with the importer's list of what it cannot map.
 """
@@ -91,7 +94,7 @@ def one_case(andes, name: str, path: str, args) -> dict:
     t0 = time.perf_counter()
     skipped: tuple[str, ...] = ()
     try:
-        raw = import_andes(src)
+        raw = import_andes(src, andes_q_split=True)
     except CaseError as exc:
         out["unsupported"] = exc.problems if hasattr(exc, "problems") else str(exc)
         if not args.skip_unsupported:
@@ -99,7 +102,7 @@ def one_case(andes, name: str, path: str, args) -> dict:
         # both engines without those devices: wadc's importer leaves them out, ANDES takes them out of service
         from wadc.io.andes_import import _unsupported, load_andes_system
         skipped = tuple(m for m, _, _ in _unsupported(load_andes_system(src))[0])
-        raw = import_andes(src, skip_unsupported=True)
+        raw = import_andes(src, skip_unsupported=True, andes_q_split=True)
         out["out_of_service_in_both"] = list(skipped)
     out["import_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
