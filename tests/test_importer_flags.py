@@ -13,7 +13,7 @@ andes = pytest.importorskip("andes")
 
 from andes.io import xlsx  # noqa: E402
 
-from wadc.case.loader import case_from_dict  # noqa: E402
+from wadc.case.loader import case_from_dict, load_case  # noqa: E402
 from wadc.errors import CaseError  # noqa: E402
 from wadc.io.andes_import import import_andes  # noqa: E402
 
@@ -139,3 +139,19 @@ def test_skipping_a_generator_model_names_the_orphaned_static_generator():
     with pytest.raises(CaseError) as err:
         import_andes(andes.get_case("kundur/kundur_wtdta1.xlsx"), skip_unsupported=True)
     assert "PV 4" in str(err.value) and "unsupported models REGCA1" in str(err.value)
+
+
+def test_cli_andes_q_split(tmp_path):
+    """`--andes-q-split` reaches the importer: npcc's bus 23 has two machines whose Q split only ANDES's
+    power flow fixes (10.79 / 8.83 Mvar there, equal by rating otherwise)."""
+    from typer.testing import CliRunner
+
+    from wadc.cli import app
+    case = andes.get_case("npcc/npcc.xlsx")
+    plain, split = tmp_path / "plain.toml", tmp_path / "split.toml"
+    for out, flags in ((plain, []), (split, ["--andes-q-split"])):
+        r = CliRunner().invoke(app, ["import-andes", case, "--out", str(out), *flags])
+        assert r.exit_code == 0, r.output
+    assert "q_split_mvar" not in plain.read_text()
+    kept = [g for g in load_case(split).generator if g.q_split_mvar is not None]
+    assert len(kept) >= 2 and len({round(g.q_split_mvar, 3) for g in kept}) > 1

@@ -529,7 +529,11 @@ def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx
                  force: bool = typer.Option(False, "--force", help="replace an existing --out file"),
                  skip_unsupported: bool = typer.Option(
                      False, "--skip-unsupported",
-                     help="leave out devices of models the importer cannot map (named in the case description)")
+                     help="leave out devices of models the importer cannot map (named in the case description)"),
+                 andes_q_split: bool = typer.Option(
+                     False, "--andes-q-split",
+                     help="where several generators hold one bus, keep each one's Q from ANDES's own power flow "
+                          "(the same operating point as ANDES, for side-by-side runs; default: shared by rating)")
                  ) -> None:
     """Convert a case through ANDES's own parser (needs the 'andes' extra)."""
     from wadc.io.output import check_file_target
@@ -539,11 +543,12 @@ def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx
             raise UsageError(f"{name} '{p}': no such file")
     from wadc.io.andes_import import import_andes as do_import, write_case
     from wadc.io.output import write_file_with_manifest
-    raw = do_import(path, dyr=dyr, skip_unsupported=skip_unsupported)
+    raw = do_import(path, dyr=dyr, skip_unsupported=skip_unsupported, andes_q_split=andes_q_split)
     if "; left out: " in raw["system"]["description"]:
         _warn(raw["system"]["description"].split("; left out: ", 1)[1])
     write_file_with_manifest(out, lambda p: write_case(raw, p), "import-andes",
-                             {"path": path, "dyr": dyr, "skip_unsupported": skip_unsupported},
+                             {"path": path, "dyr": dyr, "skip_unsupported": skip_unsupported,
+                              "andes_q_split": andes_q_split},
                              inputs=[p for p in (path, dyr) if p is not None])
     err_console.print(f"wrote {escape(str(out))}: {len(raw['bus'])} buses, {len(raw['generator'])} generators")
 
