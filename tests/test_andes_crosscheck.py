@@ -512,3 +512,33 @@ def test_andes_q_split_gives_andes_operating_point(tmp_path):
             del g["q_split_mvar"]
     with pytest.raises(CaseError, match="bus 3, field 'q_split_mvar'.*GENROU_31"):
         build_system(case_from_dict(raw, path))
+
+
+def test_npcc_modes_agree_with_andes_eigenvalues():
+    """Issue 10's eigenvalue target on ANDES's 140-bus npcc.xlsx (48 GENROU with exciters and governors),
+    imported with ANDES's reactive split (andes_q_split, the same operating point): every oscillatory mode
+    of 0.1-2.5 Hz with damping ratio below 0.3, in both engines (all 42 are electromechanical), matched one
+    to one, nearest eigenvalue first, within 1 % in frequency and 0.005 in damping ratio of ANDES's EIG.
+    Measured (benchmarks/eig_vs_andes.py, 2026-12-15): 42 of 42 matched, worst 1.7e-5 % and 5e-8."""
+    path = andes.get_case("npcc/npcc.xlsx")
+    s = build_system(case_from_dict(import_andes(path, andes_q_split=True), "npcc"))
+    andes.config_logger(stream_level=40)
+    ss = andes.load(path, setup=True, no_output=True, default_config=True)
+    ss.PFlow.run()
+    ss.EIG.run()
+    theirs = [complex(m) for m in ss.EIG.mu
+              if m.imag > 0 and 0.1 <= m.imag / (2 * np.pi) <= 2.5 and -m.real / abs(m) < 0.3]
+    ours = [m.eigenvalue for m in electromechanical_modes(linearize(s).modes(), fmin=0.1, fmax=2.5)
+            if m.damping_ratio < 0.3]
+    assert len(ours) == len(theirs) == 42
+    pairs = sorted((abs(a - b), i, j) for i, a in enumerate(ours) for j, b in enumerate(theirs))
+    used_i, used_j = set(), set()
+    for _, i, j in pairs:
+        if i in used_i or j in used_j:
+            continue
+        used_i.add(i)
+        used_j.add(j)
+        a, b = ours[i], theirs[j]
+        assert abs(a.imag - b.imag) < 0.01 * b.imag
+        assert abs(a.real / abs(a) - b.real / abs(b)) < 0.005
+    assert len(used_i) == 42
