@@ -1,6 +1,7 @@
 """The adaptive-critic controller: objective, gradients, delay taps, weights files, training (issues 4 and 8)."""
 
 import copy
+import math
 
 import numpy as np
 import pytest
@@ -127,23 +128,32 @@ def test_rollout_gradient_matches_finite_differences(horizon):
 
 
 @pytest.mark.parametrize("mode", ["hdp", "dhp"])
-def test_compiled_online_update_equals_the_numpy_reference(mode):
+@pytest.mark.parametrize("size, clipped", [(2.0, True), (0.01, False)])
+def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, monkeypatch):
     """The per-decision update (identifier, critic, rollout action step proximal to the run's anchor) in
-    compiled code does the arithmetic of the batched numpy `learn`, and it moves every network."""
-    import copy
+    compiled code does the arithmetic of the batched numpy `learn`, and it moves every network; both
+    branches of the gradient-norm clip (large states and actions: every network's step clipped; small: none)."""
     ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode=mode, online_horizon=3, lr_action=0.002))
     for net in (ctrl.identifier, ctrl.critic, ctrl.action):
         net.W2 *= 30.0
     rng = np.random.default_rng(0)
     ctrl.anchor.W2 += rng.normal(size=ctrl.anchor.W2.shape) * 0.1     # the anchor term must count
-    s, s1 = rng.normal(size=ctrl.n_s) * 0.5, rng.normal(size=ctrl.n_s) * 0.5
-    u = rng.uniform(-0.5, 0.5, ctrl.n_u)
+    s, s1 = rng.normal(size=ctrl.n_s) * size, rng.normal(size=ctrl.n_s) * size
+    u = rng.uniform(-0.5, 0.5, ctrl.n_u) * size
     ref, before = copy.deepcopy(ctrl), copy.deepcopy(ctrl.state_dict())
     u_out = np.empty(ctrl.n_u)
     J = ctrl._learn_compiled(s, u, s1, u_out)
+    regimes = []
+    plain_step = MLP.step
+
+    def recording_step(self, grads, lr, clip=1.0):
+        regimes.append(math.sqrt(sum(float(np.vdot(g, g)) for g in grads.values())) > clip)
+        plain_step(self, grads, lr, clip)
+    monkeypatch.setattr(MLP, "step", recording_step)
     ref.learn(s[None], u[None], s1[None])
+    assert len(regimes) == 3 and all(r == clipped for r in regimes), regimes
     for k, v in ctrl.state_dict().items():
-        assert np.abs(v - before[k]).max() > 1e-6, k
+        assert np.abs(v - before[k]).max() > 1e-9, k          # moved: by 1e4 x the agreement asked below
         assert np.allclose(v, ref.state_dict()[k], rtol=0, atol=1e-13), k
     assert np.allclose(u_out, ref.policy(s1[None])[0][0], atol=1e-13)
     if mode == "hdp":
