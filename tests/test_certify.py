@@ -94,8 +94,9 @@ def _sb3():
                                         "speed_scale": 0.004, "edot_scale": 0.5})
 
 
-@pytest.mark.parametrize("kind,delay", [("conv-wac", 3), ("conv-wac-mc", 3), ("teacher", 0), ("lqr", 0),
-                                        ("lqr", 4), ("acd", 0), ("sb3", 0)])
+@pytest.mark.parametrize("kind,delay", [("conv-wac", 3), ("conv-wac-mc", 3), ("teacher", 0), ("teacher", 3),
+                                        ("lqr", 0), ("lqr", 4), ("acd", 0), ("acd", 3), ("acd", 9),
+                                        ("sb3", 0), ("sb3", 3), ("sb3", 9)])
 def test_linear_realisation_acts_as_the_controller_runs(system, wa, kind, delay):
     """The realisation, run on the same small inputs, gives the runtime controller's outputs."""
     if kind == "conv-wac":
@@ -117,7 +118,14 @@ def test_linear_realisation_acts_as_the_controller_runs(system, wa, kind, delay)
     V = _simulate(lc, X)
     scale = np.abs(U).max()
     assert scale > 1e-5
-    assert np.abs(U - V).max() < 5e-3 * scale       # exact for the linear ones, first order for the networks
+    err = np.abs(U - V).max() / scale
+    # exact for the linear laws (rounding only); first order for the networks at these small inputs
+    assert err < (5e-3 if kind in ("acd", "sb3") else 1e-9)
+    if kind in ("acd", "sb3"):
+        # and the gap is the networks' curvature, not a wrong slope: it shrinks with the inputs' size
+        X4, U4 = _drive(ctrl, delay, amp=5e-6)
+        err4 = np.abs(U4 - _simulate(lc, X4)).max() / np.abs(U4).max()
+        assert err4 < 0.5 * err
 
 
 def test_local_reference_is_the_plants_own_inter_area_mode(wa):
