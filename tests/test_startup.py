@@ -261,7 +261,6 @@ def test_which_kernels_a_case_runs_on(tmp_path, monkeypatch):
 
     def choice():
         monkeypatch.setattr(dae, "_chosen", {})
-        monkeypatch.setattr(dae, "_last_call", [None])
         return dae.kernels(tabs, True)
     sub = dae._subset(present, True)
     assert choice() is sub                      # nothing compiled: only this case's models

@@ -628,7 +628,6 @@ SUBSET_PREFIX = "wadc_dae_"
 _CALL = re.compile(r"^\s+\w+_(?:output|deriv)\(tabs\[(\d+)\]\[0\], tabs\[\1\]\[1\], ")
 _chosen: dict = {}
 _force_complete = [False]
-_last_call: list = [None]          # (tabs, sparse, module) of the last call
 
 
 def present_tables(tabs) -> tuple[bool, ...]:
@@ -716,14 +715,10 @@ def kernels(tabs, sparse: bool):
     """The compiled entry points (``integrate``, ``solve_algebraic``, ``analyse``, ``rhs_jacobian_sparse``,
     ``dae_rhs``, ...) to run device tables ``tabs`` on with the sparse (or dense) linear algebra: a module
     with this module's functions."""
-    last = _last_call[0]
-    if last is not None and last[0] is tabs and last[1] == sparse:   # a simulator's step loop: 0.2 us, not 3
-        return last[2]
     key = (present_tables(tabs), sparse)
     mod = _chosen.get(key)
     if mod is None:
         mod = _chosen[key] = _choose(*key)
-    _last_call[0] = (tabs, sparse, mod)
     return mod
 
 
@@ -745,13 +740,11 @@ def complete_kernels():
     """Within this context every case runs on the complete set of kernels (what ``wadc warmup`` compiles)."""
     saved = dict(_chosen)
     _chosen.clear()
-    _last_call[0] = None
     _force_complete[0] = True
     try:
         yield
     finally:
         _force_complete[0] = False
-        _last_call[0] = None
         _chosen.clear()
         _chosen.update(saved)
 

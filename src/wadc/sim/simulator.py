@@ -75,6 +75,8 @@ class Simulator:
         self.f0 = np.empty(n)
         # linear algebra: dense for small systems, sparse (pivot sequence chosen on demand) for large ones
         self.sparse = system.sparse if sparse is None else bool(sparse)
+        # compiled for this case's device tables (a parameter change copies a table, never adds one)
+        self._kernels = dae.kernels(self.tabs, self.sparse)
         self._lin = None if self.sparse else dae.dense_lin(n)
         # the sparse iteration matrix is built on the probed pattern of the Jacobian; the structural one
         # (dense generator blocks) is the fall-back when a step fails or a parameter changes
@@ -301,8 +303,7 @@ class Simulator:
             self._lin = dae.sparse_lin(self._pattern(), s._lu0[kind].fresh())
             return
         try:
-            lu = dae.kernels(self.tabs, self.sparse).analyse(self.z, s.nx, h, self.w, self.tabs, self.Y,
-                                                             self._pattern())
+            lu = self._kernels.analyse(self.z, s.nx, h, self.w, self.tabs, self.Y, self._pattern())
         except FloatingPointError as exc:         # a non-finite derivative: name its equation
             self._diverged(self.t, exc.args[0], np.inf)
         except RuntimeError:                       # SuperLU: exactly singular
@@ -331,8 +332,8 @@ class Simulator:
                 self._analyse(0.0)
                 fresh = True
             while True:
-                err = dae.kernels(self.tabs, self.sparse).solve_algebraic(self.z, self.system.nx, self.w, self.tabs,
-                                                                          self.Y, self._lin, self.f0, 1e-10, 30)
+                err = self._kernels.solve_algebraic(self.z, self.system.nx, self.w, self.tabs, self.Y, self._lin,
+                                                    self.f0, 1e-10, 30)
                 if err != -1.0 or fresh:
                     break
                 self._analyse(0.0)
@@ -361,7 +362,7 @@ class Simulator:
             if self._lin is None:          # the pattern changed (fall-back): choose a pivot sequence for it
                 self._analyse(self.h)
             info[:] = 0.0
-            self.t = dae.kernels(self.tabs, self.sparse).integrate(
+            self.t = self._kernels.integrate(
                 self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w, self.tabs, self.Y,
                 self._lin, self._jac, cidx, clo, chi, self.tol, self.max_iter, rec_t, rec_z, rec_w, pos, info)
             self.stats["steps"] += int(info[dae.INFO_STEPS])
