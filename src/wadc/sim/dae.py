@@ -53,13 +53,17 @@ TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT
                "EXAC1", "ESST3A", "IEESGO", "ESST4B", "ST2CUT")
 
 # info vector layout returned by `integrate`
-INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED = range(8)
+INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED, INFO_REJECTED = range(9)
 OK, DIVERGED, BUFFER_FULL, NEED_ANALYSIS = 0, 1, 2, 3
 #: a step that needed more than two Newton iterations rebuilds the iteration matrix only if Newton contracted
 #: slower than this: at 5 ms the rule rarely fires either way (ieee39: 52 rebuilds instead of 64, same
 #: trajectory); at ANDES's 1/30 s, EI_33 needs 19-25 rebuilds instead of 50 (8 ms each: 118 colours) for
 #: 1,119 iterations instead of 873, 0.24 s instead of 0.34 s for 10 s (docs/benchmarks.md)
 THETA_KEEP = 0.3
+#: adaptive step (opt-in): quiet steps in a row before the step doubles, and the error (in tolerances) above
+#: which a step is taken again at half the step
+ADAPT_QUIET = 4
+ADAPT_REJECT = 4.0
 
 # The linear algebra the kernels are compiled for: both here (chosen at run time by the ``lin`` tuple);
 # a generated set for one case sets one flag, and numba's dead-branch pruning leaves the other path's
@@ -381,8 +385,20 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
     the predictor. ``clamp_idx`` rows are (state, scale slot): the state's limits are clamp_lo/hi times
     w[scale slot] at the step start (limits that move with a signal, e.g. IEEEX1's VRMAX Vt), or constant
     if the slot is -1. ``jac_state`` = [matrix valid (0/1), h it was built for, predictor valid (0/1), contraction
-    rate of Newton with that matrix (-1: unknown), rate-test factor (0: off)]: the factorised iteration
-    matrix, its rate and the predictor carry over between calls (events reset matrix and predictor).
+    rate of Newton with that matrix (-1: unknown), rate-test factor (0: off), largest step (adaptive
+    step size when above h, else fixed h), local-error tolerance, current step, quiet steps so far]: the
+    factorised iteration matrix, its rate, the predictor and the step carry over between calls (events
+    reset matrix and predictor, and the caller resets the step to h).
+
+    Adaptive step (opt-in, wadc.sim.simulator): the trapezoidal rule's local error is estimated from the
+    difference between the quadratic predictor and the corrector (Milne's device: the predictor's error
+    is h^3 x3 and the rule's h^3 x3 / 12, x3 the third derivative, so the local error is about
+    |corrector - predictor| / 13, largest over the states). The step is only ever doubled or halved, so
+    the iteration matrix (which depends on it) changes rarely: doubled after ADAPT_QUIET steps in a row
+    with an error below a sixteenth of the tolerance (doubling multiplies it by about eight), at a time
+    on the doubled step's grid, up to the largest step; halved after a step whose error exceeds the
+    tolerance, and a step whose error exceeds ADAPT_REJECT times it is taken again at half the step. It
+    never goes below h.
     Returns the time reached; ``info`` reports status, failure time, worst equation and its residual,
     and counts of steps, Jacobian builds and Newton iterations.
     """
@@ -408,13 +424,16 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
         i = clamp_idx[k, 0]
         held[k] = f0[i] == 0.0 and (z[i] >= clamp_hi[k] or z[i] <= clamp_lo[k])
     info[INFO_STATUS] = OK
-    shrink = 0          # the step is h / 2**shrink; it shrinks when Newton fails (limiters switching)
+    adaptive = jac_state[5] > h
+    hcur = min(max(jac_state[7], h), jac_state[5]) if adaptive else h
+    zpred = np.empty(n if adaptive else 0)
+    shrink = 0          # the step is hcur / 2**shrink; it shrinks when Newton fails (limiters switching)
     good = 0
     while t < t_end - 1e-12:
         if rec_t.shape[0] > 0 and rec_pos[0] >= rec_t.shape[0]:
             info[INFO_STATUS] = BUFFER_FULL      # the caller grows the record and calls again
             return t
-        hs = h / (1 << shrink)
+        hs = hcur / (1 << shrink)
         if t + hs > t_end - 1e-9 * h:
             hs = t_end - t
         if jac_state[0] == 0.0 or abs(hs - jac_state[1]) > 0.25 * jac_state[1]:
@@ -441,8 +460,9 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             sc = 1.0 if clamp_idx[k, 1] < 0 else w[clamp_idx[k, 1]]
             lo_eff[k] = clamp_lo[k] * sc
             hi_eff[k] = clamp_hi[k] * sc
-        full = abs(hs - h) <= 1e-9 * h
-        if full and jac_state[2] >= 2.0:
+        full = abs(hs - hcur) <= 1e-9 * h
+        quadratic = full and jac_state[2] >= 2.0
+        if quadratic:
             # quadratic extrapolation through the last three points: first residual O(h^3)
             for i in range(n):
                 z[i] += 2.0 * dz_prev[i] - dz_prev[n + i]
@@ -456,6 +476,8 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             i = clamp_idx[k, 0]
             if held[k] or z[i] > hi_eff[k] or z[i] < lo_eff[k]:
                 z[i] = min(max(z0[i], lo_eff[k]), hi_eff[k]) if held[k] else min(max(z[i], lo_eff[k]), hi_eff[k])
+        if adaptive:
+            _copy(zpred, z)
         converged = False
         consistent = True       # g (hence w and f0) evaluated at the accepted z, to within tol
         best = np.inf
@@ -559,6 +581,32 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             _copy(z, z0)         # back to the last accepted point, from which the caller may retry
             dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
             return t
+        hcur_next = hcur
+        if adaptive and quadratic and shrink == 0:
+            lte = 0.0
+            for i in range(nx):
+                lte = max(lte, abs(z[i] - zpred[i]))
+            lte /= 13.0
+            if lte > ADAPT_REJECT * jac_state[6] and hcur > h:
+                # too large a step for what happened in it: back to its start, at half the step
+                _copy(z, z0)
+                dae_rhs(z, nx, w, tabs, Y, f0, Vc, dx, Iinj, mis)
+                hcur = max(0.5 * hcur, h)
+                jac_state[7] = hcur
+                jac_state[2] = 0.0
+                jac_state[8] = 0.0
+                info[INFO_REJECTED] += 1
+                continue
+            if lte > jac_state[6]:
+                hcur_next = max(0.5 * hcur, h)
+                jac_state[8] = 0.0
+            else:
+                jac_state[8] = jac_state[8] + 1.0 if lte < jac_state[6] / 16.0 else 0.0
+                if jac_state[8] >= ADAPT_QUIET and 2.0 * hcur <= jac_state[5] * (1.0 + 1e-9):
+                    k = (t + hs) / (2.0 * hcur)
+                    if abs(k - np.rint(k)) < 1e-6:     # on the doubled step's grid
+                        hcur_next = 2.0 * hcur
+                        jac_state[8] = 0.0
         if not consistent:
             # accepted on the rate test: the last update is larger than tol, so g, the signals w and the
             # derivative f0 the next step starts from are evaluated at the accepted point (no solve)
@@ -574,6 +622,10 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             dz_prev[n + i] = dz_prev[i]
             dz_prev[i] = z[i] - z0[i]
         jac_state[2] = min(jac_state[2] + 1.0, 2.0) if full else 0.0
+        if hcur_next != hcur:
+            hcur = hcur_next
+            jac_state[7] = hcur
+            jac_state[2] = 0.0      # the last increments are of another step: the predictor starts again
         if shrink > 0:
             good += 1
             if good >= 4:

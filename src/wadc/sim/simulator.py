@@ -44,16 +44,23 @@ from wadc.sim.system import System, device_context
 #: against ANDES at 1/480 s unchanged (0.44 % of the peak); RATE_TOL = 1 saves more on ieee39 (3,140
 #: iterations) but moves that error to 0.59 %
 RATE_TOL = 0.3
+#: local-error tolerance of the adaptive step (``max_step``), per step, in the states' units (pu, rad)
+STEP_TOL = 1e-5
 
 
 class Simulator:
     def __init__(self, system: System, step: float = 0.005, tol: float = 1e-6, max_iter: int = 12,
                  record: bool = True, max_angle_deg: float | None = 180.0, sparse: bool | None = None,
-                 rate_test: bool = True):
+                 rate_test: bool = True, max_step: float | None = None, step_tol: float = STEP_TOL):
         if not (math.isfinite(step) and step > 0):
             raise ValueError(f"step must be a positive time in seconds, got {step}")
         if not (math.isfinite(tol) and tol > 0):
             raise ValueError(f"tol must be a positive number, got {tol}")
+        if max_step is not None and not (math.isfinite(max_step) and max_step >= step):
+            raise ValueError(f"max_step must be a time in seconds not below step ({step} s), or None (fixed step), "
+                             f"got {max_step}")
+        if not (math.isfinite(step_tol) and step_tol > 0):
+            raise ValueError(f"step_tol must be a positive number, got {step_tol}")
         if max_angle_deg is not None and not (math.isfinite(max_angle_deg) and max_angle_deg > 0):
             raise ValueError(f"max_angle_deg must be a positive angle in degrees or None, got {max_angle_deg}")
         self.system = system
@@ -81,11 +88,14 @@ class Simulator:
         # the sparse iteration matrix is built on the probed pattern of the Jacobian; the structural one
         # (dense generator blocks) is the fall-back when a step fails or a parameter changes
         self._pattern_kind = "probed"
-        # [iteration matrix valid, its step size, predictor valid, contraction rate (-1: unknown), rate-test factor]
-        self._jac = np.array([0.0, 0.0, 0.0, -1.0, RATE_TOL if rate_test else 0.0])
+        # [iteration matrix valid, its step size, predictor valid, contraction rate (-1: unknown), rate-test factor,
+        #  largest step (adaptive when above step), local-error tolerance, current step, quiet steps]
+        self.max_step = None if max_step is None or max_step == step else float(max_step)
+        self._jac = np.array([0.0, 0.0, 0.0, -1.0, RATE_TOL if rate_test else 0.0,
+                              self.max_step or 0.0, float(step_tol), self.h, 0.0])
         self._dz = np.zeros(2 * n)    # last two step increments, for the predictor
-        self._info = np.zeros(8)
-        self.stats = {"steps": 0, "jacobians": 0, "iterations": 0, "relaxed_steps": 0}
+        self._info = np.zeros(9)
+        self.stats = {"steps": 0, "jacobians": 0, "iterations": 0, "relaxed_steps": 0, "rejected_steps": 0}
         self._actions: list[tuple[float, str, callable]] = []
         self.log: list[tuple[float, str]] = []
         cidx, clo, chi = system.clamps
@@ -212,6 +222,8 @@ class Simulator:
     def _invalidate(self) -> None:
         self._jac[0] = 0.0
         self._jac[2] = 0.0
+        self._jac[7] = self.h        # an adaptive step starts again from the smallest after an event
+        self._jac[8] = 0.0
 
     # ---- reading and setting ------------------------------------------------------------------------
     def input_slot(self, name: str) -> int:
@@ -369,6 +381,7 @@ class Simulator:
             self.stats["jacobians"] += int(info[dae.INFO_JAC])
             self.stats["iterations"] += int(info[dae.INFO_ITER])
             self.stats["relaxed_steps"] += int(info[dae.INFO_RELAXED])
+            self.stats["rejected_steps"] += int(info[dae.INFO_REJECTED])
             self._check_recorded()
             if info[dae.INFO_STATUS] == dae.NEED_ANALYSIS:
                 if fresh_at == self.t:      # a new pivot sequence did not help: the matrix is singular
