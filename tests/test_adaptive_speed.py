@@ -82,3 +82,20 @@ def test_without_the_error_control_the_step_would_grow_into_a_worse_trajectory(k
 def test_bad_adaptive_settings_are_refused(kundur, kw, match):
     with pytest.raises(ValueError, match=match):
         Simulator(kundur, step=0.005, **kw)
+
+
+def test_theta_keep_trades_rebuilds_against_iterations_at_a_long_step():
+    """At ANDES's 1/30 s step a step after the fault takes about three Newton iterations; one that needed more
+    than two rebuilds the iteration matrix only if Newton contracted slower than ``dae.THETA_KEEP``. Measured
+    (kundur-textbook + npcc, 10 s, bus fault), rebuilds / iterations: 10 / 1,542 at 0.3 (the setting), 19 /
+    1,451 at 0 (rebuild after every such step), 8 / 1,857 at 0.9 (the matrix kept while Newton crawls)."""
+    assert 0.0 < dae.THETA_KEEP < 0.5          # the rate test itself accepts only below 0.5
+    jac = it = 0
+    for case, variant, bus in (("kundur-textbook", "st1a-pss+governors", 8), ("npcc", None, 105)):
+        sim = Simulator(build_system(load_case(case, variant=variant)), step=1 / 30)
+        sim.add(BusFault(bus, 1.0, 1.1, 0.0, 1e-4))
+        sim.run(10.0)
+        assert sim.stats["relaxed_steps"] == 0
+        jac += sim.stats["jacobians"]
+        it += sim.stats["iterations"]
+    assert jac <= 14 and it <= 1700
