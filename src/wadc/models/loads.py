@@ -12,6 +12,8 @@ impedance (as PSS/E's PQBRAK does), which keeps faulted networks solvable; the c
 
 from __future__ import annotations
 
+import math
+
 from numba import njit
 
 from wadc.models.base import COL_BUS, COL_OUT, ModelType, Param
@@ -56,7 +58,8 @@ def zipload_output(P, I, x, V, w, Iinj):
     for k in range(P.shape[0]):
         b, o = I[k, COL_BUS], I[k, COL_OUT]
         Vb = V[b]
-        v = abs(Vb)
+        v2 = Vb.real * Vb.real + Vb.imag * Vb.imag
+        v = math.sqrt(v2)           # not abs(): hypot's overflow guard, on every load of every evaluation
         r = v / P[k, L_V0]
         # blend to constant impedance over vthr +- 0.05 with a smoothstep (C1: Newton-friendly)
         vthr = P[k, L_VTHR]
@@ -68,7 +71,7 @@ def zipload_output(P, I, x, V, w, Iinj):
         p = P[k, L_P0] * (P[k, L_PI] * fi + P[k, L_PP] * fp)
         qv = P[k, L_Q0] * (P[k, L_QI] * fi + P[k, L_QP] * fp)
         if v > 0.0:
-            Iinj[b] -= complex(p, -qv) / Vb.conjugate()
+            Iinj[b] -= complex(p, -qv) * Vb * (1.0 / v2)    # S* / V*, without a complex division
         w[o] = p + P[k, L_P0] * P[k, L_PZ] * r * r
         w[o + 1] = qv + P[k, L_Q0] * P[k, L_QZ] * r * r
 

@@ -528,7 +528,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                     elif z[i] < lo_eff[k]:
                         z[i] = lo_eff[k]
                 if step < tol:
-                    # converged on the increment; g (hence w and f0) lags z by less than tol
+                    # converged on the increment; g (hence w and f0) lags z by less than tol. A rate still
+                    # unknown is learnt here (steps of two iterations that end on this test would never
+                    # learn it, and the rate test below would never accept: EI_33 at 5 ms took 3,116
+                    # iterations for 2,000 steps, 2,012 with it); a known one is left to the others
+                    if prev_step > 0.0 and jac_state[3] < 0.0:
+                        jac_state[3] = step / prev_step
                     converged = True
                     break
                 # convergence-rate test (simplified Newton as in Hairer & Wanner's RADAU5): with a
