@@ -12,7 +12,8 @@ divided by the peak speed deviation, and the max rotor-angle difference (degrees
 first machine), of wadc against ANDES at 1/30 s (``speed_diff_rel_peak``, ``angle_diff_deg``) and of both
 engines against an ANDES reference at --ref-step (1/120 s; ``wadc_vs_ref_*``, ``andes_vs_ref_*``). wadc
 runs once more at ANDES's own step (``at_andes_step``: the same trapezoidal rule at the same step, so the
-cost of both engines for the same step error; --no-matched skips it). The ANDES runs and the measures are
+cost of both engines for the same step error; --no-matched skips it), and with the opt-in adaptive step
+from 5 ms up to --max-step (``adaptive``: results at its own step ends). The ANDES runs and the measures are
 wadc.io.andes_runs, which the side-by-side tests use too. Cases in VARIANTS run modified in both engines
 alike (the modification and why: ``modified``). Every case is imported with ``andes_q_split``: where
 several generators hold one bus (GB's bus 408, npcc's 23 and 54, EI_33's 101023 and 101054) the power
@@ -64,10 +65,10 @@ VARIANTS = {
 FAULT_BUS = {"kundur_full": 8, "GBnetwork": 500}
 
 
-def run_wadc(system, bus_id: int, t_end: float, step: float):
+def run_wadc(system, bus_id: int, t_end: float, step: float, max_step: float | None = None):
     from wadc.sim.events import BusFault
     from wadc.sim.simulator import Simulator
-    sim = Simulator(system, step=step)
+    sim = Simulator(system, step=step, max_step=max_step)
     sim.add(BusFault(bus_id, 1.0, 1.1, 0.0, 1e-4))
     w0, c0 = time.perf_counter(), time.process_time()
     sim.advance(t_end)
@@ -150,6 +151,20 @@ def one_case(andes, name: str, path: str, args) -> dict:
             "speedup_cpu": a_cpu / m_cpu, "wadc_steps": msim.stats["steps"],
             "wadc_jacobians": msim.stats["jacobians"], "wadc_iterations": msim.stats["iterations"],
             "speed_diff_rel_peak": ms, "angle_diff_deg": ma}
+    adaptive = None
+    if args.max_step > 0:
+        # the opt-in adaptive step from the default 5 ms up to --max-step (local error controlled), results
+        # at its own step ends: fair where its error against the reference is no larger than ANDES's
+        a = [run_wadc(system, bus_id, args.t_end, args.step, args.max_step) for _ in range(args.repeats)]
+        asim = a[-1][2]
+        adaptive = asim.results()
+        d_wall, d_cpu = med(x[0] for x in a), med(x[1] for x in a)
+        ds, da = wadc_error(runs[0], adaptive)
+        out["adaptive"] = {
+            "wadc_step_s": args.step, "max_step_s": args.max_step, "wadc_s": d_wall, "wadc_cpu_s": d_cpu,
+            "speedup": a_wall / d_wall, "speedup_cpu": a_cpu / d_cpu, "wadc_steps": asim.stats["steps"],
+            "wadc_jacobians": asim.stats["jacobians"], "wadc_iterations": asim.stats["iterations"],
+            "rejected_steps": asim.stats["rejected_steps"], "speed_diff_rel_peak": ds, "angle_diff_deg": da}
     if args.ref_step > 0:
         # both engines against a fine ANDES run: the step error of each, not their difference
         ref = fault_run(path, bus, args.t_end, args.ref_step, out_of_service=skipped)
@@ -160,6 +175,9 @@ def one_case(andes, name: str, path: str, args) -> dict:
         if matched is not None:
             ms, ma = wadc_error(ref, matched)
             out["at_andes_step"].update({"wadc_vs_ref_speed": ms, "wadc_vs_ref_angle_deg": ma})
+        if adaptive is not None:
+            ds, da = wadc_error(ref, adaptive)
+            out["adaptive"].update({"wadc_vs_ref_speed": ds, "wadc_vs_ref_angle_deg": da})
     return out
 
 
@@ -178,6 +196,8 @@ def main() -> None:
                     help="run a case with models wadc cannot map without them, in both engines")
     ap.add_argument("--no-matched", dest="matched", action="store_false",
                     help="skip wadc's runs at ANDES's own step (reported under 'at_andes_step')")
+    ap.add_argument("--max-step", type=float, default=0.08,
+                    help="largest step of wadc's opt-in adaptive run, s (reported under 'adaptive'; 0: none)")
     ap.add_argument("--ref-step", type=float, default=1 / 120,
                     help="step of the ANDES reference both engines are measured against, s (0: none)")
     args = ap.parse_args()
