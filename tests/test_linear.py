@@ -60,3 +60,19 @@ def test_sparse_mode_search_finds_the_dense_modes_on_ieee39():
         top = m.dominant(1)[0][0]
         # shapes are normalised to their largest entry: equal up to that (shared) reference
         assert abs(q.shape[top] - m.shape[top]) < 1e-6
+
+
+def test_mode_search_covers_crowded_modes_from_too_few_shifts():
+    """npcc's 42 lightly damped modes of 0.1-2.5 Hz against the dense analysis, searched from two shifts of
+    six eigenvalues each (12 disks' worth of eigenvalues could not hold them): the shifts added where the
+    disks leave the band's region uncovered must find every one, whatever the start."""
+    from wadc.analysis.linear import search_modes
+    from wadc.case.loader import load_case
+    from wadc.sim.system import build_system
+    s = build_system(load_case("npcc"))
+    dense = [m for m in linearize(s).modes() if 0.1 <= m.frequency_hz <= 2.5 and m.damping_ratio < 0.3]
+    found = search_modes(s, fmin=0.1, fmax=2.5, zeta_max=0.3, shifts=2, per_shift=6)
+    assert len(dense) >= 40 and len(found) == len(dense)
+    for m in dense:
+        q = min(found, key=lambda q: abs(q.eigenvalue - m.eigenvalue))
+        assert abs(q.eigenvalue - m.eigenvalue) < 1e-6 * abs(m.eigenvalue)

@@ -281,14 +281,20 @@ def _descriptor(system: System, J: sp.csc_matrix, active: np.ndarray):
 @_one_blas_thread
 def search_modes(system: System, fmin: float = 0.1, fmax: float = 2.5, zeta_max: float = 0.3,
                  shifts: int | None = None, per_shift: int | None = None,
-                 z: np.ndarray | None = None, w: np.ndarray | None = None) -> list[Mode]:
+                 z: np.ndarray | None = None, w: np.ndarray | None = None, max_shifts: int = 400) -> list[Mode]:
     """Oscillatory modes with fmin <= f <= fmax and damping ratio below ``zeta_max``, found by sparse
     shift-and-invert Arnoldi on the DAE without forming A.
 
     For a shift s, (A - s I)^-1 v is the x-part of the sparse solve
     [[fx - s I, fy], [gx, gy]] [u; y] = [v; 0]  (A = fx - fy gy^-1 gx is never built), so each shift costs
-    one sparse LU; ARPACK then returns the eigenvalues nearest s. Shifts are spread over the band on the
-    imaginary axis (default: one per 0.25 Hz) with enough eigenvalues per shift for a mode per machine.
+    one sparse LU; ARPACK then returns the eigenvalues nearest s, so every eigenvalue of the disk around s
+    out to the farthest of them. Shifts start spread over the band on the imaginary axis (default: one per
+    0.25 Hz, with enough eigenvalues per shift for a mode per machine); where the disks found so far leave
+    part of the searched region uncovered (where modes crowd, the disks are small), a shift is added at the
+    uncovered point deepest outside them, until the region is covered: the band, real parts from the
+    damping limit to 0 (or the right-most eigenvalue found), on a grid, each point by a margin of the grid
+    spacing, so that no eigenvalue between the points escapes. At most ``max_shifts`` (a warning if the
+    region is then still uncovered).
     Left eigenvectors come from two steps of inverse iteration on the transposed pencil at each mode, for
     participation factors (normalised as :func:`modes_of`) and mode shapes (right eigenvectors).
     Use :meth:`LinearModel.modes` (dense, all modes) for small systems; this is for large ones.
@@ -297,10 +303,19 @@ def search_modes(system: System, fmin: float = 0.1, fmax: float = 2.5, zeta_max:
     w = system.w0.copy() if w is None else w
     active = np.setdiff1d(np.arange(system.nx), system.inactive)
     fx, fy, gx, gy = _descriptor(system, sparse_jacobian(system, z, w), active)
-    return _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift)
+    return _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift, max_shifts)
 
 
-def _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift) -> list[Mode]:
+def _uncovered(disks: list[tuple[complex, float]], grid: np.ndarray, margin: np.ndarray) -> tuple[int, float]:
+    """The grid point deepest outside every disk shrunk by its ``margin``, and how deep (<= 0: all covered)."""
+    depth = np.full(grid.size, np.inf)
+    for c, r in disks:
+        np.minimum(depth, np.abs(grid - c) - (r - margin), out=depth)
+    k = int(np.argmax(depth))
+    return k, float(depth[k])
+
+
+def _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_shift, max_shifts) -> list[Mode]:
     from scipy.sparse.linalg import LinearOperator, eigs
 
     na, ny = active.size, gy.shape[0]
@@ -316,20 +331,55 @@ def _search(system, fx, fy, gx, gy, active, fmin, fmax, zeta_max, shifts, per_sh
     per_shift = per_shift or min(na - 2, int(math.ceil(2.0 * n_mach / shifts)) + 8)
     found: list[complex] = []
     vecs: list[np.ndarray] = []
-    for f in np.linspace(fmin, fmax, shifts):
-        s = 2j * math.pi * f
+    disks: list[tuple[complex, float]] = []
+
+    def at(s: complex, per_shift: int = per_shift) -> float:
         lu = splu(pencil(s))
 
         def op(v, lu=lu):
             return lu.solve(np.concatenate([np.asarray(v, dtype=complex).ravel(), np.zeros(ny, dtype=complex)]))[:na]
         nu, U = eigs(LinearOperator((na, na), matvec=op, dtype=complex), k=per_shift, which="LM",
                      ncv=min(na, 2 * per_shift + 16), tol=1e-12)
+        lams = s + 1.0 / nu
+        # every eigenvalue nearer to s than the farthest returned was returned (shift-and-invert: the
+        # largest |nu| are the nearest); a little less, for the last one's convergence tolerance
+        disks.append((s, float(np.abs(lams - s).max()) * (1.0 - 1e-6)))
         for k in range(nu.size):
-            lam = s + 1.0 / nu[k]
+            lam = lams[k]
             if lam.imag <= 0 or any(abs(lam - o) <= 1e-6 * max(1.0, abs(lam)) for o in found):
                 continue
             found.append(lam)
             vecs.append(U[:, k])
+        return disks[-1][1]
+
+    for f in np.linspace(fmin, fmax, shifts):
+        at(2j * math.pi * f)
+    # the region every wanted mode lies in: omega over the band, real part from the damping limit
+    # (sigma = -zeta omega / sqrt(1 - zeta^2)) to 0, or to the right-most eigenvalue found if one is unstable
+    tilt = zeta_max / math.sqrt(1.0 - zeta_max ** 2) if zeta_max < 1.0 else 10.0
+    om = np.linspace(2 * math.pi * fmin, 2 * math.pi * fmax, 1200)
+    right = max([0.0] + [lam.real for lam in found if 2 * math.pi * fmin <= lam.imag <= 2 * math.pi * fmax])
+    frac = np.linspace(0.0, 1.0, 97)
+    width = right + tilt * om
+    grid = (width[:, None] * frac[None, :] - tilt * om[:, None] + 1j * om[:, None]).ravel()
+    # every point of the region is within half a diagonal of a grid point: a point covered with that margin
+    # leaves no gap between the points
+    spacing = np.repeat(0.5 * np.hypot(om[1] - om[0], width * (frac[1] - frac[0])), frac.size)
+    while True:
+        k, depth = _uncovered(disks, grid, spacing)
+        if depth <= 0.0:
+            break
+        if len(disks) >= max_shifts:
+            import warnings
+            warnings.warn(f"search_modes: the region of {fmin}-{fmax} Hz with damping below {zeta_max} is not "
+                          f"covered after {len(disks)} shifts (near {grid[k].imag / (2 * math.pi):.3f} Hz): "
+                          f"modes may be missing; raise max_shifts or per_shift", RuntimeWarning, stacklevel=3)
+            break
+        # where the eigenvalues crowd so that the nearest per_shift do not reach past the grid's margin,
+        # more of them at that shift
+        kk = per_shift
+        while at(complex(grid[k]), kk) <= spacing[k] and kk < na - 2:
+            kk = min(2 * kk, na - 2)
     out = []
     for lam, phi in zip(found, vecs):
         m = Mode(complex(lam), {}, {})

@@ -14,6 +14,15 @@ left after an increment, estimated from Newton's contraction rate, is (``rate_te
 quadratic predictor through the last three points makes one or two iterations per step the rule. Tighten ``tol``
 for responses to disturbances much smaller than 1e-3 pu.
 
+Adaptive step (opt-in): ``Simulator(system, step=0.005, max_step=0.08)`` lets the step grow by doublings
+from ``step`` up to ``max_step`` in quiet stretches and fall back when the trapezoidal rule's local error
+(estimated from the predictor-corrector difference, per state, pu/rad) exceeds ``step_tol`` (default
+1e-5); after every event it starts again from ``step``. Results are then recorded at the step ends (a
+non-uniform grid that keeps every event and every ``advance`` target exactly), not every ``step``: the
+fixed step stays the default. Measured against a 1 ms run (10 s, bus fault; docs/benchmarks.md): npcc
+898 steps instead of 2,000 with 0.43 % of the peak speed deviation instead of 0.13 %, EI_33 1,059 steps,
+1.0 % instead of 0.33 % (at a fixed 1/30 s: 3.0 % and 12.4 %).
+
 Nothing non-finite passes silently: ``set`` refuses NaN/inf, every recorded point is checked, and a
 non-finite state or signal stops the run with :class:`~wadc.errors.SimulationDiverged` naming it.
 Loss of synchronism: when a machine's rotor angle is more than ``max_angle_deg`` (default 180 deg, half a
