@@ -54,6 +54,7 @@ TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT
 
 # info vector layout returned by `integrate`
 INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED, INFO_REJECTED = range(9)
+# (INFO_REJECTED: adaptive steps taken again at half the step)
 OK, DIVERGED, BUFFER_FULL, NEED_ANALYSIS = 0, 1, 2, 3
 #: a step that needed more than two Newton iterations rebuilds the iteration matrix only if Newton contracted
 #: slower than this: at 5 ms the rule rarely fires either way (ieee39: 52 rebuilds instead of 64, same
@@ -608,8 +609,8 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             else:
                 jac_state[8] = jac_state[8] + 1.0 if lte < jac_state[6] / 16.0 else 0.0
                 if jac_state[8] >= ADAPT_QUIET and 2.0 * hcur <= jac_state[5] * (1.0 + 1e-9):
-                    k = (t + hs) / (2.0 * hcur)
-                    if abs(k - np.rint(k)) < 1e-6:     # on the doubled step's grid
+                    on_grid = (t + hs) / (2.0 * hcur)
+                    if abs(on_grid - np.rint(on_grid)) < 1e-6:     # on the doubled step's grid
                         hcur_next = 2.0 * hcur
                         jac_state[8] = 0.0
         if not consistent:
