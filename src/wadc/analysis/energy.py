@@ -68,7 +68,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from wadc._jit import njit
 
 from wadc.models.loads import ZIPLOAD
 from wadc.models.machines import GENCLS

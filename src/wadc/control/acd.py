@@ -63,7 +63,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numba import njit
+from wadc._jit import njit
 
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import WideAreaState

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
-from numba import njit
+from wadc._jit import njit
 
 # column layout of the integer index table
 COL_STATE, COL_OUT, COL_BUS, COL_IN = 0, 1, 2, 3

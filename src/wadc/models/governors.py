@@ -28,7 +28,7 @@ IEESGO (IEEE standard governor, ANDES ieesgo.py):
 
 from __future__ import annotations
 
-from numba import njit
+from wadc._jit import njit
 
 from wadc.errors import InitializationError
 from wadc.models.base import COL_IN, COL_OUT, COL_STATE, ModelType, Param, antiwindup_rhs, clip, leadlag_out

@@ -12,7 +12,7 @@ impedance (as PSS/E's PQBRAK does), which keeps faulted networks solvable; the c
 
 from __future__ import annotations
 
-from numba import njit
+from wadc._jit import njit
 
 from wadc.models.base import COL_BUS, COL_OUT, ModelType, Param
 

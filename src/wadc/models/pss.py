@@ -14,7 +14,7 @@ whose numerator is of higher order than its denominator is rejected.
 
 from __future__ import annotations
 
-from numba import njit
+from wadc._jit import njit
 
 from wadc.models.base import COL_BUS, COL_IN, COL_OUT, COL_STATE, ModelType, Param, clip, leadlag_out
 

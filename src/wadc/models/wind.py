@@ -54,7 +54,7 @@ import functools
 import math
 
 import numpy as np
-from numba import njit
+from wadc._jit import njit
 
 from wadc.errors import InitializationError
 from wadc.models.base import COL_BUS, COL_IN, COL_OUT, COL_STATE, ModelType, Param, antiwindup_rhs, clip

@@ -35,7 +35,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from numba import njit
+from wadc import _jit
+from wadc._jit import njit
 
 from wadc.models.exciters import (dcexc_deriv, dcexc_output, esst3a_deriv, esst3a_output, esst4b_deriv, esst4b_output,
                                   exac1_deriv, exac1_output, st1a_deriv, st1a_output)
@@ -674,6 +675,7 @@ def _subset(present: tuple[bool, ...], sparse: bool):
     name = f"{SUBSET_PREFIX}{_kernel_cache.source_digest()[:16]}_{mask:04x}{'s' if sparse else 'd'}"
     if name in sys.modules:
         return sys.modules[name]
+    _jit.load_numba()            # a generated set is numba's (CACHE_DIR is set once numba is loaded)
     folder = Path(CACHE_DIR) / "generated"
     path = folder / f"{name}.py"
     try:
@@ -754,6 +756,18 @@ def tables_of(present: tuple[bool, ...]) -> list[str]:
 
 
 if __name__ == "wadc.sim.dae":      # not in the generated copies
-    # numba loads a kernel from its cache on the first call, not at definition: checked here, before any
-    # call, against the sources of every kernel linked in (wadc.sim.kernel_cache)
-    CACHE_DIR, CACHE_REBUILT = _kernel_cache.drop_stale(integrate)   # reported by ``wadc warmup``
+    def _check_cache() -> None:
+        # numba loads a kernel from its cache on the first call, not at definition: checked once numba is
+        # loaded (wadc._jit), before any call, against the sources of every kernel linked in (kernel_cache)
+        global CACHE_DIR, CACHE_REBUILT
+        CACHE_DIR, CACHE_REBUILT = _kernel_cache.drop_stale(integrate)   # reported by ``wadc warmup``
+
+    _jit.on_numba(_check_cache)
+
+    def __getattr__(name: str):
+        # CACHE_DIR and CACHE_REBUILT are numba's: asking for them loads numba (a run on ahead-of-time
+        # kernels never does)
+        if name in ("CACHE_DIR", "CACHE_REBUILT"):
+            _jit.load_numba()
+            return globals()[name]
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -20,7 +20,7 @@ import copy
 
 import numpy as np
 import scipy.sparse as sp
-from numba import njit
+from wadc._jit import njit
 from scipy.sparse.linalg import splu
 
 #: a pivot smaller than this times the largest entry of its row of B is refused (new analysis)
