@@ -28,6 +28,8 @@ _numba = None
 class _Lazy:
     """A kernel not yet handed to numba."""
 
+    ahead_of_time = False       # asked by wadc.sim.kernel_cache without loading numba
+
     def __init__(self, func, options: dict):
         self.py_func = func
         self.options = options

@@ -36,6 +36,7 @@ MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is 
 # measured, docs/benchmarks.md
 COMPILE_TIME = "30-60 s on two cores, more on a busy machine"
 SUBSET_COMPILE_TIME = "10-20 s on two cores, more on a busy machine"
+AOT_COMPILE_TIME = "15-30 s on two cores, more on a busy machine"
 
 
 @app.callback()
@@ -560,9 +561,11 @@ WARMUP_CASES = (("kundur-textbook", "st1a-pss+governors"), ("kundur-textbook", "
 
 @app.command()
 @_friendly
-def warmup() -> None:
+def warmup(aot: bool = typer.Option(True, "--aot/--no-aot", help="also compile them ahead of time (a C "
+                                     "compiler is needed), so that later runs start without numba")) -> None:
     """Compile the simulator's numba kernels for every model once and cache them (the first run after an
-    install or an upgrade; later runs load the cache in about a second)."""
+    install or an upgrade; later runs load the cache in about a second), and the entry points ahead of time
+    into an extension module (later runs need no numba at all: a fraction of a second)."""
     import time
     t0 = time.perf_counter()
     from wadc.sim import dae
@@ -576,11 +579,20 @@ def warmup() -> None:
     with dae.complete_kernels():
         for name, variant in WARMUP_CASES:
             t1 = time.perf_counter()
-            sim = Simulator(build_system(_load(name, variant)), step=0.005)
+            system = build_system(_load(name, variant))
+            sim = Simulator(system, step=0.005)
             sim.advance(0.02)
+            system.rhs(system.z0())          # the residual alone (linearisation, tests): an entry point too
             label = f"{name}" + (f" ({variant})" if variant else "")
             err_console.print(f"  {escape(label)}: {time.perf_counter() - t1:.1f} s")
     err_console.print(f"kernels ready in {time.perf_counter() - t0:.1f} s")
+    if aot:
+        from wadc.sim import aot as ahead
+        t1 = time.perf_counter()
+        err_console.print(f"compiling them ahead of time for start-up without numba ({AOT_COMPILE_TIME}) into "
+                          f"{escape(str(ahead.folder()))}")
+        if ahead.build(log=lambda msg: err_console.print(escape(msg))) is not None:
+            err_console.print(f"ahead-of-time kernels ready in {time.perf_counter() - t1:.1f} s")
 
 
 def main() -> None:  # pragma: no cover

@@ -726,6 +726,11 @@ def kernels(tabs, sparse: bool):
 
 def _choose(present: tuple[bool, ...], sparse: bool):
     me = sys.modules[__name__]
+    if not _force_complete[0]:
+        from wadc.sim import aot          # the complete set compiled ahead of time, if built: no numba
+        ahead = aot.kernel_set()
+        if ahead is not None:
+            return ahead
     if all(present) or _force_complete[0] or kernel_mode() == "complete":
         return me
     sub = _subset(present, sparse)

@@ -75,8 +75,8 @@ def drop_stale(anchor) -> tuple[Path, bool]:
 
 def is_cached(*dispatchers) -> bool | None:
     """True if every dispatcher has a cache entry for its current source (numba will load rather than
-    compile it); None when numba's cache index cannot be read (then nothing is claimed)."""
+    compile it) or is compiled ahead of time (wadc.sim.aot); None when numba's cache index cannot be read (then nothing is claimed)."""
     try:
-        return all(bool(d._cache._cache_file._load_index()) for d in dispatchers)
+        return all(getattr(d, "ahead_of_time", False) or bool(d._cache._cache_file._load_index()) for d in dispatchers)
     except Exception:            # numba's private index format changed: say nothing rather than guess
         return None
