@@ -8,6 +8,8 @@ from wadc.sim.system import build_system
 # one compile of the complete set of simulator kernels serves every case of the suite (the default, a set
 # per case's device models, would compile some twenty sets); tests of the per-case sets ask for them
 os.environ.setdefault("WADC_KERNELS", "complete")
+# numba's kernels unless a test asks for the ahead-of-time ones (a user's `wadc warmup` must not change the suite)
+os.environ.setdefault("WADC_AOT", "0")
 
 
 @pytest.fixture(scope="session")

@@ -132,15 +132,29 @@ def test_commands_say_when_they_compile(monkeypatch, args):
     assert r.exit_code == 0 and "compiling" not in r.output
 
 
-def test_warmup_compiles_every_warmup_case():
-    from typer.testing import CliRunner
+@pytest.fixture(scope="module")
+def aot_build(tmp_path_factory):
+    """``wadc warmup`` in a process of its own, its ahead-of-time module in a folder of the test's."""
+    import os
+    where = tmp_path_factory.mktemp("wadc-cache")
+    env = {**os.environ, "WADC_CACHE_DIR": str(where), "WADC_AOT": "1"}
+    r = subprocess.run([sys.executable, "-m", "wadc", "warmup"], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr
+    return where / "aot", r.stderr
 
-    from wadc.cli import WARMUP_CASES, app
-    r = CliRunner().invoke(app, ["warmup"])
-    assert r.exit_code == 0, r.output
-    assert "numba kernels" in r.output and "kernels ready in" in r.output
+
+def test_warmup_compiles_every_warmup_case(aot_build):
+    from wadc.cli import WARMUP_CASES
+    from wadc.sim import aot, kernel_cache
+    folder, output = aot_build
+    assert "numba kernels" in output and "kernels ready in" in output
     for name, _ in WARMUP_CASES:
-        assert name in r.output
+        assert name in output
+    assert "ahead-of-time kernels ready in" in output
+    meta = json.loads((folder / f"{aot.module_name()}.json").read_text())
+    assert meta["digest"] == kernel_cache.source_digest() and (folder / meta["file"]).exists()
+    # every entry point of both modules, each for the signature the warm-up cases called it with
+    assert {(e["module"], e["entry"]) for e in meta["exports"]} == {(m, n) for m, ns in aot.ENTRIES.items() for n in ns}
 
 
 def test_python_m_wadc_is_the_command():
@@ -325,3 +339,131 @@ def test_a_wind_case_starts_without_scipy_optimize():
     loaded = _loaded_after("from wadc.case.loader import load_case\nfrom wadc.sim.system import build_system\n"
                            "build_system(load_case('kundur-wind'))\n")
     assert "scipy.optimize" not in loaded
+
+
+# --- ahead-of-time kernels (wadc.sim.aot) ------------------------------------------------------------------
+
+_AOT_RUN = """
+import json, sys
+from wadc.case.loader import load_case
+from wadc.sim.events import BusFault
+from wadc.sim.simulator import Simulator
+from wadc.sim.system import build_system
+system = build_system(load_case("kundur-textbook"))
+sim = Simulator(system, step=0.01)
+sim.add(BusFault(bus=8, t_on=0.05, t_off=0.1))
+sim.advance(0.3)
+print(json.dumps({"module": sim._kernels.__name__, "z": sim.z.tolist(), "w": sim.w.tolist(), "stats": sim.stats,
+                  "numba": "numba" in sys.modules}))
+"""
+
+
+def _aot_run(folder: Path) -> tuple[dict, str]:
+    import os
+    env = {**os.environ, "WADC_CACHE_DIR": str(folder.parent), "WADC_AOT": "1"}
+    out = subprocess.run([sys.executable, "-c", _AOT_RUN], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
+
+
+def _jit_run() -> dict:
+    from wadc.case.loader import load_case
+    from wadc.sim import dae
+    from wadc.sim.events import BusFault
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+    system = build_system(load_case("kundur-textbook"))
+    sim = Simulator(system, step=0.01)
+    assert sim._kernels is dae                    # this process: numba's complete set (WADC_AOT=0, conftest)
+    sim.add(BusFault(bus=8, t_on=0.05, t_off=0.1))
+    sim.advance(0.3)
+    return {"z": sim.z.tolist(), "w": sim.w.tolist(), "stats": sim.stats}
+
+
+def test_ahead_of_time_run_is_numbas_bit_for_bit_without_numba(aot_build):
+    from wadc.sim import aot
+    run, err = _aot_run(aot_build[0])
+    assert run["module"] == aot.module_name() and not run["numba"] and "wadc:" not in err
+    ref = _jit_run()
+    assert run["z"] == ref["z"] and run["w"] == ref["w"] and run["stats"] == ref["stats"]
+
+
+def test_ahead_of_time_simulate_command_imports_neither_numba_nor_scipy(aot_build, tmp_path):
+    import os
+    probe = ("import sys\nfrom wadc.cli import app\ncli = 'numba' in sys.modules or 'scipy' in sys.modules\n"
+             f"sys.argv = ['wadc', 'simulate', 'kundur-textbook', '--t-end', '0.2', '--out', {str(tmp_path / 'r.parquet')!r}, "
+             "'--quiet']\ntry:\n    app()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+             "print(cli, sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'scipy'))[:3])")
+    env = {**os.environ, "WADC_CACHE_DIR": str(aot_build[0].parent), "WADC_AOT": "1"}
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-2:] == ["False", "[]"], out.stdout
+    assert (tmp_path / "r.parquet").exists()
+
+
+def _copy(folder: Path, to: Path) -> Path:
+    import shutil
+    shutil.copytree(folder, to / "aot")
+    return to / "aot"
+
+
+def test_stale_ahead_of_time_module_is_refused(aot_build, tmp_path):
+    from wadc.sim import aot
+    ref = _jit_run()
+    # built for other kernel sources: the manifest's digest (under the current name), or only another name
+    folder = _copy(aot_build[0], tmp_path / "a")
+    manifest = folder / f"{aot.module_name()}.json"
+    meta = json.loads(manifest.read_text())
+    manifest.write_text(json.dumps({**meta, "digest": "0" * 40}))
+    run, err = _aot_run(folder)
+    assert run["module"] == "wadc.sim.dae" and run["numba"] and "built for other sources" in err
+    assert run["z"] == ref["z"]
+    folder = _copy(aot_build[0], tmp_path / "b")
+    for f in folder.iterdir():
+        f.rename(folder / f.name.replace(aot.module_name(), aot.PREFIX + "0" * 16))
+    run, err = _aot_run(folder)
+    assert run["module"] == "wadc.sim.dae" and "built for other kernel sources" in err
+    assert run["z"] == ref["z"]
+
+
+def test_broken_ahead_of_time_module_falls_back_to_numba(aot_build, tmp_path):
+    from wadc.sim import aot
+    folder = _copy(aot_build[0], tmp_path)
+    meta = json.loads((folder / f"{aot.module_name()}.json").read_text())
+    (folder / meta["file"]).write_bytes(b"not an extension module")
+    run, err = _aot_run(folder)
+    assert run["module"] == "wadc.sim.dae" and run["numba"] and "could not be loaded" in err
+    assert err.count("\n") == 1                       # one line, no traceback
+    assert run["z"] == _jit_run()["z"]
+
+
+def test_ahead_of_time_calls_are_type_checked(capsys):
+    # a pycc wrapper reads any array as the type it was compiled for: the guard must tell the types apart
+    # exactly as numba's typing does, and send anything else to numba's kernel
+    import numba
+
+    from wadc.sim import aot
+    a = np.zeros((3, 4))
+    ro = np.zeros(3)
+    ro.flags.writeable = False
+    values = [a, a.T, a[:, ::2], np.zeros(3, dtype=np.int64), np.zeros(3, dtype=complex), ro, np.zeros((0, 5)),
+              (a, np.zeros(2, dtype=np.int64)), 1.5, np.float64(2.0), 3, np.int64(4), True]
+    keys = [aot.value_key(v) for v in values]
+    assert keys == [aot.type_key(numba.typeof(v)) for v in values]
+    assert len(set(keys[:6] + keys[7:9])) == 8              # arrays and tuples differ in every respect ...
+    assert keys[6] == keys[0]                               # ... but an empty table is typed as a full one
+    calls = []
+    entry = aot.Entry("f", {(aot.value_key(a),): lambda x: calls.append("aot")}, lambda x: calls.append("numba"))
+    entry(np.ones((3, 4)))
+    entry(np.ones((4, 3)).T)                                # Fortran order: not the compiled variant
+    entry(np.ones((3, 4), dtype=np.float32))
+    assert calls == ["aot", "numba", "numba"]
+    assert "no ahead-of-time variant" in capsys.readouterr().err
+
+
+def test_kernels_import_without_numba():
+    code = ("import sys\nimport wadc.cli, wadc.sim.simulator, wadc.sim.system, wadc.control.acd, wadc.analysis.energy\n"
+            "from wadc.sim import dae\nprint('numba' in sys.modules, repr(dae.integrate).startswith('<kernel'))\n"
+            "where = dae.CACHE_DIR\nprint(type(dae.integrate).__name__, where is not None, 'numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "True", "CPUDispatcher", "True", "True"]
