@@ -69,12 +69,14 @@ def checksums(paths: Iterable[str | Path]) -> dict[str, str]:
 
 
 def versions() -> dict[str, str]:
+    from importlib.metadata import version
+
     import numpy
-    import scipy
 
     import wadc
+    # scipy's version from its metadata: importing scipy for it costs more than a short simulation
     return {"wadc": wadc.__version__, "python": platform.python_version(), "numpy": numpy.__version__,
-            "scipy": scipy.__version__}
+            "scipy": version("scipy")}
 
 
 def git_source(folder: str | Path | None = None) -> dict | None:

@@ -1,6 +1,8 @@
 """Newton-Raphson power flow in polar coordinates (slack, PV and PQ buses, optional reactive limits).
 
-Sparse throughout (admittance matrix, Jacobian, LU): the 2,224-bus GB network solves in well under a second.
+Sparse (admittance matrix, Jacobian, LU) for large networks: the 2,224-bus GB network solves in well under a
+second. Up to ``DENSE_MAX_BUSES`` buses the same Newton method runs on dense numpy arrays: no scipy import,
+which costs more than the whole power flow of a small case (docs/benchmarks.md).
 
 Loads are constant power here; their voltage dependence only matters in dynamics, where each load is
 converted to its ZIP form at the solved voltage.
@@ -12,14 +14,14 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import MatrixRankWarning, spsolve
 
 from wadc.case.schema import Case
 from wadc.errors import CaseError, PowerFlowError
-from wadc.network.ybus import build_ybus_sparse
+from wadc.network.ybus import build_ybus_csr, build_ybus_sparse
 
 SLACK, PV, PQ = 0, 1, 2
+#: networks up to this size solve on dense arrays (the Jacobian of 200 buses: 400 x 400, a few ms)
+DENSE_MAX_BUSES = 200
 
 
 @dataclass
@@ -49,8 +51,13 @@ class PowerFlowResult:
 
 
 def _jacobian(Y, V: np.ndarray):
-    """dS/dVa and dS/dVm (MATPOWER's dSbus_dV), sparse (Y is a scipy CSR matrix)."""
+    """dS/dVa and dS/dVm (MATPOWER's dSbus_dV): dense if Y is, else sparse (Y a scipy CSR matrix)."""
     Ibus = Y @ V
+    if isinstance(Y, np.ndarray):
+        dS_dVa = 1j * V[:, None] * (np.diag(Ibus) - Y * V[None, :]).conj()
+        Vn = V / np.abs(V)
+        return dS_dVa, V[:, None] * (Y * Vn[None, :]).conj() + np.diag(Ibus.conj() * Vn)
+    import scipy.sparse as sp
     diagV = sp.diags(V)
     diagI = sp.diags(Ibus)
     diagVn = sp.diags(V / np.abs(V))
@@ -69,7 +76,12 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
     bidx = case.bus_index()
     nb = len(case.bus)
     sbase = case.system.base_mva
-    Y = build_ybus_sparse(case)
+    if nb <= DENSE_MAX_BUSES:
+        yp, yj, yx = build_ybus_csr(case)
+        Y = np.zeros((nb, nb), dtype=complex)
+        Y[np.repeat(np.arange(nb), np.diff(yp)), yj] = yx
+    else:
+        Y = build_ybus_sparse(case)
 
     btype = np.full(nb, PQ)
     vset = np.array([b.v0 for b in case.bus])
@@ -159,6 +171,27 @@ def _mismatch(Y, V, btype, Pspec, Qspec):
     return np.concatenate([S.real[pv_pq] - Pspec[pv_pq], S.imag[pq] - Qspec[pq]])
 
 
+def _step(dVa, dVm, pv_pq, pq, F):
+    """The Newton update of [va(pv, pq); vm(pq)], or None if the Jacobian is singular."""
+    if isinstance(dVa, np.ndarray):
+        J = np.block([[dVa.real[np.ix_(pv_pq, pv_pq)], dVm.real[np.ix_(pv_pq, pq)]],
+                      [dVa.imag[np.ix_(pq, pv_pq)], dVm.imag[np.ix_(pq, pq)]]])
+        try:
+            return np.linalg.solve(J, -F)
+        except np.linalg.LinAlgError:
+            return None
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import MatrixRankWarning, spsolve
+    J = sp.bmat([[dVa.real[pv_pq][:, pv_pq], dVm.real[pv_pq][:, pq]],
+                 [dVa.imag[pq][:, pv_pq], dVm.imag[pq][:, pq]]], format="csc")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MatrixRankWarning)
+        try:
+            return spsolve(J, -F)
+        except (MatrixRankWarning, RuntimeError):
+            return None
+
+
 def _newton(Y, V, btype, Pspec, Qspec, tol, max_iter):
     pv_pq = np.flatnonzero(btype != SLACK)
     pq = np.flatnonzero(btype == PQ)
@@ -172,16 +205,8 @@ def _newton(Y, V, btype, Pspec, Qspec, tol, max_iter):
         worst = float(abs(F[worst_i])) if F.size else 0.0
         if worst < tol or it == max_iter or not np.isfinite(worst):
             return V, it, worst, int(rows[worst_i]) if F.size else 0
-        dVa, dVm = _jacobian(Y, V)
-        J = sp.bmat([[dVa.real[pv_pq][:, pv_pq], dVm.real[pv_pq][:, pq]],
-                     [dVa.imag[pq][:, pv_pq], dVm.imag[pq][:, pq]]], format="csc")
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", MatrixRankWarning)
-            try:
-                dx = spsolve(J, -F)
-            except (MatrixRankWarning, RuntimeError):
-                return V, it, worst, int(rows[worst_i])
-        if not np.all(np.isfinite(dx)):
+        dx = _step(*_jacobian(Y, V), pv_pq, pq, F)
+        if dx is None or not np.all(np.isfinite(dx)):
             return V, it, worst, int(rows[worst_i])
         va[pv_pq] += dx[:pv_pq.size]
         vm[pq] += dx[pv_pq.size:]

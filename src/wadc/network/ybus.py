@@ -39,20 +39,22 @@ class Branches:
             Y[j, j] += self.ytt[k]
         return Y
 
-    def stamp_sparse(self, nbus: int, in_service: np.ndarray | None = None, diag: np.ndarray | None = None):
-        """The same matrix in CSR form plus ``diag`` per-bus admittances, with every branch's entries and the
-        whole diagonal present (zero when out of service): one pattern for every switching state."""
-        import scipy.sparse as sp
+    def stamp_csr(self, nbus: int, in_service: np.ndarray | None = None, diag: np.ndarray | None = None) -> tuple:
+        """The same matrix plus ``diag`` per-bus admittances as a CSR triple (indptr, indices, data), with
+        every branch's entries and the whole diagonal present (zero when out of service): one pattern for
+        every switching state. Built without scipy (its import is most of a short run's start-up)."""
         on = self.in_service if in_service is None else in_service
         m = np.where(on, 1.0, 0.0)
         rows = np.concatenate([self.f, self.f, self.t, self.t, np.arange(nbus)])
         cols = np.concatenate([self.f, self.t, self.f, self.t, np.arange(nbus)])
         vals = np.concatenate([self.yff * m, self.yft * m, self.ytf * m, self.ytt * m,
-                               np.zeros(nbus, dtype=complex) if diag is None else diag])
-        Y = sp.csr_matrix((vals, (rows, cols)), shape=(nbus, nbus), dtype=complex)
-        Y.sum_duplicates()
-        Y.sort_indices()
-        return Y
+                               np.zeros(nbus, dtype=complex) if diag is None else diag]).astype(complex)
+        return csr_triple(nbus, rows, cols, vals)
+
+    def stamp_sparse(self, nbus: int, in_service: np.ndarray | None = None, diag: np.ndarray | None = None):
+        """:meth:`stamp_csr` as a scipy CSR matrix."""
+        import scipy.sparse as sp
+        return sp.csr_matrix(self.stamp_csr(nbus, in_service, diag)[::-1], shape=(nbus, nbus))
 
     def flows(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Complex power leaving each end, S_from and S_to (pu, system base); V may be (nbus,) or (nt, nbus)."""
@@ -117,6 +119,35 @@ def build_ybus(case: Case) -> np.ndarray:
     Y = build_branches(case).stamp(len(case.bus))
     Y[np.diag_indices_from(Y)] += shunt_admittance(case)
     return Y
+
+
+def csr_triple(n: int, rows: np.ndarray, cols: np.ndarray, vals: np.ndarray) -> tuple:
+    """(indptr, indices, data) of the n x n matrix with ``vals`` at (rows, cols): columns sorted, duplicates
+    summed one after the other in the order given, as scipy's csr_matrix + sum_duplicates sum them when no
+    row holds more than 16 entries (its sort of a row is then an insertion sort, stable). Longer rows: scipy's
+    own construction, whose sort does not keep the order of duplicates (a sum in another order differs in
+    rounding; the network's numbers stay what they were)."""
+    if rows.size and np.bincount(rows, minlength=n).max() > 16:
+        import scipy.sparse as sp
+        Y = sp.csr_matrix((vals, (rows, cols)), shape=(n, n), dtype=complex)
+        Y.sum_duplicates()
+        Y.sort_indices()
+        return Y.indptr.astype(np.int64), Y.indices.astype(np.int64), Y.data.astype(complex)
+    order = np.lexsort((cols, rows))                  # stable: duplicates keep their order
+    r, c, v = rows[order], cols[order], vals[order]
+    first = np.ones(r.size, dtype=bool)
+    first[1:] = (r[1:] != r[:-1]) | (c[1:] != c[:-1])
+    seg = np.cumsum(first) - 1
+    data = v[first].copy()
+    np.add.at(data, seg[~first], v[~first])           # unbuffered, in order: x = v0; x += v1; ...
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(r[first], minlength=n), out=indptr[1:])
+    return indptr, c[first].astype(np.int64), data
+
+
+def build_ybus_csr(case: Case) -> tuple:
+    """:func:`build_ybus` as a CSR triple (indptr, indices, data)."""
+    return build_branches(case).stamp_csr(len(case.bus), diag=shunt_admittance(case))
 
 
 def build_ybus_sparse(case: Case):

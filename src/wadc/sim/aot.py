@@ -19,9 +19,9 @@ Safety:
 - a failed build (no C compiler, no Python headers, no setuptools) or a module that does not import
   leaves the numba path in place with a one-line notice, never an error.
 
-``WADC_AOT=0`` turns the ahead-of-time kernels off (numba's only); the modules live in
-``$WADC_CACHE_DIR/aot``, else ``$NUMBA_CACHE_DIR/wadc-aot`` when that is set (so that an isolated numba
-cache isolates these too), else the user's cache folder (``$XDG_CACHE_HOME`` or ``~/.cache``)/wadc/aot.
+``WADC_AOT=0`` turns the ahead-of-time kernels off (numba's only); the modules live in wadc's cache folder
+(wadc.sim.kernel_cache.user_cache: ``$WADC_CACHE_DIR``, else ``$NUMBA_CACHE_DIR/wadc``, else ~/.cache/wadc),
+under ``aot/``.
 """
 
 from __future__ import annotations
@@ -67,12 +67,7 @@ def enabled() -> bool:
 
 
 def folder() -> Path:
-    if os.environ.get("WADC_CACHE_DIR"):
-        return Path(os.environ["WADC_CACHE_DIR"]) / "aot"
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return Path(os.environ["NUMBA_CACHE_DIR"]) / "wadc-aot"
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "wadc" / "aot"
+    return kernel_cache.user_cache() / "aot"
 
 
 def module_name(digest: str | None = None) -> str:

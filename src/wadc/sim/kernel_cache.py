@@ -14,12 +14,24 @@ when set, or in the user's cache folder when the package folder is read-only.
 from __future__ import annotations
 
 import hashlib
+import os
 import sys
 from pathlib import Path
 from types import ModuleType
 
 STAMP = "wadc-kernels.sha1"
 _ROOT = Path(__file__).resolve().parent.parent          # the wadc package
+
+
+def user_cache() -> Path:
+    """wadc's own cache folder (ahead-of-time kernels, pivot sequences): ``$WADC_CACHE_DIR``, else
+    ``$NUMBA_CACHE_DIR/wadc`` when that is set (an isolated numba cache isolates this one too), else the
+    user's cache folder (``$XDG_CACHE_HOME`` or ``~/.cache``)/wadc."""
+    if os.environ.get("WADC_CACHE_DIR"):
+        return Path(os.environ["WADC_CACHE_DIR"])
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return Path(os.environ["NUMBA_CACHE_DIR"]) / "wadc"
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "wadc"
 
 
 def kernel_sources() -> list[Path]:

@@ -4,7 +4,8 @@ The iteration matrix of a large network is more than 99 % zeros, and its pattern
 run (branches out of service keep their entries, as zeros). So, as KLU does for ANDES:
 
 - the pivot sequence is chosen once, by SuperLU (scipy; minimum-degree order on M + M', threshold
-  pivoting preferring the diagonal) on a numeric matrix: ``B = Pr M Pc`` with ``B[perm_r[i], perm_c[j]] = M[i, j]``;
+  pivoting preferring the diagonal) on a numeric matrix: ``B = Pr M Pc`` with ``B[perm_r[i], perm_c[j]] = M[i, j]``
+  (kept on disk per matrix, :func:`pivot_sequence`, so that a repeated run needs no scipy);
 - the pattern of L + U for that sequence is computed once (symbolic elimination of B, no pivoting);
 - every rebuild refactorises numerically in compiled code on that pattern (row-by-row, IKJ order) and a
   solve is two compiled triangular sweeps. A pivot that became tiny (an event changed the matrix a lot)
@@ -17,11 +18,14 @@ share no row can be perturbed together (greedy distance-2 colouring of the struc
 from __future__ import annotations
 
 import copy
+import hashlib
+import os
+from importlib.metadata import version
 
 import numpy as np
-import scipy.sparse as sp
+
 from wadc._jit import njit
-from scipy.sparse.linalg import splu
+from wadc.sim import kernel_cache
 
 #: a pivot smaller than this times the largest entry of its row of B is refused (new analysis)
 PIVOT_REL_TOL = 1e-10
@@ -169,20 +173,25 @@ def _destinations(n, jp, ji, perm_r, perm_c, lp, lj):
     return dest, ddest
 
 
+def compressed_pattern(n: int, major: np.ndarray, minor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pointers, indices) of the n x n pattern with entries at (major, minor): CSR for (rows, cols), CSC for
+    (cols, rows); duplicates merged, indices sorted (scipy's canonical format; no scipy import)."""
+    key = np.unique(major.astype(np.int64) * n + minor.astype(np.int64))
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(key // n, minlength=n), out=ptr[1:])
+    return ptr, key % n
+
+
 class Pattern:
     """Structural pattern of the Jacobian (CSC, diagonal included) with its column colouring."""
 
     def __init__(self, n: int, rows: np.ndarray, cols: np.ndarray):
         diag = np.arange(n)
-        M = sp.csc_matrix((np.ones(rows.size + n), (np.concatenate([rows, diag]), np.concatenate([cols, diag]))),
-                          shape=(n, n))
-        M.sum_duplicates()
-        M.sort_indices()
+        rows, cols = np.concatenate([rows, diag]), np.concatenate([cols, diag])
         self.n = n
-        self.jp = M.indptr.astype(np.int64)
-        self.ji = M.indices.astype(np.int64)
-        R = M.tocsr()
-        colour, ncol = colour_columns(n, self.jp, self.ji, R.indptr.astype(np.int64), R.indices.astype(np.int64))
+        self.jp, self.ji = compressed_pattern(n, cols, rows)
+        rp, rj = compressed_pattern(n, rows, cols)
+        colour, ncol = colour_columns(n, self.jp, self.ji, rp, rj)
         order = np.argsort(colour, kind="stable").astype(np.int64)
         self.corder = order
         self.cptr = np.searchsorted(colour[order], np.arange(ncol + 1)).astype(np.int64)
@@ -193,6 +202,59 @@ class Pattern:
         return int(self.ji.size)
 
 
+#: SuperLU's options for the pivot sequence, part of the key of a cached choice
+_SUPERLU = {"permc_spec": "MMD_AT_PLUS_A", "diag_pivot_thresh": 0.01}
+#: cached choices kept at most (a training run analyses at many points; the oldest are not removed, new ones
+#: are simply not written beyond this)
+PIVOT_CACHE_MAX = 4096
+
+
+def pivot_sequence(pattern: Pattern, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SuperLU's row and column permutations (perm_r, perm_c) for the matrix ``values`` on ``pattern``.
+
+    SuperLU's choice is a function of the matrix and its options only, so it is kept in wadc's cache
+    folder, keyed by a digest of the pattern, the values, the options and scipy's version: a run that
+    analyses the same matrix again (every run of a case starts from the same point) reads it back instead of
+    importing scipy (most of a short run's start-up). Read with ``allow_pickle=False`` and checked to be two
+    permutations of range(n); anything else is chosen again."""
+    n = pattern.n
+    try:
+        scipy_version = version("scipy")
+    except Exception:                 # not installed as a distribution: then never cached
+        scipy_version = None
+    h = hashlib.sha1(repr((n, sorted(_SUPERLU.items()), scipy_version)).encode())
+    for a in (pattern.jp, pattern.ji, np.ascontiguousarray(values, dtype=np.float64)):
+        h.update(a.tobytes())
+    path = kernel_cache.user_cache() / "pivots" / f"{h.hexdigest()}.npy"
+    if scipy_version is not None and path.exists():
+        try:
+            perm = np.load(path, allow_pickle=False)
+            if perm.shape == (2, n) and perm.dtype == np.int64 and \
+                    all(np.array_equal(np.sort(p), np.arange(n)) for p in perm):
+                return perm[0].copy(), perm[1].copy()
+        except (OSError, ValueError):
+            pass                      # unreadable: chosen again below and rewritten
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+    M = sp.csc_matrix((values, pattern.ji, pattern.jp), shape=(n, n))
+    # minimum degree on A + A' (the pattern is structurally symmetric) and a diagonal preferred unless
+    # 100x smaller than the column's largest entry: half the fill of COLAMD with partial pivoting on
+    # npcc (10.0k against 19.3k entries in L + U); the refactorisation refuses pivots that grew tiny
+    lu = splu(M, **_SUPERLU)
+    perm_r, perm_c = lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64)
+    if scipy_version is not None:
+        try:
+            folder = path.parent
+            folder.mkdir(parents=True, exist_ok=True)
+            if sum(1 for _ in folder.iterdir()) < PIVOT_CACHE_MAX:
+                tmp = folder / f".{path.stem}.{os.getpid()}.npy"
+                np.save(tmp, np.stack([perm_r, perm_c]))
+                os.replace(tmp, path)
+        except OSError:               # a read-only cache: chosen again next time
+            pass
+    return perm_r, perm_c
+
+
 class SparseLU:
     """A pivot sequence and the L + U pattern for matrices with ``pattern``; arrays for the compiled code.
 
@@ -201,19 +263,9 @@ class SparseLU:
 
     def __init__(self, pattern: Pattern, values: np.ndarray):
         n = pattern.n
-        M = sp.csc_matrix((values, pattern.ji, pattern.jp), shape=(n, n))
-        # minimum degree on A + A' (the pattern is structurally symmetric) and a diagonal preferred unless
-        # 100x smaller than the column's largest entry: half the fill of COLAMD with partial pivoting on
-        # npcc (10.0k against 19.3k entries in L + U); the refactorisation refuses pivots that grew tiny
-        lu = splu(M, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.01)
-        self.perm_r = lu.perm_r.astype(np.int64)
-        self.perm_c = lu.perm_c.astype(np.int64)
-        B = sp.csr_matrix((np.ones(pattern.nnz), (self.perm_r[pattern.ji],
-                                                   self.perm_c[np.repeat(np.arange(n), np.diff(pattern.jp))])),
-                          shape=(n, n))
-        B.sum_duplicates()
-        B.sort_indices()
-        self.lp, self.lj, self.ldiag = symbolic_lu(n, B.indptr.astype(np.int64), B.indices.astype(np.int64))
+        self.perm_r, self.perm_c = pivot_sequence(pattern, values)
+        bp, bj = compressed_pattern(n, self.perm_r[pattern.ji], self.perm_c[np.repeat(np.arange(n), np.diff(pattern.jp))])
+        self.lp, self.lj, self.ldiag = symbolic_lu(n, bp, bj)
         self.dest, self.ddest = _destinations(n, pattern.jp, pattern.ji, self.perm_r, self.perm_c, self.lp, self.lj)
         self.lval = np.zeros(self.lj.size)
         self.wv = np.zeros(n)

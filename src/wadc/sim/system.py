@@ -89,8 +89,7 @@ class System:
         """:meth:`ybus` as the CSR triple (indptr, indices, data) the compiled code takes; the pattern (all
         branches, full diagonal) is the same whatever is switched, so Jacobian patterns stay valid."""
         diag = self.y_shunt + self.y_devices + (0.0 if extra is None else extra)
-        Y = self.branches.stamp_sparse(self.nb, branch_on, diag)
-        return (Y.indptr.astype(np.int64), Y.indices.astype(np.int64), Y.data.astype(complex))
+        return self.branches.stamp_csr(self.nb, branch_on, diag)
 
     def jacobian_pattern(self) -> Pattern:
         """Structural pattern of d[f; g]/dz. Devices couple only through the signals of their own generator
