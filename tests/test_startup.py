@@ -395,8 +395,10 @@ def test_ahead_of_time_simulate_command_imports_neither_numba_nor_scipy(aot_buil
              "'--quiet']\ntry:\n    app()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
              "print(cli, sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'scipy'))[:3])")
     env = {**os.environ, "WADC_CACHE_DIR": str(aot_build[0].parent), "WADC_AOT": "1"}
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env)
-    assert out.returncode == 0, out.stderr
+    # the first run of a case may need SuperLU's choice of pivots; a repeated run reads it back
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env)
+        assert out.returncode == 0, out.stderr
     assert out.stdout.split()[-2:] == ["False", "[]"], out.stdout
     assert (tmp_path / "r.parquet").exists()
 
@@ -467,3 +469,84 @@ def test_kernels_import_without_numba():
             "where = dae.CACHE_DIR\nprint(type(dae.integrate).__name__, where is not None, 'numba' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "True", "CPUDispatcher", "True", "True"]
+
+
+# --- a warm run without scipy -------------------------------------------------------------------------------
+
+def test_scipy_free_builders_give_scipys_arrays():
+    # the admittance CSR (values bit for bit: sums of the same entries in the same order) and the patterns,
+    # against scipy's canonical format; npcc has rows of more than 16 entries (scipy's own construction)
+    import scipy.sparse as sp
+
+    from wadc.case.loader import bundled_cases, load_case
+    from wadc.network.ybus import build_branches, shunt_admittance
+    from wadc.sim.sparse import compressed_pattern
+    rng = np.random.default_rng(3)
+    for name in bundled_cases():
+        c = load_case(name)
+        br, nb = build_branches(c), len(c.bus)
+        for on in (None, rng.uniform(size=br.f.size) > 0.3):
+            diag = shunt_admittance(c)
+            m = np.where(br.in_service if on is None else on, 1.0, 0.0)
+            Y = sp.csr_matrix((np.concatenate([br.yff * m, br.yft * m, br.ytf * m, br.ytt * m, diag]),
+                               (np.concatenate([br.f, br.f, br.t, br.t, np.arange(nb)]),
+                                np.concatenate([br.f, br.t, br.f, br.t, np.arange(nb)]))), shape=(nb, nb), dtype=complex)
+            Y.sum_duplicates()
+            Y.sort_indices()
+            yp, yj, yx = br.stamp_csr(nb, on, diag)
+            assert np.array_equal(yp, Y.indptr) and np.array_equal(yj, Y.indices)
+            assert yx.tobytes() == Y.data.tobytes(), name
+    rows, cols = rng.integers(0, 40, 300), rng.integers(0, 40, 300)
+    M = sp.csc_matrix((np.ones(300), (rows, cols)), shape=(40, 40))
+    M.sum_duplicates()
+    M.sort_indices()
+    jp, ji = compressed_pattern(40, cols, rows)
+    assert np.array_equal(jp, M.indptr) and np.array_equal(ji, M.indices)
+
+
+def test_pivot_sequence_is_superlus_and_read_back(tmp_path, monkeypatch):
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from wadc.sim import sparse
+    monkeypatch.setenv("WADC_CACHE_DIR", str(tmp_path))
+    rng = np.random.default_rng(5)
+    n = 30
+    rows, cols = rng.integers(0, n, 120), rng.integers(0, n, 120)
+    pattern = sparse.Pattern(n, rows, cols)
+    values = rng.normal(size=pattern.nnz) + 5.0 * (pattern.ji == np.repeat(np.arange(n), np.diff(pattern.jp)))
+    lu = spla.splu(sp.csc_matrix((values, pattern.ji, pattern.jp), shape=(n, n)), permc_spec="MMD_AT_PLUS_A",
+                   diag_pivot_thresh=0.01)
+    first = sparse.pivot_sequence(pattern, values)
+    assert np.array_equal(first[0], lu.perm_r) and np.array_equal(first[1], lu.perm_c)
+    (cached,) = (tmp_path / "pivots").glob("*.npy")
+
+    def no_superlu(*a, **k):
+        raise AssertionError("SuperLU called for a cached choice")
+    monkeypatch.setattr(spla, "splu", no_superlu)
+    again = sparse.pivot_sequence(pattern, values)
+    assert all(np.array_equal(a, b) for a, b in zip(again, first))
+    with pytest.raises(AssertionError, match="SuperLU called"):       # another matrix is not a cached one
+        sparse.pivot_sequence(pattern, values * 1.5)
+    monkeypatch.undo()
+    monkeypatch.setenv("WADC_CACHE_DIR", str(tmp_path))
+    # a damaged entry (not two permutations, or not a plain array) is chosen again, never trusted
+    for bad in (np.zeros((2, n), dtype=np.int64), np.array([{"x": 1}], dtype=object)):
+        np.save(cached, bad, allow_pickle=True)
+        got = sparse.pivot_sequence(pattern, values)
+        assert all(np.array_equal(a, b) for a, b in zip(got, first))
+        assert np.array_equal(np.load(cached), np.stack(first))
+
+
+def test_dense_power_flow_is_the_sparse_one(monkeypatch):
+    from wadc.case.loader import bundled_cases, load_case
+    from wadc.network import powerflow as pf
+    for name in bundled_cases():
+        c = load_case(name)
+        assert len(c.bus) <= pf.DENSE_MAX_BUSES
+        dense = pf.solve_power_flow(c)
+        monkeypatch.setattr(pf, "DENSE_MAX_BUSES", 0)
+        ref = pf.solve_power_flow(c)
+        monkeypatch.undo()
+        assert dense.iterations == ref.iterations and np.array_equal(dense.bus_type, ref.bus_type)
+        assert np.abs(dense.V - ref.V).max() < 1e-13 and np.abs(dense.gen_q - ref.gen_q).max() < 1e-12, name

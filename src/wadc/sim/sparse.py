@@ -176,7 +176,8 @@ def _destinations(n, jp, ji, perm_r, perm_c, lp, lj):
 def compressed_pattern(n: int, major: np.ndarray, minor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(pointers, indices) of the n x n pattern with entries at (major, minor): CSR for (rows, cols), CSC for
     (cols, rows); duplicates merged, indices sorted (scipy's canonical format; no scipy import)."""
-    key = np.unique(major.astype(np.int64) * n + minor.astype(np.int64))
+    key = np.sort(major.astype(np.int64) * n + minor.astype(np.int64))
+    key = key[np.concatenate(([True], key[1:] != key[:-1]))]     # not np.unique: it imports numpy.ma (20 ms)
     ptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(np.bincount(key // n, minlength=n), out=ptr[1:])
     return ptr, key % n
