@@ -9,7 +9,9 @@ and the OS file cache are warm for both tools; the ratio is the median of the pa
 - ``wadc --help`` (with ``andes --help``) and ``wadc cases`` (no ANDES counterpart);
 - ``wadc simulate`` on ANDES's kundur_full (imported once with ``wadc import-andes``, its Toggle
   disabled), 10 s with a three-phase fault at bus 8 (xf = 1e-4 pu, 1.0-1.1 s), time series saved
-  to parquet;
+  to parquet, after ``wadc warmup`` (its kernels compiled ahead of time, wadc.sim.aot: no numba, no
+  scipy); and the same on numba's cached kernels (``WADC_AOT=0``: what a user who never ran
+  ``wadc warmup`` gets, or one without a C compiler);
 - ``andes run -r tds --tf 10`` on the same case (ANDES's xlsx with the same Fault added and the
   Toggle out of service), with its default outputs (the .lst/.npz time series) written;
 - ``wadc simulate kundur-wind --scenario case2-fault`` (the paper's system with its wind farm; no
@@ -72,11 +74,13 @@ def first_run_env(tool: str, root: Path) -> dict:
     """An environment in which the tool finds none of its compiled code: wadc's numba kernels go to an
     empty NUMBA_CACHE_DIR; ANDES generates its code (~/.andes/pycode) under an empty HOME."""
     root.mkdir(parents=True)
-    return {**os.environ, "NUMBA_CACHE_DIR": str(root)} if tool == "wadc" else {**os.environ, "HOME": str(root)}
+    if tool == "wadc":                 # wadc's own cache (ahead-of-time kernels, pivots) then lives under it too
+        return {**{k: v for k, v in os.environ.items() if k != "WADC_CACHE_DIR"}, "NUMBA_CACHE_DIR": str(root)}
+    return {**os.environ, "HOME": str(root)}
 
 
 BUDGET = {"help": ("wadc_s", 0.5), "cases": ("wadc_s", 0.5), "first_run": ("wadc_s", 15.0),
-          "simulate": ("ratio", 5.0)}
+          "simulate": ("ratio", 5.0), "simulate_jit": ("ratio", 5.0)}
 WIND_SCENARIO = "case2-fault"
 
 
@@ -102,14 +106,20 @@ def main() -> None:
                  "simulate": (simulate, andes_tds),
                  # the paper's system through the CLI (DFIG farm, its own scenario; no ANDES counterpart)
                  "simulate_wind": (wadc + ["simulate", "kundur-wind", "--scenario", WIND_SCENARIO, "--quiet"], None)}
-        for w, a in pairs.values():       # warm: numba cache, ANDES's generated code, OS file cache
-            wall(w, work)
+        # wadc's own cache (ahead-of-time kernels, pivot sequences) private to this run, built by warmup
+        warm = {**os.environ, "WADC_CACHE_DIR": str(work / "wadc-cache"), "WADC_AOT": "1"}
+        envs = {k: warm for k in pairs}
+        pairs["simulate_jit"] = (simulate, andes_tds)
+        envs["simulate_jit"] = {**warm, "WADC_AOT": "0"}
+        wall(wadc + ["warmup"], work, warm)
+        for k, (w, a) in pairs.items():   # warm: numba cache, ANDES's generated code, OS file cache
+            wall(w, work, envs[k])
             if a:
                 wall(a, work)
         runs = {k: {"wadc": [], "andes": []} for k in pairs}
         for _ in range(args.repeats):     # interleaved, so that load on the machine hits both alike
             for k, (w, a) in pairs.items():
-                runs[k]["wadc"].append(wall(w, work))
+                runs[k]["wadc"].append(wall(w, work, envs[k]))
                 if a:
                     runs[k]["andes"].append(wall(a, work))
         runs["first_run"] = {"wadc": [], "andes": []}
@@ -117,6 +127,7 @@ def main() -> None:
         for i in range(args.first_runs):
             runs["first_run"]["wadc"].append(wall(simulate, work, first_run_env("wadc", work / f"numba{i}")))
             runs["first_run"]["andes"].append(wall(andes_tds, work, first_run_env("andes", work / f"home{i}")))
+            # every model's kernels by numba, then ahead of time (NUMBA_CACHE_DIR holds both caches)
             runs["warmup"]["wadc"].append(wall(wadc + ["warmup"], work, first_run_env("wadc", work / f"warm{i}")))
     commands = {}
     for k, r in runs.items():
@@ -144,7 +155,7 @@ def main() -> None:
             andes = f"andes {row['andes_s']:6.2f} s  ratio {row['ratio']:5.2f}" if "andes_s" in row else ""
             verdict = f"target {row['target']}: {'met' if row['met'] else 'NOT met'}" if "target" in row else \
                 f"{row['simulated_s_per_wall_s']:.1f} simulated s per wall s" if "simulated_s_per_wall_s" in row else ""
-            print(f"{k:13s} wadc {row['wadc_s']:6.2f} s  {andes:32s} {verdict}")
+            print(f"{k:14s} wadc {row['wadc_s']:6.2f} s  {andes:32s} {verdict}")
 
 
 if __name__ == "__main__":

@@ -392,7 +392,7 @@ def test_ahead_of_time_simulate_command_imports_neither_numba_nor_scipy(aot_buil
     import os
     probe = ("import sys\nfrom wadc.cli import app\ncli = 'numba' in sys.modules or 'scipy' in sys.modules\n"
              f"sys.argv = ['wadc', 'simulate', 'kundur-textbook', '--t-end', '0.2', '--out', {str(tmp_path / 'r.parquet')!r}, "
-             "'--quiet']\ntry:\n    app()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+             "'--quiet', '--force']\ntry:\n    app()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
              "print(cli, sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'scipy'))[:3])")
     env = {**os.environ, "WADC_CACHE_DIR": str(aot_build[0].parent), "WADC_AOT": "1"}
     # the first run of a case may need SuperLU's choice of pivots; a repeated run reads it back
