@@ -132,15 +132,35 @@ def test_commands_say_when_they_compile(monkeypatch, args):
     assert r.exit_code == 0 and "compiling" not in r.output
 
 
+def _can_build_extensions() -> bool:
+    import os
+    import shutil
+    import sysconfig
+    return os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")) and \
+        any(shutil.which(c) for c in ("cc", "gcc"))
+
+
 @pytest.fixture(scope="module")
 def aot_build(tmp_path_factory):
     """``wadc warmup`` in a process of its own, its ahead-of-time module in a folder of the test's."""
     import os
+    if not _can_build_extensions():
+        pytest.skip("no C compiler or no Python headers: the ahead-of-time kernels cannot be built here")
     where = tmp_path_factory.mktemp("wadc-cache")
     env = {**os.environ, "WADC_CACHE_DIR": str(where), "WADC_AOT": "1"}
     r = subprocess.run([sys.executable, "-m", "wadc", "warmup"], capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr
     return where / "aot", r.stderr
+
+
+def test_warmup_without_a_compiler_keeps_numbas_kernels(tmp_path):
+    import os
+    env = {**os.environ, "WADC_CACHE_DIR": str(tmp_path), "WADC_AOT": "1", "CC": str(tmp_path / "no-such-cc")}
+    r = subprocess.run([sys.executable, "-m", "wadc", "warmup"], capture_output=True, text=True, env=env)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    notice = [ln for ln in r.stderr.splitlines() if "not built" in ln]
+    assert len(notice) == 1 and "numba's kernels serve" in notice[0] and "kernels ready in" in r.stderr
+    assert not list(tmp_path.glob("aot/*.json"))
 
 
 def test_warmup_compiles_every_warmup_case(aot_build):

@@ -255,8 +255,8 @@ def build(log=None) -> Path | None:
         tmpm.write_text(json.dumps(meta))
         os.replace(tmpm, where / f"{name}.json")     # the manifest last: a half-written module is never used
     except Exception as exc:        # no compiler, headers or setuptools: the numba path stays, said once
-        say(f"ahead-of-time kernels not built ({type(exc).__name__}: {str(exc).strip().splitlines()[-1][:200] if str(exc).strip() else ''}); "
-            f"numba's kernels serve")
+        why = (str(exc).strip().splitlines() or [""])[0][:200]
+        say(f"ahead-of-time kernels not built ({type(exc).__name__}: {why}); numba's kernels serve")
         return None
     for f in where.glob(f"{PREFIX}*"):
         if not f.name.startswith(name):
