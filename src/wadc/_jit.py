@@ -7,8 +7,9 @@ options and returns a placeholder. The first use of any placeholder (a call, or 
 ``_cache`` or ``py_func``) imports numba and turns *every* recorded function into the dispatcher
 ``numba.njit(**options)`` would have made at import (same function, same options, same on-disk cache),
 and puts the dispatchers in place of the placeholders in every loaded module, so that compiled callers
-resolve their callees' globals to dispatchers as before. Modules imported after that get dispatchers
-directly.
+resolve their callees' globals to dispatchers as before (a placeholder kept elsewhere, e.g. as a class
+attribute, still works from Python: it calls its dispatcher). Modules imported after that get
+dispatchers directly.
 
 Hooks registered with :func:`on_numba` run once, right after, before any kernel is compiled or loaded
 from numba's cache (wadc.sim.kernel_cache drops stale caches there).
@@ -64,18 +65,6 @@ def njit(*args, **options):
     if args:
         raise TypeError("wadc._jit.njit takes the kernel function or keyword options only")
     return decorate
-
-
-def is_kernel(obj) -> bool:
-    """A kernel decorated here, whether numba made it yet or not (no import of numba)."""
-    if isinstance(obj, _Lazy):
-        return True
-    return _numba is not None and isinstance(obj, _numba.core.registry.CPUDispatcher)
-
-
-def loaded() -> bool:
-    """Whether numba has been imported for the kernels."""
-    return _numba is not None
 
 
 def on_numba(hook) -> None:
