@@ -1,4 +1,5 @@
 import os
+import tempfile
 
 import pytest
 
@@ -10,6 +11,8 @@ from wadc.sim.system import build_system
 os.environ.setdefault("WADC_KERNELS", "complete")
 # numba's kernels unless a test asks for the ahead-of-time ones (a user's `wadc warmup` must not change the suite)
 os.environ.setdefault("WADC_AOT", "0")
+# wadc's own cache (pivot sequences, ahead-of-time kernels) in a folder of the run's, not the user's
+os.environ.setdefault("WADC_CACHE_DIR", tempfile.mkdtemp(prefix="wadc-test-cache-"))
 
 
 @pytest.fixture(scope="session")
