@@ -18,6 +18,7 @@ share no row can be perturbed together (greedy distance-2 colouring of the struc
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import os
 from importlib.metadata import version
@@ -210,6 +211,16 @@ _SUPERLU = {"permc_spec": "MMD_AT_PLUS_A", "diag_pivot_thresh": 0.01}
 PIVOT_CACHE_MAX = 4096
 
 
+@functools.cache
+def _scipy_version() -> str | None:
+    """scipy's version from its metadata (5 ms a look-up, importing scipy 0.2-0.3 s); None if scipy is not
+    installed as a distribution (then nothing is cached)."""
+    try:
+        return version("scipy")
+    except Exception:
+        return None
+
+
 def pivot_sequence(pattern: Pattern, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """SuperLU's row and column permutations (perm_r, perm_c) for the matrix ``values`` on ``pattern``.
 
@@ -219,10 +230,7 @@ def pivot_sequence(pattern: Pattern, values: np.ndarray) -> tuple[np.ndarray, np
     importing scipy (most of a short run's start-up). Read with ``allow_pickle=False`` and checked to be two
     permutations of range(n); anything else is chosen again."""
     n = pattern.n
-    try:
-        scipy_version = version("scipy")
-    except Exception:                 # not installed as a distribution: then never cached
-        scipy_version = None
+    scipy_version = _scipy_version()
     h = hashlib.sha1(repr((n, sorted(_SUPERLU.items()), scipy_version)).encode())
     for a in (pattern.jp, pattern.ji, np.ascontiguousarray(values, dtype=np.float64)):
         h.update(a.tobytes())
