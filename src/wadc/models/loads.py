@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from wadc._jit import njit
 
 from wadc.models.base import COL_BUS, COL_OUT, ModelType, Param
 

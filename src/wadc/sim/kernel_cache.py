@@ -14,12 +14,24 @@ when set, or in the user's cache folder when the package folder is read-only.
 from __future__ import annotations
 
 import hashlib
+import os
 import sys
 from pathlib import Path
 from types import ModuleType
 
 STAMP = "wadc-kernels.sha1"
 _ROOT = Path(__file__).resolve().parent.parent          # the wadc package
+
+
+def user_cache() -> Path:
+    """wadc's own cache folder (ahead-of-time kernels, pivot sequences): ``$WADC_CACHE_DIR``, else
+    ``$NUMBA_CACHE_DIR/wadc`` when that is set (an isolated numba cache isolates this one too), else the
+    user's cache folder (``$XDG_CACHE_HOME`` or ``~/.cache``)/wadc."""
+    if os.environ.get("WADC_CACHE_DIR"):
+        return Path(os.environ["WADC_CACHE_DIR"])
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return Path(os.environ["NUMBA_CACHE_DIR"]) / "wadc"
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "wadc"
 
 
 def kernel_sources() -> list[Path]:
@@ -75,8 +87,8 @@ def drop_stale(anchor) -> tuple[Path, bool]:
 
 def is_cached(*dispatchers) -> bool | None:
     """True if every dispatcher has a cache entry for its current source (numba will load rather than
-    compile it); None when numba's cache index cannot be read (then nothing is claimed)."""
+    compile it) or is compiled ahead of time (wadc.sim.aot); None when numba's cache index cannot be read (then nothing is claimed)."""
     try:
-        return all(bool(d._cache._cache_file._load_index()) for d in dispatchers)
+        return all(getattr(d, "ahead_of_time", False) or bool(d._cache._cache_file._load_index()) for d in dispatchers)
     except Exception:            # numba's private index format changed: say nothing rather than guess
         return None
