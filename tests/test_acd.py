@@ -441,8 +441,10 @@ def test_the_policy_is_silent_at_rest_at_every_frame_age(trained):
         s[-1] = age / 0.3
         assert np.array_equal(ctrl.policy(s[None])[0][0], np.zeros(ctrl.n_u)), age
         u = np.empty(ctrl.n_u)
-        _decide(ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1, ctrl.critic.b1,
-                ctrl.critic.W2, ctrl.critic.b2, s, u, False)
+        i = ctrl.identifier
+        _decide(ctrl.config.predict, 0.3 / ctrl.step_s, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1, i.b1, i.W2,
+                i.b2, ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1,
+                ctrl.critic.b1, ctrl.critic.W2, ctrl.critic.b2, s, u, False)
         assert np.abs(u).max() < 1e-14, age          # compiled: the same sums in another order
     s = np.zeros((2, ctrl.n_s))
     s[:, 0] = 1.0

@@ -6,7 +6,7 @@ Table I), on the controller's *information state* at decision k
     s_k = [x_k, x_{k-1}, u_{k-1}, ..., u_{k-L}, age_k / 0.3 s]
 
     identifier (WANNID)  [s_k, u_k]  -> 35 -> x_{k+1} - x_k     (predicts the next received frame)
-    action               s_k         -> 25 -> u_k                u = u_max (tanh y(s) - tanh y(s0))
+    action               P(s_k)      -> 25 -> u_k                u = u_max (tanh y(P(s)) - tanh y(P(s0)))
     critic               s_k         -> 25 -> J (HDP, scalar) or lambda = dJ/ds (DHP)
 
 x = the wide-area state of the PMU layer (COI speeds of the machines, per farm its frequency against the
@@ -21,6 +21,12 @@ Departures from the paper, and why (docs/control.md, "Adaptive critic"):
   gradient through it is zero. The information state therefore carries the actions still "in flight"
   (L = ``u_taps`` past decisions, 6 x 50 ms = 300 ms by default) and the age of the newest frame; with it the
   plant is Markov again and the critic learns what an action in flight costs.
+* **Prediction to the present** (``predict``, the paper's WANNID used as a predictor, like the LQG's
+  prediction over the delay but with the learned model): the action network acts on P(s_k), the information
+  state predicted to frame age 0 by rolling the identifier forward over the frame's age (age / 50 ms steps,
+  interpolated between whole steps) with the actions in flight from the taps. The identifier and the critic
+  keep the received state s_k. Without it the critic was certified only up to 0.23 s of frame age (the
+  inter-area mode's damping fell with the phase lag of the delay); with it up to 0.35 s (docs/control.md).
 * **Decision rate and discount.** The paper decides every frame with an unstated discount; gamma = 0.9 per
   1/60 s frame is a 0.17 s horizon against a 1.5-1.9 s inter-area period. Here the controller decides every
   ``decide_every`` frames (3: 20 Hz at 60 frames/s) with gamma = 0.97 per decision: a horizon of
@@ -222,6 +228,11 @@ class ACDConfig:
     edot_scale: float = 0.5           # 1/s of Edot/E that maps to 1
     hidden: tuple[int, int, int] = (35, 25, 25)
     u_taps: int = 6                   # past decisions in the information state (actions in flight)
+    # the action network acts on the information state predicted to the present by the identifier rolled over
+    # the frame's age with the actions in flight (:meth:`AdaptiveCriticWAC.predict_present`); False: on the
+    # received frame (weights saved before the field existed)
+    predict: bool = True
+    frame_rate: float = 60.0          # PMU frames/s: an identifier step is decide_every / frame_rate s
     teacher_areas: bool = True        # the warm start imitates the teacher law on area signals (TeacherLaw.areas)
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
@@ -252,14 +263,21 @@ class ACDConfig:
             raise ValueError(f"online_horizon must be a positive whole number of decisions, got {self.online_horizon}")
         if min(self.lr_identifier, self.lr_critic, self.lr_action, self.online_rho) < 0:
             raise ValueError("learning rates and online_rho must be >= 0")
+        if not self.frame_rate > 0:
+            raise ValueError(f"frame_rate must be positive (PMU frames per second), got {self.frame_rate}")
         if len(self.hidden) != 3 or min(self.hidden) < 1:
             raise ValueError(f"hidden must be three positive sizes (identifier, action, critic), got {self.hidden}")
 
 
-def centred_policy(net: MLP, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """us = tanh(y(s)) - tanh(y(s0)) clipped to [-1, 1], with h and y at s (see AdaptiveCriticWAC.policy)."""
+def centred_policy(net: MLP, s: np.ndarray, present=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """us = tanh(y(P(s))) - tanh(y(P(s0))) clipped to [-1, 1], with h and y at P(s) (see
+    AdaptiveCriticWAC.policy); P = ``present`` (the prediction to the present, or none)."""
+    s0 = np.zeros_like(s)
+    s0[..., -1] = s[..., -1]
+    if present is not None:
+        s, s0 = present(s), present(s0)
     y, h = net.forward(s)
-    y0 = net.at_rest(s)[0]
+    y0 = net.forward(s0)[0]
     return np.clip(np.tanh(y) - np.tanh(y0), -1.0, 1.0), h, y
 
 
@@ -326,6 +344,76 @@ class AdaptiveCriticWAC:
         nx, nu, L = self.n_x, self.n_u, self.config.u_taps
         return np.concatenate([xnext, s[..., :nx], u, s[..., 2 * nx:2 * nx + (L - 1) * nu], s[..., -1:]], axis=-1)
 
+    # -- prediction over the frame's age ---------------------------------------------------------------
+    @property
+    def step_s(self) -> float:
+        """Seconds between decisions: what one identifier step predicts ahead."""
+        return self.config.decide_every / self.config.frame_rate
+
+    def predict_present(self, s: np.ndarray, tape: bool = False):
+        """The information state predicted to the present (frame age 0): the identifier rolled forward
+        n = age / step_s decisions from s (the actions in flight are in the taps; the decisions not made yet
+        are 0: with the frames n steps old they have not reached the frames predicted), the two newest
+        predicted frames interpolated linearly between whole steps (so that the policy is continuous in the
+        age), the taps kept and the age set to 0. At most ``u_taps`` steps (the actions in flight known).
+        With ``tape`` also what :meth:`present_vjp` needs. Without ``config.predict``: s itself."""
+        if not self.config.predict:
+            return (s, None) if tape else s
+        nx, nu, L = self.n_x, self.n_u, self.config.u_taps
+        s2 = np.atleast_2d(s)
+        B = len(s2)
+        n_raw = s2[:, -1] * (AGE_SCALE / self.step_s)
+        n = np.clip(n_raw, 0.0, float(L))
+        k = np.floor(n + 1e-9).astype(int)
+        Kr = np.ceil(n - 1e-9).astype(int)          # steps this row needs
+        w = np.where(k >= Kr, 0.0, np.clip(n - k, 0.0, 1.0))
+        K = int(Kr.max()) if B else 0
+        zero = np.zeros((B, nu))
+        states, hidden, r = [s2], [], s2
+        for _ in range(K):
+            d, hm = self.identifier.forward(np.concatenate([r, zero], axis=1))
+            hidden.append(hm)
+            r = self.shift(r, r[:, :nx] + d, zero)
+            states.append(r)
+        St = np.stack(states)
+        rows = np.arange(B)
+        lo, hi = St[k, rows], St[np.minimum(k + 1, Kr), rows]
+        out = s2.copy()
+        out[:, :2 * nx] = (1 - w)[:, None] * lo[:, :2 * nx] + w[:, None] * hi[:, :2 * nx]
+        out[:, -1] = 0.0
+        out = out.reshape(s.shape)
+        if not tape:
+            return out
+        inside = (n_raw > 0) & (n_raw < L)
+        return out, (St, hidden, k, w, K, Kr, inside, hi - lo)
+
+    def present_vjp(self, tape, g: np.ndarray) -> np.ndarray:
+        """g' dP/ds for the rows of g (the gradient with respect to :meth:`predict_present`'s output)."""
+        if tape is None:
+            return g
+        nx, nu, L, ns = self.n_x, self.n_u, self.config.u_taps, self.n_s
+        St, hidden, k, w, K, Kr, inside, diff = tape
+        g2 = np.atleast_2d(g)
+        B, rows = len(g2), np.arange(len(g2))
+        acc = np.zeros((K + 1, B, ns))
+        acc[k, rows, :2 * nx] += (1 - w)[:, None] * g2[:, :2 * nx]
+        acc[np.minimum(k + 1, Kr), rows, :2 * nx] += w[:, None] * g2[:, :2 * nx]
+        a = acc[K]
+        for j in range(K - 1, -1, -1):          # back through x' = x + f(s, 0) and the shift of the taps
+            a_z = self.identifier.input_grad(hidden[j], a[:, :nx])
+            a_s = a_z[:, :ns].copy()
+            a_s[:, :nx] += a[:, :nx] + a[:, nx:2 * nx]
+            a_s[:, 2 * nx:2 * nx + (L - 1) * nu] += a[:, 2 * nx + nu:2 * nx + L * nu]
+            a_s[:, -1] += a[:, -1]
+            a = a_s + acc[j]
+        a = a.copy()
+        a[:, 2 * nx:ns - 1] += g2[:, 2 * nx:ns - 1]
+        a[:, -1] += inside * (AGE_SCALE / self.step_s) * np.sum(diff[:, :2 * nx] * g2[:, :2 * nx], axis=1)
+        return a.reshape(np.shape(g))
+
+    def _present_fn(self):
+        return self.predict_present if self.config.predict else None
+
     # -- stage cost (eq. 19, made well posed; see the module docstring) -------------------------------
     def utility(self, xs: np.ndarray, us: np.ndarray) -> float | np.ndarray:
         return (xs * xs) @ self.q + self.config.R * np.sum(us * us, axis=-1)
@@ -334,14 +422,15 @@ class AdaptiveCriticWAC:
         return 2.0 * self.q * xs, 2.0 * self.config.R * us
 
     def policy(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Scaled action us = tanh(y(s)) - tanh(y(s0)), with the hidden layer and y (one row or a batch);
-        s0 = the rest state at s's frame age (no deviation, no action in flight).
+        """Scaled action us = tanh(y(P(s))) - tanh(y(P(s0))), with the hidden layer and y at P(s) (one row or
+        a batch); s0 = the rest state at s's frame age (no deviation, no action in flight), P the prediction
+        to the present (:meth:`predict_present`; the identity without ``config.predict``).
 
         Centred so that the controller is silent at the equilibrium *at every frame age*: a wide-area damper
         must not move the operating point. (Centred at s = 0 instead, a frame age of 50 ms alone gave a
         constant 0.0005-0.0015 pu on the exciters and 0.0013 pu on the farm's Q, which the taps fed back to a
         steady 0.0023 pu; on slow disturbances that bias, not the damping, decided the IAE.)"""
-        return centred_policy(self.action, s)
+        return centred_policy(self.action, s, self._present_fn())
 
     def J(self, s: np.ndarray) -> tuple[float | np.ndarray, np.ndarray]:
         out, h = self.critic.forward(s)
@@ -362,7 +451,9 @@ class AdaptiveCriticWAC:
             J = self._learn_compiled(self.s, self.last_u, s, us)
         else:
             self.skipped_updates += self.learning and self.decisions >= 1
-            J = _decide(a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, us, hdp)
+            i = self.identifier
+            J = _decide(self.config.predict, AGE_SCALE / self.step_s, self.n_x, self.n_u, self.config.u_taps,
+                        i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, us, hdp)
         if self.behaviour is not None:     # pre-training: another law drives the plant, the taps record it
             us = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
         if self.exploration > 0:
@@ -401,15 +492,19 @@ class AdaptiveCriticWAC:
         action shows up in the predicted frames only after the latency: H must span it."""
         cfg, nx, nu, ns, L = self.config, self.n_x, self.n_u, self.n_s, self.config.u_taps
         g, B = cfg.gamma, len(S)
-        y0, h0, S0 = self.action.at_rest(S)          # the age is constant along the rollout
+        S0 = np.zeros_like(S)                        # the rest state; the age is constant along the rollout
+        S0[:, -1] = S[:, -1]
+        S0 = self.predict_present(S0)
+        y0, h0 = self.action.forward(S0)
         t0 = np.tanh(y0)
         tape, s, total = [], S, 0.0
         for j in range(horizon):
-            y, ha = self.action.forward(s)
+            sp, ptape = self.predict_present(s, tape=True)
+            y, ha = self.action.forward(sp)
             u = np.clip(np.tanh(y) - t0, -1.0, 1.0)
             z = np.concatenate([s, u], axis=1)
             d, hm = self.identifier.forward(z)
-            tape.append((s, y, ha, u, z, hm))
+            tape.append((s, y, ha, u, z, hm, sp, ptape))
             total += g ** j * float(np.sum(self.utility(s[:, :nx], u)))
             s = self.shift(s, s[:, :nx] + d, u)
         if cfg.mode == "hdp":
@@ -422,7 +517,7 @@ class AdaptiveCriticWAC:
         grads = {k: np.zeros_like(getattr(self.action, k)) for k in MLP.PARAMS}
         gy0 = np.zeros((B, nu))
         for j in range(horizon - 1, -1, -1):
-            s, y, ha, u, z, hm = tape[j]
+            s, y, ha, u, z, hm, sp, ptape = tape[j]
             a_xhat = a[:, :nx]
             a_z = self.identifier.input_grad(hm, a_xhat)
             a_s = a_z[:, :ns].copy()
@@ -435,10 +530,10 @@ class AdaptiveCriticWAC:
             if j == 0 and anchor is not None:
                 a_u = a_u + 2.0 * rho * (u - anchor)
             a_y = a_u * (1 - np.tanh(y) ** 2)
-            for k, v in self.action.param_grads(s, ha, a_y).items():
+            for k, v in self.action.param_grads(sp, ha, a_y).items():
                 grads[k] += v
             gy0 += a_u
-            a = a_s + self.action.input_grad(ha, a_y)
+            a = a_s + self.present_vjp(ptape, self.action.input_grad(ha, a_y))
         for k, v in self.action.param_grads(S0, h0, gy0 * (1 - t0 ** 2)).items():
             grads[k] -= v
         return {k: v / B for k, v in grads.items()}, total / B
@@ -454,8 +549,16 @@ class AdaptiveCriticWAC:
         lam1, _ = self.J(S1)
         Up, Ha, Ya = self.policy(S)
         du_ds = (1 - np.tanh(Ya) ** 2)[:, :, None] * self.action.input_jacobian(Ha)          # B x nu x ns
-        y0, h0, _ = self.action.at_rest(S)          # the centre moves with the frame age
-        du_ds[:, :, -1] -= (1 - np.tanh(y0) ** 2) * self.action.input_jacobian(h0)[:, :, -1]
+        S0 = np.zeros_like(S)                       # the centre moves with the frame age
+        S0[:, -1] = S[:, -1]
+        P0, tape0 = self.predict_present(S0, tape=True)
+        y0, h0 = self.action.forward(P0)
+        dc0 = (1 - np.tanh(y0) ** 2)[:, :, None] * self.action.input_jacobian(h0)
+        if cfg.predict:                             # through the prediction to the present: rows of du/ds^ dP/ds
+            _, tape = self.predict_present(S, tape=True)
+            du_ds = np.stack([self.present_vjp(tape, du_ds[:, i]) for i in range(nu)], axis=1)
+            dc0 = np.stack([self.present_vjp(tape0, dc0[:, i]) for i in range(nu)], axis=1)
+        du_ds[:, :, -1] -= dc0[:, :, -1]
         _, hm, _ = self.predict(S, U)
         dm = self.identifier.input_jacobian(hm)                                              # B x nx x (ns+nu)
         # ds'/ds and ds'/du: the predicted frame on top, the rest a shift of the taps
@@ -490,7 +593,7 @@ class AdaptiveCriticWAC:
         out, hc = self.critic.forward(S)
         e_c = out - target
         self.critic.step(self.critic.param_grads(S, hc, e_c / len(S)), cfg.lr_critic)
-        anchor = centred_policy(self.anchor, S1)[0]
+        anchor = centred_policy(self.anchor, S1, self._present_fn())[0]
         grads, _ = self.rollout_gradient(S1, cfg.online_horizon, anchor, cfg.online_rho)
         self.action.step(grads, cfg.lr_action)
         return {"identifier": float(np.vdot(e_m, e_m)) / e_m.size, "critic": float(np.vdot(e_c, e_c)) / e_c.size}
@@ -501,7 +604,7 @@ class AdaptiveCriticWAC:
         cfg, i, a, c, p = self.config, self.identifier, self.action, self.critic, self.anchor
         return _online_update(cfg.mode == "dhp", s, u, s1, self.n_x, self.n_u, cfg.u_taps, cfg.gamma, self.q,
                               cfg.R, cfg.lr_identifier, cfg.lr_critic, cfg.lr_action, cfg.online_horizon,
-                              cfg.online_rho, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2,
+                              cfg.online_rho, cfg.predict, AGE_SCALE / self.step_s, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2,
                               c.b2, p.W1, p.b1, p.W2, p.b2, u_out)
 
     # -- weights ---------------------------------------------------------------------------------------
@@ -544,6 +647,8 @@ class AdaptiveCriticWAC:
             cfg = dict(w.config)
             # weights saved before the field existed were warm-started on the own-speed teacher law
             cfg.setdefault("teacher_areas", False)
+            # and acted on the received frame (their action network never saw a predicted state)
+            cfg.setdefault("predict", False)
             if "hidden" in cfg:
                 cfg["hidden"] = tuple(cfg["hidden"])
             config = ACDConfig(**cfg)
@@ -657,20 +762,92 @@ def _policy(aW1, ab1, aW2, ab2, s, ha, ya, t0, u):
 
 
 @njit(cache=True)
-def _at_rest(aW1, ab1, aW2, ab2, age):
-    """MLP.at_rest for one row: the rest state is zero but for its last entry, the frame age."""
-    h0 = np.tanh(ab1 + aW1[:, -1] * age)
-    return h0, aW2 @ h0 + ab2
+def _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, out):
+    """AdaptiveCriticWAC.predict_present for one row (spa: identifier steps per unit of the scaled age);
+    out = P(s), St[0..K] and Hm[0..K-1] its tape. Returns (k, w, K, inside) for :func:`_present_vjp`."""
+    ns = s.size
+    out[:] = s
+    if not predict:
+        return 0, 0.0, 0, False
+    n_raw = s[ns - 1] * spa
+    n = min(max(n_raw, 0.0), float(L))
+    k = int(math.floor(n + 1e-9))
+    K = int(math.ceil(n - 1e-9))
+    w = 0.0 if k >= K else min(max(n - k, 0.0), 1.0)
+    St[0] = s
+    z = np.zeros(ns + nu)
+    d = np.empty(nx)
+    for j in range(K):
+        r, nxt = St[j], St[j + 1]
+        z[:ns] = r
+        _fwd(iW1, ib1, iW2, ib2, z, Hm[j], d)
+        nxt[:nx] = r[:nx] + d
+        nxt[nx:2 * nx] = r[:nx]
+        nxt[2 * nx:2 * nx + nu] = 0.0
+        nxt[2 * nx + nu:2 * nx + L * nu] = r[2 * nx:2 * nx + (L - 1) * nu]
+        nxt[ns - 1] = r[ns - 1]
+    hi = min(k + 1, K)
+    for i in range(2 * nx):
+        out[i] = (1.0 - w) * St[k, i] + w * St[hi, i]
+    out[ns - 1] = 0.0
+    return k, w, K, (n_raw > 0.0) and (n_raw < L)
 
 
 @njit(cache=True)
-def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, rho,
+def _present_vjp(predict, iW1, iW2, St, Hm, k, w, K, inside, spa, g, nx, nu, L, out):
+    """AdaptiveCriticWAC.present_vjp for one row: out = g' dP/ds."""
+    ns = g.size
+    if not predict:
+        out[:] = g
+        return
+    hi = min(k + 1, K)
+    a = np.zeros(ns)
+    a_z = np.empty(ns + nu)
+    da = np.empty(iW1.shape[0])
+    for j in range(K, -1, -1):
+        if j < K:                   # back through x' = x + f(s, 0) and the shift of the taps
+            _back(iW1, iW2, Hm[j], a[:nx], da, a_z)
+            b = a_z[:ns].copy()
+            b[:nx] += a[:nx] + a[nx:2 * nx]
+            b[2 * nx:2 * nx + (L - 1) * nu] += a[2 * nx + nu:2 * nx + L * nu]
+            b[ns - 1] += a[ns - 1]
+            a = b
+        if j == k:
+            a[:2 * nx] += (1.0 - w) * g[:2 * nx]
+        if j == hi:
+            a[:2 * nx] += w * g[:2 * nx]
+    a[2 * nx:ns - 1] += g[2 * nx:ns - 1]
+    if inside:
+        acc = 0.0
+        for i in range(2 * nx):
+            acc += (St[hi, i] - St[k, i]) * g[i]
+        a[ns - 1] += spa * acc
+    out[:] = a
+
+
+@njit(cache=True)
+def _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, age, nx, nu, L, spa, St, Hm, p0):
+    """The policy's centre: (h0, y0) of the action network at p0 = P(s0), s0 the rest state at the scaled
+    frame age ``age``; St, Hm: the prediction's tape. Returns (h0, y0, k, w, K, inside)."""
+    s0 = np.zeros(p0.size)
+    s0[p0.size - 1] = age
+    k, w, K, inside = _present(predict, iW1, ib1, iW2, ib2, s0, nx, nu, L, spa, St, Hm, p0)
+    h0, y0 = np.empty(aW1.shape[0]), np.empty(aW2.shape[0])
+    _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
+    return h0, y0, k, w, K, inside
+
+
+@njit(cache=True)
+def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, rho, predict, spa,
                    iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, u_out):
     """AdaptiveCriticWAC.learn for one transition (s, u) -> s1, in place; u_out = the updated policy at s1.
     Returns J(s1) after the update (HDP; 0 for DHP)."""
     ns = s.size
     hi, ha_n, hc = iW1.shape[0], aW1.shape[0], cW1.shape[0]
     nc = cW2.shape[0]
+    St, Hm = np.empty((L + 1, ns)), np.empty((max(L, 1), hi))
+    St0, Hm0 = np.empty((L + 1, ns)), np.empty((max(L, 1), hi))
+    ps, p0 = np.empty(ns), np.empty(ns)
     # 1. identifier: one step on the newest transition
     z = np.empty(ns + nu)
     z[:ns] = s
@@ -691,13 +868,21 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         target[0] = c + gamma * out1[0]
     else:
         lam1 = out1
-        h0, y0 = _at_rest(aW1, ab1, aW2, ab2, s[ns - 1])
+        h0, y0, k0, w0, K0, in0 = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L,
+                                          spa, St0, Hm0, p0)
         t0 = np.tanh(y0)
+        k1, w1, K1, in1 = _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, ps)
         hav, yav, up = np.empty(ha_n), np.empty(nu), np.empty(nu)
-        _policy(aW1, ab1, aW2, ab2, s, hav, yav, t0, up)
-        # du/ds = diag(1 - tanh(y)^2) W2 diag(1 - h^2) W1, less the centre's dependence on the age
-        du_ds = ((aW2 * (1.0 - hav * hav)) @ aW1) * (1.0 - np.tanh(yav) ** 2).reshape(nu, 1)
-        du_ds[:, ns - 1] -= ((aW2 * (1.0 - h0 * h0)) @ aW1[:, ns - 1]) * (1.0 - t0 * t0)
+        _policy(aW1, ab1, aW2, ab2, ps, hav, yav, t0, up)
+        # du/ds = diag(1 - tanh(y)^2) W2 diag(1 - h^2) W1 dP/ds, less the centre's dependence on the age
+        dup = ((aW2 * (1.0 - hav * hav)) @ aW1) * (1.0 - np.tanh(yav) ** 2).reshape(nu, 1)
+        dc0 = ((aW2 * (1.0 - h0 * h0)) @ aW1) * (1.0 - t0 * t0).reshape(nu, 1)
+        du_ds = np.empty((nu, ns))
+        row = np.empty(ns)
+        for i in range(nu):
+            _present_vjp(predict, iW1, iW2, St, Hm, k1, w1, K1, in1, spa, dup[i], nx, nu, L, du_ds[i])
+            _present_vjp(predict, iW1, iW2, St0, Hm0, k0, w0, K0, in0, spa, dc0[i], nx, nu, L, row)
+            du_ds[i, ns - 1] -= row[ns - 1]
         _fwd(iW1, ib1, iW2, ib2, z, hm, d)                       # the identifier after its step
         dm = (iW2 * (1.0 - hm * hm)) @ iW1                      # nx x (ns + nu)
         lx = lam1[:nx]
@@ -714,11 +899,13 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     _param_step(cW1, cb1, cW2, cb2, s, hcv, out - target, lr_c, 1.0)
     # 3. action: the H-step rollout gradient at s1, proximal to the anchor policy (pW) at s1
     if lr_a > 0.0:
-        _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2,
-                     cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2)
+        _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2,
+                     aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2)
     # the decision at s1 with the updated weights, and J(s1) for the trace
-    h0, y0 = _at_rest(aW1, ab1, aW2, ab2, s1[ns - 1])
-    _policy(aW1, ab1, aW2, ab2, s1, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
+    h0, y0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s1[ns - 1], nx, nu, L, spa,
+                                 St0, Hm0, p0)
+    _present(predict, iW1, ib1, iW2, ib2, s1, nx, nu, L, spa, St, Hm, ps)
+    _policy(aW1, ab1, aW2, ab2, ps, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
     if dhp:
         return 0.0
     _fwd(cW1, cb1, cW2, cb2, s1, hcv, out)
@@ -726,27 +913,33 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
 
 
 @njit(cache=True)
-def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2,
-                 cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2):
+def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2,
+                 aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2):
     """One clipped step of the action network down the H-step rollout objective at s1 (rollout_gradient for
     one row), with the proximal term towards the anchor policy (pW)."""
     ns = s1.size
     hi, ha_n, hc = iW1.shape[0], aW1.shape[0], cW1.shape[0]
     d = np.empty(nx)
     hcv, out = np.empty(hc), np.empty(cW2.shape[0])
-    ph0, py0 = _at_rest(pW1, pb1, pW2, pb2, s1[ns - 1])
+    St0, Hm0, p0 = np.empty((L + 1, ns)), np.empty((max(L, 1), hi)), np.empty(ns)
+    ph0, py0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, pW1, pb1, pW2, pb2, s1[ns - 1], nx, nu, L, spa,
+                                   St0, Hm0, p0)
     pt0 = np.tanh(py0)
-    anchor = np.empty(nu)
-    _policy(pW1, pb1, pW2, pb2, s1, np.empty(ha_n), np.empty(nu), pt0, anchor)
-    h0, y0 = _at_rest(aW1, ab1, aW2, ab2, s1[ns - 1])     # the age is constant along the rollout
+    # the age is constant along the rollout: one centre
+    h0, y0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s1[ns - 1], nx, nu, L, spa,
+                                 St0, Hm0, p0)
     t0 = np.tanh(y0)
-    Ss = np.empty((H + 1, ns))
+    Ss, Ps = np.empty((H + 1, ns)), np.empty((H, ns))
+    PSt, PHm = np.empty((H, L + 1, ns)), np.empty((H, max(L, 1), hi))
+    Pk, Pw, PK, Pin = np.empty(H, np.int64), np.empty(H), np.empty(H, np.int64), np.empty(H, np.bool_)
     Ys, Hs, Us = np.empty((H, nu)), np.empty((H, ha_n)), np.empty((H, nu))
     Zs, Ms = np.empty((H, ns + nu)), np.empty((H, hi))
     Ss[0] = s1
     for j in range(H):
         sj = Ss[j]
-        _policy(aW1, ab1, aW2, ab2, sj, Hs[j], Ys[j], t0, Us[j])
+        Pk[j], Pw[j], PK[j], Pin[j] = _present(predict, iW1, ib1, iW2, ib2, sj, nx, nu, L, spa, PSt[j], PHm[j],
+                                               Ps[j])
+        _policy(aW1, ab1, aW2, ab2, Ps[j], Hs[j], Ys[j], t0, Us[j])
         Zs[j, :ns] = sj
         Zs[j, ns:] = Us[j]
         _fwd(iW1, ib1, iW2, ib2, Zs[j], Ms[j], d)
@@ -756,6 +949,8 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, i
         nxt[2 * nx:2 * nx + nu] = Us[j]
         nxt[2 * nx + nu:2 * nx + L * nu] = sj[2 * nx:2 * nx + (L - 1) * nu]
         nxt[ns - 1] = sj[ns - 1]
+    anchor = np.empty(nu)
+    _policy(pW1, pb1, pW2, pb2, Ps[0], np.empty(ha_n), np.empty(nu), pt0, anchor)
     gH = gamma ** H
     a = np.empty(ns)
     _fwd(cW1, cb1, cW2, cb2, Ss[H], hcv, out)
@@ -769,7 +964,7 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, i
     gW2, gb2 = np.zeros_like(aW2), np.zeros_like(ab2)
     gy0 = np.zeros(nu)
     a_z, dam = np.empty(ns + nu), np.empty(hi)
-    a_y, daa, a_sa = np.empty(nu), np.empty(ha_n), np.empty(ns)
+    a_y, daa, a_sa, a_sp = np.empty(nu), np.empty(ha_n), np.empty(ns), np.empty(ns)
     for j in range(H - 1, -1, -1):
         sj, uj = Ss[j], Us[j]
         gj = gamma ** j
@@ -785,23 +980,27 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, iW1, ib1, iW2, i
             th = math.tanh(Ys[j, i])
             a_y[i] = a_u[i] * (1.0 - th * th)
         _back(aW1, aW2, Hs[j], a_y, daa, a_sa)
-        _accumulate(gW1, gb1, gW2, gb2, sj, Hs[j], daa, a_y, 1.0)
+        _accumulate(gW1, gb1, gW2, gb2, Ps[j], Hs[j], daa, a_y, 1.0)
+        _present_vjp(predict, iW1, iW2, PSt[j], PHm[j], Pk[j], Pw[j], PK[j], Pin[j], spa, a_sa, nx, nu, L, a_sp)
         gy0 += a_u
-        a[:] = a_s + a_sa
+        a[:] = a_s + a_sp
     dy0 = gy0 * (1.0 - t0 * t0)
     da0 = np.empty(ha_n)
     _back(aW1, aW2, h0, dy0, da0, a_sa)
-    s0 = np.zeros(ns)
-    s0[ns - 1] = s1[ns - 1]
-    _accumulate(gW1, gb1, gW2, gb2, s0, h0, da0, dy0, -1.0)
+    _accumulate(gW1, gb1, gW2, gb2, p0, h0, da0, dy0, -1.0)
     _sgd(aW1, ab1, aW2, ab2, gW1, gb1, gW2, gb2, lr_a, 1.0)
 
 
 @njit(cache=True)
-def _decide(aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, s, u_out, want_J):
+def _decide(predict, spa, nx, nu, L, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, s, u_out,
+            want_J):
     """The policy at s (and J(s) when want_J): a decision without learning."""
-    h0, y0 = _at_rest(aW1, ab1, aW2, ab2, s[s.size - 1])
-    _policy(aW1, ab1, aW2, ab2, s, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
+    ns, hi = s.size, iW1.shape[0]
+    St, Hm, p = np.empty((L + 1, ns)), np.empty((max(L, 1), hi)), np.empty(ns)
+    h0, y0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L, spa,
+                                 St, Hm, p)
+    _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, p)
+    _policy(aW1, ab1, aW2, ab2, p, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
     if not want_J:
         return 0.0
     out = np.empty(cW2.shape[0])

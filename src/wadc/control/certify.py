@@ -141,7 +141,8 @@ def realise(ctrl, wa: WideAreaLinearModel, period: float, delay: int) -> LinearC
             n_x=ctrl.n_x, n_u=ctrl.n_u, taps=ctrl.config.u_taps, phases=ctrl.config.decide_every,
             scale=ctrl.x_scale, u_max=ctrl.config.u_max, age=delay * period,
             policy=lambda s: ctrl.policy(s)[0], with_age=True,
-            how=f"action network linearised at rest by finite differences (frame age {delay * period:.3f} s), "
+            how=f"action network{' and its prediction to the present' if ctrl.config.predict else ''} linearised "
+                f"at rest by finite differences (frame age {delay * period:.3f} s), "
                 f"decisions every {ctrl.config.decide_every} frames held")
     if isinstance(ctrl, SB3Controller):
         return _information_state_policy(

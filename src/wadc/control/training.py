@@ -440,7 +440,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
                          areas=config.teacher_areas and len(set(spec.areas)) >= 2)
     report.teacher_law = "area signals" if teacher.areas else "own speeds"
     if init == "teacher":
-        S = stack(data)[0]
+        # the action network acts on the state predicted to the present (ACDConfig.predict): it imitates the
+        # teacher on that state, i.e. the teacher with the identifier's compensation of the delay
+        S = ctrl.predict_present(stack(data)[0])
         Xp = S[:, :nx] / ctrl.x_scale
         nm = len(spec.machines)
         T = np.array([teacher.law(r[:nm], r[nm:]) for r in Xp]) / config.u_max
