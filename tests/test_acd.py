@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from wadc.case.loader import load_case
-from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC, _decide
+from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC, _decide, centred_policy
 from wadc.control.training import SystemCache, sample_disturbances, train
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import WideAreaState
@@ -451,3 +451,50 @@ def test_the_policy_is_silent_at_rest_at_every_frame_age(trained):
     s[:, -1] = (0.0, 1.0)
     u = ctrl.policy(s)[0]
     assert np.abs(u[0]).max() > 1e-3 and not np.allclose(u[0], u[1])
+
+
+def test_prediction_to_the_present_rolls_the_identifier_over_the_frame_age():
+    """Known answer: an identifier that predicts a constant step c per decision moves the newest frame by
+    n c over a frame age of n decisions (n = age / 50 ms, linear between whole steps) and the previous frame
+    by (n - 1) c; the taps (actions in flight) are kept, the age becomes 0. Without ``predict``: s itself."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=0))
+    nx, ns = ctrl.n_x, ctrl.n_s
+    c = np.linspace(-0.3, 0.2, nx)
+    ctrl.identifier.W2[...] = 0.0
+    ctrl.identifier.b2[...] = c
+    rng = np.random.default_rng(1)
+    for n in (0.0, 1.0, 2.4, 3.0, 6.0):
+        s = rng.normal(size=ns)
+        s[-1] = n * ctrl.step_s / 0.3
+        p = ctrl.predict_present(s)
+        assert np.allclose(p[:nx], s[:nx] + n * c, atol=1e-12), n
+        prev = s[:nx] + (n - 1) * c if n >= 1 else (1 - n) * s[nx:2 * nx] + n * s[:nx]
+        assert np.allclose(p[nx:2 * nx], prev, atol=1e-12), n
+        assert np.array_equal(p[2 * nx:-1], s[2 * nx:-1]) and p[-1] == 0.0
+    s[-1] = 9 * ctrl.step_s / 0.3                    # beyond the actions in flight known (u_taps): capped
+    assert np.allclose(ctrl.predict_present(s)[:nx], s[:nx] + ctrl.config.u_taps * c)
+    off = AdaptiveCriticWAC(ACDConfig(seed=0, predict=False))
+    assert np.array_equal(off.predict_present(s), s)
+
+
+def test_prediction_gradient_and_compiled_decision_match_the_reference():
+    """present_vjp is the transpose of the prediction's Jacobian (finite differences, the frame age's column
+    included); the compiled decision equals the numpy policy through the prediction at every age."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=3))
+    for net in (ctrl.identifier, ctrl.action):
+        net.W2 *= 30.0
+    rng = np.random.default_rng(4)
+    i, a, c = ctrl.identifier, ctrl.action, ctrl.critic
+    for age in (0.01, 0.07, 0.16, 0.23, 0.29):          # off the whole steps (kinks of the interpolation)
+        s = rng.normal(size=ctrl.n_s) * 0.5
+        s[-1] = age / 0.3
+        g = rng.normal(size=ctrl.n_s)
+        _, tape = ctrl.predict_present(s[None], tape=True)
+        vjp = ctrl.present_vjp(tape, g[None])[0]
+        assert np.allclose(vjp, _fd(lambda v: float(g @ ctrl.predict_present(v)), s.copy()), atol=1e-6), age
+        u = np.empty(ctrl.n_u)
+        _decide(True, 0.3 / ctrl.step_s, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1, i.b1, i.W2, i.b2,
+                a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, u, False)
+        assert np.allclose(u, ctrl.policy(s[None])[0][0], atol=1e-13), age
+        if age >= 0.15:                              # the prediction matters there
+            assert not np.allclose(u, centred_policy(ctrl.action, s[None])[0][0], atol=1e-3), age
