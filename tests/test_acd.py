@@ -498,3 +498,61 @@ def test_prediction_gradient_and_compiled_decision_match_the_reference():
         assert np.allclose(u, ctrl.policy(s[None])[0][0], atol=1e-13), age
         if age >= 0.15:                              # the prediction matters there
             assert not np.allclose(u, centred_policy(ctrl.action, s[None])[0][0], atol=1e-3), age
+
+
+@pytest.fixture(scope="module")
+def identified():
+    """Identification (24 PRBS episodes: the k-step prediction needs a better identifier than TINY's 6) and
+    the warm start on the predicted state; no critic iterations (about 6 s)."""
+    return train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), n_identify=24, n_iter=0,
+                 episodes_per_iter=1, n_eval=1, n_val=1, actor_steps=0, t_end=8.0)[0]
+
+
+def test_the_prediction_to_the_present_is_what_certifies_the_critic_at_300_ms(identified):
+    """control/certify.py linearises the critic's whole policy, the prediction included: at 300 ms of frame
+    age the warm-started critic acts (inter-area zeta >= 0.10 and above PSS alone's); the same weights acting
+    on the received frame, or with the identifier's prediction reversed, are not certified there."""
+    from wadc.control.certify import latency_schedule
+    from wadc.control.pod import linearize_wide_area
+    from wadc.sim.system import build_system
+    ctrl = copy.deepcopy(identified)
+    wa = linearize_wide_area(build_system(load_case("kundur-wind")))
+    assert ctrl.config.predict
+
+    def cert(c):
+        return latency_schedule(c, wa, 1 / 60, delays=[18]).certify(18)
+    on = cert(ctrl)
+    assert on.alpha >= 0.5 and on.modes.zeta_inter_area >= 0.10, on.reason
+    ctrl.config.predict = False
+    assert cert(ctrl).alpha == 0.0
+    ctrl.config.predict = True
+    ctrl.identifier.W2 *= -1.0                       # the prediction runs the wrong way
+    ctrl.identifier.b2 *= -1.0
+    assert cert(ctrl).alpha == 0.0
+
+
+def test_weights_record_the_prediction_and_older_files_act_on_the_received_frame(tmp_path):
+    """`predict` and `frame_rate` go to the weights header; a file saved before they existed loads acting on
+    the received frame (its action network never saw a predicted state); bad values are named."""
+    from dataclasses import replace
+    from wadc.io.weights import load_weights, save_weights
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=3))
+    ctrl.action.W2 *= 30.0
+    ctrl.identifier.W2 *= 30.0
+    path = ctrl.save(tmp_path / "w.npz")
+    w = load_weights(path)
+    assert w.config["predict"] is True and w.config["frame_rate"] == 60.0
+    back = AdaptiveCriticWAC.load(path)
+    s = np.random.default_rng(0).normal(size=(1, ctrl.n_s)) * 0.5
+    s[0, -1] = 0.2 / 0.3
+    assert back.config.predict and np.array_equal(back.policy(s)[0], ctrl.policy(s)[0])
+    old = {k: v for k, v in w.config.items() if k not in ("predict", "frame_rate")}
+    save_weights(tmp_path / "old.npz", replace(w, config=old))
+    legacy = AdaptiveCriticWAC.load(tmp_path / "old.npz")
+    assert legacy.config.predict is False
+    assert np.array_equal(legacy.policy(s)[0], centred_policy(ctrl.action, s)[0])
+    assert not np.allclose(legacy.policy(s)[0], ctrl.policy(s)[0], atol=1e-3)
+    for field_, value, msg in (("frame_rate", 0.0, "frame_rate must be positive"), ("predict", "yes", "predict")):
+        save_weights(tmp_path / "bad.npz", replace(w, config={**w.config, field_: value}))
+        with pytest.raises(WeightsError, match=f"bad.npz.*{msg}"):
+            AdaptiveCriticWAC.load(tmp_path / "bad.npz")
