@@ -139,6 +139,7 @@ def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, 
     rng = np.random.default_rng(0)
     ctrl.anchor.W2 += rng.normal(size=ctrl.anchor.W2.shape) * 0.1     # the anchor term must count
     s, s1 = rng.normal(size=ctrl.n_s) * size, rng.normal(size=ctrl.n_s) * size
+    s[-1], s1[-1] = 0.16 / 0.3, 0.17 / 0.3           # frame ages within the critic's reach (acting)
     u = rng.uniform(-0.5, 0.5, ctrl.n_u) * size
     ref, before = copy.deepcopy(ctrl), copy.deepcopy(ctrl.state_dict())
     u_out = np.empty(ctrl.n_u)
@@ -442,8 +443,8 @@ def test_the_policy_is_silent_at_rest_at_every_frame_age(trained):
         assert np.array_equal(ctrl.policy(s[None])[0][0], np.zeros(ctrl.n_u)), age
         u = np.empty(ctrl.n_u)
         i = ctrl.identifier
-        _decide(ctrl.config.predict, 0.3 / ctrl.step_s, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1, i.b1, i.W2,
-                i.b2, ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1,
+        _decide(ctrl.config.predict, 0.3 / ctrl.step_s, ctrl.reach, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1,
+                i.b1, i.W2, i.b2, ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1,
                 ctrl.critic.b1, ctrl.critic.W2, ctrl.critic.b2, s, u, False)
         assert np.abs(u).max() < 1e-14, age          # compiled: the same sums in another order
     s = np.zeros((2, ctrl.n_s))
@@ -493,7 +494,7 @@ def test_prediction_gradient_and_compiled_decision_match_the_reference():
         vjp = ctrl.present_vjp(tape, g[None])[0]
         assert np.allclose(vjp, _fd(lambda v: float(g @ ctrl.predict_present(v)), s.copy()), atol=1e-6), age
         u = np.empty(ctrl.n_u)
-        _decide(True, 0.3 / ctrl.step_s, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1, i.b1, i.W2, i.b2,
+        _decide(True, 0.3 / ctrl.step_s, ctrl.reach, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1, i.b1, i.W2, i.b2,
                 a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, u, False)
         assert np.allclose(u, ctrl.policy(s[None])[0][0], atol=1e-13), age
         if age >= 0.15:                              # the prediction matters there
@@ -523,6 +524,8 @@ def test_the_prediction_to_the_present_is_what_certifies_the_critic_at_300_ms(id
         return latency_schedule(c, wa, 1 / 60, delays=[18]).certify(18)
     on = cert(ctrl)
     assert on.alpha >= 0.5 and on.modes.zeta_inter_area >= 0.10, on.reason
+    beyond = latency_schedule(ctrl, wa, 1 / 60, delays=[24]).certify(24)    # 400 ms: beyond the reach, silent
+    assert beyond.alpha == 0.0 and "less than 0.01 above" in beyond.reason, beyond.reason
     ctrl.config.predict = False
     assert cert(ctrl).alpha == 0.0
     ctrl.config.predict = True
@@ -556,3 +559,27 @@ def test_weights_record_the_prediction_and_older_files_act_on_the_received_frame
         save_weights(tmp_path / "bad.npz", replace(w, config={**w.config, field_: value}))
         with pytest.raises(WeightsError, match=f"bad.npz.*{msg}"):
             AdaptiveCriticWAC.load(tmp_path / "bad.npz")
+
+
+def test_the_critic_is_silent_beyond_the_reach_of_its_prediction():
+    """Frames older than one decision beyond the actions in flight (0.35 s) cannot be predicted to the present:
+    the policy is 0 there (numpy and compiled) and the online action step does nothing; within the reach it
+    acts. Without ``predict`` there is no such limit."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode="dhp", online_horizon=3))
+    for net in (ctrl.identifier, ctrl.critic, ctrl.action):
+        net.W2 *= 30.0
+    assert ctrl.reach * 0.3 == pytest.approx(0.35)
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(3, ctrl.n_s)) * 0.5
+    s[:, -1] = np.array([0.34, 0.36, 0.5]) / 0.3
+    us = ctrl.policy(s)[0]
+    assert np.abs(us[0]).max() > 1e-3 and not us[1:].any()
+    assert not np.any(ctrl.rollout_gradient(s[1:], 3)[0]["W1"])
+    before = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
+    u_out = np.empty(ctrl.n_u)
+    ctrl._learn_compiled(s[1], us[1], s[2], u_out)
+    assert not u_out.any()
+    assert all(np.array_equal(getattr(ctrl.action, k), before[k]) for k in MLP.PARAMS)
+    off = copy.deepcopy(ctrl)
+    off.config.predict = False
+    assert np.abs(off.policy(s)[0][1:]).max() > 1e-3

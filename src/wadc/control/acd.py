@@ -414,6 +414,21 @@ class AdaptiveCriticWAC:
     def _present_fn(self):
         return self.predict_present if self.config.predict else None
 
+    @property
+    def reach(self) -> float:
+        """Largest frame age (in units of the scaled age s[-1]) at which the critic acts: with ``predict``,
+        one decision beyond the actions in flight its taps hold ((u_taps + 1) decisions, 0.35 s by default).
+        Older frames cannot be predicted to the present (the actions that shaped them are not in the state),
+        and a policy extrapolated there was worse than PSS alone (docs/control.md): it is silent. Without
+        ``predict``: no limit (the latency schedule decides)."""
+        if not self.config.predict:
+            return math.inf
+        return (self.config.u_taps + 1) * self.step_s / AGE_SCALE + 1e-9
+
+    def acting(self, s: np.ndarray) -> np.ndarray:
+        """1.0 where the frame age of s is within :attr:`reach`, else 0.0 (per row)."""
+        return (np.asarray(s)[..., -1] <= self.reach).astype(float)
+
     # -- stage cost (eq. 19, made well posed; see the module docstring) -------------------------------
     def utility(self, xs: np.ndarray, us: np.ndarray) -> float | np.ndarray:
         return (xs * xs) @ self.q + self.config.R * np.sum(us * us, axis=-1)
@@ -430,7 +445,8 @@ class AdaptiveCriticWAC:
         must not move the operating point. (Centred at s = 0 instead, a frame age of 50 ms alone gave a
         constant 0.0005-0.0015 pu on the exciters and 0.0013 pu on the farm's Q, which the taps fed back to a
         steady 0.0023 pu; on slow disturbances that bias, not the damping, decided the IAE.)"""
-        return centred_policy(self.action, s, self._present_fn())
+        us, h, y = centred_policy(self.action, s, self._present_fn())
+        return us * self.acting(s)[..., None], h, y
 
     def J(self, s: np.ndarray) -> tuple[float | np.ndarray, np.ndarray]:
         out, h = self.critic.forward(s)
@@ -452,8 +468,8 @@ class AdaptiveCriticWAC:
         else:
             self.skipped_updates += self.learning and self.decisions >= 1
             i = self.identifier
-            J = _decide(self.config.predict, AGE_SCALE / self.step_s, self.n_x, self.n_u, self.config.u_taps,
-                        i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, us, hdp)
+            J = _decide(self.config.predict, AGE_SCALE / self.step_s, self.reach, self.n_x, self.n_u,
+                        self.config.u_taps, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, us, hdp)
         if self.behaviour is not None:     # pre-training: another law drives the plant, the taps record it
             us = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
         if self.exploration > 0:
@@ -497,11 +513,12 @@ class AdaptiveCriticWAC:
         S0 = self.predict_present(S0)
         y0, h0 = self.action.forward(S0)
         t0 = np.tanh(y0)
+        gate = self.acting(S)[:, None]               # the age is constant along the rollout
         tape, s, total = [], S, 0.0
         for j in range(horizon):
             sp, ptape = self.predict_present(s, tape=True)
             y, ha = self.action.forward(sp)
-            u = np.clip(np.tanh(y) - t0, -1.0, 1.0)
+            u = gate * np.clip(np.tanh(y) - t0, -1.0, 1.0)
             z = np.concatenate([s, u], axis=1)
             d, hm = self.identifier.forward(z)
             tape.append((s, y, ha, u, z, hm, sp, ptape))
@@ -529,10 +546,10 @@ class AdaptiveCriticWAC:
             a_u = a_z[:, ns:] + a[:, 2 * nx:2 * nx + nu] + g ** j * dc_du
             if j == 0 and anchor is not None:
                 a_u = a_u + 2.0 * rho * (u - anchor)
-            a_y = a_u * (1 - np.tanh(y) ** 2)
+            a_y = gate * a_u * (1 - np.tanh(y) ** 2)
             for k, v in self.action.param_grads(sp, ha, a_y).items():
                 grads[k] += v
-            gy0 += a_u
+            gy0 += gate * a_u
             a = a_s + self.present_vjp(ptape, self.action.input_grad(ha, a_y))
         for k, v in self.action.param_grads(S0, h0, gy0 * (1 - t0 ** 2)).items():
             grads[k] -= v
@@ -559,6 +576,7 @@ class AdaptiveCriticWAC:
             du_ds = np.stack([self.present_vjp(tape, du_ds[:, i]) for i in range(nu)], axis=1)
             dc0 = np.stack([self.present_vjp(tape0, dc0[:, i]) for i in range(nu)], axis=1)
         du_ds[:, :, -1] -= dc0[:, :, -1]
+        du_ds *= self.acting(S)[:, None, None]
         _, hm, _ = self.predict(S, U)
         dm = self.identifier.input_jacobian(hm)                                              # B x nx x (ns+nu)
         # ds'/ds and ds'/du: the predicted frame on top, the rest a shift of the taps
@@ -604,7 +622,7 @@ class AdaptiveCriticWAC:
         cfg, i, a, c, p = self.config, self.identifier, self.action, self.critic, self.anchor
         return _online_update(cfg.mode == "dhp", s, u, s1, self.n_x, self.n_u, cfg.u_taps, cfg.gamma, self.q,
                               cfg.R, cfg.lr_identifier, cfg.lr_critic, cfg.lr_action, cfg.online_horizon,
-                              cfg.online_rho, cfg.predict, AGE_SCALE / self.step_s, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2,
+                              cfg.online_rho, cfg.predict, AGE_SCALE / self.step_s, self.reach, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2,
                               c.b2, p.W1, p.b1, p.W2, p.b2, u_out)
 
     # -- weights ---------------------------------------------------------------------------------------
@@ -838,7 +856,7 @@ def _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, age, nx, nu, L, spa
 
 
 @njit(cache=True)
-def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, rho, predict, spa,
+def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, rho, predict, spa, reach,
                    iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, u_out):
     """AdaptiveCriticWAC.learn for one transition (s, u) -> s1, in place; u_out = the updated policy at s1.
     Returns J(s1) after the update (HDP; 0 for DHP)."""
@@ -883,6 +901,8 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
             _present_vjp(predict, iW1, iW2, St, Hm, k1, w1, K1, in1, spa, dup[i], nx, nu, L, du_ds[i])
             _present_vjp(predict, iW1, iW2, St0, Hm0, k0, w0, K0, in0, spa, dc0[i], nx, nu, L, row)
             du_ds[i, ns - 1] -= row[ns - 1]
+        if s[ns - 1] > reach:                                   # beyond the reach: silent
+            du_ds[:, :] = 0.0
         _fwd(iW1, ib1, iW2, ib2, z, hm, d)                       # the identifier after its step
         dm = (iW2 * (1.0 - hm * hm)) @ iW1                      # nx x (ns + nu)
         lx = lam1[:nx]
@@ -898,7 +918,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     _fwd(cW1, cb1, cW2, cb2, s, hcv, out)
     _param_step(cW1, cb1, cW2, cb2, s, hcv, out - target, lr_c, 1.0)
     # 3. action: the H-step rollout gradient at s1, proximal to the anchor policy (pW) at s1
-    if lr_a > 0.0:
+    if lr_a > 0.0 and s1[ns - 1] <= reach:                     # beyond the reach the gradient is 0
         _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2,
                      aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2)
     # the decision at s1 with the updated weights, and J(s1) for the trace
@@ -906,6 +926,8 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
                                  St0, Hm0, p0)
     _present(predict, iW1, ib1, iW2, ib2, s1, nx, nu, L, spa, St, Hm, ps)
     _policy(aW1, ab1, aW2, ab2, ps, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
+    if s1[ns - 1] > reach:
+        u_out[:] = 0.0
     if dhp:
         return 0.0
     _fwd(cW1, cb1, cW2, cb2, s1, hcv, out)
@@ -992,7 +1014,7 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
 
 
 @njit(cache=True)
-def _decide(predict, spa, nx, nu, L, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, s, u_out,
+def _decide(predict, spa, reach, nx, nu, L, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, s, u_out,
             want_J):
     """The policy at s (and J(s) when want_J): a decision without learning."""
     ns, hi = s.size, iW1.shape[0]
@@ -1001,6 +1023,8 @@ def _decide(predict, spa, nx, nu, L, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1
                                  St, Hm, p)
     _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, p)
     _policy(aW1, ab1, aW2, ab2, p, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
+    if s[ns - 1] > reach:
+        u_out[:] = 0.0
     if not want_J:
         return 0.0
     out = np.empty(cW2.shape[0])
