@@ -16,8 +16,9 @@ Schedule (:func:`train`):
    in the loop (exploration noise, random communication); refit the identifier on everything seen; fit the
    critic to the current policy's cost-to-go (HDP: TD(lambda) returns, the temporal-difference critic with
    eligibility traces of the paper's ref. [7]; DHP: the costate recursion); step the action network
-   down the rollout objective through the identifier and the critic. A step is accepted only if it lowers
-   the cost on a separate validation set (a line search on it: a rejected step is undone and the step size
+   down the rollout objective through the identifier and the critic. A step (of the action network and,
+   when the policy acts on the state predicted to the present, of the identifier's refit) is accepted only
+   if it lowers the cost on a separate validation set (a line search on it: a rejected step is undone and the step size
    halved); after every iteration the held-out cost of the current policy is recorded (the training curve);
 4. report the held-out cost of the initial and the kept weights (learning off, same disturbances). If no
    step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
@@ -471,6 +472,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         episodes += len(batch)
         data.extend(new)
         recent = (recent + new)[-3 * episodes_per_iter:]
+        # with the prediction to the present the identifier is part of the policy: its refit is part of the
+        # step that the validation accepts or undoes
+        id_before = {k: getattr(ctrl.identifier, k).copy() for k in MLP.PARAMS} if config.predict else {}
         fit_identifier(5)
         S, U, S1, _ = stack(recent)
         for sweep in range(4):
@@ -493,6 +497,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         else:       # the step made the validation cost worse: undo it and halve the step size
             for k, v in before.items():
                 getattr(ctrl.action, k)[...] = v
+            for k, v in id_before.items():
+                getattr(ctrl.identifier, k)[...] = v
             actor_opt.lr *= 0.5
             report.rejected.append(it + 1)
         report.curve.append({"episodes": episodes, "heldout_cost": current[1], "validation_cost": current[0],
