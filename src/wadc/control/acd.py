@@ -26,7 +26,8 @@ Departures from the paper, and why (docs/control.md, "Adaptive critic"):
   state predicted to frame age 0 by rolling the identifier forward over the frame's age (age / 50 ms steps,
   interpolated between whole steps) with the actions in flight from the taps. The identifier and the critic
   keep the received state s_k. Without it the critic was certified only up to 0.23 s of frame age (the
-  inter-area mode's damping fell with the phase lag of the delay); with it up to 0.35 s (docs/control.md).
+  inter-area mode's damping fell with the phase lag of the delay); with it up to 0.35 s, its reach
+  (:attr:`AdaptiveCriticWAC.reach`: beyond, it is silent; docs/control.md).
 * **Decision rate and discount.** The paper decides every frame with an unstated discount; gamma = 0.9 per
   1/60 s frame is a 0.17 s horizon against a 1.5-1.9 s inter-area period. Here the controller decides every
   ``decide_every`` frames (3: 20 Hz at 60 frames/s) with gamma = 0.97 per decision: a horizon of
