@@ -108,14 +108,6 @@ class MLP:
             return {"W2": np.outer(dy, h), "b2": dy.copy(), "W1": np.outer(da, x), "b1": da}
         return {"W2": dy.T @ h, "b2": dy.sum(0), "W1": da.T @ x, "b1": da.sum(0)}
 
-    def at_rest(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(y, h, s0) at the rest state of each row of s: s0 = 0 but for the last entry (the frame age),
-        which is kept."""
-        s0 = np.zeros_like(s)
-        s0[..., -1] = s[..., -1]
-        y, h = self.forward(s0)
-        return y, h, s0
-
     def input_grad(self, h: np.ndarray, dy: np.ndarray) -> np.ndarray:
         """Gradient of dy . y with respect to the input (per row)."""
         return ((dy @ self.W2) * (1.0 - h * h)) @ self.W1
@@ -470,7 +462,8 @@ class AdaptiveCriticWAC:
             self.skipped_updates += self.learning and self.decisions >= 1
             i = self.identifier
             J = _decide(self.config.predict, AGE_SCALE / self.step_s, self.reach, self.n_x, self.n_u,
-                        self.config.u_taps, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, us, hdp)
+                        self.config.u_taps, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2,
+                        s, us, hdp)
         if self.behaviour is not None:     # pre-training: another law drives the plant, the taps record it
             us = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
         if self.exploration > 0:
