@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from wadc.case.loader import load_case
-from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC, _decide
+from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC, _decide, centred_policy
 from wadc.control.training import SystemCache, sample_disturbances, train
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import WideAreaState
@@ -139,6 +139,7 @@ def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, 
     rng = np.random.default_rng(0)
     ctrl.anchor.W2 += rng.normal(size=ctrl.anchor.W2.shape) * 0.1     # the anchor term must count
     s, s1 = rng.normal(size=ctrl.n_s) * size, rng.normal(size=ctrl.n_s) * size
+    s[-1], s1[-1] = 0.16 / 0.3, 0.17 / 0.3           # frame ages within the critic's reach (acting)
     u = rng.uniform(-0.5, 0.5, ctrl.n_u) * size
     ref, before = copy.deepcopy(ctrl), copy.deepcopy(ctrl.state_dict())
     u_out = np.empty(ctrl.n_u)
@@ -441,11 +442,144 @@ def test_the_policy_is_silent_at_rest_at_every_frame_age(trained):
         s[-1] = age / 0.3
         assert np.array_equal(ctrl.policy(s[None])[0][0], np.zeros(ctrl.n_u)), age
         u = np.empty(ctrl.n_u)
-        _decide(ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1, ctrl.critic.b1,
-                ctrl.critic.W2, ctrl.critic.b2, s, u, False)
+        i = ctrl.identifier
+        _decide(ctrl.config.predict, 0.3 / ctrl.step_s, ctrl.reach, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1,
+                i.b1, i.W2, i.b2, ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1,
+                ctrl.critic.b1, ctrl.critic.W2, ctrl.critic.b2, s, u, False)
         assert np.abs(u).max() < 1e-14, age          # compiled: the same sums in another order
     s = np.zeros((2, ctrl.n_s))
     s[:, 0] = 1.0
     s[:, -1] = (0.0, 1.0)
     u = ctrl.policy(s)[0]
     assert np.abs(u[0]).max() > 1e-3 and not np.allclose(u[0], u[1])
+
+
+def test_prediction_to_the_present_rolls_the_identifier_over_the_frame_age():
+    """Known answer: an identifier that predicts a constant step c per decision moves the newest frame by
+    n c over a frame age of n decisions (n = age / 50 ms, linear between whole steps) and the previous frame
+    by (n - 1) c; the taps (actions in flight) are kept, the age becomes 0. Without ``predict``: s itself."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=0))
+    nx, ns = ctrl.n_x, ctrl.n_s
+    c = np.linspace(-0.3, 0.2, nx)
+    ctrl.identifier.W2[...] = 0.0
+    ctrl.identifier.b2[...] = c
+    rng = np.random.default_rng(1)
+    for n in (0.0, 1.0, 2.4, 3.0, 6.0):
+        s = rng.normal(size=ns)
+        s[-1] = n * ctrl.step_s / 0.3
+        p = ctrl.predict_present(s)
+        assert np.allclose(p[:nx], s[:nx] + n * c, atol=1e-12), n
+        prev = s[:nx] + (n - 1) * c if n >= 1 else (1 - n) * s[nx:2 * nx] + n * s[:nx]
+        assert np.allclose(p[nx:2 * nx], prev, atol=1e-12), n
+        assert np.array_equal(p[2 * nx:-1], s[2 * nx:-1]) and p[-1] == 0.0
+    s[-1] = 9 * ctrl.step_s / 0.3                    # beyond the actions in flight known (u_taps): capped
+    assert np.allclose(ctrl.predict_present(s)[:nx], s[:nx] + ctrl.config.u_taps * c)
+    off = AdaptiveCriticWAC(ACDConfig(seed=0, predict=False))
+    assert np.array_equal(off.predict_present(s), s)
+
+
+def test_prediction_gradient_and_compiled_decision_match_the_reference():
+    """present_vjp is the transpose of the prediction's Jacobian (finite differences, the frame age's column
+    included); the compiled decision equals the numpy policy through the prediction at every age."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=3))
+    for net in (ctrl.identifier, ctrl.action):
+        net.W2 *= 30.0
+    rng = np.random.default_rng(4)
+    i, a, c = ctrl.identifier, ctrl.action, ctrl.critic
+    for age in (0.01, 0.07, 0.16, 0.23, 0.29):          # off the whole steps (kinks of the interpolation)
+        s = rng.normal(size=ctrl.n_s) * 0.5
+        s[-1] = age / 0.3
+        g = rng.normal(size=ctrl.n_s)
+        _, tape = ctrl.predict_present(s[None], tape=True)
+        vjp = ctrl.present_vjp(tape, g[None])[0]
+        assert np.allclose(vjp, _fd(lambda v: float(g @ ctrl.predict_present(v)), s.copy()), atol=1e-6), age
+        u = np.empty(ctrl.n_u)
+        _decide(True, 0.3 / ctrl.step_s, ctrl.reach, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1, i.b1, i.W2, i.b2,
+                a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, u, False)
+        assert np.allclose(u, ctrl.policy(s[None])[0][0], atol=1e-13), age
+        if age >= 0.15:                              # the prediction matters there
+            assert not np.allclose(u, centred_policy(ctrl.action, s[None])[0][0], atol=1e-3), age
+
+
+@pytest.fixture(scope="module")
+def identified():
+    """Identification (24 PRBS episodes: the k-step prediction needs a better identifier than TINY's 6) and
+    the warm start on the predicted state; no critic iterations (about 6 s)."""
+    return train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), n_identify=24, n_iter=0,
+                 episodes_per_iter=1, n_eval=1, n_val=1, actor_steps=0, t_end=8.0)[0]
+
+
+def test_the_prediction_to_the_present_is_what_certifies_the_critic_at_300_ms(identified):
+    """control/certify.py linearises the critic's whole policy, the prediction included: at 300 ms of frame
+    age the warm-started critic acts (inter-area zeta >= 0.10 and above PSS alone's); the same weights acting
+    on the received frame, or with the identifier's prediction reversed, are not certified there."""
+    from wadc.control.certify import latency_schedule
+    from wadc.control.pod import linearize_wide_area
+    from wadc.sim.system import build_system
+    ctrl = copy.deepcopy(identified)
+    wa = linearize_wide_area(build_system(load_case("kundur-wind")))
+    assert ctrl.config.predict
+
+    def cert(c):
+        return latency_schedule(c, wa, 1 / 60, delays=[18]).certify(18)
+    on = cert(ctrl)
+    assert on.alpha >= 0.5 and on.modes.zeta_inter_area >= 0.10, on.reason
+    beyond = latency_schedule(ctrl, wa, 1 / 60, delays=[24]).certify(24)    # 400 ms: beyond the reach, silent
+    assert beyond.alpha == 0.0 and "less than 0.01 above" in beyond.reason, beyond.reason
+    ctrl.config.predict = False
+    assert cert(ctrl).alpha == 0.0
+    ctrl.config.predict = True
+    ctrl.identifier.W2 *= -1.0                       # the prediction runs the wrong way
+    ctrl.identifier.b2 *= -1.0
+    assert cert(ctrl).alpha == 0.0
+
+
+def test_weights_record_the_prediction_and_older_files_act_on_the_received_frame(tmp_path):
+    """`predict` and `frame_rate` go to the weights header; a file saved before they existed loads acting on
+    the received frame (its action network never saw a predicted state); bad values are named."""
+    from dataclasses import replace
+    from wadc.io.weights import load_weights, save_weights
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=3))
+    ctrl.action.W2 *= 30.0
+    ctrl.identifier.W2 *= 30.0
+    path = ctrl.save(tmp_path / "w.npz")
+    w = load_weights(path)
+    assert w.config["predict"] is True and w.config["frame_rate"] == 60.0
+    back = AdaptiveCriticWAC.load(path)
+    s = np.random.default_rng(0).normal(size=(1, ctrl.n_s)) * 0.5
+    s[0, -1] = 0.2 / 0.3
+    assert back.config.predict and np.array_equal(back.policy(s)[0], ctrl.policy(s)[0])
+    old = {k: v for k, v in w.config.items() if k not in ("predict", "frame_rate")}
+    save_weights(tmp_path / "old.npz", replace(w, config=old))
+    legacy = AdaptiveCriticWAC.load(tmp_path / "old.npz")
+    assert legacy.config.predict is False
+    assert np.array_equal(legacy.policy(s)[0], centred_policy(ctrl.action, s)[0])
+    assert not np.allclose(legacy.policy(s)[0], ctrl.policy(s)[0], atol=1e-3)
+    for field_, value, msg in (("frame_rate", 0.0, "frame_rate must be positive"), ("predict", "yes", "predict")):
+        save_weights(tmp_path / "bad.npz", replace(w, config={**w.config, field_: value}))
+        with pytest.raises(WeightsError, match=f"bad.npz.*{msg}"):
+            AdaptiveCriticWAC.load(tmp_path / "bad.npz")
+
+
+def test_the_critic_is_silent_beyond_the_reach_of_its_prediction():
+    """Frames older than one decision beyond the actions in flight (0.35 s) cannot be predicted to the present:
+    the policy is 0 there (numpy and compiled) and the online action step does nothing; within the reach it
+    acts. Without ``predict`` there is no such limit."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode="dhp", online_horizon=3))
+    for net in (ctrl.identifier, ctrl.critic, ctrl.action):
+        net.W2 *= 30.0
+    assert ctrl.reach * 0.3 == pytest.approx(0.35)
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=(3, ctrl.n_s)) * 0.5
+    s[:, -1] = np.array([0.34, 0.36, 0.5]) / 0.3
+    us = ctrl.policy(s)[0]
+    assert np.abs(us[0]).max() > 1e-3 and not us[1:].any()
+    assert not np.any(ctrl.rollout_gradient(s[1:], 3)[0]["W1"])
+    before = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
+    u_out = np.empty(ctrl.n_u)
+    ctrl._learn_compiled(s[1], us[1], s[2], u_out)
+    assert not u_out.any()
+    assert all(np.array_equal(getattr(ctrl.action, k), before[k]) for k in MLP.PARAMS)
+    off = copy.deepcopy(ctrl)
+    off.config.predict = False
+    assert np.abs(off.policy(s)[0][1:]).max() > 1e-3
