@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pandas as pd
 from typer.testing import CliRunner
 
@@ -33,6 +34,26 @@ def test_simulate_writes_parquet(tmp_path):
     assert r.exit_code == 0, r.output
     df = pd.read_parquet(out)
     assert df["t"].iloc[-1] == 2.0 and "G3.omega" in df
+
+
+def test_simulate_adaptive_step_takes_fewer_steps_and_lands_on_the_fixed_step_run(tmp_path):
+    args = ["simulate", "kundur-textbook", "--variant", "st1a-pss", "--scenario", "fault-bus8", "--t-end", "5", "--quiet"]
+    fixed, adaptive = tmp_path / "fixed.parquet", tmp_path / "adaptive.parquet"
+    assert runner.invoke(app, args + ["--out", str(fixed)]).exit_code == 0
+    r = runner.invoke(app, args + ["--out", str(adaptive), "--max-step", "0.04"])
+    assert r.exit_code == 0, r.output
+    f, a = pd.read_parquet(fixed), pd.read_parquet(adaptive)
+    assert len(a) < 0.8 * len(f) and a["t"].iloc[-1] == 5.0
+    assert ((a["t"] >= 1.0) & (a["t"] <= 1.1)).any()          # the fault's span is stepped, not jumped
+    # the adaptive run's speeds at its own step ends, against the fixed run interpolated there: the step
+    # tolerance (1e-5 per step) keeps them within a few percent of the swing (Simulator docstring)
+    swing = float((f["G3.omega"] - f["G1.omega"]).abs().max())
+    on_grid = np.interp(a["t"], f["t"], f["G3.omega"] - f["G1.omega"])
+    assert float(np.abs(on_grid - (a["G3.omega"] - a["G1.omega"])).max()) < 0.05 * swing
+    for bad, why in ((["--max-step", "0.001"], "below the step"), (["--max-step", "-1"], "--max-step"),
+                     (["--max-step", "0.04", "--controller", "pss"], "without --controller")):
+        r = runner.invoke(app, args + bad)
+        assert r.exit_code == 2 and why in r.output, r.output
 
 
 def test_bad_input_is_a_message_not_a_traceback(tmp_path):

@@ -232,6 +232,9 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
              scenario: Optional[str] = typer.Option(None, help="named scenario of the case"),
              t_end: Optional[float] = typer.Option(None, help="simulated time, s (default: the scenario's, else 10)"),
              step: Optional[float] = typer.Option(None, help="integration step, s (default 0.005)"),
+             max_step: Optional[float] = typer.Option(
+                 None, help="adaptive step: grow it by doublings up to this, s, where the trapezoidal rule's local "
+                            "error allows (results at the step ends; events land exactly); default: fixed step"),
              out: Optional[Path] = typer.Option(None, help="save the time series (.parquet or .csv)"),
              force: bool = typer.Option(False, "--force", help="replace an existing --out file"),
              controller: Optional[str] = typer.Option(
@@ -245,9 +248,15 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     Events of the scenario after --t-end are not applied and are listed as warnings."""
     _positive("--t-end", t_end)
     _positive("--step", step, upper=0.1)
+    _positive("--max-step", max_step, upper=1.0)
     _positive("--max-angle", max_angle, upper=3600.0)
     if t_end is not None and step is not None and step > t_end:
         raise UsageError(f"--step {step:g} s is longer than --t-end {t_end:g} s")
+    if max_step is not None and controller is not None:
+        raise UsageError("--max-step is for runs without --controller (a controller steps the simulator on its PMU "
+                         "frames at a fixed step)")
+    if max_step is not None and max_step < (step if step is not None else 0.005):
+        raise UsageError(f"--max-step {max_step:g} s is below the step ({step if step is not None else 0.005:g} s)")
     if weights is not None and controller not in ("wac", "wac-no-wind"):
         raise UsageError("--weights is used only with --controller wac or wac-no-wind")
     if out is not None:
@@ -263,7 +272,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     system = build_system(c)
     _announce_compile(system)
     step = step if step is not None else 0.005
-    sim = Simulator(system, step=step, max_angle_deg=max_angle)
+    sim = Simulator(system, step=step, max_angle_deg=max_angle, max_step=max_step)
     horizon = 10.0
     if scenario:
         horizon = add_scenario(sim, c, scenario).t_end
@@ -272,7 +281,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
         raise UsageError(f"--step {step:g} s is longer than the run ({horizon:g} s)")
     _check_record_size(system, horizon, step)
     options = {"case": case, "variant": variant, "scenario": scenario, "t_end": horizon, "step": step,
-               "max_angle": max_angle}
+               "max_step": max_step, "max_angle": max_angle}
     inputs = [case] if Path(case).suffix else []
     try:
         if quiet or not sys.stderr.isatty():

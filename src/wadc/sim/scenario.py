@@ -53,8 +53,13 @@ def add_scenario(sim: Simulator, case: Case, name: str) -> Scenario:
 def run_with_progress(sim: Simulator, t_end: float, progress: Callable[[float], None] | None = None,
                       chunk: float = 0.1) -> Results:
     """Run to t_end in chunks of simulated time, calling progress(t) after each."""
+    # chunk ends on a grid from the start, and the last one exactly t_end: targets taken as sim.t + chunk
+    # inherit the rounding of the adaptive step's ends, and the run stopped 1e-15 s short of t_end
+    t0, k = sim.t, 1
     while sim.t < t_end - 1e-12:
-        sim.advance(min(t_end, sim.t + chunk))
+        target = t0 + k * chunk
+        sim.advance(t_end if target > t_end - 1e-9 else target)
+        k += 1
         if progress is not None:
             progress(sim.t)
     return sim.results()
