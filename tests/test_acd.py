@@ -583,3 +583,91 @@ def test_the_critic_is_silent_beyond_the_reach_of_its_prediction():
     off = copy.deepcopy(ctrl)
     off.config.predict = False
     assert np.abs(off.policy(s)[0][1:]).max() > 1e-3
+
+
+def test_initial_weights_are_kept_saved_and_run_as_wac_init(trained, tmp_path):
+    """`wac-init`: the weights train() started the critic iterations from. Their held-out cost, re-run from
+    the saved file, is training's heldout_cost_init; the key resolves (learning online, as `wac` does); the
+    held-out cost at the report latencies is there for both weights."""
+    from wadc.control.training import (TRAIN_FAULT_BUSES, TRAIN_PULSE_GENS, EpisodeTask, REPORT_LATENCIES,
+                                       run_episode_task)
+    from wadc.measurements.pmu import PMUConfig
+    from wadc.studies.paper import Study
+    ctrl, rep = trained
+    assert "initial" not in rep.as_dict()
+    rep.initial.save(tmp_path / "wac-init.npz", label="wac-init")
+    init = AdaptiveCriticWAC.load(tmp_path / "wac-init.npz", label="wac-init")
+    assert any(not np.array_equal(v, ctrl.state_dict()[k]) for k, v in init.state_dict().items())
+    cache = SystemCache()
+    d_eval = sample_disturbances(TINY["n_eval"], 2 + 104729, TRAIN_FAULT_BUSES, TRAIN_PULSE_GENS)
+    costs = [run_episode_task(EpisodeTask(d, copy.deepcopy(init), PMUConfig(latency=0.05, seed=2), TINY["t_end"],
+                                          yardstick=init), cache).cost for d in d_eval]
+    assert np.mean(costs) == pytest.approx(rep.heldout_cost_init, rel=1e-12)
+    study = Study()
+    study.weights["wac-init"] = init
+    run = study.controller("wac-init")
+    assert run.learning is True and run is not init
+    assert set(rep.heldout_cost_init_latency) == set(rep.heldout_cost_trained_latency) == {f"{x:g}" for x in
+                                                                                          REPORT_LATENCIES}
+    assert all(np.isfinite(v) for v in [*rep.heldout_cost_init_latency.values(),
+                                        *rep.heldout_cost_trained_latency.values()])
+
+
+def test_prediction_carries_the_actions_in_flight():
+    """Known answer with an identifier that reads only the taps: hidden unit 0 reads channel 0 of the newest
+    tap (u_{k-1}) into x_0, hidden unit 1 channel 0 of the oldest tap (u_{k-L}) into x_1 (W2 the identity on
+    them, b2 = 0). Rolled n decisions (the new decisions 0, the taps shifting), x_0 moves by tanh(e u_{k-1})
+    once n >= 1, x_1 by the sum of tanh(e u_{k-L+r}) over the r < n steps: one term per action in flight
+    that reaches the oldest tap. No age, no move."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=0))
+    nx, nu, L = ctrl.n_x, ctrl.n_u, ctrl.config.u_taps
+    idf = ctrl.identifier
+    for name in MLP.PARAMS:
+        getattr(idf, name)[...] = 0.0
+    e = 0.3
+    newest, oldest = 2 * nx, 2 * nx + (L - 1) * nu           # channel 0 of u_{k-1} and of u_{k-L}
+    idf.W1[0, newest] = e
+    idf.W1[1, oldest] = e
+    idf.W2[0, 0] = idf.W2[1, 1] = 1.0
+    rng = np.random.default_rng(5)
+    s = rng.normal(size=ctrl.n_s)
+    taps = s[2 * nx:2 * nx + L * nu].reshape(L, nu)[:, 0]       # taps[m]: u_{k-1-m}, channel 0
+    for n in range(L + 1):
+        s[-1] = n * ctrl.step_s / 0.3
+        p = ctrl.predict_present(s)
+        move0 = np.tanh(e * taps[0]) if n >= 1 else 0.0
+        move1 = sum(np.tanh(e * taps[L - 1 - r]) for r in range(n))
+        assert p[0] - s[0] == pytest.approx(move0, abs=1e-12), n
+        assert p[1] - s[1] == pytest.approx(move1, abs=1e-12), n
+        assert np.array_equal(p[2:nx], s[2:nx]), n
+        if n:
+            assert abs(move1) > 1e-3, n
+        # the compiled decision sees the same prediction (the action network on it)
+        i, a, c = ctrl.identifier, ctrl.action, ctrl.critic
+        u = np.empty(nu)
+        _decide(True, 0.3 / ctrl.step_s, ctrl.reach, nx, nu, L, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2,
+                c.W1, c.b1, c.W2, c.b2, s.copy(), u, False)
+        assert np.allclose(u, ctrl.policy(s[None])[0][0], atol=1e-13), n
+        _, tape = ctrl.predict_present(s[None], tape=True)
+        g = rng.normal(size=ctrl.n_s)
+        if 0 < n < L:     # off the kinks of the interpolation only at whole n: perturb the age a little
+            s2 = s.copy()
+            s2[-1] += 0.1 * ctrl.step_s / 0.3
+            _, tape = ctrl.predict_present(s2[None], tape=True)
+            vjp = ctrl.present_vjp(tape, g[None])[0]
+            assert np.allclose(vjp, _fd(lambda v: float(g @ ctrl.predict_present(v)), s2.copy()), atol=1e-6), n
+            assert abs(vjp[oldest]) > 1e-3, n           # the gradient reaches the taps
+
+
+def test_a_rejected_iteration_undoes_the_identifier_refit():
+    """With the prediction to the present the identifier is part of the policy, so a rejected step undoes
+    its refit too: one iteration with an actor step far too large (rejected) ends with the identifier of the
+    same training stopped before the iterations (same identification episodes, same fit)."""
+    budget = dict(n_identify=3, episodes_per_iter=2, n_eval=1, n_val=1, actor_steps=5, t_end=4.0)
+    none, _ = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), n_iter=0, **budget)
+    one, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), n_iter=1, actor_lr=1.0, **budget)
+    assert rep.rejected == [1] and rep.kept_iteration == 0
+    for k in MLP.PARAMS:
+        assert np.array_equal(getattr(one.identifier, k), getattr(none.identifier, k)), k
+    for k in MLP.PARAMS:
+        assert np.array_equal(getattr(one.action, k), getattr(none.action, k)), k

@@ -180,6 +180,7 @@ def test_reproduce_report_links_the_evaluation(tmp_path):
     (["--out", "{other}"], "already holds results; pass --force"),
     (["--seed", "-1"], "--seed must be an integer"),
     (["--controllers", "wac", "--weights", "{swapped}"], "needs 'wac' weights"),
+    (["--controllers", "pss,wac-init", "--weights", "{empty}"], "has no wac-init.npz"),
 ])
 def test_bad_options_are_clear_errors(tmp_path, args, message):
     from wadc.control.acd import AdaptiveCriticWAC
@@ -233,3 +234,25 @@ def test_the_teacher_row_is_the_loaded_critics_initialisation(tmp_path):
     save_weights(tmp_path / "old.npz", w)
     study.weights = {"wac-dhp": AdaptiveCriticWAC.load(tmp_path / "old.npz")}
     assert study.controller("teacher").areas is False
+
+
+def test_wac_init_loads_from_the_weights_folder_and_older_folders_still_evaluate(tmp_path):
+    """`wac-init` (the initial weights of `wac`) comes from DIR/wac-init.npz; a folder written before it existed
+    still gives every other key, with a note for `wac-init`."""
+    from wadc.control.acd import AdaptiveCriticWAC
+    from wadc.case.loader import load_case
+    from wadc.io.weights import case_fingerprint
+    from wadc.studies.paper import STUDY_CASE, Study, acd_config
+    fp = case_fingerprint(load_case(STUDY_CASE))
+    for key in ("wac", "wac-init"):
+        AdaptiveCriticWAC(acd_config("wac")[0]).save(tmp_path / f"{key}.npz", label=key, meta={"run_id": "r"},
+                                                      fingerprint=fp)
+    study = Study()
+    notes, _ = E.prepare_controllers(study, ["wac", "wac-init"], tmp_path, 0, True, tmp_path / "scratch", print)
+    assert set(study.weights) == {"wac", "wac-init"} and study.controller("wac-init").learning is True
+    (tmp_path / "wac-init.npz").unlink()
+    study = Study()
+    notes, _ = E.prepare_controllers(study, ["wac", "wac-init"], tmp_path, 0, True, tmp_path / "scratch", print)
+    assert set(study.weights) == {"wac"} and any("no " in n and "wac-init.npz" in n for n in notes), notes
+    ok, skipped, _ = E.controller_notes(study, ["wac", "wac-init"])
+    assert ok == ["wac"] and "wac-init.npz" in skipped["wac-init"]

@@ -344,9 +344,19 @@ class TrainingReport:
     curve: list[dict] = field(default_factory=list)   # per iteration: episodes, heldout_cost, validation_cost
     episodes: int = 0
     skipped: list[str] = field(default_factory=list)
+    # report only (never used for selection): the held-out cost at longer latencies, on the first
+    # LATENCY_EPISODES held-out disturbances, {"0.15": cost, "0.3": cost}; the costs above are at 50 ms
+    heldout_cost_init_latency: dict[str, float] = field(default_factory=dict)
+    heldout_cost_trained_latency: dict[str, float] = field(default_factory=dict)
+    # the initial weights (after the warm start, before the critic iterations), for `wac-init`; not JSON
+    initial: object = field(default=None, repr=False, compare=False)
 
     def as_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        return {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "initial"}
+
+
+REPORT_LATENCIES = (0.15, 0.3)     # s: the held-out cost reported at these latencies besides 50 ms
+LATENCY_EPISODES = 3               # held-out disturbances per latency (a few: report only)
 
 
 # the pre-training budgets of `wadc train` / `wadc reproduce` (simulated seconds: pretraining_simulated_seconds)
@@ -412,8 +422,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
                  for k, d in enumerate(disturbances)]
         return [row for r in run_tasks(tasks, stage) for row in r.rows]
 
-    def mean_cost(controller, disturbances):
-        tasks = [EpisodeTask(d, copy.deepcopy(controller), nominal, t_end, yardstick=ctrl) for d in disturbances]
+    def mean_cost(controller, disturbances, pmu=nominal):
+        tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl) for d in disturbances]
         costs = [r.cost for r in run_tasks(tasks, "evaluate") if r.skipped is None]
         return float(np.mean(costs)) if costs else math.inf
 
@@ -508,7 +518,16 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.kept_iteration = best[2]
     report.episodes = episodes
     report.heldout_cost_trained = mean_cost(ctrl, d_eval)
+    # after the training, so that it cannot change the trajectory: no draw from rng, fixed-latency PMUs
+    # with their own seed; the delay compensation's effect on the training distribution's disturbances
+    for lat in REPORT_LATENCIES:
+        pmu = PMUConfig(latency=lat, seed=seed + 2_000_003)
+        for policy, costs in ((initial, report.heldout_cost_init_latency), (ctrl, report.heldout_cost_trained_latency)):
+            costs[f"{lat:g}"] = mean_cost(policy, d_eval[:LATENCY_EPISODES], pmu)
     note("evaluate", 1, 1)
     ctrl.learning = config.learn_online
     ctrl.exploration = 0.0
+    initial.learning = config.learn_online
+    initial.exploration = 0.0
+    report.initial = initial
     return ctrl, report

@@ -64,8 +64,8 @@ BASELINES = ("pss", "conv-wac", "conv-wac-mc", "lqr", "sb3")
 def registered_controllers() -> tuple[str, ...]:
     """Every controller key Study.controller knows (the default of ``wadc evaluate``)."""
     from wadc.control.baselines import BASELINES as fair
-    from wadc.studies.paper import ACD_KEYS, FROZEN
-    return ("none", "pss", "conv-wac", *fair, "teacher", *ACD_KEYS, *FROZEN)
+    from wadc.studies.paper import ACD_KEYS, FROZEN, INIT
+    return ("none", "pss", "conv-wac", *fair, "teacher", *ACD_KEYS, *FROZEN, *INIT)
 
 
 # ---- disturbances ------------------------------------------------------------------------------------
@@ -726,15 +726,17 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
         notes.append("`sb3`: no policy (train one with `wadc train --sb3`, which needs the 'rl' extra, and pass its "
                      "folder as --weights)")
     need = [k for k, why in missing.items() if "weights" in why]
-    from wadc.studies.paper import ACD_KEYS, FROZEN
-    weight_keys = {FROZEN.get(k, k) for k in need} & set(ACD_KEYS)    # a frozen ablation runs its base's weights
+    from wadc.studies.paper import ACD_KEYS, FROZEN, INIT
+    # a frozen ablation runs its base's weights; `wac-init` has its own file
+    weight_keys = {FROZEN.get(k, k) for k in need} & {*ACD_KEYS, *INIT}
     trained_here = scratch if (scratch / "sb3.npz").exists() else None
     if not need:
         return notes, trained_here
     if weights_dir is not None:
         from wadc.studies.reproduce import load_controllers
         # a malformed or mismatched file is an error the user must see, not a skip
-        loaded = load_controllers(Path(weights_dir), keys=tuple(k for k in ACD_KEYS if k in weight_keys), required=())
+        loaded = load_controllers(Path(weights_dir), keys=tuple(k for k in (*ACD_KEYS, *INIT) if k in weight_keys),
+                                  required=())
         study.weights.update(loaded)
         notes += [f"`{key}`: weights {Path(weights_dir) / (key + '.npz')}" for key in loaded]
         _, still, _ = controller_notes(study, need)       # frozen ablations share their base's weights
@@ -766,6 +768,12 @@ def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick:
         if unknown or not controllers:
             raise WadcError("--controllers: give a comma-separated list of controller keys, e.g. pss,conv-wac")
     keys = list(controllers or registered_controllers())
+    from wadc.studies.paper import INIT
+    for key in (k for k in controllers or () if k in INIT):
+        if weights_dir is not None and not (Path(weights_dir) / f"{key}.npz").exists():
+            raise WadcError(f"--controllers {key}: --weights {weights_dir} has no {key}.npz (the initial weights of "
+                            f"'{INIT[key]}', which wadc train writes since session 5); retrain with wadc train, "
+                            f"or drop {key} from --controllers")
     note("building the study system")
     study = Study()
     with tempfile.TemporaryDirectory(prefix="wadc-evaluate-weights-") as scratch:

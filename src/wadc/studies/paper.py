@@ -14,7 +14,11 @@ Controllers, by key (the keys of metrics.json):
     wac-dhp-frozen  the `wac-dhp` weights with online learning off (ablation: DHP learns online by default)
     wac-scratch  PSS + the adaptive critic trained from a random initialisation, no imitation (ablation)
     wac-dhp      PSS + the adaptive critic trained with DHP instead of HDP (ablation)
-    teacher      PSS + the energy-based proportional law the warm start imitates (ablation)
+    wac-init     the `wac` weights as training initialised them (the warm start: the teacher imitated on the
+                 state predicted to the present), before the critic iterations; learning online as `wac`
+                 does (ablation: what the critic training adds)
+    teacher      PSS + the energy-based proportional law on the received frame (ablation: no delay
+                 compensation; the warm start imitates it on the predicted state, see `wac-init`)
 
 Metrics, from the simulated trajectories (omega_31 = omega_1 - omega_3, delta_31 = delta_1 - delta_3):
 damping ratio and frequency of the dominant inter-area oscillation of omega_31 from 0.5 s after the
@@ -136,16 +140,19 @@ class Study:
         if key in BASELINES:
             return self.baselines.controller(key)
         if key == "teacher":
-            return TeacherLaw(areas=self.teacher_areas())          # the critics' warm start
-        if key in ACD_KEYS or key in FROZEN:
+            # the law the critics imitated, here on the received frame: their warm start is `wac-init`
+            return TeacherLaw(areas=self.teacher_areas())
+        if key in ACD_KEYS or key in FROZEN or key in INIT:
             base = self.weights.get(FROZEN.get(key, key))
             if base is None:
-                raise KeyError(f"no trained weights for '{key}': train first (wadc train) or pass --weights")
+                hint = (f" (the initial weights of '{INIT[key]}', {key}.npz, written by wadc train since session 5)"
+                        if key in INIT else "")
+                raise KeyError(f"no trained weights for '{key}'{hint}: train first (wadc train) or pass --weights")
             ctrl = copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
             ctrl.learning = key not in FROZEN
             return ctrl
         raise KeyError(f"unknown controller '{key}'; one of none, pss, conv-wac, {', '.join(BASELINES)}, teacher, "
-                       f"{', '.join(FROZEN)}, "
+                       f"{', '.join(FROZEN)}, {', '.join(INIT)}, "
                        f"{', '.join(ACD_KEYS)}")
 
     def system_for(self, key: str, operating_point: tuple[float, float] | None = None):
@@ -204,6 +211,7 @@ class Study:
 
 ACD_KEYS = ("wac", "wac-no-wind", "wac-scratch", "wac-dhp")     # controllers with trained weights
 FROZEN = {"wac-frozen": "wac", "wac-dhp-frozen": "wac-dhp"}     # ablations: these weights, online learning off
+INIT = {"wac-init": "wac"}     # ablation: the initial weights of this trained critic (its own file, wac-init.npz)
 
 
 def acd_config(key: str, seed: int = 0) -> tuple[ACDConfig, str]:

@@ -27,7 +27,7 @@ from wadc.io.output import write_json
 from wadc.io.weights import case_fingerprint
 from wadc.control.training import BUDGETS, SystemCache, train
 from wadc.sim.results import atomic_write
-from wadc.studies.paper import ACD_KEYS, CASES, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config
+from wadc.studies.paper import ACD_KEYS, CASES, INIT, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config
 
 LABELS = {"none": "No control", "pss": "PSS", "conv-wac": "Conv. WAC", "wac": "Prop. WAC (with wind)",
           "wac-no-wind": "Prop. WAC (no wind)"}
@@ -53,11 +53,17 @@ def train_controllers(out: Path, seed: int = 0, budget: str = "full",
         ctrl, rep = train(config, init=init, seed=seed, cache=cache,
                           progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
                           mapper=mapper, **TRAINING[budget])
-        ctrl.save(out / f"{key}.npz", meta={"seed": seed, "budget": budget, "run_id": run_id}, label=key,
-                  fingerprint=fingerprint)
+        meta = {"seed": seed, "budget": budget, "run_id": run_id}
+        ctrl.save(out / f"{key}.npz", meta=meta, label=key, fingerprint=fingerprint)
         ctrls[key] = ctrl
         reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0, "run_id": run_id,
                         "beats_init": bool(rep.heldout_cost_trained < rep.heldout_cost_init)}
+        for init_key, base in INIT.items():
+            if base == key:       # the initial weights, so that the critic training is judged against them
+                rep.initial.save(out / f"{init_key}.npz", meta={**meta, "initial_of": key}, label=init_key,
+                                 fingerprint=fingerprint)
+                ctrls[init_key] = rep.initial
+                reports[key]["initial_weights"] = f"{init_key}.npz"
     write_json(out / "training.json", reports)
     training_figure(reports, out / "training_curves.png")
     if sb3:
@@ -111,7 +117,7 @@ def load_controllers(folder: Path, keys: tuple[str, ...] = ACD_KEYS,
     ctrls = {}
     for key in dict.fromkeys((*required, *keys)):
         if key in required or (folder / f"{key}.npz").exists():
-            expected = AdaptiveCriticWAC(acd_config(key)[0]).active_channels
+            expected = AdaptiveCriticWAC(acd_config(INIT.get(key, key))[0]).active_channels
             ctrls[key] = AdaptiveCriticWAC.load(folder / f"{key}.npz", label=key, fingerprint=fingerprint,
                                                 channels=expected)
     runs = {key: c.meta.get("run_id") for key, c in ctrls.items()}
