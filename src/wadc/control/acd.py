@@ -23,11 +23,14 @@ Departures from the paper, and why (docs/control.md, "Adaptive critic"):
   plant is Markov again and the critic learns what an action in flight costs.
 * **Prediction to the present** (``predict``, the paper's WANNID used as a predictor, like the LQG's
   prediction over the delay but with the learned model): the action network acts on P(s_k), the information
-  state predicted to frame age 0 by rolling the identifier forward over the frame's age (age / 50 ms steps,
-  interpolated between whole steps) with the actions in flight from the taps. The identifier and the critic
-  keep the received state s_k. Without it the critic was certified only up to 0.23 s of frame age (the
-  inter-area mode's damping fell with the phase lag of the delay); with it up to 0.35 s, its reach
-  (:attr:`AdaptiveCriticWAC.reach`: beyond, it is silent; docs/control.md).
+  state predicted toward frame age 0 by rolling the identifier forward over the frame's age (age / 50 ms
+  steps, interpolated between whole steps) with the actions in flight from the taps. The identifier and the
+  critic keep the received state s_k. The taps cover 0.30 s: from 0.30 to 0.35 s the prediction is capped at
+  6 steps (the state handed on is up to 50 ms stale though its age is set to 0). Without it the critic was
+  certified only up to 0.23 s of frame age (the inter-area mode's damping fell with the phase lag of the
+  delay). With it the range ends at 0.35 s, but that end is the reach gate (:attr:`AdaptiveCriticWAC.reach`:
+  beyond, it is silent), not a finding of the certification: without the gate the unchanged certification
+  passed policies far beyond the prediction's reach that were worse than PSS alone (docs/control.md).
 * **Decision rate and discount.** The paper decides every frame with an unstated discount; gamma = 0.9 per
   1/60 s frame is a 0.17 s horizon against a 1.5-1.9 s inter-area period. Here the controller decides every
   ``decide_every`` frames (3: 20 Hz at 60 frames/s) with gamma = 0.97 per decision: a horizon of
@@ -344,8 +347,10 @@ class AdaptiveCriticWAC:
         return self.config.decide_every / self.config.frame_rate
 
     def predict_present(self, s: np.ndarray, tape: bool = False):
-        """The information state predicted to the present (frame age 0): the identifier rolled forward
-        n = age / step_s decisions from s (the actions in flight are in the taps; the decisions not made yet
+        """The information state predicted toward the present: the identifier rolled forward
+        n = min(age / step_s, u_taps) decisions from s (up to an age of u_taps decisions, the present; older
+        frames are predicted u_taps decisions only, so the state is that much less stale, yet its age is set
+        to 0) (the actions in flight are in the taps; the decisions not made yet
         are 0: with the frames n steps old they have not reached the frames predicted), the two newest
         predicted frames interpolated linearly between whole steps (so that the policy is continuous in the
         age), the taps kept and the age set to 0. At most ``u_taps`` steps (the actions in flight known).
@@ -410,10 +415,12 @@ class AdaptiveCriticWAC:
     @property
     def reach(self) -> float:
         """Largest frame age (in units of the scaled age s[-1]) at which the critic acts: with ``predict``,
-        one decision beyond the actions in flight its taps hold ((u_taps + 1) decisions, 0.35 s by default).
-        Older frames cannot be predicted to the present (the actions that shaped them are not in the state),
-        and a policy extrapolated there was worse than PSS alone (docs/control.md): it is silent. Without
-        ``predict``: no limit (the latency schedule decides)."""
+        one decision beyond the actions in flight its taps hold ((u_taps + 1) decisions, 0.35 s by default;
+        the last decision is slack for jitter and lost frames, acting on a capped prediction; chosen with the
+        evaluation suite in view). Older frames cannot be predicted to the present (the actions that shaped
+        them are not in the state). This gate, not the certification, ends the certified range: without it
+        the linear check at rest passed `wac-no-wind` at x0.75 at 500 ms, 1.19-1.20x PSS alone's IAE on the
+        bus-9 fault (docs/control.md). Without ``predict``: no limit (the latency schedule decides)."""
         if not self.config.predict:
             return math.inf
         return (self.config.u_taps + 1) * self.step_s / AGE_SCALE + 1e-9
