@@ -292,7 +292,7 @@ def test_dhp_costate_target_is_the_derivative_of_the_bellman_right_hand_side():
 
 def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
     """pretraining_simulated_seconds = every episode train() runs except the held-out evaluations it reports
-    (initial weights, teacher, PSS alone, after each accepted step, final)."""
+    (initial weights, teacher, PSS alone, after each accepted step, final, the latency report)."""
     import wadc.control.training as training
     seen = []
     real = training.run_episode
@@ -305,6 +305,8 @@ def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
     _, rep = training.train(ACDConfig(seed=3), seed=3, cache=SystemCache(), **budget)
     accepted = budget["n_iter"] - len(rep.rejected)
     held_out = (3 + accepted + 1) * budget["n_eval"] * budget["t_end"]
+    # and the report-only held-out costs at longer latencies (initial and kept weights)
+    held_out += len(training.REPORT_LATENCIES) * 2 * min(budget["n_eval"], training.LATENCY_EPISODES) * budget["t_end"]
     assert sum(seen) - held_out == pytest.approx(training.pretraining_simulated_seconds(**budget))
     from wadc.studies.reproduce import TRAINING
     assert training.pretraining_simulated_seconds(**TRAINING["full"]) == 1248.0

@@ -4,7 +4,7 @@ time series and a report.
     DIR/figures/fig6_case1.png ... fig9_control.png
     DIR/metrics.json            {"case1-vref": {"pss": {...}, ...}, "case2-fault": {...}}
     DIR/timeseries/<case>__<controller>.parquet
-    DIR/weights/wac.npz, wac-no-wind.npz, training.json
+    DIR/weights/wac.npz, wac-no-wind.npz, wac-init.npz (wac's initial weights), training.json
     DIR/report.md
 """
 
