@@ -896,14 +896,6 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         # du/ds = diag(1 - tanh(y)^2) W2 diag(1 - h^2) W1 dP/ds, less the centre's dependence on the age
         dup = ((aW2 * (1.0 - hav * hav)) @ aW1) * (1.0 - np.tanh(yav) ** 2).reshape(nu, 1)
         dc0 = ((aW2 * (1.0 - h0 * h0)) @ aW1) * (1.0 - t0 * t0).reshape(nu, 1)
-        du_ds = np.empty((nu, ns))
-        row = np.empty(ns)
-        for i in range(nu):
-            _present_vjp(predict, iW1, iW2, St, Hm, k1, w1, K1, in1, spa, dup[i], nx, nu, L, du_ds[i])
-            _present_vjp(predict, iW1, iW2, St0, Hm0, k0, w0, K0, in0, spa, dc0[i], nx, nu, L, row)
-            du_ds[i, ns - 1] -= row[ns - 1]
-        if s[ns - 1] > reach:                                   # beyond the reach: silent
-            du_ds[:, :] = 0.0
         _fwd(iW1, ib1, iW2, ib2, z, hm, d)                       # the identifier after its step
         dm = (iW2 * (1.0 - hm * hm)) @ iW1                      # nx x (ns + nu)
         lx = lam1[:nx]
@@ -913,7 +905,17 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         r[2 * nx:2 * nx + (L - 1) * nu] += lam1[2 * nx + nu:2 * nx + L * nu]
         r[ns - 1] += lam1[ns - 1]
         w = ld[ns:] + lam1[2 * nx:2 * nx + nu]                  # lam1' ds'/du
-        target[:] = (2.0 * R * u + gamma * w) @ du_ds + gamma * r
+        v = 2.0 * R * u + gamma * w
+        # v' du/ds: the vjp is linear in its cotangent, so one pass through the prediction with v' du/dP
+        # (and one through the centre's) instead of one per channel
+        vds = np.empty(ns)
+        row = np.empty(ns)
+        _present_vjp(predict, iW1, iW2, St, Hm, k1, w1, K1, in1, spa, v @ dup, nx, nu, L, vds)
+        _present_vjp(predict, iW1, iW2, St0, Hm0, k0, w0, K0, in0, spa, v @ dc0, nx, nu, L, row)
+        vds[ns - 1] -= row[ns - 1]
+        if s[ns - 1] > reach:                                   # beyond the reach: silent
+            vds[:] = 0.0
+        target[:] = vds + gamma * r
         target[:nx] += 2.0 * q * x
     out = np.empty(nc)
     _fwd(cW1, cb1, cW2, cb2, s, hcv, out)
