@@ -348,12 +348,12 @@ class AdaptiveCriticWAC:
 
     def predict_present(self, s: np.ndarray, tape: bool = False):
         """The information state predicted toward the present: the identifier rolled forward
-        n = min(age / step_s, u_taps) decisions from s (up to an age of u_taps decisions, the present; older
-        frames are predicted u_taps decisions only, so the state is that much less stale, yet its age is set
-        to 0) (the actions in flight are in the taps; the decisions not made yet
-        are 0: with the frames n steps old they have not reached the frames predicted), the two newest
-        predicted frames interpolated linearly between whole steps (so that the policy is continuous in the
-        age), the taps kept and the age set to 0. At most ``u_taps`` steps (the actions in flight known).
+        n = min(age / step_s, u_taps) decisions from s (the actions in flight are in the taps; the decisions
+        not made yet are 0: with the frames n steps old they have not reached the frames predicted), the two
+        newest predicted frames interpolated linearly between whole steps (so that the policy is continuous
+        in the age), the taps kept and the age set to 0. Up to an age of ``u_taps`` decisions (the actions in
+        flight known) that is the present; older frames are predicted ``u_taps`` decisions only, so the state
+        handed on is still that much stale although its age reads 0.
         With ``tape`` also what :meth:`present_vjp` needs. Without ``config.predict``: s itself."""
         if not self.config.predict:
             return (s, None) if tape else s
