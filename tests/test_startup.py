@@ -570,3 +570,25 @@ def test_dense_power_flow_is_the_sparse_one(monkeypatch):
         monkeypatch.undo()
         assert dense.iterations == ref.iterations and np.array_equal(dense.bus_type, ref.bus_type)
         assert np.abs(dense.V - ref.V).max() < 1e-13 and np.abs(dense.gen_q - ref.gen_q).max() < 1e-12, name
+
+
+def test_a_full_pivot_cache_drops_its_oldest_choices_and_keeps_writing(tmp_path, monkeypatch):
+    import os
+
+    from wadc.sim import sparse
+    monkeypatch.setenv("WADC_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(sparse, "PIVOT_CACHE_MAX", 10)
+    rng = np.random.default_rng(7)
+    n = 12
+    pattern = sparse.Pattern(n, rng.integers(0, n, 40), rng.integers(0, n, 40))
+    base = rng.normal(size=pattern.nnz) + 5.0 * (pattern.ji == np.repeat(np.arange(n), np.diff(pattern.jp)))
+    folder = tmp_path / "pivots"
+    for k in range(10):                      # a training run's one-off matrices fill the cache
+        sparse.pivot_sequence(pattern, base * (1.0 + 0.01 * k))
+        newest = max(folder.glob("*.npy"), key=lambda f: f.stat().st_mtime)
+        os.utime(newest, (1000.0 + k, 1000.0 + k))    # distinct ages whatever the file system's resolution
+    oldest = min(folder.glob("*.npy"), key=lambda f: f.stat().st_mtime)
+    sparse.pivot_sequence(pattern, base * 3.0)         # a new case's initial point is still written
+    kept = list(folder.glob("*.npy"))
+    assert len(kept) == 10 - 1 - 1 + 1 and not oldest.exists()
+    assert max(kept, key=lambda f: f.stat().st_mtime).stat().st_mtime > 2000.0

@@ -206,8 +206,9 @@ class Pattern:
 
 #: SuperLU's options for the pivot sequence, part of the key of a cached choice
 _SUPERLU = {"permc_spec": "MMD_AT_PLUS_A", "diag_pivot_thresh": 0.01}
-#: cached choices kept at most (a training run analyses at many points; the oldest are not removed, new ones
-#: are simply not written beyond this)
+#: cached choices kept at most: a training run analyses at many one-off points, so when the folder is full the
+#: least recently written tenth goes (a full cache that stopped writing would lose the initial points of cases
+#: run after a training, the choices that repeat)
 PIVOT_CACHE_MAX = 4096
 
 
@@ -255,10 +256,14 @@ def pivot_sequence(pattern: Pattern, values: np.ndarray) -> tuple[np.ndarray, np
         try:
             folder = path.parent
             folder.mkdir(parents=True, exist_ok=True)
-            if sum(1 for _ in folder.iterdir()) < PIVOT_CACHE_MAX:
-                tmp = folder / f".{path.stem}.{os.getpid()}.npy"
-                np.save(tmp, np.stack([perm_r, perm_c]))
-                os.replace(tmp, path)
+            kept = list(folder.glob("*.npy"))
+            if len(kept) >= PIVOT_CACHE_MAX:
+                kept.sort(key=lambda f: f.stat().st_mtime)
+                for f in kept[:len(kept) - PIVOT_CACHE_MAX + 1 + PIVOT_CACHE_MAX // 10]:
+                    f.unlink(missing_ok=True)
+            tmp = folder / f".{path.stem}.{os.getpid()}.npy"
+            np.save(tmp, np.stack([perm_r, perm_c]))
+            os.replace(tmp, path)
         except OSError:               # a read-only cache: chosen again next time
             pass
     return perm_r, perm_c
