@@ -950,9 +950,9 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
     ph0, py0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, pW1, pb1, pW2, pb2, s1[ns - 1], nx, nu, L, spa,
                                    St0, Hm0, p0)
     pt0 = np.tanh(py0)
-    # the age is constant along the rollout: one centre
-    h0, y0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s1[ns - 1], nx, nu, L, spa,
-                                 St0, Hm0, p0)
+    # the age is constant along the rollout: one centre; p0 = P(s0) from the anchor's, the same prediction
+    h0, y0 = np.empty(ha_n), np.empty(nu)
+    _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
     t0 = np.tanh(y0)
     Ss, Ps = np.empty((H + 1, ns)), np.empty((H, ns))
     PSt, PHm = np.empty((H, L + 1, ns)), np.empty((H, max(L, 1), hi))
