@@ -707,34 +707,57 @@ class AdaptiveCriticWAC:
 # against the numpy reference.
 
 @njit(cache=True)
+def _affine(W, x, b, out):
+    """out = b + W x, each row summed over the columns in order (as one loop per row would), four rows side by
+    side: their sums are independent, so the additions overlap instead of waiting on one another (the same
+    numbers as the plain loop, bit for bit, at several times its speed)."""
+    n, m = W.shape
+    i = 0
+    while i + 4 <= n:
+        a0, a1, a2, a3 = b[i], b[i + 1], b[i + 2], b[i + 3]
+        for j in range(m):
+            xj = x[j]
+            a0 += W[i, j] * xj
+            a1 += W[i + 1, j] * xj
+            a2 += W[i + 2, j] * xj
+            a3 += W[i + 3, j] * xj
+        out[i], out[i + 1], out[i + 2], out[i + 3] = a0, a1, a2, a3
+        i += 4
+    while i < n:
+        a = b[i]
+        for j in range(m):
+            a += W[i, j] * x[j]
+        out[i] = a
+        i += 1
+
+
+@njit(cache=True)
 def _fwd(W1, b1, W2, b2, x, h, y):
-    nh, ni = W1.shape
-    for i in range(nh):
-        a = b1[i]
-        for j in range(ni):
-            a += W1[i, j] * x[j]
-        h[i] = math.tanh(a)
-    for i in range(W2.shape[0]):
-        a = b2[i]
-        for j in range(nh):
-            a += W2[i, j] * h[j]
-        y[i] = a
+    _affine(W1, x, b1, h)
+    for i in range(h.size):
+        h[i] = math.tanh(h[i])
+    _affine(W2, h, b2, y)
 
 
 @njit(cache=True)
 def _back(W1, W2, h, dy, da, dx):
-    """da = (W2' dy) (1 - h^2) and dx = W1' da (the gradient of dy . y at the hidden layer and the input)."""
-    nh = W1.shape[0]
+    """da = (W2' dy) (1 - h^2) and dx = W1' da (the gradient of dy . y at the hidden layer and the input).
+    Accumulated row by row of W (contiguous, vectorised) in the order a sum per element would take."""
+    nh, ni = W1.shape
     for i in range(nh):
-        a = 0.0
-        for k in range(W2.shape[0]):
-            a += W2[k, i] * dy[k]
-        da[i] = a * (1.0 - h[i] * h[i])
-    for j in range(W1.shape[1]):
-        a = 0.0
+        da[i] = 0.0
+    for k in range(W2.shape[0]):
+        dk = dy[k]
         for i in range(nh):
-            a += W1[i, j] * da[i]
-        dx[j] = a
+            da[i] += W2[k, i] * dk
+    for i in range(nh):
+        da[i] = da[i] * (1.0 - h[i] * h[i])
+    for j in range(ni):
+        dx[j] = 0.0
+    for i in range(nh):
+        di = da[i]
+        for j in range(ni):
+            dx[j] += W1[i, j] * di
 
 
 @njit(cache=True)
