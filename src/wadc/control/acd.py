@@ -710,8 +710,9 @@ class AdaptiveCriticWAC:
 def _affine(W, x, b, out):
     """out = b + W x, each row summed over the columns in order (as one loop per row would), four rows side by
     side: their sums are independent, so the additions overlap instead of waiting on one another (the same
-    numbers as the plain loop, bit for bit, at several times its speed)."""
-    n, m = W.shape
+    numbers as the plain loop, bit for bit, at several times its speed). x may be shorter than W's rows: the
+    inputs beyond it are zeros (adding W[i, j] * 0 leaves a sum as it is)."""
+    n, m = W.shape[0], min(W.shape[1], x.size)
     i = 0
     while i + 4 <= n:
         a0, a1, a2, a3 = b[i], b[i + 1], b[i + 2], b[i + 3]
@@ -733,6 +734,7 @@ def _affine(W, x, b, out):
 
 @njit(cache=True)
 def _fwd(W1, b1, W2, b2, x, h, y):
+    """y = W2 tanh(W1 x + b1) + b2, h the hidden layer; x may be a prefix of the inputs (the rest zero)."""
     _affine(W1, x, b1, h)
     for i in range(h.size):
         h[i] = math.tanh(h[i])
@@ -741,9 +743,10 @@ def _fwd(W1, b1, W2, b2, x, h, y):
 
 @njit(cache=True)
 def _back(W1, W2, h, dy, da, dx):
-    """da = (W2' dy) (1 - h^2) and dx = W1' da (the gradient of dy . y at the hidden layer and the input).
-    Accumulated row by row of W (contiguous, vectorised) in the order a sum per element would take."""
-    nh, ni = W1.shape
+    """da = (W2' dy) (1 - h^2) and dx = W1' da (the gradient of dy . y at the hidden layer and the input;
+    dx may be shorter than the input: its first entries). Accumulated row by row of W (contiguous, vectorised)
+    in the order a sum per element would take."""
+    nh, ni = W1.shape[0], min(W1.shape[1], dx.size)
     for i in range(nh):
         da[i] = 0.0
     for k in range(W2.shape[0]):
@@ -817,13 +820,13 @@ def _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, out):
     K = int(math.ceil(n - 1e-9))
     w = 0.0 if k >= K else min(max(n - k, 0.0), 1.0)
     St[0] = s
-    z = np.zeros(ns + nu)
-    d = np.empty(nx)
     for j in range(K):
         r, nxt = St[j], St[j + 1]
-        z[:ns] = r
-        _fwd(iW1, ib1, iW2, ib2, z, Hm[j], d)
-        nxt[:nx] = r[:nx] + d
+        # the identifier at [r, 0] (the decisions not made yet are zero inputs: only r's columns), its
+        # increment written where x' goes
+        _fwd(iW1, ib1, iW2, ib2, r, Hm[j], nxt[:nx])
+        for i in range(nx):
+            nxt[i] = r[i] + nxt[i]
         nxt[nx:2 * nx] = r[:nx]
         nxt[2 * nx:2 * nx + nu] = 0.0
         nxt[2 * nx + nu:2 * nx + L * nu] = r[2 * nx:2 * nx + (L - 1) * nu]
@@ -843,22 +846,25 @@ def _present_vjp(predict, iW1, iW2, St, Hm, k, w, K, inside, spa, g, nx, nu, L, 
         out[:] = g
         return
     hi = min(k + 1, K)
-    a = np.zeros(ns)
-    a_z = np.empty(ns + nu)
+    a, b = np.zeros(ns), np.empty(ns)
     da = np.empty(iW1.shape[0])
     for j in range(K, -1, -1):
         if j < K:                   # back through x' = x + f(s, 0) and the shift of the taps
-            _back(iW1, iW2, Hm[j], a[:nx], da, a_z)
-            b = a_z[:ns].copy()
-            b[:nx] += a[:nx] + a[nx:2 * nx]
-            b[2 * nx:2 * nx + (L - 1) * nu] += a[2 * nx + nu:2 * nx + L * nu]
+            _back(iW1, iW2, Hm[j], a[:nx], da, b)       # s's columns only: the zero actions need no gradient
+            for i in range(nx):
+                b[i] += a[i] + a[nx + i]
+            for i in range((L - 1) * nu):
+                b[2 * nx + i] += a[2 * nx + nu + i]
             b[ns - 1] += a[ns - 1]
-            a = b
+            a, b = b, a
         if j == k:
-            a[:2 * nx] += (1.0 - w) * g[:2 * nx]
+            for i in range(2 * nx):
+                a[i] += (1.0 - w) * g[i]
         if j == hi:
-            a[:2 * nx] += w * g[:2 * nx]
-    a[2 * nx:ns - 1] += g[2 * nx:ns - 1]
+            for i in range(2 * nx):
+                a[i] += w * g[i]
+    for i in range(2 * nx, ns - 1):
+        a[i] += g[i]
     if inside:
         acc = 0.0
         for i in range(2 * nx):
@@ -883,13 +889,21 @@ def _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, age, nx, nu, L, spa
 def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, rho, predict, spa, reach,
                    iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, u_out):
     """AdaptiveCriticWAC.learn for one transition (s, u) -> s1, in place; u_out = the updated policy at s1.
-    Returns J(s1) after the update (HDP; 0 for DHP)."""
+    Returns J(s1) after the update (HDP; 0 for DHP).
+
+    Predictions are reused where they are the same numbers: after the identifier's step (the first thing
+    done) the identifier is fixed, so P(s0) at a frame age, predicted once, serves every later centre at that
+    age (the DHP target's, the action step's, the decision's; ages compared exactly, a lost frame or jitter
+    changes the age and the centre is predicted again), and the action step's first rollout state is s1, whose
+    prediction the decision after it uses (the action step changes only the action network)."""
     ns = s.size
     hi, ha_n, hc = iW1.shape[0], aW1.shape[0], cW1.shape[0]
     nc = cW2.shape[0]
     St, Hm = np.empty((L + 1, ns)), np.empty((max(L, 1), hi))
     St0, Hm0 = np.empty((L + 1, ns)), np.empty((max(L, 1), hi))
     ps, p0 = np.empty(ns), np.empty(ns)
+    have_p0 = False                  # p0 holds P(s0) at s1's frame age
+    have_ps = False                  # ps holds P(s1)
     # 1. identifier: one step on the newest transition
     z = np.empty(ns + nu)
     z[:ns] = s
@@ -912,6 +926,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         lam1 = out1
         h0, y0, k0, w0, K0, in0 = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L,
                                           spa, St0, Hm0, p0)
+        have_p0 = s1[ns - 1] == s[ns - 1]
         t0 = np.tanh(y0)
         k1, w1, K1, in1 = _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, ps)
         hav, yav, up = np.empty(ha_n), np.empty(nu), np.empty(nu)
@@ -946,14 +961,21 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     # 3. action: the H-step rollout gradient at s1, proximal to the anchor policy (pW) at s1
     if lr_a > 0.0 and s1[ns - 1] <= reach:                     # beyond the reach the gradient is 0
         _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2,
-                     aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2)
+                     aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, p0, have_p0, ps)
+        have_p0 = have_ps = True
     # the decision at s1 with the updated weights, and J(s1) for the trace
-    h0, y0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s1[ns - 1], nx, nu, L, spa,
-                                 St0, Hm0, p0)
-    _present(predict, iW1, ib1, iW2, ib2, s1, nx, nu, L, spa, St, Hm, ps)
-    _policy(aW1, ab1, aW2, ab2, ps, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
     if s1[ns - 1] > reach:
         u_out[:] = 0.0
+    else:
+        if not have_p0:
+            s0 = np.zeros(ns)
+            s0[ns - 1] = s1[ns - 1]
+            _present(predict, iW1, ib1, iW2, ib2, s0, nx, nu, L, spa, St0, Hm0, p0)
+        if not have_ps:
+            _present(predict, iW1, ib1, iW2, ib2, s1, nx, nu, L, spa, St, Hm, ps)
+        h0, y0 = np.empty(ha_n), np.empty(nu)
+        _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
+        _policy(aW1, ab1, aW2, ab2, ps, h0, np.empty(nu), np.tanh(y0), u_out)
     if dhp:
         return 0.0
     _fwd(cW1, cb1, cW2, cb2, s1, hcv, out)
@@ -962,18 +984,24 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
 
 @njit(cache=True)
 def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2,
-                 aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2):
+                 aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, p0, have_p0, ps1):
     """One clipped step of the action network down the H-step rollout objective at s1 (rollout_gradient for
-    one row), with the proximal term towards the anchor policy (pW)."""
+    one row), with the proximal term towards the anchor policy (pW). p0 = P(s0) at s1's frame age: given
+    (``have_p0``) or predicted into it; on return ps1 = P(s1) (the identifier is not changed here, so the
+    decision after the step reuses both)."""
     ns = s1.size
     hi, ha_n, hc = iW1.shape[0], aW1.shape[0], cW1.shape[0]
     d = np.empty(nx)
     hcv, out = np.empty(hc), np.empty(cW2.shape[0])
-    St0, Hm0, p0 = np.empty((L + 1, ns)), np.empty((max(L, 1), hi)), np.empty(ns)
-    ph0, py0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, pW1, pb1, pW2, pb2, s1[ns - 1], nx, nu, L, spa,
-                                   St0, Hm0, p0)
+    if not have_p0:
+        s0 = np.zeros(ns)
+        s0[ns - 1] = s1[ns - 1]
+        _present(predict, iW1, ib1, iW2, ib2, s0, nx, nu, L, spa, np.empty((L + 1, ns)),
+                 np.empty((max(L, 1), hi)), p0)
+    # the age is constant along the rollout: one centre for the anchor and one for the policy, both at p0
+    ph0, py0 = np.empty(ha_n), np.empty(nu)
+    _fwd(pW1, pb1, pW2, pb2, p0, ph0, py0)
     pt0 = np.tanh(py0)
-    # the age is constant along the rollout: one centre; p0 = P(s0) from the anchor's, the same prediction
     h0, y0 = np.empty(ha_n), np.empty(nu)
     _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
     t0 = np.tanh(y0)
@@ -992,11 +1020,13 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
         Zs[j, ns:] = Us[j]
         _fwd(iW1, ib1, iW2, ib2, Zs[j], Ms[j], d)
         nxt = Ss[j + 1]
-        nxt[:nx] = sj[:nx] + d
+        for i in range(nx):
+            nxt[i] = sj[i] + d[i]
         nxt[nx:2 * nx] = sj[:nx]
         nxt[2 * nx:2 * nx + nu] = Us[j]
         nxt[2 * nx + nu:2 * nx + L * nu] = sj[2 * nx:2 * nx + (L - 1) * nu]
         nxt[ns - 1] = sj[ns - 1]
+    ps1[:] = Ps[0]
     anchor = np.empty(nu)
     _policy(pW1, pb1, pW2, pb2, Ps[0], np.empty(ha_n), np.empty(nu), pt0, anchor)
     gH = gamma ** H
@@ -1011,27 +1041,37 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
     gW1, gb1 = np.zeros_like(aW1), np.zeros_like(ab1)
     gW2, gb2 = np.zeros_like(aW2), np.zeros_like(ab2)
     gy0 = np.zeros(nu)
-    a_z, dam = np.empty(ns + nu), np.empty(hi)
+    a_z, dam, a_s, a_u = np.empty(ns + nu), np.empty(hi), np.empty(ns), np.empty(nu)
     a_y, daa, a_sa, a_sp = np.empty(nu), np.empty(ha_n), np.empty(ns), np.empty(ns)
     for j in range(H - 1, -1, -1):
         sj, uj = Ss[j], Us[j]
-        gj = gamma ** j
+        cj = gamma ** j * 2.0
         _back(iW1, iW2, Ms[j], a[:nx], dam, a_z)
-        a_s = a_z[:ns].copy()
-        a_s[:nx] += a[:nx] + a[nx:2 * nx] + gj * 2.0 * q * sj[:nx]
-        a_s[2 * nx:2 * nx + (L - 1) * nu] += a[2 * nx + nu:2 * nx + L * nu]
+        # a_s: the gradient at s_j (x^ = x + f; x moves one tap; the stage cost's dc/dx)
+        for i in range(ns):
+            a_s[i] = a_z[i]
+        for i in range(nx):
+            a_s[i] += (a[i] + a[nx + i]) + cj * q[i] * sj[i]
+        for i in range((L - 1) * nu):
+            a_s[2 * nx + i] += a[2 * nx + nu + i]
         a_s[ns - 1] += a[ns - 1]
-        a_u = a_z[ns:] + a[2 * nx:2 * nx + nu] + gj * 2.0 * R * uj
+        # a_u: at u_j (through the identifier, into the taps, the stage cost's dc/du, the proximal term)
+        cR = cj * R
+        for i in range(nu):
+            a_u[i] = (a_z[ns + i] + a[2 * nx + i]) + cR * uj[i]
         if j == 0:
-            a_u += 2.0 * rho * (uj - anchor)
+            for i in range(nu):
+                a_u[i] += 2.0 * rho * (uj[i] - anchor[i])
         for i in range(nu):
             th = math.tanh(Ys[j, i])
             a_y[i] = a_u[i] * (1.0 - th * th)
         _back(aW1, aW2, Hs[j], a_y, daa, a_sa)
         _accumulate(gW1, gb1, gW2, gb2, Ps[j], Hs[j], daa, a_y, 1.0)
         _present_vjp(predict, iW1, iW2, PSt[j], PHm[j], Pk[j], Pw[j], PK[j], Pin[j], spa, a_sa, nx, nu, L, a_sp)
-        gy0 += a_u
-        a[:] = a_s + a_sp
+        for i in range(nu):
+            gy0[i] += a_u[i]
+        for i in range(ns):
+            a[i] = a_s[i] + a_sp[i]
     dy0 = gy0 * (1.0 - t0 * t0)
     da0 = np.empty(ha_n)
     _back(aW1, aW2, h0, dy0, da0, a_sa)
@@ -1044,13 +1084,14 @@ def _decide(predict, spa, reach, nx, nu, L, iW1, ib1, iW2, ib2, aW1, ab1, aW2, a
             want_J):
     """The policy at s (and J(s) when want_J): a decision without learning."""
     ns, hi = s.size, iW1.shape[0]
-    St, Hm, p = np.empty((L + 1, ns)), np.empty((max(L, 1), hi)), np.empty(ns)
-    h0, y0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L, spa,
-                                 St, Hm, p)
-    _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, p)
-    _policy(aW1, ab1, aW2, ab2, p, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
-    if s[ns - 1] > reach:
+    if s[ns - 1] > reach:                                       # beyond the reach: silent, nothing to predict
         u_out[:] = 0.0
+    else:
+        St, Hm, p = np.empty((L + 1, ns)), np.empty((max(L, 1), hi)), np.empty(ns)
+        h0, y0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L, spa,
+                                     St, Hm, p)
+        _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, p)
+        _policy(aW1, ab1, aW2, ab2, p, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
     if not want_J:
         return 0.0
     out = np.empty(cW2.shape[0])
