@@ -707,6 +707,27 @@ class AdaptiveCriticWAC:
 # against the numpy reference.
 
 @njit(cache=True)
+def _tanh(x):
+    """math.tanh, bit for bit: the C library's algorithm (fdlibm's s_tanh.c, which glibc uses) on its expm1,
+    written out so that the compiled loops call expm1 directly instead of going through tanh's own entry
+    (tanh is most of the identifier's cost: 35 per prediction step, thousands per update)."""
+    ax = abs(x)
+    if ax < 22.0:
+        if ax < 2.7755575615628914e-17:      # 2**-55: tanh(x) = x to double precision (and +-0 kept)
+            return x * (1.0 + x)
+        if ax >= 1.0:
+            z = 1.0 - 2.0 / (math.expm1(2.0 * ax) + 2.0)
+        else:
+            t = math.expm1(-2.0 * ax)
+            z = -t / (t + 2.0)
+    elif ax != ax:
+        return x + x
+    else:
+        z = 1.0 - 1e-300
+    return z if x >= 0.0 else -z
+
+
+@njit(cache=True)
 def _affine(W, x, b, out):
     """out = b + W x, each row summed over the columns in order (as one loop per row would), four rows side by
     side: their sums are independent, so the additions overlap instead of waiting on one another (the same
@@ -737,7 +758,33 @@ def _fwd(W1, b1, W2, b2, x, h, y):
     """y = W2 tanh(W1 x + b1) + b2, h the hidden layer; x may be a prefix of the inputs (the rest zero)."""
     _affine(W1, x, b1, h)
     for i in range(h.size):
-        h[i] = math.tanh(h[i])
+        h[i] = _tanh(h[i])
+    _affine(W2, h, b2, y)
+
+
+@njit(cache=True)
+def _transposed(W):
+    WT = np.empty((W.shape[1], W.shape[0]))
+    for i in range(W.shape[0]):
+        for j in range(W.shape[1]):
+            WT[j, i] = W[i, j]
+    return WT
+
+
+@njit(cache=True)
+def _fwd_t(W1T, b1, W2, b2, x, h, y):
+    """:func:`_fwd` from the first layer's transpose W1T (contiguous in the hidden units: the sum of every
+    hidden unit advances one input at a time, vectorised across the units, in the order of the plain loop,
+    bit for bit). For the identifier, whose weights stay put over the many predictions of one update."""
+    nh = W1T.shape[1]
+    for i in range(nh):
+        h[i] = b1[i]
+    for j in range(min(W1T.shape[0], x.size)):
+        xj = x[j]
+        for i in range(nh):
+            h[i] += W1T[j, i] * xj
+    for i in range(nh):
+        h[i] = _tanh(h[i])
     _affine(W2, h, b2, y)
 
 
@@ -777,22 +824,39 @@ def _accumulate(gW1, gb1, gW2, gb2, x, h, da, dy, sign):
 
 @njit(cache=True)
 def _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip):
-    """MLP.step: a gradient step with the norm of the whole gradient clipped."""
-    n = np.sum(gW1 * gW1) + np.sum(gb1 * gb1) + np.sum(gW2 * gW2) + np.sum(gb2 * gb2)
+    """MLP.step: a gradient step with the norm of the whole gradient clipped (loops in the order of
+    numba's np.sum and of the array expressions they replace, without their temporaries)."""
+    n = _sumsq(gW1) + _sumsq(gb1.reshape(1, -1)) + _sumsq(gW2) + _sumsq(gb2.reshape(1, -1))
     n = math.sqrt(n)
     scale = lr * (clip / n if n > clip else 1.0)
-    W1 -= scale * gW1
-    b1 -= scale * gb1
-    W2 -= scale * gW2
-    b2 -= scale * gb2
+    _descend(W1, gW1, scale)
+    _descend(b1.reshape(1, -1), gb1.reshape(1, -1), scale)
+    _descend(W2, gW2, scale)
+    _descend(b2.reshape(1, -1), gb2.reshape(1, -1), scale)
+
+
+@njit(cache=True)
+def _sumsq(g):
+    acc = 0.0
+    for i in range(g.shape[0]):
+        for j in range(g.shape[1]):
+            acc += g[i, j] * g[i, j]
+    return acc
+
+
+@njit(cache=True)
+def _descend(w, g, scale):
+    """w -= scale g in place (2-D; a vector as one row)."""
+    for i in range(w.shape[0]):
+        for j in range(w.shape[1]):
+            w[i, j] -= scale * g[i, j]
 
 
 @njit(cache=True)
 def _param_step(W1, b1, W2, b2, x, h, dy, lr, clip):
     """One clipped step on dy . y(x) (a single row: dy is the output error)."""
     da = np.empty(W1.shape[0])
-    dx = np.empty(W1.shape[1])
-    _back(W1, W2, h, dy, da, dx)
+    _back(W1, W2, h, dy, da, np.empty(0))              # the input's gradient is not needed
     gW1, gb1 = np.zeros_like(W1), np.zeros_like(b1)
     gW2, gb2 = np.zeros_like(W2), np.zeros_like(b2)
     _accumulate(gW1, gb1, gW2, gb2, x, h, da, dy, 1.0)
@@ -803,13 +867,14 @@ def _param_step(W1, b1, W2, b2, x, h, dy, lr, clip):
 def _policy(aW1, ab1, aW2, ab2, s, ha, ya, t0, u):
     _fwd(aW1, ab1, aW2, ab2, s, ha, ya)
     for i in range(u.size):
-        u[i] = min(1.0, max(-1.0, math.tanh(ya[i]) - t0[i]))
+        u[i] = min(1.0, max(-1.0, _tanh(ya[i]) - t0[i]))
 
 
 @njit(cache=True)
-def _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, out):
-    """AdaptiveCriticWAC.predict_present for one row (spa: identifier steps per unit of the scaled age);
-    out = P(s), St[0..K] and Hm[0..K-1] its tape. Returns (k, w, K, inside) for :func:`_present_vjp`."""
+def _present(predict, iW1T, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, out):
+    """AdaptiveCriticWAC.predict_present for one row (spa: identifier steps per unit of the scaled age; iW1T
+    the identifier's first layer transposed, :func:`_fwd_t`); out = P(s), St[0..K] and Hm[0..K-1] its tape.
+    Returns (k, w, K, inside) for :func:`_present_vjp`."""
     ns = s.size
     out[:] = s
     if not predict:
@@ -824,7 +889,7 @@ def _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, out):
         r, nxt = St[j], St[j + 1]
         # the identifier at [r, 0] (the decisions not made yet are zero inputs: only r's columns), its
         # increment written where x' goes
-        _fwd(iW1, ib1, iW2, ib2, r, Hm[j], nxt[:nx])
+        _fwd_t(iW1T, ib1, iW2, ib2, r, Hm[j], nxt[:nx])
         for i in range(nx):
             nxt[i] = r[i] + nxt[i]
         nxt[nx:2 * nx] = r[:nx]
@@ -874,12 +939,12 @@ def _present_vjp(predict, iW1, iW2, St, Hm, k, w, K, inside, spa, g, nx, nu, L, 
 
 
 @njit(cache=True)
-def _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, age, nx, nu, L, spa, St, Hm, p0):
+def _centre(predict, iW1T, ib1, iW2, ib2, aW1, ab1, aW2, ab2, age, nx, nu, L, spa, St, Hm, p0):
     """The policy's centre: (h0, y0) of the action network at p0 = P(s0), s0 the rest state at the scaled
     frame age ``age``; St, Hm: the prediction's tape. Returns (h0, y0, k, w, K, inside)."""
     s0 = np.zeros(p0.size)
     s0[p0.size - 1] = age
-    k, w, K, inside = _present(predict, iW1, ib1, iW2, ib2, s0, nx, nu, L, spa, St, Hm, p0)
+    k, w, K, inside = _present(predict, iW1T, ib1, iW2, ib2, s0, nx, nu, L, spa, St, Hm, p0)
     h0, y0 = np.empty(aW1.shape[0]), np.empty(aW2.shape[0])
     _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
     return h0, y0, k, w, K, inside
@@ -913,6 +978,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     _fwd(iW1, ib1, iW2, ib2, z, hm, d)
     e = s[:nx] + d - s1[:nx]
     _param_step(iW1, ib1, iW2, ib2, z, hm, e, lr_i, 1.0)
+    iW1T = _transposed(iW1)          # the identifier is fixed from here on
     # 2. critic: TD(0) (HDP) or the costate recursion (DHP)
     x = s[:nx]
     hcv = np.empty(hc)
@@ -924,17 +990,17 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         target[0] = c + gamma * out1[0]
     else:
         lam1 = out1
-        h0, y0, k0, w0, K0, in0 = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L,
+        h0, y0, k0, w0, K0, in0 = _centre(predict, iW1T, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L,
                                           spa, St0, Hm0, p0)
         have_p0 = s1[ns - 1] == s[ns - 1]
         t0 = np.tanh(y0)
-        k1, w1, K1, in1 = _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, ps)
+        k1, w1, K1, in1 = _present(predict, iW1T, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, ps)
         hav, yav, up = np.empty(ha_n), np.empty(nu), np.empty(nu)
         _policy(aW1, ab1, aW2, ab2, ps, hav, yav, t0, up)
         # du/ds = diag(1 - tanh(y)^2) W2 diag(1 - h^2) W1 dP/ds, less the centre's dependence on the age
         dup = ((aW2 * (1.0 - hav * hav)) @ aW1) * (1.0 - np.tanh(yav) ** 2).reshape(nu, 1)
         dc0 = ((aW2 * (1.0 - h0 * h0)) @ aW1) * (1.0 - t0 * t0).reshape(nu, 1)
-        _fwd(iW1, ib1, iW2, ib2, z, hm, d)                       # the identifier after its step
+        _fwd_t(iW1T, ib1, iW2, ib2, z, hm, d)                    # the identifier after its step
         dm = (iW2 * (1.0 - hm * hm)) @ iW1                      # nx x (ns + nu)
         lx = lam1[:nx]
         ld = lx @ dm
@@ -960,7 +1026,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     _param_step(cW1, cb1, cW2, cb2, s, hcv, out - target, lr_c, 1.0)
     # 3. action: the H-step rollout gradient at s1, proximal to the anchor policy (pW) at s1
     if lr_a > 0.0 and s1[ns - 1] <= reach:                     # beyond the reach the gradient is 0
-        _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2,
+        _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2, iW1T,
                      aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, p0, have_p0, ps)
         have_p0 = have_ps = True
     # the decision at s1 with the updated weights, and J(s1) for the trace
@@ -970,9 +1036,9 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         if not have_p0:
             s0 = np.zeros(ns)
             s0[ns - 1] = s1[ns - 1]
-            _present(predict, iW1, ib1, iW2, ib2, s0, nx, nu, L, spa, St0, Hm0, p0)
+            _present(predict, iW1T, ib1, iW2, ib2, s0, nx, nu, L, spa, St0, Hm0, p0)
         if not have_ps:
-            _present(predict, iW1, ib1, iW2, ib2, s1, nx, nu, L, spa, St, Hm, ps)
+            _present(predict, iW1T, ib1, iW2, ib2, s1, nx, nu, L, spa, St, Hm, ps)
         h0, y0 = np.empty(ha_n), np.empty(nu)
         _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
         _policy(aW1, ab1, aW2, ab2, ps, h0, np.empty(nu), np.tanh(y0), u_out)
@@ -983,10 +1049,10 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
 
 
 @njit(cache=True)
-def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2,
+def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2, iW1T,
                  aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, p0, have_p0, ps1):
     """One clipped step of the action network down the H-step rollout objective at s1 (rollout_gradient for
-    one row), with the proximal term towards the anchor policy (pW). p0 = P(s0) at s1's frame age: given
+    one row), with the proximal term towards the anchor policy (pW); iW1T = iW1 transposed. p0 = P(s0) at s1's frame age: given
     (``have_p0``) or predicted into it; on return ps1 = P(s1) (the identifier is not changed here, so the
     decision after the step reuses both)."""
     ns = s1.size
@@ -996,7 +1062,7 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
     if not have_p0:
         s0 = np.zeros(ns)
         s0[ns - 1] = s1[ns - 1]
-        _present(predict, iW1, ib1, iW2, ib2, s0, nx, nu, L, spa, np.empty((L + 1, ns)),
+        _present(predict, iW1T, ib1, iW2, ib2, s0, nx, nu, L, spa, np.empty((L + 1, ns)),
                  np.empty((max(L, 1), hi)), p0)
     # the age is constant along the rollout: one centre for the anchor and one for the policy, both at p0
     ph0, py0 = np.empty(ha_n), np.empty(nu)
@@ -1013,12 +1079,12 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
     Ss[0] = s1
     for j in range(H):
         sj = Ss[j]
-        Pk[j], Pw[j], PK[j], Pin[j] = _present(predict, iW1, ib1, iW2, ib2, sj, nx, nu, L, spa, PSt[j], PHm[j],
+        Pk[j], Pw[j], PK[j], Pin[j] = _present(predict, iW1T, ib1, iW2, ib2, sj, nx, nu, L, spa, PSt[j], PHm[j],
                                                Ps[j])
         _policy(aW1, ab1, aW2, ab2, Ps[j], Hs[j], Ys[j], t0, Us[j])
         Zs[j, :ns] = sj
         Zs[j, ns:] = Us[j]
-        _fwd(iW1, ib1, iW2, ib2, Zs[j], Ms[j], d)
+        _fwd_t(iW1T, ib1, iW2, ib2, Zs[j], Ms[j], d)
         nxt = Ss[j + 1]
         for i in range(nx):
             nxt[i] = sj[i] + d[i]
@@ -1063,7 +1129,7 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
             for i in range(nu):
                 a_u[i] += 2.0 * rho * (uj[i] - anchor[i])
         for i in range(nu):
-            th = math.tanh(Ys[j, i])
+            th = _tanh(Ys[j, i])
             a_y[i] = a_u[i] * (1.0 - th * th)
         _back(aW1, aW2, Hs[j], a_y, daa, a_sa)
         _accumulate(gW1, gb1, gW2, gb2, Ps[j], Hs[j], daa, a_y, 1.0)
@@ -1088,9 +1154,10 @@ def _decide(predict, spa, reach, nx, nu, L, iW1, ib1, iW2, ib2, aW1, ab1, aW2, a
         u_out[:] = 0.0
     else:
         St, Hm, p = np.empty((L + 1, ns)), np.empty((max(L, 1), hi)), np.empty(ns)
-        h0, y0, _, _, _, _ = _centre(predict, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L, spa,
+        iW1T = _transposed(iW1)
+        h0, y0, _, _, _, _ = _centre(predict, iW1T, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L, spa,
                                      St, Hm, p)
-        _present(predict, iW1, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, p)
+        _present(predict, iW1T, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, p)
         _policy(aW1, ab1, aW2, ab2, p, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
     if not want_J:
         return 0.0
