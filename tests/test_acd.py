@@ -161,6 +161,56 @@ def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, 
         assert J == pytest.approx(float(ref.J(s1[None])[0][0]), abs=1e-12)
 
 
+@pytest.mark.parametrize("mode", ["hdp", "dhp"])
+@pytest.mark.parametrize("lr_action", [0.002, 0.0])
+@pytest.mark.parametrize("ages", [(0.2333, 0.2333), (0.2333, 0.25), (0.13, 0.13 + 1 / 60), (0.3, 0.3),
+                                  (0.0, 0.0), (0.31, 0.37), (0.37, 0.34)])
+def test_compiled_update_reuses_predictions_only_where_they_are_the_same(mode, lr_action, ages):
+    """The compiled update predicts the rest state at a frame age once and reuses it for every centre at that
+    age (DHP's target, the action step, the decision), and the action step's P(s1) for the decision. Against
+    the numpy reference, which predicts afresh every time: equal off-grid ages (reused), ages one frame apart
+    (a lost frame or jitter: predicted again), whole steps, zero, and s1 beyond the reach (no action step, a
+    silent decision) or s beyond it; with and without the online action step (without it nothing is reused
+    from it). Same weights and decision to 1e-13."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=4, mode=mode, online_horizon=3, lr_action=lr_action))
+    for net in (ctrl.identifier, ctrl.critic, ctrl.action):
+        net.W2 *= 30.0
+    rng = np.random.default_rng(1)
+    ctrl.anchor.W2 += rng.normal(size=ctrl.anchor.W2.shape) * 0.1
+    s, s1 = rng.normal(size=ctrl.n_s) * 0.3, rng.normal(size=ctrl.n_s) * 0.3
+    s[-1], s1[-1] = ages[0] / 0.3, ages[1] / 0.3
+    u = rng.uniform(-0.3, 0.3, ctrl.n_u)
+    ref, before = copy.deepcopy(ctrl), copy.deepcopy(ctrl.state_dict())
+    u_out = np.empty(ctrl.n_u)
+    ctrl._learn_compiled(s, u, s1, u_out)
+    ref.learn(s[None], u[None], s1[None])
+    acts = ages[1] <= 0.35
+    assert np.abs(ctrl.action.W1 - before["action.W1"]).max() > 1e-9 if acts and lr_action else \
+        np.array_equal(ctrl.action.W1, before["action.W1"])
+    for k, v in ctrl.state_dict().items():
+        assert np.allclose(v, ref.state_dict()[k], rtol=0, atol=1e-13), k
+    assert np.allclose(u_out, ref.policy(s1[None])[0][0], rtol=0, atol=1e-13)
+    assert np.abs(u_out).max() > 1e-3 if acts else not u_out.any()
+
+
+def test_compiled_tanh_is_the_c_librarys():
+    """acd._tanh writes out the C library's tanh (glibc's fdlibm algorithm on expm1) so that the compiled
+    kernels call expm1 directly: the same numbers bit for bit, across its branches (|x| < 2**-55, < 1, < 22,
+    beyond, signed zeros, infinities, NaN)."""
+    import platform
+    from wadc.control.acd import _tanh
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("the bit-for-bit claim is about glibc's tanh")
+    rng = np.random.default_rng(0)
+    xs = np.concatenate([rng.normal(size=20000) * sc for sc in (1e-18, 1e-8, 0.1, 0.7, 1.0, 3.0, 15.0, 40.0)]
+                        + [np.array([0.0, -0.0, 1.0, -1.0, 22.0, -22.0, 2.0 ** -55, -2.0 ** -55, 2.0 ** -56,
+                                     np.nextafter(1.0, 0.0), np.nextafter(22.0, 0.0), np.inf, -np.inf])])
+    got = np.array([_tanh(x) for x in xs])
+    want = np.array([math.tanh(x) for x in xs])
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))
+    assert math.isnan(_tanh(math.nan))
+
+
 def test_online_action_step_is_on_for_dhp_and_off_for_hdp_by_default():
     """docs/control.md: online HDP action steps made the evaluation suite worse, DHP's better. By default an
     HDP critic adapts its identifier and critic online but not its policy; DHP adapts all three."""
