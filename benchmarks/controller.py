@@ -1,18 +1,24 @@
-"""Cost of the adaptive-critic controller per PMU frame, learning updates included.
+"""Cost of the adaptive-critic controller per PMU frame, learning updates included, at every frame age.
 
     python benchmarks/controller.py --json
 
 Feeds a controller of kundur-wind's size (Table I hidden sizes, information state with 6 delay taps) with
-wide-area states and times ``act`` with online learning on (identifier, critic and action updates at every
-decision, the action step through the ``online_horizon``-decision identifier rollout; one compiled kernel),
-HDP and DHP. The first 30 frames (numba's cache load or compilation) are not timed. Reports the median per decision (every ``decide_every`` = 3 frames: the call that
-learns and decides) and per frame (all calls). Target (issue 8): at most 0.2 ms per decision.
+wide-area states of a fixed frame age and times ``act`` with online learning on (identifier, critic and action
+updates at every decision, the action step through the ``online_horizon``-decision identifier rollout that
+predicts to the present at every step; one compiled kernel), HDP (its default: no online action step), HDP with
+the action step, and DHP. The cost grows with the frame age (the prediction to the present rolls the identifier
+age / 50 ms steps, up to 6), so every age of the critic's reach is measured: 0-350 ms, every 50 ms by default.
+The first 30 frames of each run (numba's cache load or compilation) are not timed. Reports, per controller and
+age, the median per decision (every ``decide_every`` = 3 frames: the call that learns and decides) and the mean
+per frame (all calls), the worst median over the ages, and the load average (2 cores shared: times are noisy,
+compare within one run). Target (issue 8): at most 0.2 ms per decision.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -21,15 +27,18 @@ import numpy as np
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
 from wadc.measurements.pmu import WideAreaState
 
+CONTROLLERS = (("hdp", "hdp", None), ("hdp_action_step", "hdp", 0.002), ("dhp", "dhp", None))
+TARGET_MS = 0.2
 
-def timings(mode: str, frames: int, lr_action: float | None = None) -> tuple[float, float]:
-    """(median s per decision, mean s per frame) of ``act`` with online learning on (``lr_action`` None: the
-    mode's default, which for HDP has no online action step)."""
+
+def timings(mode: str, frames: int, lr_action: float | None = None, age: float = 0.05) -> tuple[float, float]:
+    """(median s per decision, mean s per frame) of ``act`` with online learning on, frames ``age`` s old
+    (``lr_action`` None: the mode's default, which for HDP has no online action step)."""
     ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action))
     rng = np.random.default_rng(0)
     decide, every = [], []
     for k in range(frames + 30):
-        st = WideAreaState(k / 60, k / 60 - 0.05, rng.normal(size=4) * 1e-3, rng.normal(size=2) * 1e-3, {})
+        st = WideAreaState(k / 60, k / 60 - age, rng.normal(size=4) * 1e-3, rng.normal(size=2) * 1e-3, {})
         t0 = time.perf_counter()
         ctrl.act(st)
         dt = time.perf_counter() - t0
@@ -43,14 +52,33 @@ def timings(mode: str, frames: int, lr_action: float | None = None) -> tuple[flo
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--frames", type=int, default=5000)
+    ap.add_argument("--frames", type=int, default=1500, help="timed frames per controller and age")
+    ap.add_argument("--ages", type=float, nargs="+", default=[0.05 * i for i in range(8)],
+                    help="frame ages in s (default 0, 0.05, ..., 0.35: the critic's reach)")
     args = ap.parse_args()
-    out = {}
-    for name, mode, lr in (("hdp", "hdp", None), ("hdp_action_step", "hdp", 0.002), ("dhp", "dhp", None)):
-        d, f = timings(mode, args.frames, lr)
-        out[f"{name}_ms_per_decision"] = d * 1e3
-        out[f"{name}_ms_per_frame"] = f * 1e3
-    print(json.dumps(out) if args.json else "\n".join(f"{k:25s} {v:.4f}" for k, v in out.items()))
+    if args.frames < 3 or not args.ages or min(args.ages) < 0:
+        ap.error("--frames must be at least 3 and --ages non-negative")
+    load = os.getloadavg()[0]
+    out: dict = {"ages_ms": [round(a * 1e3, 3) for a in args.ages], "target_ms_per_decision": TARGET_MS}
+    for name, _, _ in CONTROLLERS:
+        out[name] = {"ms_per_decision": [], "ms_per_frame": []}
+    for age in args.ages:               # controllers alternate within each age: same load for all
+        for name, mode, lr in CONTROLLERS:
+            d, f = timings(mode, args.frames, lr, age)
+            out[name]["ms_per_decision"].append(d * 1e3)
+            out[name]["ms_per_frame"].append(f * 1e3)
+    for name, _, _ in CONTROLLERS:
+        out[name]["worst_ms_per_decision"] = max(out[name]["ms_per_decision"])
+    out["load_average"] = [round(load, 2), round(os.getloadavg()[0], 2)]       # at the start and the end
+    if args.json:
+        print(json.dumps(out))
+        return
+    print(f"median ms per decision by frame age (load average {out['load_average'][0]} -> "
+          f"{out['load_average'][1]}; target {TARGET_MS} ms)")
+    print(f"{'age ms':>16s} " + " ".join(f"{a:7.0f}" for a in out["ages_ms"]) + "   worst")
+    for name, _, _ in CONTROLLERS:
+        row = out[name]["ms_per_decision"]
+        print(f"{name:>16s} " + " ".join(f"{v:7.4f}" for v in row) + f"  {max(row):7.4f}")
 
 
 if __name__ == "__main__":
