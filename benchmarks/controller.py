@@ -12,11 +12,17 @@ The first 30 frames of each run (numba's cache load or compilation) are not time
 age, the median per decision (every ``decide_every`` = 3 frames: the call that learns and decides) and the mean
 per frame (all calls), the worst median over the ages, and the load average (2 cores shared: times are noisy,
 compare within one run). Target (issue 8): at most 0.2 ms per decision.
+
+``--digest`` instead runs each controller through fixed online episodes (900 frames, weights scaled up so that
+every network moves; frame ages sweeping 0-0.37 s, and constant at 0, 133, 300 and 347 ms; 10 % of frames lost,
+which ages the newest frame by one period) and prints a SHA-256 of the weights and outputs at the end: two
+builds of the compiled update that do the same arithmetic give the same digest (run it on both commits).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import statistics
@@ -49,13 +55,39 @@ def timings(mode: str, frames: int, lr_action: float | None = None, age: float =
     return statistics.median(decide), statistics.fmean(every)
 
 
+EPISODE_AGES = {"sweep": lambda k: 0.36 * (k % 300) / 300 + 0.0123 * (k % 7) / 7, "0ms": lambda k: 0.0,
+                "133ms": lambda k: 0.1333, "300ms": lambda k: 0.3, "347ms": lambda k: 0.347}
+
+
+def episode_digest(mode: str, lr_action: float | None, frames: int = 900) -> str:
+    """SHA-256 of the weights and the outputs after the online episodes of ``--digest``."""
+    h = hashlib.sha256()
+    for name, age_of in EPISODE_AGES.items():
+        ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action))
+        for net in (ctrl.identifier, ctrl.action, ctrl.critic):
+            net.W2 *= 10.0
+        rng = np.random.default_rng(0)
+        for k in range(frames):
+            age = age_of(k) + (1 / 60 if rng.random() < 0.1 else 0.0)
+            st = WideAreaState(k / 60, k / 60 - age, rng.normal(size=4) * 2e-3, rng.normal(size=2) * 2e-3, {})
+            h.update(np.ascontiguousarray(ctrl.act(st), dtype=float).tobytes())
+        for v in ctrl.state_dict().values():
+            h.update(np.ascontiguousarray(v, dtype=float).tobytes())
+    return h.hexdigest()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--frames", type=int, default=1500, help="timed frames per controller and age")
     ap.add_argument("--ages", type=float, nargs="+", default=[0.05 * i for i in range(8)],
                     help="frame ages in s (default 0, 0.05, ..., 0.35: the critic's reach)")
+    ap.add_argument("--digest", action="store_true", help="digest of fixed online episodes instead of timings")
     args = ap.parse_args()
+    if args.digest:
+        digests = {name: episode_digest(mode, lr) for name, mode, lr in CONTROLLERS}
+        print(json.dumps(digests) if args.json else "\n".join(f"{k:16s} {v}" for k, v in digests.items()))
+        return
     if args.frames < 3 or not args.ages or min(args.ages) < 0:
         ap.error("--frames must be at least 3 and --ages non-negative")
     load = os.getloadavg()[0]
