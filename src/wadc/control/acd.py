@@ -1041,7 +1041,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
             _present(predict, iW1T, ib1, iW2, ib2, s1, nx, nu, L, spa, St, Hm, ps)
         h0, y0 = np.empty(ha_n), np.empty(nu)
         _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
-        _policy(aW1, ab1, aW2, ab2, ps, h0, np.empty(nu), np.tanh(y0), u_out)
+        _policy(aW1, ab1, aW2, ab2, ps, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
     if dhp:
         return 0.0
     _fwd(cW1, cb1, cW2, cb2, s1, hcv, out)
@@ -1052,9 +1052,9 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
 def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2, iW1T,
                  aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, p0, have_p0, ps1):
     """One clipped step of the action network down the H-step rollout objective at s1 (rollout_gradient for
-    one row), with the proximal term towards the anchor policy (pW); iW1T = iW1 transposed. p0 = P(s0) at s1's frame age: given
-    (``have_p0``) or predicted into it; on return ps1 = P(s1) (the identifier is not changed here, so the
-    decision after the step reuses both)."""
+    one row), with the proximal term towards the anchor policy (pW); iW1T = iW1 transposed. p0 = P(s0) at
+    s1's frame age: given (``have_p0``) or predicted into it; on return ps1 = P(s1) (the identifier is not
+    changed here, so the decision after the step reuses both)."""
     ns = s1.size
     hi, ha_n, hc = iW1.shape[0], aW1.shape[0], cW1.shape[0]
     d = np.empty(nx)
