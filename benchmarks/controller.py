@@ -13,6 +13,11 @@ age, the median per decision (every ``decide_every`` = 3 frames: the call that l
 per frame (all calls), the worst median over the ages, and the load average (2 cores shared: times are noisy,
 compare within one run). Target (issue 8): at most 0.2 ms per decision.
 
+``--closed-loop`` times the same ``act`` calls inside closed-loop runs instead (kundur-wind, case2-fault, ``--t-end`` 20 s,
+simulator step 1/240 s, stale limit 1 s, harm detector off, frames of the given ages): between two decisions the
+simulator runs and evicts the controller's weights and code from the caches, which the back-to-back calls above
+keep warm, so these are the higher, in-service numbers.
+
 ``--digest`` instead runs each controller through fixed online episodes (900 frames, weights scaled up so that
 every network moves; frame ages sweeping 0-0.37 s, and constant at 0, 133, 300 and 347 ms; 10 % of frames lost,
 which ages the newest frame by one period) and prints a SHA-256 of the weights and outputs at the end: two
@@ -76,6 +81,35 @@ def episode_digest(mode: str, lr_action: float | None, frames: int = 900) -> str
     return h.hexdigest()
 
 
+def closed_loop_timing(mode: str, lr_action: float | None, age: float, t_end: float = 20.0) -> float:
+    """Median s per decision of ``act`` inside a closed-loop run of case2-fault with frames ``age`` s old."""
+    from wadc.case.loader import load_case
+    from wadc.control.loop import Supervisor, run_closed_loop
+    from wadc.measurements.pmu import PMUConfig
+    from wadc.sim.scenario import add_scenario
+    from wadc.sim.simulator import Simulator
+    from wadc.sim.system import build_system
+
+    system = build_system(load_case("kundur-wind"))
+    ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action))
+    times: list[float] = []
+    act = ctrl.act
+
+    def timed(state):
+        decides = ctrl.calls % ctrl.config.decide_every == 0 and ctrl.decisions >= 1
+        t0 = time.perf_counter()
+        u = act(state)
+        if decides:
+            times.append(time.perf_counter() - t0)
+        return u
+
+    ctrl.act = timed
+    sim = Simulator(system, step=1 / 240)
+    add_scenario(sim, system.case, "case2-fault")
+    run_closed_loop(sim, ctrl, t_end, pmu=PMUConfig(latency=age), supervisor=Supervisor(stale_after=1.0, harm=None))
+    return statistics.median(times)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true")
@@ -83,29 +117,35 @@ def main() -> None:
     ap.add_argument("--ages", type=float, nargs="+", default=[0.05 * i for i in range(8)],
                     help="frame ages in s (default 0, 0.05, ..., 0.35: the critic's reach)")
     ap.add_argument("--digest", action="store_true", help="digest of fixed online episodes instead of timings")
+    ap.add_argument("--closed-loop", action="store_true", help="time act inside closed-loop runs of case2-fault")
+    ap.add_argument("--t-end", type=float, default=20.0, help="closed-loop run length, s")
     args = ap.parse_args()
     if args.digest:
         digests = {name: episode_digest(mode, lr) for name, mode, lr in CONTROLLERS}
         print(json.dumps(digests) if args.json else "\n".join(f"{k:16s} {v}" for k, v in digests.items()))
         return
-    if args.frames < 3 or not args.ages or min(args.ages) < 0:
-        ap.error("--frames must be at least 3 and --ages non-negative")
+    if args.frames < 3 or not args.ages or min(args.ages) < 0 or not args.t_end > 2.0:
+        ap.error("--frames must be at least 3, --ages non-negative and --t-end above 2 s (the fault is at 1 s)")
     load = os.getloadavg()[0]
     out: dict = {"ages_ms": [round(a * 1e3, 3) for a in args.ages], "target_ms_per_decision": TARGET_MS}
     for name, _, _ in CONTROLLERS:
         out[name] = {"ms_per_decision": [], "ms_per_frame": []}
+    out["closed_loop"] = args.closed_loop
     for age in args.ages:               # controllers alternate within each age: same load for all
         for name, mode, lr in CONTROLLERS:
-            d, f = timings(mode, args.frames, lr, age)
+            if args.closed_loop:            # only the decisions are timed there
+                d, f = closed_loop_timing(mode, lr, age, args.t_end), None
+            else:
+                d, f = timings(mode, args.frames, lr, age)
             out[name]["ms_per_decision"].append(d * 1e3)
-            out[name]["ms_per_frame"].append(f * 1e3)
+            out[name]["ms_per_frame"].append(None if f is None else f * 1e3)
     for name, _, _ in CONTROLLERS:
         out[name]["worst_ms_per_decision"] = max(out[name]["ms_per_decision"])
     out["load_average"] = [round(load, 2), round(os.getloadavg()[0], 2)]       # at the start and the end
     if args.json:
         print(json.dumps(out))
         return
-    print(f"median ms per decision by frame age (load average {out['load_average'][0]} -> "
+    print(f"median ms per decision by frame age{' in closed-loop runs' if args.closed_loop else ''} (load average {out['load_average'][0]} -> "
           f"{out['load_average'][1]}; target {TARGET_MS} ms)")
     print(f"{'age ms':>16s} " + " ".join(f"{a:7.0f}" for a in out["ages_ms"]) + "   worst")
     for name, _, _ in CONTROLLERS:
