@@ -673,3 +673,19 @@ def test_a_rejected_iteration_undoes_the_identifier_refit():
         assert np.array_equal(getattr(one.identifier, k), getattr(none.identifier, k)), k
     for k in MLP.PARAMS:
         assert np.array_equal(getattr(one.action, k), getattr(none.action, k)), k
+
+
+def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):
+    """training.heldout_cost re-runs train()'s held-out yardstick (same disturbances, communication, stage
+    cost) for any controller: for the initial weights and PSS alone it gives the report's numbers, at 50 ms
+    and at a report latency."""
+    from wadc.control.loop import NoWideArea
+    from wadc.control.training import heldout_cost
+    ctrl, rep = trained
+    cache = SystemCache()
+    kw = dict(seed=2, n_eval=TINY["n_eval"], t_end=TINY["t_end"], cache=cache)
+    assert heldout_cost(rep.initial, ctrl, **kw) == pytest.approx(rep.heldout_cost_init, rel=1e-12)
+    assert heldout_cost(NoWideArea(), ctrl, **kw) == pytest.approx(rep.heldout_cost_none, rel=1e-12)
+    assert heldout_cost(ctrl, ctrl, **kw) == pytest.approx(rep.heldout_cost_trained, rel=1e-12)
+    assert heldout_cost(rep.initial, ctrl, latency=0.15, **kw) == pytest.approx(
+        rep.heldout_cost_init_latency["0.15"], rel=1e-12)

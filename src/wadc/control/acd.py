@@ -305,6 +305,7 @@ class AdaptiveCriticWAC:
         self.learning = cfg.learn_online
         self.record: list | None = None      # pre-training: (s_k, u_k) of every decision
         self.behaviour = None                # pre-training: a controller that acts instead of the policy
+        self.behaviour_labels = False        # pre-training (DAgger): the policy acts, the record gets the behaviour's
         self.reset()
 
     # -- bookkeeping ----------------------------------------------------------------------------------
@@ -471,15 +472,22 @@ class AdaptiveCriticWAC:
             J = _decide(self.config.predict, AGE_SCALE / self.step_s, self.reach, self.n_x, self.n_u,
                         self.config.u_taps, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2,
                         s, us, hdp)
+        label = None
         if self.behaviour is not None:     # pre-training: another law drives the plant, the taps record it
-            us = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
+            ub = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
+            if self.behaviour_labels:      # or only labels the states the policy visits (DAgger)
+                label = ub
+            else:
+                us = ub
         if self.exploration > 0:
             us = np.clip(us + self.rng.normal(0.0, self.exploration, self.n_u), -1, 1)
+        if label is not None:              # the labelling law's memory gets what the plant gets
+            self.behaviour.applied(us * self.config.u_max)
         if hdp:
             self.J_trace.append((state.t, J))
         self.cost_sum += float(self.utility(x, us))
         if self.record is not None:
-            self.record.append((s, us.copy(), state.t))
+            self.record.append((s, (us if label is None else label).copy(), state.t))
         self.s = s
         self.decisions += 1
         self.last_u = us

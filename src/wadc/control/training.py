@@ -221,6 +221,38 @@ class PRBSController:
         return self.u
 
 
+class HeldLQG:
+    """The LQG baseline (:mod:`wadc.control.lqr`) deciding only at the critic's decision instants, its
+    output held in between as the critic's is: the behaviour law of the LQG warm start. Its memory of the
+    inputs applied gets the held values of the frames it was not called on (the LQG predicts over the
+    latency with them)."""
+
+    def __init__(self, design):
+        from wadc.control.lqr import LQGController
+        self.inner = LQGController(design)
+        self.channels = list(self.inner.channels)
+        self.reset()
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.k: int | None = None
+        self.u = np.zeros(len(self.inner.channels))
+
+    def act(self, state: WideAreaState) -> np.ndarray:
+        k = int(round(state.t / self.inner.design.T))
+        if self.k is not None:
+            for j in range(self.k + 1, k):
+                self.inner.u_hist[j] = self.u
+        self.u = self.inner.act(state)
+        self.k = k
+        return self.u
+
+    def applied(self, u: np.ndarray) -> None:
+        """What the plant got at the last decision when this law only labels (DAgger): its memory holds that."""
+        self.u = np.asarray(u, dtype=float).copy()
+        self.inner.u_hist[self.k] = self.u
+
+
 def episodes_to_rows(record: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Per episode: (S, U, S1, t) of consecutive decisions from a controller's record (t: decision times)."""
     out, cur = [], []
@@ -285,6 +317,7 @@ class EpisodeTask:
     exploration: float = 0.0
     explore_seed: int = 0
     behaviour: object = None             # a law that drives the plant while the critic records
+    labels: bool = False                 # the behaviour only labels the states the critic's policy visits
 
 
 @dataclass
@@ -303,6 +336,7 @@ def run_episode_task(task: EpisodeTask, cache: SystemCache) -> EpisodeResult:
         ctrl.learning, ctrl.exploration = False, task.exploration
         ctrl.rng = np.random.default_rng(task.explore_seed)
         ctrl.behaviour = task.behaviour
+        ctrl.behaviour_labels = task.labels
         ctrl.record = [] if task.record else None
     sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
     try:
@@ -364,13 +398,34 @@ BUDGETS = {"full": dict(n_identify=30, n_iter=10, episodes_per_iter=6, n_eval=10
            "quick": dict(n_identify=4, n_iter=2, episodes_per_iter=3, n_eval=2, n_val=2, actor_steps=5)}
 
 
+INITS = ("scratch", "teacher", "lqg")   # the action network's initialisation (TrainingReport.init)
+LQG_OPERATING_POINT = (12.0, 1.0)       # (wind m/s, load scale) the LQG warm start's design is made at
+HELDOUT_SEED_OFFSET = 104729     # the held-out disturbances of :func:`train` are sample(n_eval, seed + this)
+
+
+def heldout_cost(controller, yardstick: AdaptiveCriticWAC, seed: int = 0, n_eval: int = 10, latency: float = 0.05,
+                 t_end: float = 8.0, cache: SystemCache | None = None, mapper: Callable | None = None,
+                 buses: tuple[int, ...] = TRAIN_FAULT_BUSES, gens: tuple[str, ...] = TRAIN_PULSE_GENS) -> float:
+    """Mean episode cost of any controller (a critic, the teacher law, the LQG, ...) on :func:`train`'s
+    held-out disturbances of ``seed`` (the first ``n_eval``), under ``yardstick``'s stage cost on the true
+    state, learning off: at 50 ms this is training.json's ``heldout_cost_*``; other latencies use a
+    fixed-latency PMU (as ``heldout_cost_*_latency``). Lets a baseline be scored on the critic's own objective."""
+    cache = cache or SystemCache()
+    d_eval = sample_disturbances(n_eval, seed + HELDOUT_SEED_OFFSET, buses, gens)
+    pmu = PMUConfig(latency=0.05, seed=seed) if latency == 0.05 else PMUConfig(latency=latency, seed=seed + 2_000_003)
+    tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=yardstick) for d in d_eval]
+    costs = [r.cost for r in (mapper or serial_map)(run_episode_task, tasks, context=cache) if r.skipped is None]
+    return float(np.mean(costs)) if costs else math.inf
+
+
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
-                                  n_val: int = 6, t_end: float = 8.0, **_ignored) -> float:
+                                  n_val: int = 6, t_end: float = 8.0, n_imitate: int = 0, dagger: int = 0,
+                                  **_ignored) -> float:
     """Simulated seconds :func:`train` uses to learn (identification, training episodes and the validation
     runs that accept or reject each step), not counting the held-out evaluations it reports; the budget a
     fair comparison (e.g. the SB3 baseline) should get. Other keyword arguments of :func:`train` are
     accepted and ignored, so ``pretraining_simulated_seconds(**budget)`` works on a training budget."""
-    return t_end * (n_identify + n_val + n_iter * (episodes_per_iter + n_val))
+    return t_end * (n_identify + n_imitate * (1 + dagger) + n_val + n_iter * (episodes_per_iter + n_val))
 
 
 def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: int = 16, n_iter: int = 10,
@@ -378,15 +433,18 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           progress: Callable[[str, int, int], None] | None = None, cache: SystemCache | None = None,
           spec: ACDSpec | None = None, buses: tuple[int, ...] = TRAIN_FAULT_BUSES,
           gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
-          exploration: float = 0.15, mapper: Callable | None = None) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          exploration: float = 0.15, mapper: Callable | None = None,
+          n_imitate: int = 0, dagger: int = 0) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher".
 
     ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
     :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
     communication and exploration seed, so the weights do not depend on where or in which order the
     episodes run."""
-    if init not in ("scratch", "teacher"):
-        raise ValueError(f"init must be 'scratch' or 'teacher', got {init!r}")
+    if init not in INITS:
+        raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
+    if init == "lqg" and n_imitate < 1:
+        raise ValueError("init 'lqg' imitates the LQG along n_imitate episodes it drives: give n_imitate >= 1")
     config = config or ACDConfig(seed=seed)
     cache = cache or SystemCache()
     if spec is None:
@@ -403,7 +461,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     d_all = sample(n_identify + n_iter * episodes_per_iter, seed)
     d_id, d_iter = d_all[:n_identify], d_all[n_identify:]
     d_val = sample(n_val, seed + 7919)
-    d_eval = sample(n_eval, seed + 104729)
+    d_eval = sample(n_eval, seed + HELDOUT_SEED_OFFSET)
 
     mapper = mapper or serial_map
 
@@ -413,12 +471,13 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         report.skipped.extend(r.skipped for r in results if r.skipped)
         return results
 
-    def collect(disturbances, behaviour, stage):
-        """Rows (S, U, S1, potential cost) of the episodes; a diverged episode's are dropped."""
+    def collect(disturbances, behaviour, stage, labels=False):
+        """Rows (S, U, S1, potential cost) of the episodes; a diverged episode's are dropped. ``labels``: U is
+        the behaviour's decision at the states the critic's policy visited (not a transition under U)."""
         ctrl.learning = False
         tasks = [EpisodeTask(d, copy.deepcopy(ctrl), sample_comms(rng), t_end, record=True,
                              exploration=ctrl.exploration, explore_seed=int(rng.integers(1 << 31)),
-                             behaviour=behaviour(k))
+                             behaviour=behaviour(k), labels=labels)
                  for k, d in enumerate(disturbances)]
         return [row for r in run_tasks(tasks, stage) for row in r.rows]
 
@@ -450,7 +509,31 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     teacher = TeacherLaw(wind=config.wind, spec=spec, u_max=config.u_max,
                          areas=config.teacher_areas and len(set(spec.areas)) >= 2)
     report.teacher_law = "area signals" if teacher.areas else "own speeds"
-    if init == "teacher":
+    if init == "lqg":
+        # behaviour cloning of the LQG baseline along episodes it drives; those episodes also go to the
+        # identifier. Designed at the case's operating point, 50 ms, and at the critic's decision rate: the
+        # baseline's own design (at the frame rate) held over 3 frames chatters (successive decisions
+        # correlated -0.8) and costs 2.4x as much on held-out disturbances
+        from wadc.control.lqr import design_lqg
+        design = design_lqg(cache.get(*LQG_OPERATING_POINT),
+                            PMUConfig(rate=config.frame_rate / config.decide_every, latency=0.05))
+        if list(design.channels) != ctrl.channels:
+            raise ValueError(f"init 'lqg': the LQG drives {design.channels}, this critic {ctrl.channels}; "
+                             "the LQG warm start needs the same channels in the same order")
+        teacher = HeldLQG(design)
+        report.teacher_law = "lqg"
+        imitation = collect(d_id[:n_imitate], lambda k: HeldLQG(design), "imitate")
+        data.extend(imitation)
+        fit_identifier(10)
+        for r in range(dagger + 1):
+            if r:   # DAgger: the imitating policy acts, the LQG labels the states it visits
+                ctrl.exploration = 0.0
+                imitation += collect(d_all[(r * n_imitate) % len(d_all):][:n_imitate], lambda k: HeldLQG(design),
+                                     f"imitate (DAgger {r}/{dagger})", labels=True)
+            S, U = stack(imitation)[:2]
+            fit(ctrl.action, ctrl.predict_present(S), np.clip(U, -0.99, 0.99), 60, 3e-3, seed + 1 + r,
+                out_fn="tanh")
+    elif init == "teacher":
         # the action network acts on the state predicted to the present (ACDConfig.predict): it imitates the
         # teacher on that state, i.e. the teacher with the identifier's compensation of the delay
         S = ctrl.predict_present(stack(data)[0])
