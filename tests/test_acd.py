@@ -689,3 +689,96 @@ def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):
     assert heldout_cost(ctrl, ctrl, **kw) == pytest.approx(rep.heldout_cost_trained, rel=1e-12)
     assert heldout_cost(rep.initial, ctrl, latency=0.15, **kw) == pytest.approx(
         rep.heldout_cost_init_latency["0.15"], rel=1e-12)
+
+
+class _ConstantLabels:
+    """A labelling law that always asks for the same signals and remembers what the plant got."""
+
+    def __init__(self, channels, u):
+        self.channels, self.u, self.got = list(channels), np.asarray(u, dtype=float), []
+
+    def act(self, state):
+        return self.u
+
+    def applied(self, u):
+        self.got.append(np.array(u))
+
+
+def test_dagger_labels_record_the_behaviour_while_the_policy_acts(trained):
+    """labels=True (the DAgger rounds of the LQG warm start): the plant gets the critic's own decisions,
+    the record the labelling law's, and the labelling law is told what the plant got."""
+    from wadc.control.training import EpisodeTask, run_episode_task
+    from wadc.measurements.pmu import PMUConfig
+    from wadc.sim.simulator import Simulator
+    from wadc.control.loop import run_closed_loop, Supervisor
+    ctrl, _ = trained
+    d = sample_disturbances(1, 5)[0]
+    const = 0.03 * np.array([1, -1, 1, -1, 1, -1], dtype=float)
+    cache = SystemCache()
+    labelled = run_episode_task(EpisodeTask(d, copy.deepcopy(ctrl), PMUConfig(latency=0.05, seed=1), 3.0,
+                                            record=True, behaviour=_ConstantLabels(ctrl.channels, const),
+                                            labels=True), cache)
+    U = np.concatenate([r[1] for r in labelled.rows])
+    assert np.allclose(U, const / ctrl.config.u_max)
+    # the policy's own decisions reached the plant: the taps of the recorded states are not the labels
+    S = np.concatenate([r[0] for r in labelled.rows])
+    taps = S[:, 2 * ctrl.n_x:2 * ctrl.n_x + ctrl.n_u]
+    assert not np.allclose(taps[1:], const / ctrl.config.u_max)
+    c = copy.deepcopy(ctrl)
+    c.learning, c.record = False, []
+    c.behaviour, c.behaviour_labels = _ConstantLabels(ctrl.channels, const), True
+    sim = Simulator(cache.get(d.wind, d.load), step=1 / 240)
+    sim.add(*d.events())
+    log = run_closed_loop(sim, c, 3.0, pmu=PMUConfig(latency=0.05, seed=1), supervisor=Supervisor(stale_after=1.0, harm=None))
+    got = np.array(c.behaviour.got)
+    assert len(got) == c.decisions and np.abs(got).max() > 0
+    S = np.array([r[0] for r in c.record if r is not None])        # the next state's newest tap: the decision
+    assert np.allclose(got[:-1] / c.config.u_max, S[1:, 2 * c.n_x:2 * c.n_x + c.n_u], atol=1e-12)
+    assert np.allclose(log.u_applied[-1], got[-1], atol=1e-12) and not np.allclose(log.u_applied[-1], const)
+
+
+def test_held_lqg_remembers_the_held_decisions():
+    """HeldLQG decides at the critic's instants only: its memory of the inputs applied (what the LQG
+    predicts over the latency with) holds the held decision on the frames in between, and what the plant
+    got when it only labels."""
+    from wadc.control.lqr import design_lqg
+    from wadc.control.training import HeldLQG
+    from wadc.measurements.pmu import PMUConfig
+    design = design_lqg(SystemCache().get(12.0, 1.0), PMUConfig(latency=0.05))
+    law = HeldLQG(design)
+    rng = np.random.default_rng(0)
+    outs = []
+    for k in (3, 6, 9):
+        t = k / 60
+        outs.append(law.act(WideAreaState(t, t - 0.05, 1e-3 * rng.normal(size=4), np.array([1e-3, 0.0]), {})))
+    assert np.abs(outs[0]).max() > 0
+    assert np.array_equal(law.inner.u_hist[7], outs[1]) and np.array_equal(law.inner.u_hist[8], outs[1])
+    law.applied(np.full(6, 0.01))
+    assert np.array_equal(law.inner.u_hist[9], np.full(6, 0.01))
+
+
+def test_lqg_warm_start_imitates_the_lqg_and_counts_its_episodes(monkeypatch):
+    """init 'lqg': the action network imitates the LQG (designed at the decision rate) along episodes it
+    drives plus DAgger rounds; its initial weights damp (held-out cost below PSS alone's), the report names
+    the LQG as teacher, and the imitation episodes are part of the budget. Bad settings are refused."""
+    import wadc.control.training as training
+    seen = []
+    real = training.run_episode
+
+    def counting(system, disturbance, controller, t_end=8.0, pmu=None, step=1 / 240, supervisor=None):
+        seen.append(t_end)
+        return real(system, disturbance, controller, t_end, pmu, step, supervisor)
+    monkeypatch.setattr(training, "run_episode", counting)
+    budget = dict(n_identify=4, n_iter=0, episodes_per_iter=1, n_eval=2, n_val=1, t_end=4.0, n_imitate=4, dagger=1)
+    ctrl, rep = training.train(ACDConfig(seed=3), init="lqg", seed=3, cache=SystemCache(), **budget)
+    assert rep.init == "lqg" and rep.teacher_law == "lqg"
+    assert rep.heldout_cost_init < 0.9 * rep.heldout_cost_none
+    assert rep.heldout_cost_teacher < rep.heldout_cost_none
+    held_out = 4 * budget["n_eval"] * budget["t_end"]      # initial, teacher, PSS alone, final
+    held_out += len(training.REPORT_LATENCIES) * 2 * min(budget["n_eval"], training.LATENCY_EPISODES) * budget["t_end"]
+    assert sum(seen) - held_out == pytest.approx(training.pretraining_simulated_seconds(**budget))
+    with pytest.raises(ValueError, match="n_imitate"):
+        train(ACDConfig(seed=3), init="lqg", seed=3, n_imitate=0)
+    with pytest.raises(ValueError, match="same channels"):
+        train(ACDConfig(seed=3, wind=False), init="lqg", seed=3, n_identify=1, n_imitate=1, n_iter=0, n_eval=1,
+              n_val=1, t_end=1.0)
