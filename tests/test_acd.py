@@ -286,7 +286,7 @@ def test_dhp_costate_target_is_the_derivative_of_the_bellman_right_hand_side():
         v = v[None]
         uv = ctrl.policy(v)[0]
         nxt = ctrl.shift(v, ctrl.predict(v, uv)[0], uv)
-        return float(ctrl.utility(v[:, :ctrl.n_x], uv)[0] + ctrl.config.gamma * lam1 @ nxt[0])
+        return float(ctrl.utility(v[:, :ctrl.n_x], uv, learn=True)[0] + ctrl.config.gamma * lam1 @ nxt[0])
     assert np.allclose(target, _fd(rhs, s[0].copy()), atol=1e-6)
 
 
@@ -782,3 +782,49 @@ def test_lqg_warm_start_imitates_the_lqg_and_counts_its_episodes(monkeypatch):
     with pytest.raises(ValueError, match="same channels"):
         train(ACDConfig(seed=3, wind=False), init="lqg", seed=3, n_identify=1, n_imitate=1, n_iter=0, n_eval=1,
               n_val=1, t_end=1.0)
+
+
+def test_learning_weight_is_separate_from_the_objective_and_older_files_learn_on_r(tmp_path):
+    """R_train: what the critic learns from (critic targets, action gradients, validation); the objective
+    and held-out yardstick stay on R. Files saved before the field learn on R (R_train None); bad values
+    are named."""
+    from dataclasses import replace
+    from wadc.io.weights import load_weights, save_weights
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=3, R=0.05, R_train=0.0125))
+    xs, us = np.zeros((1, ctrl.n_x)), np.full((1, ctrl.n_u), 0.5)
+    assert ctrl.utility(xs, us)[0] == pytest.approx(0.05 * ctrl.n_u * 0.25)
+    assert ctrl.utility(xs, us, learn=True)[0] == pytest.approx(0.0125 * ctrl.n_u * 0.25)
+    assert np.allclose(ctrl.utility_grads(xs, us)[1], 2 * 0.0125 * us)
+    path = ctrl.save(tmp_path / "w.npz")
+    w = load_weights(path)
+    assert w.config["R_train"] == 0.0125 and AdaptiveCriticWAC.load(path).R_learn == 0.0125
+    save_weights(tmp_path / "none.npz", replace(w, config={**w.config, "R_train": None}))
+    assert AdaptiveCriticWAC.load(tmp_path / "none.npz").R_learn == 0.05
+    save_weights(tmp_path / "old.npz", replace(w, config={k: v for k, v in w.config.items() if k != "R_train"}))
+    legacy = AdaptiveCriticWAC.load(tmp_path / "old.npz")
+    assert legacy.config.R_train is None and legacy.R_learn == legacy.config.R == 0.05
+    save_weights(tmp_path / "bad.npz", replace(w, config={**w.config, "R_train": -1.0}))
+    with pytest.raises(WeightsError, match="bad.npz.*R_train must be positive"):
+        AdaptiveCriticWAC.load(tmp_path / "bad.npz")
+
+
+def test_validation_is_scored_on_the_learning_weight_and_the_heldout_yardstick_on_r(trained):
+    """EpisodeTask(learn_cost=True), the validation that accepts a step, scores with R_learn; the held-out
+    yardstick with R: the same run's two costs differ by exactly (R - R_train) x the control energy."""
+    from wadc.control.training import EpisodeTask, run_episode_task
+    from wadc.measurements.pmu import PMUConfig
+    ctrl, _ = trained
+    d = sample_disturbances(1, 5)[0]
+    cache = SystemCache()
+    runs = {}
+    for learn in (False, True):
+        runs[learn] = run_episode_task(EpisodeTask(d, copy.deepcopy(ctrl), PMUConfig(latency=0.05, seed=1), 3.0,
+                                                   yardstick=ctrl, learn_cost=learn), cache).cost
+    zero = copy.deepcopy(ctrl)
+    zero.config.R, zero.config.R_train = 1e-12, None
+    speed = run_episode_task(EpisodeTask(d, copy.deepcopy(ctrl), PMUConfig(latency=0.05, seed=1), 3.0,
+                                         yardstick=zero), cache).cost
+    effort = (runs[False] - speed) / ctrl.config.R
+    assert effort > 0
+    assert runs[True] == pytest.approx(speed + ctrl.R_learn * effort, rel=1e-6)
+    assert ctrl.R_learn < ctrl.config.R and runs[True] < runs[False]

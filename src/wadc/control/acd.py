@@ -218,7 +218,12 @@ class ACDConfig:
     gamma: float = 0.97               # per decision: horizon decide_every/rate/(1 - gamma) = 1.7 s
     q_wind: float = 0.5               # weight of the farms' frequency deviation in the stage cost
     q_potential: float = 0.0          # weight of the true potential energy in the pre-training stage cost
-    R: float = 0.05                   # weight of every scaled channel (wind P and Q included)
+    R: float = 0.05                   # weight of every scaled channel (wind P and Q included): the objective
+    # the channels' weight in what the critic learns from (critic targets, action gradients, the validation that
+    # accepts a step; None: R). Lower than R: trained on R itself the critic stopped at a fraction of the LQG's
+    # effort and a higher cost *on R*; trained on R / 4 it is lower on R too (docs/control.md, session 6). The
+    # held-out yardstick, the LQG's weights and the Gymnasium reward stay on R
+    R_train: float | None = 0.0125
     u_max: float = 0.1                # pu, the paper's Fig. 9 range
     speed_scale: float = 0.004        # pu speed that maps to 1 in the networks
     edot_scale: float = 0.5           # 1/s of Edot/E that maps to 1
@@ -249,6 +254,8 @@ class ACDConfig:
             raise ValueError(f"ACD mode must be 'hdp' or 'dhp', got {self.mode!r}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
+        if self.R_train is not None and not self.R_train > 0:
+            raise ValueError(f"R_train must be positive or None (= R), got {self.R_train}")
         if self.R <= 0 or self.q_wind < 0 or self.q_potential < 0:
             raise ValueError("R must be positive, q_wind and q_potential >= 0 (the stage cost is bounded below by 0)")
         if int(self.decide_every) != self.decide_every or self.decide_every < 1:
@@ -431,11 +438,19 @@ class AdaptiveCriticWAC:
         return (np.asarray(s)[..., -1] <= self.reach).astype(float)
 
     # -- stage cost (eq. 19, made well posed; see the module docstring) -------------------------------
-    def utility(self, xs: np.ndarray, us: np.ndarray) -> float | np.ndarray:
-        return (xs * xs) @ self.q + self.config.R * np.sum(us * us, axis=-1)
+    @property
+    def R_learn(self) -> float:
+        """The channels' weight the critic learns from (``R_train``, or ``R``)."""
+        return self.config.R if self.config.R_train is None else self.config.R_train
+
+    def utility(self, xs: np.ndarray, us: np.ndarray, learn: bool = False) -> float | np.ndarray:
+        """The stage cost on the objective's R, or with ``learn`` on the weight learning uses (R_learn)."""
+        R = self.R_learn if learn else self.config.R
+        return (xs * xs) @ self.q + R * np.sum(us * us, axis=-1)
 
     def utility_grads(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return 2.0 * self.q * xs, 2.0 * self.config.R * us
+        """Gradients of the learning stage cost (R_learn)."""
+        return 2.0 * self.q * xs, 2.0 * self.R_learn * us
 
     def policy(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Scaled action us = tanh(y(P(s))) - tanh(y(P(s0))), with the hidden layer and y at P(s) (one row or
@@ -531,7 +546,7 @@ class AdaptiveCriticWAC:
             z = np.concatenate([s, u], axis=1)
             d, hm = self.identifier.forward(z)
             tape.append((s, y, ha, u, z, hm, sp, ptape))
-            total += g ** j * float(np.sum(self.utility(s[:, :nx], u)))
+            total += g ** j * float(np.sum(self.utility(s[:, :nx], u, learn=True)))
             s = self.shift(s, s[:, :nx] + d, u)
         if cfg.mode == "hdp":
             JH, hc = self.J(s)
@@ -568,7 +583,7 @@ class AdaptiveCriticWAC:
         """Bootstrapped targets: HDP c + gamma J(s'); DHP the costate recursion (module docstring)."""
         cfg, nx, nu = self.config, self.n_x, self.n_u
         X = S[:, :nx]
-        c = self.utility(X, U)
+        c = self.utility(X, U, learn=True)
         if cfg.mode == "hdp":
             return (c + cfg.gamma * self.J(S1)[0])[:, None]
         dc_dx, dc_du = self.utility_grads(X, U)
@@ -630,7 +645,7 @@ class AdaptiveCriticWAC:
         (HDP) after the update."""
         cfg, i, a, c, p = self.config, self.identifier, self.action, self.critic, self.anchor
         return _online_update(cfg.mode == "dhp", s, u, s1, self.n_x, self.n_u, cfg.u_taps, cfg.gamma, self.q,
-                              cfg.R, cfg.lr_identifier, cfg.lr_critic, cfg.lr_action, cfg.online_horizon,
+                              self.R_learn, cfg.lr_identifier, cfg.lr_critic, cfg.lr_action, cfg.online_horizon,
                               cfg.online_rho, cfg.predict, AGE_SCALE / self.step_s, self.reach, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2,
                               c.b2, p.W1, p.b1, p.W2, p.b2, u_out)
 
@@ -667,7 +682,8 @@ class AdaptiveCriticWAC:
         from wadc.io.weights import check_config_types, check_identity, load_weights
         path = Path(path)
         w = load_weights(path, kind="acd")
-        problems = check_config_types(w.config, asdict(ACDConfig()))
+        problems = check_config_types({k: v for k, v in w.config.items() if not (k == "R_train" and v is None)},
+                                      asdict(ACDConfig()))
         if problems:
             raise WeightsError(f"{path}: invalid controller configuration: {'; '.join(problems)}")
         try:
@@ -676,6 +692,8 @@ class AdaptiveCriticWAC:
             cfg.setdefault("teacher_areas", False)
             # and acted on the received frame (their action network never saw a predicted state)
             cfg.setdefault("predict", False)
+            # and learnt on the objective's R
+            cfg.setdefault("R_train", None)
             if "hidden" in cfg:
                 cfg["hidden"] = tuple(cfg["hidden"])
             config = ACDConfig(**cfg)

@@ -175,7 +175,7 @@ def potential_cost(sim: Simulator, ctrl: AdaptiveCriticWAC, t: np.ndarray) -> np
     return q * energy_scale(ctrl, res.system.base_mva) * np.maximum(np.interp(t, tr.t[keep], pot), 0.0)
 
 
-def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> float:
+def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC, learn: bool = False) -> float:
     """The stage cost on the simulator's true state (COI speeds, farm frequency; the potential part of the
     true energy function when ``q_potential`` > 0) and the applied signals, integrated over the episode
     (summed over the decision instants times the decision interval)."""
@@ -197,7 +197,7 @@ def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> fl
         U[:, ctrl.channels.index(c)] = log.u_applied[::cfg.decide_every, j] / cfg.u_max
     # per second of the episode (sum x decision interval), so that decision rates compare
     period = float(log.t[1] - log.t[0]) if len(log.t) > 1 else 1.0
-    c = ctrl.utility(X, U) + potential_cost(sim, ctrl, td)
+    c = ctrl.utility(X, U, learn=learn) + potential_cost(sim, ctrl, td)
     return float(np.sum(c) * period * cfg.decide_every)
 
 
@@ -294,7 +294,7 @@ def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, extra, lam: float) -> np.n
     """TD(lambda) targets along one episode: G_k = c_k + gamma [(1 - lam) J(s_{k+1}) + lam G_{k+1}];
     c_k = the stage cost of (x_k, u_k) plus ``extra`` (the potential part from the true state)."""
     g = ctrl.config.gamma
-    c = ctrl.utility(S[:, :ctrl.n_x], U) + extra
+    c = ctrl.utility(S[:, :ctrl.n_x], U, learn=True) + extra
     J1 = ctrl.J(S1)[0]
     G = np.empty(len(c))
     nxt = J1[-1]
@@ -318,6 +318,7 @@ class EpisodeTask:
     explore_seed: int = 0
     behaviour: object = None             # a law that drives the plant while the critic records
     labels: bool = False                 # the behaviour only labels the states the critic's policy visits
+    learn_cost: bool = False             # the cost with the yardstick's learning weight R_learn (validation)
 
 
 @dataclass
@@ -347,7 +348,7 @@ def run_episode_task(task: EpisodeTask, cache: SystemCache) -> EpisodeResult:
     if task.record:
         out.rows = [(S, U, S1, potential_cost(sim, ctrl, t)) for S, U, S1, t in episodes_to_rows(ctrl.record)]
     if task.yardstick is not None:
-        out.cost = episode_cost(sim, log, task.yardstick)
+        out.cost = episode_cost(sim, log, task.yardstick, task.learn_cost)
     return out
 
 
@@ -481,8 +482,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
                  for k, d in enumerate(disturbances)]
         return [row for r in run_tasks(tasks, stage) for row in r.rows]
 
-    def mean_cost(controller, disturbances, pmu=nominal):
-        tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl) for d in disturbances]
+    def mean_cost(controller, disturbances, pmu=nominal, learn=False):
+        """Held-out: on the objective (R); the validation that accepts steps: on what is learnt (R_learn)."""
+        tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl, learn_cost=learn)
+                 for d in disturbances]
         costs = [r.cost for r in run_tasks(tasks, "evaluate") if r.skipped is None]
         return float(np.mean(costs)) if costs else math.inf
 
@@ -546,7 +549,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.heldout_cost_teacher = mean_cost(teacher, d_eval)
     report.heldout_cost_none = mean_cost(NoWideArea(), d_eval)
     report.curve.append({"episodes": 0, "heldout_cost": report.heldout_cost_init,
-                         "validation_cost": mean_cost(initial, d_val)})
+                         "validation_cost": mean_cost(initial, d_val, learn=True)})
 
     # 3. critic iterations
     critic_opt = Adam(ctrl.critic, 2e-3)
@@ -583,7 +586,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             idx = rng_a.integers(0, len(S), min(256, len(S)))
             grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho)
             actor_opt.step(grads)
-        val = mean_cost(ctrl, d_val)
+        val = mean_cost(ctrl, d_val, learn=True)
         if val < current[0]:
             current = (val, mean_cost(ctrl, d_eval))
             best = (val, copy.deepcopy(ctrl.state_dict()), it + 1)
