@@ -44,7 +44,8 @@ Departures from the paper, and why (docs/control.md, "Adaptive critic"):
   the kinetic energy about the centre of inertia (the kinetic part of the energy function of eqs. 9-11:
   exactly k_E KE with k_E = 2 S_b / (mean M s_w^2), :func:`wadc.control.training.energy_scale`), the farm's
   frequency deviation (the kinetic-like term of the farm seen as a negative load, eqs. 12-13) and a quadratic
-  cost on *every* channel, wind P and Q included. c >= 0, c = 0 only at rest with u = 0. The rest of the
+  cost on *every* channel, wind P and Q included. c >= 0, c = 0 only at rest with u = 0. The critic learns
+  on R_train (R / 4 by default: trained on R itself it stopped at a higher cost on R), judged on R. The rest of the
   energy function (potential, field and farm terms of :mod:`wadc.analysis.energy`) is not a function of what
   the controller measures; ``q_potential`` adds it, from the true state, to the pre-training costs (the
   critic's targets and the held-out yardstick). Default 0: in the ablation of docs/control.md it did not

@@ -10,8 +10,11 @@ Schedule (:func:`train`):
 1. identify: episodes under persistently exciting random inputs (PRBS on every channel); the identifier
    is fitted offline (Adam, mini-batches) on the controller's information states and checked on held-out
    episodes against persistence;
-2. initialise the action network: ``"scratch"`` (random weights, no imitation) or ``"teacher"`` (imitation
-   of the energy-based proportional law :class:`~wadc.control.acd.TeacherLaw`);
+2. initialise the action network: ``"scratch"`` (random weights, no imitation), ``"teacher"`` (imitation
+   of the energy-based proportional law :class:`~wadc.control.acd.TeacherLaw`) or ``"lqg"`` (imitation of
+   the LQG baseline designed at the decision rate, :class:`HeldLQG`, along ``n_imitate`` episodes it drives,
+   then ``dagger`` rounds in which the imitation acts and the LQG labels; an option: it did not help,
+   docs/control.md "Session 6");
 3. critic iterations (approximate policy iteration, batched): run episodes with the current action network
    in the loop (exploration noise, random communication); refit the identifier on everything seen; fit the
    critic to the current policy's cost-to-go (HDP: TD(lambda) returns, the temporal-difference critic with
@@ -23,7 +26,9 @@ Schedule (:func:`train`):
 4. report the held-out cost of the initial and the kept weights (learning off, same disturbances). If no
    step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
 
-The yardstick (:func:`episode_cost`) is the controller's stage cost evaluated on the *simulator's* state
+The critic learns on the stage cost with the channels' weight ``R_train`` (critic targets, action gradients,
+the validation that accepts a step); the held-out yardstick stays on the objective's ``R``.
+The yardstick (:func:`episode_cost`, :func:`heldout_cost` for any controller) is the controller's stage cost evaluated on the *simulator's* state
 (true COI speeds and farm frequency; with ``q_potential`` > 0 also the potential part of the true energy
 function, :func:`potential_cost`), not on the delayed frames, summed over the decisions. HDP's critic
 targets carry the potential part too; DHP's costate targets cannot (it is not a function of s).
