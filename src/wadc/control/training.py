@@ -10,8 +10,11 @@ Schedule (:func:`train`):
 1. identify: episodes under persistently exciting random inputs (PRBS on every channel); the identifier
    is fitted offline (Adam, mini-batches) on the controller's information states and checked on held-out
    episodes against persistence;
-2. initialise the action network: ``"scratch"`` (random weights, no imitation) or ``"teacher"`` (imitation
-   of the energy-based proportional law :class:`~wadc.control.acd.TeacherLaw`);
+2. initialise the action network: ``"scratch"`` (random weights, no imitation), ``"teacher"`` (imitation
+   of the energy-based proportional law :class:`~wadc.control.acd.TeacherLaw`) or ``"lqg"`` (imitation of
+   the LQG baseline designed at the decision rate, :class:`HeldLQG`, along ``n_imitate`` episodes it drives,
+   then ``dagger`` rounds in which the imitation acts and the LQG labels; an option: it did not help,
+   docs/control.md "Session 6");
 3. critic iterations (approximate policy iteration, batched): run episodes with the current action network
    in the loop (exploration noise, random communication); refit the identifier on everything seen; fit the
    critic to the current policy's cost-to-go (HDP: TD(lambda) returns, the temporal-difference critic with
@@ -23,7 +26,9 @@ Schedule (:func:`train`):
 4. report the held-out cost of the initial and the kept weights (learning off, same disturbances). If no
    step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
 
-The yardstick (:func:`episode_cost`) is the controller's stage cost evaluated on the *simulator's* state
+The critic learns on the stage cost with the channels' weight ``R_train`` (critic targets, action gradients,
+the validation that accepts a step); the held-out yardstick stays on the objective's ``R``.
+The yardstick (:func:`episode_cost`, :func:`heldout_cost` for any controller) is the controller's stage cost evaluated on the *simulator's* state
 (true COI speeds and farm frequency; with ``q_potential`` > 0 also the potential part of the true energy
 function, :func:`potential_cost`), not on the delayed frames, summed over the decisions. HDP's critic
 targets carry the potential part too; DHP's costate targets cannot (it is not a function of s).
@@ -175,7 +180,7 @@ def potential_cost(sim: Simulator, ctrl: AdaptiveCriticWAC, t: np.ndarray) -> np
     return q * energy_scale(ctrl, res.system.base_mva) * np.maximum(np.interp(t, tr.t[keep], pot), 0.0)
 
 
-def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> float:
+def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC, learn: bool = False) -> float:
     """The stage cost on the simulator's true state (COI speeds, farm frequency; the potential part of the
     true energy function when ``q_potential`` > 0) and the applied signals, integrated over the episode
     (summed over the decision instants times the decision interval)."""
@@ -197,7 +202,7 @@ def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC) -> fl
         U[:, ctrl.channels.index(c)] = log.u_applied[::cfg.decide_every, j] / cfg.u_max
     # per second of the episode (sum x decision interval), so that decision rates compare
     period = float(log.t[1] - log.t[0]) if len(log.t) > 1 else 1.0
-    c = ctrl.utility(X, U) + potential_cost(sim, ctrl, td)
+    c = ctrl.utility(X, U, learn=learn) + potential_cost(sim, ctrl, td)
     return float(np.sum(c) * period * cfg.decide_every)
 
 
@@ -219,6 +224,38 @@ class PRBSController:
             self.u = self.amplitude * self.rng.choice([-1.0, 0.0, 1.0], len(self.channels))
             self.next_change = state.t + self.hold
         return self.u
+
+
+class HeldLQG:
+    """The LQG baseline (:mod:`wadc.control.lqr`) deciding only at the critic's decision instants, its
+    output held in between as the critic's is: the behaviour law of the LQG warm start. Its memory of the
+    inputs applied gets the held values of the frames it was not called on (the LQG predicts over the
+    latency with them)."""
+
+    def __init__(self, design):
+        from wadc.control.lqr import LQGController
+        self.inner = LQGController(design)
+        self.channels = list(self.inner.channels)
+        self.reset()
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.k: int | None = None
+        self.u = np.zeros(len(self.inner.channels))
+
+    def act(self, state: WideAreaState) -> np.ndarray:
+        k = int(round(state.t / self.inner.design.T))
+        if self.k is not None:
+            for j in range(self.k + 1, k):
+                self.inner.u_hist[j] = self.u
+        self.u = self.inner.act(state)
+        self.k = k
+        return self.u
+
+    def applied(self, u: np.ndarray) -> None:
+        """What the plant got at the last decision when this law only labels (DAgger): its memory holds that."""
+        self.u = np.asarray(u, dtype=float).copy()
+        self.inner.u_hist[self.k] = self.u
 
 
 def episodes_to_rows(record: list) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
@@ -262,7 +299,7 @@ def lambda_returns(ctrl: AdaptiveCriticWAC, S, U, S1, extra, lam: float) -> np.n
     """TD(lambda) targets along one episode: G_k = c_k + gamma [(1 - lam) J(s_{k+1}) + lam G_{k+1}];
     c_k = the stage cost of (x_k, u_k) plus ``extra`` (the potential part from the true state)."""
     g = ctrl.config.gamma
-    c = ctrl.utility(S[:, :ctrl.n_x], U) + extra
+    c = ctrl.utility(S[:, :ctrl.n_x], U, learn=True) + extra
     J1 = ctrl.J(S1)[0]
     G = np.empty(len(c))
     nxt = J1[-1]
@@ -285,6 +322,8 @@ class EpisodeTask:
     exploration: float = 0.0
     explore_seed: int = 0
     behaviour: object = None             # a law that drives the plant while the critic records
+    labels: bool = False                 # the behaviour only labels the states the critic's policy visits
+    learn_cost: bool = False             # the cost with the yardstick's learning weight R_learn (validation)
 
 
 @dataclass
@@ -303,6 +342,7 @@ def run_episode_task(task: EpisodeTask, cache: SystemCache) -> EpisodeResult:
         ctrl.learning, ctrl.exploration = False, task.exploration
         ctrl.rng = np.random.default_rng(task.explore_seed)
         ctrl.behaviour = task.behaviour
+        ctrl.behaviour_labels = task.labels
         ctrl.record = [] if task.record else None
     sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
     try:
@@ -313,7 +353,7 @@ def run_episode_task(task: EpisodeTask, cache: SystemCache) -> EpisodeResult:
     if task.record:
         out.rows = [(S, U, S1, potential_cost(sim, ctrl, t)) for S, U, S1, t in episodes_to_rows(ctrl.record)]
     if task.yardstick is not None:
-        out.cost = episode_cost(sim, log, task.yardstick)
+        out.cost = episode_cost(sim, log, task.yardstick, task.learn_cost)
     return out
 
 
@@ -364,13 +404,34 @@ BUDGETS = {"full": dict(n_identify=30, n_iter=10, episodes_per_iter=6, n_eval=10
            "quick": dict(n_identify=4, n_iter=2, episodes_per_iter=3, n_eval=2, n_val=2, actor_steps=5)}
 
 
+INITS = ("scratch", "teacher", "lqg")   # the action network's initialisation (TrainingReport.init)
+LQG_OPERATING_POINT = (12.0, 1.0)       # (wind m/s, load scale) the LQG warm start's design is made at
+HELDOUT_SEED_OFFSET = 104729     # the held-out disturbances of :func:`train` are sample(n_eval, seed + this)
+
+
+def heldout_cost(controller, yardstick: AdaptiveCriticWAC, seed: int = 0, n_eval: int = 10, latency: float = 0.05,
+                 t_end: float = 8.0, cache: SystemCache | None = None, mapper: Callable | None = None,
+                 buses: tuple[int, ...] = TRAIN_FAULT_BUSES, gens: tuple[str, ...] = TRAIN_PULSE_GENS) -> float:
+    """Mean episode cost of any controller (a critic, the teacher law, the LQG, ...) on :func:`train`'s
+    held-out disturbances of ``seed`` (the first ``n_eval``), under ``yardstick``'s stage cost on the true
+    state, learning off: at 50 ms this is training.json's ``heldout_cost_*``; other latencies use a
+    fixed-latency PMU (as ``heldout_cost_*_latency``). Lets a baseline be scored on the critic's own objective."""
+    cache = cache or SystemCache()
+    d_eval = sample_disturbances(n_eval, seed + HELDOUT_SEED_OFFSET, buses, gens)
+    pmu = PMUConfig(latency=0.05, seed=seed) if latency == 0.05 else PMUConfig(latency=latency, seed=seed + 2_000_003)
+    tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=yardstick) for d in d_eval]
+    costs = [r.cost for r in (mapper or serial_map)(run_episode_task, tasks, context=cache) if r.skipped is None]
+    return float(np.mean(costs)) if costs else math.inf
+
+
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
-                                  n_val: int = 6, t_end: float = 8.0, **_ignored) -> float:
+                                  n_val: int = 6, t_end: float = 8.0, n_imitate: int = 0, dagger: int = 0,
+                                  **_ignored) -> float:
     """Simulated seconds :func:`train` uses to learn (identification, training episodes and the validation
     runs that accept or reject each step), not counting the held-out evaluations it reports; the budget a
     fair comparison (e.g. the SB3 baseline) should get. Other keyword arguments of :func:`train` are
     accepted and ignored, so ``pretraining_simulated_seconds(**budget)`` works on a training budget."""
-    return t_end * (n_identify + n_val + n_iter * (episodes_per_iter + n_val))
+    return t_end * (n_identify + n_imitate * (1 + dagger) + n_val + n_iter * (episodes_per_iter + n_val))
 
 
 def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: int = 16, n_iter: int = 10,
@@ -378,15 +439,18 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           progress: Callable[[str, int, int], None] | None = None, cache: SystemCache | None = None,
           spec: ACDSpec | None = None, buses: tuple[int, ...] = TRAIN_FAULT_BUSES,
           gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
-          exploration: float = 0.15, mapper: Callable | None = None) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          exploration: float = 0.15, mapper: Callable | None = None,
+          n_imitate: int = 0, dagger: int = 0) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher".
 
     ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
     :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
     communication and exploration seed, so the weights do not depend on where or in which order the
     episodes run."""
-    if init not in ("scratch", "teacher"):
-        raise ValueError(f"init must be 'scratch' or 'teacher', got {init!r}")
+    if init not in INITS:
+        raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
+    if init == "lqg" and n_imitate < 1:
+        raise ValueError("init 'lqg' imitates the LQG along n_imitate episodes it drives: give n_imitate >= 1")
     config = config or ACDConfig(seed=seed)
     cache = cache or SystemCache()
     if spec is None:
@@ -403,7 +467,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     d_all = sample(n_identify + n_iter * episodes_per_iter, seed)
     d_id, d_iter = d_all[:n_identify], d_all[n_identify:]
     d_val = sample(n_val, seed + 7919)
-    d_eval = sample(n_eval, seed + 104729)
+    d_eval = sample(n_eval, seed + HELDOUT_SEED_OFFSET)
 
     mapper = mapper or serial_map
 
@@ -413,17 +477,20 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         report.skipped.extend(r.skipped for r in results if r.skipped)
         return results
 
-    def collect(disturbances, behaviour, stage):
-        """Rows (S, U, S1, potential cost) of the episodes; a diverged episode's are dropped."""
+    def collect(disturbances, behaviour, stage, labels=False):
+        """Rows (S, U, S1, potential cost) of the episodes; a diverged episode's are dropped. ``labels``: U is
+        the behaviour's decision at the states the critic's policy visited (not a transition under U)."""
         ctrl.learning = False
         tasks = [EpisodeTask(d, copy.deepcopy(ctrl), sample_comms(rng), t_end, record=True,
                              exploration=ctrl.exploration, explore_seed=int(rng.integers(1 << 31)),
-                             behaviour=behaviour(k))
+                             behaviour=behaviour(k), labels=labels)
                  for k, d in enumerate(disturbances)]
         return [row for r in run_tasks(tasks, stage) for row in r.rows]
 
-    def mean_cost(controller, disturbances, pmu=nominal):
-        tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl) for d in disturbances]
+    def mean_cost(controller, disturbances, pmu=nominal, learn=False):
+        """Held-out: on the objective (R); the validation that accepts steps: on what is learnt (R_learn)."""
+        tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl, learn_cost=learn)
+                 for d in disturbances]
         costs = [r.cost for r in run_tasks(tasks, "evaluate") if r.skipped is None]
         return float(np.mean(costs)) if costs else math.inf
 
@@ -450,7 +517,31 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     teacher = TeacherLaw(wind=config.wind, spec=spec, u_max=config.u_max,
                          areas=config.teacher_areas and len(set(spec.areas)) >= 2)
     report.teacher_law = "area signals" if teacher.areas else "own speeds"
-    if init == "teacher":
+    if init == "lqg":
+        # behaviour cloning of the LQG baseline along episodes it drives; those episodes also go to the
+        # identifier. Designed at the case's operating point, 50 ms, and at the critic's decision rate: the
+        # baseline's own design (at the frame rate) held over 3 frames chatters (successive decisions
+        # correlated -0.8) and costs 2.4x as much on held-out disturbances
+        from wadc.control.lqr import design_lqg
+        design = design_lqg(cache.get(*LQG_OPERATING_POINT),
+                            PMUConfig(rate=config.frame_rate / config.decide_every, latency=0.05))
+        if list(design.channels) != ctrl.channels:
+            raise ValueError(f"init 'lqg': the LQG drives {design.channels}, this critic {ctrl.channels}; "
+                             "the LQG warm start needs the same channels in the same order")
+        teacher = HeldLQG(design)
+        report.teacher_law = "lqg"
+        imitation = collect(d_id[:n_imitate], lambda k: HeldLQG(design), "imitate")
+        data.extend(imitation)
+        fit_identifier(10)
+        for r in range(dagger + 1):
+            if r:   # DAgger: the imitating policy acts, the LQG labels the states it visits
+                ctrl.exploration = 0.0
+                imitation += collect(d_all[(r * n_imitate) % len(d_all):][:n_imitate], lambda k: HeldLQG(design),
+                                     f"imitate (DAgger {r}/{dagger})", labels=True)
+            S, U = stack(imitation)[:2]
+            fit(ctrl.action, ctrl.predict_present(S), np.clip(U, -0.99, 0.99), 60, 3e-3, seed + 1 + r,
+                out_fn="tanh")
+    elif init == "teacher":
         # the action network acts on the state predicted to the present (ACDConfig.predict): it imitates the
         # teacher on that state, i.e. the teacher with the identifier's compensation of the delay
         S = ctrl.predict_present(stack(data)[0])
@@ -463,7 +554,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.heldout_cost_teacher = mean_cost(teacher, d_eval)
     report.heldout_cost_none = mean_cost(NoWideArea(), d_eval)
     report.curve.append({"episodes": 0, "heldout_cost": report.heldout_cost_init,
-                         "validation_cost": mean_cost(initial, d_val)})
+                         "validation_cost": mean_cost(initial, d_val, learn=True)})
 
     # 3. critic iterations
     critic_opt = Adam(ctrl.critic, 2e-3)
@@ -500,7 +591,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             idx = rng_a.integers(0, len(S), min(256, len(S)))
             grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho)
             actor_opt.step(grads)
-        val = mean_cost(ctrl, d_val)
+        val = mean_cost(ctrl, d_val, learn=True)
         if val < current[0]:
             current = (val, mean_cost(ctrl, d_eval))
             best = (val, copy.deepcopy(ctrl.state_dict()), it + 1)
