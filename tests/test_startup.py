@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-HEAVY = ("matplotlib", "pandas", "dask", "torch", "scipy.optimize", "andes", "pyarrow")
+HEAVY = ("matplotlib", "pandas", "dask", "torch", "scipy.optimize", "andes", "pyarrow", "pyarrow.parquet", "pyarrow.fs",
+         "rich")
 
 
 def _loaded_after(code: str) -> set[str]:
@@ -49,6 +50,17 @@ def test_parquet_without_pandas_matches_dataframe(tmp_path):
     path = res.save(tmp_path / "r.parquet")
     back = pd.read_parquet(path)
     pd.testing.assert_frame_equal(back, res.to_pandas().reset_index())
+
+
+def test_parquet_writer_without_pyarrow_parquet_writes_its_bytes(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from wadc.sim.results import write_parquet
+    table = pa.table({"t": np.linspace(0.0, 10.0, 2001), "G1.omega": np.sin(np.arange(2001.0)) * 1e-3})
+    write_parquet(table, tmp_path / "a.parquet")
+    pq.write_table(table, tmp_path / "b.parquet")
+    assert (tmp_path / "a.parquet").read_bytes() == (tmp_path / "b.parquet").read_bytes()
 
 
 def _cache_state(env: dict) -> tuple[bool, str, str]:
@@ -210,13 +222,19 @@ from wadc.sim import dae, kernel_cache
 from wadc.sim.events import BusFault
 from wadc.sim.simulator import Simulator
 from wadc.sim.system import build_system
+from wadc import _jit
+from wadc.cli import _allow_quick_compile
+_allow_quick_compile()                # as `wadc simulate` (WADC_FIRST_COMPILE)
 system = build_system(load_case("kundur-textbook"))
 mod = dae.kernels(system.tabs(), system.sparse)
 cached = kernel_cache.is_cached(*(getattr(mod, k) for k in dae.ENTRIES))
 sim = Simulator(system, step=0.01)
 sim.add(BusFault(bus=8, t_on=0.05, t_off=0.1))
 sim.advance(0.3)
+from numba.core import config
 print(json.dumps({"module": mod.__name__, "file": mod.__file__, "cached_before": cached,
+                  "quick": _jit.quick_active(), "opt": int(config.OPT), "cache": mod.integrate._cache._cache_path,
+                  "stamp": str(dae.CACHE_DIR),
                   "compiled": {k.py_func.__name__: len(k.signatures) for k in (
                       machines.genrou_output, exciters.st1a_output, exciters.dcexc_deriv, wind.dfig_output,
                       mod.rhs_jacobian, mod.lu_factor, mod.rhs_jacobian_sparse)},
@@ -240,18 +258,28 @@ def test_a_case_compiles_only_its_models_and_runs_as_on_the_complete_set(tmp_pat
     from wadc.sim.events import BusFault
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path), "WADC_KERNELS": "case"}
+    from wadc.sim import kernel_cache
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path), "WADC_KERNELS": "case", "WADC_CACHE_DIR": str(tmp_path / "wadc")}
+    env.pop("WADC_FIRST_COMPILE", None)       # the default: a first run compiles quickly
     first = _case_run(env)
     assert first["module"].startswith(dae.SUBSET_PREFIX) and first["module"].endswith("s")   # sparse path
     assert not first["cached_before"]
+    # compiled unoptimised into a numba cache of its own, checked against the sources; the full-speed one untouched
+    quick = tmp_path / "wadc" / "numba-quick"
+    assert first["quick"] and first["opt"] == 0 and Path(first["cache"]).is_relative_to(quick)
+    assert (Path(first["stamp"]) / kernel_cache.STAMP).read_text() == kernel_cache.source_digest()
+    assert Path(first["stamp"]).is_relative_to(quick)
+    assert [p for p in tmp_path.rglob("*.nbi") if not p.is_relative_to(quick)] == []
+    assert list(quick.rglob(f"{first['module']}.integrate-*.nbi"))
     # the case's own models and the sparse path are compiled; other models and the dense LU are not
     assert first["compiled"] == {"genrou_output": 1, "st1a_output": 0, "dcexc_deriv": 0, "dfig_output": 0,
                                  "rhs_jacobian": 0, "lu_factor": 0, "rhs_jacobian_sparse": 1}
     src = Path(first["file"]).read_text()
     assert "genrou_deriv(tabs[0]" in src and "st1a_deriv(tabs" not in src and "SPARSE_ONLY = True" in src
     second = _case_run(env)                   # the next process loads them: not compiled again
-    assert second["cached_before"] and second["module"] == first["module"]
-    # the same run on the complete set (this process, WADC_KERNELS=complete): the same numbers, bit for bit
+    assert second["cached_before"] and second["module"] == first["module"] and second["quick"]
+    # the same run on the complete set (this process, WADC_KERNELS=complete, at full optimisation): the same
+    # numbers, bit for bit
     system = build_system(load_case("kundur-textbook"))
     assert dae.kernels(system.tabs(), system.sparse) is dae
     sim = Simulator(system, step=0.01)
@@ -259,6 +287,32 @@ def test_a_case_compiles_only_its_models_and_runs_as_on_the_complete_set(tmp_pat
     sim.advance(0.3)
     assert np.array_equal(sim.z, first["z"]) and np.array_equal(sim.w, first["w"])
     assert sim.stats == first["stats"] == second["stats"]
+
+
+def test_quick_compile_never_mixes_with_code_already_made(tmp_path):
+    from numba.core import config
+
+    from wadc import _jit
+    from wadc.sim import dae
+    dae.max_abs(np.ones(3), 0, 3)              # this process has compiled (or loaded) kernels
+    with pytest.raises(RuntimeError, match="not allowed"):
+        _jit.use_quick()
+    _jit.allow_quick(tmp_path)
+    try:
+        before = (int(config.OPT), config.CACHE_DIR, dae.max_abs._cache._cache_path)
+        assert _jit.use_quick() is None and not _jit.quick_active()
+        assert (int(config.OPT), config.CACHE_DIR, dae.max_abs._cache._cache_path) == before
+    finally:
+        _jit.allow_quick(None)
+
+
+def test_first_compile_mode_is_checked(monkeypatch):
+    from typer.testing import CliRunner
+
+    from wadc.cli import app
+    monkeypatch.setenv("WADC_FIRST_COMPILE", "fast")
+    r = CliRunner().invoke(app, ["simulate", "kundur-textbook", "--t-end", "0.05", "--quiet"])
+    assert r.exit_code == 2 and "WADC_FIRST_COMPILE='fast'" in r.output and "Traceback" not in r.output
 
 
 def test_generated_kernels_follow_the_sources_and_old_ones_are_removed(tmp_path, monkeypatch):
@@ -408,12 +462,13 @@ def test_ahead_of_time_run_is_numbas_bit_for_bit_without_numba(aot_build):
     assert run["z"] == ref["z"] and run["w"] == ref["w"] and run["stats"] == ref["stats"]
 
 
-def test_ahead_of_time_simulate_command_imports_neither_numba_nor_scipy(aot_build, tmp_path):
+def test_ahead_of_time_simulate_command_imports_neither_numba_scipy_rich_nor_pyarrow_parquet(aot_build, tmp_path):
     import os
     probe = ("import sys\nfrom wadc.cli import app\ncli = 'numba' in sys.modules or 'scipy' in sys.modules\n"
              f"sys.argv = ['wadc', 'simulate', 'kundur-textbook', '--t-end', '0.2', '--out', {str(tmp_path / 'r.parquet')!r}, "
              "'--quiet', '--force']\ntry:\n    app()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
-             "print(cli, sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'scipy'))[:3])")
+             "print(cli, sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'scipy', 'rich') or "
+             "m in ('pyarrow.parquet', 'pyarrow.fs'))[:3])")
     env = {**os.environ, "WADC_CACHE_DIR": str(aot_build[0].parent), "WADC_AOT": "1"}
     # the first run of a case may need SuperLU's choice of pivots; a repeated run reads it back
     for _ in range(2):

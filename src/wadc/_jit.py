@@ -13,6 +13,14 @@ dispatchers directly.
 
 Hooks registered with :func:`on_numba` run once, right after, before any kernel is compiled or loaded
 from numba's cache (wadc.sim.kernel_cache drops stale caches there).
+
+Quick first compile (:func:`allow_quick`, :func:`use_quick`): a one-off run whose kernels are cached
+nowhere compiles them with LLVM's optimisation off (``NUMBA_OPT=0``) into a numba cache folder of their own,
+never mixed with the full-speed one (numba's cache index does not record the optimisation level, and a
+cached callee is linked into its callers as it was compiled). On kundur_full that saves a quarter to a
+third of the first run's compile for a simulation about ten times slower (0.12 s instead of 0.013 s for
+the 10 s study; the same numbers bit for bit: LLVM reorders no floating-point operation at any level
+without fast-math). ``wadc warmup`` builds the full-speed kernels, which every later run prefers.
 """
 
 from __future__ import annotations
@@ -24,6 +32,8 @@ _pending: list["_Lazy"] = []
 _hooks: list = []
 _lock = threading.RLock()
 _numba = None
+_made: list = []           # every dispatcher made through this njit (a switch of cache folder re-targets them)
+_quick: dict = {"folder": None, "active": False}
 
 
 class _Lazy:
@@ -56,7 +66,9 @@ def njit(*args, **options):
     def decorate(func):
         with _lock:
             if _numba is not None:
-                return _numba.njit(**options)(func)
+                disp = _numba.njit(**options)(func)
+                _made.append(disp)
+                return disp
             lazy = _Lazy(func, options)
             _pending.append(lazy)
             return lazy
@@ -85,6 +97,7 @@ def load_numba():
         import numba
         for lazy in _pending:
             lazy.real = numba.njit(**lazy.options)(lazy.py_func)
+            _made.append(lazy.real)
         swap = {id(lz): lz.real for lz in _pending}
         # callers compiled later resolve their globals at typing time: they must find dispatchers there
         for mod in list(sys.modules.values()):
@@ -101,6 +114,74 @@ def load_numba():
     for hook in hooks:
         hook()
     return _numba
+
+
+def allow_quick(folder) -> None:
+    """Let this process compile kernels cached nowhere at the lowest optimisation, cached in ``folder``
+    (a one-off command: ``wadc simulate``); :func:`use_quick` is then called by whoever finds them uncached.
+    ``None`` withdraws the permission (a quick cache already in use stays in use)."""
+    _quick["folder"] = None if folder is None else str(folder)
+
+
+def quick_allowed() -> bool:
+    return _quick["folder"] is not None
+
+
+def quick_active() -> bool:
+    return _quick["active"]
+
+
+def use_quick() -> str | None:
+    """From now on compile at LLVM's lowest optimisation and cache in the quick folder (every dispatcher made
+    so far and every one made later). Only before any kernel is compiled or loaded in this process (numba's
+    target machine is then made again at level 0: the level the machine code is generated at, most of the
+    saving); otherwise nothing changes and None is returned. Idempotent; returns the folder."""
+    if _quick["folder"] is None:
+        raise RuntimeError("wadc._jit.use_quick: the quick first compile was not allowed in this process")
+    load_numba()
+    with _lock:
+        if _quick["active"]:
+            return _quick["folder"]
+        from numba.core import caching, codegen, config, registry
+        from numba.core.dispatcher import Dispatcher
+        from numba.core.runtime import nrt
+        seen = {id(d) for d in _made}
+        # dispatchers made by numba.njit directly (not through this module) must not cache level-0 code in the
+        # full-speed folder either
+        found = [v for mod in list(sys.modules.values()) for v in list(getattr(mod, "__dict__", {}).values())
+                 if isinstance(v, Dispatcher) and id(v) not in seen]
+        if any(d.overloads for d in _made + found) or nrt.rtsys._init:
+            return None             # code of the current target machine exists: it must not be mixed
+        config.OPT = config._process_opt_level("0")
+        config.CACHE_DIR = _quick["folder"]
+        _drop_dead_globals()
+        registry.cpu_target.target_context._internal_codegen = codegen.JITCPUCodegen("numba.exec")
+        for d in _made + found:
+            if not isinstance(d._cache, caching.NullCache):
+                d.enable_caching()          # a new locator: config.CACHE_DIR is read when it is made
+        _quick["active"] = True
+    return _quick["folder"]
+
+
+def _drop_dead_globals() -> None:
+    """At level 0 a kernel keeps the address of every ``inline="always"`` helper it inlined, as an unused
+    global (numba's "dynamic globals", LLVM's global DCE removes them at level 1 and up), and numba will not
+    cache a kernel with such an address: every run would compile again. So the unoptimised module passes
+    end with the two cheap passes that remove them (dead instructions, then dead globals)."""
+    from numba.core import codegen, config
+    cls = codegen.JITCPUCodegen
+    if getattr(cls._module_pass_manager, "_wadc_quick", False):
+        return
+    plain = cls._module_pass_manager
+
+    def module_pass_manager(self, **kwargs):
+        pm, pb = plain(self, **kwargs)
+        if int(config.OPT) == 0:
+            pm.add_dead_code_elimination_pass()
+            pm.add_global_dead_code_eliminate_pass()
+        return pm, pb
+    module_pass_manager._wadc_quick = True
+    cls._module_pass_manager = module_pass_manager
 
 
 def _dispatcher(lazy: _Lazy):

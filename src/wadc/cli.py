@@ -17,17 +17,49 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
-from rich.markup import escape
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
 from wadc.errors import SimulationDiverged, UsageError, WadcError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="wadc: wide-area damping control of wind-integrated power grids.")
-err_console = Console(stderr=True, soft_wrap=True)   # messages unbroken, whatever the width
-console = Console()
+
+
+class _Console:
+    """rich's Console, made on first use: importing rich costs a warm ``wadc simulate`` more than its whole
+    simulation (docs/benchmarks.md), and a run whose stderr is not a terminal prints only plain lines
+    (:meth:`plain`), which need none of it."""
+
+    def __init__(self, **options):
+        self._options = options
+        self._real = None
+
+    def _console(self):
+        if self._real is None:
+            from rich.console import Console
+            self._real = Console(**self._options)
+        return self._real
+
+    def plain(self, text: str) -> None:
+        """``text`` as it is (no markup), one line; what rich prints for it when not on a terminal."""
+        stream = sys.stderr if self._options.get("stderr") else sys.stdout
+        if self._real is None and not stream.isatty():
+            stream.write(text + "\n")
+            stream.flush()
+        else:
+            self._console().print(escape(text))
+
+    def __getattr__(self, name):
+        return getattr(self._console(), name)
+
+
+def escape(text: str) -> str:
+    """rich's markup escape (rich imported when needed)."""
+    from rich.markup import escape as rich_escape
+    return rich_escape(text)
+
+
+err_console = _Console(stderr=True, soft_wrap=True)   # messages unbroken, whatever the width
+console = _Console()
 _options = {"debug": False}
 
 CONTROLLERS = ("none", "pss", "conv-wac", "wac", "wac-no-wind")
@@ -36,6 +68,8 @@ MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is 
 # measured, docs/benchmarks.md
 COMPILE_TIME = "30-60 s on two cores, more on a busy machine"
 SUBSET_COMPILE_TIME = "10-20 s on two cores, more on a busy machine"
+QUICK_COMPILE_TIME = "8-12 s on a free core, more on a busy machine"
+QUICK_ENV = "WADC_FIRST_COMPILE"
 AOT_COMPILE_TIME = "15-30 s on two cores, more on a busy machine"
 
 
@@ -119,7 +153,11 @@ def _announce_compile(*systems, entries: tuple | None = None) -> None:
         mod = dae.kernels(system.tabs(), system.sparse)
         if kernel_cache.is_cached(*(getattr(mod, k) for k in entries)) is False:
             todo[mod.__name__] = (mod, system)
+    from wadc import _jit
     if not todo:
+        if _jit.quick_active():
+            err_console.plain("running on the quickly compiled kernels of an earlier first run (the same numbers, "
+                              "a slower simulation); 'wadc warmup' builds full-speed ones for every model")
         return
     why = "the kernel sources changed since they were cached; " if dae.CACHE_REBUILT else ""
     for mod, system in todo.values():
@@ -128,9 +166,30 @@ def _announce_compile(*systems, entries: tuple | None = None) -> None:
         else:
             models = ", ".join(dae.tables_of(dae.present_tables(system.tabs())))
             what, when = f"for the models of {system.case.system.name}: {models}", SUBSET_COMPILE_TIME
-        err_console.print(f"compiling the simulator's numba kernels {escape(what)} ({why}once, {when}; later runs "
-                          f"load them from {escape(str(dae.CACHE_DIR))} in about a second; 'wadc warmup' compiles "
+        if _jit.quick_active() and mod is not dae:
+            err_console.plain(f"first run: compiling the simulator's numba kernels {what} quickly, "
+                              f"unoptimised ({why}once, {QUICK_COMPILE_TIME}; the same numbers, a simulation about "
+                              f"ten times slower; later runs load them in about a second); 'wadc warmup' builds "
+                              f"full-speed kernels for every model ({COMPILE_TIME}, then ahead of time), after "
+                              f"which runs start in about half a second")
+            continue
+        err_console.plain(f"compiling the simulator's numba kernels {what} ({why}once, {when}; later runs "
+                          f"load them from {dae.CACHE_DIR} in about a second; 'wadc warmup' compiles "
                           f"them for every model at once, {COMPILE_TIME})")
+
+
+def _allow_quick_compile() -> None:
+    """A one-off run may compile its uncached kernels unoptimised, in a cache of their own (wadc._jit);
+    ``WADC_FIRST_COMPILE=full`` compiles them at full speed, as the long commands always do."""
+    import os
+    mode = os.environ.get(QUICK_ENV, "quick")
+    if mode not in ("quick", "full"):
+        raise UsageError(f"environment variable {QUICK_ENV}={mode!r}: expected 'quick' (a first run compiles its "
+                         f"kernels unoptimised, the default) or 'full' (at full speed)")
+    if mode == "quick":
+        from wadc import _jit
+        from wadc.sim import kernel_cache
+        _jit.allow_quick(kernel_cache.user_cache() / "numba-quick")
 
 
 def _study_systems() -> list:
@@ -178,6 +237,7 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
     if as_json:
         print(json.dumps({"buses": buses, "generators": gens, "iterations": res.iterations}))
         return
+    from rich.table import Table
     t = Table(title=escape(f"power flow: {c.system.name} ({res.iterations} iterations)"))
     for col in ("bus", "V (pu)", "angle (deg)"):
         t.add_column(col, justify="right")
@@ -215,6 +275,7 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
         print(json.dumps({"case": c.system.name, "variant": variant, "n_states": len(lm.states),
                           "modes": [m.to_dict(n_dominant) for m in modes]}))
         return
+    from rich.table import Table
     t = Table(title=escape(f"oscillatory modes: {c.system.name}" + (f" [{variant}]" if variant else "")))
     for col in ("real", "imag", "f (Hz)", "zeta", "dominant states"):
         t.add_column(col, justify="right" if col != "dominant states" else "left")
@@ -265,12 +326,17 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     if controller is not None:
         _simulate_controlled(case, variant, scenario, t_end, step, out, controller, weights, max_angle)
         return
+    from wadc import _jit
     from wadc.sim.scenario import add_scenario, run_with_progress
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
-    c = _load(case, variant)
-    system = build_system(c)
-    _announce_compile(system)
+    try:
+        _allow_quick_compile()
+        c = _load(case, variant)
+        system = build_system(c)
+        _announce_compile(system)       # the case's kernels are chosen here, quick or not
+    finally:
+        _jit.allow_quick(None)
     step = step if step is not None else 0.005
     sim = Simulator(system, step=step, max_angle_deg=max_angle, max_step=max_step)
     horizon = 10.0
@@ -287,24 +353,25 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
         if quiet or not sys.stderr.isatty():
             res = run_with_progress(sim, horizon)
         else:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
             with Progress(TextColumn("[bold]simulating"), BarColumn(), TextColumn("{task.completed:.2f}/{task.total:.2f} s"),
-                          TimeElapsedColumn(), console=err_console, transient=True) as prog:
+                          TimeElapsedColumn(), console=err_console._console(), transient=True) as prog:
                 task = prog.add_task("sim", total=horizon)
                 res = run_with_progress(sim, horizon, lambda t: prog.update(task, completed=t))
     except SimulationDiverged as exc:
         if out is not None and exc.results is not None and len(exc.results):
             _save_results(exc.results, out, options, inputs, partial=True)
-            err_console.print(f"results up to t = {exc.results.t[-1]:.4f} s saved to {escape(str(out))}")
+            err_console.plain(f"results up to t = {exc.results.t[-1]:.4f} s saved to {out}")
         raise
-    err_console.print(f"simulated {horizon:g} s in {sim.stats['steps']} steps "
+    err_console.plain(f"simulated {horizon:g} s in {sim.stats['steps']} steps "
                       f"({sim.stats['iterations']} Newton iterations, {sim.stats['jacobians']} Jacobians)")
     for t, label in sim.log:
-        err_console.print(f"  t = {t:.4f} s: {escape(label)}")
+        err_console.plain(f"  t = {t:.4f} s: {label}")
     for w in sim.note_pending():
         _warn(w)
     if out is not None:
         _save_results(res, out, options, inputs)
-        err_console.print(f"saved {len(res)} rows x {len(res.columns())} columns to {escape(str(out))}")
+        err_console.plain(f"saved {len(res)} rows x {len(res.columns())} columns to {out}")
 
 
 def _save_results(res, out: Path, options: dict, inputs: list, partial: bool = False) -> None:
@@ -392,6 +459,7 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
     with OutputFolder(out, "reproduce", options, seed=None if weights else seed, inputs=inputs, force=force) as tmp:
         with _status() as status:
             summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status)
+    from rich.table import Table
     t = Table(title="metrics (see report.md)")
     for col in ("case", "controller", "zeta", "f (Hz)", "settling (s)", "peak d31 (deg)", "IAE w31"):
         t.add_column(col)
@@ -434,8 +502,9 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
     keys = [k.strip() for k in controllers.split(",")] if controllers is not None else None
     _announce_compile(None)
     # one live display (rich allows one at a time): preparation messages, then the runs as they finish
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
     with Progress(TextColumn("[bold]evaluate"), BarColumn(), TextColumn("{task.description}"),
-                  TimeElapsedColumn(), console=err_console, transient=True,
+                  TimeElapsedColumn(), console=err_console._console(), transient=True,
                   disable=not sys.stderr.isatty()) as prog:
         bar = prog.add_task("starting", total=None)
 
@@ -446,6 +515,7 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
                                  weights_dir=weights, seed=seed, serial=serial, progress=step,
                                  note=lambda msg: prog.update(bar, description=msg), force=force,
                                  schedule=latency_schedule)
+    from rich.table import Table
     t = Table(title=f"evaluation headline ({summary['suite']['runs']} runs; see {out}/summary.md)")
     for col in ("controller", "runs", "better than PSS", "better than best baseline", "unstable"):
         t.add_column(col)
@@ -595,6 +665,10 @@ def warmup(aot: bool = typer.Option(True, "--aot/--no-aot", help="also compile t
             label = f"{name}" + (f" ({variant})" if variant else "")
             err_console.print(f"  {escape(label)}: {time.perf_counter() - t1:.1f} s")
     err_console.print(f"kernels ready in {time.perf_counter() - t0:.1f} s")
+    import shutil
+    from wadc.sim import kernel_cache
+    # a first run's unoptimised kernels are never chosen again once the full-speed set is cached
+    shutil.rmtree(kernel_cache.user_cache() / "numba-quick", ignore_errors=True)
     if aot:
         from wadc.sim import aot as ahead
         t1 = time.perf_counter()

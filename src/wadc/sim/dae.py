@@ -797,6 +797,12 @@ def _choose(present: tuple[bool, ...], sparse: bool):
     if _kernel_cache.is_cached(*(getattr(sub, k) for k in ENTRIES)) is False and \
             _kernel_cache.is_cached(*(getattr(me, k) for k in ENTRIES)):
         return me            # the complete set is compiled (wadc warmup) and this case's is not: load it
+    if _jit.quick_allowed() and _kernel_cache.is_cached(*(getattr(sub, k) for k in ENTRIES)) is False:
+        # a one-off run (wadc simulate): compiled cheaply, in a cache of its own (wadc._jit), checked too
+        if _jit.use_quick():
+            _check_cache()
+            cache = Path(sub.integrate._cache._cache_path)
+            _prune_generated(cache, cache, sub.__name__[:len(SUBSET_PREFIX) + 16])
     return sub
 
 

@@ -22,6 +22,35 @@ def umask_mode(base: int = 0o666) -> int:
     return base & ~mask
 
 
+# pyarrow.parquet.write_table's defaults (pyarrow 26), for its writer without pyarrow.parquet, whose import
+# of pyarrow.fs costs a warm `wadc simulate` a tenth of its time (docs/benchmarks.md)
+_PARQUET_OPTIONS = dict(version="2.6", use_dictionary=True, compression="snappy", write_statistics=True,
+                        use_deprecated_int96_timestamps=False, compression_level=None, use_byte_stream_split=False,
+                        column_encoding=None, writer_engine_version="V2", data_page_version="1.0",
+                        use_compliant_nested_type=True, encryption_properties=None, write_batch_size=None,
+                        dictionary_pagesize_limit=None, store_schema=True, write_page_index=False,
+                        write_page_checksum=False, sorting_columns=None, store_decimal_as_integer=False,
+                        write_time_adjusted_to_utc=False, max_rows_per_page=None, bloom_filter_options=None,
+                        use_content_defined_chunking=False)
+
+
+def write_parquet(table, path) -> None:
+    """``pyarrow.parquet.write_table(table, path)``, the same bytes, through pyarrow's writer class itself; a
+    pyarrow whose writer takes other options goes through pyarrow.parquet."""
+    import pyarrow as pa
+    from pyarrow import _parquet
+    try:
+        with pa.OSFile(str(path), "wb") as sink:
+            writer = _parquet.ParquetWriter(sink, table.schema, **_PARQUET_OPTIONS)
+            writer.write_table(table, row_group_size=None)
+            writer.close()
+        return
+    except TypeError:                # another pyarrow's options
+        pass
+    import pyarrow.parquet as pq
+    pq.write_table(table, path)
+
+
 def atomic_write(path: str | Path, write) -> Path:
     """Write through a temporary file in the same folder and rename it into place (mode per umask)."""
     path = Path(path)
@@ -115,12 +144,11 @@ class Results:
             # straight through pyarrow from the float buffers: pandas (which pa.array/pa.table import
             # to check their argument) costs a CLI run about a second, more than the simulation
             import pyarrow as pa
-            import pyarrow.parquet as pq
             cols = {"t": self.t, **self.columns()}
             arrays = [pa.Array.from_buffers(pa.float64(), len(self), [None, pa.py_buffer(
                 np.ascontiguousarray(c, dtype=np.float64))]) for c in cols.values()]
             table = pa.Table.from_arrays(arrays, names=list(cols))
-            return atomic_write(path, lambda tmp: pq.write_table(table, tmp))
+            return atomic_write(path, lambda tmp: write_parquet(table, tmp))
         if path.suffix == ".csv":
             df = self.to_pandas().reset_index()
             return atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
