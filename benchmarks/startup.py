@@ -22,6 +22,12 @@ and the OS file cache are warm for both tools; the ratio is the median of the pa
 - ``wadc warmup`` with nothing compiled (every model's kernels at once; no ANDES counterpart).
 
 Each command gets its target of issue 11 and whether it is met.
+
+Every process runs with Python's bytecode cache on (``PYTHONDONTWRITEBYTECODE`` removed from the
+environment, as on a user's machine, where an install compiles it or the first import writes it): with
+it set, wadc's sources (an editable install) and ANDES's generated code were compiled from source by
+every process, 0.1 s of a warm ``wadc simulate``. The first runs keep the bytecode: what an install
+ships is not what they measure.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -61,13 +68,26 @@ def prepare(work: Path) -> tuple[Path, Path]:
     return case, xl
 
 
-def wall(cmd: list[str], cwd: Path, env: dict | None = None) -> float:
+def base_env() -> dict:
+    """This environment with the bytecode cache on (see the module's docstring)."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
+def timed(cmd: list[str], cwd: Path, env: dict | None = None) -> tuple[float, float]:
+    """Wall time and CPU time (user + system, the process and its children) of one process."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.run(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                          env=base_env() if env is None else env)
     dt = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
-    return dt
+    return dt, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+
+
+def wall(cmd: list[str], cwd: Path, env: dict | None = None) -> float:
+    return timed(cmd, cwd, env)[0]
 
 
 def first_run_env(tool: str, root: Path) -> dict:
@@ -75,8 +95,8 @@ def first_run_env(tool: str, root: Path) -> dict:
     empty NUMBA_CACHE_DIR; ANDES generates its code (~/.andes/pycode) under an empty HOME."""
     root.mkdir(parents=True)
     if tool == "wadc":                 # wadc's own cache (ahead-of-time kernels, pivots) then lives under it too
-        return {**{k: v for k, v in os.environ.items() if k != "WADC_CACHE_DIR"}, "NUMBA_CACHE_DIR": str(root)}
-    return {**os.environ, "HOME": str(root)}
+        return {**{k: v for k, v in base_env().items() if k != "WADC_CACHE_DIR"}, "NUMBA_CACHE_DIR": str(root)}
+    return {**base_env(), "HOME": str(root)}
 
 
 BUDGET = {"help": ("wadc_s", 0.5), "cases": ("wadc_s", 0.5), "first_run": ("wadc_s", 15.0),
@@ -107,7 +127,7 @@ def main() -> None:
                  # the paper's system through the CLI (DFIG farm, its own scenario; no ANDES counterpart)
                  "simulate_wind": (wadc + ["simulate", "kundur-wind", "--scenario", WIND_SCENARIO, "--quiet"], None)}
         # wadc's own cache (ahead-of-time kernels, pivot sequences) private to this run, built by warmup
-        warm = {**os.environ, "WADC_CACHE_DIR": str(work / "wadc-cache"), "WADC_AOT": "1"}
+        warm = {**base_env(), "WADC_CACHE_DIR": str(work / "wadc-cache"), "WADC_AOT": "1"}
         envs = {k: warm for k in pairs}
         pairs["simulate_jit"] = (simulate, andes_tds)
         envs["simulate_jit"] = {**warm, "WADC_AOT": "0"}
@@ -124,9 +144,12 @@ def main() -> None:
                     runs[k]["andes"].append(wall(a, work))
         runs["first_run"] = {"wadc": [], "andes": []}
         runs["warmup"] = {"wadc": [], "andes": []}
+        cpu: dict[str, list[float]] = {"wadc": [], "andes": []}
         for i in range(args.first_runs):
-            runs["first_run"]["wadc"].append(wall(simulate, work, first_run_env("wadc", work / f"numba{i}")))
-            runs["first_run"]["andes"].append(wall(andes_tds, work, first_run_env("andes", work / f"home{i}")))
+            for tool, cmd in (("wadc", simulate), ("andes", andes_tds)):
+                w, c = timed(cmd, work, first_run_env(tool, work / f"{tool}-first{i}"))
+                runs["first_run"][tool].append(w)
+                cpu[tool].append(c)
             # every model's kernels by numba, then ahead of time (NUMBA_CACHE_DIR holds both caches)
             runs["warmup"]["wadc"].append(wall(wadc + ["warmup"], work, first_run_env("wadc", work / f"warm{i}")))
     commands = {}
@@ -142,6 +165,9 @@ def main() -> None:
             row["target"] = f"{what} {'>=' if what == 'ratio' else '<'} {limit:g}"
             row["met"] = row[what] >= limit if what == "ratio" else row[what] < limit
         commands[k] = row
+    if cpu["wadc"]:
+        commands["first_run"] |= {"wadc_cpu_s": statistics.median(cpu["wadc"]), "wadc_cpu_runs_s": cpu["wadc"],
+                                  "andes_cpu_s": statistics.median(cpu["andes"]), "andes_cpu_runs_s": cpu["andes"]}
     from wadc.case.loader import load_case
     horizon = load_case("kundur-wind").scenarios[WIND_SCENARIO].t_end
     commands["simulate_wind"]["simulated_s_per_wall_s"] = horizon / commands["simulate_wind"]["wadc_s"]
