@@ -68,7 +68,7 @@ MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is 
 # measured, docs/benchmarks.md
 COMPILE_TIME = "30-60 s on two cores, more on a busy machine"
 SUBSET_COMPILE_TIME = "10-20 s on two cores, more on a busy machine"
-QUICK_COMPILE_TIME = "8-12 s on a free core, more on a busy machine"
+QUICK_COMPILE_TIME = "10-15 s on a free core, more on a busy machine"
 QUICK_ENV = "WADC_FIRST_COMPILE"
 AOT_COMPILE_TIME = "15-30 s on two cores, more on a busy machine"
 
