@@ -17,10 +17,11 @@ from numba's cache (wadc.sim.kernel_cache drops stale caches there).
 Quick first compile (:func:`allow_quick`, :func:`use_quick`): a one-off run whose kernels are cached
 nowhere compiles them with LLVM's optimisation off (``NUMBA_OPT=0``) into a numba cache folder of their own,
 never mixed with the full-speed one (numba's cache index does not record the optimisation level, and a
-cached callee is linked into its callers as it was compiled). On kundur_full that saves a quarter to a
-third of the first run's compile for a simulation about ten times slower (0.12 s instead of 0.013 s for
-the 10 s study; the same numbers bit for bit: LLVM reorders no floating-point operation at any level
-without fast-math). ``wadc warmup`` builds the full-speed kernels, which every later run prefers.
+cached callee is linked into its callers as it was compiled). On kundur_full that saves about a sixth of
+the first run's CPU time (16.4 against 19.7 s, medians of three pairs under load; LLVM is about 40 % of
+numba's compile) for a simulation about ten times slower (0.12 s instead of 0.013 s for the 10 s study;
+the same numbers bit for bit: LLVM reorders no floating-point operation at any level without fast-math).
+``wadc warmup`` builds the full-speed kernels, which every later run prefers.
 """
 
 from __future__ import annotations
