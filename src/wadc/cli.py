@@ -70,6 +70,7 @@ COMPILE_TIME = "30-60 s on two cores, more on a busy machine"
 SUBSET_COMPILE_TIME = "10-20 s on two cores, more on a busy machine"
 QUICK_COMPILE_TIME = "10-15 s on a free core, more on a busy machine"
 QUICK_ENV = "WADC_FIRST_COMPILE"
+QUICK_FOLDER = "numba-quick"          # in wadc's cache folder: a first run's unoptimised kernels
 AOT_COMPILE_TIME = "15-30 s on two cores, more on a busy machine"
 
 
@@ -189,7 +190,7 @@ def _allow_quick_compile() -> None:
     if mode == "quick":
         from wadc import _jit
         from wadc.sim import kernel_cache
-        _jit.allow_quick(kernel_cache.user_cache() / "numba-quick")
+        _jit.allow_quick(kernel_cache.user_cache() / QUICK_FOLDER)
 
 
 def _study_systems() -> list:
@@ -668,7 +669,7 @@ def warmup(aot: bool = typer.Option(True, "--aot/--no-aot", help="also compile t
     import shutil
     from wadc.sim import kernel_cache
     # a first run's unoptimised kernels are never chosen again once the full-speed set is cached
-    shutil.rmtree(kernel_cache.user_cache() / "numba-quick", ignore_errors=True)
+    shutil.rmtree(kernel_cache.user_cache() / QUICK_FOLDER, ignore_errors=True)
     if aot:
         from wadc.sim import aot as ahead
         t1 = time.perf_counter()
