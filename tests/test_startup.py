@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -647,3 +648,27 @@ def test_a_full_pivot_cache_drops_its_oldest_choices_and_keeps_writing(tmp_path,
     kept = list(folder.glob("*.npy"))
     assert len(kept) == 10 - 1 - 1 + 1 and not oldest.exists()
     assert max(kept, key=lambda f: f.stat().st_mtime).stat().st_mtime > 2000.0
+
+
+def test_quick_compile_falls_back_when_numba_internals_moved(tmp_path):
+    # use_quick swaps numba internals; a numba where that fails must give the ordinary compile, not a crash
+    code = f"""
+from wadc import _jit
+numba = _jit.load_numba()
+from numba.core import codegen, config, registry
+context = registry.cpu_target.target_context
+before = (int(config.OPT), config.CACHE_DIR, context._internal_codegen)
+def moved(*a, **k):
+    raise AttributeError("moved in this numba")
+codegen.JITCPUCodegen = moved
+_jit.allow_quick({str(tmp_path)!r})
+assert _jit.use_quick() is None and not _jit.quick_active()
+assert (int(config.OPT), config.CACHE_DIR, context._internal_codegen) == before
+from wadc.sim import dae
+import numpy as np
+assert dae.max_abs(np.array([1.0, -2.0]), 0, 2) == (2.0, 1)    # compiles as ever
+print("ok")
+"""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "nc"))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr

@@ -21,7 +21,9 @@ cached callee is linked into its callers as it was compiled). On kundur_full tha
 the first run's CPU time (16.4 against 19.7 s, medians of three pairs under load; LLVM is about 40 % of
 numba's compile) for a simulation about ten times slower (0.12 s instead of 0.013 s for the 10 s study;
 the same numbers bit for bit: LLVM reorders no floating-point operation at any level without fast-math).
-``wadc warmup`` builds the full-speed kernels, which every later run prefers.
+``wadc warmup`` builds the full-speed kernels, which every later run prefers. Only cases of up to
+``cli.QUICK_MAX_BUSES`` buses take this path (the slower simulation grows with the case, the compile does not),
+and a numba whose internals moved gets the ordinary compile (:func:`use_quick` restores what it changed).
 """
 
 from __future__ import annotations
@@ -153,13 +155,23 @@ def use_quick() -> str | None:
                  if isinstance(v, Dispatcher) and id(v) not in seen]
         if any(d.overloads for d in _made + found) or nrt.rtsys._init:
             return None             # code of the current target machine exists: it must not be mixed
-        config.OPT = config._process_opt_level("0")
-        config.CACHE_DIR = _quick["folder"]
-        _drop_dead_globals()
-        registry.cpu_target.target_context._internal_codegen = codegen.JITCPUCodegen("numba.exec")
-        for d in _made + found:
-            if not isinstance(d._cache, caching.NullCache):
-                d.enable_caching()          # a new locator: config.CACHE_DIR is read when it is made
+        context = registry.cpu_target.target_context
+        saved = (config.OPT, config.CACHE_DIR, context._internal_codegen)
+        try:
+            config.OPT = config._process_opt_level("0")
+            config.CACHE_DIR = _quick["folder"]
+            _drop_dead_globals()
+            context._internal_codegen = codegen.JITCPUCodegen("numba.exec")
+            for d in _made + found:
+                if not isinstance(d._cache, caching.NullCache):
+                    d.enable_caching()      # a new locator: config.CACHE_DIR is read when it is made
+        except Exception:
+            # these are numba internals: a numba that moved them gets the ordinary full-speed compile
+            config.OPT, config.CACHE_DIR, context._internal_codegen = saved
+            for d in _made + found:
+                if not isinstance(d._cache, caching.NullCache):
+                    d.enable_caching()
+            return None
         _quick["active"] = True
     return _quick["folder"]
 

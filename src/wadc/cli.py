@@ -71,6 +71,9 @@ SUBSET_COMPILE_TIME = "10-20 s on two cores, more on a busy machine"
 QUICK_COMPILE_TIME = "10-15 s on a free core, more on a busy machine"
 QUICK_ENV = "WADC_FIRST_COMPILE"
 QUICK_FOLDER = "numba-quick"          # in wadc's cache folder: a first run's unoptimised kernels
+# Larger cases compile their first run at full speed: the compile costs the same whatever the size, while
+# the unoptimised kernels' tenfold slower simulation grows with it (and lasts until `wadc warmup`).
+QUICK_MAX_BUSES = 200
 AOT_COMPILE_TIME = "15-30 s on two cores, more on a busy machine"
 
 
@@ -332,9 +335,10 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     from wadc.sim.simulator import Simulator
     from wadc.sim.system import build_system
     try:
-        _allow_quick_compile()
         c = _load(case, variant)
         system = build_system(c)
+        if len(c.bus) <= QUICK_MAX_BUSES:
+            _allow_quick_compile()
         _announce_compile(system)       # the case's kernels are chosen here, quick or not
     finally:
         _jit.allow_quick(None)
