@@ -38,6 +38,7 @@ are not applied and are listed in ``warnings``.
 from __future__ import annotations
 
 import math
+import mmap
 
 import numpy as np
 
@@ -297,7 +298,7 @@ class Simulator:
             cap = max(need, 2 * self._rec_t.size, 256)
             for attr in ("_rec_t", "_rec_z", "_rec_w"):
                 old = getattr(self, attr)
-                new = np.empty((cap,) + old.shape[1:])
+                new = record_buffer((cap,) + old.shape[1:])
                 new[:old.shape[0]] = old
                 setattr(self, attr, new)
 
@@ -481,7 +482,7 @@ class Simulator:
         on = np.empty((n, self._branch_on.size), dtype=bool)
         for (start, mask), nxt in zip(self._branch_history, self._branch_history[1:] + [(n, None)]):
             on[start:nxt[0]] = mask
-        return Results(self.system, self._rec_t[:n].copy(), self._rec_z[:n].copy(), self._rec_w[:n].copy(),
+        return Results(self.system, _rows(self._rec_t, n), _rows(self._rec_z, n), _rows(self._rec_w, n),
                        list(self.log), branch_on=on)
 
 
@@ -512,6 +513,40 @@ def _network_share(model, row: np.ndarray) -> complex:
 def _device_context(system: System, inst) -> dict[str, float]:
     """The bases a device's derived constants use (as build_system computes them)."""
     return device_context(system.case, inst, system.coupled)
+
+
+#: arrays from this size on are placed on pages that are never huge pages (:func:`record_buffer`); numpy asks
+#: for huge pages from 4 MiB on
+RECORD_MMAP_BYTES = 1 << 22
+
+
+def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
+    """An uninitialised float64 array for recorded rows; from RECORD_MMAP_BYTES on, on anonymous memory
+    advised never to be backed by transparent huge pages.
+
+    numpy asks for huge pages on every array of 4 MiB or more (madvise MADV_HUGEPAGE). Where the kernel
+    compacts memory synchronously for such regions (``/sys/kernel/mm/transparent_hugepage/defrag`` =
+    madvise, the common default) and huge pages are scarce, the first write of each 2 MiB waits for the
+    compaction: on this project's shared machine 38-66 ms of CPU for npcc's 26 MB record of 10 s (about as
+    long as integrating it), 4 ms when huge pages are free, against a steady 9-10 ms on 4 KiB pages. A
+    record is written once, row by row, so huge pages buy it little: their cost was the unexplained half
+    of npcc's time in benchmarks/scale.py (docs/benchmarks.md)."""
+    count = math.prod(shape)
+    if count * 8 < RECORD_MMAP_BYTES or not hasattr(mmap, "MADV_NOHUGEPAGE"):
+        return np.empty(shape)
+    buf = mmap.mmap(-1, count * 8, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    try:
+        buf.madvise(mmap.MADV_NOHUGEPAGE)
+    except OSError:                  # a kernel without transparent huge pages: nothing to avoid
+        pass
+    return np.frombuffer(buf, dtype=np.float64, count=count).reshape(shape)
+
+
+def _rows(a: np.ndarray, n: int) -> np.ndarray:
+    """A copy of the first n rows (on :func:`record_buffer`'s pages)."""
+    out = record_buffer((n,) + a.shape[1:])
+    out[...] = a[:n]
+    return out
 
 
 _EMPTY_T = np.empty(0)

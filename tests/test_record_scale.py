@@ -1,0 +1,69 @@
+"""The simulator's record at scale: large record buffers on pages that are never transparent huge pages
+(numpy asks for them from 4 MiB on, and where they are scarce the first write waits for the kernel's
+compaction: docs/benchmarks.md), with the same results as before."""
+
+import sys
+
+import numpy as np
+import pytest
+
+import wadc.sim.simulator as simulator
+from wadc.case.loader import load_case
+from wadc.sim.events import BusFault
+from wadc.sim.simulator import Simulator, record_buffer
+from wadc.sim.system import build_system
+
+
+def _vm_flags(a: np.ndarray) -> list[str]:
+    """The VmFlags of the mapping holding array ``a`` (Linux /proc/self/smaps)."""
+    addr = a.__array_interface__["data"][0]
+    found, flags = False, None
+    with open("/proc/self/smaps") as fh:
+        for line in fh:
+            head = line.split()
+            if "-" in head[0] and not line.startswith("VmFlags"):
+                try:
+                    lo, hi = (int(x, 16) for x in head[0].split("-"))
+                except ValueError:
+                    continue
+                found = lo <= addr < hi
+            elif found and line.startswith("VmFlags:"):
+                return line.split()[1:]
+    raise AssertionError("array's mapping not found in /proc/self/smaps")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="madvise flags are read from /proc (Linux)")
+def test_large_record_buffers_are_advised_off_huge_pages():
+    big = record_buffer((1000, 700))          # 5.6 MB: numpy would advise huge pages
+    assert big.shape == (1000, 700) and big.dtype == np.float64 and big.flags.writeable and big.flags.c_contiguous
+    assert "nh" in _vm_flags(big)             # MADV_NOHUGEPAGE
+    big[...] = 1.5                            # writable, and its own memory
+    assert float(big.sum()) == 1.5 * 700_000
+    small = record_buffer((10, 7))            # small arrays stay numpy's own
+    assert small.shape == (10, 7) and small.base is None
+
+
+def test_record_and_results_unchanged_on_the_large_buffers(monkeypatch):
+    """kundur-textbook's 20 s record (2.4 MB) forced onto the advised buffers: the same numbers as on
+    numpy's, and results that are copies (a later advance or a write to them changes nothing else)."""
+    system = build_system(load_case("kundur-textbook", variant="st1a-pss"))
+
+    def run(threshold):
+        monkeypatch.setattr(simulator, "RECORD_MMAP_BYTES", threshold)
+        sim = Simulator(system, step=0.005)
+        sim.add(BusFault(bus=8, t_on=1.0, t_off=1.1))
+        res = sim.run(5.0)
+        return sim, res
+
+    sim_a, a = run(1)                         # every record buffer on advised pages
+    sim_b, b = run(1 << 62)                   # numpy's
+    assert a.Z.base is not None and b.Z.base is None
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.Z, b.Z)
+    np.testing.assert_array_equal(a.W, b.W)
+    z_before = a.Z.copy()
+    sim_a.advance(6.0)                        # the record grows (a new buffer) and goes on
+    a.Z[:] = 0.0
+    again = sim_a.results()
+    np.testing.assert_array_equal(again.Z[:z_before.shape[0]], z_before)
+    assert again.Z.shape[0] > z_before.shape[0]
