@@ -65,6 +65,18 @@ VARIANTS = {
 FAULT_BUS = {"kundur_full": 8, "GBnetwork": 500}
 
 
+#: what each engine's time covers (in the JSON of every case)
+TIMES_COVER = {
+    "andes": "System.TDS.run() alone, after loading, setup and the power flow: integration at its step, events "
+             "and its storage of every step (ANDES's default outputs off: no_output)",
+    "wadc": "Simulator.advance(t_end) alone, after build_system and Simulator(...) (initial point) and add(fault): "
+            "integration, events (network re-solved), recording of every step (all states and signals) into "
+            "memory no earlier run has used (each repeat's Simulator is kept, as ANDES's runs are, so a repeat "
+            "cannot reuse a freed record: a run in a new process cannot either) and the non-finite and "
+            "loss-of-synchronism checks; not Simulator.results() (a copy of the record)",
+}
+
+
 def run_wadc(system, bus_id: int, t_end: float, step: float, max_step: float | None = None):
     from wadc.sim.events import BusFault
     from wadc.sim.simulator import Simulator
@@ -82,7 +94,8 @@ def one_case(andes, name: str, path: str, args) -> dict:
     from wadc.io.andes_import import import_andes
     from wadc.sim.system import build_system
 
-    out: dict = {"case": name, "andes_case": path}
+    import os
+    out: dict = {"case": name, "andes_case": path, "load_avg_start": os.getloadavg()[0]}
     if name in VARIANTS:
         import tempfile
         from pathlib import Path
@@ -121,6 +134,7 @@ def one_case(andes, name: str, path: str, args) -> dict:
     bus = runs[0].bus
     bus_id = int(bus) if float(bus).is_integer() else bus
     run_wadc(system, bus_id, min(args.t_end, 1.2), args.step)        # warm-up (numba cache load)
+    # every repeat's Simulator (and its record) kept, as ANDES's systems are in ``runs`` (TIMES_COVER)
     w = [run_wadc(system, bus_id, args.t_end, args.step) for _ in range(args.repeats)]
     sim = w[-1][2]
     res = sim.results()
@@ -135,6 +149,8 @@ def one_case(andes, name: str, path: str, args) -> dict:
         "wadc_ms_per_step": w_wall / max(sim.stats["steps"], 1) * 1e3,
         "wadc_steps": sim.stats["steps"], "wadc_jacobians": sim.stats["jacobians"],
         "wadc_iterations": sim.stats["iterations"],
+        "wadc_record_mb": (res.Z.nbytes + res.W.nbytes + res.t.nbytes) / 1e6,
+        "times_cover": TIMES_COVER,
         "speed_diff_rel_peak": speed, "angle_diff_deg": angle,
     })
     matched = None
@@ -178,6 +194,7 @@ def one_case(andes, name: str, path: str, args) -> dict:
         if adaptive is not None:
             ds, da = wadc_error(ref, adaptive)
             out["adaptive"].update({"wadc_vs_ref_speed": ds, "wadc_vs_ref_angle_deg": da})
+    out["load_avg_end"] = os.getloadavg()[0]
     return out
 
 

@@ -3,6 +3,7 @@
 compaction: docs/benchmarks.md), with the same results as before."""
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +16,9 @@ from wadc.sim.system import build_system
 
 
 def _vm_flags(a: np.ndarray) -> list[str]:
-    """The VmFlags of the mapping holding array ``a`` (Linux /proc/self/smaps)."""
-    addr = a.__array_interface__["data"][0]
+    """The VmFlags of the mapping holding the middle of array ``a`` (Linux /proc/self/smaps; numpy advises
+    from the first page boundary on, so the first page is in a mapping of its own)."""
+    addr = a.__array_interface__["data"][0] + a.nbytes // 2
     found, flags = False, None
     with open("/proc/self/smaps") as fh:
         for line in fh:
@@ -32,32 +34,40 @@ def _vm_flags(a: np.ndarray) -> list[str]:
     raise AssertionError("array's mapping not found in /proc/self/smaps")
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="madvise flags are read from /proc (Linux)")
-def test_large_record_buffers_are_advised_off_huge_pages():
-    big = record_buffer((1000, 700))          # 5.6 MB: numpy would advise huge pages
-    assert big.shape == (1000, 700) and big.dtype == np.float64 and big.flags.writeable and big.flags.c_contiguous
-    assert "nh" in _vm_flags(big)             # MADV_NOHUGEPAGE
-    big[...] = 1.5                            # writable, and its own memory
-    assert float(big.sum()) == 1.5 * 700_000
-    small = record_buffer((10, 7))            # small arrays stay numpy's own
-    assert small.shape == (10, 7) and small.base is None
+@pytest.mark.skipif(not sys.platform.startswith("linux") or simulator._MADVISE is None
+                    or not Path("/sys/kernel/mm/transparent_hugepage").exists(),
+                    reason="huge-page advice is read from /proc (Linux, numpy with its madvise switch, THP)")
+def test_large_record_buffers_are_not_advised_onto_huge_pages():
+    # 40 MB: above the C library's largest mmap threshold, so a mapping of its own whatever ran before
+    shape = (5000, 1000)
+    control = np.empty(shape)
+    control[::512] = 0.0
+    if "hg" not in _vm_flags(control):
+        pytest.skip("numpy does not advise huge pages here (NUMPY_MADVISE_HUGEPAGE=0?)")
+    big = record_buffer(shape)
+    assert big.shape == shape and big.dtype == np.float64 and big.flags.writeable and big.flags.c_contiguous
+    assert "hg" not in _vm_flags(big)         # no MADV_HUGEPAGE
+    big[...] = 1.5
+    assert float(big.sum()) == 1.5 * 5_000_000
+    assert simulator._MADVISE(True) is True   # numpy's switch is left as it was
+    small = record_buffer((10, 7))
+    assert small.shape == (10, 7)
 
 
 def test_record_and_results_unchanged_on_the_large_buffers(monkeypatch):
-    """kundur-textbook's 20 s record (2.4 MB) forced onto the advised buffers: the same numbers as on
-    numpy's, and results that are copies (a later advance or a write to them changes nothing else)."""
+    """kundur-textbook's record forced onto the buffers without huge pages: the same numbers as on numpy's,
+    and results that are copies (a later advance or a write to them changes nothing else)."""
     system = build_system(load_case("kundur-textbook", variant="st1a-pss"))
 
     def run(threshold):
-        monkeypatch.setattr(simulator, "RECORD_MMAP_BYTES", threshold)
+        monkeypatch.setattr(simulator, "RECORD_NOHUGE_BYTES", threshold)
         sim = Simulator(system, step=0.005)
         sim.add(BusFault(bus=8, t_on=1.0, t_off=1.1))
         res = sim.run(5.0)
         return sim, res
 
-    sim_a, a = run(1)                         # every record buffer on advised pages
+    sim_a, a = run(1)                         # every record buffer allocated without huge pages
     sim_b, b = run(1 << 62)                   # numpy's
-    assert a.Z.base is not None and b.Z.base is None
     np.testing.assert_array_equal(a.t, b.t)
     np.testing.assert_array_equal(a.Z, b.Z)
     np.testing.assert_array_equal(a.W, b.W)

@@ -38,7 +38,6 @@ are not applied and are listed in ``warnings``.
 from __future__ import annotations
 
 import math
-import mmap
 
 import numpy as np
 
@@ -515,35 +514,52 @@ def _device_context(system: System, inst) -> dict[str, float]:
     return device_context(system.case, inst, system.coupled)
 
 
-#: arrays from this size on are placed on pages that are never huge pages (:func:`record_buffer`); numpy asks
-#: for huge pages from 4 MiB on
-RECORD_MMAP_BYTES = 1 << 22
+#: arrays from this size on are allocated without numpy's request for huge pages (:func:`record_buffer`);
+#: numpy makes it from 4 MiB on
+RECORD_NOHUGE_BYTES = 1 << 22
+
+
+def _numpy_madvise_switch():
+    """numpy's switch of its MADV_HUGEPAGE request (``numpy._core.multiarray._set_madvise_hugepage``, in
+    numpy's global-state documentation), or None where this numpy has none."""
+    import importlib
+    import warnings
+    for where in ("numpy._core.multiarray", "numpy.core.multiarray"):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")          # numpy.core is a deprecated alias in numpy 2
+                return getattr(importlib.import_module(where), "_set_madvise_hugepage")
+        except (ImportError, AttributeError):
+            continue
+    return None
+
+
+_MADVISE = _numpy_madvise_switch()
 
 
 def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
-    """An uninitialised float64 array for recorded rows; from RECORD_MMAP_BYTES on, on anonymous memory
-    advised never to be backed by transparent huge pages.
+    """An uninitialised float64 array for recorded rows; from RECORD_NOHUGE_BYTES on, allocated without
+    numpy's request for transparent huge pages.
 
-    numpy asks for huge pages on every array of 4 MiB or more (madvise MADV_HUGEPAGE). Where the kernel
-    compacts memory synchronously for such regions (``/sys/kernel/mm/transparent_hugepage/defrag`` =
-    madvise, the common default) and huge pages are scarce, the first write of each 2 MiB waits for the
-    compaction: on this project's shared machine 38-66 ms of CPU for npcc's 26 MB record of 10 s (about as
-    long as integrating it), 4 ms when huge pages are free, against a steady 9-10 ms on 4 KiB pages. A
-    record is written once, row by row, so huge pages buy it little: their cost was the unexplained half
-    of npcc's time in benchmarks/scale.py (docs/benchmarks.md)."""
-    count = math.prod(shape)
-    if count * 8 < RECORD_MMAP_BYTES or not hasattr(mmap, "MADV_NOHUGEPAGE"):
+    numpy advises huge pages (madvise MADV_HUGEPAGE) for every array of 4 MiB or more. Where the kernel
+    then compacts memory synchronously (``/sys/kernel/mm/transparent_hugepage/defrag`` = madvise, the
+    common default) and huge pages are scarce, the first write of each 2 MiB waits for the compaction: on
+    this project's shared machine 38-66 ms of CPU for npcc's 26 MB record of 10 s, as long as integrating
+    it, against a steady 9-10 ms on 4 KiB pages (4 ms when huge pages happen to be free). A record is
+    written once, row by row, so huge pages buy it little; their stalls were the unexplained half of npcc's
+    time in benchmarks/scale.py (docs/benchmarks.md). The allocation stays the C library's, so a process
+    that runs many simulations reuses freed records as before."""
+    if _MADVISE is None or math.prod(shape) * 8 < RECORD_NOHUGE_BYTES:
         return np.empty(shape)
-    buf = mmap.mmap(-1, count * 8, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    previous = _MADVISE(False)
     try:
-        buf.madvise(mmap.MADV_NOHUGEPAGE)
-    except OSError:                  # a kernel without transparent huge pages: nothing to avoid
-        pass
-    return np.frombuffer(buf, dtype=np.float64, count=count).reshape(shape)
+        return np.empty(shape)
+    finally:
+        _MADVISE(previous)
 
 
 def _rows(a: np.ndarray, n: int) -> np.ndarray:
-    """A copy of the first n rows (on :func:`record_buffer`'s pages)."""
+    """A copy of the first n rows (allocated as :func:`record_buffer`)."""
     out = record_buffer((n,) + a.shape[1:])
     out[...] = a[:n]
     return out
