@@ -77,3 +77,26 @@ def test_record_and_results_unchanged_on_the_large_buffers(monkeypatch):
     again = sim_a.results()
     np.testing.assert_array_equal(again.Z[:z_before.shape[0]], z_before)
     assert again.Z.shape[0] > z_before.shape[0]
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered")
+def test_the_record_check_finds_non_finite_rows_and_no_false_one():
+    """The check of new rows sums them (no temporaries of the record's size): finite values whose sum
+    overflows are no alarm, a NaN or an inf is, named with its time."""
+    from wadc.errors import SimulationDiverged
+    system = build_system(load_case("kundur-textbook", variant="st1a-pss"))
+    sim = Simulator(system, step=0.005)
+    sim.advance(0.1)
+    n = int(sim._rec_pos[0])
+    sim._checked = n - 3
+    sim._rec_w[n - 2, :2] = 1e308                 # sums to inf, every value finite
+    sim._check_recorded()
+    assert sim._checked == n
+    for bad in (np.nan, np.inf):
+        sim._checked = n - 3
+        sim._rec_w[n - 2, 0] = bad
+        with pytest.raises(SimulationDiverged, match="not finite") as err:
+            sim._check_recorded()
+        assert err.value.time == pytest.approx(sim._rec_t[n - 2])
+        sim._rec_pos[0] = n
+        sim._rec_w[n - 2, 0] = 0.0

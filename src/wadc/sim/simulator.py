@@ -422,8 +422,14 @@ class Simulator:
             self._checked = end
         else:
             Z, W, T = self.z[None, :], self.w[None, :], np.array([self.t])
-        if not (np.isfinite(Z).all() and np.isfinite(W).all()):
-            k = int(np.flatnonzero(~(np.isfinite(Z).all(axis=1) & np.isfinite(W).all(axis=1)))[0])
+        # a non-finite entry makes its sum non-finite: one pass without temporaries of the record's size (the
+        # rows are looked at only then; a sum that merely overflows, values near 1e308, finds none and warns;
+        # np.errstate around it would add 2 us to every advance)
+        bad = None
+        if not (math.isfinite(Z.sum()) and math.isfinite(W.sum())):
+            bad = np.flatnonzero(~(np.isfinite(Z).all(axis=1) & np.isfinite(W).all(axis=1)))
+        if bad is not None and bad.size:
+            k = int(bad[0])
             bad_z = np.flatnonzero(~np.isfinite(Z[k]))
             where = (self.system.equation_name(int(bad_z[0])) if bad_z.size
                      else f"signal {self.system.signal_names[int(np.flatnonzero(~np.isfinite(W[k]))[0])]}")
