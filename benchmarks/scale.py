@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -94,7 +95,6 @@ def one_case(andes, name: str, path: str, args) -> dict:
     from wadc.io.andes_import import import_andes
     from wadc.sim.system import build_system
 
-    import os
     out: dict = {"case": name, "andes_case": path, "load_avg_start": os.getloadavg()[0]}
     if name in VARIANTS:
         import tempfile

@@ -557,6 +557,7 @@ def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
     that runs many simulations reuses freed records as before."""
     if _MADVISE is None or math.prod(shape) * 8 < RECORD_NOHUGE_BYTES:
         return np.empty(shape)
+    # numpy's switch is process-wide: another thread allocating meanwhile only goes without the advice too
     previous = _MADVISE(False)
     try:
         return np.empty(shape)
