@@ -297,7 +297,7 @@ class Simulator:
             cap = max(need, 2 * self._rec_t.size, 256)
             for attr in ("_rec_t", "_rec_z", "_rec_w"):
                 old = getattr(self, attr)
-                new = np.empty((cap,) + old.shape[1:])
+                new = record_buffer((cap,) + old.shape[1:])
                 new[:old.shape[0]] = old
                 setattr(self, attr, new)
 
@@ -422,8 +422,14 @@ class Simulator:
             self._checked = end
         else:
             Z, W, T = self.z[None, :], self.w[None, :], np.array([self.t])
-        if not (np.isfinite(Z).all() and np.isfinite(W).all()):
-            k = int(np.flatnonzero(~(np.isfinite(Z).all(axis=1) & np.isfinite(W).all(axis=1)))[0])
+        # a non-finite entry makes its sum non-finite: one pass without temporaries of the record's size (the
+        # rows are looked at only then; a sum that merely overflows, values near 1e308, finds none and warns;
+        # np.errstate around it would add 2 us to every advance)
+        bad = None
+        if not (math.isfinite(Z.sum()) and math.isfinite(W.sum())):
+            bad = np.flatnonzero(~(np.isfinite(Z).all(axis=1) & np.isfinite(W).all(axis=1)))
+        if bad is not None and bad.size:
+            k = int(bad[0])
             bad_z = np.flatnonzero(~np.isfinite(Z[k]))
             where = (self.system.equation_name(int(bad_z[0])) if bad_z.size
                      else f"signal {self.system.signal_names[int(np.flatnonzero(~np.isfinite(W[k]))[0])]}")
@@ -481,7 +487,7 @@ class Simulator:
         on = np.empty((n, self._branch_on.size), dtype=bool)
         for (start, mask), nxt in zip(self._branch_history, self._branch_history[1:] + [(n, None)]):
             on[start:nxt[0]] = mask
-        return Results(self.system, self._rec_t[:n].copy(), self._rec_z[:n].copy(), self._rec_w[:n].copy(),
+        return Results(self.system, _rows(self._rec_t, n), _rows(self._rec_z, n), _rows(self._rec_w, n),
                        list(self.log), branch_on=on)
 
 
@@ -512,6 +518,58 @@ def _network_share(model, row: np.ndarray) -> complex:
 def _device_context(system: System, inst) -> dict[str, float]:
     """The bases a device's derived constants use (as build_system computes them)."""
     return device_context(system.case, inst, system.coupled)
+
+
+#: arrays from this size on are allocated without numpy's request for huge pages (:func:`record_buffer`);
+#: numpy makes it from 4 MiB on
+RECORD_NOHUGE_BYTES = 1 << 22
+
+
+def _numpy_madvise_switch():
+    """numpy's switch of its MADV_HUGEPAGE request (``numpy._core.multiarray._set_madvise_hugepage``, in
+    numpy's global-state documentation), or None where this numpy has none."""
+    import importlib
+    import warnings
+    for where in ("numpy._core.multiarray", "numpy.core.multiarray"):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")          # numpy.core is a deprecated alias in numpy 2
+                return getattr(importlib.import_module(where), "_set_madvise_hugepage")
+        except (ImportError, AttributeError):
+            continue
+    return None
+
+
+_MADVISE = _numpy_madvise_switch()
+
+
+def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
+    """An uninitialised float64 array for recorded rows; from RECORD_NOHUGE_BYTES on, allocated without
+    numpy's request for transparent huge pages.
+
+    numpy advises huge pages (madvise MADV_HUGEPAGE) for every array of 4 MiB or more. Where the kernel
+    then compacts memory synchronously (``/sys/kernel/mm/transparent_hugepage/defrag`` = madvise, the
+    common default) and huge pages are scarce, the first write of each 2 MiB waits for the compaction: on
+    this project's shared machine 38-66 ms of CPU for npcc's 26 MB record of 10 s, as long as integrating
+    it, against a steady 9-10 ms on 4 KiB pages (4 ms when huge pages happen to be free). A record is
+    written once, row by row, so huge pages buy it little; their stalls were the unexplained half of npcc's
+    time in benchmarks/scale.py (docs/benchmarks.md). The allocation stays the C library's, so a process
+    that runs many simulations reuses freed records as before."""
+    if _MADVISE is None or math.prod(shape) * 8 < RECORD_NOHUGE_BYTES:
+        return np.empty(shape)
+    # numpy's switch is process-wide: another thread allocating meanwhile only goes without the advice too
+    previous = _MADVISE(False)
+    try:
+        return np.empty(shape)
+    finally:
+        _MADVISE(previous)
+
+
+def _rows(a: np.ndarray, n: int) -> np.ndarray:
+    """A copy of the first n rows (allocated as :func:`record_buffer`)."""
+    out = record_buffer((n,) + a.shape[1:])
+    out[...] = a[:n]
+    return out
 
 
 _EMPTY_T = np.empty(0)
