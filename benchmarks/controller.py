@@ -65,10 +65,13 @@ EPISODE_AGES = {"sweep": lambda k: 0.36 * (k % 300) / 300 + 0.0123 * (k % 7) / 7
 
 
 def episode_digest(mode: str, lr_action: float | None, frames: int = 900) -> str:
-    """SHA-256 of the weights and the outputs after the online episodes of ``--digest``."""
+    """SHA-256 of the weights and the outputs after the online episodes of ``--digest``. Learning on R itself
+    (``R_train`` None), so that the digest compares the arithmetic of codes from before and after session 6's
+    learning weight (whose default changes what is learnt, not how it is computed)."""
     h = hashlib.sha256()
     for name, age_of in EPISODE_AGES.items():
-        ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action))
+        ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action,
+                                           **({"R_train": None} if "R_train" in ACDConfig.__dataclass_fields__ else {})))
         for net in (ctrl.identifier, ctrl.action, ctrl.critic):
             net.W2 *= 10.0
         rng = np.random.default_rng(0)

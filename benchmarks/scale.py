@@ -68,8 +68,9 @@ FAULT_BUS = {"kundur_full": 8, "GBnetwork": 500}
 
 #: what each engine's time covers (in the JSON of every case)
 TIMES_COVER = {
-    "andes": "System.TDS.run() alone, after loading, setup and the power flow: integration at its step, events "
-             "and its storage of every step (ANDES's default outputs off: no_output)",
+    "andes": "System.TDS.run() alone, after loading, setup and the power flow: its dynamic initialisation "
+             "(TDS.init, 1.6-2.7 % of the run on npcc and kundur_full), integration at its step, events and its "
+             "storage of every step (ANDES's default outputs off: no_output)",
     "wadc": "Simulator.advance(t_end) alone, after build_system and Simulator(...) (initial point) and add(fault): "
             "integration, events (network re-solved), recording of every step (all states and signals) into "
             "memory no earlier run has used (each repeat's Simulator is kept, as ANDES's runs are, so a repeat "

@@ -741,6 +741,27 @@ def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):
         rep.heldout_cost_init_latency["0.15"], rel=1e-12)
 
 
+def test_heldout_cost_counts_a_diverged_episode_as_infinite(trained):
+    """A controller that loses one held-out disturbance must not score better for it (the mean over the
+    episodes left would drop the hardest one)."""
+    from wadc.control.training import EpisodeResult, heldout_cost, serial_map
+    ctrl, rep = trained
+
+    def one_diverges(fn, tasks, context=None):
+        out = list(serial_map(fn, tasks, context=context))
+        return [EpisodeResult(skipped="diverged")] + out[1:]
+    kw = dict(seed=2, n_eval=TINY["n_eval"], t_end=TINY["t_end"], cache=SystemCache())
+    assert heldout_cost(ctrl, ctrl, mapper=one_diverges, **kw) == math.inf
+    assert np.isfinite(heldout_cost(ctrl, ctrl, **kw))
+
+
+def test_learning_weight_above_the_objectives_is_refused():
+    with pytest.raises(ValueError, match="R_train = 0.0125 is above R = 0.01"):
+        ACDConfig(R=0.01).validate()
+    ACDConfig(R=0.01, R_train=0.0025).validate()
+    ACDConfig(R=0.01, R_train=None).validate()
+
+
 class _ConstantLabels:
     """A labelling law that always asks for the same signals and remembers what the plant got."""
 

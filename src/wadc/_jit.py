@@ -20,7 +20,8 @@ never mixed with the full-speed one (numba's cache index does not record the opt
 cached callee is linked into its callers as it was compiled). On kundur_full that saves about a sixth of
 the first run's CPU time (16.4 against 19.7 s, medians of three pairs under load; LLVM is about 40 % of
 numba's compile) for a simulation about ten times slower (0.12 s instead of 0.013 s for the 10 s study;
-the same numbers bit for bit: LLVM reorders no floating-point operation at any level without fast-math).
+the same numbers bit for bit: LLVM reorders no floating-point operation at any level without fast-math; the
+dense LU kernels are fast-math, so this holds for the sparse path, the one `wadc simulate` uses).
 ``wadc warmup`` builds the full-speed kernels, which every later run prefers. Only cases of up to
 ``cli.QUICK_MAX_BUSES`` buses take this path (the slower simulation grows with the case, the compile does not),
 and a numba whose internals moved gets the ordinary compile (:func:`use_quick` restores what it changed).
@@ -168,9 +169,14 @@ def use_quick() -> str | None:
         except Exception:
             # these are numba internals: a numba that moved them gets the ordinary full-speed compile
             config.OPT, config.CACHE_DIR, context._internal_codegen = saved
-            for d in _made + found:
-                if not isinstance(d._cache, caching.NullCache):
-                    d.enable_caching()
+            _restore_pass_manager()
+            try:
+                for d in _made + found:
+                    if not isinstance(d._cache, caching.NullCache):
+                        d.enable_caching()      # back to the full-speed folder
+            except Exception:
+                for d in _made + found:
+                    d._cache = caching.NullCache()    # no cache at all rather than level 0 in the wrong one
             return None
         _quick["active"] = True
     return _quick["folder"]
@@ -194,7 +200,18 @@ def _drop_dead_globals() -> None:
             pm.add_global_dead_code_eliminate_pass()
         return pm, pb
     module_pass_manager._wadc_quick = True
+    module_pass_manager._wadc_plain = plain
     cls._module_pass_manager = module_pass_manager
+
+
+def _restore_pass_manager() -> None:
+    try:
+        from numba.core import codegen
+        patched = codegen.JITCPUCodegen._module_pass_manager
+        if getattr(patched, "_wadc_quick", False):
+            codegen.JITCPUCodegen._module_pass_manager = patched._wadc_plain
+    except Exception:
+        pass
 
 
 def _dispatcher(lazy: _Lazy):

@@ -223,7 +223,8 @@ class ACDConfig:
     # the channels' weight in what the critic learns from (critic targets, action gradients, the validation that
     # accepts a step; None: R). Lower than R: trained on R itself the critic stopped at a fraction of the LQG's
     # effort and a higher cost *on R*; trained on R / 4 it is lower on R too (docs/control.md, session 6). The
-    # held-out yardstick, the LQG's weights and the Gymnasium reward stay on R
+    # held-out yardstick, the LQG's weights and the Gymnasium reward stay on R. An absolute weight (R / 4 at the
+    # default R), never above R: a config that lowers R must set it too
     R_train: float | None = 0.0125
     u_max: float = 0.1                # pu, the paper's Fig. 9 range
     speed_scale: float = 0.004        # pu speed that maps to 1 in the networks
@@ -257,6 +258,9 @@ class ACDConfig:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
         if self.R_train is not None and not self.R_train > 0:
             raise ValueError(f"R_train must be positive or None (= R), got {self.R_train}")
+        if self.R_train is not None and self.R_train > self.R:
+            raise ValueError(f"R_train = {self.R_train:g} is above R = {self.R:g}: the critic would learn on a higher "
+                             f"effort weight than its objective's; set R_train (e.g. R / 4) or None (= R) with R")
         if self.R <= 0 or self.q_wind < 0 or self.q_potential < 0:
             raise ValueError("R must be positive, q_wind and q_potential >= 0 (the stage cost is bounded below by 0)")
         if int(self.decide_every) != self.decide_every or self.decide_every < 1:

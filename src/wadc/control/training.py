@@ -409,19 +409,27 @@ LQG_OPERATING_POINT = (12.0, 1.0)       # (wind m/s, load scale) the LQG warm st
 HELDOUT_SEED_OFFSET = 104729     # the held-out disturbances of :func:`train` are sample(n_eval, seed + this)
 
 
-def heldout_cost(controller, yardstick: AdaptiveCriticWAC, seed: int = 0, n_eval: int = 10, latency: float = 0.05,
+def heldout_cost(controller, yardstick: AdaptiveCriticWAC, seed: int = 0, n_eval: int | None = None,
+                 latency: float = 0.05,
                  t_end: float = 8.0, cache: SystemCache | None = None, mapper: Callable | None = None,
                  buses: tuple[int, ...] = TRAIN_FAULT_BUSES, gens: tuple[str, ...] = TRAIN_PULSE_GENS) -> float:
     """Mean episode cost of any controller (a critic, the teacher law, the LQG, ...) on :func:`train`'s
     held-out disturbances of ``seed`` (the first ``n_eval``), under ``yardstick``'s stage cost on the true
     state, learning off: at 50 ms this is training.json's ``heldout_cost_*``; other latencies use a
-    fixed-latency PMU (as ``heldout_cost_*_latency``). Lets a baseline be scored on the critic's own objective."""
+    fixed-latency PMU (as ``heldout_cost_*_latency``, on its LATENCY_EPISODES disturbances: ``n_eval`` None is
+    10 at 50 ms, LATENCY_EPISODES otherwise, as the report). Lets a baseline be scored on the critic's own
+    objective; an episode that diverges makes the cost infinite (dropping it would reward the controller that
+    lost the hardest disturbance)."""
     cache = cache or SystemCache()
+    if n_eval is None:
+        n_eval = 10 if latency == 0.05 else LATENCY_EPISODES
     d_eval = sample_disturbances(n_eval, seed + HELDOUT_SEED_OFFSET, buses, gens)
     pmu = PMUConfig(latency=0.05, seed=seed) if latency == 0.05 else PMUConfig(latency=latency, seed=seed + 2_000_003)
     tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=yardstick) for d in d_eval]
-    costs = [r.cost for r in (mapper or serial_map)(run_episode_task, tasks, context=cache) if r.skipped is None]
-    return float(np.mean(costs)) if costs else math.inf
+    results = list((mapper or serial_map)(run_episode_task, tasks, context=cache))
+    if not results or any(r.skipped is not None for r in results):
+        return math.inf
+    return float(np.mean([r.cost for r in results]))
 
 
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,

@@ -38,6 +38,7 @@ are not applied and are listed in ``warnings``.
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -541,6 +542,7 @@ def _numpy_madvise_switch():
 
 
 _MADVISE = _numpy_madvise_switch()
+_MADVISE_LOCK = threading.Lock()
 
 
 def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
@@ -557,12 +559,14 @@ def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
     that runs many simulations reuses freed records as before."""
     if _MADVISE is None or math.prod(shape) * 8 < RECORD_NOHUGE_BYTES:
         return np.empty(shape)
-    # numpy's switch is process-wide: another thread allocating meanwhile only goes without the advice too
-    previous = _MADVISE(False)
-    try:
-        return np.empty(shape)
-    finally:
-        _MADVISE(previous)
+    # numpy's switch is process-wide: another thread allocating meanwhile only goes without the advice too;
+    # the lock keeps two records' save-and-restore from interleaving (which would leave the advice off)
+    with _MADVISE_LOCK:
+        previous = _MADVISE(False)
+        try:
+            return np.empty(shape)
+        finally:
+            _MADVISE(previous)
 
 
 def _rows(a: np.ndarray, n: int) -> np.ndarray:
