@@ -340,9 +340,8 @@ def test_dhp_costate_target_is_the_derivative_of_the_bellman_right_hand_side():
     assert np.allclose(target, _fd(rhs, s[0].copy()), atol=1e-6)
 
 
-def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
-    """pretraining_simulated_seconds = every episode train() runs except the held-out evaluations it reports
-    (initial weights, teacher, PSS alone, after each accepted step, final, the latency report)."""
+def _count_episodes(monkeypatch) -> list:
+    """The simulated seconds of every episode training runs from now on (run_episode wrapped)."""
     import wadc.control.training as training
     seen = []
     real = training.run_episode
@@ -351,6 +350,14 @@ def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
         seen.append(t_end)
         return real(system, disturbance, controller, t_end, pmu, step, supervisor)
     monkeypatch.setattr(training, "run_episode", counting)
+    return seen
+
+
+def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
+    """pretraining_simulated_seconds = every episode train() runs except the held-out evaluations it reports
+    (initial weights, teacher, PSS alone, after each accepted step, final, the latency report)."""
+    import wadc.control.training as training
+    seen = _count_episodes(monkeypatch)
     budget = dict(n_identify=2, n_iter=2, episodes_per_iter=1, n_eval=1, n_val=1, t_end=1.5, actor_steps=2)
     _, rep = training.train(ACDConfig(seed=3), seed=3, cache=SystemCache(), **budget)
     accepted = budget["n_iter"] - len(rep.rejected)
@@ -833,13 +840,7 @@ def test_lqg_warm_start_imitates_the_lqg_and_counts_its_episodes(monkeypatch):
     drives plus DAgger rounds; its initial weights damp (held-out cost below PSS alone's), the report names
     the LQG as teacher, and the imitation episodes are part of the budget. Bad settings are refused."""
     import wadc.control.training as training
-    seen = []
-    real = training.run_episode
-
-    def counting(system, disturbance, controller, t_end=8.0, pmu=None, step=1 / 240, supervisor=None):
-        seen.append(t_end)
-        return real(system, disturbance, controller, t_end, pmu, step, supervisor)
-    monkeypatch.setattr(training, "run_episode", counting)
+    seen = _count_episodes(monkeypatch)
     budget = dict(n_identify=4, n_iter=0, episodes_per_iter=1, n_eval=2, n_val=1, t_end=4.0, n_imitate=4, dagger=1)
     ctrl, rep = training.train(ACDConfig(seed=3), init="lqg", seed=3, cache=SystemCache(), **budget)
     assert rep.init == "lqg" and rep.teacher_law == "lqg"

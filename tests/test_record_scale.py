@@ -19,7 +19,7 @@ def _vm_flags(a: np.ndarray) -> list[str]:
     """The VmFlags of the mapping holding the middle of array ``a`` (Linux /proc/self/smaps; numpy advises
     from the first page boundary on, so the first page is in a mapping of its own)."""
     addr = a.__array_interface__["data"][0] + a.nbytes // 2
-    found, flags = False, None
+    found = False
     with open("/proc/self/smaps") as fh:
         for line in fh:
             head = line.split()
