@@ -64,6 +64,19 @@ def test_parquet_writer_without_pyarrow_parquet_writes_its_bytes(tmp_path):
     assert (tmp_path / "a.parquet").read_bytes() == (tmp_path / "b.parquet").read_bytes()
 
 
+def test_parquet_writer_falls_back_when_pyarrows_private_writer_moved(tmp_path, monkeypatch):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from wadc.sim import results
+    table = pa.table({"t": np.linspace(0.0, 1.0, 11)})
+    pq.write_table(table, tmp_path / "b.parquet")
+    monkeypatch.setitem(sys.modules, "pyarrow._parquet", None)      # its import now fails
+    monkeypatch.delattr(pa, "_parquet", raising=False)
+    results.write_parquet(table, tmp_path / "a.parquet")
+    assert (tmp_path / "a.parquet").read_bytes() == (tmp_path / "b.parquet").read_bytes()
+
+
 def _cache_state(env: dict) -> tuple[bool, str, str]:
     """(stale cache dropped, the DAE kernels' cache folder, the model kernels' one), as numba resolves them."""
     code = ("from wadc.sim import dae\nfrom wadc.models import machines\n"

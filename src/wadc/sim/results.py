@@ -38,15 +38,20 @@ def write_parquet(table, path) -> None:
     """``pyarrow.parquet.write_table(table, path)``, the same bytes, through pyarrow's writer class itself; a
     pyarrow whose writer takes other options goes through pyarrow.parquet."""
     import pyarrow as pa
-    from pyarrow import _parquet
     try:
-        with pa.OSFile(str(path), "wb") as sink:
-            writer = _parquet.ParquetWriter(sink, table.schema, **_PARQUET_OPTIONS)
-            writer.write_table(table, row_group_size=None)
-            writer.close()
-        return
-    except TypeError:                # another pyarrow's options
-        pass
+        from pyarrow import _parquet      # private: another pyarrow may have moved it
+        writer_class = _parquet.ParquetWriter
+    except (ImportError, AttributeError):
+        writer_class = None
+    if writer_class is not None:
+        try:
+            with pa.OSFile(str(path), "wb") as sink:
+                writer = writer_class(sink, table.schema, **_PARQUET_OPTIONS)
+                writer.write_table(table, row_group_size=None)
+                writer.close()
+            return
+        except TypeError:                # another pyarrow's options
+            pass
     import pyarrow.parquet as pq
     pq.write_table(table, path)
 
