@@ -409,6 +409,12 @@ LQG_OPERATING_POINT = (12.0, 1.0)       # (wind m/s, load scale) the LQG warm st
 HELDOUT_SEED_OFFSET = 104729     # the held-out disturbances of :func:`train` are sample(n_eval, seed + this)
 
 
+def heldout_pmu(latency: float, seed: int) -> PMUConfig:
+    """The held-out yardstick's communication: training's nominal PMU at 50 ms, otherwise a fixed latency
+    with a seed of its own (``heldout_cost_*_latency``)."""
+    return PMUConfig(latency=0.05, seed=seed) if latency == 0.05 else PMUConfig(latency=latency, seed=seed + 2_000_003)
+
+
 def heldout_cost(controller, yardstick: AdaptiveCriticWAC, seed: int = 0, n_eval: int | None = None,
                  latency: float = 0.05,
                  t_end: float = 8.0, cache: SystemCache | None = None, mapper: Callable | None = None,
@@ -424,7 +430,7 @@ def heldout_cost(controller, yardstick: AdaptiveCriticWAC, seed: int = 0, n_eval
     if n_eval is None:
         n_eval = 10 if latency == 0.05 else LATENCY_EPISODES
     d_eval = sample_disturbances(n_eval, seed + HELDOUT_SEED_OFFSET, buses, gens)
-    pmu = PMUConfig(latency=0.05, seed=seed) if latency == 0.05 else PMUConfig(latency=latency, seed=seed + 2_000_003)
+    pmu = heldout_pmu(latency, seed)
     tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=yardstick) for d in d_eval]
     results = list((mapper or serial_map)(run_episode_task, tasks, context=cache))
     if not results or any(r.skipped is not None for r in results):
@@ -467,7 +473,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report = TrainingReport(init=init, mode=config.mode)
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
-    nominal = PMUConfig(latency=0.05, seed=seed)
+    nominal = heldout_pmu(0.05, seed)
     nx = ctrl.n_x
 
     def sample(n, s):
@@ -620,7 +626,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     # after the training, so that it cannot change the trajectory: no draw from rng, fixed-latency PMUs
     # with their own seed; the delay compensation's effect on the training distribution's disturbances
     for lat in REPORT_LATENCIES:
-        pmu = PMUConfig(latency=lat, seed=seed + 2_000_003)
+        pmu = heldout_pmu(lat, seed)
         for policy, costs in ((initial, report.heldout_cost_init_latency), (ctrl, report.heldout_cost_trained_latency)):
             costs[f"{lat:g}"] = mean_cost(policy, d_eval[:LATENCY_EPISODES], pmu)
     note("evaluate", 1, 1)
