@@ -10,6 +10,7 @@ get the results back in task order; they never import Dask themselves.
 
 Reproducibility: a task must carry everything its result depends on (seeds included), so the results
 are the same whichever worker runs it and in whatever order; nothing may be drawn from worker state.
+Every task runs with one BLAS thread, in this process too, so that summation orders are the same.
 Expensive things a worker can reuse across tasks (built systems, designed controllers) go through
 :func:`worker_cache`, keyed by what they are built from.
 """
@@ -131,4 +132,9 @@ class Runner:
 
 
 def _call(fn: Callable, task, context):
-    return fn(task, context)
+    # one BLAS thread wherever the task runs: a multi-threaded OpenBLAS sums in another order (the matrix
+    # pencil's damping ratios differed by 1e-14 between the serial runner and Dask's single-threaded workers),
+    # and a task's result must not depend on which process ran it
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(limits=1):
+        return fn(task, context)
