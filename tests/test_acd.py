@@ -900,3 +900,55 @@ def test_validation_is_scored_on_the_learning_weight_and_the_heldout_yardstick_o
     assert effort > 0
     assert runs[True] == pytest.approx(speed + ctrl.R_learn * effort, rel=1e-6)
     assert ctrl.R_learn < ctrl.config.R and runs[True] < runs[False]
+
+
+def _episodes(ctrl, lengths, rng):
+    rows = []
+    for n in lengths:
+        S = rng.normal(0, 0.5, (n + 1, ctrl.n_s))
+        rows.append((S[:-1], rng.normal(0, 0.5, (n, ctrl.n_u)), S[1:], None))
+    return rows
+
+
+def test_identifier_rollout_loss_gradient_matches_finite_differences():
+    """The multi-step identifier loss (id_horizon) and its gradient through the rollout; at H = 1 it is the
+    one-step MSE of today's fit, and the windows never run across an episode's boundary."""
+    from wadc.control.training import identifier_windows
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1))
+    ctrl.identifier.W2 *= 30.0          # the default 0.01 output scale would make every step almost linear
+    rng = np.random.default_rng(3)
+    rows = _episodes(ctrl, (7, 12), rng)
+    S0, U, X, M = identifier_windows(rows, 4, ctrl.n_x)
+    assert len(S0) == 19 and M.sum() == sum(min(4, n - i) for n in (7, 12) for i in range(n))
+    # the window starting at the first episode's last decision: its frame next, then masked
+    assert np.array_equal(X[6, 0], rows[0][2][-1, :ctrl.n_x]) and M[6].tolist() == [1, 0, 0, 0]
+    assert np.array_equal(X[7, 0], rows[1][2][0, :ctrl.n_x])        # the second episode starts afresh
+    loss, grads = ctrl.identifier_rollout(S0, U, X, M)
+    for name in ("W1", "b1", "W2", "b2"):
+        P = getattr(ctrl.identifier, name)
+        for i in rng.choice(P.size, min(P.size, 10), replace=False):
+            old = P.flat[i]
+            P.flat[i] = old + 1e-6
+            fp = ctrl.identifier_rollout(S0, U, X, M, grads=False)[0]
+            P.flat[i] = old - 1e-6
+            fm = ctrl.identifier_rollout(S0, U, X, M, grads=False)[0]
+            P.flat[i] = old
+            # central differences at 1e-6 on an O(1) loss: about 1e-9 of truncation and rounding
+            assert grads[name].flat[i] == pytest.approx((fp - fm) / 2e-6, abs=1e-7, rel=1e-5), name
+    S = np.concatenate([r[0] for r in rows])
+    one = np.mean((ctrl.predict(S, np.concatenate([r[1] for r in rows]))[0]
+                   - np.concatenate([r[2] for r in rows])[:, :ctrl.n_x]) ** 2)
+    assert ctrl.identifier_rollout(*identifier_windows(rows, 1, ctrl.n_x), grads=False)[0] == pytest.approx(one,
+                                                                                                           rel=1e-12)
+
+
+def test_identifier_horizon_is_validated_and_older_files_fit_one_step(tmp_path):
+    from dataclasses import replace
+    from wadc.io.weights import load_weights, save_weights
+    with pytest.raises(ValueError, match="id_horizon"):
+        AdaptiveCriticWAC(ACDConfig(id_horizon=0))
+    path = AdaptiveCriticWAC(ACDConfig(seed=3, id_horizon=6)).save(tmp_path / "w.npz")
+    w = load_weights(path)
+    assert AdaptiveCriticWAC.load(path).config.id_horizon == 6
+    save_weights(tmp_path / "old.npz", replace(w, config={k: v for k, v in w.config.items() if k != "id_horizon"}))
+    assert AdaptiveCriticWAC.load(tmp_path / "old.npz").config.id_horizon == 1

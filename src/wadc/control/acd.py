@@ -237,6 +237,10 @@ class ACDConfig:
     predict: bool = True
     frame_rate: float = 60.0          # PMU frames/s: an identifier step is decide_every / frame_rate s
     teacher_areas: bool = True        # the warm start imitates the teacher law on area signals (TeacherLaw.areas)
+    # decisions the identifier is fitted over in pre-training: the mean of its k-step errors, k = 1..id_horizon,
+    # rolled with the recorded actions (:meth:`AdaptiveCriticWAC.identifier_rollout`); 1: the one-step fit.
+    # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon
+    id_horizon: int = 1
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
     # online action step (gradient norm clipped to 1: at most this per step); None: the mode's default, DHP 0.002,
@@ -267,6 +271,8 @@ class ACDConfig:
             raise ValueError(f"decide_every must be a positive whole number of frames, got {self.decide_every}")
         if int(self.u_taps) != self.u_taps or self.u_taps < 1:
             raise ValueError(f"u_taps must be a positive whole number, got {self.u_taps}")
+        if int(self.id_horizon) != self.id_horizon or self.id_horizon < 1:
+            raise ValueError(f"id_horizon must be a positive whole number of decisions, got {self.id_horizon}")
         if int(self.online_horizon) != self.online_horizon or self.online_horizon < 1:
             raise ValueError(f"online_horizon must be a positive whole number of decisions, got {self.online_horizon}")
         if min(self.lr_identifier, self.lr_critic, self.lr_action, self.online_rho) < 0:
@@ -528,6 +534,46 @@ class AdaptiveCriticWAC:
         d, h = self.identifier.forward(z)
         return s[..., :self.n_x] + d, h, z
 
+    def identifier_rollout(self, S0: np.ndarray, U: np.ndarray, X: np.ndarray, M: np.ndarray,
+                           grads: bool = True) -> tuple[float, dict[str, np.ndarray] | None]:
+        """Multi-step prediction loss of the identifier over windows of consecutive decisions, and its gradient
+        with respect to the identifier's weights (backpropagation through the rollout).
+
+        S0 (W x n_s): the information state at each window's start; U (W x H x n_u): the actions applied at its
+        H decisions (teacher-forced); X (W x H x n_x): the frames received at the H decisions that follow;
+        M (W x H): 1 where that frame exists (a window running past its episode's end is masked there). The
+        state is rolled as :meth:`predict_present` and :meth:`rollout_gradient` roll it: the identifier's
+        frame on top, the taps shifted with the applied action, the age held. Loss: the mean of the squared
+        k-step errors over the valid (window, step) pairs and the n_x entries; H = 1 is the one-step MSE."""
+        nx, nu, ns, L = self.n_x, self.n_u, self.n_s, self.config.u_taps
+        W, H = U.shape[:2]
+        n = max(float(M.sum()) * nx, 1.0)
+        tape, r, loss = [], S0, 0.0
+        for j in range(H):
+            z = np.concatenate([r, U[:, j]], axis=1)
+            d, h = self.identifier.forward(z)
+            xhat = r[:, :nx] + d
+            e = (xhat - X[:, j]) * M[:, j, None]
+            loss += float(np.vdot(e, e))
+            tape.append((z, h, e))
+            r = self.shift(r, xhat, U[:, j])
+        if not grads:
+            return loss / n, None
+        g = {k: np.zeros_like(getattr(self.identifier, k)) for k in MLP.PARAMS}
+        a = np.zeros((W, ns))                       # d loss / d r_{j+1}
+        for j in range(H - 1, -1, -1):
+            z, h, e = tape[j]
+            a_xhat = a[:, :nx] + 2.0 * e / n
+            for k, v in self.identifier.param_grads(z, h, a_xhat).items():
+                g[k] += v
+            a_z = self.identifier.input_grad(h, a_xhat)
+            a_s = a_z[:, :ns].copy()
+            a_s[:, :nx] += a_xhat + a[:, nx:2 * nx]                        # x^ = x + f; x moves one tap
+            a_s[:, 2 * nx:2 * nx + (L - 1) * nu] += a[:, 2 * nx + nu:2 * nx + L * nu]
+            a_s[:, -1] += a[:, -1]
+            a = a_s
+        return loss / n, g
+
     def rollout_gradient(self, S: np.ndarray, horizon: int, anchor: np.ndarray | None = None,
                          rho: float = 0.0) -> tuple[dict[str, np.ndarray], float]:
         """Gradient of the mean of Q_H(s) = sum_{j<H} gamma^j c(x^_j, u_j) + gamma^H J(s^_H) over rows of S
@@ -699,6 +745,8 @@ class AdaptiveCriticWAC:
             cfg.setdefault("predict", False)
             # and learnt on the objective's R
             cfg.setdefault("R_train", None)
+            # and whose identifier was fitted one step ahead
+            cfg.setdefault("id_horizon", 1)
             if "hidden" in cfg:
                 cfg["hidden"] = tuple(cfg["hidden"])
             config = ACDConfig(**cfg)

@@ -274,6 +274,54 @@ def episodes_to_rows(record: list) -> list[tuple[np.ndarray, np.ndarray, np.ndar
     return out
 
 
+def identifier_windows(rows: list, H: int, nx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Windows of H consecutive decisions from every decision of every episode (rows as
+    :func:`episodes_to_rows` gives them, one tuple per episode: a window never crosses an episode's boundary):
+    (S0, U, X, M) as :meth:`AdaptiveCriticWAC.identifier_rollout` takes them; the steps of a window that run
+    past its episode's last frame are masked (M = 0), so every decision starts one and H = 1 gives the
+    one-step rows."""
+    out = []
+    j = np.arange(H)
+    for S, U, S1, *_ in rows:
+        n = len(S)
+        X = np.concatenate([S[:, :nx], S1[-1:, :nx], np.zeros((H, nx))])       # X[m]: the frame at decision m
+        Up = np.concatenate([U, np.zeros((H, U.shape[1]))])
+        idx = np.arange(n)[:, None] + j[None, :]
+        out.append((S, Up[idx], X[idx + 1], (idx + 1 <= n).astype(float)))
+    return tuple(np.concatenate(c) for c in zip(*out))
+
+
+def kstep_rmse(ctrl: AdaptiveCriticWAC, rows: list, H: int = 8) -> tuple[list[float], list[float]]:
+    """RMSE (scaled x) of the identifier's k-step prediction, k = 1..H, rolled with the recorded actions
+    (as :meth:`AdaptiveCriticWAC.predict_present` rolls it, with ``shift``), against persistence (x held at
+    the window's start), over every window of ``rows`` that reaches step k."""
+    nx = ctrl.n_x
+    S0, U, X, M = identifier_windows(rows, H, nx)
+    model, persist, r = [], [], S0
+    for k in range(H):
+        xhat = ctrl.predict(r, U[:, k])[0]
+        ok = M[:, k] > 0
+        model.append(float(np.sqrt(np.mean((xhat[ok] - X[ok, k]) ** 2))))
+        persist.append(float(np.sqrt(np.mean((S0[ok, :nx] - X[ok, k]) ** 2))))
+        r = ctrl.shift(r, xhat, U[:, k])
+    return model, persist
+
+
+def fit_identifier_rollout(ctrl: AdaptiveCriticWAC, windows: tuple, epochs: int, seed: int, opt: Adam,
+                           batch: int = 256) -> float:
+    """Adam on the identifier's multi-step loss (:meth:`AdaptiveCriticWAC.identifier_rollout`) over
+    mini-batches of windows; returns the final loss on all of them."""
+    rng = np.random.default_rng(seed)
+    S0, U, X, M = windows
+    n = len(S0)
+    for _ in range(epochs):
+        order = rng.permutation(n)
+        for start in range(0, n, batch):
+            idx = order[start:start + batch]
+            opt.step(ctrl.identifier_rollout(S0[idx], U[idx], X[idx], M[idx])[1])
+    return ctrl.identifier_rollout(S0, U, X, M, grads=False)[0]
+
+
 def fit(net: MLP, inputs: np.ndarray, targets: np.ndarray, epochs: int, lr: float, seed: int,
         out_fn: str = "linear", batch: int = 256, opt: Adam | None = None) -> float:
     """Mean-squared fit of a network on a data set (mini-batches, Adam); returns the final training MSE."""
@@ -374,6 +422,10 @@ class TrainingReport:
     identifier_mse_train: float = math.nan
     identifier_rmse_heldout: float = math.nan
     persistence_rmse_heldout: float = math.nan   # predicting x(t+1) = x(t), for scale
+    # the kept identifier's k-step RMSE, k = 1..KSTEP_REPORT, on the held-out identification episodes
+    # (:func:`kstep_rmse`), and persistence's
+    identifier_rmse_kstep: list[float] = field(default_factory=list)
+    persistence_rmse_kstep: list[float] = field(default_factory=list)
     heldout_cost_init: float = math.nan          # the initial weights (scratch or teacher imitation)
     heldout_cost_trained: float = math.nan       # the kept, critic-trained weights
     heldout_cost_teacher: float = math.nan       # the teacher law itself
@@ -395,6 +447,7 @@ class TrainingReport:
         return {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "initial"}
 
 
+KSTEP_REPORT = 8                   # decisions: the rollout's horizon (400 ms)
 REPORT_LATENCIES = (0.15, 0.3)     # s: the held-out cost reported at these latencies besides 50 ms
 LATENCY_EPISODES = 3               # held-out disturbances per latency (a few: report only)
 
@@ -518,9 +571,19 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         return [np.concatenate(c) for c in zip(*rs)]
     id_opt = Adam(ctrl.identifier, 3e-3)
 
+    fits = [0]
+
     def fit_identifier(epochs):
-        S, U, S1, _ = stack(data)
-        return fit(ctrl.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], epochs, 3e-3, seed, opt=id_opt)
+        # with id_horizon > 1 the first fit is the one-step fit followed by the multi-step one (a warm start:
+        # the rollout's gradient is poor from random weights), the refits are multi-step only
+        fits[0] += 1
+        if config.id_horizon == 1 or fits[0] == 1:
+            S, U, S1, _ = stack(data)
+            mse = fit(ctrl.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], epochs, 3e-3, seed, opt=id_opt)
+            if config.id_horizon == 1:
+                return mse
+        return fit_identifier_rollout(ctrl, identifier_windows(data, config.id_horizon, nx), epochs,
+                                      seed + fits[0], id_opt)
     report.identifier_mse_train = fit_identifier(40)
     S, U, S1, _ = stack(check_rows)
     pred = ctrl.predict(S, U)[0]
@@ -623,6 +686,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.kept_iteration = best[2]
     report.episodes = episodes
     report.heldout_cost_trained = mean_cost(ctrl, d_eval)
+    report.identifier_rmse_kstep, report.persistence_rmse_kstep = kstep_rmse(ctrl, check_rows, KSTEP_REPORT)
     # after the training, so that it cannot change the trajectory: no draw from rng, fixed-latency PMUs
     # with their own seed; the delay compensation's effect on the training distribution's disturbances
     for lat in REPORT_LATENCIES:
