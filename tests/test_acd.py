@@ -952,3 +952,48 @@ def test_identifier_horizon_is_validated_and_older_files_fit_one_step(tmp_path):
     assert AdaptiveCriticWAC.load(path).config.id_horizon == 6
     save_weights(tmp_path / "old.npz", replace(w, config={k: v for k, v in w.config.items() if k != "id_horizon"}))
     assert AdaptiveCriticWAC.load(tmp_path / "old.npz").config.id_horizon == 1
+
+
+def _linear_episodes(ctrl, n_ep, n, rng, noise):
+    """Rows of a known linear plant in the critic's information state: two lightly damped modes (poles
+    0.97 e^{+-0.2j}, 0.95 e^{+-0.45j} per decision) seen in every channel, driven by the action two decisions
+    late, the frames with white measurement noise; held random actions."""
+    nx, nu, L = ctrl.n_x, ctrl.n_u, ctrl.config.u_taps
+    A = np.zeros((4, 4))
+    for i, (t, r) in enumerate(((0.2, 0.97), (0.45, 0.95))):
+        A[2 * i:2 * i + 2, 2 * i:2 * i + 2] = r * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    C = 0.3 * np.random.default_rng(0).normal(0, 1, (nx, 4))
+    B = np.random.default_rng(1).normal(0, 0.3, (4, nu))
+    rows = []
+    for _ in range(n_ep):
+        z, us, xs = rng.normal(0, 1, 4), np.zeros((n + L + 2, nu)), []
+        for k in range(n + 1):
+            us[k + L + 1] = rng.choice([-0.5, 0.5], nu) if rng.random() < 0.3 else us[k + L]
+            xs.append(C @ z + rng.normal(0, noise, nx))
+            z = A @ z + B @ us[k + L - 1]
+        S = np.array([np.concatenate([xs[k], xs[k - 1] if k else np.zeros(nx), us[k + L:k:-1].ravel(), [0.5]])
+                      for k in range(n + 1)])
+        U = us[L + 1:L + 1 + n]
+        rows.append((S[:-1], U, S[1:], None))
+    return rows
+
+
+def test_a_multi_step_fit_predicts_a_known_linear_plant_further_ahead_than_the_one_step_fit():
+    """From the same one-step fit, 40 more epochs on the 8-step loss (id_horizon = 8) against 40 more
+    one-step epochs: the held-out 8-step RMSE is lower. Noisy frames make the one-step fit's errors compound
+    (measured 0.82-0.87x over four data seeds; the bound 0.93 leaves half of that margin)."""
+    from wadc.control.acd import Adam
+    from wadc.control.training import fit, fit_identifier_rollout, identifier_windows, kstep_rmse
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=0))
+    rng = np.random.default_rng(5)
+    train_rows, test_rows = _linear_episodes(ctrl, 12, 120, rng, 0.15), _linear_episodes(ctrl, 6, 120, rng, 0.15)
+    nx = ctrl.n_x
+    S, U, S1 = (np.concatenate(c) for c in list(zip(*train_rows))[:3])
+    fit(ctrl.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], 40, 3e-3, 0, opt=Adam(ctrl.identifier, 3e-3))
+    one = copy.deepcopy(ctrl)
+    fit(one.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], 40, 3e-3, 1, opt=Adam(one.identifier, 3e-3))
+    fit_identifier_rollout(ctrl, identifier_windows(train_rows, 8, nx), 40, 1, Adam(ctrl.identifier, 3e-3))
+    multi, persist = kstep_rmse(ctrl, test_rows, 8)
+    single = kstep_rmse(one, test_rows, 8)[0]
+    assert single[-1] < 0.3 * persist[-1]          # both fits model the plant; the comparison is on their errors
+    assert multi[-1] < 0.93 * single[-1]
