@@ -239,7 +239,9 @@ class ACDConfig:
     teacher_areas: bool = True        # the warm start imitates the teacher law on area signals (TeacherLaw.areas)
     # decisions the identifier is fitted over in pre-training: the mean of its k-step errors, k = 1..id_horizon,
     # rolled with the recorded actions (:meth:`AdaptiveCriticWAC.identifier_rollout`); 1: the one-step fit.
-    # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon
+    # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon; H = 8
+    # predicts better and improves the warm start at long latency, but the trained critic was worse
+    # (docs/control.md, session 7), so the default stays 1
     id_horizon: int = 1
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
