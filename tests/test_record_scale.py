@@ -79,24 +79,111 @@ def test_record_and_results_unchanged_on_the_large_buffers(monkeypatch):
     assert again.Z.shape[0] > z_before.shape[0]
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered")
-def test_the_record_check_finds_non_finite_rows_and_no_false_one():
-    """The check of new rows sums them (no temporaries of the record's size): finite values whose sum
-    overflows are no alarm, a NaN or an inf is, named with its time."""
+def test_the_row_check_copies_bits_and_finds_only_non_finite_values():
+    """dae._copy_finite, the test of each record row as the integrator writes it: an exact copy (signed zeros,
+    NaN payloads), finite values near the largest float (whose sum overflows) pass, a NaN or an inf of
+    either sign anywhere in the row does not."""
+    from wadc.sim import dae
+    src = np.array([0.0, -0.0, 1e308, 1e308, -1e308, 5e-324, -2.5, 1.0], dtype=float)
+    dst = np.full(src.size, 7.0)
+    assert dae._copy_finite(dst, src) is True
+    assert dst.tobytes() == src.tobytes()
+    payload = np.frombuffer(np.int64(0x7FF8000000000123).tobytes(), dtype=float)[0]
+    for bad in (np.nan, np.inf, -np.inf, payload):
+        for where in (0, 3, src.size - 1):
+            row = src.copy()
+            row[where] = bad
+            out = np.zeros(row.size)
+            assert dae._copy_finite(out, row) is False
+            assert out.tobytes() == row.tobytes()
+
+
+def test_a_non_finite_row_stops_the_run_at_its_time():
+    """The integrator's flag of the first non-finite row it wrote (dae.INFO_NONFINITE) and a non-finite point
+    recorded from Python (after an event) stop the run at that row's time, with the results up to the row
+    before it; rows that are finite, however large, do not."""
+    from types import SimpleNamespace
+
     from wadc.errors import SimulationDiverged
+    from wadc.sim import dae
     system = build_system(load_case("kundur-textbook", variant="st1a-pss"))
+    poison = {}
+
+    def run(t_end):
+        sim = Simulator(system, step=0.005)
+        real = sim._kernels
+
+        def integrate(*args):
+            t = real.integrate(*args)
+            rec_w, pos, info = args[-4], args[-2], args[-1]
+            row = poison.get("row")
+            if row is not None and row < pos[0] and info[dae.INFO_NONFINITE] < 0:
+                rec_w[row, 0] = poison["value"]          # as if the kernel had computed it
+                if not np.isfinite(poison["value"]):
+                    info[dae.INFO_NONFINITE] = row
+            return t
+        sim._kernels = SimpleNamespace(**{k: getattr(real, k) for k in ("solve_algebraic", "analyse")},
+                                       integrate=integrate)
+        sim.advance(t_end)
+        return sim
+
+    poison.update(row=40, value=1e308)
+    sim = run(0.5)
+    assert int(sim._rec_pos[0]) == 101 and sim._checked == 101
+    poison.update(row=40, value=np.nan)
+    with pytest.raises(SimulationDiverged, match="not finite") as err:
+        run(0.5)
+    assert err.value.time == pytest.approx(0.2)            # row 40 at 5 ms (row 0: t = 0)
+    assert err.value.results.t.size == 40 and err.value.results.t[-1] == pytest.approx(0.195)
     sim = Simulator(system, step=0.005)
     sim.advance(0.1)
-    n = int(sim._rec_pos[0])
-    sim._checked = n - 3
-    sim._rec_w[n - 2, :2] = 1e308                 # sums to inf, every value finite
-    sim._check_recorded()
-    assert sim._checked == n
-    for bad in (np.nan, np.inf):
-        sim._checked = n - 3
-        sim._rec_w[n - 2, 0] = bad
-        with pytest.raises(SimulationDiverged, match="not finite") as err:
-            sim._check_recorded()
-        assert err.value.time == pytest.approx(sim._rec_t[n - 2])
-        sim._rec_pos[0] = n
-        sim._rec_w[n - 2, 0] = 0.0
+    sim.w[0] = np.inf
+    sim._record_now()                                      # as the point after an event is recorded
+    with pytest.raises(SimulationDiverged, match="not finite") as err:
+        sim._check_recorded()
+    assert err.value.time == pytest.approx(0.1) and err.value.results.t.size == 21
+
+
+def test_every_recorded_column_is_the_state_and_signals_of_its_step():
+    """The record written inside the integrator, bit for bit in every column, against the simulator's own z
+    and w after each step: the same run with a record buffer that has room for one row at a time, so that
+    the integrator returns after every step (its buffer-full exit) and z and w are read from Python. Through
+    a fault and its clearing (each point recorded twice, before and after the event)."""
+    from types import SimpleNamespace
+    system = build_system(load_case("kundur-textbook", variant="st1a-pss"))
+
+    def simulator():
+        sim = Simulator(system, step=0.005)
+        sim.add(BusFault(bus=8, t_on=0.1, t_off=0.2))
+        return sim
+    res = simulator().run(0.5)
+    sim = simulator()
+    seen = [(sim.t, sim.z.copy(), sim.w.copy())]
+
+    def one_row(extra):
+        p = int(sim._rec_pos[0])
+        for attr in ("_rec_t", "_rec_z", "_rec_w"):
+            old = getattr(sim, attr)
+            new = np.empty((p + 1,) + old.shape[1:])
+            new[:p] = old[:p]
+            setattr(sim, attr, new)
+    real = sim._kernels
+
+    def integrate(*args):
+        t = real.integrate(*args)
+        seen.append((t, args[3].copy(), args[7].copy()))       # z and w as the integrator left them
+        return t
+    sim._ensure_capacity = one_row
+    sim._kernels = SimpleNamespace(solve_algebraic=real.solve_algebraic, analyse=real.analyse, integrate=integrate)
+    orig_record_now = sim._record_now
+
+    def record_now():
+        orig_record_now()
+        seen.append((sim.t, sim.z.copy(), sim.w.copy()))
+    sim._record_now = record_now
+    chunked = sim.run(0.5)
+    assert chunked.Z.tobytes() == res.Z.tobytes() and chunked.W.tobytes() == res.W.tobytes()
+    assert len(seen) == res.t.size == 103                  # 100 steps, the initial point, two events
+    assert res.t.tobytes() == np.array([r[0] for r in seen]).tobytes()
+    assert res.Z.tobytes() == np.array([r[1] for r in seen]).tobytes()
+    assert res.W.tobytes() == np.array([r[2] for r in seen]).tobytes()

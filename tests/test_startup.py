@@ -346,6 +346,8 @@ def test_generated_kernels_follow_the_sources_and_old_ones_are_removed(tmp_path,
         assert old != new and new.startswith(dae.SUBSET_PREFIX + "b" * 16)
         left = {p.name for p in (tmp_path / "generated").glob(f"{dae.SUBSET_PREFIX}*")} | \
             {p.name for p in cache.glob(f"{dae.SUBSET_PREFIX}*")}
+        # Python's own bytecode of the current module sits in the same __pycache__ when bytecode is written
+        left.discard(f"{new}.{sys.implementation.cache_tag}.pyc")
         assert left == {f"{new}.py", f"{new}.integrate-1.py311.nbi"}     # the old sources' module is gone
     finally:
         for n in names:

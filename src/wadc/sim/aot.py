@@ -82,6 +82,15 @@ def platform_tag() -> dict:
 
 # --- argument types -------------------------------------------------------------------------------------
 
+#: tuples whose keys are kept (the simulator passes the same device-table, network and LU tuples at every call:
+#: their keys were 57 of the 147 us of a 20 ms ``advance`` on kundur-textbook, docs/benchmarks.md). A tuple is
+#: immutable, and so are its arrays' dtype, dimensions and layout; only ``flags.writeable`` could change, and
+#: the simulator never changes it on its own arrays. The tuple is held (its id cannot be reused meanwhile), so
+#: the few kept bound the memory held after a simulator is gone
+TUPLE_KEYS_KEPT = 8
+_TUPLE_KEYS: dict[int, tuple] = {}
+
+
 def value_key(x):
     """The compiled type an argument would be given (numba.typeof's distinctions that change the code)."""
     if isinstance(x, np.ndarray):
@@ -89,7 +98,14 @@ def value_key(x):
         layout = "C" if f.c_contiguous else "F" if f.f_contiguous else "A"
         return ("array", x.dtype.str, x.ndim, layout, bool(f.writeable), bool(f.aligned))
     if isinstance(x, tuple):
-        return ("tuple",) + tuple(value_key(v) for v in x)
+        hit = _TUPLE_KEYS.get(id(x))
+        if hit is not None and hit[0] is x:
+            return hit[1]
+        key = ("tuple",) + tuple(value_key(v) for v in x)
+        if len(_TUPLE_KEYS) >= TUPLE_KEYS_KEPT:
+            _TUPLE_KEYS.pop(next(iter(_TUPLE_KEYS)))
+        _TUPLE_KEYS[id(x)] = (x, key)
+        return key
     if isinstance(x, (bool, np.bool_)):
         return "bool"
     if isinstance(x, (int, np.int64)):

@@ -54,8 +54,11 @@ TABLE_ORDER = ("GENROU", "GENCLS", "IEEEST", "DCEXC", "ST1A", "TGOV1", "TGREHEAT
                "EXAC1", "ESST3A", "IEESGO", "ESST4B", "ST2CUT")
 
 # info vector layout returned by `integrate`
-INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED, INFO_REJECTED = range(9)
-# (INFO_REJECTED: adaptive steps taken again at half the step)
+INFO_STATUS, INFO_T, INFO_WORST, INFO_RES, INFO_STEPS, INFO_JAC, INFO_ITER, INFO_RELAXED, INFO_REJECTED, \
+    INFO_NONFINITE = range(10)
+INFO_SIZE = 10
+# (INFO_REJECTED: adaptive steps taken again at half the step; INFO_NONFINITE: the first record row the call
+# wrote with a value that is not finite, left as the caller set it, -1, if none)
 OK, DIVERGED, BUFFER_FULL, NEED_ANALYSIS = 0, 1, 2, 3
 #: a step that needed more than two Newton iterations rebuilds the iteration matrix only if Newton contracted
 #: slower than this: at 5 ms the rule rarely fires either way (ieee39: 52 rebuilds instead of 64, same
@@ -80,6 +83,24 @@ def _copy(dst, src):
     formatting of its error message, about 2 s of every first compile."""
     for i in range(src.shape[0]):
         dst[i] = src[i]
+
+
+#: the exponent bits of a float64: all set in an inf or a NaN and in no finite value
+_EXPONENT = 0x7FF0000000000000
+
+
+@njit(cache=True, inline="always")
+def _copy_finite(dst, src):
+    """dst[:] = src (same length); whether every value is finite. The exponent bits are compared as integers:
+    a reduction that vectorises (a float sum's does not without reassociation) and that no large finite value
+    trips (a sum of values near 1e308 overflows). The record's check of each row as it is written, in place of
+    a second pass over the record (docs/benchmarks.md)."""
+    bits = src.view(np.int64)
+    top = 0
+    for i in range(src.shape[0]):
+        dst[i] = src[i]
+        top = max(top, bits[i] & _EXPONENT)
+    return top != _EXPONENT
 
 
 @njit(cache=True, inline="always")     # into dae_rhs, its one caller: a layer less to compile (docs/benchmarks.md)
@@ -402,7 +423,8 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
     tolerance, and a step whose error exceeds ADAPT_REJECT times it is taken again at half the step. It
     never goes below h.
     Returns the time reached; ``info`` reports status, failure time, worst equation and its residual,
-    and counts of steps, Jacobian builds and Newton iterations.
+    counts of steps, Jacobian builds and Newton iterations, and the first record row written with a value
+    that is not finite (INFO_NONFINITE, where the caller's -1 stays if there is none).
     """
     n = z.shape[0]
     nb = Y[0].shape[0] - 1
@@ -646,8 +668,10 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
         p = rec_pos[0]
         if p < rec_t.shape[0]:
             rec_t[p] = t
-            _copy(rec_z[p], z)
-            _copy(rec_w[p], w)
+            finite_z = _copy_finite(rec_z[p], z)
+            finite_w = _copy_finite(rec_w[p], w)
+            if not (finite_z and finite_w) and info[INFO_NONFINITE] < 0.0:
+                info[INFO_NONFINITE] = p
             rec_pos[0] = p + 1
         info[INFO_STEPS] += 1
     return t

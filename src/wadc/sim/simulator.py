@@ -104,7 +104,7 @@ class Simulator:
         self._jac = np.array([0.0, 0.0, 0.0, -1.0, RATE_TOL if rate_test else 0.0,
                               self.max_step or 0.0, float(step_tol), self.h, 0.0])
         self._dz = np.zeros(2 * n)    # last two step increments, for the predictor
-        self._info = np.zeros(9)
+        self._info = np.zeros(dae.INFO_SIZE)
         self.stats = {"steps": 0, "jacobians": 0, "iterations": 0, "relaxed_steps": 0, "rejected_steps": 0}
         self._actions: list[tuple[float, str, callable]] = []
         self.log: list[tuple[float, str]] = []
@@ -118,10 +118,12 @@ class Simulator:
         self.warnings: list[str] = []
         self._values: dict[str, dict[str, float]] = {}    # device -> parameters after changes
         self._checked = 0                                 # recorded rows already checked
+        self._bad_row = -1                                # the first recorded row not finite (-1: none)
         self.max_angle_deg = max_angle_deg
         self._delta, self._m, self._machines, self._gen_bus = _coi_weights(system)
         # the island of each machine (one at the start: the loader refuses islanded cases)
         self._island = np.zeros(self._delta.size, dtype=np.int64)
+        self._coi_weights_one_island()
         self._resolve(record_point=True)
 
     # ---- events ------------------------------------------------------------------------------------
@@ -158,6 +160,7 @@ class Simulator:
         graph = coo_matrix((np.ones(int(on.sum())), (b.f[on], b.t[on])), shape=(nb, nb))
         _, label = connected_components(graph, directed=False)
         island = self._island = label[self._gen_bus]
+        self._coi_weights_one_island()
         if np.unique(island).size > 1:
             groups = {}
             for name, i in zip(self._machines, island):
@@ -167,6 +170,12 @@ class Simulator:
                     f"each island (a machine alone in its island is not checked)")
             if note not in self.warnings:
                 self.warnings.append(note)
+
+    def _coi_weights_one_island(self) -> None:
+        """The centre of inertia's weights as one dot product while every machine is in one island (None
+        otherwise): the per-call check of the last point (:meth:`_check_recorded`) without bincounts."""
+        one = self._delta.size > 1 and bool((self._island == self._island[0]).all())
+        self._coi_w = self._m / self._m.sum() if one else None
 
     def _coi_deviation(self, delta: np.ndarray) -> np.ndarray:
         """Rotor angles (last axis: machines) against the centre of inertia of each one's island; zero for a
@@ -311,6 +320,8 @@ class Simulator:
         self._rec_z[p] = self.z
         self._rec_w[p] = self.w
         self._rec_pos[0] = p + 1
+        if self._bad_row < 0 and not (np.isfinite(self.z).all() and np.isfinite(self.w).all()):
+            self._bad_row = p
 
     def _pattern(self):
         s = self.system
@@ -384,9 +395,12 @@ class Simulator:
             if self._lin is None:          # the pattern changed (fall-back): choose a pivot sequence for it
                 self._analyse(self.h)
             info[:] = 0.0
+            info[dae.INFO_NONFINITE] = -1.0
             self.t = self._kernels.integrate(
                 self.t, t_end, self.h, self.z, self.f0, self._dz, self.system.nx, self.w, self.tabs, self.Y,
                 self._lin, self._jac, cidx, clo, chi, self.tol, self.max_iter, rec_t, rec_z, rec_w, pos, info)
+            if info[dae.INFO_NONFINITE] >= 0.0 and self._bad_row < 0:
+                self._bad_row = int(info[dae.INFO_NONFINITE])
             self.stats["steps"] += int(info[dae.INFO_STEPS])
             self.stats["jacobians"] += int(info[dae.INFO_JAC])
             self.stats["iterations"] += int(info[dae.INFO_ITER])
@@ -421,21 +435,24 @@ class Simulator:
                 return
             Z, W, T = self._rec_z[start:end], self._rec_w[start:end], self._rec_t[start:end]
             self._checked = end
+            # every row was tested as it was written (dae.integrate's exponent test, _record_now): no second
+            # pass over the record (2 ms of npcc's 10 s run, docs/benchmarks.md)
+            k = self._bad_row - start if start <= self._bad_row < end else -1
         else:
             Z, W, T = self.z[None, :], self.w[None, :], np.array([self.t])
-        # a non-finite entry makes its sum non-finite: one pass without temporaries of the record's size (the
-        # rows are looked at only then; a sum that merely overflows, values near 1e308, finds none and warns;
-        # np.errstate around it would add 2 us to every advance)
-        bad = None
-        if not (math.isfinite(Z.sum()) and math.isfinite(W.sum())):
-            bad = np.flatnonzero(~(np.isfinite(Z).all(axis=1) & np.isfinite(W).all(axis=1)))
-        if bad is not None and bad.size:
-            k = int(bad[0])
+            # a non-finite entry makes its sum non-finite (a sum that merely overflows, values near 1e308, is
+            # looked at and passes; np.errstate around it would add 2 us to every advance)
+            k = -1
+            if not (math.isfinite(Z.sum()) and math.isfinite(W.sum())):
+                k = 0 if not (np.isfinite(Z).all() and np.isfinite(W).all()) else -1
+        if k >= 0:
             bad_z = np.flatnonzero(~np.isfinite(Z[k]))
             where = (self.system.equation_name(int(bad_z[0])) if bad_z.size
                      else f"signal {self.system.signal_names[int(np.flatnonzero(~np.isfinite(W[k]))[0])]}")
             if self.record:        # keep the results up to the last finite point
                 self._rec_pos[0] = start + k
+                self._checked = start + k
+                self._bad_row = -1
             raise SimulationDiverged(float(T[k]), f"{where} (not finite)", math.nan, results=self.results())
         if self.max_angle_deg is None or self._delta.size < 2:
             return
@@ -443,6 +460,11 @@ class Simulator:
         # and the first crossing is looked up only then (keeps the per-call cost of advance small)
         last = Z[-1, self._delta]
         limit = math.radians(self.max_angle_deg)
+        if self._coi_w is not None and np.abs(last - self._coi_w @ last).max() < limit - 1e-9:
+            # one island: the dot product differs from the bincounts below by rounding (1e-15 rad), far
+            # inside the margin, so only a point near the limit is decided by the exact deviation. The
+            # bincounts were 20 of the 26 us the check adds to every advance (kundur-textbook, stepped)
+            return
         if np.abs(self._coi_deviation(last)).max() > limit:
             dev = self._coi_deviation(Z[:, self._delta])
             k = int(np.argmax(np.abs(dev).max(axis=1) > limit))
