@@ -187,3 +187,26 @@ def test_every_recorded_column_is_the_state_and_signals_of_its_step():
     assert res.t.tobytes() == np.array([r[0] for r in seen]).tobytes()
     assert res.Z.tobytes() == np.array([r[1] for r in seen]).tobytes()
     assert res.W.tobytes() == np.array([r[2] for r in seen]).tobytes()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="madvise(MADV_POPULATE_WRITE) is Linux's")
+def test_populate_faults_the_pages_in_and_keeps_their_contents():
+    """simulator.populate: the rows about to be written faulted in by one call (then writing them faults
+    no more), what they held kept; arrays below POPULATE_MIN_BYTES left alone."""
+    import resource
+    a = record_buffer((1000, 1200))            # 9.6 MB: a fresh mapping of its own, no page touched yet
+    a[:10] = 3.25                              # the first rows written before (the call keeps them)
+    simulator.populate(a[5:])
+    if simulator._POPULATE[0] is None:
+        pytest.skip("this kernel has no MADV_POPULATE_WRITE (Linux 5.14)")
+    assert (a[:10] == 3.25).all()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    a[10:] = 1.0
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    assert faults < 10                         # of 2,344 pages written (without the call: one fault each)
+    b = record_buffer((1000, 1200))
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    b[...] = 1.0
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before > 2000   # the control: faults as written
+    small = np.empty(100)
+    simulator.populate(small)                  # below the threshold: nothing to do, nothing fails

@@ -38,6 +38,8 @@ are not applied and are listed in ``warnings``.
 from __future__ import annotations
 
 import math
+import mmap
+import sys
 import threading
 
 import numpy as np
@@ -302,7 +304,8 @@ class Simulator:
 
     # ---- stepping -----------------------------------------------------------------------------------
     def _ensure_capacity(self, extra: int) -> None:
-        need = self._rec_pos[0] + extra
+        p = int(self._rec_pos[0])
+        need = p + extra
         if need > self._rec_t.size:
             cap = max(need, 2 * self._rec_t.size, 256)
             for attr in ("_rec_t", "_rec_z", "_rec_w"):
@@ -310,6 +313,10 @@ class Simulator:
                 new = record_buffer((cap,) + old.shape[1:])
                 new[:old.shape[0]] = old
                 setattr(self, attr, new)
+        if self.max_step is None:
+            # the rows this call will write (a fixed step: exactly these), faulted in one call each
+            populate(self._rec_z[p:need])
+            populate(self._rec_w[p:need])
 
     def _record_now(self) -> None:
         if not self.record:
@@ -591,9 +598,57 @@ def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
             _MADVISE(previous)
 
 
+#: arrays from this size on are faulted in by one call before they are written (:func:`populate`)
+POPULATE_MIN_BYTES = 1 << 18
+#: madvise's MADV_POPULATE_WRITE (Linux 5.14): the pages of a range faulted in, writable, contents kept
+_MADV_POPULATE_WRITE = 23
+
+
+def _madvise():
+    """The C library's madvise (ctypes), or None where there is none (not Linux)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+        fn = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_POPULATE: list = [_madvise]           # looked up at the first use (ctypes is not imported before)
+_PAGE = mmap.PAGESIZE
+
+
+def populate(a: np.ndarray) -> None:
+    """Fault in the whole pages of C-contiguous ``a`` (from POPULATE_MIN_BYTES on) in one call, before they
+    are written: madvise(MADV_POPULATE_WRITE), which keeps their contents.
+
+    A record's first write of each 4 KiB page is a page fault, and on this project's machine (a virtual
+    machine) a fault costs 2.5-16 us: npcc's 26 MB of 10 s, 6,340 pages, 17-100 ms, as long as integrating
+    them or longer. One call does the same work without the 6,340 traps: 12 against 17 ms for npcc's record,
+    alternating in one process (docs/benchmarks.md). A kernel without the advice (before 5.14, EINVAL) turns
+    it off; the pages then fault as they are written, as before."""
+    if a.nbytes < POPULATE_MIN_BYTES or _POPULATE[0] is None:
+        return
+    if _POPULATE[0] is _madvise:
+        _POPULATE[0] = _madvise()
+        if _POPULATE[0] is None:
+            return
+    fn = _POPULATE[0]
+    addr = a.__array_interface__["data"][0]
+    lo = -(-addr // _PAGE) * _PAGE
+    hi = (addr + a.nbytes) // _PAGE * _PAGE
+    if hi > lo and fn(lo, hi - lo, _MADV_POPULATE_WRITE) != 0:
+        _POPULATE[0] = None
+
+
 def _rows(a: np.ndarray, n: int) -> np.ndarray:
-    """A copy of the first n rows (allocated as :func:`record_buffer`)."""
+    """A copy of the first n rows (allocated as :func:`record_buffer`, faulted in by one call)."""
     out = record_buffer((n,) + a.shape[1:])
+    populate(out)
     out[...] = a[:n]
     return out
 
