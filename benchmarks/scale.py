@@ -74,8 +74,10 @@ TIMES_COVER = {
     "wadc": "Simulator.advance(t_end) alone, after build_system and Simulator(...) (initial point) and add(fault): "
             "integration, events (network re-solved), recording of every step (all states and signals) into "
             "memory no earlier run has used (each repeat's Simulator is kept, as ANDES's runs are, so a repeat "
-            "cannot reuse a freed record: a run in a new process cannot either) and the non-finite and "
-            "loss-of-synchronism checks; not Simulator.results() (a copy of the record)",
+            "cannot reuse a freed record: a run in a new process cannot either), its pages faulted in within the "
+            "run (one madvise call per buffer for the rows each integrator call writes), and the non-finite "
+            "(each row as it is written) and loss-of-synchronism checks; not Simulator.results() (a copy of the "
+            "record)",
 }
 
 
