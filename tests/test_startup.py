@@ -554,6 +554,22 @@ def test_ahead_of_time_calls_are_type_checked(capsys):
     assert "no ahead-of-time variant" in capsys.readouterr().err
 
 
+def test_ahead_of_time_tuple_keys_are_kept_per_tuple():
+    # the simulator passes the same tuples (device tables, network, LU) at every call: their keys are kept,
+    # each for its own tuple object (held, so its id is not reused), and equal the keys computed afresh
+    from wadc.sim import aot
+    a, i = np.zeros((2, 3)), np.zeros(2, dtype=np.int64)
+    tabs = ((a, i), (a.T, i))
+    first = aot.value_key(tabs)
+    assert aot._TUPLE_KEYS[id(tabs)] == (tabs, first) and aot.value_key(tabs) is first
+    assert first == aot._value_key(tabs) == aot.type_key(__import__("numba").typeof(tabs))
+    other = ((a, i), (a, i))                               # the same shapes, another layout: its own key
+    assert aot.value_key(other) != first
+    for k in range(2 * aot.TUPLE_KEYS_KEPT):              # the kept keys stay few
+        aot.value_key((np.zeros(k + 1),))
+    assert len(aot._TUPLE_KEYS) <= aot.TUPLE_KEYS_KEPT
+
+
 def test_kernels_import_without_numba():
     code = ("import sys\nimport wadc.cli, wadc.sim.simulator, wadc.sim.system, wadc.control.acd, wadc.analysis.energy\n"
             "from wadc.sim import dae\nprint('numba' in sys.modules, repr(dae.integrate).startswith('<kernel'))\n"

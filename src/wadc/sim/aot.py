@@ -93,19 +93,25 @@ _TUPLE_KEYS: dict[int, tuple] = {}
 
 def value_key(x):
     """The compiled type an argument would be given (numba.typeof's distinctions that change the code)."""
+    if isinstance(x, tuple):
+        hit = _TUPLE_KEYS.get(id(x))
+        if hit is not None and hit[0] is x:
+            return hit[1]
+        key = _value_key(x)
+        if len(_TUPLE_KEYS) >= TUPLE_KEYS_KEPT:
+            _TUPLE_KEYS.clear()          # one step, safe from another thread's calls (no iteration)
+        _TUPLE_KEYS[id(x)] = (x, key)    # an argument's own tuple, not the tuples inside it
+        return key
+    return _value_key(x)
+
+
+def _value_key(x):
     if isinstance(x, np.ndarray):
         f = x.flags
         layout = "C" if f.c_contiguous else "F" if f.f_contiguous else "A"
         return ("array", x.dtype.str, x.ndim, layout, bool(f.writeable), bool(f.aligned))
     if isinstance(x, tuple):
-        hit = _TUPLE_KEYS.get(id(x))
-        if hit is not None and hit[0] is x:
-            return hit[1]
-        key = ("tuple",) + tuple(value_key(v) for v in x)
-        if len(_TUPLE_KEYS) >= TUPLE_KEYS_KEPT:
-            _TUPLE_KEYS.pop(next(iter(_TUPLE_KEYS)))
-        _TUPLE_KEYS[id(x)] = (x, key)
-        return key
+        return ("tuple",) + tuple(_value_key(v) for v in x)
     if isinstance(x, (bool, np.bool_)):
         return "bool"
     if isinstance(x, (int, np.int64)):
