@@ -193,8 +193,15 @@ def test_every_recorded_column_is_the_state_and_signals_of_its_step():
 def test_populate_faults_the_pages_in_and_keeps_their_contents():
     """simulator.populate: the rows about to be written faulted in by one call (then writing them faults
     no more), what they held kept; arrays below POPULATE_MIN_BYTES left alone."""
+    import mmap
     import resource
-    a = record_buffer((1000, 1200))            # 9.6 MB: a fresh mapping of its own, no page touched yet
+
+    def fresh():
+        # a mapping of its own, no page touched yet (the C library's allocation of a size it has freed before
+        # may hand back memory already faulted in)
+        m = mmap.mmap(-1, 1000 * 1200 * 8)
+        return np.frombuffer(m, dtype=np.float64).reshape(1000, 1200)
+    a = fresh()                                # 9.6 MB
     a[:10] = 3.25                              # the first rows written before (the call keeps them)
     simulator.populate(a[5:])
     if simulator._POPULATE[0] is None:
@@ -204,7 +211,7 @@ def test_populate_faults_the_pages_in_and_keeps_their_contents():
     a[10:] = 1.0
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
     assert faults < 10                         # of 2,344 pages written (without the call: one fault each)
-    b = record_buffer((1000, 1200))
+    b = fresh()
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     b[...] = 1.0
     assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before > 2000   # the control: faults as written
