@@ -945,8 +945,12 @@ def test_identifier_rollout_loss_gradient_matches_finite_differences():
 def test_identifier_horizon_is_validated_and_older_files_fit_one_step(tmp_path):
     from dataclasses import replace
     from wadc.io.weights import load_weights, save_weights
-    with pytest.raises(ValueError, match="id_horizon"):
-        AdaptiveCriticWAC(ACDConfig(id_horizon=0))
+    for bad in (0, 2.0, True, 51):      # a float or a bool failed later, inside the windows; 51 past the cap
+        with pytest.raises(ValueError, match="id_horizon"):
+            AdaptiveCriticWAC(ACDConfig(id_horizon=bad))
+    with pytest.raises(ValueError, match="u_taps"):
+        AdaptiveCriticWAC(ACDConfig(u_taps=6.0))
+    AdaptiveCriticWAC(ACDConfig(id_horizon=np.int64(8)))
     path = AdaptiveCriticWAC(ACDConfig(seed=3, id_horizon=6)).save(tmp_path / "w.npz")
     w = load_weights(path)
     assert AdaptiveCriticWAC.load(path).config.id_horizon == 6
@@ -981,7 +985,8 @@ def _linear_episodes(ctrl, n_ep, n, rng, noise):
 def test_a_multi_step_fit_predicts_a_known_linear_plant_further_ahead_than_the_one_step_fit():
     """From the same one-step fit, 40 more epochs on the 8-step loss (id_horizon = 8) against 40 more
     one-step epochs: the held-out 8-step RMSE is lower. Noisy frames make the one-step fit's errors compound
-    (measured 0.82-0.87x over four data seeds; the bound 0.93 leaves half of that margin)."""
+    (measured 0.82-0.90x over seven data seeds, the audit's seed 6 at 0.897x; the bound 0.93 is the fixed data
+    seed's 0.85x plus a margin for other numpy builds, not a seed sweep)."""
     from wadc.control.acd import Adam
     from wadc.control.training import fit, fit_identifier_rollout, identifier_windows, kstep_rmse
     ctrl = AdaptiveCriticWAC(ACDConfig(seed=0))

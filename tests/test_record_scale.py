@@ -99,9 +99,13 @@ def test_the_row_check_copies_bits_and_finds_only_non_finite_values():
 
 
 def test_a_non_finite_row_stops_the_run_at_its_time():
-    """The integrator's flag of the first non-finite row it wrote (dae.INFO_NONFINITE) and a non-finite point
-    recorded from Python (after an event) stop the run at that row's time, with the results up to the row
-    before it; rows that are finite, however large, do not."""
+    """How the simulator acts on the integrator's flag of the first non-finite row it wrote
+    (dae.INFO_NONFINITE, set here by a stand-in as the compiled integrator would) and on a non-finite point
+    recorded from Python (after an event): the run stops at that row's time, with the results up to the row
+    before it; rows that are finite, however large, do not. The row test itself is
+    test_the_row_check_copies_bits_and_finds_only_non_finite_values above; that the compiled integrator raises the flag is not tested
+    end to end here: a case cannot make a non-finite signal from finite unknowns without its Newton iteration
+    diverging first (the diverged status, tests/test_bad_inputs.py)."""
     from types import SimpleNamespace
 
     from wadc.errors import SimulationDiverged
@@ -200,6 +204,8 @@ def test_populate_faults_the_pages_in_and_keeps_their_contents():
         # a mapping of its own, no page touched yet (the C library's allocation of a size it has freed before
         # may hand back memory already faulted in)
         m = mmap.mmap(-1, 1000 * 1200 * 8)
+        if hasattr(mmap, "MADV_NOHUGEPAGE"):
+            m.madvise(mmap.MADV_NOHUGEPAGE)   # 4 KiB pages whatever the host's THP setting (the counts below)
         return np.frombuffer(m, dtype=np.float64).reshape(1000, 1200)
     a = fresh()                                # 9.6 MB
     a[:10] = 3.25                              # the first rows written before (the call keeps them)
@@ -217,3 +223,19 @@ def test_populate_faults_the_pages_in_and_keeps_their_contents():
     assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before > 2000   # the control: faults as written
     small = np.empty(100)
     simulator.populate(small)                  # below the threshold: nothing to do, nothing fails
+
+
+def test_a_long_run_faults_in_at_most_the_cap_ahead(monkeypatch):
+    """The rows an integrator call will write are faulted in ahead only up to POPULATE_MAX_BYTES (z and w rows
+    together): a long run that fails early must not first commit its whole horizon (the audit: 167 MiB for
+    600 s of Kundur that diverged at once). Without the cap the first call asks for all 400 rows."""
+    system = build_system(load_case("kundur-textbook", variant="st1a-pss"))
+    sim = Simulator(system, step=0.005)
+    row = 8 * (sim._rec_z.shape[1] + sim._rec_w.shape[1])
+    monkeypatch.setattr(simulator, "POPULATE_MAX_BYTES", 50 * row)
+    asked = []
+    monkeypatch.setattr(simulator, "populate", lambda a: asked.append(a.shape[0]))
+    sim.advance(2.0)
+    assert asked and max(asked) <= 50
+    assert sim.results().t.size == 401            # every row still recorded, the rest faulted as written
+

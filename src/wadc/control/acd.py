@@ -211,6 +211,16 @@ def default_spec(wind: bool = True) -> ACDSpec:
     return ACDSpec.from_case(load_case("kundur-wind"), wind)
 
 
+#: the longest multi-step identifier fit (decisions): the windows it builds grow with it, and past the
+#: rollout's and the prediction's reach (8 and 6 decisions) it fits what the critic never uses
+ID_HORIZON_MAX = 50
+
+
+def _whole(v) -> bool:
+    """An int (numpy's included), not a bool or a float that happens to be whole."""
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
 @dataclass
 class ACDConfig:
     wind: bool = True                 # False: generator channels only ("Prop. WAC (no wind)")
@@ -269,12 +279,13 @@ class ACDConfig:
                              f"effort weight than its objective's; set R_train (e.g. R / 4) or None (= R) with R")
         if self.R <= 0 or self.q_wind < 0 or self.q_potential < 0:
             raise ValueError("R must be positive, q_wind and q_potential >= 0 (the stage cost is bounded below by 0)")
-        if int(self.decide_every) != self.decide_every or self.decide_every < 1:
+        if not _whole(self.decide_every) or self.decide_every < 1:
             raise ValueError(f"decide_every must be a positive whole number of frames, got {self.decide_every}")
-        if int(self.u_taps) != self.u_taps or self.u_taps < 1:
+        if not _whole(self.u_taps) or self.u_taps < 1:
             raise ValueError(f"u_taps must be a positive whole number, got {self.u_taps}")
-        if int(self.id_horizon) != self.id_horizon or self.id_horizon < 1:
-            raise ValueError(f"id_horizon must be a positive whole number of decisions, got {self.id_horizon}")
+        if not _whole(self.id_horizon) or not 1 <= self.id_horizon <= ID_HORIZON_MAX:
+            raise ValueError(f"id_horizon must be a whole number of decisions from 1 to {ID_HORIZON_MAX} (an int), "
+                             f"got {self.id_horizon!r}")
         if int(self.online_horizon) != self.online_horizon or self.online_horizon < 1:
             raise ValueError(f"online_horizon must be a positive whole number of decisions, got {self.online_horizon}")
         if min(self.lr_identifier, self.lr_critic, self.lr_action, self.online_rho) < 0:

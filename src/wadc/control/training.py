@@ -406,10 +406,14 @@ def run_episode_task(task: EpisodeTask, cache: SystemCache) -> EpisodeResult:
 
 
 def serial_map(fn: Callable, tasks, progress: Callable | None = None, context=None) -> list:
-    """``[fn(task, context) for task in tasks]`` in this process (the signature of ``Runner.map``)."""
+    """``[fn(task, context) for task in tasks]`` in this process (the signature of ``Runner.map``), each task
+    with one BLAS thread as ``Runner.map`` runs them, so that a training gives the same numbers here and on
+    workers."""
+    from threadpoolctl import threadpool_limits
     out = []
     for k, task in enumerate(tasks):
-        out.append(fn(task, context))
+        with threadpool_limits(limits=1):
+            out.append(fn(task, context))
         if progress is not None:
             progress(k + 1, len(tasks), out[-1])
     return out

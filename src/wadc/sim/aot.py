@@ -84,10 +84,12 @@ def platform_tag() -> dict:
 
 #: tuples whose keys are kept (the simulator passes the same device-table, network and LU tuples at every call:
 #: their keys were 57 of the 147 us of a 20 ms ``advance`` on kundur-textbook, docs/benchmarks.md). A tuple is
-#: immutable, and so are its arrays' dtype, dimensions and layout; only ``flags.writeable`` could change, and
-#: the simulator never changes it on its own arrays. The tuple is held (its id cannot be reused meanwhile), so
-#: the few kept bound the memory held after a simulator is gone
-TUPLE_KEYS_KEPT = 8
+#: immutable, but its arrays are not: assigning an array's ``shape``, ``dtype`` or ``flags.writeable`` in place
+#: would leave the kept key stale and send it to a compiled variant of other types. Only tuples whose arrays are
+#: never changed that way may be passed (the simulator's own: nothing in wadc assigns them). The tuple is held
+#: (its id cannot be reused meanwhile); 24 keys are eight simulators' three tuples (tables, network, LU), so
+#: interleaved runs keep theirs, and the few kept bound the memory held after a simulator is gone
+TUPLE_KEYS_KEPT = 24
 _TUPLE_KEYS: dict[int, tuple] = {}
 
 

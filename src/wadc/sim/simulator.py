@@ -37,6 +37,7 @@ are not applied and are listed in ``warnings``.
 
 from __future__ import annotations
 
+import errno
 import math
 import mmap
 import sys
@@ -314,9 +315,13 @@ class Simulator:
                 new[:old.shape[0]] = old
                 setattr(self, attr, new)
         if self.max_step is None:
-            # the rows this call will write (a fixed step: exactly these), faulted in one call each
-            populate(self._rec_z[p:need])
-            populate(self._rec_w[p:need])
+            # the rows this call will write (a fixed step: exactly these), faulted in one call each, up to
+            # POPULATE_MAX_BYTES: a long run that fails early must not pay for (and hold) its whole horizon
+            # first; the rows beyond fault as they are written
+            row = self._rec_z.itemsize * (self._rec_z.shape[1] + self._rec_w.shape[1])
+            upto = min(need, p + max(1, POPULATE_MAX_BYTES // max(row, 1)))
+            populate(self._rec_z[p:upto])
+            populate(self._rec_w[p:upto])
 
     def _record_now(self) -> None:
         if not self.record:
@@ -600,6 +605,9 @@ def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
 
 #: arrays from this size on are faulted in by one call before they are written (:func:`populate`)
 POPULATE_MIN_BYTES = 1 << 18
+#: at most this much of a record (z and w rows together) is faulted in ahead by one integrator call: npcc's
+#: 10 s (26 MB) fits; a 600 s run that diverges at once held 167 MiB on Kundur before the cap
+POPULATE_MAX_BYTES = 64 << 20
 #: madvise's MADV_POPULATE_WRITE (Linux 5.14): the pages of a range faulted in, writable, contents kept
 _MADV_POPULATE_WRITE = 23
 
@@ -631,7 +639,7 @@ def populate(a: np.ndarray) -> None:
     them or longer. One call does the same work without the 6,340 traps: 12 against 17 ms for npcc's record,
     alternating in one process (docs/benchmarks.md). A kernel without the advice (before 5.14, EINVAL) turns
     it off; the pages then fault as they are written, as before."""
-    if a.nbytes < POPULATE_MIN_BYTES or _POPULATE[0] is None:
+    if a.nbytes < POPULATE_MIN_BYTES or _POPULATE[0] is None or not a.flags.c_contiguous:
         return
     if _POPULATE[0] is _madvise:
         _POPULATE[0] = _madvise()
@@ -642,7 +650,11 @@ def populate(a: np.ndarray) -> None:
     lo = -(-addr // _PAGE) * _PAGE
     hi = (addr + a.nbytes) // _PAGE * _PAGE
     if hi > lo and fn(lo, hi - lo, _MADV_POPULATE_WRITE) != 0:
-        _POPULATE[0] = None
+        import ctypes
+        # a kernel without the advice (EINVAL) or a system without madvise (ENOSYS) never gains it: stop asking;
+        # a transient failure (EAGAIN, ENOMEM) skips this call only and the pages fault as they are written
+        if ctypes.get_errno() in (errno.EINVAL, errno.ENOSYS, errno.EPERM):
+            _POPULATE[0] = None
 
 
 def _rows(a: np.ndarray, n: int) -> np.ndarray:
