@@ -452,7 +452,11 @@ def test_loss_of_synchronism_is_judged_within_each_island(pss):
     # G2-G4 against their own centre of inertia stay well inside it
     d = np.degrees(np.column_stack([res[f"G{i}.delta"] for i in (2, 3, 4)]))
     assert np.abs(d - d.mean(axis=1, keepdims=True)).max() < 90
+    # the one-island shortcut of the check (one centre of inertia by a dot product) is off once the network
+    # has split: its system-wide weights could pass a point where one island's machines are out of step
+    assert sim._coi_w is None
     # reclosed onto one network again, the whole system is checked against one centre of inertia
     again = Simulator(pss)
     again.add(BranchTrip("T1", 1.0, 1.1))
     assert again.run(2.0).t[-1] == 2.0 and not any("islands" in w for w in again.warnings[1:])
+    assert again._coi_w is not None
