@@ -251,6 +251,13 @@ def test_loss_of_synchronism_is_reported_with_the_results(pss):
     assert isinstance(e, SimulationDiverged) and 1.0 < e.time < 5.0
     assert e.machine in ("G3", "G4") and abs(e.angle_deg) > 180
     assert len(e.results) > 100 and e.results.t[-1] >= e.time
+    # a long run stops within simulator.CHECK_SPAN_S of the slip, not at its end (it integrated all 200 s)
+    from wadc.sim import simulator
+    long = Simulator(pss)
+    long.add(BusFault(8, 1.0, 2.0))
+    with pytest.raises(LossOfSynchronism) as err:
+        long.run(200.0)
+    assert err.value.time < 5.0 and err.value.results.t[-1] <= 2.0 + simulator.CHECK_SPAN_S + 1e-6
     # a cleared fault of 0.1 s stays in synchronism: no false alarm
     ok = Simulator(pss)
     ok.add(BusFault(8, 0.2, 0.3))

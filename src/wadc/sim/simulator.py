@@ -401,7 +401,12 @@ class Simulator:
         while t_end > self.t + 1e-12:
             if self.record:
                 self._ensure_capacity(int(math.ceil((t_end - self.t) / self.h - 1e-9)) + 1)
-                rec_t, rec_z, rec_w, pos = self._rec_t, self._rec_z, self._rec_w, self._rec_pos
+                # a long span is integrated CHECK_SPAN_S at a time (the record handed over ends there: the
+                # kernel returns as with a full buffer, its steps unchanged), so that a loss of synchronism or a
+                # non-finite row stops a 600 s run within that span of it instead of after all 600 s
+                stop = min(self._rec_t.size, int(self._rec_pos[0]) + int(math.ceil(CHECK_SPAN_S / self.h)))
+                rec_t, rec_z, rec_w = self._rec_t[:stop], self._rec_z[:stop], self._rec_w[:stop]
+                pos = self._rec_pos
             else:
                 rec_t, rec_z, rec_w, pos = _EMPTY_T, _EMPTY_Z, _EMPTY_Z, _NO_POS
             if self._lin is None:          # the pattern changed (fall-back): choose a pivot sequence for it
@@ -603,6 +608,10 @@ def record_buffer(shape: tuple[int, ...]) -> np.ndarray:
             _MADVISE(previous)
 
 
+#: simulated seconds one integrator call records at most (of a longer span): how long a run goes on past a loss
+#: of synchronism before it is checked. Spans up to this long are integrated in one call, as before (a new
+#: call restarts an adaptive step's size and a halved step at h, so results of spans above it may differ)
+CHECK_SPAN_S = 30.0
 #: arrays from this size on are faulted in by one call before they are written (:func:`populate`)
 POPULATE_MIN_BYTES = 1 << 18
 #: at most this much of a record (z and w rows together) is faulted in ahead by one integrator call: npcc's
