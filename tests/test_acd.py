@@ -732,6 +732,16 @@ def test_a_rejected_iteration_undoes_the_identifier_refit():
         assert np.array_equal(getattr(one.action, k), getattr(none.action, k)), k
 
 
+def test_reject_lr_factor_one_keeps_the_actor_learning_rate_after_a_rejection():
+    """The acceptance rule's step-size cut is an option (docs/control.md, session 7): with factor 1 a rejected
+    step (an actor step far too large, as in the test above) leaves the actor's learning rate where it was."""
+    budget = dict(n_identify=3, episodes_per_iter=2, n_eval=1, n_val=1, actor_steps=5, t_end=4.0)
+    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), n_iter=1, actor_lr=1.0, reject_lr_factor=1.0,
+                   **budget)
+    assert rep.rejected == [1]
+    assert rep.curve[-1]["actor_lr"] == 1.0
+
+
 def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):
     """training.heldout_cost re-runs train()'s held-out yardstick (same disturbances, communication, stage
     cost) for any controller: for the initial weights and PSS alone it gives the report's numbers, at 50 ms

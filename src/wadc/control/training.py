@@ -511,8 +511,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           spec: ACDSpec | None = None, buses: tuple[int, ...] = TRAIN_FAULT_BUSES,
           gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
           exploration: float = 0.15, mapper: Callable | None = None,
-          n_imitate: int = 0, dagger: int = 0) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          n_imitate: int = 0, dagger: int = 0,
+          reject_lr_factor: float = 0.5) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher".
+    ``reject_lr_factor``: the actor's learning rate is multiplied by it when a step is rejected (1: kept).
 
     ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
     :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
@@ -676,12 +678,12 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         if val < current[0]:
             current = (val, mean_cost(ctrl, d_eval))
             best = (val, copy.deepcopy(ctrl.state_dict()), it + 1)
-        else:       # the step made the validation cost worse: undo it and halve the step size
+        else:       # the step made the validation cost worse: undo it and shrink the step size
             for k, v in before.items():
                 getattr(ctrl.action, k)[...] = v
             for k, v in id_before.items():
                 getattr(ctrl.identifier, k)[...] = v
-            actor_opt.lr *= 0.5
+            actor_opt.lr *= reject_lr_factor
             report.rejected.append(it + 1)
         report.curve.append({"episodes": episodes, "heldout_cost": current[1], "validation_cost": current[0],
                              "accepted": it + 1 not in report.rejected, "actor_lr": actor_opt.lr})
