@@ -22,7 +22,7 @@ Schedule (:func:`train`):
    down the rollout objective through the identifier and the critic. A step (of the action network and,
    when the policy acts on the state predicted to the present, of the identifier's refit) is accepted only
    if it lowers the cost on a separate validation set (a line search on it: a rejected step is undone and the step size
-   halved); after every iteration the held-out cost of the current policy is recorded (the training curve);
+   halved, ``reject_lr_factor``); after every iteration the held-out cost of the current policy is recorded (the training curve);
 4. report the held-out cost of the initial and the kept weights (learning off, same disturbances). If no
    step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
 
