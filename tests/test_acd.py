@@ -740,6 +740,9 @@ def test_reject_lr_factor_one_keeps_the_actor_learning_rate_after_a_rejection():
                    **budget)
     assert rep.rejected == [1]
     assert rep.curve[-1]["actor_lr"] == 1.0
+    for bad in (0.0, -0.5, 1.5):
+        with pytest.raises(ValueError, match="reject_lr_factor"):
+            train(ACDConfig(seed=4), seed=4, cache=SystemCache(), reject_lr_factor=bad)
 
 
 def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):

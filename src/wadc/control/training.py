@@ -520,6 +520,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
     communication and exploration seed, so the weights do not depend on where or in which order the
     episodes run."""
+    if not 0.0 < reject_lr_factor <= 1.0:
+        raise ValueError(f"reject_lr_factor must be in (0, 1] (the actor's step kept or shrunk after a rejected "
+                         f"step), got {reject_lr_factor!r}")
     if init not in INITS:
         raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
     if init == "lqg" and n_imitate < 1:
