@@ -703,3 +703,26 @@ print("ok")
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "nc"))
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def test_parquet_writer_of_an_unchecked_pyarrow_major_goes_through_pyarrow_parquet(tmp_path, monkeypatch):
+    """A pyarrow major newer than results._PARQUET_SINCE knows may have moved write_table's defaults again (27
+    did): its private writer is not used, the file is pyarrow.parquet's own."""
+    import pyarrow as pa
+    import pyarrow._parquet as private
+    import pyarrow.parquet as pq
+
+    from wadc.sim import results
+    table = pa.table({"t": np.linspace(0.0, 1.0, 11)})
+    pq.write_table(table, tmp_path / "b.parquet")
+
+    real = private.ParquetWriter
+
+    def writer(*a, **k):       # pyarrow.parquet's own writer calls it too: only wadc's direct use is refused
+        if sys._getframe(1).f_globals.get("__name__") == "wadc.sim.results":
+            raise AssertionError("the private writer was used")
+        return real(*a, **k)
+    monkeypatch.setattr(pa, "__version__", f"{max(results._PARQUET_SINCE) + 1}.0.0")
+    monkeypatch.setattr(private, "ParquetWriter", writer)
+    results.write_parquet(table, tmp_path / "a.parquet")
+    assert (tmp_path / "a.parquet").read_bytes() == (tmp_path / "b.parquet").read_bytes()

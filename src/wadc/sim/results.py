@@ -32,6 +32,10 @@ _PARQUET_OPTIONS = dict(version="2.6", use_dictionary=True, compression="snappy"
                         write_page_checksum=False, sorting_columns=None, store_decimal_as_integer=False,
                         write_time_adjusted_to_utc=False, max_rows_per_page=None, bloom_filter_options=None,
                         use_content_defined_chunking=False)
+#: what write_table passes on top of those, by pyarrow's major version (each checked byte for byte by
+#: tests/test_startup.py); a newer major than these, whose defaults nobody here has compared, writes through
+#: pyarrow.parquet (pyarrow 27 added min_compression_savings and moved data_page_version to 2.0: the bytes differed)
+_PARQUET_SINCE = {27: dict(data_page_version="2.0", min_compression_savings=0.01)}
 
 
 def write_parquet(table, path) -> None:
@@ -43,10 +47,20 @@ def write_parquet(table, path) -> None:
         writer_class = _parquet.ParquetWriter
     except (ImportError, AttributeError):
         writer_class = None
+    try:
+        major = int(pa.__version__.split(".")[0])
+    except ValueError:
+        major = None
+    if major is None or major > max(_PARQUET_SINCE):
+        writer_class = None
     if writer_class is not None:
+        options = dict(_PARQUET_OPTIONS)
+        for since, extra in _PARQUET_SINCE.items():
+            if major >= since:
+                options.update(extra)
         try:
             with pa.OSFile(str(path), "wb") as sink:
-                writer = writer_class(sink, table.schema, **_PARQUET_OPTIONS)
+                writer = writer_class(sink, table.schema, **options)
                 writer.write_table(table, row_group_size=None)
                 writer.close()
             return
