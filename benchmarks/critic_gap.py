@@ -1,0 +1,140 @@
+"""Where the trained critic's gap to the LQG is *not*: three probes on pre-training's held-out yardstick (issue 8).
+
+    python benchmarks/critic_gap.py --weights W [--json]
+
+``W/wac.npz`` as `wadc train` writes it. Every number is a held-out cost (:func:`wadc.control.training.heldout_cost`:
+the 10 held-out disturbances at 50 ms, the report's 3 at 150 / 300 ms, the stage cost on R, learning off), split
+at 50 ms into its speed part (the same runs scored with R -> 0) and its effort part. Lower is better.
+
+1. ``gain``: the critic's decisions multiplied by c (clipped to +-u_max; the taps fed what is applied). If a
+   higher gain were better on the objective, the actor's optimisation would have stopped short along the
+   simplest direction there is.
+2. ``lead``: each frame read ``lead`` seconds older than it is, so that the identifier predicts that much
+   further ahead. If the prediction to the present lagged (the one-step identifier is sluggish: docs/control.md,
+   session 7), a lead would buy damping.
+3. ``lqg_rate``: the LQG baseline designed at 60 Hz (as evaluated) and at 30 / 20 Hz held between decisions
+   (:class:`wadc.control.training.HeldLQG`): whether the critic's 20 Hz decisions cost the LQG's margin.
+4. ``arx``: R^2 on held-out episodes of the best linear map from the critic's information state (its two speed
+   frames and six action taps), with up to 12 speed frames, to the 20 Hz LQG's decisions along 40 episodes
+   the LQG drives: whether the information state holds what the LQG acts on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from wadc.control.acd import AdaptiveCriticWAC
+from wadc.control.lqr import LQGController, design_lqg
+from wadc.control.training import (LQG_OPERATING_POINT, EpisodeTask, HeldLQG, SystemCache, heldout_cost,
+                                   heldout_pmu, run_episode_task, sample_disturbances)
+from wadc.measurements.pmu import PMUConfig
+
+ARX_SEED = 555          # disturbances of the ARX probe: neither training's nor the held-out seeds
+
+
+class GainWAC(AdaptiveCriticWAC):
+    gain = 1.0
+
+    def act(self, state):
+        super().act(state)
+        if (self.calls - 1) % self.config.decide_every == 0:
+            self.last_u = np.clip(self.last_u * self.gain, -1.0, 1.0)
+        return self.last_u * self.config.u_max
+
+
+class LeadWAC(AdaptiveCriticWAC):
+    lead = 0.0
+
+    def act(self, state):
+        return super().act(dataclasses.replace(state, timestamp=state.timestamp - self.lead))
+
+
+def variant(ctrl: AdaptiveCriticWAC, cls, **attrs) -> AdaptiveCriticWAC:
+    out = copy.deepcopy(ctrl)
+    out.__class__ = cls
+    out.learning = False
+    for k, v in attrs.items():
+        setattr(out, k, v)
+    return out
+
+
+def costs(controller, yardstick: AdaptiveCriticWAC, speed_only: AdaptiveCriticWAC, cache: SystemCache) -> dict:
+    total = heldout_cost(controller, yardstick, cache=cache)
+    speed = heldout_cost(controller, speed_only, cache=cache)
+    return {"objective": total, "speed": speed, "effort": total - speed,
+            "150ms": heldout_cost(controller, yardstick, latency=0.15, cache=cache),
+            "300ms": heldout_cost(controller, yardstick, latency=0.3, cache=cache)}
+
+
+def arx_r2(wac: AdaptiveCriticWAC, design, cache: SystemCache, frames=(1, 2, 4, 12), n: int = 40) -> dict:
+    rows = []
+    for d in sample_disturbances(n, ARX_SEED):
+        task = EpisodeTask(d, copy.deepcopy(wac), heldout_pmu(0.05, 0), 8.0, record=True, behaviour=HeldLQG(design))
+        rows += [(S, U) for S, U, _, _ in run_episode_task(task, cache).rows]
+    nx, nu, L = wac.n_x, wac.n_u, wac.config.u_taps
+
+    def features(S, m):
+        X = [S[:, :nx], S[:, nx:2 * nx]] + [np.vstack([np.zeros((j - 1, nx)), S[:-(j - 1), nx:2 * nx]])
+                                            for j in range(2, m)]
+        return np.hstack(X[:m] + [S[:, 2 * nx:2 * nx + L * nu]])
+    fit_rows, test_rows = rows[:len(rows) * 7 // 10], rows[len(rows) * 7 // 10:]
+    out = {}
+    for m in frames:
+        A = np.vstack([features(S, m) for S, _ in fit_rows])
+        Y = np.vstack([U for _, U in fit_rows])
+        K = np.linalg.solve(A.T @ A + 1e-6 * np.trace(A.T @ A) / A.shape[1] * np.eye(A.shape[1]), A.T @ Y)
+        At = np.vstack([features(S, m) for S, _ in test_rows])
+        Yt = np.vstack([U for _, U in test_rows])
+        r2 = 1 - ((Yt - At @ K) ** 2).sum(0) / ((Yt - Yt.mean(0)) ** 2).sum(0)
+        out[m] = dict(zip(wac.channels, np.round(r2, 3).tolist()))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weights", type=Path, required=True, help="folder with wac.npz (wadc train)")
+    ap.add_argument("--gains", default="0.8,1,1.25,1.5,2")
+    ap.add_argument("--leads", default="-0.025,0,0.025,0.05,0.1", help="seconds")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    t0, load0 = time.perf_counter(), os.getloadavg()[0]
+    wac = AdaptiveCriticWAC.load(args.weights / "wac.npz")
+    wac.learning = False
+    speed_only = copy.deepcopy(wac)
+    speed_only.config.R, speed_only.config.R_train = 1e-12, None
+    cache = SystemCache()
+    out = {"gain": {}, "lead": {}, "lqg_rate": {}}
+    for g in map(float, args.gains.split(",")):
+        out["gain"][g] = costs(variant(wac, GainWAC, gain=g), wac, speed_only, cache)
+    for lead in map(float, args.leads.split(",")):
+        out["lead"][lead] = costs(variant(wac, LeadWAC, lead=lead), wac, speed_only, cache)
+    plant = cache.get(*LQG_OPERATING_POINT)
+    for rate in (60.0, 30.0, 20.0):
+        design = design_lqg(plant, PMUConfig(rate=rate, latency=0.05))
+        out["lqg_rate"][rate] = costs(LQGController(design) if rate == 60.0 else HeldLQG(design), wac, speed_only,
+                                      cache)
+        if rate == 20.0:
+            out["arx"] = arx_r2(wac, design, cache)
+    out["wall_s"], out["load"] = time.perf_counter() - t0, [load0, os.getloadavg()[0]]
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return
+    for probe in ("gain", "lead", "lqg_rate"):
+        for k, c in out[probe].items():
+            print(f"{probe} {k:>6}: objective {c['objective']:.4f} (speed {c['speed']:.4f}, effort {c['effort']:.4f}) "
+                  f"150 ms {c['150ms']:.4f} 300 ms {c['300ms']:.4f}")
+    for m, r2 in out["arx"].items():
+        print(f"arx, {m:2d} speed frames: R^2 {r2}")
+    print(f"{out['wall_s']:.0f} s, load {out['load'][0]:.2f} -> {out['load'][1]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
