@@ -554,6 +554,34 @@ def test_ahead_of_time_calls_are_type_checked(capsys):
     assert "no ahead-of-time variant" in capsys.readouterr().err
 
 
+def test_ahead_of_time_array_keys_looked_up_equal_the_full_derivation():
+    # value_key looks an array's key up by (dtype, ndim, flag bits): every kind of array must get the key the
+    # full derivation (and numba's typing) gives, on the first call and on the looked-up ones after it
+    import numba
+
+    from wadc.sim import aot
+    base = np.zeros((4, 6))
+    ro = np.zeros((4, 6))
+    ro.flags.writeable = False
+    misaligned = np.frombuffer(np.zeros(8 * 7, dtype=np.uint8)[1:1 + 8 * 6], dtype=np.float64)
+    arrays = [base, base.T, base[:, ::2], base[1], base[:, 1], ro, ro.T, np.zeros(5), np.zeros((0, 3)),
+              np.zeros((2, 3, 4)), np.zeros(3, dtype=">f8"), np.zeros(3, dtype=np.int64), np.zeros(3, dtype=bool),
+              np.zeros(3, dtype=complex), misaligned, np.zeros((3, 3), order="F")]
+    assert not misaligned.flags.aligned
+    aot._ARRAY_KEYS.clear()
+    for rnd in range(2):
+        for a in arrays:
+            assert aot.value_key(a) == aot._value_key(a), (rnd, a.dtype, a.shape, a.flags)
+    # numba does not type non-native byte orders, and types a misaligned array as aligned: wadc's key keeps it
+    # apart (no compiled variant is aligned=False, so it goes to numba's kernel, which copes)
+    supported = [a for a in arrays if a.dtype != ">f8" and a is not misaligned]
+    assert [aot.value_key(a) for a in supported] == [aot.type_key(numba.typeof(a)) for a in supported]
+    assert len({aot.value_key(a) for a in arrays}) == len(aot._ARRAY_KEYS) - 1 < len(arrays)
+    for v, key in ((True, "bool"), (np.bool_(False), "bool"), (3, "int64"), (np.int64(3), "int64"),
+                   (1.5, "float64"), (np.float64(1.5), "float64")):
+        assert aot.value_key(v) == aot._value_key(v) == key
+
+
 def test_ahead_of_time_tuple_keys_are_kept_per_tuple():
     # the simulator passes the same tuples (device tables, network, LU) at every call: their keys are kept,
     # each for its own tuple object (held, so its id is not reused), and equal the keys computed afresh

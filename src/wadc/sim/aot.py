@@ -93,9 +93,33 @@ TUPLE_KEYS_KEPT = 24
 _TUPLE_KEYS: dict[int, tuple] = {}
 
 
+#: numpy's flag bits (NPY_ARRAY_C_CONTIGUOUS, _F_CONTIGUOUS, _ALIGNED, _WRITEABLE) that, with the dtype and
+#: the number of dimensions, decide an array's key: together they determine :func:`_value_key` of it exactly
+_ARRAY_FLAG_BITS = 0x1 | 0x2 | 0x100 | 0x400
+#: array keys by (dtype, ndim, those flag bits): a few entries (one per kind of array passed), never stale
+_ARRAY_KEYS: dict[tuple, tuple] = {}
+_SCALAR_KEYS = {bool: "bool", np.bool_: "bool", int: "int64", np.int64: "int64", float: "float64",
+                np.float64: "float64"}
+
+
 def value_key(x):
-    """The compiled type an argument would be given (numba.typeof's distinctions that change the code)."""
-    if isinstance(x, tuple):
+    """The compiled type an argument would be given (numba.typeof's distinctions that change the code).
+
+    Called for every argument of every kernel call (22 per integrator call), so the common kinds take a
+    short way: an array's key is looked up by its dtype, ndim and flag bits (one attribute each; the full
+    derivation cost 0.8 us an argument, 18 of a stepped call's 51 us on Kundur), a scalar's by its exact
+    type, a tuple's by the tuple itself. Anything else (subclasses included) is derived in full."""
+    t = type(x)
+    if t is np.ndarray:
+        probe = (x.dtype, x.ndim, x.flags.num & _ARRAY_FLAG_BITS)
+        key = _ARRAY_KEYS.get(probe)
+        if key is None:
+            key = _ARRAY_KEYS[probe] = _value_key(x)
+        return key
+    key = _SCALAR_KEYS.get(t)
+    if key is not None:
+        return key
+    if t is tuple:
         hit = _TUPLE_KEYS.get(id(x))
         if hit is not None and hit[0] is x:
             return hit[1]
@@ -156,7 +180,7 @@ class Entry:
         self.fallback = fallback
 
     def __call__(self, *args):
-        fn = self.variants.get(tuple(value_key(a) for a in args))
+        fn = self.variants.get(tuple(map(value_key, args)))
         if fn is None:
             notice(f"{self.__name__}: no ahead-of-time variant for these argument types, numba's kernel serves")
             return self.fallback(*args)
