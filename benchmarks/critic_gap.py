@@ -17,6 +17,10 @@ at 50 ms into its speed part (the same runs scored with R -> 0) and its effort p
 4. ``arx``: R^2 on held-out episodes of the best linear map from the critic's information state (its two speed
    frames and six action taps), with up to 12 speed frames, to the 20 Hz LQG's decisions along 40 episodes
    the LQG drives: whether the information state holds what the LQG acts on.
+5. ``clone``: that linear map as a controller (behaviour cloning of the 20 Hz LQG along 30 episodes it drives, on
+   received frames: no prediction, no age), scored on the held-out yardstick *and* on the 26 nominal runs of
+   `wadc evaluate` (IAE of omega_31, "better" = 1 % lower, as the suite counts it) beside the trained critic and
+   the LQG: whether pre-training's held-out objective ranks controllers as the evaluation does.
 """
 
 from __future__ import annotations
@@ -38,6 +42,73 @@ from wadc.control.training import (LQG_OPERATING_POINT, EpisodeTask, HeldLQG, Sy
 from wadc.measurements.pmu import PMUConfig
 
 ARX_SEED = 555          # disturbances of the ARX probe: neither training's nor the held-out seeds
+CLONE_SEED = 777        # and of the clone's episodes
+
+
+class LinearClone:
+    """u = clip(K f) on f = (the newest ``frames`` scaled frames at the critic's decisions, its six action taps),
+    deciding every ``decide_every`` frames as the critic does; with a ``labeller`` it also records (f, the
+    labeller's decision) and, with ``drive``, lets the labeller act."""
+
+    def __init__(self, wac: AdaptiveCriticWAC, frames: int = 2, K: np.ndarray | None = None):
+        self.wac, self.frames, self.L = wac, frames, wac.config.u_taps
+        self.channels = list(wac.channels)
+        self.K = np.zeros((frames * wac.n_x + self.L * wac.n_u, wac.n_u)) if K is None else K
+        self.labeller, self.drive, self.rows = None, False, []
+        self.reset()
+
+    def reset(self):
+        self.calls, self.u = 0, np.zeros(self.wac.n_u)
+        self.X, self.U = np.zeros((self.frames, self.wac.n_x)), np.zeros((self.L, self.wac.n_u))
+        if self.labeller is not None:
+            self.labeller.reset()
+
+    def act(self, state):
+        u_max = self.wac.config.u_max
+        self.calls += 1
+        if (self.calls - 1) % self.wac.config.decide_every:
+            return self.u * u_max
+        self.X = np.vstack([self.wac.scale_x(state), self.X[:-1]])
+        f = np.concatenate([self.X.ravel(), self.U.ravel()])
+        u = np.clip(f @ self.K, -1.0, 1.0)
+        if self.labeller is not None:
+            label = np.clip(self.labeller.act(state) / u_max, -1.0, 1.0)
+            self.rows.append((f, label))
+            u = label if self.drive else u
+            self.labeller.applied(u * u_max)
+        self.U = np.vstack([u, self.U[:-1]])
+        self.u = u
+        return u * u_max
+
+
+def fit_clone(wac: AdaptiveCriticWAC, design, cache: SystemCache, n: int = 30) -> LinearClone:
+    from wadc.control.loop import Supervisor
+    from wadc.control.training import TRAIN_STALE_AFTER, run_episode
+    rows = []
+    for d in sample_disturbances(n, CLONE_SEED):
+        c = LinearClone(wac)
+        c.labeller, c.drive = HeldLQG(design), True
+        c.reset()
+        run_episode(cache.get(d.wind, d.load), d, c, 8.0, heldout_pmu(0.05, 0),
+                    supervisor=Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None))
+        rows += c.rows
+    F, Y = np.array([f for f, _ in rows]), np.array([u for _, u in rows])
+    K = np.linalg.solve(F.T @ F + 1e-4 * np.trace(F.T @ F) / F.shape[1] * np.eye(F.shape[1]), F.T @ Y)
+    return LinearClone(wac, K=K)
+
+
+def nominal_suite(controllers: dict) -> dict:
+    """IAE of omega_31 on the 26 nominal runs of `wadc evaluate`, per controller (a key -> controller, or 'lqr')."""
+    from wadc.studies.evaluate import evaluate, suite
+    from wadc.studies.runner import Runner
+    cases = [c for c in suite() if c.group == "nominal"]
+    out = {}
+    for name, ctrl in controllers.items():
+        key, weights = ("lqr", {}) if ctrl == "lqr" else ("wac", {"wac": ctrl})
+        # no latency schedule (the clone has no linear realisation to certify): at 50 ms it is 1 for the others
+        ev = evaluate(controllers=[key], weights=weights, cases=cases, runner=Runner(serial=True), schedule=False)
+        out[name] = {r["scenario"]: r["iae_omega31"] for r in ev.rows if r["stable"]}
+    return out
 
 
 class GainWAC(AdaptiveCriticWAC):
@@ -103,6 +174,7 @@ def main() -> None:
     ap.add_argument("--weights", type=Path, required=True, help="folder with wac.npz (wadc train)")
     ap.add_argument("--gains", default="0.8,1,1.25,1.5,2")
     ap.add_argument("--leads", default="-0.025,0,0.025,0.05,0.1", help="seconds")
+    ap.add_argument("--no-clone", dest="clone", action="store_false", help="skip probe 5 (about a minute)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
@@ -123,6 +195,15 @@ def main() -> None:
                                       cache)
         if rate == 20.0:
             out["arx"] = arx_r2(wac, design, cache)
+            if args.clone:
+                clone = fit_clone(wac, design, cache)
+                clone.learning = False
+                out["clone"] = costs(clone, wac, speed_only, cache)
+                iae = nominal_suite({"wac": wac, "clone": clone, "lqr": "lqr"})
+                out["nominal_suite"] = {
+                    name: {"better_than_lqr": sum(v <= 0.99 * iae["lqr"][s] for s, v in iae[name].items()),
+                           "median_iae_to_lqr": float(np.median([v / iae["lqr"][s] for s, v in iae[name].items()])),
+                           "runs": len(iae[name])} for name in ("wac", "clone")}
     out["wall_s"], out["load"] = time.perf_counter() - t0, [load0, os.getloadavg()[0]]
     if args.json:
         print(json.dumps(out, indent=1))
@@ -133,6 +214,13 @@ def main() -> None:
                   f"150 ms {c['150ms']:.4f} 300 ms {c['300ms']:.4f}")
     for m, r2 in out["arx"].items():
         print(f"arx, {m:2d} speed frames: R^2 {r2}")
+    if "clone" in out:
+        c = out["clone"]
+        print(f"clone: objective {c['objective']:.4f} (speed {c['speed']:.4f}, effort {c['effort']:.4f}) "
+              f"150 ms {c['150ms']:.4f} 300 ms {c['300ms']:.4f}")
+        for name, r in out["nominal_suite"].items():
+            print(f"nominal suite, {name}: better than the LQG in {r['better_than_lqr']} of {r['runs']}, "
+                  f"median IAE / LQG {r['median_iae_to_lqr']:.3f}")
     print(f"{out['wall_s']:.0f} s, load {out['load'][0]:.2f} -> {out['load'][1]:.2f}")
 
 
