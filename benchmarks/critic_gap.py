@@ -1,4 +1,4 @@
-"""Where the trained critic's gap to the LQG is *not*: three probes on pre-training's held-out yardstick (issue 8).
+"""Where the trained critic's gap to the LQG is *not*: five probes, four on pre-training's held-out yardstick (issue 8).
 
     python benchmarks/critic_gap.py --weights W [--json]
 
@@ -12,15 +12,18 @@ at 50 ms into its speed part (the same runs scored with R -> 0) and its effort p
 2. ``lead``: each frame read ``lead`` seconds older than it is, so that the identifier predicts that much
    further ahead. If the prediction to the present lagged (the one-step identifier is sluggish: docs/control.md,
    session 7), a lead would buy damping.
-3. ``lqg_rate``: the LQG baseline designed at 60 Hz (as evaluated) and at 30 / 20 Hz held between decisions
-   (:class:`wadc.control.training.HeldLQG`): whether the critic's 20 Hz decisions cost the LQG's margin.
+3. ``lqg_rate``: the LQG baseline designed at 60 Hz (as evaluated) and at 30 / 20 Hz, deciding once per its own
+   period and holding its output in between (:class:`wadc.control.training.HeldLQG`; its instants are its own,
+   not the critic's): whether deciding at the critic's 20 Hz costs the LQG its margin.
 4. ``arx``: R^2 on held-out episodes of the best linear map from the critic's information state (its two speed
    frames and six action taps), with up to 12 speed frames, to the 20 Hz LQG's decisions along 40 episodes
-   the LQG drives: whether the information state holds what the LQG acts on.
+   the LQG drives: whether the information state holds what the LQG acts on (0 frames: the action taps alone,
+   the part an autoregression on the LQG's own past output explains).
 5. ``clone``: that linear map as a controller (behaviour cloning of the 20 Hz LQG along 30 episodes it drives, on
    received frames: no prediction, no age), scored on the held-out yardstick *and* on the 26 nominal runs of
-   `wadc evaluate` (IAE of omega_31, "better" = 1 % lower, as the suite counts it) beside the trained critic and
-   the LQG: whether pre-training's held-out objective ranks controllers as the evaluation does.
+   `wadc evaluate` (IAE of omega_31, "better" = 1 % lower, as the suite counts it; an unstable run loses) beside
+   the trained critic with learning off (`wac-frozen`, as the yardstick scores it) and the LQG, all without the
+   latency schedule: whether pre-training's held-out objective ranks controllers as the evaluation does.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import argparse
 import copy
 import dataclasses
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -98,16 +102,17 @@ def fit_clone(wac: AdaptiveCriticWAC, design, cache: SystemCache, n: int = 30) -
 
 
 def nominal_suite(controllers: dict) -> dict:
-    """IAE of omega_31 on the 26 nominal runs of `wadc evaluate`, per controller (a key -> controller, or 'lqr')."""
+    """IAE of omega_31 on the 26 nominal runs of `wadc evaluate`, per controller (a name -> controller, 'lqr', or
+    a critic run as `wac-frozen`: learning off); an unstable run's IAE is infinite."""
     from wadc.studies.evaluate import evaluate, suite
     from wadc.studies.runner import Runner
     cases = [c for c in suite() if c.group == "nominal"]
     out = {}
     for name, ctrl in controllers.items():
-        key, weights = ("lqr", {}) if ctrl == "lqr" else ("wac", {"wac": ctrl})
+        key, weights = ("lqr", {}) if ctrl == "lqr" else ("wac-frozen", {"wac": ctrl})
         # no latency schedule (the clone has no linear realisation to certify): at 50 ms it is 1 for the others
         ev = evaluate(controllers=[key], weights=weights, cases=cases, runner=Runner(serial=True), schedule=False)
-        out[name] = {r["scenario"]: r["iae_omega31"] for r in ev.rows if r["stable"]}
+        out[name] = {r["scenario"]: r["iae_omega31"] if r["stable"] else math.inf for r in ev.rows}
     return out
 
 
@@ -145,7 +150,7 @@ def costs(controller, yardstick: AdaptiveCriticWAC, speed_only: AdaptiveCriticWA
             "300ms": heldout_cost(controller, yardstick, latency=0.3, cache=cache)}
 
 
-def arx_r2(wac: AdaptiveCriticWAC, design, cache: SystemCache, frames=(1, 2, 4, 12), n: int = 40) -> dict:
+def arx_r2(wac: AdaptiveCriticWAC, design, cache: SystemCache, frames=(0, 1, 2, 4, 12), n: int = 40) -> dict:
     rows = []
     for d in sample_disturbances(n, ARX_SEED):
         task = EpisodeTask(d, copy.deepcopy(wac), heldout_pmu(0.05, 0), 8.0, record=True, behaviour=HeldLQG(design))
@@ -200,8 +205,11 @@ def main() -> None:
                 clone.learning = False
                 out["clone"] = costs(clone, wac, speed_only, cache)
                 iae = nominal_suite({"wac": wac, "clone": clone, "lqr": "lqr"})
+                def better(v, ref):          # the suite's rule: stable and 1 % lower, or against an unstable run
+                    return v < math.inf and (ref == math.inf or v <= 0.99 * ref)
                 out["nominal_suite"] = {
-                    name: {"better_than_lqr": sum(v <= 0.99 * iae["lqr"][s] for s, v in iae[name].items()),
+                    name: {"better_than_lqr": sum(better(v, iae["lqr"][s]) for s, v in iae[name].items()),
+                           "unstable": sum(v == math.inf for v in iae[name].values()),
                            "median_iae_to_lqr": float(np.median([v / iae["lqr"][s] for s, v in iae[name].items()])),
                            "runs": len(iae[name])} for name in ("wac", "clone")}
     out["wall_s"], out["load"] = time.perf_counter() - t0, [load0, os.getloadavg()[0]]
@@ -220,7 +228,7 @@ def main() -> None:
               f"150 ms {c['150ms']:.4f} 300 ms {c['300ms']:.4f}")
         for name, r in out["nominal_suite"].items():
             print(f"nominal suite, {name}: better than the LQG in {r['better_than_lqr']} of {r['runs']}, "
-                  f"median IAE / LQG {r['median_iae_to_lqr']:.3f}")
+                  f"median IAE / LQG {r['median_iae_to_lqr']:.3f}, unstable {r['unstable']}")
     print(f"{out['wall_s']:.0f} s, load {out['load'][0]:.2f} -> {out['load'][1]:.2f}")
 
 
