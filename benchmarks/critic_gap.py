@@ -40,10 +40,13 @@ from pathlib import Path
 import numpy as np
 
 from wadc.control.acd import AdaptiveCriticWAC
+from wadc.control.loop import Supervisor
 from wadc.control.lqr import LQGController, design_lqg
-from wadc.control.training import (LQG_OPERATING_POINT, EpisodeTask, HeldLQG, SystemCache, heldout_cost,
-                                   heldout_pmu, run_episode_task, sample_disturbances)
+from wadc.control.training import (LQG_OPERATING_POINT, TRAIN_STALE_AFTER, EpisodeTask, HeldLQG, SystemCache,
+                                   heldout_cost, heldout_pmu, run_episode, run_episode_task, sample_disturbances)
 from wadc.measurements.pmu import PMUConfig
+from wadc.studies.evaluate import evaluate, suite
+from wadc.studies.runner import Runner
 
 ARX_SEED = 555          # disturbances of the ARX probe: neither training's nor the held-out seeds
 CLONE_SEED = 777        # and of the clone's episodes
@@ -86,8 +89,6 @@ class LinearClone:
 
 
 def fit_clone(wac: AdaptiveCriticWAC, design, cache: SystemCache, n: int = 30) -> LinearClone:
-    from wadc.control.loop import Supervisor
-    from wadc.control.training import TRAIN_STALE_AFTER, run_episode
     rows = []
     for d in sample_disturbances(n, CLONE_SEED):
         c = LinearClone(wac)
@@ -104,8 +105,6 @@ def fit_clone(wac: AdaptiveCriticWAC, design, cache: SystemCache, n: int = 30) -
 def nominal_suite(controllers: dict) -> dict:
     """IAE of omega_31 on the 26 nominal runs of `wadc evaluate`, per controller (a name -> controller, 'lqr', or
     a critic run as `wac-frozen`: learning off); an unstable run's IAE is infinite."""
-    from wadc.studies.evaluate import evaluate, suite
-    from wadc.studies.runner import Runner
     cases = [c for c in suite() if c.group == "nominal"]
     out = {}
     for name, ctrl in controllers.items():
