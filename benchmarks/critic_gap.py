@@ -109,7 +109,8 @@ def nominal_suite(controllers: dict) -> dict:
     out = {}
     for name, ctrl in controllers.items():
         key, weights = ("lqr", {}) if ctrl == "lqr" else ("wac-frozen", {"wac": ctrl})
-        # no latency schedule (the clone has no linear realisation to certify): at 50 ms it is 1 for the others
+        # no latency schedule (the clone has no linear realisation to certify); for the critic and the LQG it is 1
+        # at the nominal 50-67 ms frame ages (summary.json of session 8's full `wadc evaluate`)
         ev = evaluate(controllers=[key], weights=weights, cases=cases, runner=Runner(serial=True), schedule=False)
         out[name] = {r["scenario"]: r["iae_omega31"] if r["stable"] else math.inf for r in ev.rows}
     return out
