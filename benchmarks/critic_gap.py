@@ -1,6 +1,6 @@
-"""Where the trained critic's gap to the LQG is *not*: five probes, four on pre-training's held-out yardstick (issue 8).
+"""Where the trained critic's gap to the LQG is *not*: six probes, five on pre-training's held-out yardstick (issue 8).
 
-    python benchmarks/critic_gap.py --weights W [--json]
+    python benchmarks/critic_gap.py --weights W [--json] [--no-clone] [--residual]
 
 ``W/wac.npz`` as `wadc train` writes it. Every number is a held-out cost (:func:`wadc.control.training.heldout_cost`:
 the 10 held-out disturbances at 50 ms, the report's 3 at 150 / 300 ms, the stage cost on R, learning off), split
@@ -24,6 +24,11 @@ at 50 ms into its speed part (the same runs scored with R -> 0) and its effort p
    `wadc evaluate` (IAE of omega_31, "better" = 1 % lower, as the suite counts it; an unstable run loses) beside
    the trained critic with learning off (`wac-frozen`, as the yardstick scores it) and the LQG, all without the
    latency schedule: whether pre-training's held-out objective ranks controllers as the evaluation does.
+6. ``residual`` (``--residual``, about two minutes): the critic trained as a correction on the LQG
+   (``train(prior=LQGController(...), init="zero")``: the LQG baseline as designed, 60 Hz, in the loop, the action
+   network's output layer at zero, so that the initial policy is the LQG itself; the critic's taps, identifier
+   and stage cost see only the correction, the LQG is part of the plant it learns), full budget, seed 0, scored
+   like probe 5: whether the critic's training can improve on the LQG when it starts there.
 """
 
 from __future__ import annotations
@@ -42,8 +47,8 @@ import numpy as np
 from wadc.control.acd import AdaptiveCriticWAC
 from wadc.control.loop import Supervisor
 from wadc.control.lqr import LQGController, design_lqg
-from wadc.control.training import (LQG_OPERATING_POINT, TRAIN_STALE_AFTER, EpisodeTask, HeldLQG, SystemCache,
-                                   heldout_cost, heldout_pmu, run_episode, run_episode_task, sample_disturbances)
+from wadc.control.training import (BUDGETS, LQG_OPERATING_POINT, TRAIN_STALE_AFTER, EpisodeTask, HeldLQG, SystemCache,
+                                   heldout_cost, heldout_pmu, run_episode, run_episode_task, sample_disturbances, train)
 from wadc.measurements.pmu import PMUConfig
 from wadc.studies.evaluate import evaluate, suite
 from wadc.studies.runner import Runner
@@ -174,12 +179,28 @@ def arx_r2(wac: AdaptiveCriticWAC, design, cache: SystemCache, frames=(0, 1, 2, 
     return out
 
 
+def residual_probe(wac: AdaptiveCriticWAC, speed_only: AdaptiveCriticWAC, cache: SystemCache) -> dict:
+    from wadc.studies.paper import acd_config
+    config, _ = acd_config("wac", 0)
+    design = design_lqg(cache.get(*LQG_OPERATING_POINT), PMUConfig(rate=60.0, latency=0.05))
+    ctrl, rep = train(config, init="zero", seed=0, cache=cache, prior=LQGController(design), **BUDGETS["full"])
+    ctrl.learning = False
+    out = {"heldout_cost_init": rep.heldout_cost_init, "heldout_cost_trained": rep.heldout_cost_trained,
+           "rejected": rep.rejected, **costs(ctrl, wac, speed_only, cache)}
+    iae = nominal_suite({"residual": ctrl, "lqr": "lqr"})
+    ratios = [v / iae["lqr"][s] for s, v in iae["residual"].items()]
+    out.update(runs=len(ratios), better_than_lqr=sum(r <= 0.99 for r in ratios),
+               worse_than_lqr=sum(r >= 1.01 for r in ratios), median_iae_to_lqr=float(np.median(ratios)))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", type=Path, required=True, help="folder with wac.npz (wadc train)")
     ap.add_argument("--gains", default="0.8,1,1.25,1.5,2")
     ap.add_argument("--leads", default="-0.025,0,0.025,0.05,0.1", help="seconds")
     ap.add_argument("--no-clone", dest="clone", action="store_false", help="skip probe 5 (about a minute)")
+    ap.add_argument("--residual", action="store_true", help="run probe 6 (about two minutes)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
@@ -212,6 +233,8 @@ def main() -> None:
                            "unstable": sum(v == math.inf for v in iae[name].values()),
                            "median_iae_to_lqr": float(np.median([v / iae["lqr"][s] for s, v in iae[name].items()])),
                            "runs": len(iae[name])} for name in ("wac", "clone")}
+    if args.residual:
+        out["residual"] = residual_probe(wac, speed_only, cache)
     out["wall_s"], out["load"] = time.perf_counter() - t0, [load0, os.getloadavg()[0]]
     if args.json:
         print(json.dumps(out, indent=1))
@@ -229,6 +252,12 @@ def main() -> None:
         for name, r in out["nominal_suite"].items():
             print(f"nominal suite, {name}: better than the LQG in {r['better_than_lqr']} of {r['runs']}, "
                   f"median IAE / LQG {r['median_iae_to_lqr']:.3f}, unstable {r['unstable']}")
+    if "residual" in out:
+        r = out["residual"]
+        print(f"residual on the LQG: held-out {r['heldout_cost_init']:.4f} -> {r['heldout_cost_trained']:.4f} "
+              f"(iterations rejected {r['rejected']}); objective {r['objective']:.4f} (speed {r['speed']:.4f}, "
+              f"effort {r['effort']:.4f}); nominal suite: better than the LQG in {r['better_than_lqr']} of {r['runs']}, "
+              f"worse in {r['worse_than_lqr']}, median IAE / LQG {r['median_iae_to_lqr']:.3f}")
     print(f"{out['wall_s']:.0f} s, load {out['load'][0]:.2f} -> {out['load'][1]:.2f}")
 
 

@@ -5,6 +5,7 @@ independent route (a discrete-time run of the runtime controller, ringdown again
 nonlinear claim on the paper's case 2 against PSS alone.
 """
 
+import copy
 import json
 import math
 
@@ -165,6 +166,47 @@ def test_lqg_observer_converges_on_a_linear_run(wa):
     rel = np.array([np.linalg.norm(z - W @ xs[i]) / np.linalg.norm(W @ xs[i]) for i, z in ctrl.trace])
     assert rel[0] > 0.4                        # the filter starts from zero while the plant rings
     assert rel[180] < 0.15 and rel[390] < 0.03, rel[[0, 60, 180, 390]]
+
+
+def test_a_critic_on_the_lqg_prior_starts_as_the_lqg_and_the_prior_predicts_with_the_sum(wa, tmp_path):
+    """A residual critic (``AdaptiveCriticWAC.prior``, ``train(prior=..., init="zero")``): with the action
+    network's output layer at zero it is the LQG itself, bit for bit; with a correction, the plant gets the
+    clipped sum and the LQG's prediction over the latency is fed that sum, not its own output."""
+    from wadc.control.acd import AdaptiveCriticWAC
+    from wadc.control.training import train
+    d = design_lqg(pmu=PMUConfig(rate=60.0, latency=0.05), model=wa)
+    _, w_lqg, _ = _linear_run(wa, LQGController(d), delay=d.delay, n=240, size=1e-3)
+    critic = AdaptiveCriticWAC()
+    critic.learning = False
+    critic.prior = LQGController(d)
+    corrected = copy.deepcopy(critic)
+    critic.action.W2[...] = 0.0
+    critic.action.b2[...] = 0.0
+    _, w_zero, _ = _linear_run(wa, critic, delay=d.delay, n=240, size=1e-3)
+    np.testing.assert_array_equal(w_zero, w_lqg)
+
+    sent = []
+
+    class Recording(LQGController):
+        def applied(self, u):
+            super().applied(u)
+            sent.append((self.k, self.u_hist[self.k].copy()))
+    corrected.action.W2 *= 300.0            # a correction large enough to move the plant
+    corrected.prior = Recording(d)
+    totals = []
+    act = corrected.act
+    corrected.act = lambda state: totals.append(act(state)) or totals[-1]
+    _, w_res, _ = _linear_run(wa, corrected, delay=d.delay, n=240, size=1e-3)
+    assert np.max(np.abs(w_res - w_lqg)) > 1e-3 * np.max(np.abs(w_lqg))
+    assert len(sent) == len(totals) and all(np.array_equal(u, v) for (_, u), v in zip(sent, totals))
+    assert max(np.max(np.abs(v)) for v in totals) <= 0.1
+    with pytest.raises(ValueError, match="correction on a prior"):
+        corrected.save(tmp_path / "residual.npz")
+
+    class Wrong:
+        channels = ["G1.exc.vaux"]
+    with pytest.raises(ValueError, match="same channels"):
+        train(prior=Wrong(), n_identify=1, n_iter=1)
 
 
 def test_lqg_beats_pss_alone_on_case2(study):

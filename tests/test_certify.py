@@ -186,6 +186,19 @@ def test_teacher_on_area_signals_leaves_the_local_modes_to_the_pss(wa):
     assert c_area.modes.zeta_rotor >= c_area.modes.zeta_inter_area - 1e-9    # the local modes are not the limit
 
 
+def test_teacher_local_age_feeds_back_own_speeds_only_for_fresh_frames(wa):
+    """``TeacherLaw.local_age`` (``ACDConfig.teacher_local_age``): own speeds up to that age, area signals from
+    twice it, linear in between; the certification linearises the law at the age the delay gives."""
+    own, blend = TeacherLaw(), TeacherLaw(areas=True, local_age=0.1)
+    local, z = np.array([1e-3, -1e-3, 2e-3, -2e-3]), np.zeros(2)
+    np.testing.assert_allclose(blend.law(local, z, 0.05), own.law(local, z), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(blend.law(local, z, 0.15), 0.5 * own.law(local, z), rtol=0, atol=1e-15)
+    assert np.abs(blend.law(local, z, 0.2)).max() < 1e-15 and np.abs(blend.law(local, z)).max() < 1e-15
+    np.testing.assert_allclose(realise(blend, wa, T, 3).D[0], realise(own, wa, T, 3).D[0], atol=1e-9)
+    np.testing.assert_allclose(realise(blend, wa, T, 12).D[0], realise(TeacherLaw(areas=True), wa, T, 12).D[0],
+                               atol=1e-9)
+
+
 def test_teacher_on_area_signals_needs_two_areas():
     from wadc.control.acd import ACDSpec
     spec = ACDSpec(("G1", "G2"), (10.0, 10.0), (), ("G1.exc.vaux", "G2.exc.vaux"), (1, 1))

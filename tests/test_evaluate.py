@@ -234,6 +234,9 @@ def test_the_teacher_row_is_the_loaded_critics_initialisation(tmp_path):
     save_weights(tmp_path / "old.npz", w)
     study.weights = {"wac-dhp": AdaptiveCriticWAC.load(tmp_path / "old.npz")}
     assert study.controller("teacher").areas is False
+    assert study.controller("teacher").local_age == 0.0
+    study.weights = {"wac": AdaptiveCriticWAC(ACDConfig(teacher_local_age=0.075, seed=1))}
+    assert study.controller("teacher").local_age == 0.075
 
 
 def test_wac_init_loads_from_the_weights_folder_and_older_folders_still_evaluate(tmp_path):

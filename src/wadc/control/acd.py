@@ -247,6 +247,7 @@ class ACDConfig:
     predict: bool = True
     frame_rate: float = 60.0          # PMU frames/s: an identifier step is decide_every / frame_rate s
     teacher_areas: bool = True        # the warm start imitates the teacher law on area signals (TeacherLaw.areas)
+    teacher_local_age: float = 0.0    # s: and on each machine's own speed for frames this fresh (TeacherLaw.local_age)
     # decisions the identifier is fitted over in pre-training: the mean of its k-step errors, k = 1..id_horizon,
     # rolled with the recorded actions (:meth:`AdaptiveCriticWAC.identifier_rollout`); 1: the one-step fit.
     # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon; H = 8
@@ -337,6 +338,9 @@ class AdaptiveCriticWAC:
         self.record: list | None = None      # pre-training: (s_k, u_k) of every decision
         self.behaviour = None                # pre-training: a controller that acts instead of the policy
         self.behaviour_labels = False        # pre-training (DAgger): the policy acts, the record gets the behaviour's
+        # a controller whose output the critic's decision is added to (a residual policy on it); the critic's
+        # taps, identifier and stage cost see only its own correction, the prior is part of the plant it learns
+        self.prior = None
         self.reset()
 
     # -- bookkeeping ----------------------------------------------------------------------------------
@@ -353,6 +357,8 @@ class AdaptiveCriticWAC:
         self.anchor = self.action.copy()
         if self.record is not None:
             self.record.append(None)         # episode boundary
+        if getattr(self, "prior", None) is not None:
+            self.prior.reset()
 
     def scale_x(self, state: WideAreaState) -> np.ndarray:
         x = np.concatenate([state.x_G, state.x_w])
@@ -494,6 +500,16 @@ class AdaptiveCriticWAC:
 
     # -- online control --------------------------------------------------------------------------------
     def act(self, state: WideAreaState) -> np.ndarray:
+        u = self.correction(state)
+        if self.prior is None:
+            return u
+        u_max = self.config.u_max
+        total = np.clip(u + np.asarray(self.prior.act(state), dtype=float), -u_max, u_max)
+        self.prior.applied(total)            # the prior's memory of inputs (the LQG's prediction) gets the sum
+        return total
+
+    def correction(self, state: WideAreaState) -> np.ndarray:
+        """The critic's own decision (the whole output without a :attr:`prior`)."""
         k = self.calls
         self.calls += 1
         if k % self.config.decide_every:
@@ -732,6 +748,10 @@ class AdaptiveCriticWAC:
         """Weights with their identity (:mod:`wadc.io.weights`): kind "acd", the active channels, the
         configuration, ``label`` (e.g. "wac-no-wind") and the training system's ``fingerprint``."""
         from wadc.io.weights import Weights, save_weights
+        if self.prior is not None:
+            # the file format has no place for the prior, and the weights alone would load as a whole policy
+            raise ValueError(f"{path}: this critic is a correction on a prior ({type(self.prior).__name__}); its "
+                             "weights mean nothing without it and saving residual critics is not supported")
         cfg = asdict(self.config)
         cfg["hidden"] = list(cfg["hidden"])
         meta = {**(meta or {}), "spec": self.spec.as_dict()}
@@ -1282,6 +1302,9 @@ class TeacherLaw:
     spec: ACDSpec | None = None
     channels: list[str] = field(default_factory=list)
     areas: bool = False
+    # s (with ``areas``): frames up to this age drive each exciter with its own speed (the local modes fed back
+    # too), frames of twice this age or older with its area's; linear in the age in between
+    local_age: float = 0.0
 
     def __post_init__(self):
         self.spec = self.spec or default_spec(self.wind)
@@ -1301,9 +1324,20 @@ class TeacherLaw:
     def reset(self) -> None:
         pass
 
-    def law(self, x_G: np.ndarray, x_w: np.ndarray) -> np.ndarray:
+    def own_weight(self, age: float) -> float:
+        """The weight of the machine's own speed against its area's in exciter i's signal."""
+        if not self.areas:
+            return 1.0
+        if self.local_age <= 0:
+            return 0.0
+        return float(np.clip(2.0 - age / self.local_age, 0.0, 1.0))
+
+    def law(self, x_G: np.ndarray, x_w: np.ndarray, age: float = math.inf) -> np.ndarray:
         u = np.zeros(len(self.channels))
-        u[self._gen] = self.K_G * (self._S @ np.asarray(x_G))[self._machine]
+        x_G = np.asarray(x_G)
+        b = self.own_weight(age)
+        signal = self._S @ x_G if b == 0 else b * x_G + (1 - b) * (self._S @ x_G)
+        u[self._gen] = self.K_G * signal[self._machine]
         if self.wind:
             for j, f in enumerate(self.spec.farms):
                 u[self.channels.index(f"{f}.dp_wac")] = -self.K_P * x_w[2 * j]
@@ -1311,4 +1345,4 @@ class TeacherLaw:
         return np.clip(u, -self.u_max, self.u_max)
 
     def act(self, state: WideAreaState) -> np.ndarray:
-        return self.law(state.x_G, state.x_w)
+        return self.law(state.x_G, state.x_w, state.age)

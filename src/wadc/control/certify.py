@@ -130,7 +130,7 @@ def realise(ctrl, wa: WideAreaLinearModel, period: float, delay: int) -> LinearC
     if isinstance(ctrl, TeacherLaw):
         def law(x):
             x = np.asarray(x)
-            return ctrl.law(x[:len(machines)], x[len(machines):])
+            return ctrl.law(x[:len(machines)], x[len(machines):], delay * period)
         D = _finite_difference(law, np.zeros(n_x), h=1e-6)   # linear below the limit: exact
         return LinearController([np.zeros((0, 0))], [np.zeros((0, n_x))], [np.zeros((D.shape[0], 0))], [D],
                                 "proportional law, exact")

@@ -205,6 +205,11 @@ class LQGController:
         self.idx: int | None = None
         self.u_hist: dict[int, np.ndarray] = {}
 
+    def applied(self, u: np.ndarray) -> None:
+        """The input the plant is asked for at the last call, when it is not this controller's own output
+        (the LQG as the prior of a residual policy): the prediction over the latency uses it."""
+        self.u_hist[self.k] = np.asarray(u, dtype=float).copy()
+
     def _u(self, j: int) -> np.ndarray:
         return self.u_hist.get(j, np.zeros(len(self.channels)))
 
@@ -223,6 +228,7 @@ class LQGController:
             self.idx = m
         u = np.clip(-d.K @ _predict(d, self.zf, [self._u(j) for j in range(self.idx, k)]), -d.u_max, d.u_max)
         self.u_hist[k] = u
+        self.k = k
         for j in [j for j in self.u_hist if j < self.idx]:
             del self.u_hist[j]
         return u

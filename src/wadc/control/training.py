@@ -14,7 +14,9 @@ Schedule (:func:`train`):
    of the energy-based proportional law :class:`~wadc.control.acd.TeacherLaw`) or ``"lqg"`` (imitation of
    the LQG baseline designed at the decision rate, :class:`HeldLQG`, along ``n_imitate`` episodes it drives,
    then ``dagger`` rounds in which the imitation acts and the LQG labels; an option: it did not help,
-   docs/control.md "Session 6");
+   docs/control.md "Session 6") or ``"zero"`` (the output layer at zero: with a ``prior`` controller in the loop,
+   :attr:`~wadc.control.acd.AdaptiveCriticWAC.prior`, the critic starts as the prior and learns a correction
+   on it; an option: on the LQG it learnt nothing that counts, docs/control.md "Session 9");
 3. critic iterations (approximate policy iteration, batched): run episodes with the current action network
    in the loop (exploration noise, random communication); refit the identifier on everything seen; fit the
    critic to the current policy's cost-to-go (HDP: TD(lambda) returns, the temporal-difference critic with
@@ -49,7 +51,7 @@ from typing import Callable
 import numpy as np
 
 from wadc.case.loader import case_from_dict, load_case
-from wadc.control.acd import ACDConfig, ACDSpec, Adam, AdaptiveCriticWAC, MLP, TeacherLaw
+from wadc.control.acd import AGE_SCALE, ACDConfig, ACDSpec, Adam, AdaptiveCriticWAC, MLP, TeacherLaw
 from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
 from wadc.errors import SimulationDiverged
 from wadc.measurements.pmu import PMUConfig, WideAreaState
@@ -461,7 +463,7 @@ BUDGETS = {"full": dict(n_identify=30, n_iter=10, episodes_per_iter=6, n_eval=10
            "quick": dict(n_identify=4, n_iter=2, episodes_per_iter=3, n_eval=2, n_val=2, actor_steps=5)}
 
 
-INITS = ("scratch", "teacher", "lqg")   # the action network's initialisation (TrainingReport.init)
+INITS = ("scratch", "teacher", "lqg", "zero")   # the action network's initialisation (TrainingReport.init)
 LQG_OPERATING_POINT = (12.0, 1.0)       # (wind m/s, load scale) the LQG warm start's design is made at
 HELDOUT_SEED_OFFSET = 104729     # the held-out disturbances of :func:`train` are sample(n_eval, seed + this)
 
@@ -512,7 +514,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
           exploration: float = 0.15, mapper: Callable | None = None,
           n_imitate: int = 0, dagger: int = 0,
-          reject_lr_factor: float = 0.5) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          reject_lr_factor: float = 0.5, prior=None) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher".
     ``reject_lr_factor``: the actor's learning rate is multiplied by it when a step is rejected (1: kept).
 
@@ -532,6 +534,11 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if spec is None:
         spec = ACDSpec.from_case(cache.get(10.5, 1.0).case, config.wind)
     ctrl = AdaptiveCriticWAC(config, spec)
+    if prior is not None:
+        if list(prior.channels) != ctrl.channels:
+            raise ValueError(f"the prior drives {list(prior.channels)}, this critic {ctrl.channels}: a residual "
+                             "policy needs the same channels in the same order")
+        ctrl.prior = prior
     report = TrainingReport(init=init, mode=config.mode)
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
@@ -601,7 +608,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
 
     # 2. initial action network
     teacher = TeacherLaw(wind=config.wind, spec=spec, u_max=config.u_max,
-                         areas=config.teacher_areas and len(set(spec.areas)) >= 2)
+                         areas=config.teacher_areas and len(set(spec.areas)) >= 2,
+                         local_age=config.teacher_local_age)
     report.teacher_law = "area signals" if teacher.areas else "own speeds"
     if init == "lqg":
         # behaviour cloning of the LQG baseline along episodes it drives; those episodes also go to the
@@ -627,13 +635,19 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             S, U = stack(imitation)[:2]
             fit(ctrl.action, ctrl.predict_present(S), np.clip(U, -0.99, 0.99), 60, 3e-3, seed + 1 + r,
                 out_fn="tanh")
+    elif init == "zero":
+        # the policy starts as the prior alone: the action network's output layer at zero
+        ctrl.action.W2[...] = 0.0
+        ctrl.action.b2[...] = 0.0
     elif init == "teacher":
         # the action network acts on the state predicted to the present (ACDConfig.predict): it imitates the
         # teacher on that state, i.e. the teacher with the identifier's compensation of the delay
-        S = ctrl.predict_present(stack(data)[0])
+        raw = stack(data)[0]
+        S = ctrl.predict_present(raw)
         Xp = S[:, :nx] / ctrl.x_scale
+        ages = raw[:, -1] * AGE_SCALE          # how far the prediction reached (TeacherLaw.local_age)
         nm = len(spec.machines)
-        T = np.array([teacher.law(r[:nm], r[nm:]) for r in Xp]) / config.u_max
+        T = np.array([teacher.law(r[:nm], r[nm:], a) for r, a in zip(Xp, ages)]) / config.u_max
         fit(ctrl.action, S, np.clip(T, -0.99, 0.99), 60, 3e-3, seed + 1, out_fn="tanh")
     initial = copy.deepcopy(ctrl)
     report.heldout_cost_init = mean_cost(initial, d_eval)

@@ -126,11 +126,15 @@ class Study:
         """The teacher law the loaded critics were warm-started on (as pre-training applied their
         ``teacher_areas``: area signals need two areas), so that the `teacher` row is their initialisation;
         without loaded weights, the default's."""
-        for key in ACD_KEYS:
-            ctrl = self.weights.get(key)
-            if ctrl is not None:
-                return bool(ctrl.config.teacher_areas and len(set(ctrl.spec.areas)) >= 2)
-        return ACDConfig().teacher_areas
+        return self.teacher_law().areas
+
+    def teacher_law(self) -> TeacherLaw:
+        """That law, with the loaded critics' ``teacher_local_age`` too."""
+        loaded = next((self.weights[k] for k in ACD_KEYS if self.weights.get(k) is not None), None)
+        if loaded is None:
+            return TeacherLaw(areas=ACDConfig().teacher_areas, local_age=ACDConfig().teacher_local_age)
+        areas = bool(loaded.config.teacher_areas and len(set(loaded.spec.areas)) >= 2)
+        return TeacherLaw(areas=areas, local_age=loaded.config.teacher_local_age if areas else 0.0)
 
     def controller(self, key: str):
         if key in ("none", "pss"):
@@ -141,7 +145,7 @@ class Study:
             return self.baselines.controller(key)
         if key == "teacher":
             # the law the critics imitated, here on the received frame: their warm start is `wac-init`
-            return TeacherLaw(areas=self.teacher_areas())
+            return self.teacher_law()
         if key in ACD_KEYS or key in FROZEN or key in INIT:
             base = self.weights.get(FROZEN.get(key, key))
             if base is None:
