@@ -124,8 +124,8 @@ def nominal_suite(controllers: dict) -> dict:
 class GainWAC(AdaptiveCriticWAC):
     gain = 1.0
 
-    def act(self, state):
-        super().act(state)
+    def correction(self, state):
+        super().correction(state)
         if (self.calls - 1) % self.config.decide_every == 0:
             self.last_u = np.clip(self.last_u * self.gain, -1.0, 1.0)
         return self.last_u * self.config.u_max
@@ -134,8 +134,8 @@ class GainWAC(AdaptiveCriticWAC):
 class LeadWAC(AdaptiveCriticWAC):
     lead = 0.0
 
-    def act(self, state):
-        return super().act(dataclasses.replace(state, timestamp=state.timestamp - self.lead))
+    def correction(self, state):
+        return super().correction(dataclasses.replace(state, timestamp=state.timestamp - self.lead))
 
 
 def variant(ctrl: AdaptiveCriticWAC, cls, **attrs) -> AdaptiveCriticWAC:

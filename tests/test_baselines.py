@@ -169,11 +169,12 @@ def test_lqg_observer_converges_on_a_linear_run(wa):
 
 
 def test_a_critic_on_the_lqg_prior_starts_as_the_lqg_and_the_prior_predicts_with_the_sum(wa, tmp_path):
-    """A residual critic (``AdaptiveCriticWAC.prior``, ``train(prior=..., init="zero")``): with the action
-    network's output layer at zero it is the LQG itself, bit for bit; with a correction, the plant gets the
-    clipped sum and the LQG's prediction over the latency is fed that sum, not its own output."""
+    """A residual critic (``AdaptiveCriticWAC.prior``): with the action network's output layer at zero it is
+    the LQG itself, bit for bit, run after run (the prior is reset with the critic); with a correction, the
+    plant gets the clipped sum and the LQG's prediction over the latency is fed that sum at the frame it was
+    asked for, not its own output. It cannot be certified or saved."""
     from wadc.control.acd import AdaptiveCriticWAC
-    from wadc.control.training import train
+    from wadc.control.certify import realise
     d = design_lqg(pmu=PMUConfig(rate=60.0, latency=0.05), model=wa)
     _, w_lqg, _ = _linear_run(wa, LQGController(d), delay=d.delay, n=240, size=1e-3)
     critic = AdaptiveCriticWAC()
@@ -182,15 +183,20 @@ def test_a_critic_on_the_lqg_prior_starts_as_the_lqg_and_the_prior_predicts_with
     corrected = copy.deepcopy(critic)
     critic.action.W2[...] = 0.0
     critic.action.b2[...] = 0.0
-    _, w_zero, _ = _linear_run(wa, critic, delay=d.delay, n=240, size=1e-3)
-    np.testing.assert_array_equal(w_zero, w_lqg)
+    for _ in range(2):                   # the second run starts from a reset LQG, not the first run's end
+        _, w_zero, _ = _linear_run(wa, critic, delay=d.delay, n=240, size=1e-3)
+        np.testing.assert_array_equal(w_zero, w_lqg)
 
-    sent = []
+    sent, asked = [], []
 
     class Recording(LQGController):
+        def act(self, state):
+            asked.append(int(round(state.t / self.design.T)))
+            return super().act(state)
+
         def applied(self, u):
             super().applied(u)
-            sent.append((self.k, self.u_hist[self.k].copy()))
+            sent.append((self.k, self.u_hist[asked[-1]].copy()))
     corrected.action.W2 *= 300.0            # a correction large enough to move the plant
     corrected.prior = Recording(d)
     totals = []
@@ -198,15 +204,37 @@ def test_a_critic_on_the_lqg_prior_starts_as_the_lqg_and_the_prior_predicts_with
     corrected.act = lambda state: totals.append(act(state)) or totals[-1]
     _, w_res, _ = _linear_run(wa, corrected, delay=d.delay, n=240, size=1e-3)
     assert np.max(np.abs(w_res - w_lqg)) > 1e-3 * np.max(np.abs(w_lqg))
-    assert len(sent) == len(totals) and all(np.array_equal(u, v) for (_, u), v in zip(sent, totals))
+    assert len(sent) == len(totals) == len(asked)
+    assert all(k == j and np.array_equal(u, v) for (k, u), v, j in zip(sent, totals, asked))
     assert max(np.max(np.abs(v)) for v in totals) <= 0.1
+    with pytest.raises(TypeError, match="with a prior"):
+        realise(corrected, wa, 1 / 60, 3)
     with pytest.raises(ValueError, match="correction on a prior"):
         corrected.save(tmp_path / "residual.npz")
+    with pytest.raises(RuntimeError, match="before its first act"):
+        LQGController(d).applied(np.zeros(6))
+
+
+def test_training_a_residual_critic_starts_at_the_prior_on_the_yardstick():
+    """``train(prior=..., init="zero")``: the initial policy's held-out cost is the prior's own; the inits that
+    imitate a whole policy, a prior on other channels and "zero" without a prior are refused."""
+    from wadc.control.training import SystemCache, heldout_cost, train
+    cache = SystemCache()
+    d = design_lqg(cache.get(12.0, 1.0), PMUConfig(rate=60.0, latency=0.05))
+    ctrl, rep = train(prior=LQGController(d), init="zero", n_identify=1, n_iter=0, n_eval=1, n_val=1, cache=cache)
+    assert rep.init == "zero" and rep.kept_iteration == 0
+    assert not ctrl.action.W2.any() and not ctrl.action.b2.any()
+    lqg_alone = heldout_cost(LQGController(d), rep.initial, n_eval=1, cache=cache)
+    assert math.isclose(rep.heldout_cost_init, lqg_alone, rel_tol=1e-12), (rep.heldout_cost_init, lqg_alone)
 
     class Wrong:
         channels = ["G1.exc.vaux"]
     with pytest.raises(ValueError, match="same channels"):
-        train(prior=Wrong(), n_identify=1, n_iter=1)
+        train(prior=Wrong(), init="zero", n_identify=1, n_iter=1, cache=cache)
+    with pytest.raises(ValueError, match="not a correction"):
+        train(prior=LQGController(d), init="teacher", cache=cache)
+    with pytest.raises(ValueError, match="needs one"):
+        train(init="zero", cache=cache)
 
 
 def test_lqg_beats_pss_alone_on_case2(study):

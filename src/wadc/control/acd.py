@@ -278,6 +278,9 @@ class ACDConfig:
         if self.R_train is not None and self.R_train > self.R:
             raise ValueError(f"R_train = {self.R_train:g} is above R = {self.R:g}: the critic would learn on a higher "
                              f"effort weight than its objective's; set R_train (e.g. R / 4) or None (= R) with R")
+        if not self.teacher_local_age >= 0:
+            raise ValueError(f"teacher_local_age must be >= 0 s (0: area signals at every age), got "
+                             f"{self.teacher_local_age!r}")
         if self.R <= 0 or self.q_wind < 0 or self.q_potential < 0:
             raise ValueError("R must be positive, q_wind and q_potential >= 0 (the stage cost is bounded below by 0)")
         if not _whole(self.decide_every) or self.decide_every < 1:
@@ -504,8 +507,16 @@ class AdaptiveCriticWAC:
         if self.prior is None:
             return u
         u_max = self.config.u_max
-        total = np.clip(u + np.asarray(self.prior.act(state), dtype=float), -u_max, u_max)
-        self.prior.applied(total)            # the prior's memory of inputs (the LQG's prediction) gets the sum
+        wanted = u + np.asarray(self.prior.act(state), dtype=float)
+        total = np.clip(wanted, -u_max, u_max)
+        if np.any(total != wanted):
+            # the plant did not get this correction on top of the prior: not a transition under it (online
+            # learning skips it, as it does for the supervisor's clipping); pre-training's rows keep the
+            # decided correction, the limit is then part of the plant the identifier learns
+            self.applied_as_decided = False
+        applied = getattr(self.prior, "applied", None)
+        if applied is not None:             # a prior with a memory of its inputs (the LQG's prediction) gets the sum
+            applied(total)
         return total
 
     def correction(self, state: WideAreaState) -> np.ndarray:
@@ -1292,6 +1303,8 @@ class TeacherLaw:
     local modes' damping (on kundur-wind at 150 ms below PSS alone's inter-area 0.133 above x0.55 of its
     gain), which is what limited the latency schedule there; on area signals it is certified at full gain
     up to 200 ms (docs/control.md). Needs at least two areas (with one, the signal is zero by definition).
+    ``local_age`` > 0 feeds each machine's own speed back for fresh frames (below that age; area signals from
+    twice it), where the latency does not spoil the local modes: an option (docs/control.md, session 9).
     """
 
     K_G: float = 10.0

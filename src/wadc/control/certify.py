@@ -137,6 +137,9 @@ def realise(ctrl, wa: WideAreaLinearModel, period: float, delay: int) -> LinearC
     if isinstance(ctrl, LQGController):
         return _lqg(ctrl, n_x, len(machines), delay)
     if isinstance(ctrl, AdaptiveCriticWAC):
+        if ctrl.prior is not None:
+            raise TypeError(f"cannot certify an adaptive critic with a prior ({type(ctrl.prior).__name__}): only "
+                            "its correction has a realisation here; run it without the latency schedule")
         return _information_state_policy(
             n_x=ctrl.n_x, n_u=ctrl.n_u, taps=ctrl.config.u_taps, phases=ctrl.config.decide_every,
             scale=ctrl.x_scale, u_max=ctrl.config.u_max, age=delay * period,

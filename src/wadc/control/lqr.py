@@ -204,10 +204,13 @@ class LQGController:
         self.zf = np.zeros(self.design.Ad.shape[0])   # filtered estimate at frame index self.idx
         self.idx: int | None = None
         self.u_hist: dict[int, np.ndarray] = {}
+        self.k: int | None = None                     # the frame index of the last call
 
     def applied(self, u: np.ndarray) -> None:
         """The input the plant is asked for at the last call, when it is not this controller's own output
         (the LQG as the prior of a residual policy): the prediction over the latency uses it."""
+        if self.k is None:
+            raise RuntimeError("LQGController.applied() before its first act(): there is no decision to replace")
         self.u_hist[self.k] = np.asarray(u, dtype=float).copy()
 
     def _u(self, j: int) -> np.ndarray:

@@ -515,7 +515,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           exploration: float = 0.15, mapper: Callable | None = None,
           n_imitate: int = 0, dagger: int = 0,
           reject_lr_factor: float = 0.5, prior=None) -> tuple[AdaptiveCriticWAC, TrainingReport]:
-    """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: "scratch" or "teacher".
+    """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
+    docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
+    :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
+    only its own correction, the yardstick the sum the plant got.
     ``reject_lr_factor``: the actor's learning rate is multiplied by it when a step is rejected (1: kept).
 
     ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
@@ -527,6 +530,11 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
                          f"step), got {reject_lr_factor!r}")
     if init not in INITS:
         raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
+    if prior is not None and init in ("teacher", "lqg"):
+        raise ValueError(f"init {init!r} imitates a whole policy, not a correction on the prior: use 'zero' (the "
+                         "prior alone) or 'scratch' with a prior")
+    if prior is None and init == "zero":
+        raise ValueError("init 'zero' starts as the prior alone and needs one (prior=...); without, use 'scratch'")
     if init == "lqg" and n_imitate < 1:
         raise ValueError("init 'lqg' imitates the LQG along n_imitate episodes it drives: give n_imitate >= 1")
     config = config or ACDConfig(seed=seed)
@@ -645,7 +653,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         raw = stack(data)[0]
         S = ctrl.predict_present(raw)
         Xp = S[:, :nx] / ctrl.x_scale
-        ages = raw[:, -1] * AGE_SCALE          # how far the prediction reached (TeacherLaw.local_age)
+        ages = raw[:, -1] * AGE_SCALE          # the received frame's age (TeacherLaw.local_age)
         nm = len(spec.machines)
         T = np.array([teacher.law(r[:nm], r[nm:], a) for r, a in zip(Xp, ages)]) / config.u_max
         fit(ctrl.action, S, np.clip(T, -0.99, 0.99), 60, 3e-3, seed + 1, out_fn="tanh")
