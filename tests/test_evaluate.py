@@ -156,6 +156,26 @@ def test_headline_counts_on_known_rows():
     assert s["wac"]["unstable"] == 1
     assert s["conv-wac"]["better_than_pss"] == 3 and s["conv-wac"]["better_than_best_baseline"] == 3
     assert s["pss"]["better_than_pss"] is None and s["pss"]["better_than_best_baseline"] == 0
+    # by disturbance: a second run of b (another latency) that wac wins; d is a tie within the margin
+    rows.append(dict(row("pss", "b", 1.0), latency_s=0.15))
+    rows.append(dict(row("conv-wac", "b", 0.5), latency_s=0.15))
+    rows.append(dict(row("wac", "b", 0.25), latency_s=0.15))
+    summary = E.summarise(E.Evaluation(rows, {}, ["pss", "conv-wac", "wac"], 1.0, 1, 40.0))
+    by = {d["scenario"]: d for d in summary["by_disturbance"]}
+    assert [d["scenario"] for d in summary["by_disturbance"]][0] == "b"          # most runs first
+    assert (by["b"]["runs"], by["b"]["better_than_best_baseline"]) == (2, 1)
+    assert math.isclose(by["b"]["median_iae_ratio_to_best"], (1.2 + 0.5) / 2)
+    assert by["a"]["best_baseline"] == "conv-wac" and by["a"]["better_than_best_baseline"] == 1
+    assert by["c"]["better_than_best_baseline"] == 0 and by["c"]["median_iae_ratio_to_best"] is None   # wac unstable
+    assert by["d"]["better_than_best_baseline"] == 0 and math.isclose(by["d"]["median_iae_ratio_to_best"], 0.995)
+    assert sum(d["better_than_best_baseline"] for d in by.values()) == summary["controllers"]["wac"][
+        "better_than_best_baseline"]
+    text = E._markdown(summary, [])
+    assert "| b | 2 | 1/2 | 0.850 | conv-wac |" in text
+    assert "better than best other baseline" in text and "`wac` against the best other baseline" in text
+    no_wac = E.summarise(E.Evaluation([r for r in rows if r["controller"] != "wac"], {}, ["pss", "conv-wac"], 1.0,
+                                      1, 40.0))
+    assert no_wac["by_disturbance"] == [] and "by disturbance" not in E._markdown(no_wac, [])
 
 
 def test_reproduce_report_links_the_evaluation(tmp_path):

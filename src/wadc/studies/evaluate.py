@@ -59,6 +59,7 @@ T_END = 10.0                   # simulated time per run, s (the paper's cases)
 T_END_QUICK = 6.0
 MARGIN = 0.01                  # "better": at least 1 % lower IAE
 BASELINES = ("pss", "conv-wac", "conv-wac-mc", "lqr", "sb3")
+PROPOSED = "wac"                # the proposed controller: summary.json's by_disturbance is its
 
 
 def registered_controllers() -> tuple[str, ...]:
@@ -522,6 +523,38 @@ def _one_signed(pss: dict) -> bool:
     return bool(pss["stable"] and one_signed(pss["iae_omega31"], pss.get("net_omega31", math.nan), MARGIN))
 
 
+def _best_other(peers: dict[str, dict], baselines: list[str], key: str) -> dict | None:
+    """The best other baseline's row of one run: the stable lowest-IAE one (any one if none is stable)."""
+    others = [peers[b] for b in baselines if b != key and b in peers]
+    if not others:
+        return None
+    stable = [o for o in others if o["stable"]]
+    return min(stable, key=lambda o: o["iae_omega31"]) if stable else others[0]
+
+
+def by_disturbance(by_run: dict, baselines: list[str], key: str) -> list[dict]:
+    """Per disturbance (``scenario``, over its operating points and communication conditions): how often
+    ``key`` is better than the best other baseline, its median IAE ratio to that baseline (stable pairs) and
+    which baseline that most often is. The suite repeats a few disturbances under every communication
+    condition, so these rows show which of them decide the headline count. Most runs first."""
+    acc: dict[str, dict] = {}
+    for peers in by_run.values():
+        r = peers.get(key)
+        best = _best_other(peers, baselines, key) if r is not None else None
+        if best is None:
+            continue
+        d = acc.setdefault(r["scenario"], {"runs": 0, "better": 0, "ratios": [], "best": {}})
+        d["runs"] += 1
+        d["better"] += _better(r, best)
+        if r["stable"] and best["stable"] and best["iae_omega31"] > 0:
+            d["ratios"].append(r["iae_omega31"] / best["iae_omega31"])
+        d["best"][best["controller"]] = d["best"].get(best["controller"], 0) + 1
+    rows = [{"scenario": scen, "runs": d["runs"], "better_than_best_baseline": d["better"],
+             "median_iae_ratio_to_best": float(np.median(d["ratios"])) if d["ratios"] else None,
+             "best_baseline": max(sorted(d["best"]), key=d["best"].get)} for scen, d in acc.items()]
+    return sorted(rows, key=lambda x: (-x["runs"], x["scenario"]))
+
+
 def summarise(ev: Evaluation) -> dict:
     by_run: dict[tuple, dict[str, dict]] = {}
     for r in ev.rows:
@@ -539,11 +572,9 @@ def summarise(ev: Evaluation) -> dict:
                 p = peers["pss"]["iae_omega31"]
                 if r["stable"] and peers["pss"]["stable"] and p > 0:
                     iae_ratio.append(r["iae_omega31"] / p)
-            others = [peers[b] for b in baselines if b != key and b in peers]
-            if others:
+            best = _best_other(peers, baselines, key)
+            if best is not None:
                 n_cmp_best += 1
-                stable = [o for o in others if o["stable"]]
-                best = min(stable, key=lambda o: o["iae_omega31"]) if stable else others[0]
                 n_best += _better(r, best)
         per[key] = {
             "runs": len(rows),
@@ -566,6 +597,8 @@ def summarise(ev: Evaluation) -> dict:
                        f"the window and cannot see a swing's damping; read the damping ratio."),
         "baselines": baselines,
         "controllers": per,
+        # the proposed controller's count against the best other baseline, by disturbance
+        "by_disturbance": by_disturbance(by_run, baselines, PROPOSED) if PROPOSED in ev.controllers else [],
         "skipped": ev.skipped,
         "suite": {"runs": len(ev.rows), "simulations": int(round(ev.simulated_s / max(_t_end(ev), 1e-9))),
                   "simulated_s": ev.simulated_s, "wall_s": ev.wall_s, "workers": ev.workers,
@@ -677,6 +710,16 @@ def _markdown(summary: dict, figs: list[str]) -> str:
                   "omega_31 never changes sign (its IAE is within the "
                   "margin of the net angle change |integral of omega_31|, column `net_omega31`): there the IAE cannot "
                   "see the damping of the swing riding on the drift; compare `damping_ratio` for those runs.", ""]
+    if summary.get("by_disturbance"):
+        lines += [f"## `{PROPOSED}` against the best other baseline, by disturbance", "",
+                  "Over each disturbance's operating points and communication conditions; most runs first.", "",
+                  "| disturbance | runs | better than best other baseline | median IAE / best | best baseline most often |",
+                  "|---|---|---|---|---|"]
+        for d in summary["by_disturbance"]:
+            ratio = "n/a" if d["median_iae_ratio_to_best"] is None else f"{d['median_iae_ratio_to_best']:.3f}"
+            lines.append(f"| {d['scenario']} | {d['runs']} | {d['better_than_best_baseline']}/{d['runs']} | {ratio} | "
+                         f"{d['best_baseline']} |")
+        lines.append("")
     if summary["skipped"]:
         lines += ["## Skipped controllers", ""] + [f"- `{k}`: {v}" for k, v in summary["skipped"].items()] + [""]
     if summary.get("notes"):
