@@ -59,7 +59,7 @@ T_END = 10.0                   # simulated time per run, s (the paper's cases)
 T_END_QUICK = 6.0
 MARGIN = 0.01                  # "better": at least 1 % lower IAE
 BASELINES = ("pss", "conv-wac", "conv-wac-mc", "lqr", "sb3")
-PROPOSED = "wac"                # the proposed controller: summary.json's by_disturbance is its
+PROPOSED = "wac"                # the proposed controller (summary.json's by_disturbance counts its wins)
 
 
 def registered_controllers() -> tuple[str, ...]:
