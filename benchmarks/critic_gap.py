@@ -121,6 +121,22 @@ def nominal_suite(controllers: dict) -> dict:
     return out
 
 
+def against_lqr(iae: dict, name: str) -> dict:
+    """``name``'s runs of :func:`nominal_suite` against the LQG's by the suite's rule (stable and 1 % lower, or
+    against an unstable run; at least 1 % higher is worse, an unstable run against a stable one included)."""
+    def better(v, ref):
+        return v < math.inf and (ref == math.inf or v <= 0.99 * ref)
+
+    def worse(v, ref):
+        return ref < math.inf and v >= 1.01 * ref
+    runs = iae[name]
+    return {"better_than_lqr": sum(better(v, iae["lqr"][s]) for s, v in runs.items()),
+            "worse_than_lqr": sum(worse(v, iae["lqr"][s]) for s, v in runs.items()),
+            "unstable": sum(v == math.inf for v in runs.values()),
+            "median_iae_to_lqr": float(np.median([v / iae["lqr"][s] for s, v in runs.items()])),
+            "runs": len(runs)}
+
+
 class GainWAC(AdaptiveCriticWAC):
     gain = 1.0
 
@@ -187,10 +203,7 @@ def residual_probe(wac: AdaptiveCriticWAC, speed_only: AdaptiveCriticWAC, cache:
     ctrl.learning = False
     out = {"heldout_cost_init": rep.heldout_cost_init, "heldout_cost_trained": rep.heldout_cost_trained,
            "rejected": rep.rejected, **costs(ctrl, wac, speed_only, cache)}
-    iae = nominal_suite({"residual": ctrl, "lqr": "lqr"})
-    ratios = [v / iae["lqr"][s] for s, v in iae["residual"].items()]
-    out.update(runs=len(ratios), better_than_lqr=sum(r <= 0.99 for r in ratios),
-               worse_than_lqr=sum(r >= 1.01 for r in ratios), median_iae_to_lqr=float(np.median(ratios)))
+    out.update(against_lqr(nominal_suite({"residual": ctrl, "lqr": "lqr"}), "residual"))
     return out
 
 
@@ -226,13 +239,7 @@ def main() -> None:
                 clone.learning = False
                 out["clone"] = costs(clone, wac, speed_only, cache)
                 iae = nominal_suite({"wac": wac, "clone": clone, "lqr": "lqr"})
-                def better(v, ref):          # the suite's rule: stable and 1 % lower, or against an unstable run
-                    return v < math.inf and (ref == math.inf or v <= 0.99 * ref)
-                out["nominal_suite"] = {
-                    name: {"better_than_lqr": sum(better(v, iae["lqr"][s]) for s, v in iae[name].items()),
-                           "unstable": sum(v == math.inf for v in iae[name].values()),
-                           "median_iae_to_lqr": float(np.median([v / iae["lqr"][s] for s, v in iae[name].items()])),
-                           "runs": len(iae[name])} for name in ("wac", "clone")}
+                out["nominal_suite"] = {name: against_lqr(iae, name) for name in ("wac", "clone")}
     if args.residual:
         out["residual"] = residual_probe(wac, speed_only, cache)
     out["wall_s"], out["load"] = time.perf_counter() - t0, [load0, os.getloadavg()[0]]

@@ -122,14 +122,10 @@ class Study:
                                    target_damping=self.target_damping)
         return self._pod
 
-    def teacher_areas(self) -> bool:
-        """The teacher law the loaded critics were warm-started on (as pre-training applied their
-        ``teacher_areas``: area signals need two areas), so that the `teacher` row is their initialisation;
-        without loaded weights, the default's."""
-        return self.teacher_law().areas
-
     def teacher_law(self) -> TeacherLaw:
-        """That law, with the loaded critics' ``teacher_local_age`` too."""
+        """The teacher law the loaded critics were warm-started on (as pre-training applied their
+        ``teacher_areas``, area signals needing two areas, and ``teacher_local_age``), so that the `teacher`
+        row is their initialisation; without loaded weights, the default's."""
         loaded = next((self.weights[k] for k in ACD_KEYS if self.weights.get(k) is not None), None)
         if loaded is None:
             return TeacherLaw(areas=ACDConfig().teacher_areas, local_age=ACDConfig().teacher_local_age)
