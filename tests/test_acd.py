@@ -8,7 +8,7 @@ import pytest
 
 from wadc.case.loader import load_case
 from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC, _decide, centred_policy
-from wadc.control.training import SystemCache, sample_disturbances, train
+from wadc.control.training import EpisodeResult, SystemCache, sample_disturbances, serial_map, train
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import WideAreaState
 
@@ -743,6 +743,45 @@ def test_reject_lr_factor_one_keeps_the_actor_learning_rate_after_a_rejection():
     for bad in (0.0, -0.5, 1.5):
         with pytest.raises(ValueError, match="reject_lr_factor"):
             train(ACDConfig(seed=4), seed=4, cache=SystemCache(), reject_lr_factor=bad)
+
+
+def test_line_search_keeps_the_step_multiple_the_validation_prefers():
+    """step_scales: each iteration's action step is tried at those multiples on the validation set; the lowest is
+    the candidate, accepted only below the current policy's validation cost (docs/control.md, session 10)."""
+    _, rep = train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), step_scales=(1, 2, 4), **TINY)
+    previous = rep.curve[0]["validation_cost"]
+    for it, point in enumerate(rep.curve[1:], start=1):
+        tried = point["step_validation"]
+        assert sorted(tried) == ["1", "2", "4"]
+        best = min(tried, key=tried.get)
+        assert point["accepted"] == (tried[best] < previous) == (it not in rep.rejected)
+        if point["accepted"]:
+            assert point["step_scale"] == float(best) and point["validation_cost"] == tried[best]
+            previous = tried[best]
+        else:
+            assert point["step_scale"] == 0.0 and point["validation_cost"] == previous
+    for bad in ((), (0,), (-1.0, 2.0), (math.nan,), (True,)):
+        with pytest.raises(ValueError, match="step_scales"):
+            train(ACDConfig(seed=2), seed=2, cache=SystemCache(), step_scales=bad)
+
+
+def test_a_diverged_validation_episode_rejects_the_step():
+    """The mean over the validation episodes that completed would let a step that diverges look cheap: a
+    diverged episode makes the candidate's validation cost infinite. Here every validation after the initial one
+    has a diverged episode, the others cost nothing: no step may be accepted."""
+    calls = {"validation": 0}
+
+    def mapper(fn, tasks, progress=None, context=None):
+        out = serial_map(fn, tasks, progress, context)
+        if tasks and tasks[0].learn_cost:
+            calls["validation"] += 1
+            if calls["validation"] > 1:
+                out = [EpisodeResult(skipped="diverged (injected)")] + [EpisodeResult(cost=0.0) for _ in out[1:]]
+        return out
+    budget = dict(n_identify=3, n_iter=2, episodes_per_iter=2, n_eval=1, n_val=2, actor_steps=5, t_end=4.0)
+    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, **budget)
+    assert calls["validation"] == 3
+    assert rep.rejected == [1, 2] and rep.kept_iteration == 0
 
 
 def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):

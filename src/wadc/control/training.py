@@ -23,8 +23,10 @@ Schedule (:func:`train`):
    eligibility traces of the paper's ref. [7]; DHP: the costate recursion); step the action network
    down the rollout objective through the identifier and the critic. A step (of the action network and,
    when the policy acts on the state predicted to the present, of the identifier's refit) is accepted only
-   if it lowers the cost on a separate validation set (a line search on it: a rejected step is undone and the step size
-   halved, ``reject_lr_factor``); after every iteration the held-out cost of the current policy is recorded (the training curve);
+   if it lowers the cost on a separate validation set (a line search on it: the step is tried at the multiples
+   ``step_scales`` and the cheapest one is the candidate; a rejected step is undone and the step size halved,
+   ``reject_lr_factor``; a validation episode that diverges rejects the candidate); after every iteration the
+   held-out cost of the current policy is recorded (the training curve);
 4. report the held-out cost of the initial and the kept weights (learning off, same disturbances). If no
    step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
 
@@ -514,12 +516,15 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
           exploration: float = 0.15, mapper: Callable | None = None,
           n_imitate: int = 0, dagger: int = 0,
-          reject_lr_factor: float = 0.5, prior=None) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          reject_lr_factor: float = 0.5, prior=None,
+          step_scales: tuple[float, ...] = (1.0,)) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
     only its own correction, the yardstick the sum the plant got.
     ``reject_lr_factor``: the actor's learning rate is multiplied by it when a step is rejected (1: kept).
+    ``step_scales``: the multiples of each iteration's action step the validation compares (a line search
+    along the step; the lowest validation cost is the candidate; (1,): the step as taken).
 
     ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
     :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
@@ -528,6 +533,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if not 0.0 < reject_lr_factor <= 1.0:
         raise ValueError(f"reject_lr_factor must be in (0, 1] (the actor's step kept or shrunk after a rejected "
                          f"step), got {reject_lr_factor!r}")
+    scales = tuple(step_scales)
+    if not scales or not all(isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) and m > 0 for m in scales):
+        raise ValueError(f"step_scales must be positive multiples of the action step (e.g. (1, 2, 4)), got "
+                         f"{step_scales!r}")
     if init not in INITS:
         raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
     if prior is not None and init in ("teacher", "lqg"):
@@ -582,8 +591,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         """Held-out: on the objective (R); the validation that accepts steps: on what is learnt (R_learn)."""
         tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl, learn_cost=learn)
                  for d in disturbances]
-        costs = [r.cost for r in run_tasks(tasks, "evaluate") if r.skipped is None]
-        return float(np.mean(costs)) if costs else math.inf
+        results = run_tasks(tasks, "evaluate")
+        # a diverged episode makes the policy unacceptable, not its mean lower (the longer steps can diverge)
+        return math.inf if any(r.skipped for r in results) else float(np.mean([r.cost for r in results]))
 
     # 1. identification under PRBS excitation (half the episodes held out for the check)
     rows = collect(d_id, lambda k: PRBSController(ctrl.channels, seed=seed + k), "identify")
@@ -699,7 +709,18 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             idx = rng_a.integers(0, len(S), min(256, len(S)))
             grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho)
             actor_opt.step(grads)
-        val = mean_cost(ctrl, d_val, learn=True)
+        after = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
+
+        def along(m):        # the action network m steps along this iteration's (1: exactly as taken)
+            for k in MLP.PARAMS:
+                getattr(ctrl.action, k)[...] = after[k] if m == 1 else before[k] + m * (after[k] - before[k])
+        tried = {}
+        for m in scales:
+            along(m)
+            tried[m] = mean_cost(ctrl, d_val, learn=True)
+        scale = min(tried, key=tried.get)
+        val = tried[scale]
+        along(scale)
         if val < current[0]:
             current = (val, mean_cost(ctrl, d_eval))
             best = (val, copy.deepcopy(ctrl.state_dict()), it + 1)
@@ -711,7 +732,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             actor_opt.lr *= reject_lr_factor
             report.rejected.append(it + 1)
         report.curve.append({"episodes": episodes, "heldout_cost": current[1], "validation_cost": current[0],
-                             "accepted": it + 1 not in report.rejected, "actor_lr": actor_opt.lr})
+                             "accepted": it + 1 not in report.rejected, "actor_lr": actor_opt.lr,
+                             "step_scale": scale if it + 1 not in report.rejected else 0.0,
+                             "step_validation": {f"{m:g}": v for m, v in tried.items()}})
     if best[1] is not None:
         ctrl.load_state(best[1])
     report.kept_iteration = best[2]
