@@ -784,6 +784,27 @@ def test_a_diverged_validation_episode_rejects_the_step():
     assert rep.rejected == [1, 2] and rep.kept_iteration == 0
 
 
+def test_relative_validation_weighs_each_episode_by_local_controls_cost():
+    """validation="relative": the validation cost is the mean over the validation episodes of the policy's cost
+    over local control alone's on the same episode (each disturbance counts alike, as runs do in the suite)."""
+    seen = []
+
+    def mapper(fn, tasks, progress=None, context=None):
+        out = serial_map(fn, tasks, progress, context)
+        if tasks and tasks[0].learn_cost:
+            seen.append((type(tasks[0].controller).__name__, np.array([r.cost for r in out])))
+        return out
+    budget = dict(n_identify=3, n_iter=1, episodes_per_iter=2, n_eval=1, n_val=3, actor_steps=5, t_end=4.0)
+    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, validation="relative", **budget)
+    (local, c_local), (policy, c_init) = seen[:2]
+    assert (local, policy) == ("NoWideArea", "AdaptiveCriticWAC")
+    assert c_local.std() > 0.2 * c_local.mean()          # episodes of different size: the weighting matters
+    assert rep.curve[0]["validation_cost"] == pytest.approx(np.mean(c_init / c_local), rel=1e-12)
+    assert rep.curve[1]["step_validation"]["1"] == pytest.approx(np.mean(seen[2][1] / c_local), rel=1e-12)
+    with pytest.raises(ValueError, match="validation"):
+        train(ACDConfig(seed=4), seed=4, cache=SystemCache(), validation="median")
+
+
 def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):
     """training.heldout_cost re-runs train()'s held-out yardstick (same disturbances, communication, stage
     cost) for any controller: for the initial weights and PSS alone it gives the report's numbers, at 50 ms

@@ -517,7 +517,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           exploration: float = 0.15, mapper: Callable | None = None,
           n_imitate: int = 0, dagger: int = 0,
           reject_lr_factor: float = 0.5, prior=None,
-          step_scales: tuple[float, ...] = (1.0,)) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          step_scales: tuple[float, ...] = (1.0,),
+          validation: str = "absolute") -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
@@ -525,6 +526,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     ``reject_lr_factor``: the actor's learning rate is multiplied by it when a step is rejected (1: kept).
     ``step_scales``: the multiples of each iteration's action step the validation compares (a line search
     along the step; the lowest validation cost is the candidate; (1,): the step as taken).
+    ``validation``: what the validation set's cost is, ``"absolute"`` (the mean episode cost) or
+    ``"relative"`` (the mean over its episodes of the cost relative to local control alone on the same
+    episode, so that each disturbance counts alike, as runs do in ``wadc evaluate``, and a large fault does
+    not decide every step).
 
     ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
     :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
@@ -533,6 +538,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if not 0.0 < reject_lr_factor <= 1.0:
         raise ValueError(f"reject_lr_factor must be in (0, 1] (the actor's step kept or shrunk after a rejected "
                          f"step), got {reject_lr_factor!r}")
+    if validation not in ("absolute", "relative"):
+        raise ValueError(f"validation must be 'absolute' or 'relative', got {validation!r}")
     scales = tuple(step_scales)
     if not scales or not all(isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) and m > 0 for m in scales):
         raise ValueError(f"step_scales must be positive multiples of the action step (e.g. (1, 2, 4)), got "
@@ -587,13 +594,26 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
                  for k, d in enumerate(disturbances)]
         return [row for r in run_tasks(tasks, stage) for row in r.rows]
 
-    def mean_cost(controller, disturbances, pmu=nominal, learn=False):
-        """Held-out: on the objective (R); the validation that accepts steps: on what is learnt (R_learn)."""
+    def episode_costs(controller, disturbances, pmu=nominal, learn=False) -> np.ndarray:
+        """Held-out: on the objective (R); the validation that accepts steps: on what is learnt (R_learn).
+        A diverged episode costs inf: it makes the policy unacceptable, not its mean lower."""
         tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl, learn_cost=learn)
                  for d in disturbances]
-        results = run_tasks(tasks, "evaluate")
-        # a diverged episode makes the policy unacceptable, not its mean lower (the longer steps can diverge)
-        return math.inf if any(r.skipped for r in results) else float(np.mean([r.cost for r in results]))
+        return np.array([math.inf if r.skipped else r.cost for r in run_tasks(tasks, "evaluate")])
+
+    def mean_cost(controller, disturbances, pmu=nominal, learn=False) -> float:
+        costs = episode_costs(controller, disturbances, pmu, learn)
+        return float(np.mean(costs)) if costs.size else math.inf
+
+    local_val = None
+    if validation == "relative":
+        local_val = episode_costs(NoWideArea(), d_val, learn=True)
+        local_val = np.where(np.isfinite(local_val) & (local_val > 0), local_val, np.nan)   # no yardstick there
+
+    def validation_cost(controller) -> float:
+        if local_val is None:
+            return mean_cost(controller, d_val, learn=True)
+        return float(np.nanmean(episode_costs(controller, d_val, learn=True) / local_val))
 
     # 1. identification under PRBS excitation (half the episodes held out for the check)
     rows = collect(d_id, lambda k: PRBSController(ctrl.channels, seed=seed + k), "identify")
@@ -672,7 +692,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.heldout_cost_teacher = mean_cost(teacher, d_eval)
     report.heldout_cost_none = mean_cost(NoWideArea(), d_eval)
     report.curve.append({"episodes": 0, "heldout_cost": report.heldout_cost_init,
-                         "validation_cost": mean_cost(initial, d_val, learn=True)})
+                         "validation_cost": validation_cost(initial)})
 
     # 3. critic iterations
     critic_opt = Adam(ctrl.critic, 2e-3)
@@ -717,7 +737,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         tried = {}
         for m in scales:
             along(m)
-            tried[m] = mean_cost(ctrl, d_val, learn=True)
+            tried[m] = validation_cost(ctrl)
         scale = min(tried, key=tried.get)
         val = tried[scale]
         along(scale)
