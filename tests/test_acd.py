@@ -296,6 +296,7 @@ def test_training_report_and_reproducibility(trained):
     assert rep.heldout_cost_init == rep.curve[0]["heldout_cost"]
     # the teacher imitation damps: better than no wide-area signal on the held-out disturbances
     assert rep.heldout_cost_init < rep.heldout_cost_none
+    assert rep.heldout_ratio_init < 1.0 and np.isfinite(rep.heldout_ratio_trained)
     assert np.isfinite(rep.heldout_cost_trained)
     # the kept iteration is one the validation set preferred to the initial weights (the acceptance rule;
     # seed 2 of this budget accepts a step)
@@ -726,6 +727,9 @@ def test_a_rejected_iteration_undoes_the_identifier_refit():
     none, _ = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), n_iter=0, **budget)
     one, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), n_iter=1, actor_lr=1.0, **budget)
     assert rep.rejected == [1] and rep.kept_iteration == 0
+    # one held-out episode: the per-episode ratio to local control alone is the ratio of the costs
+    assert rep.heldout_ratio_init == pytest.approx(rep.heldout_cost_init / rep.heldout_cost_none, rel=1e-12)
+    assert rep.heldout_ratio_trained == pytest.approx(rep.heldout_cost_trained / rep.heldout_cost_none, rel=1e-12)
     for k in MLP.PARAMS:
         assert np.array_equal(getattr(one.identifier, k), getattr(none.identifier, k)), k
     for k in MLP.PARAMS:

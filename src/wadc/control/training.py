@@ -438,6 +438,10 @@ class TrainingReport:
     heldout_cost_trained: float = math.nan       # the kept, critic-trained weights
     heldout_cost_teacher: float = math.nan       # the teacher law itself
     heldout_cost_none: float = math.nan          # no wide-area signal
+    # the mean over the held-out episodes of the cost over local control alone's on the same episode: every
+    # disturbance counts alike (the mean cost above is mostly its largest faults' on some seeds)
+    heldout_ratio_init: float = math.nan
+    heldout_ratio_trained: float = math.nan
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
     rejected: list[int] = field(default_factory=list)   # iterations whose action step was undone
@@ -688,9 +692,12 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         T = np.array([teacher.law(r[:nm], r[nm:], a) for r, a in zip(Xp, ages)]) / config.u_max
         fit(ctrl.action, S, np.clip(T, -0.99, 0.99), 60, 3e-3, seed + 1, out_fn="tanh")
     initial = copy.deepcopy(ctrl)
-    report.heldout_cost_init = mean_cost(initial, d_eval)
+    init_costs = episode_costs(initial, d_eval)
+    report.heldout_cost_init = float(np.mean(init_costs))
     report.heldout_cost_teacher = mean_cost(teacher, d_eval)
-    report.heldout_cost_none = mean_cost(NoWideArea(), d_eval)
+    local_costs = episode_costs(NoWideArea(), d_eval)
+    report.heldout_cost_none = float(np.mean(local_costs))
+    report.heldout_ratio_init = float(np.mean(init_costs / local_costs))
     report.curve.append({"episodes": 0, "heldout_cost": report.heldout_cost_init,
                          "validation_cost": validation_cost(initial)})
 
@@ -759,7 +766,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         ctrl.load_state(best[1])
     report.kept_iteration = best[2]
     report.episodes = episodes
-    report.heldout_cost_trained = mean_cost(ctrl, d_eval)
+    trained_costs = episode_costs(ctrl, d_eval)
+    report.heldout_cost_trained = float(np.mean(trained_costs))
+    report.heldout_ratio_trained = float(np.mean(trained_costs / local_costs))
     report.identifier_rmse_kstep, report.persistence_rmse_kstep = kstep_rmse(ctrl, check_rows, KSTEP_REPORT)
     # after the training, so that it cannot change the trajectory: no draw from rng, fixed-latency PMUs
     # with their own seed; the delay compensation's effect on the training distribution's disturbances
