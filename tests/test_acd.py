@@ -752,7 +752,22 @@ def test_reject_lr_factor_one_keeps_the_actor_learning_rate_after_a_rejection():
 def test_line_search_keeps_the_step_multiple_the_validation_prefers():
     """step_scales: each iteration's action step is tried at those multiples on the validation set; the lowest is
     the candidate, accepted only below the current policy's validation cost (docs/control.md, session 10)."""
-    _, rep = train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), step_scales=(1, 2, 4), **TINY)
+    tried_weights = []
+
+    def mapper(fn, tasks, progress=None, context=None):
+        if tasks and tasks[0].learn_cost:
+            tried_weights.append({k: getattr(tasks[0].controller.action, k).copy() for k in MLP.PARAMS})
+        return serial_map(fn, tasks, progress, context)
+    order = ["4", "2", "1"]                   # the step as the actor took it last: the kept one must be set again
+    ctrl, rep = train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), step_scales=(4, 2, 1),
+                      mapper=mapper, **TINY)
+    assert rep.step_scales == [4.0, 2.0, 1.0] and len(tried_weights) == 1 + 3 * TINY["n_iter"]
+    w0, (w4, w2, w1) = tried_weights[0], tried_weights[1:4]       # iteration 1 starts from the initial policy
+    for k in MLP.PARAMS:                      # the multiples lie on one line through the start, at 1 : 2 : 4
+        step = w1[k] - w0[k]
+        assert np.abs(step).max() > 0
+        np.testing.assert_allclose(w2[k] - w0[k], 2 * step, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(w4[k] - w0[k], 4 * step, rtol=1e-9, atol=1e-15)
     previous = rep.curve[0]["validation_cost"]
     for it, point in enumerate(rep.curve[1:], start=1):
         tried = point["step_validation"]
@@ -764,28 +779,37 @@ def test_line_search_keeps_the_step_multiple_the_validation_prefers():
             previous = tried[best]
         else:
             assert point["step_scale"] == 0.0 and point["validation_cost"] == previous
-    for bad in ((), (0,), (-1.0, 2.0), (math.nan,), (True,)):
+    # this seed and budget take a longer step than the one the actor made, and keep it
+    assert any(p["accepted"] and p["step_scale"] != 1.0 for p in rep.curve[1:])
+    kept = rep.curve[rep.kept_iteration]
+    chosen = tried_weights[1 + 3 * (rep.kept_iteration - 1) + order.index(f"{kept['step_scale']:g}")]
+    for k in MLP.PARAMS:
+        assert np.array_equal(getattr(ctrl.action, k), chosen[k]), k
+    assert kept["step_scale"] != 1.0          # so the kept weights are not the last ones tried
+    for bad in ((), (0,), (-1.0, 2.0), (math.nan,), (True,), (1, 1.0), 2.0):
         with pytest.raises(ValueError, match="step_scales"):
             train(ACDConfig(seed=2), seed=2, cache=SystemCache(), step_scales=bad)
 
 
-def test_a_diverged_validation_episode_rejects_the_step():
+@pytest.mark.parametrize("validation", ["absolute", "relative"])
+def test_a_diverged_validation_episode_rejects_the_step(validation):
     """The mean over the validation episodes that completed would let a step that diverges look cheap: a
-    diverged episode makes the candidate's validation cost infinite. Here every validation after the initial one
+    diverged episode makes the candidate's validation cost infinite. Here every validation of a trained policy
     has a diverged episode, the others cost nothing: no step may be accepted."""
-    calls = {"validation": 0}
+    calls = {"policy": 0}
 
     def mapper(fn, tasks, progress=None, context=None):
         out = serial_map(fn, tasks, progress, context)
-        if tasks and tasks[0].learn_cost:
-            calls["validation"] += 1
-            if calls["validation"] > 1:
+        if tasks and tasks[0].learn_cost and isinstance(tasks[0].controller, AdaptiveCriticWAC):
+            calls["policy"] += 1
+            if calls["policy"] > 1:           # the initial policy's validation is left as it is
                 out = [EpisodeResult(skipped="diverged (injected)")] + [EpisodeResult(cost=0.0) for _ in out[1:]]
         return out
     budget = dict(n_identify=3, n_iter=2, episodes_per_iter=2, n_eval=1, n_val=2, actor_steps=5, t_end=4.0)
-    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, **budget)
-    assert calls["validation"] == 3
+    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, validation=validation, **budget)
+    assert calls["policy"] == 3
     assert rep.rejected == [1, 2] and rep.kept_iteration == 0
+    assert all(p["step_validation"]["1"] == math.inf for p in rep.curve[1:])
 
 
 def test_relative_validation_weighs_each_episode_by_local_controls_cost():
@@ -807,6 +831,26 @@ def test_relative_validation_weighs_each_episode_by_local_controls_cost():
     assert rep.curve[1]["step_validation"]["1"] == pytest.approx(np.mean(seen[2][1] / c_local), rel=1e-12)
     with pytest.raises(ValueError, match="validation"):
         train(ACDConfig(seed=4), seed=4, cache=SystemCache(), validation="median")
+
+
+def test_heldout_ratio_is_the_mean_of_per_episode_ratios_to_local_control():
+    held = []
+
+    def mapper(fn, tasks, progress=None, context=None):
+        out = serial_map(fn, tasks, progress, context)
+        if tasks and tasks[0].yardstick is not None and not tasks[0].learn_cost and tasks[0].pmu.latency == 0.05:
+            held.append((type(tasks[0].controller).__name__, np.array([r.cost for r in out])))
+        return out
+    budget = dict(n_identify=3, n_iter=1, episodes_per_iter=2, n_eval=3, n_val=1, actor_steps=5, t_end=4.0)
+    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, **budget)
+    init = next(c for n, c in held if n == "AdaptiveCriticWAC")
+    local = next(c for n, c in held if n == "NoWideArea")
+    trained = [c for n, c in held if n == "AdaptiveCriticWAC"][-1]
+    ratios = init / local
+    assert ratios.std() > 0.02 and not np.isclose(np.mean(ratios), init.mean() / local.mean(), rtol=1e-3)
+    assert rep.heldout_ratio_init == pytest.approx(np.mean(ratios), rel=1e-12)
+    assert rep.heldout_ratio_trained == pytest.approx(np.mean(trained / local), rel=1e-12)
+    assert rep.heldout_cost_trained == pytest.approx(trained.mean(), rel=1e-12)
 
 
 def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):

@@ -25,7 +25,8 @@ Schedule (:func:`train`):
    when the policy acts on the state predicted to the present, of the identifier's refit) is accepted only
    if it lowers the cost on a separate validation set (a line search on it: the step is tried at the multiples
    ``step_scales`` and the cheapest one is the candidate; a rejected step is undone and the step size halved,
-   ``reject_lr_factor``; a validation episode that diverges rejects the candidate); after every iteration the
+   ``reject_lr_factor``; a validation episode that diverges rejects the candidate, also with
+   ``validation="relative"``); after every iteration the
    held-out cost of the current policy is recorded (the training curve);
 4. report the held-out cost of the initial and the kept weights (learning off, same disturbances). If no
    step was accepted the kept action network is the initial one and the report says so (kept_iteration 0).
@@ -47,6 +48,7 @@ from __future__ import annotations
 
 import copy
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -442,10 +444,14 @@ class TrainingReport:
     # disturbance counts alike (the mean cost above is mostly its largest faults' on some seeds)
     heldout_ratio_init: float = math.nan
     heldout_ratio_trained: float = math.nan
+    validation: str = "absolute"                 # what validation_cost is: a mean cost, or a mean ratio to local control
+    step_scales: list[float] = field(default_factory=lambda: [1.0])   # the line search's multiples of the actor step
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
     rejected: list[int] = field(default_factory=list)   # iterations whose action step was undone
-    curve: list[dict] = field(default_factory=list)   # per iteration: episodes, heldout_cost, validation_cost
+    # per iteration: episodes, heldout_cost, validation_cost, accepted, actor_lr, step_scale (0: rejected) and
+    # step_validation (the validation cost at each multiple tried)
+    curve: list[dict] = field(default_factory=list)
     episodes: int = 0
     skipped: list[str] = field(default_factory=list)
     # report only (never used for selection): the held-out cost at longer latencies, on the first
@@ -503,14 +509,29 @@ def heldout_cost(controller, yardstick: AdaptiveCriticWAC, seed: int = 0, n_eval
     return float(np.mean([r.cost for r in results]))
 
 
+def _mean_completed(costs: np.ndarray) -> float:
+    """The mean over the episodes that completed (finite cost); inf if none did."""
+    done = costs[np.isfinite(costs)]
+    return float(np.mean(done)) if done.size else math.inf
+
+
+def _mean_ratio(costs: np.ndarray, local: np.ndarray) -> float:
+    """The mean of costs / local over the episodes where both completed and local control's cost is positive
+    (nan if there is none)."""
+    ok = np.isfinite(costs) & np.isfinite(local) & (local > 0)
+    return float(np.mean(costs[ok] / local[ok])) if ok.any() else math.nan
+
+
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
                                   n_val: int = 6, t_end: float = 8.0, n_imitate: int = 0, dagger: int = 0,
-                                  **_ignored) -> float:
+                                  step_scales: tuple = (1.0,), validation: str = "absolute", **_ignored) -> float:
     """Simulated seconds :func:`train` uses to learn (identification, training episodes and the validation
     runs that accept or reject each step), not counting the held-out evaluations it reports; the budget a
     fair comparison (e.g. the SB3 baseline) should get. Other keyword arguments of :func:`train` are
     accepted and ignored, so ``pretraining_simulated_seconds(**budget)`` works on a training budget."""
-    return t_end * (n_identify + n_imitate * (1 + dagger) + n_val + n_iter * (episodes_per_iter + n_val))
+    local = n_val if validation == "relative" else 0          # local control alone on the validation set, once
+    return t_end * (n_identify + n_imitate * (1 + dagger) + n_val + local
+                    + n_iter * (episodes_per_iter + n_val * len(tuple(step_scales))))
 
 
 def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: int = 16, n_iter: int = 10,
@@ -544,10 +565,12 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
                          f"step), got {reject_lr_factor!r}")
     if validation not in ("absolute", "relative"):
         raise ValueError(f"validation must be 'absolute' or 'relative', got {validation!r}")
-    scales = tuple(step_scales)
-    if not scales or not all(isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) and m > 0 for m in scales):
-        raise ValueError(f"step_scales must be positive multiples of the action step (e.g. (1, 2, 4)), got "
+    scales = tuple(step_scales) if isinstance(step_scales, (tuple, list)) else ()
+    if (not scales or not all(isinstance(m, numbers.Real) and not isinstance(m, bool) and math.isfinite(m) and m > 0
+                              for m in scales) or len({f"{float(m):g}" for m in scales}) < len(scales)):
+        raise ValueError(f"step_scales must be distinct positive multiples of the action step (e.g. (1, 2, 4)), got "
                          f"{step_scales!r}")
+    scales = tuple(float(m) for m in scales)
     if init not in INITS:
         raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
     if prior is not None and init in ("teacher", "lqg"):
@@ -567,7 +590,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             raise ValueError(f"the prior drives {list(prior.channels)}, this critic {ctrl.channels}: a residual "
                              "policy needs the same channels in the same order")
         ctrl.prior = prior
-    report = TrainingReport(init=init, mode=config.mode)
+    report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales))
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
     nominal = heldout_pmu(0.05, seed)
@@ -600,24 +623,29 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
 
     def episode_costs(controller, disturbances, pmu=nominal, learn=False) -> np.ndarray:
         """Held-out: on the objective (R); the validation that accepts steps: on what is learnt (R_learn).
-        A diverged episode costs inf: it makes the policy unacceptable, not its mean lower."""
+        A diverged episode costs inf."""
         tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl, learn_cost=learn)
                  for d in disturbances]
         return np.array([math.inf if r.skipped else r.cost for r in run_tasks(tasks, "evaluate")])
 
-    def mean_cost(controller, disturbances, pmu=nominal, learn=False) -> float:
-        costs = episode_costs(controller, disturbances, pmu, learn)
-        return float(np.mean(costs)) if costs.size else math.inf
+    def mean_cost(controller, disturbances, pmu=nominal) -> float:
+        """The reported held-out mean: over the episodes that completed (the others are in report.skipped)."""
+        return _mean_completed(episode_costs(controller, disturbances, pmu))
 
     local_val = None
     if validation == "relative":
         local_val = episode_costs(NoWideArea(), d_val, learn=True)
-        local_val = np.where(np.isfinite(local_val) & (local_val > 0), local_val, np.nan)   # no yardstick there
+        if not np.any(np.isfinite(local_val) & (local_val > 0)):
+            raise ValueError("validation='relative': local control alone has no finite positive cost on any "
+                             "validation episode to be relative to; use validation='absolute'")
 
     def validation_cost(controller) -> float:
-        if local_val is None:
-            return mean_cost(controller, d_val, learn=True)
-        return float(np.nanmean(episode_costs(controller, d_val, learn=True) / local_val))
+        """What accepts a step: a diverged validation episode makes the policy unacceptable (inf), it does not
+        lower its mean."""
+        costs = episode_costs(controller, d_val, learn=True)
+        if not costs.size or not np.all(np.isfinite(costs)):
+            return math.inf
+        return float(np.mean(costs)) if local_val is None else _mean_ratio(costs, local_val)
 
     # 1. identification under PRBS excitation (half the episodes held out for the check)
     rows = collect(d_id, lambda k: PRBSController(ctrl.channels, seed=seed + k), "identify")
@@ -693,11 +721,11 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         fit(ctrl.action, S, np.clip(T, -0.99, 0.99), 60, 3e-3, seed + 1, out_fn="tanh")
     initial = copy.deepcopy(ctrl)
     init_costs = episode_costs(initial, d_eval)
-    report.heldout_cost_init = float(np.mean(init_costs))
+    report.heldout_cost_init = _mean_completed(init_costs)
     report.heldout_cost_teacher = mean_cost(teacher, d_eval)
     local_costs = episode_costs(NoWideArea(), d_eval)
-    report.heldout_cost_none = float(np.mean(local_costs))
-    report.heldout_ratio_init = float(np.mean(init_costs / local_costs))
+    report.heldout_cost_none = _mean_completed(local_costs)
+    report.heldout_ratio_init = _mean_ratio(init_costs, local_costs)
     report.curve.append({"episodes": 0, "heldout_cost": report.heldout_cost_init,
                          "validation_cost": validation_cost(initial)})
 
@@ -745,7 +773,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         for m in scales:
             along(m)
             tried[m] = validation_cost(ctrl)
-        scale = min(tried, key=tried.get)
+        scale = min(tried, key=lambda m: math.inf if math.isnan(tried[m]) else tried[m])
         val = tried[scale]
         along(scale)
         if val < current[0]:
@@ -767,8 +795,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.kept_iteration = best[2]
     report.episodes = episodes
     trained_costs = episode_costs(ctrl, d_eval)
-    report.heldout_cost_trained = float(np.mean(trained_costs))
-    report.heldout_ratio_trained = float(np.mean(trained_costs / local_costs))
+    report.heldout_cost_trained = _mean_completed(trained_costs)
+    report.heldout_ratio_trained = _mean_ratio(trained_costs, local_costs)
     report.identifier_rmse_kstep, report.persistence_rmse_kstep = kstep_rmse(ctrl, check_rows, KSTEP_REPORT)
     # after the training, so that it cannot change the trajectory: no draw from rng, fixed-latency PMUs
     # with their own seed; the delay compensation's effect on the training distribution's disturbances
