@@ -17,7 +17,7 @@ from wadc.studies.runner import Runner
 
 CONTRACT = ("controller", "scenario", "latency_s", "loss", "jitter_s", "noise", "iae_omega31", "damping_ratio",
             "damping_ratio_peaks", "damping_method", "settling_time_s", "peak_delta31_deg", "control_effort",
-            "stable", "fallbacks", "latency_gain")
+            "stable", "fallbacks", "latency_gain", "energy_cost")
 
 
 def test_quick_end_to_end_through_the_cli(tmp_path):
@@ -136,12 +136,40 @@ def test_an_unstable_run_is_recorded_as_unstable():
     ok = E.run_task(E.Task("pss", E.EvalDisturbance("f", "fault", "9", 0.1, 1e-4), E.NOMINAL_COMMS, E.NOMINAL_OP,
                            "test", 0, 4.0), E.Context(token="test-unstable"))
     assert ok["stable"] is True and ok["instability"] == ""
+    assert math.isnan(row["energy_cost"]) and ok["energy_cost"] > 0
+
+
+def test_energy_cost_is_the_critics_objective_on_the_run():
+    """Column energy_cost: training's held-out yardstick (episode_cost with ACDConfig's defaults) on the suite's
+    run. PSS alone lowers it against no local damping; a wide-area damper's signals are charged in it."""
+    from wadc.control.loop import Supervisor
+    from wadc.control.training import episode_cost
+    from wadc.measurements.pmu import PMUConfig
+    from wadc.studies.paper import Study
+    d = E.EvalDisturbance("f", "fault", "9", 0.1, 1e-4)
+    ctx = E.Context(token="test-energy-cost")
+    rows = {k: E.run_task(E.Task(k, d, E.NOMINAL_COMMS, E.NOMINAL_OP, "test", 0, 6.0), ctx)
+            for k in ("none", "pss", "conv-wac")}
+    assert rows["pss"]["energy_cost"] < 0.97 * rows["none"]["energy_cost"]      # 58.4 against 60.7
+    study = Study()
+    sup = Supervisor(stale_after=E.stale_limit(E.NOMINAL_COMMS))
+    run = study.run("f", "conv-wac", t_end=6.0, pmu=PMUConfig(rate=E.RATE, latency=E.NOMINAL_COMMS.latency,
+                    jitter=E.NOMINAL_COMMS.jitter, loss=E.NOMINAL_COMMS.loss, noise=E.NOMINAL_COMMS.noise, seed=0),
+                    supervisor=sup, events=d.events(study.system_for("conv-wac", None)), disturbance_end=d.end)
+    yard = E.energy_yardstick(run.results.system.case)
+    assert rows["conv-wac"]["energy_cost"] == pytest.approx(episode_cost(run.results, run.log, yard), rel=1e-9)
+    run.log.u_applied[...] = 0.0                     # the same run without its signals' charge
+    assert episode_cost(run.results, run.log, yard) < rows["conv-wac"]["energy_cost"]
 
 
 def test_headline_counts_on_known_rows():
+    # on b wac's energy cost is lower than conv-wac's (the best IAE), PSS alone's lower still: counted apart
+    energy = {("wac", "b"): 4.0, ("pss", "b"): 3.0}
+
     def row(ctrl, scen, iae, stable=True):
         return {"controller": ctrl, "scenario": scen, "wind_ms": 12.0, "load_scale": 1.0, "latency_s": 0.05,
                 "loss": 0.0, "jitter_s": 0.0, "noise": 0.0, "iae_omega31": iae, "stable": stable, "fallbacks": 0,
+                "energy_cost": energy.get((ctrl, scen), 10.0 * iae),
                 "damping_ratio": 0.1, "group": "nominal", "t_end_s": 10.0, "shared_run": False,
                 "net_omega31": {"a": 0.995, "c": 1.0}.get(scen, 0.3) * iae}   # PSS alone one-signed on a (c unstable)
     rows = [row("pss", "a", 1.0), row("conv-wac", "a", 0.8), row("wac", "a", 0.7),
@@ -156,6 +184,11 @@ def test_headline_counts_on_known_rows():
     assert s["wac"]["unstable"] == 1
     assert s["conv-wac"]["better_than_pss"] == 3 and s["conv-wac"]["better_than_best_baseline"] == 3
     assert s["pss"]["better_than_pss"] is None and s["pss"]["better_than_best_baseline"] == 0
+    # on the energy cost: wac lower than the best other baseline (by energy cost) on a only; its ratio to PSS
+    # 0.7 / 1.333 / 0.995
+    assert s["wac"]["lower_energy_cost_than_best_baseline"] == 1 and s["conv-wac"]["lower_energy_cost_than_best_baseline"] == 2
+    assert math.isclose(s["wac"]["median_energy_cost_ratio_to_pss"], 0.995)
+    assert "| wac | 4 | 2/4 | 1/4 | 1 | 0 | 0.700 | 0.100 | 0.995 | 1/4 |" in E._markdown(summary, [])
     # by disturbance: a second run of b (another latency) that wac wins; d is a tie within the margin
     rows.append(dict(row("pss", "b", 1.0), latency_s=0.15))
     rows.append(dict(row("conv-wac", "b", 0.5), latency_s=0.15))

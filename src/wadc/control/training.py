@@ -60,6 +60,7 @@ from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loo
 from wadc.errors import SimulationDiverged
 from wadc.measurements.pmu import PMUConfig, WideAreaState
 from wadc.sim.events import BusFault, InputPulse
+from wadc.sim.results import Results
 from wadc.sim.simulator import Simulator
 from wadc.sim.system import System, build_system
 
@@ -171,7 +172,11 @@ def energy_scale(ctrl: AdaptiveCriticWAC, base_mva: float) -> float:
     return 2.0 * base_mva / (float(np.mean(ctrl.spec.inertia)) * ctrl.config.speed_scale ** 2)
 
 
-def potential_cost(sim: Simulator, ctrl: AdaptiveCriticWAC, t: np.ndarray) -> np.ndarray:
+def _results(run: Simulator | Results) -> Results:
+    return run.results() if isinstance(run, Simulator) else run
+
+
+def potential_cost(sim: Simulator | Results, ctrl: AdaptiveCriticWAC, t: np.ndarray) -> np.ndarray:
     """q_potential x the true energy function minus its kinetic part (potential, field and farm terms of
     :mod:`wadc.analysis.energy`) at the instants t, in cost units and clipped at 0 (the stage cost stays
     >= 0 where the lossy path terms dip below the equilibrium's value). Zeros when q_potential = 0."""
@@ -179,18 +184,18 @@ def potential_cost(sim: Simulator, ctrl: AdaptiveCriticWAC, t: np.ndarray) -> np
     if q == 0:
         return np.zeros(len(t))
     from wadc.analysis.energy import energy_from_results
-    res = sim.results()
+    res = _results(sim)
     tr = energy_from_results(res)
     keep = np.concatenate([[True], np.diff(tr.t) > 0])
     pot = (tr.potential + tr.field + tr.wind)[keep]
     return q * energy_scale(ctrl, res.system.base_mva) * np.maximum(np.interp(t, tr.t[keep], pot), 0.0)
 
 
-def episode_cost(sim: Simulator, log: EpisodeLog, ctrl: AdaptiveCriticWAC, learn: bool = False) -> float:
+def episode_cost(sim: Simulator | Results, log: EpisodeLog, ctrl: AdaptiveCriticWAC, learn: bool = False) -> float:
     """The stage cost on the simulator's true state (COI speeds, farm frequency; the potential part of the
     true energy function when ``q_potential`` > 0) and the applied signals, integrated over the episode
-    (summed over the decision instants times the decision interval)."""
-    res = sim.results()
+    (summed over the decision instants times the decision interval). ``sim``: the simulator or its results."""
+    res = _results(sim)
     spec, cfg = ctrl.spec, ctrl.config
     td = log.t[::cfg.decide_every]
     keep = np.concatenate([[True], np.diff(res.t) > 0])

@@ -297,6 +297,15 @@ ROW_METRICS = ("damping_ratio", "damping_ratio_peaks", "damping_method", "dampin
                "peak_delta31_deg", "iae_omega31", "net_omega31", "peak_control_pu", "peak_dfig_speed_pu")
 
 
+def energy_yardstick(case):
+    """The adaptive critic's objective as a yardstick for every controller: its stage cost with ACDConfig's
+    defaults (the kinetic energy about the COI in speed units, the farm's frequency term, R = 0.05 on every
+    scaled channel) on the simulator's true state, integrated over the run: training.json's held-out yardstick
+    (:func:`wadc.control.training.episode_cost`), here on the suite's disturbances."""
+    from wadc.control.acd import ACDConfig, ACDSpec, AdaptiveCriticWAC
+    return AdaptiveCriticWAC(ACDConfig(), ACDSpec.from_case(case))
+
+
 def run_task(task: Task, ctx: Context) -> dict:
     """One run of the suite: a row of runs.parquet."""
     from wadc.control.loop import Supervisor
@@ -319,7 +328,7 @@ def run_task(task: Task, ctx: Context) -> dict:
                         events=d.events(system), operating_point=op, disturbance_end=d.end)
     except SimulationDiverged as exc:
         row.update({k: math.nan for k in ROW_METRICS})
-        row.update(damping_method="", damping_agree=None, control_effort=math.nan, stable=False,
+        row.update(damping_method="", damping_agree=None, control_effort=math.nan, energy_cost=math.nan, stable=False,
                    instability=str(exc).split(" (results")[0], fallbacks=-1,
                    fallback_frames=-1, fallback_reasons="",
                    wac_active_frac=math.nan, latency_gain=_gain(sup), wall_s=time.perf_counter() - t0)
@@ -331,6 +340,9 @@ def run_task(task: Task, ctx: Context) -> dict:
         row["damping_method"] = "matrix pencil (metrics_of)"
     res, log = run.results, run.log
     row["control_effort"] = _effort(log)
+    from wadc.control.training import episode_cost
+    yardstick = worker_cache(("evaluate-yardstick", ctx.token), lambda: energy_yardstick(system.case))
+    row["energy_cost"] = episode_cost(res, log, yardstick)
     row["instability"] = _instability(res)
     row["stable"] = not row["instability"]
     row.update(_fallbacks(log))
@@ -504,14 +516,14 @@ def evaluate(controllers: list[str] | None = None, quick: bool = False, seed: in
 RUN_KEY = ("scenario", "wind_ms", "load_scale", "latency_s", "loss", "jitter_s", "noise")
 
 
-def _better(a: dict, b: dict | None) -> bool:
+def _better(a: dict, b: dict | None, metric: str = "iae_omega31") -> bool:
     if b is None:
         return False
     if not a["stable"]:
         return False
     if not b["stable"]:
         return True
-    ia, ib = a["iae_omega31"], b["iae_omega31"]
+    ia, ib = a.get(metric, math.nan), b.get(metric, math.nan)
     return bool(math.isfinite(ia) and math.isfinite(ib) and ia <= (1 - MARGIN) * ib)
 
 
@@ -523,13 +535,19 @@ def _one_signed(pss: dict) -> bool:
     return bool(pss["stable"] and one_signed(pss["iae_omega31"], pss.get("net_omega31", math.nan), MARGIN))
 
 
-def _best_other(peers: dict[str, dict], baselines: list[str], key: str) -> dict | None:
-    """The best other baseline's row of one run: the stable lowest-IAE one (any one if none is stable)."""
+def _best_other(peers: dict[str, dict], baselines: list[str], key: str,
+                metric: str = "iae_omega31") -> dict | None:
+    """The best other baseline's row of one run: the stable one lowest on ``metric`` (any one if none is
+    stable)."""
     others = [peers[b] for b in baselines if b != key and b in peers]
     if not others:
         return None
     stable = [o for o in others if o["stable"]]
-    return min(stable, key=lambda o: o["iae_omega31"]) if stable else others[0]
+    return min(stable, key=lambda o: _finite_or_inf(o.get(metric, math.nan))) if stable else others[0]
+
+
+def _finite_or_inf(x) -> float:
+    return x if isinstance(x, (int, float)) and math.isfinite(x) else math.inf
 
 
 def by_disturbance(by_run: dict, baselines: list[str], key: str) -> list[dict]:
@@ -563,8 +581,8 @@ def summarise(ev: Evaluation) -> dict:
     per = {}
     for key in ev.controllers:
         rows = [r for r in ev.rows if r["controller"] == key]
-        n_pss = n_best = n_cmp_best = 0
-        iae_ratio = []
+        n_pss = n_best = n_cmp_best = n_energy_best = 0
+        iae_ratio, energy_ratio = [], []
         for r in rows:
             peers = by_run[tuple(r[k] for k in RUN_KEY)]
             if key != "pss" and "pss" in peers:
@@ -572,10 +590,14 @@ def summarise(ev: Evaluation) -> dict:
                 p = peers["pss"]["iae_omega31"]
                 if r["stable"] and peers["pss"]["stable"] and p > 0:
                     iae_ratio.append(r["iae_omega31"] / p)
+                e = peers["pss"].get("energy_cost", math.nan)
+                if r["stable"] and peers["pss"]["stable"] and e > 0:
+                    energy_ratio.append(r.get("energy_cost", math.nan) / e)
             best = _best_other(peers, baselines, key)
             if best is not None:
                 n_cmp_best += 1
                 n_best += _better(r, best)
+                n_energy_best += _better(r, _best_other(peers, baselines, key, "energy_cost"), "energy_cost")
         per[key] = {
             "runs": len(rows),
             "better_than_pss": n_pss if key != "pss" and "pss" in ev.controllers else None,
@@ -584,6 +606,10 @@ def summarise(ev: Evaluation) -> dict:
             "unstable": sum(not r["stable"] for r in rows),
             "fallbacks": int(sum(max(r["fallbacks"], 0) for r in rows)),
             "median_iae_ratio_to_pss": float(np.median(iae_ratio)) if iae_ratio else None,
+            # on the adaptive critic's own objective (row energy_cost): its median over PSS alone's, and the runs
+            # where it is lower by the margin than every other baseline's
+            "median_energy_cost_ratio_to_pss": _median(energy_ratio),
+            "lower_energy_cost_than_best_baseline": n_energy_best if n_cmp_best else None,
             "median_damping_ratio": _median([r["damping_ratio"] for r in rows]),
         }
     one = [r for r in ev.rows if r["controller"] == "pss" and _one_signed(r)]
@@ -694,17 +720,25 @@ def _markdown(summary: dict, figs: list[str]) -> str:
              f"{s['workers']} worker(s); no disturbance of the suite is in the training domain "
              "(docs/evaluate.md).", "", "## Headline", "", summary["definition"], "",
              "| controller | runs | better than PSS | better than best other baseline | unstable | fallbacks "
-             "| median IAE / PSS | median damping |", "|---|---|---|---|---|---|---|---|"]
+             "| median IAE / PSS | median damping | median energy cost / PSS | lower energy cost than best other |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
 
     def frac(n, d):
         return "n/a" if n is None else f"{n}/{d}"
     for key, p in summary["controllers"].items():
         ratio = "n/a" if p["median_iae_ratio_to_pss"] is None else f"{p['median_iae_ratio_to_pss']:.3f}"
         zeta = "n/a" if p["median_damping_ratio"] is None else f"{p['median_damping_ratio']:.3f}"
+        energy = p.get("median_energy_cost_ratio_to_pss")
+        energy = "n/a" if energy is None else f"{energy:.3f}"
         lines.append(f"| {key} | {p['runs']} | {frac(p['better_than_pss'], p['runs'])} | "
                      f"{frac(p['better_than_best_baseline'], p['compared_with_baselines'])} | {p['unstable']} | "
-                     f"{p['fallbacks']} | {ratio} | {zeta} |")
+                     f"{p['fallbacks']} | {ratio} | {zeta} | {energy} | "
+                     f"{frac(p.get('lower_energy_cost_than_best_baseline'), p['compared_with_baselines'])} |")
     lines.append("")
+    lines += ["'energy cost': the adaptive critic's own objective (column `energy_cost`: the stage cost of "
+              "training.json's held-out yardstick, the kinetic energy about the COI and the farm's frequency in "
+              "speed units plus 0.05 x the squared scaled signals, on the true state, integrated over the run); "
+              "'lower' by the same margin as 'better'. The headline counts stay on the IAE of omega_31.", ""]
     if s.get("pss_one_signed"):
         lines += [f"In {s['pss_one_signed']} run(s) ({', '.join(s['pss_one_signed_scenarios'])}) PSS alone's "
                   "omega_31 never changes sign (its IAE is within the "
