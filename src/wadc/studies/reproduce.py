@@ -362,7 +362,9 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
                   f"critic-trained {rep['heldout_cost_trained']:.2f} ({change:+.1f} % against its initialisation"
                   f"{'' if rep['heldout_cost_trained'] < rep['heldout_cost_init'] else ': training did NOT beat it'}); "
                   + (f"per episode over PSS alone's: initial {rep['heldout_ratio_init']:.3f}, critic-trained "
-                     f"{rep['heldout_ratio_trained']:.3f}; " if "heldout_ratio_init" in rep else "") +
+                     f"{rep['heldout_ratio_trained']:.3f}; "
+                     if rep.get("heldout_ratio_init") is not None and rep.get("heldout_ratio_trained") is not None
+                     else "") +
                   f"{rep['episodes']} training episodes, weights kept from iteration {rep['kept_iteration']}, "
                   f"{len(rep.get('skipped', []))} skipped (lost stability)."]
     if training:
