@@ -10,7 +10,7 @@ at 50 ms into its speed part (the same runs scored with R -> 0) and its effort p
    higher gain were better on the objective, the actor's optimisation would have stopped short along the
    simplest direction there is.
 2. ``lead``: each frame read ``lead`` seconds older than it is, so that the identifier predicts that much
-   further ahead. If the prediction to the present lagged (the one-step identifier is sluggish: docs/control.md,
+   further ahead. If the prediction to the present lagged (the one-step identifier is sluggish: docs/critic-experiments.md,
    session 7), a lead would buy damping.
 3. ``lqg_rate``: the LQG baseline designed at 60 Hz (as evaluated) and at 30 / 20 Hz, deciding once per its own
    period and holding its output in between (:class:`wadc.control.training.HeldLQG`; its instants are its own,

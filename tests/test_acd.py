@@ -737,7 +737,7 @@ def test_a_rejected_iteration_undoes_the_identifier_refit():
 
 
 def test_reject_lr_factor_one_keeps_the_actor_learning_rate_after_a_rejection():
-    """The acceptance rule's step-size cut is an option (docs/control.md, session 7): with factor 1 a rejected
+    """The acceptance rule's step-size cut is an option (docs/critic-experiments.md, session 7): with factor 1 a rejected
     step (an actor step far too large, as in the test above) leaves the actor's learning rate where it was."""
     budget = dict(n_identify=3, episodes_per_iter=2, n_eval=1, n_val=1, actor_steps=5, t_end=4.0)
     _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), n_iter=1, actor_lr=1.0, reject_lr_factor=1.0,
@@ -751,7 +751,7 @@ def test_reject_lr_factor_one_keeps_the_actor_learning_rate_after_a_rejection():
 
 def test_line_search_keeps_the_step_multiple_the_validation_prefers():
     """step_scales: each iteration's action step is tried at those multiples on the validation set; the lowest is
-    the candidate, accepted only below the current policy's validation cost (docs/control.md, session 10)."""
+    the candidate, accepted only below the current policy's validation cost (docs/critic-experiments.md, session 10)."""
     tried_weights = []
 
     def mapper(fn, tasks, progress=None, context=None):

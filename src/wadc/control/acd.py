@@ -232,7 +232,7 @@ class ACDConfig:
     R: float = 0.05                   # weight of every scaled channel (wind P and Q included): the objective
     # the channels' weight in what the critic learns from (critic targets, action gradients, the validation that
     # accepts a step; None: R). Lower than R: trained on R itself the critic stopped at a fraction of the LQG's
-    # effort and a higher cost *on R*; trained on R / 4 it is lower on R too (docs/control.md, session 6). The
+    # effort and a higher cost *on R*; trained on R / 4 it is lower on R too (docs/critic-experiments.md, session 6). The
     # held-out yardstick, the LQG's weights and the Gymnasium reward stay on R. An absolute weight (R / 4 at the
     # default R), never above R: a config that lowers R must set it too
     R_train: float | None = 0.0125
@@ -252,7 +252,7 @@ class ACDConfig:
     # rolled with the recorded actions (:meth:`AdaptiveCriticWAC.identifier_rollout`); 1: the one-step fit.
     # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon; H = 8
     # predicts better and improves the warm start at long latency, but the trained critic was worse
-    # (docs/control.md, session 7), so the default stays 1
+    # (docs/critic-experiments.md, session 7), so the default stays 1
     id_horizon: int = 1
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
@@ -1304,7 +1304,7 @@ class TeacherLaw:
     gain), which is what limited the latency schedule there; on area signals it is certified at full gain
     up to 200 ms (docs/control.md). Needs at least two areas (with one, the signal is zero by definition).
     ``local_age`` > 0 feeds each machine's own speed back for fresh frames (below that age; area signals from
-    twice it), where the latency does not spoil the local modes: an option (docs/control.md, session 9).
+    twice it), where the latency does not spoil the local modes: an option (docs/critic-experiments.md, session 9).
     """
 
     K_G: float = 10.0

@@ -14,9 +14,9 @@ Schedule (:func:`train`):
    of the energy-based proportional law :class:`~wadc.control.acd.TeacherLaw`) or ``"lqg"`` (imitation of
    the LQG baseline designed at the decision rate, :class:`HeldLQG`, along ``n_imitate`` episodes it drives,
    then ``dagger`` rounds in which the imitation acts and the LQG labels; an option: it did not help,
-   docs/control.md "Session 6") or ``"zero"`` (the output layer at zero: with a ``prior`` controller in the loop,
+   docs/critic-experiments.md "Session 6") or ``"zero"`` (the output layer at zero: with a ``prior`` controller in the loop,
    :attr:`~wadc.control.acd.AdaptiveCriticWAC.prior`, the critic starts as the prior and learns a correction
-   on it; an option: on the LQG it learnt nothing that counts, docs/control.md "Session 9");
+   on it; an option: on the LQG it learnt nothing that counts, docs/critic-experiments.md "Session 9");
 3. critic iterations (approximate policy iteration, batched): run episodes with the current action network
    in the loop (exploration noise, random communication); refit the identifier on everything seen; fit the
    critic to the current policy's cost-to-go (HDP: TD(lambda) returns, the temporal-difference critic with
