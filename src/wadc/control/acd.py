@@ -248,6 +248,12 @@ class ACDConfig:
     frame_rate: float = 60.0          # PMU frames/s: an identifier step is decide_every / frame_rate s
     teacher_areas: bool = True        # the warm start imitates the teacher law on area signals (TeacherLaw.areas)
     teacher_local_age: float = 0.0    # s: and on each machine's own speed for frames this fresh (TeacherLaw.local_age)
+    # the teacher law's gains on the exciters and on the farm's P (TeacherLaw.K_G, K_P), chosen on training's
+    # yardstick over a selection set of training-distribution disturbances that neither the validation nor the
+    # held-out set uses (docs/critic-experiments.md, session 11); until session 11 both were 10, as the paper's
+    # teacher, and weights saved before these fields existed load with 10
+    teacher_K_G: float = 20.0
+    teacher_K_P: float = 20.0
     # decisions the identifier is fitted over in pre-training: the mean of its k-step errors, k = 1..id_horizon,
     # rolled with the recorded actions (:meth:`AdaptiveCriticWAC.identifier_rollout`); 1: the one-step fit.
     # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon; H = 8
@@ -278,6 +284,9 @@ class ACDConfig:
         if self.R_train is not None and self.R_train > self.R:
             raise ValueError(f"R_train = {self.R_train:g} is above R = {self.R:g}: the critic would learn on a higher "
                              f"effort weight than its objective's; set R_train (e.g. R / 4) or None (= R) with R")
+        if not (self.teacher_K_G >= 0 and self.teacher_K_P >= 0):
+            raise ValueError(f"teacher gains must be >= 0 (the damping sign is the law's), got K_G = "
+                             f"{self.teacher_K_G!r}, K_P = {self.teacher_K_P!r}")
         if not self.teacher_local_age >= 0:
             raise ValueError(f"teacher_local_age must be >= 0 s (0: area signals at every age), got "
                              f"{self.teacher_local_age!r}")
@@ -791,6 +800,9 @@ class AdaptiveCriticWAC:
             cfg.setdefault("R_train", None)
             # and whose identifier was fitted one step ahead
             cfg.setdefault("id_horizon", 1)
+            # and whose teacher had the gains of 10 on the exciters and the farm's P
+            cfg.setdefault("teacher_K_G", 10.0)
+            cfg.setdefault("teacher_K_P", 10.0)
             if "hidden" in cfg:
                 cfg["hidden"] = tuple(cfg["hidden"])
             config = ACDConfig(**cfg)

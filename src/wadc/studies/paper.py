@@ -124,13 +124,17 @@ class Study:
 
     def teacher_law(self) -> TeacherLaw:
         """The teacher law the loaded critics were warm-started on (as pre-training applied their
-        ``teacher_areas``, area signals needing two areas, and ``teacher_local_age``), so that the `teacher`
-        row is their initialisation; without loaded weights, the default's."""
+        ``teacher_areas``, area signals needing two areas, ``teacher_local_age`` and the gains
+        ``teacher_K_G``, ``teacher_K_P``), so that the `teacher` row is their initialisation; without loaded
+        weights, the default's."""
         loaded = next((self.weights[k] for k in ACD_KEYS if self.weights.get(k) is not None), None)
+        cfg = ACDConfig() if loaded is None else loaded.config
         if loaded is None:
-            return TeacherLaw(areas=ACDConfig().teacher_areas, local_age=ACDConfig().teacher_local_age)
-        areas = bool(loaded.config.teacher_areas and len(set(loaded.spec.areas)) >= 2)
-        return TeacherLaw(areas=areas, local_age=loaded.config.teacher_local_age if areas else 0.0)
+            return TeacherLaw(areas=cfg.teacher_areas, local_age=cfg.teacher_local_age, K_G=cfg.teacher_K_G,
+                              K_P=cfg.teacher_K_P)
+        areas = bool(cfg.teacher_areas and len(set(loaded.spec.areas)) >= 2)
+        return TeacherLaw(areas=areas, local_age=cfg.teacher_local_age if areas else 0.0, K_G=cfg.teacher_K_G,
+                          K_P=cfg.teacher_K_P)
 
     def controller(self, key: str):
         if key in ("none", "pss"):
