@@ -759,9 +759,8 @@ def test_line_search_keeps_the_step_multiple_the_validation_prefers():
             tried_weights.append({k: getattr(tasks[0].controller.action, k).copy() for k in MLP.PARAMS})
         return serial_map(fn, tasks, progress, context)
     order = ["4", "2", "1"]                   # the step as the actor took it last: the kept one must be set again
-    # the teacher of sessions 1-10 (gains 10): this seed and budget then take a longer step and keep it
-    ctrl, rep = train(ACDConfig(seed=2, teacher_K_G=10.0, teacher_K_P=10.0), init="teacher", seed=2,
-                      cache=SystemCache(), step_scales=(4, 2, 1), mapper=mapper, **TINY)
+    ctrl, rep = train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), step_scales=(4, 2, 1),
+                      mapper=mapper, **TINY)
     assert rep.step_scales == [4.0, 2.0, 1.0] and len(tried_weights) == 1 + 3 * TINY["n_iter"]
     w0, (w4, w2, w1) = tried_weights[0], tried_weights[1:4]       # iteration 1 starts from the initial policy
     for k in MLP.PARAMS:                      # the multiples lie on one line through the start, at 1 : 2 : 4
