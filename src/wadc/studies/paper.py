@@ -129,10 +129,7 @@ class Study:
         weights, the default's."""
         loaded = next((self.weights[k] for k in ACD_KEYS if self.weights.get(k) is not None), None)
         cfg = ACDConfig() if loaded is None else loaded.config
-        if loaded is None:
-            return TeacherLaw(areas=cfg.teacher_areas, local_age=cfg.teacher_local_age, K_G=cfg.teacher_K_G,
-                              K_P=cfg.teacher_K_P)
-        areas = bool(cfg.teacher_areas and len(set(loaded.spec.areas)) >= 2)
+        areas = bool(cfg.teacher_areas and (loaded is None or len(set(loaded.spec.areas)) >= 2))
         return TeacherLaw(areas=areas, local_age=cfg.teacher_local_age if areas else 0.0, K_G=cfg.teacher_K_G,
                           K_P=cfg.teacher_K_P)
 
