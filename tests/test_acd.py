@@ -759,8 +759,9 @@ def test_line_search_keeps_the_step_multiple_the_validation_prefers():
             tried_weights.append({k: getattr(tasks[0].controller.action, k).copy() for k in MLP.PARAMS})
         return serial_map(fn, tasks, progress, context)
     order = ["4", "2", "1"]                   # the step as the actor took it last: the kept one must be set again
-    ctrl, rep = train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), step_scales=(4, 2, 1),
-                      mapper=mapper, **TINY)
+    # the teacher of sessions 1-10 (gains 10): this seed and budget then take a longer step and keep it
+    ctrl, rep = train(ACDConfig(seed=2, teacher_K_G=10.0, teacher_K_P=10.0), init="teacher", seed=2,
+                      cache=SystemCache(), step_scales=(4, 2, 1), mapper=mapper, **TINY)
     assert rep.step_scales == [4.0, 2.0, 1.0] and len(tried_weights) == 1 + 3 * TINY["n_iter"]
     w0, (w4, w2, w1) = tried_weights[0], tried_weights[1:4]       # iteration 1 starts from the initial policy
     for k in MLP.PARAMS:                      # the multiples lie on one line through the start, at 1 : 2 : 4
@@ -954,6 +955,21 @@ def test_held_lqg_remembers_the_held_decisions():
     assert np.array_equal(law.inner.u_hist[7], outs[1]) and np.array_equal(law.inner.u_hist[8], outs[1])
     law.applied(np.full(6, 0.01))
     assert np.array_equal(law.inner.u_hist[9], np.full(6, 0.01))
+
+
+def test_the_warm_start_imitates_the_teacher_with_the_configured_gains(monkeypatch):
+    """ACDConfig.teacher_K_G / teacher_K_P reach the law pre-training imitates (and reports as the teacher)."""
+    import wadc.control.training as training
+    made = []
+    real = training.TeacherLaw
+
+    def recording(**kw):
+        made.append(real(**kw))
+        return made[-1]
+    monkeypatch.setattr(training, "TeacherLaw", recording)
+    budget = dict(n_identify=2, n_iter=0, episodes_per_iter=1, n_eval=1, n_val=1, t_end=3.0)
+    training.train(ACDConfig(seed=3, teacher_K_G=15.0, teacher_K_P=5.0), seed=3, cache=SystemCache(), **budget)
+    assert [(t.K_G, t.K_P) for t in made] == [(15.0, 5.0)]
 
 
 def test_lqg_warm_start_imitates_the_lqg_and_counts_its_episodes(monkeypatch):

@@ -290,12 +290,12 @@ def test_the_teacher_row_is_the_loaded_critics_initialisation(tmp_path):
     assert study.controller("teacher").local_age == 0.0
     study.weights = {"wac": AdaptiveCriticWAC(ACDConfig(teacher_local_age=0.075, seed=1))}
     assert study.controller("teacher").local_age == 0.075
-    assert (study.controller("teacher").K_G, study.controller("teacher").K_P) == (10.0, 10.0)
+    assert (study.controller("teacher").K_G, study.controller("teacher").K_P) == (20.0, 20.0)
     # the gains travel with the weights; files saved before the fields existed imitated the law with gains of 10
-    w = load_weights(AdaptiveCriticWAC(ACDConfig(teacher_K_G=20.0, teacher_K_P=20.0, seed=1)).save(tmp_path / "t.npz"))
+    w = load_weights(AdaptiveCriticWAC(ACDConfig(teacher_K_G=15.0, teacher_K_P=5.0, seed=1)).save(tmp_path / "t.npz"))
     save_weights(tmp_path / "t.npz", w)
     study.weights = {"wac": AdaptiveCriticWAC.load(tmp_path / "t.npz")}
-    assert (study.controller("teacher").K_G, study.controller("teacher").K_P) == (20.0, 20.0)
+    assert (study.controller("teacher").K_G, study.controller("teacher").K_P) == (15.0, 5.0)
     del w.config["teacher_K_G"], w.config["teacher_K_P"]
     save_weights(tmp_path / "t-old.npz", w)
     study.weights = {"wac": AdaptiveCriticWAC.load(tmp_path / "t-old.npz")}
@@ -304,7 +304,7 @@ def test_the_teacher_row_is_the_loaded_critics_initialisation(tmp_path):
                                                                                seed=1)).save(tmp_path / "g.npz"))}
     assert (study.controller("teacher").K_G, study.controller("teacher").K_P) == (15.0, 5.0)
     study.weights = {}
-    assert (study.controller("teacher").K_G, study.controller("teacher").K_P) == (10.0, 10.0)
+    assert (study.controller("teacher").K_G, study.controller("teacher").K_P) == (20.0, 20.0)
     with pytest.raises(ValueError, match="teacher gains must be >= 0"):
         ACDConfig(teacher_K_G=-10.0).validate()
 

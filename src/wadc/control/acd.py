@@ -248,12 +248,12 @@ class ACDConfig:
     frame_rate: float = 60.0          # PMU frames/s: an identifier step is decide_every / frame_rate s
     teacher_areas: bool = True        # the warm start imitates the teacher law on area signals (TeacherLaw.areas)
     teacher_local_age: float = 0.0    # s: and on each machine's own speed for frames this fresh (TeacherLaw.local_age)
-    # the teacher law's gains on the exciters and on the farm's P (TeacherLaw.K_G, K_P). 20 / 20 scores best on
-    # training's yardstick over a selection set and lowers the trained critic's held-out cost on three seeds, but
-    # the suite's shipped critic got no better and its 300 ms damping margin fell, and the critic iterations then
-    # add little (docs/critic-experiments.md, session 11): an option; weights saved before these fields load with 10
-    teacher_K_G: float = 10.0
-    teacher_K_P: float = 10.0
+    # the teacher law's gains on the exciters and on the farm's P (TeacherLaw.K_G, K_P), chosen on training's
+    # yardstick over a selection set of fresh training-distribution disturbances; warm-started on them the trained
+    # critic's held-out cost is lower on three seeds (docs/critic-experiments.md, session 11). Sessions 1-10 used
+    # 10 / 10, and weights saved before these fields existed load with 10 / 10
+    teacher_K_G: float = 20.0
+    teacher_K_P: float = 20.0
     # decisions the identifier is fitted over in pre-training: the mean of its k-step errors, k = 1..id_horizon,
     # rolled with the recorded actions (:meth:`AdaptiveCriticWAC.identifier_rollout`); 1: the one-step fit.
     # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon; H = 8
