@@ -421,6 +421,33 @@ def test_train_command_refuses_contradictory_runner_options(tmp_path):
     assert not out.exists()
 
 
+def test_train_command_passes_the_teacher_gains_to_every_trained_critic(tmp_path, monkeypatch):
+    """`wadc train --teacher-gains K_G K_P` reaches the configurations the critics are trained on (where the
+    warm start's teacher law is built from them), and bad gains are refused before any work."""
+    from typer.testing import CliRunner
+    import wadc.studies.reproduce as rep
+    from wadc.cli import app
+    from wadc.studies.paper import ACD_KEYS, acd_config
+    seen = []
+
+    def fake_train(config, **kwargs):
+        seen.append((config.teacher_K_G, config.teacher_K_P))
+        raise RuntimeError("stop after the configuration")
+    monkeypatch.setattr(rep, "train", fake_train)
+    out = tmp_path / "w"
+    r = CliRunner().invoke(app, ["train", "--out", str(out), "--teacher-gains", "15", "7.5"])
+    assert seen == [(15.0, 7.5)] and "stop after the configuration" in r.output
+    assert not out.exists()                     # nothing half-written
+    for key in ACD_KEYS:
+        cfg, _ = acd_config(key, 3, (15, 7.5))
+        assert (cfg.teacher_K_G, cfg.teacher_K_P, cfg.seed) == (15.0, 7.5, 3)
+    default, _ = acd_config("wac")
+    assert (default.teacher_K_G, default.teacher_K_P) == (ACDConfig().teacher_K_G, ACDConfig().teacher_K_P)
+    seen.clear()
+    r = CliRunner().invoke(app, ["train", "--out", str(out), "--teacher-gains", "-1", "20"])
+    assert r.exit_code == 2 and "--teacher-gains must be two finite numbers >= 0" in r.output and not seen
+
+
 def test_frozen_ablations_run_their_base_weights_with_learning_off(trained):
     from wadc.studies.paper import FROZEN, Study
     ctrl, _ = trained

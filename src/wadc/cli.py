@@ -14,7 +14,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Tuple
 
 import typer
 
@@ -395,7 +395,11 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
           workers: Optional[int] = typer.Option(None, help="run the episodes on a local Dask cluster of this many "
                                                 "worker processes (default: in this process)"),
           scheduler: Optional[str] = typer.Option(None, help="run the episodes on an existing Dask scheduler, "
-                                                  "tcp://...")) -> None:
+                                                  "tcp://..."),
+          teacher_gains: Optional[Tuple[float, float]] = typer.Option(
+              None, "--teacher-gains", metavar="K_G K_P",
+              help="gains of the warm start's teacher law on the exciters and on the farms' P (default 20 20; "
+                   "sessions 1-10 used 10 10); saved with the weights")) -> None:
     """Pre-train the adaptive-critic controllers (with and without the wind channels) over randomised
     disturbances that exclude the paper's two test scenarios. The weights do not depend on --workers or
     --scheduler (every episode is a self-contained task)."""
@@ -405,6 +409,9 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
     from wadc.studies.runner import Runner
     if workers is not None and workers < 1:
         raise WadcError(f"--workers must be >= 1, got {workers}")
+    if teacher_gains is not None and not all(math.isfinite(k) and k >= 0 for k in teacher_gains):
+        raise UsageError(f"--teacher-gains must be two finite numbers >= 0 (K_G on the exciters, K_P on the farms' "
+                         f"P; the damping sign is the law's), got {' '.join(f'{k:g}' for k in teacher_gains)}")
     if workers is not None and scheduler is not None:
         raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
     check_dir_target(out, force)
@@ -416,10 +423,12 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
     budget = "quick" if quick else "full"
     _announce_compile(None)
     with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget, "sb3": sb3, "workers": workers,
-                                     "scheduler": scheduler}, seed=seed, force=force) as tmp:
+                                     "scheduler": scheduler, "teacher_gains": teacher_gains},
+                      seed=seed, force=force) as tmp:
         with _status() as status, Runner(n_workers=workers, scheduler=scheduler,
                                          serial=workers is None and scheduler is None) as runner:
-            train_controllers(tmp, seed=seed, budget=budget, progress=status, sb3=sb3, mapper=runner.map)
+            train_controllers(tmp, seed=seed, budget=budget, progress=status, sb3=sb3, mapper=runner.map,
+                              teacher_gains=teacher_gains)
     report = json.loads((out / "training.json").read_text())
     for key, rep in report.items():
         err_console.print(f"{key}: held-out episode cost {rep['heldout_cost_init']:.2f} (init: {rep['init']}) -> "

@@ -215,9 +215,11 @@ FROZEN = {"wac-frozen": "wac", "wac-dhp-frozen": "wac-dhp"}     # ablations: the
 INIT = {"wac-init": "wac"}     # ablation: the initial weights of this trained critic (its own file, wac-init.npz)
 
 
-def acd_config(key: str, seed: int = 0) -> tuple[ACDConfig, str]:
-    """Configuration and initialisation ("teacher" or "scratch") of each trained adaptive critic."""
+def acd_config(key: str, seed: int = 0, teacher_gains: tuple[float, float] | None = None) -> tuple[ACDConfig, str]:
+    """Configuration and initialisation ("teacher" or "scratch") of each trained adaptive critic.
+    ``teacher_gains``: (K_G, K_P) of the warm start's teacher law instead of ACDConfig's defaults."""
     if key not in ACD_KEYS:
         raise KeyError(f"no adaptive-critic configuration for '{key}'; one of {', '.join(ACD_KEYS)}")
-    cfg = ACDConfig(wind=(key != "wac-no-wind"), mode="dhp" if key == "wac-dhp" else "hdp", seed=seed)
+    gains = {} if teacher_gains is None else dict(zip(("teacher_K_G", "teacher_K_P"), map(float, teacher_gains)))
+    cfg = ACDConfig(wind=(key != "wac-no-wind"), mode="dhp" if key == "wac-dhp" else "hdp", seed=seed, **gains)
     return cfg, "scratch" if key == "wac-scratch" else "teacher"

@@ -37,11 +37,14 @@ TRAINED = {"full": ACD_KEYS, "quick": ("wac", "wac-no-wind")}
 
 def train_controllers(out: Path, seed: int = 0, budget: str = "full",
                       progress: Callable[[str], None] | None = None, sb3: bool = False,
-                      mapper: Callable | None = None) -> dict[str, AdaptiveCriticWAC]:
+                      mapper: Callable | None = None,
+                      teacher_gains: tuple[float, float] | None = None) -> dict[str, AdaptiveCriticWAC]:
     """Pre-train the adaptive critics (the quick budget only `wac` and `wac-no-wind`); save the weights, the
     training report ``training.json`` and the training curves ``training_curves.png``. With ``sb3`` also the
     Stable-Baselines3 baseline (``sb3.npz``, report ``sb3_training.json``) on the same simulated seconds.
-    ``mapper``: where the episodes run (:func:`wadc.control.training.train`; e.g. ``Runner.map``)."""
+    ``mapper``: where the episodes run (:func:`wadc.control.training.train`; e.g. ``Runner.map``).
+    ``teacher_gains``: (K_G, K_P) of the warm start's teacher law (default: ACDConfig's); they travel with
+    the weights."""
     note = progress or (lambda msg: None)
     cache = SystemCache()
     ctrls, reports = {}, {}
@@ -49,7 +52,7 @@ def train_controllers(out: Path, seed: int = 0, budget: str = "full",
     fingerprint = case_fingerprint(load_case(STUDY_CASE))
     for key in TRAINED[budget]:
         t0 = time.perf_counter()
-        config, init = acd_config(key, seed)
+        config, init = acd_config(key, seed, teacher_gains)
         ctrl, rep = train(config, init=init, seed=seed, cache=cache,
                           progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
                           mapper=mapper, **TRAINING[budget])
