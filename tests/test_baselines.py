@@ -215,6 +215,64 @@ def test_a_critic_on_the_lqg_prior_starts_as_the_lqg_and_the_prior_predicts_with
         LQGController(d).applied(np.zeros(6))
 
 
+def test_a_critic_observing_its_prior_sees_the_prior_output_and_is_charged_on_the_sum(wa):
+    """``observe_prior``: the prior's output at each decision (scaled by u_max) follows the spec's entries of
+    x, so the identifier predicts it; the stage cost charges R on correction + prior output (the sum the plant
+    is asked for), its gradients match finite differences, and the spec-sized true state of the yardstick
+    keeps the plain cost. With the output layer at zero it is still the LQG bit for bit. Online learning,
+    which this cost is not compiled for, is refused."""
+    from wadc.control.acd import AdaptiveCriticWAC
+    d = design_lqg(pmu=PMUConfig(rate=60.0, latency=0.05), model=wa)
+    _, w_lqg, _ = _linear_run(wa, LQGController(d), delay=d.delay, n=240, size=1e-3)
+    with pytest.raises(ValueError, match="give the prior"):
+        AdaptiveCriticWAC(observe_prior=True)
+    critic = AdaptiveCriticWAC(prior=LQGController(d), observe_prior=True)
+    nx0, nu = critic.spec.n_x, critic.n_u
+    assert critic.n_x == nx0 + nu and critic.n_s == 2 * (nx0 + nu) + critic.config.u_taps * nu + 1
+    critic.action.W2[...] = 0.0
+    critic.action.b2[...] = 0.0
+    with pytest.raises(ValueError, match="online learning of a critic that observes its prior"):
+        _linear_run(wa, critic, delay=d.delay, n=20, size=1e-3)
+    critic.learning = False
+    outputs, seen = [], []
+    act, correction = critic.prior.act, critic.correction
+    critic.prior.act = lambda state: outputs.append(np.asarray(act(state), dtype=float)) or outputs[-1]
+
+    def recording(state, prior_u=None):
+        u = correction(state, prior_u)
+        seen.append(critic.s[nx0:nx0 + nu].copy())      # the information state of the last decision
+        return u
+    critic.correction = recording
+    _, w_zero, _ = _linear_run(wa, critic, delay=d.delay, n=240, size=1e-3)
+    np.testing.assert_array_equal(w_zero, w_lqg)
+    every = critic.config.decide_every
+    decided = np.array([o for k, o in enumerate(outputs) if k % every == 0]) / critic.config.u_max
+    held = np.array(seen[::every])
+    np.testing.assert_allclose(held, decided, rtol=1e-12, atol=0.0)
+    assert np.max(np.abs(decided)) > 0.01         # the LQG acts on the pulse (1.5 % of u_max), and x carries it
+
+    rng = np.random.default_rng(3)
+    x, u = rng.normal(0, 0.5, critic.n_x), rng.normal(0, 0.3, nu)
+    plain = AdaptiveCriticWAC()
+    total = u + x[nx0:]
+    for learn in (False, True):
+        assert math.isclose(critic.utility(x, u, learn=learn), plain.utility(x[:nx0], total, learn=learn),
+                            rel_tol=1e-12)
+    assert math.isclose(critic.utility(x[:nx0], total), plain.utility(x[:nx0], total), rel_tol=1e-12)
+    dx, du = critic.utility_grads(x, u)
+    eps = 1e-6
+    for j in range(critic.n_x):
+        e = np.zeros(critic.n_x)
+        e[j] = eps
+        fd = (critic.utility(x + e, u, learn=True) - critic.utility(x - e, u, learn=True)) / (2 * eps)
+        assert math.isclose(dx[j], fd, rel_tol=1e-6, abs_tol=1e-9), j
+    for j in range(nu):
+        e = np.zeros(nu)
+        e[j] = eps
+        fd = (critic.utility(x, u + e, learn=True) - critic.utility(x, u - e, learn=True)) / (2 * eps)
+        assert math.isclose(du[j], fd, rel_tol=1e-6, abs_tol=1e-9), j
+
+
 def test_training_a_residual_critic_starts_at_the_prior_on_the_yardstick():
     """``train(prior=..., init="zero")``: the initial policy's held-out cost is the prior's own; the inits that
     imitate a whole policy, a prior on other channels and "zero" without a prior are refused."""
@@ -235,6 +293,10 @@ def test_training_a_residual_critic_starts_at_the_prior_on_the_yardstick():
         train(prior=LQGController(d), init="teacher", cache=cache)
     with pytest.raises(ValueError, match="needs one"):
         train(init="zero", cache=cache)
+    observing, rep = train(prior=LQGController(d), init="zero", observe_prior=True, n_identify=1, n_iter=0,
+                           n_eval=1, n_val=1, cache=cache)
+    assert observing.n_prior == observing.n_u and rep.kept_iteration == 0
+    assert math.isclose(rep.heldout_cost_init, lqg_alone, rel_tol=1e-12), (rep.heldout_cost_init, lqg_alone)
 
 
 def test_lqg_beats_pss_alone_on_case2(study):

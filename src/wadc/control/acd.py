@@ -325,12 +325,19 @@ class AdaptiveCriticWAC:
     """The wide-area controller of the paper. ``act`` is called once per PMU frame; it decides every
     ``decide_every`` frames and holds its output in between."""
 
-    def __init__(self, config: ACDConfig | None = None, spec: ACDSpec | None = None):
+    def __init__(self, config: ACDConfig | None = None, spec: ACDSpec | None = None, prior=None,
+                 observe_prior: bool = False):
         self.config = config or ACDConfig()
         self.config.validate()
         cfg = self.config
         self.spec = spec or default_spec(cfg.wind)
-        nx, nu = self.spec.n_x, self.spec.n_u
+        if observe_prior and prior is None:
+            raise ValueError("observe_prior: the critic observes a prior's output, give the prior (prior=...)")
+        # observe_prior: the prior's output at each decision (scaled by u_max) is part of x, after the spec's
+        # entries; the identifier predicts it with the plant's (the prior's reaction to the critic's correction
+        # is then in the model), and the stage cost charges R on the sum the plant is asked for
+        self.n_prior = self.spec.n_u if observe_prior else 0
+        nx, nu = self.spec.n_x + self.n_prior, self.spec.n_u
         self.n_x, self.n_u = nx, nu
         self.n_s = 2 * nx + cfg.u_taps * nu + 1
         rng = np.random.default_rng(cfg.seed)
@@ -341,9 +348,11 @@ class AdaptiveCriticWAC:
         self.channels = list(self.spec.channels)
         self.mask = np.ones(nu)
         nm, nf = len(self.spec.machines), len(self.spec.farms)
-        self.x_scale = np.array([1 / cfg.speed_scale] * nm + [1 / cfg.speed_scale, 1 / cfg.edot_scale] * nf)
+        self.x_scale = np.array([1 / cfg.speed_scale] * nm + [1 / cfg.speed_scale, 1 / cfg.edot_scale] * nf
+                                + [1 / cfg.u_max] * self.n_prior)
         M = np.asarray(self.spec.inertia, dtype=float)
-        self.q = np.concatenate([M / M.mean(), np.tile([cfg.q_wind, 0.0], nf)])   # stage-cost weights on xs^2
+        # stage-cost weights on xs^2 (the observed prior's output is charged through R on the sum, utility)
+        self.q = np.concatenate([M / M.mean(), np.tile([cfg.q_wind, 0.0], nf), np.zeros(self.n_prior)])
         self.exploration = 0.0
         self.rng = np.random.default_rng(cfg.seed + 1)
         self.learning = cfg.learn_online
@@ -351,8 +360,9 @@ class AdaptiveCriticWAC:
         self.behaviour = None                # pre-training: a controller that acts instead of the policy
         self.behaviour_labels = False        # pre-training (DAgger): the policy acts, the record gets the behaviour's
         # a controller whose output the critic's decision is added to (a residual policy on it); the critic's
-        # taps, identifier and stage cost see only its own correction, the prior is part of the plant it learns
-        self.prior = None
+        # taps see only its own correction, the prior is part of the plant it learns. Unobserved (the default),
+        # the stage cost charges the correction alone; observed (observe_prior), the sum
+        self.prior = prior
         self.reset()
 
     # -- bookkeeping ----------------------------------------------------------------------------------
@@ -372,11 +382,14 @@ class AdaptiveCriticWAC:
         if getattr(self, "prior", None) is not None:
             self.prior.reset()
 
-    def scale_x(self, state: WideAreaState) -> np.ndarray:
+    def scale_x(self, state: WideAreaState, prior_u: np.ndarray | None = None) -> np.ndarray:
+        """The scaled x of a frame; with :attr:`n_prior` the prior's output ``prior_u`` (pu) after it."""
         x = np.concatenate([state.x_G, state.x_w])
-        if x.size != self.n_x:
-            raise ValueError(f"wide-area state has {x.size} entries, this controller expects {self.n_x} "
+        if x.size != self.spec.n_x:
+            raise ValueError(f"wide-area state has {x.size} entries, this controller expects {self.spec.n_x} "
                              f"(machines {list(self.spec.machines)}, farms {list(self.spec.farms)})")
+        if self.n_prior:
+            x = np.concatenate([x, prior_u])
         return np.clip(x * self.x_scale, -5.0, 5.0)
 
     def info_state(self, x: np.ndarray, s_prev: np.ndarray, u_prev: np.ndarray, age: float) -> np.ndarray:
@@ -486,13 +499,22 @@ class AdaptiveCriticWAC:
         return self.config.R if self.config.R_train is None else self.config.R_train
 
     def utility(self, xs: np.ndarray, us: np.ndarray, learn: bool = False) -> float | np.ndarray:
-        """The stage cost on the objective's R, or with ``learn`` on the weight learning uses (R_learn)."""
+        """The stage cost on the objective's R, or with ``learn`` on the weight learning uses (R_learn).
+        ``xs`` is the controller's x (with an observed prior's output: R on the sum us + that output) or the
+        spec's entries alone (the yardstick's true state, ``us`` then what the plant got)."""
         R = self.R_learn if learn else self.config.R
-        return (xs * xs) @ self.q + R * np.sum(us * us, axis=-1)
+        n = xs.shape[-1]
+        if self.n_prior and n == self.n_x:
+            us = us + xs[..., n - self.n_prior:]
+        return (xs * xs) @ self.q[:n] + R * np.sum(us * us, axis=-1)
 
     def utility_grads(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gradients of the learning stage cost (R_learn)."""
-        return 2.0 * self.q * xs, 2.0 * self.R_learn * us
+        """Gradients of the learning stage cost (R_learn) with respect to the controller's x and u."""
+        dx = 2.0 * self.q * xs
+        if self.n_prior:
+            us = us + xs[..., self.n_x - self.n_prior:]
+            dx[..., self.n_x - self.n_prior:] += 2.0 * self.R_learn * us
+        return dx, 2.0 * self.R_learn * us
 
     def policy(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Scaled action us = tanh(y(P(s))) - tanh(y(P(s0))), with the hidden layer and y at P(s) (one row or
@@ -512,11 +534,11 @@ class AdaptiveCriticWAC:
 
     # -- online control --------------------------------------------------------------------------------
     def act(self, state: WideAreaState) -> np.ndarray:
-        u = self.correction(state)
         if self.prior is None:
-            return u
+            return self.correction(state)
         u_max = self.config.u_max
-        wanted = u + np.asarray(self.prior.act(state), dtype=float)
+        u_prior = np.asarray(self.prior.act(state), dtype=float)
+        wanted = self.correction(state, u_prior) + u_prior
         total = np.clip(wanted, -u_max, u_max)
         if np.any(total != wanted):
             # the plant did not get this correction on top of the prior: not a transition under it (online
@@ -528,13 +550,17 @@ class AdaptiveCriticWAC:
             applied(total)
         return total
 
-    def correction(self, state: WideAreaState) -> np.ndarray:
-        """The critic's own decision (the whole output without a :attr:`prior`)."""
+    def correction(self, state: WideAreaState, prior_u: np.ndarray | None = None) -> np.ndarray:
+        """The critic's own decision (the whole output without a :attr:`prior`); ``prior_u``: the prior's
+        output this frame (pu), which an observing critic's x carries."""
         k = self.calls
         self.calls += 1
         if k % self.config.decide_every:
             return self.last_u * self.config.u_max            # between decisions: hold
-        x = self.scale_x(state)
+        if self.learning and self.n_prior:
+            raise ValueError("online learning of a critic that observes its prior is not built (the compiled "
+                             "update's stage cost has no term for the prior); run it with learning off")
+        x = self.scale_x(state, prior_u)
         s = self.info_state(x, self.s, self.last_u, state.age)
         us = np.empty(self.n_u)
         hdp = self.config.mode == "hdp"

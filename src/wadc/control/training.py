@@ -207,7 +207,7 @@ def episode_cost(sim: Simulator | Results, log: EpisodeLog, ctrl: AdaptiveCritic
     for f in spec.farms:
         x.append(np.interp(td, t, res[f"{f}.f"][keep]) - coi)
         x.append(np.zeros_like(td))                      # Edot/E carries no energy weight
-    X = np.vstack(x).T * ctrl.x_scale
+    X = np.vstack(x).T * ctrl.x_scale[:spec.n_x]
     U = np.zeros((len(td), ctrl.n_u))
     for j, c in enumerate(log.channels):
         U[:, ctrl.channels.index(c)] = log.u_applied[::cfg.decide_every, j] / cfg.u_max
@@ -546,13 +546,14 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           gens: tuple[str, ...] = TRAIN_PULSE_GENS, lam: float = 0.9, actor_steps: int = 30, rho: float = 1.0, actor_lr: float = 3e-4, horizon: int = 8,
           exploration: float = 0.15, mapper: Callable | None = None,
           n_imitate: int = 0, dagger: int = 0,
-          reject_lr_factor: float = 0.5, prior=None,
+          reject_lr_factor: float = 0.5, prior=None, observe_prior: bool = False,
           step_scales: tuple[float, ...] = (1.0,),
           validation: str = "absolute") -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
-    only its own correction, the yardstick the sum the plant got.
+    only its own correction, the yardstick the sum the plant got. ``observe_prior``: the prior's output is in
+    the critic's x (predicted by its identifier) and its stage cost charges the sum, as the yardstick does.
     ``reject_lr_factor``: the actor's learning rate is multiplied by it when a step is rejected (1: kept).
     ``step_scales``: the multiples of each iteration's action step the validation compares (a line search
     along the step; the lowest validation cost is the candidate; (1,): the step as taken).
@@ -589,12 +590,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     cache = cache or SystemCache()
     if spec is None:
         spec = ACDSpec.from_case(cache.get(10.5, 1.0).case, config.wind)
-    ctrl = AdaptiveCriticWAC(config, spec)
-    if prior is not None:
-        if list(prior.channels) != ctrl.channels:
-            raise ValueError(f"the prior drives {list(prior.channels)}, this critic {ctrl.channels}: a residual "
-                             "policy needs the same channels in the same order")
-        ctrl.prior = prior
+    if prior is not None and list(prior.channels) != list(spec.channels):
+        raise ValueError(f"the prior drives {list(prior.channels)}, this critic {list(spec.channels)}: a residual "
+                         "policy needs the same channels in the same order")
+    ctrl = AdaptiveCriticWAC(config, spec, prior=prior, observe_prior=observe_prior)
     report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales))
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
