@@ -1,6 +1,6 @@
 """Where the trained critic's gap to the LQG is *not*: six probes, five on pre-training's held-out yardstick (issue 8).
 
-    python benchmarks/critic_gap.py --weights W [--json] [--no-clone] [--residual]
+    python benchmarks/critic_gap.py --weights W [--json] [--no-clone] [--residual [--observe-prior]]
 
 ``W/wac.npz`` as `wadc train` writes it. Every number is a held-out cost (:func:`wadc.control.training.heldout_cost`:
 the 10 held-out disturbances at 50 ms, the report's 3 at 150 / 300 ms, the stage cost on R, learning off), split
@@ -28,7 +28,12 @@ at 50 ms into its speed part (the same runs scored with R -> 0) and its effort p
    (``train(prior=LQGController(...), init="zero")``: the LQG baseline as designed, 60 Hz, in the loop, the action
    network's output layer at zero, so that the initial policy is the LQG itself; the critic's taps, identifier
    and stage cost see only the correction, the LQG is part of the plant it learns), full budget, seed 0, scored
-   like probe 5: whether the critic's training can improve on the LQG when it starts there.
+   like probe 5: whether the critic's training can improve on the LQG when it starts there. With
+   ``--observe-prior`` (session 12, about three minutes) the LQG's output at each decision is in the critic's x
+   (its identifier predicts how the LQG reacts) and the stage cost charges the sum the plant is asked for, as
+   the yardstick does (``train(..., observe_prior=True)``; online learning off, it is not compiled for that
+   cost), trained as session 12's best variant: on the objective's R (``R_train=None``, the R the LQG is
+   designed on), 30 iterations with a line search over 0.25 / 0.5 / 1 / 2 times the actor step.
 """
 
 from __future__ import annotations
@@ -195,11 +200,17 @@ def arx_r2(wac: AdaptiveCriticWAC, design, cache: SystemCache, frames=(0, 1, 2, 
     return out
 
 
-def residual_probe(wac: AdaptiveCriticWAC, speed_only: AdaptiveCriticWAC, cache: SystemCache) -> dict:
+def residual_probe(wac: AdaptiveCriticWAC, speed_only: AdaptiveCriticWAC, cache: SystemCache,
+                   observe: bool = False) -> dict:
     from wadc.studies.paper import acd_config
     config, _ = acd_config("wac", 0)
+    budget = dict(BUDGETS["full"])
+    if observe:
+        config.learn_online, config.R_train = False, None
+        budget.update(n_iter=30, step_scales=(0.25, 0.5, 1.0, 2.0))
     design = design_lqg(cache.get(*LQG_OPERATING_POINT), PMUConfig(rate=60.0, latency=0.05))
-    ctrl, rep = train(config, init="zero", seed=0, cache=cache, prior=LQGController(design), **BUDGETS["full"])
+    ctrl, rep = train(config, init="zero", seed=0, cache=cache, prior=LQGController(design), observe_prior=observe,
+                      **budget)
     ctrl.learning = False
     out = {"heldout_cost_init": rep.heldout_cost_init, "heldout_cost_trained": rep.heldout_cost_trained,
            "rejected": rep.rejected, **costs(ctrl, wac, speed_only, cache)}
@@ -214,6 +225,8 @@ def main() -> None:
     ap.add_argument("--leads", default="-0.025,0,0.025,0.05,0.1", help="seconds")
     ap.add_argument("--no-clone", dest="clone", action="store_false", help="skip probe 5 (about a minute)")
     ap.add_argument("--residual", action="store_true", help="run probe 6 (about two minutes)")
+    ap.add_argument("--observe-prior", action="store_true", help="probe 6 with the LQG's output in the critic's "
+                    "state and its cost on the sum")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
@@ -241,7 +254,7 @@ def main() -> None:
                 iae = nominal_suite({"wac": wac, "clone": clone, "lqr": "lqr"})
                 out["nominal_suite"] = {name: against_lqr(iae, name) for name in ("wac", "clone")}
     if args.residual:
-        out["residual"] = residual_probe(wac, speed_only, cache)
+        out["residual"] = residual_probe(wac, speed_only, cache, observe=args.observe_prior)
     out["wall_s"], out["load"] = time.perf_counter() - t0, [load0, os.getloadavg()[0]]
     if args.json:
         print(json.dumps(out, indent=1))
@@ -261,7 +274,7 @@ def main() -> None:
                   f"median IAE / LQG {r['median_iae_to_lqr']:.3f}, unstable {r['unstable']}")
     if "residual" in out:
         r = out["residual"]
-        print(f"residual on the LQG: held-out {r['heldout_cost_init']:.4f} -> {r['heldout_cost_trained']:.4f} "
+        print(f"residual on the LQG{' (observing it)' if args.observe_prior else ''}: held-out {r['heldout_cost_init']:.4f} -> {r['heldout_cost_trained']:.4f} "
               f"(iterations rejected {r['rejected']}); objective {r['objective']:.4f} (speed {r['speed']:.4f}, "
               f"effort {r['effort']:.4f}); nominal suite: better than the LQG in {r['better_than_lqr']} of {r['runs']}, "
               f"worse in {r['worse_than_lqr']}, median IAE / LQG {r['median_iae_to_lqr']:.3f}")
