@@ -29,7 +29,7 @@ at 50 ms into its speed part (the same runs scored with R -> 0) and its effort p
    network's output layer at zero, so that the initial policy is the LQG itself; the critic's taps, identifier
    and stage cost see only the correction, the LQG is part of the plant it learns), full budget, seed 0, scored
    like probe 5: whether the critic's training can improve on the LQG when it starts there. With
-   ``--observe-prior`` (session 12, about three minutes) the LQG's output at each decision is in the critic's x
+   ``--observe-prior`` (session 12, about eight minutes serially) the LQG's output at each decision is in the critic's x
    (its identifier predicts how the LQG reacts) and the stage cost charges the sum the plant is asked for, as
    the yardstick does (``train(..., observe_prior=True)``; online learning off, it is not compiled for that
    cost), trained as session 12's best variant: on the objective's R (``R_train=None``, the R the LQG is
@@ -206,7 +206,7 @@ def residual_probe(wac: AdaptiveCriticWAC, speed_only: AdaptiveCriticWAC, cache:
     config, _ = acd_config("wac", 0)
     budget = dict(BUDGETS["full"])
     if observe:
-        config.learn_online, config.R_train = False, None
+        config.learn_online, config.R_train = False, None     # online learning is not built for it
         budget.update(n_iter=30, step_scales=(0.25, 0.5, 1.0, 2.0))
     design = design_lqg(cache.get(*LQG_OPERATING_POINT), PMUConfig(rate=60.0, latency=0.05))
     ctrl, rep = train(config, init="zero", seed=0, cache=cache, prior=LQGController(design), observe_prior=observe,
@@ -229,6 +229,8 @@ def main() -> None:
                     "state and its cost on the sum")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.observe_prior and not args.residual:
+        ap.error("--observe-prior is a variant of probe 6: give --residual too")
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
     wac = AdaptiveCriticWAC.load(args.weights / "wac.npz")
     wac.learning = False

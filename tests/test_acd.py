@@ -422,30 +422,39 @@ def test_train_command_refuses_contradictory_runner_options(tmp_path):
 
 
 def test_train_command_passes_the_teacher_gains_to_every_trained_critic(tmp_path, monkeypatch):
-    """`wadc train --teacher-gains K_G K_P` reaches the configurations the critics are trained on (where the
-    warm start's teacher law is built from them), and bad gains are refused before any work."""
+    """`wadc train --teacher-gains K_G K_P` reaches the configuration of every critic it trains (where the warm
+    start's teacher law is built from them) and the gains are saved with the weights; bad gains are refused
+    before any work. The training itself is replaced by untrained critics on the configurations it is given."""
     from typer.testing import CliRunner
     import wadc.studies.reproduce as rep
     from wadc.cli import app
+    from wadc.control.training import TrainingReport
     from wadc.studies.paper import ACD_KEYS, acd_config
     seen = []
 
     def fake_train(config, **kwargs):
         seen.append((config.teacher_K_G, config.teacher_K_P))
-        raise RuntimeError("stop after the configuration")
+        ctrl = AdaptiveCriticWAC(config)
+        return ctrl, TrainingReport(mode=config.mode, curve=[{"episodes": 0, "heldout_cost": 1.0}],
+                                    initial=copy.deepcopy(ctrl))
     monkeypatch.setattr(rep, "train", fake_train)
     out = tmp_path / "w"
     r = CliRunner().invoke(app, ["train", "--out", str(out), "--teacher-gains", "15", "7.5"])
-    assert seen == [(15.0, 7.5)] and "stop after the configuration" in r.output
-    assert not out.exists()                     # nothing half-written
+    assert r.exit_code == 0, r.output
+    assert len(seen) == len(rep.TRAINED["full"]) >= 4 and set(seen) == {(15.0, 7.5)}
+    for key in [*rep.TRAINED["full"], "wac-init"]:
+        cfg = AdaptiveCriticWAC.load(out / f"{key}.npz").config
+        assert (cfg.teacher_K_G, cfg.teacher_K_P) == (15.0, 7.5), key
     for key in ACD_KEYS:
         cfg, _ = acd_config(key, 3, (15, 7.5))
         assert (cfg.teacher_K_G, cfg.teacher_K_P, cfg.seed) == (15.0, 7.5, 3)
     default, _ = acd_config("wac")
     assert (default.teacher_K_G, default.teacher_K_P) == (ACDConfig().teacher_K_G, ACDConfig().teacher_K_P)
     seen.clear()
-    r = CliRunner().invoke(app, ["train", "--out", str(out), "--teacher-gains", "-1", "20"])
+    bad = tmp_path / "bad"
+    r = CliRunner().invoke(app, ["train", "--out", str(bad), "--teacher-gains", "-1", "20"])
     assert r.exit_code == 2 and "--teacher-gains must be two finite numbers >= 0" in r.output and not seen
+    assert not bad.exists()
 
 
 def test_frozen_ablations_run_their_base_weights_with_learning_off(trained):

@@ -219,18 +219,24 @@ def test_a_critic_observing_its_prior_sees_the_prior_output_and_is_charged_on_th
     """``observe_prior``: the prior's output at each decision (scaled by u_max) follows the spec's entries of
     x, so the identifier predicts it; the stage cost charges R on correction + prior output (the sum the plant
     is asked for), its gradients match finite differences, and the spec-sized true state of the yardstick
-    keeps the plain cost. With the output layer at zero it is still the LQG bit for bit. Online learning,
-    which this cost is not compiled for, is refused."""
-    from wadc.control.acd import AdaptiveCriticWAC
+    keeps the plain cost; pre-training's critic targets, TD(lambda) returns and the action network's rollout
+    objective charge the same sum. With the output layer at zero it is still the LQG bit for bit. Online
+    learning, which this cost is not compiled for, is refused."""
+    from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
+    from wadc.control.training import lambda_returns
     d = design_lqg(pmu=PMUConfig(rate=60.0, latency=0.05), model=wa)
     _, w_lqg, _ = _linear_run(wa, LQGController(d), delay=d.delay, n=240, size=1e-3)
     with pytest.raises(ValueError, match="give the prior"):
         AdaptiveCriticWAC(observe_prior=True)
-    critic = AdaptiveCriticWAC(prior=LQGController(d), observe_prior=True)
+    with pytest.raises(ValueError, match="learn_online=False"):
+        AdaptiveCriticWAC(prior=LQGController(d), observe_prior=True)
+    critic = AdaptiveCriticWAC(ACDConfig(learn_online=False), prior=LQGController(d), observe_prior=True)
     nx0, nu = critic.spec.n_x, critic.n_u
     assert critic.n_x == nx0 + nu and critic.n_s == 2 * (nx0 + nu) + critic.config.u_taps * nu + 1
+    trained_policy = copy.deepcopy(critic.action)
     critic.action.W2[...] = 0.0
     critic.action.b2[...] = 0.0
+    critic.learning = True
     with pytest.raises(ValueError, match="online learning of a critic that observes its prior"):
         _linear_run(wa, critic, delay=d.delay, n=20, size=1e-3)
     critic.learning = False
@@ -271,11 +277,31 @@ def test_a_critic_observing_its_prior_sees_the_prior_output_and_is_charged_on_th
         e[j] = eps
         fd = (critic.utility(x, u + e, learn=True) - critic.utility(x, u - e, learn=True)) / (2 * eps)
         assert math.isclose(du[j], fd, rel_tol=1e-6, abs_tol=1e-9), j
+    with pytest.raises(ValueError, match="entries, got"):
+        critic.utility(x[:nx0 - 1], u)
+
+    # what pre-training learns from: with the critic's output at zero, J = 0 and each of them is the stage cost
+    critic.action.copy_from(trained_policy)
+    critic.critic.W2[...] = 0.0
+    critic.critic.b2[...] = 0.0
+    S = rng.normal(0, 0.3, (5, critic.n_s))
+    S[:, -1] = 0.2                                     # a frame age within the critic's reach
+    U, S1 = rng.normal(0, 0.3, (5, nu)), rng.normal(0, 0.3, (5, critic.n_s))
+    on_sum = critic.utility(S[:, :critic.n_x], U, learn=True)
+    assert np.min(np.abs(on_sum - plain.utility(S[:, :nx0], U, learn=True))) > 1e-4   # the sum matters here
+    np.testing.assert_allclose(critic.critic_targets(S, U, S1)[:, 0], on_sum, rtol=1e-12)
+    np.testing.assert_allclose(lambda_returns(critic, S, U, S1, 0.0, 0.0), on_sum, rtol=1e-12)
+    policy = critic.policy(S)[0]
+    assert np.max(np.abs(policy)) > 1e-3
+    _, total = critic.rollout_gradient(S, 1)
+    assert math.isclose(total, float(np.mean(critic.utility(S[:, :critic.n_x], policy, learn=True))), rel_tol=1e-9)
 
 
 def test_training_a_residual_critic_starts_at_the_prior_on_the_yardstick():
     """``train(prior=..., init="zero")``: the initial policy's held-out cost is the prior's own; the inits that
-    imitate a whole policy, a prior on other channels and "zero" without a prior are refused."""
+    imitate a whole policy, a prior on other channels and "zero" without a prior are refused; so is a critic
+    that observes its prior with online learning on."""
+    from wadc.control.acd import ACDConfig
     from wadc.control.training import SystemCache, heldout_cost, train
     cache = SystemCache()
     d = design_lqg(cache.get(12.0, 1.0), PMUConfig(rate=60.0, latency=0.05))
@@ -293,8 +319,10 @@ def test_training_a_residual_critic_starts_at_the_prior_on_the_yardstick():
         train(prior=LQGController(d), init="teacher", cache=cache)
     with pytest.raises(ValueError, match="needs one"):
         train(init="zero", cache=cache)
-    observing, rep = train(prior=LQGController(d), init="zero", observe_prior=True, n_identify=1, n_iter=0,
-                           n_eval=1, n_val=1, cache=cache)
+    with pytest.raises(ValueError, match="learn_online=False"):
+        train(prior=LQGController(d), init="zero", observe_prior=True, n_identify=1, n_iter=0, cache=cache)
+    observing, rep = train(ACDConfig(learn_online=False), prior=LQGController(d), init="zero", observe_prior=True,
+                           n_identify=1, n_iter=0, n_eval=1, n_val=1, cache=cache)
     assert observing.n_prior == observing.n_u and rep.kept_iteration == 0
     assert math.isclose(rep.heldout_cost_init, lqg_alone, rel_tol=1e-12), (rep.heldout_cost_init, lqg_alone)
 

@@ -430,10 +430,13 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
             train_controllers(tmp, seed=seed, budget=budget, progress=status, sb3=sb3, mapper=runner.map,
                               teacher_gains=teacher_gains)
     report = json.loads((out / "training.json").read_text())
+    def num(v, fmt: str) -> str:        # NaN is written to JSON as null (no held-out episode completed)
+        return "n/a" if v is None else format(v, fmt)
     for key, rep in report.items():
-        err_console.print(f"{key}: held-out episode cost {rep['heldout_cost_init']:.2f} (init: {rep['init']}) -> "
-                          f"{rep['heldout_cost_trained']:.2f} (trained); identifier RMSE {rep['identifier_rmse_heldout']:.4f} "
-                          f"vs {rep['persistence_rmse_heldout']:.4f} persistence; {rep['wall_s']:.1f} s")
+        err_console.print(f"{key}: held-out episode cost {num(rep['heldout_cost_init'], '.2f')} (init: {rep['init']}) "
+                          f"-> {num(rep['heldout_cost_trained'], '.2f')} (trained); identifier RMSE "
+                          f"{num(rep['identifier_rmse_heldout'], '.4f')} vs {num(rep['persistence_rmse_heldout'], '.4f')} "
+                          f"persistence; {rep['wall_s']:.1f} s")
         if not rep.get("beats_init", True) or rep.get("kept_iteration") == 0:
             err_console.print(f"[yellow]warning[/]: {key} did not improve on its initialisation ({rep['init']}) on "
                               f"held-out disturbances: the weights written are the initial ones")

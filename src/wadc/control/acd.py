@@ -333,10 +333,20 @@ class AdaptiveCriticWAC:
         self.spec = spec or default_spec(cfg.wind)
         if observe_prior and prior is None:
             raise ValueError("observe_prior: the critic observes a prior's output, give the prior (prior=...)")
+        if observe_prior and cfg.learn_online:
+            raise ValueError("observe_prior: online learning of a critic that observes its prior is not built (the "
+                             "compiled update's stage cost has no term for the prior); use ACDConfig(learn_online=False)")
+        if prior is not None and list(prior.channels) != list(self.spec.channels):
+            raise ValueError(f"the prior drives {list(prior.channels)}, this critic {list(self.spec.channels)}: a "
+                             "residual policy needs the same channels in the same order")
         # observe_prior: the prior's output at each decision (scaled by u_max) is part of x, after the spec's
         # entries; the identifier predicts it with the plant's (the prior's reaction to the critic's correction
-        # is then in the model), and the stage cost charges R on the sum the plant is asked for
+        # is then in the model), and the stage cost charges R on the sum the plant is asked for. The prediction
+        # to the present rolls those entries forward over the frame's age with the plant's, although the prior's
+        # output is the present one: the action network sees the identifier's guess of the prior's output that
+        # much ahead (with no further correction), a feature of its input, not the value it adds to
         self.n_prior = self.spec.n_u if observe_prior else 0
+        self.prior_x = slice(self.spec.n_x, self.spec.n_x + self.n_prior)     # the prior's entries of x
         nx, nu = self.spec.n_x + self.n_prior, self.spec.n_u
         self.n_x, self.n_u = nx, nu
         self.n_s = 2 * nx + cfg.u_taps * nu + 1
@@ -389,6 +399,8 @@ class AdaptiveCriticWAC:
             raise ValueError(f"wide-area state has {x.size} entries, this controller expects {self.spec.n_x} "
                              f"(machines {list(self.spec.machines)}, farms {list(self.spec.farms)})")
         if self.n_prior:
+            if prior_u is None:
+                raise ValueError("this critic observes its prior: scale_x needs the prior's output (prior_u)")
             x = np.concatenate([x, prior_u])
         return np.clip(x * self.x_scale, -5.0, 5.0)
 
@@ -504,16 +516,19 @@ class AdaptiveCriticWAC:
         spec's entries alone (the yardstick's true state, ``us`` then what the plant got)."""
         R = self.R_learn if learn else self.config.R
         n = xs.shape[-1]
+        if n not in (self.n_x, self.spec.n_x):
+            raise ValueError(f"the stage cost takes x of {self.n_x} (this controller's) or {self.spec.n_x} (the "
+                             f"measured state's) entries, got {n}")
         if self.n_prior and n == self.n_x:
-            us = us + xs[..., n - self.n_prior:]
+            us = us + xs[..., self.prior_x]
         return (xs * xs) @ self.q[:n] + R * np.sum(us * us, axis=-1)
 
     def utility_grads(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Gradients of the learning stage cost (R_learn) with respect to the controller's x and u."""
         dx = 2.0 * self.q * xs
         if self.n_prior:
-            us = us + xs[..., self.n_x - self.n_prior:]
-            dx[..., self.n_x - self.n_prior:] += 2.0 * self.R_learn * us
+            us = us + xs[..., self.prior_x]
+            dx[..., self.prior_x] += 2.0 * self.R_learn * us
         return dx, 2.0 * self.R_learn * us
 
     def policy(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -590,9 +590,6 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     cache = cache or SystemCache()
     if spec is None:
         spec = ACDSpec.from_case(cache.get(10.5, 1.0).case, config.wind)
-    if prior is not None and list(prior.channels) != list(spec.channels):
-        raise ValueError(f"the prior drives {list(prior.channels)}, this critic {list(spec.channels)}: a residual "
-                         "policy needs the same channels in the same order")
     ctrl = AdaptiveCriticWAC(config, spec, prior=prior, observe_prior=observe_prior)
     report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales))
     note = progress or (lambda stage, k, n: None)
