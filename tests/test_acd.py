@@ -457,6 +457,28 @@ def test_train_command_passes_the_teacher_gains_to_every_trained_critic(tmp_path
     assert not bad.exists()
 
 
+def test_reproduce_command_passes_the_teacher_gains_to_its_training(tmp_path, monkeypatch):
+    """`wadc reproduce --teacher-gains` reaches the training it runs; with --weights (no training) it is refused."""
+    from typer.testing import CliRunner
+    import wadc.studies.reproduce as rep
+    from wadc.cli import app
+    seen = []
+
+    def fake_train_controllers(out, **kwargs):
+        seen.append(kwargs.get("teacher_gains"))
+        raise RuntimeError("stop after the training's arguments")
+    monkeypatch.setattr(rep, "train_controllers", fake_train_controllers)
+    out = tmp_path / "r"
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--teacher-gains", "15", "7.5"])
+    assert seen == [(15.0, 7.5)] and "stop after the training's arguments" in r.output and not out.exists()
+    (tmp_path / "w").mkdir()
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--weights", str(tmp_path / "w"),
+                                 "--teacher-gains", "15", "7.5"])
+    assert r.exit_code == 2 and "--teacher-gains set the training" in r.output.replace("\n", " ")
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--teacher-gains", "nan", "1"])
+    assert r.exit_code == 2 and "--teacher-gains must be two finite numbers" in r.output and len(seen) == 1
+
+
 def test_frozen_ablations_run_their_base_weights_with_learning_off(trained):
     from wadc.studies.paper import FROZEN, Study
     ctrl, _ = trained

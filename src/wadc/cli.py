@@ -129,6 +129,16 @@ def _positive(name: str, value: float | None, upper: float | None = None) -> Non
         raise UsageError(f"{name} must be at most {upper:g}, got {value:g}")
 
 
+def _check_teacher_gains(gains: tuple[float, float] | None) -> None:
+    if gains is not None and not all(math.isfinite(k) and k >= 0 for k in gains):
+        raise UsageError(f"--teacher-gains must be two finite numbers >= 0 (K_G on the exciters, K_P on the farms' "
+                         f"P; the damping sign is the law's), got {' '.join(f'{k:g}' for k in gains)}")
+
+
+TEACHER_GAINS_HELP = ("gains of the warm start's teacher law on the exciters and on the farms' P (default 20 20; "
+                      "sessions 1-10 used 10 10); saved with the weights")
+
+
 def _seed(value: int | None) -> None:
     if value is not None and not 0 <= value < 2 ** 63:
         raise UsageError(f"--seed must be an integer in [0, 2^63), got {value}")
@@ -396,10 +406,8 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
                                                 "worker processes (default: in this process)"),
           scheduler: Optional[str] = typer.Option(None, help="run the episodes on an existing Dask scheduler, "
                                                   "tcp://..."),
-          teacher_gains: Optional[Tuple[float, float]] = typer.Option(
-              None, "--teacher-gains", metavar="K_G K_P",
-              help="gains of the warm start's teacher law on the exciters and on the farms' P (default 20 20; "
-                   "sessions 1-10 used 10 10); saved with the weights")) -> None:
+          teacher_gains: Optional[Tuple[float, float]] = typer.Option(None, "--teacher-gains", metavar="K_G K_P",
+                                                                      help=TEACHER_GAINS_HELP)) -> None:
     """Pre-train the adaptive-critic controllers (with and without the wind channels) over randomised
     disturbances that exclude the paper's two test scenarios. The weights do not depend on --workers or
     --scheduler (every episode is a self-contained task)."""
@@ -409,9 +417,7 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
     from wadc.studies.runner import Runner
     if workers is not None and workers < 1:
         raise WadcError(f"--workers must be >= 1, got {workers}")
-    if teacher_gains is not None and not all(math.isfinite(k) and k >= 0 for k in teacher_gains):
-        raise UsageError(f"--teacher-gains must be two finite numbers >= 0 (K_G on the exciters, K_P on the farms' "
-                         f"P; the damping sign is the law's), got {' '.join(f'{k:g}' for k in teacher_gains)}")
+    _check_teacher_gains(teacher_gains)
     if workers is not None and scheduler is not None:
         raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
     check_dir_target(out, force)
@@ -449,15 +455,19 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
               weights: Optional[Path] = typer.Option(None, help="folder of trained weights (default: train now)"),
               seed: Optional[int] = typer.Option(None, help="training seed (default 0)"),
               quick: bool = typer.Option(False, help="reduced training budget (for smoke tests)"),
-              force: bool = typer.Option(False, "--force", help="replace an existing --out folder")) -> None:
+              force: bool = typer.Option(False, "--force", help="replace an existing --out folder"),
+              teacher_gains: Optional[Tuple[float, float]] = typer.Option(
+                  None, "--teacher-gains", metavar="K_G K_P", help=TEACHER_GAINS_HELP + " (when training here)")) -> None:
     """Reproduce the paper's case studies end to end: figures, metrics.json, time series and report.md."""
     _seed(seed)
+    _check_teacher_gains(teacher_gains)
     from wadc.io.output import check_dir_target
     check_dir_target(out, force)
     inputs = []
     if weights is not None:
-        if seed is not None or quick:
-            raise UsageError("--seed and --quick set the training, which --weights skips; drop them or --weights")
+        if seed is not None or quick or teacher_gains is not None:
+            raise UsageError("--seed, --quick and --teacher-gains set the training, which --weights skips; drop them "
+                             "or --weights")
         if not weights.is_dir():
             raise UsageError(f"--weights '{weights}' must be a folder written by 'wadc train' "
                              f"(wac.npz, wac-no-wind.npz, training.json)")
@@ -471,11 +481,11 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
     from wadc.studies.reproduce import reproduce as run
     seed = 0 if seed is None else seed
     budget = "quick" if quick else "full"
-    options = {"out": out, "weights": weights, "seed": seed, "budget": budget}
+    options = {"out": out, "weights": weights, "seed": seed, "budget": budget, "teacher_gains": teacher_gains}
     _announce_compile(None)
     with OutputFolder(out, "reproduce", options, seed=None if weights else seed, inputs=inputs, force=force) as tmp:
         with _status() as status:
-            summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status)
+            summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status, teacher_gains=teacher_gains)
     from rich.table import Table
     t = Table(title="metrics (see report.md)")
     for col in ("case", "controller", "zeta", "f (Hz)", "settling (s)", "peak d31 (deg)", "IAE w31"):

@@ -258,7 +258,8 @@ def _fmt(v) -> str:
 
 
 def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0, budget: str = "full",
-              progress: Callable[[str], None] | None = None, evaluation: str | Path | None = None) -> dict:
+              progress: Callable[[str], None] | None = None, evaluation: str | Path | None = None,
+              teacher_gains: tuple[float, float] | None = None) -> dict:
     out = Path(out)
     note = progress or (lambda msg: None)
     t0 = time.perf_counter()
@@ -267,7 +268,8 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
         ctrls = load_controllers(Path(weights))
         trained_here = False
     else:
-        ctrls = train_controllers(out / "weights", seed=seed, budget=budget, progress=note)
+        ctrls = train_controllers(out / "weights", seed=seed, budget=budget, progress=note,
+                                  teacher_gains=teacher_gains)
         trained_here = True
     t_train = time.perf_counter() - t0
     study.weights.update(ctrls)
