@@ -474,7 +474,7 @@ def test_reproduce_command_passes_the_teacher_gains_to_its_training(tmp_path, mo
     (tmp_path / "w").mkdir()
     r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--weights", str(tmp_path / "w"),
                                  "--teacher-gains", "15", "7.5"])
-    assert r.exit_code == 2 and "--teacher-gains set the training" in r.output.replace("\n", " ")
+    assert r.exit_code == 2 and "--teacher-gains sets the training" in r.output.replace("\n", " ")
     r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--teacher-gains", "nan", "1"])
     assert r.exit_code == 2 and "--teacher-gains must be two finite numbers" in r.output and len(seen) == 1
 

@@ -465,9 +465,12 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
     check_dir_target(out, force)
     inputs = []
     if weights is not None:
-        if seed is not None or quick or teacher_gains is not None:
-            raise UsageError("--seed, --quick and --teacher-gains set the training, which --weights skips; drop them "
-                             "or --weights")
+        given = [name for name, value in (("--seed", seed is not None), ("--quick", quick),
+                                          ("--teacher-gains", teacher_gains is not None)) if value]
+        if given:
+            one = len(given) == 1
+            raise UsageError(f"{' and '.join(given)} {'sets' if one else 'set'} the training, which --weights skips; "
+                             f"drop {'it' if one else 'them'} or --weights")
         if not weights.is_dir():
             raise UsageError(f"--weights '{weights}' must be a folder written by 'wadc train' "
                              f"(wac.npz, wac-no-wind.npz, training.json)")
