@@ -346,8 +346,9 @@ class AdaptiveCriticWAC:
         # output is the present one: the action network sees the identifier's guess of the prior's output that
         # much ahead (with no further correction), a feature of its input, not the value it adds to
         self.n_prior = self.spec.n_u if observe_prior else 0
-        self.prior_x = slice(self.spec.n_x, self.spec.n_x + self.n_prior)     # the prior's entries of x
-        nx, nu = self.spec.n_x + self.n_prior, self.spec.n_u
+        self.n_measured = self.spec.n_x                  # x's entries from the PMU frame (the rest: the prior's)
+        self.prior_x = slice(self.n_measured, self.n_measured + self.n_prior)
+        nx, nu = self.n_measured + self.n_prior, self.spec.n_u
         self.n_x, self.n_u = nx, nu
         self.n_s = 2 * nx + cfg.u_taps * nu + 1
         rng = np.random.default_rng(cfg.seed)
@@ -395,8 +396,8 @@ class AdaptiveCriticWAC:
     def scale_x(self, state: WideAreaState, prior_u: np.ndarray | None = None) -> np.ndarray:
         """The scaled x of a frame; with :attr:`n_prior` the prior's output ``prior_u`` (pu) after it."""
         x = np.concatenate([state.x_G, state.x_w])
-        if x.size != self.spec.n_x:
-            raise ValueError(f"wide-area state has {x.size} entries, this controller expects {self.spec.n_x} "
+        if x.size != self.n_measured:
+            raise ValueError(f"wide-area state has {x.size} entries, this controller expects {self.n_measured} "
                              f"(machines {list(self.spec.machines)}, farms {list(self.spec.farms)})")
         if self.n_prior:
             if prior_u is None:
@@ -516,8 +517,8 @@ class AdaptiveCriticWAC:
         spec's entries alone (the yardstick's true state, ``us`` then what the plant got)."""
         R = self.R_learn if learn else self.config.R
         n = xs.shape[-1]
-        if n not in (self.n_x, self.spec.n_x):
-            raise ValueError(f"the stage cost takes x of {self.n_x} (this controller's) or {self.spec.n_x} (the "
+        if n not in (self.n_x, self.n_measured):
+            raise ValueError(f"the stage cost takes x of {self.n_x} (this controller's) or {self.n_measured} (the "
                              f"measured state's) entries, got {n}")
         if self.n_prior and n == self.n_x:
             us = us + xs[..., self.prior_x]

@@ -207,7 +207,7 @@ def episode_cost(sim: Simulator | Results, log: EpisodeLog, ctrl: AdaptiveCritic
     for f in spec.farms:
         x.append(np.interp(td, t, res[f"{f}.f"][keep]) - coi)
         x.append(np.zeros_like(td))                      # Edot/E carries no energy weight
-    X = np.vstack(x).T * ctrl.x_scale[:spec.n_x]
+    X = np.vstack(x).T * ctrl.x_scale[:ctrl.n_measured]
     U = np.zeros((len(td), ctrl.n_u))
     for j, c in enumerate(log.channels):
         U[:, ctrl.channels.index(c)] = log.u_applied[::cfg.decide_every, j] / cfg.u_max
