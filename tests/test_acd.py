@@ -1019,12 +1019,12 @@ def test_the_warm_start_imitates_the_teacher_with_the_configured_gains(monkeypat
     """ACDConfig.teacher_K_G / teacher_K_P reach the law pre-training imitates (and reports as the teacher)."""
     import wadc.control.training as training
     made = []
-    real = training.TeacherLaw
+    real = training.TeacherLaw.from_config
 
-    def recording(**kw):
-        made.append(real(**kw))
+    def recording(*args, **kw):
+        made.append(real(*args, **kw))
         return made[-1]
-    monkeypatch.setattr(training, "TeacherLaw", recording)
+    monkeypatch.setattr(training.TeacherLaw, "from_config", recording)
     budget = dict(n_identify=2, n_iter=0, episodes_per_iter=1, n_eval=1, n_val=1, t_end=3.0)
     training.train(ACDConfig(seed=3, teacher_K_G=15.0, teacher_K_P=5.0), seed=3, cache=SystemCache(), **budget)
     assert [(t.K_G, t.K_P) for t in made] == [(15.0, 5.0)]

@@ -1388,6 +1388,17 @@ class TeacherLaw:
             a = np.asarray(self.spec.areas)
             self._S = np.array([np.where(a == a[i], M, 0.0) / M[a == a[i]].sum() for i in range(n)])
 
+    @classmethod
+    def from_config(cls, config: ACDConfig, spec: ACDSpec | None = None) -> "TeacherLaw":
+        """The law a critic of this configuration is warm-started on: its ``teacher_areas`` (area signals need
+        two areas in ``spec``, else own speeds), ``teacher_local_age``, gains and ``u_max``. Pre-training and
+        the `teacher` row of a study both build it here, so that row is the critics' initialisation."""
+        spec = spec or default_spec(config.wind)
+        areas = bool(config.teacher_areas and len(set(spec.areas)) >= 2)
+        return cls(wind=config.wind, spec=spec, u_max=config.u_max, areas=areas,
+                   local_age=config.teacher_local_age if areas else 0.0, K_G=config.teacher_K_G,
+                   K_P=config.teacher_K_P)
+
     def reset(self) -> None:
         pass
 

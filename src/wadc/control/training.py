@@ -678,9 +678,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.persistence_rmse_heldout = float(np.sqrt(np.mean((S[:, :nx] - S1[:, :nx]) ** 2)))
 
     # 2. initial action network
-    teacher = TeacherLaw(wind=config.wind, spec=spec, u_max=config.u_max,
-                         areas=config.teacher_areas and len(set(spec.areas)) >= 2,
-                         local_age=config.teacher_local_age, K_G=config.teacher_K_G, K_P=config.teacher_K_P)
+    teacher = TeacherLaw.from_config(config, spec)
     report.teacher_law = "area signals" if teacher.areas else "own speeds"
     if init == "lqg":
         # behaviour cloning of the LQG baseline along episodes it drives; those episodes also go to the

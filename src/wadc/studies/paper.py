@@ -128,10 +128,9 @@ class Study:
         ``teacher_K_G``, ``teacher_K_P``), so that the `teacher` row is their initialisation; without loaded
         weights, the default's."""
         loaded = next((self.weights[k] for k in ACD_KEYS if self.weights.get(k) is not None), None)
-        cfg = ACDConfig() if loaded is None else loaded.config
-        areas = bool(cfg.teacher_areas and (loaded is None or len(set(loaded.spec.areas)) >= 2))
-        return TeacherLaw(areas=areas, local_age=cfg.teacher_local_age if areas else 0.0, K_G=cfg.teacher_K_G,
-                          K_P=cfg.teacher_K_P)
+        if loaded is None:
+            return TeacherLaw.from_config(ACDConfig())
+        return TeacherLaw.from_config(loaded.config, loaded.spec)
 
     def controller(self, key: str):
         if key in ("none", "pss"):
