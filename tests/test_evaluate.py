@@ -329,3 +329,37 @@ def test_wac_init_loads_from_the_weights_folder_and_older_folders_still_evaluate
     assert set(study.weights) == {"wac"} and any("no " in n and "wac-init.npz" in n for n in notes), notes
     ok, skipped, _ = E.controller_notes(study, ["wac", "wac-init"])
     assert ok == ["wac"] and "wac-init.npz" in skipped["wac-init"]
+
+
+def test_a_growing_oscillation_is_unstable_even_when_the_machines_stay_in_step():
+    """A swing that grows is unstable although no machine has slipped a pole in the window (the first
+    version's lesson: a yardstick that calls a growing oscillation fine). Known answers first, through the
+    real estimators: omega = A e^(-zeta w t) sin(w t) at 0.6 Hz with zeta = -0.01 is flagged, +0.01 and a
+    trace with no swing are not. Then the suite itself: Kundur's system without PSS after a 100 ms bolted
+    fault at bus 9 swings at 0.6 Hz with negative damping (the paper's no-control case, zeta about -0.009 on
+    the suite's 10 s), while PSS alone damps it."""
+    from wadc.analysis.damping import estimate_damping
+    t = np.arange(0.0, 10.0, 1 / 60)
+    w = 2 * math.pi * 0.6
+
+    def row(y):
+        est = estimate_damping(t, y, t_start=0.5)
+        return {"damping_ratio": est.zeta, "damping_ratio_peaks": est.zeta_peaks, "damping_agree": est.agree,
+                "damping_method": est.method, "frequency_hz": est.frequency_hz}
+    for zeta, growing in ((-0.01, True), (0.01, False), (-0.002, True)):
+        r = row(1e-3 * np.exp(-zeta * w * t) * np.sin(w * t))
+        assert bool(E.growing_oscillation(r)) is growing, (zeta, r)
+    assert E.growing_oscillation(row(1e-3 * (1 - np.exp(-t)))) == ""
+    # parquet gives numpy bools; None (no verdict) and disagreement claim nothing
+    assert E.growing_oscillation({"damping_ratio": -0.01, "damping_ratio_peaks": -0.011, "damping_agree": np.True_})
+    for agree in (None, False, math.nan):
+        assert E.growing_oscillation({"damping_ratio": -0.01, "damping_ratio_peaks": -0.011,
+                                      "damping_agree": agree}) == ""
+    assert E.growing_oscillation({"damping_ratio": -0.001, "damping_ratio_peaks": 0.001, "damping_agree": True}) == ""
+
+    d = E.EvalDisturbance("fault-b9-bolted-100ms", "fault", "9", 0.1, 1e-4)
+    ctx = E.Context(token="test-growing")
+    none, pss = (E.run_task(E.Task(k, d, E.NOMINAL_COMMS, E.NOMINAL_OP, "test", 0, 10.0), ctx) for k in ("none", "pss"))
+    assert none["stable"] is False and none["instability"].startswith("growing oscillation"), none["instability"]
+    assert -0.02 < none["damping_ratio"] < 0
+    assert pss["stable"] is True and pss["damping_ratio"] > 0.05

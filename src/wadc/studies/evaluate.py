@@ -343,7 +343,7 @@ def run_task(task: Task, ctx: Context) -> dict:
     from wadc.control.training import episode_cost
     yardstick = worker_cache(("evaluate-yardstick", ctx.token), lambda: energy_yardstick(system.case))
     row["energy_cost"] = episode_cost(res, log, yardstick)
-    row["instability"] = _instability(res)
+    row["instability"] = _instability(res) or growing_oscillation(row)
     row["stable"] = not row["instability"]
     row.update(_fallbacks(log))
     after = log.t >= d.end
@@ -417,6 +417,20 @@ def _instability(res) -> str:
         if swing > math.pi:
             k = int(np.argmax(np.abs(rel - rel[0]) > math.pi))
             return f"loss of synchronism: {m} against {machines[0]} beyond 180 deg at t = {res.t[k]:.2f} s"
+    return ""
+
+
+def growing_oscillation(row: dict) -> str:
+    """Why a run's swing counts as unstable although every machine stayed in step ('' if it does not): both
+    damping estimators (matrix pencil and the log decrement of successive peaks, analysis/damping.py) give a
+    negative damping ratio and agree. An oscillation that grows is unstable however long it takes to lose
+    synchronism; without this rule a 10 s window would call it stable. Where the estimators disagree or find
+    no swing, nothing is claimed."""
+    z, zp = row.get("damping_ratio", math.nan), row.get("damping_ratio_peaks", math.nan)
+    agree = row.get("damping_agree")
+    if isinstance(agree, (bool, np.bool_)) and agree and z < 0 and zp < 0:     # a parquet row holds numpy bools
+        return (f"growing oscillation: damping ratio {z:+.4f} ({row.get('damping_method', '')}) and {zp:+.4f} "
+                f"(log decrement) at {row.get('frequency_hz', math.nan):.2f} Hz")
     return ""
 
 
@@ -616,7 +630,9 @@ def summarise(ev: Evaluation) -> dict:
     return {
         "definition": (f"'better' = on the same disturbance, operating point and communication condition, a "
                        f"stable run whose IAE of omega_31 is at least {MARGIN:.0%} lower than the comparator's, "
-                       f"or any stable run against an unstable one. 'best baseline' = the stable lowest-IAE run "
+                       f"or any stable run against an unstable one ('unstable': the integration diverged, a "
+                       f"machine lost synchronism, or both damping estimators agree the swing grows, zeta < 0). "
+                       f"'best baseline' = the stable lowest-IAE run "
                        f"among the other baselines {', '.join(baselines) or '(none evaluated)'} on that run. "
                        f"'pss_one_signed' (suite) = runs where PSS alone's omega_31 never changes sign (its IAE "
                        f"within {MARGIN:.0%} of |integral of omega_31|): there the IAE is the net angle change over "
