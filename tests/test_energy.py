@@ -169,6 +169,49 @@ def test_the_reference_is_a_strict_local_minimum_of_the_estimate():
         assert 3.8 < v[-2] / v[-1] < 4.2, (ch, v)
 
 
+def test_the_actual_function_is_stationary_at_its_reference_in_every_direction_and_its_field_term_is_eq9():
+    """The full function on the paper's system (GENROU machines, the farm, ZIP loads, lossy lines), moved off
+    its reference s one coordinate at a time: every node's angle and magnitude (internal nodes and buses),
+    every speed. s is the power-flow equilibrium, where the gradient of V in a node's angle / magnitude is
+    that node's active / reactive power mismatch (zero), so V has no linear term there: V(-e) = V(e) and
+    V(2e) = 4 V(e) (the odd part measured at 1e-4 of the even part at e = 1e-3; a term with the wrong
+    reference, e.g. the internal EMF's Q ln U or the farm's work dropped, leaves a linear part of the size
+    Q^s e, a thousand times the quadratic one). The field energy of eq. 9 by hand from the case data:
+    1/2 (S_i/S_b) dE'q^2 / (x_d - x'_d) / omega_b."""
+    import math
+    from wadc.analysis.energy import _actual_function
+    case = load_case("kundur-wind")
+    fn = _actual_function(build_system(case))
+    Us, ng, e1q_s = fn.Us, fn.ng, fn.e1q_s
+    omega = np.ones(ng)
+
+    def V(U=Us, w=omega, e=e1q_s):
+        return sum(float(v[0]) for v in fn.evaluate(U[None], w[None], e[None]).values())
+    assert abs(V()) < 1e-12
+    eps = 1e-3
+    for n in range(Us.size):
+        for move in (lambda u, k: u * np.exp(1j * k * eps), lambda u, k: u * (1 + k * eps)):
+            v = {}
+            for k in (-1, 1, 2):
+                U = Us.copy()
+                U[n] = move(U[n], k)
+                v[k] = V(U)
+            assert v[1] > 0 and abs(v[1] - v[-1]) < 1e-2 * v[1], (n, v)
+            assert 3.99 < v[2] / v[1] < 4.01, (n, v)
+    M = np.array([2 * g.machine["H"] * g.mva_base / case.system.base_mva for g in case.generator])
+    for i in range(ng):
+        w = omega.copy()
+        w[i] += eps
+        by_hand = 0.5 * M @ (w - M @ w / M.sum()) ** 2         # KE about the centre of inertia
+        assert V(w=w) == pytest.approx(by_hand, rel=1e-9)
+    wb = 2 * math.pi * case.system.frequency_hz
+    for i, g in enumerate(case.generator):
+        e = e1q_s.copy()
+        e[i] += 0.02
+        by_hand = 0.5 * (g.mva_base / case.system.base_mva) * 0.02 ** 2 / (g.machine["xd"] - g.machine["xd1"]) / wb
+        assert V(e=e) == pytest.approx(by_hand, rel=1e-9), g.id
+
+
 def test_estimator_rejects_a_placement_that_misses_a_source_and_frames_without_its_channels():
     system = build_system(load_case("kundur-wind"))
     with pytest.raises(ValueError, match=r"buses \[3, 4, 14\] carry a machine or wind farm"):
@@ -188,8 +231,10 @@ def test_estimate_tracks_actual_on_case2():
     run = study.run("case2-fault", "pss")
     actual, est = study.energy(run)
     m = agreement(actual, est, 1.3)
-    assert m["corr"] >= 0.95
-    assert m["rms_frac"] <= 0.10
+    # measured 0.9997 and 0.015 (session 13); the bounds leave twice the discrepancy, most of which is the
+    # field energy the estimate cannot have (E'q is not measured; 6 % of the actual's rms after clearing)
+    assert m["corr"] >= 0.999
+    assert m["rms_frac"] <= 0.03
     assert np.ptp(actual.total[actual.t > 1.3]) > 0.5 * np.abs(actual.total[actual.t > 1.3]).max()
 
 
@@ -201,7 +246,28 @@ def test_estimate_tracks_actual_under_realistic_pmus():
     run = study.run("case2-fault", "pss", pmu=PMUConfig(rate=30.0, latency=0.15, loss=0.1, noise=1e-4, seed=4))
     actual, est = study.energy(run)
     m = agreement(actual, est, 1.3)
-    assert m["corr"] >= 0.95 and m["rms_frac"] <= 0.10, m
+    assert m["corr"] >= 0.998 and m["rms_frac"] <= 0.04, m        # measured 0.9993 and 0.018 (session 13)
+
+
+def test_agreement_on_traces_with_known_answers():
+    """corr and rms_frac of :func:`agreement` on synthetic traces: an exact copy, an offset (rms = offset,
+    correlation 1), a scaled copy, a sign flip, and the samples before t_from ignored."""
+    from wadc.analysis.energy import EnergyTrace
+    t = np.linspace(0.0, 10.0, 601)
+    y = np.exp(-0.2 * t) * np.cos(2 * np.pi * 0.6 * t)
+
+    def trace(v):
+        z = np.zeros_like(t)
+        return EnergyTrace(t, v, z, z, z)
+    after = t > 1.0 + 1e-9
+    peak = np.abs(y[after]).max()
+    assert agreement(trace(y), trace(y), 1.0) == pytest.approx({"corr": 1.0, "rms_frac": 0.0})
+    assert agreement(trace(y), trace(y + 0.05), 1.0) == pytest.approx({"corr": 1.0, "rms_frac": 0.05 / peak})
+    rms = np.sqrt(np.mean(y[after] ** 2))
+    assert agreement(trace(y), trace(2 * y), 1.0) == pytest.approx({"corr": 1.0, "rms_frac": rms / peak})
+    assert agreement(trace(y), trace(-y), 1.0)["corr"] == pytest.approx(-1.0)
+    wrong_early = np.where(after, y, 100.0)
+    assert agreement(trace(y), trace(wrong_early), 1.0) == pytest.approx({"corr": 1.0, "rms_frac": 0.0})
 
 
 def test_zip_load_work_is_the_straight_line_integral():
