@@ -74,9 +74,17 @@ def test_stage_cost_is_bounded_below_and_quadratic_in_every_channel():
 
 
 def test_horizon_spans_an_inter_area_period():
+    """The default discount's horizon (decision period / (1 - gamma)) against the inter-area period of the
+    system it is trained on, from its eigenvalues (kundur-wind with PSS: 0.64 Hz, 1.56 s), not a constant."""
+    from wadc.analysis.linear import electromechanical_modes, linearize
+    from wadc.case.loader import load_case
+    from wadc.sim.system import build_system
     cfg = ACDConfig()
-    horizon = cfg.decide_every / 60.0 / (1 - cfg.gamma)
-    assert horizon >= 1.5      # kundur-wind's inter-area period is 1.5-1.9 s
+    horizon = cfg.decide_every / cfg.frame_rate / (1 - cfg.gamma)
+    inter_area = min(electromechanical_modes(linearize(build_system(load_case("kundur-wind"))).modes()),
+                     key=lambda m: m.frequency_hz)
+    assert 0.5 < inter_area.frequency_hz < 0.8
+    assert horizon >= 1.0 / inter_area.frequency_hz
 
 
 def test_decisions_and_delay_taps():

@@ -186,6 +186,6 @@ def test_case2_without_control_is_negatively_damped_by_both_methods(case2_none):
         ref.append(-s / math.hypot(s, 2 * math.pi / np.mean(np.diff(t[i]))))
     assert all(z < 0 for z in ref)
     for z in (m["damping_ratio"], m["damping_ratio_peaks"]):
-        assert z == pytest.approx(np.mean(ref), abs=0.004)
+        assert z == pytest.approx(np.mean(ref), abs=0.004)     # the two raw fits lie 0.0025 either side of it
     assert 0.5 < m["frequency_hz"] < 0.65
     assert m["settling_time_s"] == math.inf and m["settled"] is False

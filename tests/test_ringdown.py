@@ -29,7 +29,10 @@ def test_ringdown_damping_matches_eigenvalues(textbook, variant, signal):
     keep = res.t >= 1.5
     m = dominant_mode(res.t[keep], (res["G1.omega"] - res["G3.omega"])[keep], fmax=0.8)
     assert abs(m.frequency_hz - inter.frequency_hz) < 0.005
-    assert abs(m.damping_ratio - inter.damping_ratio) < 0.01
+    assert abs(m.damping_ratio - inter.damping_ratio) < 0.01                   # issue 2's acceptance
+    # and relative to the mode's own damping (dc1a's is 0.0147, where 0.01 alone is 68 %): measured within
+    # 9e-6 (0.06 %) on both variants, session 13
+    assert abs(m.damping_ratio - inter.damping_ratio) < 0.05 * inter.damping_ratio
 
 
 def test_dominant_mode_is_the_one_with_most_energy_in_the_window():

@@ -40,10 +40,11 @@ def test_manual_excitation_matches_table_e12_3(textbook):
 
 
 def test_thyristor_exciter_destabilises_inter_area_mode(textbook):
-    # reference: "about 0.61-0.63 Hz, zeta slightly below zero" for ST1A without PSS
+    # reference: "about 0.61-0.63 Hz, zeta slightly below zero" for ST1A without PSS, with the 2 % on
+    # frequencies it accepts for Table E12.3 (shared/reference/kundur_two_area.md); measured 0.6098 Hz
     modes = _classify(electromechanical_modes(linearize(textbook("st1a")).modes()))
     m = modes["inter-area"]
-    assert 0.59 < m.frequency_hz < 0.65
+    assert 0.98 * 0.61 < m.frequency_hz < 1.02 * 0.63
     assert -0.03 < m.damping_ratio < 0.0
 
 
