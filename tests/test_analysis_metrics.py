@@ -35,3 +35,43 @@ def test_a_repeated_switching_instant_adds_no_area():
     t = np.array([0.0, 1.0, 1.0, 2.0])
     x = np.array([1.0, 1.0, 3.0, 3.0])
     assert iae(t, x) == pytest.approx(4.0) and net_transit(t, x) == pytest.approx(4.0)
+
+
+def test_the_row_metrics_of_a_run_on_traces_with_known_answers():
+    """metrics_of (studies/paper.py) and the suite's control_effort (studies/evaluate.py) on a synthetic run:
+    delta_31 = 10 deg sin(2 pi 0.5 t) e^(-0.1 t) after a 5 deg offset, so omega_31 is its derivative over
+    omega_b; one wide-area channel at +0.08 pu for 2 s and one at -0.1 pu for 1 s."""
+    import math
+    from types import SimpleNamespace
+
+    from wadc.control.loop import EpisodeLog
+    from wadc.studies.evaluate import _effort
+    from wadc.studies.paper import metrics_of
+    wb = 2 * math.pi * 60
+    t = np.arange(0.0, 10.0 + 1e-9, 1e-3)
+    d31 = np.deg2rad(5.0 + 10.0 * np.sin(2 * np.pi * 0.5 * t) * np.exp(-0.1 * t))
+    w31 = np.gradient(d31, t) / wb
+    series = {"G1.delta": d31, "G3.delta": np.zeros_like(t), "G1.omega": 1 + w31, "G3.omega": np.ones_like(t)}
+
+    class Results:          # the part of sim.results.Results that metrics_of reads
+        system = SimpleNamespace(state_names=list(series))
+
+        def __getitem__(self, name):
+            return series[name]
+    res = Results()
+    res.t = t
+    u = np.zeros((t.size, 2))
+    u[(t >= 1) & (t < 3), 0] = 0.08
+    u[(t >= 4) & (t < 5), 1] = -0.1
+    log = EpisodeLog(t, ["a", "b"], u, u, np.zeros((t.size, 0)), [], {}, t)
+    m = metrics_of(res, log, disturbance_end=0.0)
+    swing = 10.0 * np.abs(np.sin(2 * np.pi * 0.5 * t) * np.exp(-0.1 * t))
+    assert m["peak_delta31_deg"] == pytest.approx(swing.max(), rel=1e-6)       # from the initial angle
+    assert m["peak_control_pu"] == pytest.approx(0.1)
+    assert m["iae_omega31"] == pytest.approx(np.trapezoid(np.abs(w31), t), rel=1e-9)
+    assert m["net_omega31"] == pytest.approx(abs(d31[-1] - d31[0]) / wb, rel=1e-4)
+    assert m["frequency_hz"] == pytest.approx(0.5, abs=0.005)
+    zeta = 0.1 / math.hypot(0.1, 2 * np.pi * 0.5)
+    assert m["damping_ratio"] == pytest.approx(zeta, abs=0.003) and m["damping_agree"] is True
+    assert _effort(log) == pytest.approx(0.08 ** 2 * 2.0 + 0.1 ** 2 * 1.0, rel=1e-3)      # pu^2 s
+    assert _effort(EpisodeLog(t, [], np.zeros((t.size, 0)), np.zeros((t.size, 0)), u[:, :0], [], {}, t)) == 0.0

@@ -189,3 +189,26 @@ def test_case2_without_control_is_negatively_damped_by_both_methods(case2_none):
         assert z == pytest.approx(np.mean(ref), abs=0.004)     # the two raw fits lie 0.0025 either side of it
     assert 0.5 < m["frequency_hz"] < 0.65
     assert m["settling_time_s"] == math.inf and m["settled"] is False
+
+
+def test_the_two_methods_must_agree_in_sign_as_well_as_in_value(monkeypatch):
+    """The agreement rule (|dzeta| <= ATOL + RTOL max|zeta|, same sign unless both within ATOL / 2 of 0), with
+    the log decrement replaced so that its answer is known. A swing of zeta 0.006 against a log decrement of
+    +0.003 agrees; against -0.003 (a growing swing), as close in value, it does not, on the sign alone, and
+    the notes say so; far in value it does not either. At 0.002 against -0.002 both are within ATOL / 2 of 0
+    and agree."""
+    import wadc.analysis.damping as D
+    t = np.arange(0.0, 12.0, 1 / 60)
+
+    def estimate(zeta, peaks):
+        y = np.exp(-zeta * 2 * np.pi * 0.6 * t) * np.cos(2 * np.pi * 0.6 * t)
+        monkeypatch.setattr(D, "log_decrement", lambda *a, **k: D.PeakDecrement(peaks, 0.6, 0.0, 10, ()))
+        est = D.estimate_damping(t, y)
+        assert est.zeta_pencil == pytest.approx(zeta, abs=2e-4)
+        return est
+    assert (D.ATOL, D.RTOL) == (0.01, 0.25)          # the cases below sit either side of these
+    assert estimate(0.006, 0.003).agree is True
+    flipped = estimate(0.006, -0.003)
+    assert flipped.agree is False and any("disagree" in n for n in flipped.notes)
+    assert estimate(0.006, 0.03).agree is False
+    assert estimate(0.002, -0.002).agree is True
