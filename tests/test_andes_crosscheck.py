@@ -67,21 +67,32 @@ def test_time_domain_agrees_with_andes(wadc_system, disturbance):
         assert np.rad2deg(np.abs(d - (de[:, k] - de[:, 0])).max()) < 1.0, n
 
 
+def one_to_one(ours: list[complex], theirs: list[complex]) -> list[tuple[complex, complex]]:
+    """Pairs of eigenvalues matched one to one, nearest pair first: no mode of ANDES's can stand in for two
+    of ours (a nearest-neighbour match each way could)."""
+    pairs = sorted((abs(a - b), i, j) for i, a in enumerate(ours) for j, b in enumerate(theirs))
+    used_i, used_j, out = set(), set(), []
+    for _, i, j in pairs:
+        if i not in used_i and j not in used_j:
+            used_i.add(i)
+            used_j.add(j)
+            out.append((ours[i], theirs[j]))
+    assert len(out) == min(len(ours), len(theirs))
+    return out
+
+
 def test_modes_agree_with_andes_eigenvalues(wadc_system):
     andes.config_logger(stream_level=40)
     ss = andes.load(andes.get_case(CASE), no_output=True, default_config=True)
     ss.PFlow.run()
     ss.EIG.run()
     ref = [complex(v) for v in ss.EIG.mu if 0.4 < abs(complex(v).imag) / (2 * np.pi) < 2.0]
-    ref = sorted({(round(r.real, 6), round(abs(r.imag), 6)) for r in ref}, key=lambda r: r[1])
+    ref = sorted({complex(round(r.real, 6), round(abs(r.imag), 6)) for r in ref}, key=lambda r: r.imag)
     ours = electromechanical_modes(linearize(wadc_system).modes(), fmin=0.3)
     assert len(ours) == 3
-    for m in ours:
-        best = min(ref, key=lambda r: abs(r[1] - m.eigenvalue.imag))
-        f_ref = best[1] / (2 * np.pi)
-        zeta_ref = -best[0] / abs(complex(*best))
-        assert abs(m.frequency_hz - f_ref) / f_ref < 0.01
-        assert abs(m.damping_ratio - zeta_ref) < 0.005
+    for a, b in one_to_one([m.eigenvalue for m in ours], ref):
+        assert abs(a.imag - b.imag) < 0.01 * b.imag
+        assert abs(a.real / abs(a) - b.real / abs(b)) < 0.005
 
 
 def test_importer_names_unsupported_models(tmp_path):
@@ -187,10 +198,9 @@ def test_ieee39_agrees_with_andes():
     ours = electromechanical_modes(linearize(s).modes(), fmin=0.1, fmax=2.5)
     ours = [m for m in ours if m.damping_ratio < 0.3]
     assert len(ours) == len(theirs) == 9
-    for m in ours:
-        q = min(theirs, key=lambda q: abs(q - m.eigenvalue))
-        assert abs(m.frequency_hz - q.imag / (2 * np.pi)) < 0.01 * m.frequency_hz
-        assert abs(m.damping_ratio + q.real / abs(q)) < 0.005
+    for a, b in one_to_one([m.eigenvalue for m in ours], [complex(q) for q in theirs]):
+        assert abs(a.imag - b.imag) < 0.01 * b.imag
+        assert abs(a.real / abs(a) - b.real / abs(b)) < 0.005
 
 
 def _fault_side_by_side(path, bus, t_end, system=None, tstep=1 / 120):
@@ -531,14 +541,6 @@ def test_npcc_modes_agree_with_andes_eigenvalues():
     ours = [m.eigenvalue for m in electromechanical_modes(linearize(s).modes(), fmin=0.1, fmax=2.5)
             if m.damping_ratio < 0.3]
     assert len(ours) == len(theirs) == 42
-    pairs = sorted((abs(a - b), i, j) for i, a in enumerate(ours) for j, b in enumerate(theirs))
-    used_i, used_j = set(), set()
-    for _, i, j in pairs:
-        if i in used_i or j in used_j:
-            continue
-        used_i.add(i)
-        used_j.add(j)
-        a, b = ours[i], theirs[j]
+    for a, b in one_to_one(ours, theirs):
         assert abs(a.imag - b.imag) < 0.01 * b.imag
         assert abs(a.real / abs(a) - b.real / abs(b)) < 0.005
-    assert len(used_i) == 42
