@@ -169,7 +169,8 @@ def test_the_reference_is_a_strict_local_minimum_of_the_estimate():
         assert 3.8 < v[-2] / v[-1] < 4.2, (ch, v)
 
 
-def test_the_actual_function_is_stationary_at_its_reference_in_every_direction_and_its_field_term_is_eq9():
+@pytest.mark.parametrize("farm_mvar", [0.0, 40.0])
+def test_the_actual_function_is_stationary_at_its_reference_in_every_direction_and_its_field_term_is_eq9(farm_mvar):
     """The full function on the paper's system (GENROU machines, the farm, ZIP loads, lossy lines), moved off
     its reference s one coordinate at a time: every node's angle and magnitude (internal nodes and buses),
     every speed. s is the power-flow equilibrium, where the gradient of V in a node's angle / magnitude is
@@ -177,10 +178,13 @@ def test_the_actual_function_is_stationary_at_its_reference_in_every_direction_a
     V(2e) = 4 V(e) (the odd part measured at 1e-4 of the even part at e = 1e-3; a term with the wrong
     reference, e.g. the internal EMF's Q ln U or the farm's work dropped, leaves a linear part of the size
     Q^s e, a thousand times the quadratic one). The field energy of eq. 9 by hand from the case data:
-    1/2 (S_i/S_b) dE'q^2 / (x_d - x'_d) / omega_b."""
+    1/2 (S_i/S_b) dE'q^2 / (x_d - x'_d) / omega_b. The shipped farm runs at unity power factor, so its
+    Q^s ln(V / V^s) term is zero there; at 40 Mvar it is not."""
     import math
     from wadc.analysis.energy import _actual_function
-    case = load_case("kundur-wind")
+    raw = load_case("kundur-wind").model_dump(by_alias=True, exclude={"source", "variant"})
+    raw["wind_farm"][0]["q_mvar"] = farm_mvar
+    case = case_from_dict(raw)
     fn = _actual_function(build_system(case))
     Us, ng, e1q_s = fn.Us, fn.ng, fn.e1q_s
     omega = np.ones(ng)
