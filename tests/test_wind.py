@@ -42,10 +42,12 @@ def test_initialisation_and_dispatch(wind):
     pf = wind.pf
     p = dict(zip([g.id for g in wind.case.generator], pf.gen_p * 100))
     assert p["G1"] == pytest.approx(690) and p["G2"] == pytest.approx(690) and p["G4"] == pytest.approx(690)
-    assert 640 < p["G3"] < 720          # swing machine: balances the losses (paper: 710)
+    # swing machine, balancing the losses: the paper quotes 710 MW, this network gives 675 (about 80 MW of
+    # losses where the paper's figures imply 115; docs/wind.md); the bound is the paper's -10 % / +1 %
+    assert 640 < p["G3"] < 720
     sf, _ = wind.branches.flows(pf.V)
     tie = sum(sf[wind.branches.index(n)].real for n in ("L7-8a", "L7-8b")) * 100
-    assert 360 < tie < 420              # "about 400 MW on the tie line"
+    assert 360 < tie < 420              # "about 400 MW on the tie line" (paper) +-5 %; measured 381
     w = dict(zip(wind.signal_names, wind.w0))
     assert 200 < w["WF.P"] * 210 < 211     # near rated (210 MW)
     assert 1.1 < w["WF.omega_r"] < 1.2     # the paper's Fig. 7
@@ -81,6 +83,8 @@ def test_reference_steps_follow_the_loop_design(raw, channel, quantity, tau):
     t63 = t[np.argmax(yy > 0.632)]
     ts = t[np.flatnonzero(np.abs(yy - 1) > 0.05)[-1]]
     assert abs(yy[-1] - 1) < 0.05
+    # measured (session 13): 63 % time +19 % (P) / +11 % (Q), 5 % settling -23 % / -26 % against the two-pole
+    # design, which leaves out the rest of the converter's and the network's dynamics; the bounds sit above that
     assert abs(t63 - t63_model) < 0.25 * t63_model
     assert abs(ts - ts_model) < 0.35 * ts_model
 
