@@ -209,6 +209,8 @@ def test_headline_counts_on_known_rows():
     no_wac = E.summarise(E.Evaluation([r for r in rows if r["controller"] != "wac"], {}, ["pss", "conv-wac"], 1.0,
                                       1, 40.0))
     assert no_wac["by_disturbance"] == [] and "by disturbance" not in E._markdown(no_wac, [])
+    # the proposed controller's settings chosen with the suite in view are said beside its counts
+    assert E.SELECTED_ON_SUITE in text and E.SELECTED_ON_SUITE not in E._markdown(no_wac, [])
 
 
 def test_reproduce_report_links_the_evaluation(tmp_path):

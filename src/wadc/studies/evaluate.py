@@ -728,6 +728,14 @@ def _figures(df, controllers, folder: Path) -> list[str]:
     return names
 
 
+#: settings of the proposed controller that were chosen, or kept, with this suite's results in view (the
+#: baselines' were not: the LQG's weights and the residue dampers' target are fixed by their designs)
+SELECTED_ON_SUITE = ("its reach gate (frames older than the prediction's reach get no action), its online action "
+                     "step (off for HDP) and its teacher gains (20 / 20, first reversed on the full suite, then "
+                     "restored) were chosen or kept with this suite's results in view (docs/control.md, "
+                     "docs/critic-experiments.md); its training disturbances are disjoint from the suite's.")
+
+
 def _markdown(summary: dict, figs: list[str]) -> str:
     s = summary["suite"]
     lines = ["# wadc evaluate: generalisation benchmark", "",
@@ -755,6 +763,8 @@ def _markdown(summary: dict, figs: list[str]) -> str:
               "training.json's held-out yardstick, the kinetic energy about the COI and the farm's frequency in "
               "speed units plus 0.05 x the squared scaled signals, on the true state, integrated over the run); "
               "'lower' by the same margin as 'better'. The headline counts stay on the IAE of omega_31.", ""]
+    if PROPOSED in summary["controllers"]:
+        lines += [f"Not a clean held-out estimate for `{PROPOSED}`: {SELECTED_ON_SUITE}", ""]
     if s.get("pss_one_signed"):
         lines += [f"In {s['pss_one_signed']} run(s) ({', '.join(s['pss_one_signed_scenarios'])}) PSS alone's "
                   "omega_31 never changes sign (its IAE is within the "
