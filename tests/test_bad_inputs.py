@@ -62,6 +62,9 @@ def files(tmp_path_factory):
     f["good"] = _save_pair(d / "good")
     f["swapped"] = _save_pair(d / "swapped", swap=True)
     f["mixed"] = _save_pair(d / "mixed", run_ids=("r1", "r2"))
+    (d / "holder").mkdir()                # a result folder of wadc's with weights inside it
+    (d / "holder" / "manifest.json").write_text("{}")
+    f["held"] = _save_pair(d / "holder" / "weights")
     wac = f["good"] / "wac.npz"
     data = wac.read_bytes()
     (d / "truncated.npz").write_bytes(data[: len(data) // 2])
@@ -102,8 +105,11 @@ def files(tmp_path_factory):
     (d / "blocker").write_text("a file where a folder is expected")
     (d / "binary.toml").write_bytes(b"\xff\xfe\x00bus")
     (d / "folder.csv").mkdir()
-    (d / "full").mkdir()
+    (d / "full").mkdir()                  # an earlier result of wadc's (its manifest)
     (d / "full" / "old.txt").write_text("old result")
+    (d / "full" / "manifest.json").write_text("{}")
+    (d / "foreign").mkdir()               # the user's own folder
+    (d / "foreign" / "notes.txt").write_text("the user's")
     return f
 
 
@@ -152,7 +158,10 @@ CLI = [
     ("train out is a file", "train --quick --out {dir}/blocker", 2, "is a file"),
     ("train out holds results", "train --quick --out {dir}/full", 2, "already holds results"),
     ("reproduce out holds results", "reproduce --quick --out {dir}/full", 2, "already holds results"),
-    ("reproduce weights inside out", "reproduce --weights {good} --out {dir} --force", 2, "inside --out"),
+    ("reproduce weights inside out", "reproduce --weights {held} --out {dir}/holder --force", 2, "inside --out"),
+    ("train out is the user's folder", "train --quick --out {dir}/foreign --force", 2, "not a folder wadc wrote"),
+    ("reproduce out is the user's folder", "reproduce --quick --out {dir}/foreign --force", 2,
+     "not a folder wadc wrote"),
     ("import-andes bad suffix", "import-andes x.xlsx --out {dir}/c.yaml", 2, "unknown suffix '.yaml'"),
     ("import-andes missing", "import-andes {dir}/nope.xlsx --out {dir}/c.toml", 2, "no such file"),
     # weights identity and integrity
@@ -209,6 +218,7 @@ def test_cli_bad_input(files, args, code, fragment):
 def test_existing_result_is_kept_without_force(files):
     assert (files["dir"] / "existing.parquet").read_bytes() == b"old result"
     assert (files["dir"] / "full" / "old.txt").read_text() == "old result"
+    assert (files["dir"] / "foreign" / "notes.txt").read_text() == "the user's"     # --force or not
     assert [p.name for p in files["dir"].iterdir() if ".partial-" in p.name] == []
 
 
@@ -402,6 +412,7 @@ def test_an_interrupted_command_keeps_the_previous_result(tmp_path, monkeypatch)
     out = tmp_path / "weights"
     out.mkdir()
     (out / "wac.npz").write_text("previous run")
+    (out / "manifest.json").write_text("{}")
 
     def interrupted(folder, **kwargs):
         (folder / "wac.npz").write_text("half of a new run")
@@ -411,6 +422,20 @@ def test_an_interrupted_command_keeps_the_previous_result(tmp_path, monkeypatch)
     assert r.exit_code == 130 and "interrupted" in r.output
     assert (out / "wac.npz").read_text() == "previous run"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["weights"]
+
+
+def test_the_current_folder_is_never_an_output_folder(tmp_path, monkeypatch):
+    """`--out .` (or a folder above the current one) would be moved aside and replaced: refused before any
+    work, even when it is a result folder of wadc's and --force is given."""
+    work = tmp_path / "project"
+    work.mkdir()
+    (work / "manifest.json").write_text("{}")
+    (work / "mine.txt").write_text("keep")
+    monkeypatch.chdir(work)
+    for out in (".", str(work), str(tmp_path)):
+        r = runner.invoke(app, ["train", "--quick", "--out", out, "--force"])
+        assert r.exit_code == 2 and "is the current folder or holds it" in r.output, r.output
+    assert sorted(p.name for p in work.iterdir()) == ["manifest.json", "mine.txt"]
 
 
 def test_hints_with_brackets_print_as_written(monkeypatch, tmp_path):

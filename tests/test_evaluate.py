@@ -232,7 +232,9 @@ def test_reproduce_report_links_the_evaluation(tmp_path):
     (["--serial", "--workers", "2"], "--serial"),
     (["--workers", "0"], "--workers must be >= 1"),
     (["--weights", "{missing}"], "not a folder"),
-    (["--out", "{other}"], "already holds results; pass --force"),
+    (["--out", "{other}"], "not a folder wadc wrote"),
+    (["--out", "{other}", "--force"], "not a folder wadc wrote"),
+    (["--out", "{earlier}"], "already holds results; pass --force"),
     (["--seed", "-1"], "--seed must be an integer"),
     (["--controllers", "wac", "--weights", "{swapped}"], "needs 'wac' weights"),
     (["--controllers", "pss,wac-init", "--weights", "{empty}"], "has no wac-init.npz"),
@@ -245,8 +247,10 @@ def test_bad_options_are_clear_errors(tmp_path, args, message):
     (tmp_path / "empty").mkdir()
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "precious.txt").write_text("keep me")
+    (tmp_path / "earlier").mkdir()          # an earlier result (its manifest)
+    (tmp_path / "earlier" / "manifest.json").write_text("{}")
     args = [a.format(empty=tmp_path / "empty", missing=tmp_path / "missing", other=tmp_path / "other",
-                     swapped=tmp_path / "swapped") for a in args]
+                     swapped=tmp_path / "swapped", earlier=tmp_path / "earlier") for a in args]
     res = CliRunner().invoke(app, ["evaluate", "--out", str(tmp_path / "ev"), "--quick", *args])
     assert res.exit_code == 2 and message in " ".join(res.output.split()), res.output
     assert not (tmp_path / "ev").exists() and (tmp_path / "other" / "precious.txt").exists()

@@ -6,7 +6,8 @@ its destination and renamed into place only when the command has finished, with 
 the inputs and of every file written, times). A run that
 fails or is interrupted removes its temporary folder and leaves the previous result untouched. A single
 result file (``simulate --out run.parquet``) is written through a temporary file and gets a sidecar
-``run.parquet.manifest.json``. An existing result is replaced only with ``--force``. Files and folders
+``run.parquet.manifest.json``. An existing result is replaced only with ``--force``, and a folder only
+when wadc wrote it (its ``manifest.json``): a folder of the user's, or the current folder, never. Files and folders
 get the modes the user's umask gives (not mkstemp's 0600).
 """
 
@@ -118,13 +119,24 @@ def check_file_target(path: str | Path, suffixes: tuple[str, ...], force: bool, 
 
 
 def check_dir_target(path: str | Path, force: bool, what: str = "--out") -> Path:
-    """An output folder: not a file, its parent writable, not an existing non-empty folder unless ``force``."""
+    """An output folder: not a file, its parent writable, not the current folder or one above it, and, if
+    it exists and is not empty, a result folder wadc wrote (its ``manifest.json``), replaced only with
+    ``force``. A folder of anything else is never replaced: replacing removes what it holds."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise OutputError(f"{what} '{path}' is a file; give a folder")
-    if path.is_dir() and any(path.iterdir()) and not force:
-        raise OutputError(f"{what} '{path}' already holds results; pass --force to replace it "
-                          f"(or choose another folder)")
+    here = Path.cwd().resolve()
+    if here == path.resolve() or path.resolve() in here.parents:
+        raise OutputError(f"{what} '{path}' is the current folder or holds it; give a folder of its own, "
+                          f"e.g. {what} out/run")
+    if path.is_dir() and any(path.iterdir()):
+        if not (path / MANIFEST).is_file():
+            raise OutputError(f"{what} '{path}' is not empty and is not a folder wadc wrote (no {MANIFEST}); "
+                              f"wadc replaces only its own result folders, even with --force: choose another "
+                              f"folder")
+        if not force:
+            raise OutputError(f"{what} '{path}' already holds results; pass --force to replace it "
+                              f"(or choose another folder)")
     _probe_writable(path.parent if path.parent != Path("") else Path("."), what)
     return path
 
