@@ -106,6 +106,62 @@ def test_zip_shares_must_sum_to_one(raw):
     assert "load #1 (L7)" in msg and "sum to 1" in msg
 
 
+@pytest.mark.parametrize("where, field, value, fragment", [
+    ("line", "from", True, "valid integer"),          # lax parsing made it bus 1, rewiring the line
+    ("line", "x", True, "valid number"),
+    ("line", "x", "0.11", "valid number"),
+    ("line", "in_service", "no", "valid boolean"),
+    ("line", "in_service", 0, "valid boolean"),
+    ("load", "p_mw", "700", "valid number"),
+    ("bus", "id", 5.0, "valid integer"),
+])
+def test_a_value_of_the_wrong_type_is_refused_not_converted(raw, where, field, value, fragment):
+    msg = _err(raw, lambda d: d[where][0].update({field: value}))
+    assert "#1" in msg and f"'{field}'" in msg and fragment in msg and repr(value) in msg
+
+
+def test_an_int_is_a_valid_float(raw):
+    data = copy.deepcopy(raw)
+    data["line"][0]["x"] = 1
+    assert case_from_dict(data).line[0].x == 1.0
+
+
+def test_a_malformed_variant_is_named_where_it_stands_with_or_without_selecting_it(raw):
+    """The file as written is checked before a variant is applied: a variant's exciter of the wrong kind is
+    reported under [variants.X] (it was a Python error from applying it), one line per field."""
+    for value in ("off", 5):
+        for variant in (None, "manual"):
+            data = copy.deepcopy(raw)
+            data["variants"]["manual"]["exciter"] = value
+            with pytest.raises(CaseError) as err:
+                case_from_dict(data, "bad.toml", variant=variant)
+            problems = err.value.problems
+            assert len(problems) == 1 and problems[0].startswith("variants, field 'manual.exciter'"), problems
+            assert "'none'" in problems[0] and repr(value) in problems[0]
+
+
+def test_a_problem_in_a_device_a_variant_set_names_the_variant(raw):
+    data = copy.deepcopy(raw)
+    data["variants"]["st1a"]["exciter"] = {"model": "SEXS9"}
+    case = case_from_dict(data, "bad.toml", variant="st1a")
+    with pytest.raises(CaseError) as err:
+        validate_case_devices(case)
+    msg = str(err.value)
+    assert "bad.toml with variant 'st1a' applied ([variants.st1a] sets exciter, pss)" in msg
+    assert "generator G1, exciter, field 'model': unknown exciter model 'SEXS9'" in msg
+
+
+def test_variants_that_replace_the_same_device_are_refused_in_either_order():
+    for expr in ("manual+st1a", "st1a+manual"):
+        with pytest.raises(CaseError) as err:
+            load_case("kundur-textbook", variant=expr)
+        assert "both set 'exciter'" in str(err.value)
+    with pytest.raises(CaseError, match="an empty name"):
+        load_case("kundur-textbook", variant="st1a-pss+")
+    case = load_case("kundur-textbook", variant="st1a-pss+governors")       # disjoint: both apply
+    assert case.generator[0].exciter["model"] == "ST1A" and case.generator[0].governor["model"] == "TGREHEAT"
+
+
 def test_unknown_variant_lists_the_defined_ones():
     with pytest.raises(CaseError) as err:
         load_case("kundur-textbook", variant="st9")

@@ -87,17 +87,37 @@ def _component_label(raw: dict[str, Any], loc: tuple) -> str:
     return label
 
 
+def _union_member(part) -> bool:
+    """pydantic's tag for one alternative of a field that admits several types ('dict[str,any]',
+    "literal['none']", 'int'), which it appends to the field's location."""
+    return isinstance(part, str) and ("[" in part or part in ("int", "float", "str", "bool", "none"))
+
+
 def _pydantic_problems(raw: dict[str, Any], exc: ValidationError) -> list[str]:
-    problems = []
+    """One line per field: the alternatives of a field that admits several types are merged into one."""
+    by_loc: dict[tuple, list] = {}
     for err in exc.errors():
         loc = tuple(err["loc"])
-        msg = err["msg"]
-        if err["type"] == "extra_forbidden":
-            msg = "unknown field"
-        elif err["type"] == "missing":
-            msg = "required field is missing"
-        elif "input" in err and err["type"] not in ("missing",):
-            msg = f"{msg} (got {err['input']!r})"
+        while loc and _union_member(loc[-1]):
+            loc = loc[:-1]
+        by_loc.setdefault(loc, []).append(err)
+    problems = []
+    for loc, errs in by_loc.items():
+        msgs = []
+        for err in errs:
+            msg = err["msg"]
+            if err["type"] == "extra_forbidden":
+                msg = "unknown field"
+            elif err["type"] == "missing":
+                msg = "required field is missing"
+            elif err["type"] == "value_error":       # the schema's own check: its message says what it got
+                msg = msg.removeprefix("Value error, ")
+            if msg not in msgs:
+                msgs.append(msg)
+        msg = msgs[0] if len(msgs) == 1 else "; or ".join(msgs)
+        got = errs[0].get("input", None)
+        if errs[0]["type"] not in ("missing", "extra_forbidden", "value_error") and "input" in errs[0]:
+            msg = f"{msg} (got {got!r})"
         problems.append(f"{_component_label(raw, loc)}: {msg}")
     return problems
 
@@ -210,15 +230,29 @@ def _scenario_times(case: Case) -> list[str]:
     return problems
 
 
+VARIANT_FIELDS = ("exciter", "pss", "governor", "load_p_zip", "load_q_zip")
+
+
 def _apply_variant(raw: dict[str, Any], variant_expr: str, source: str) -> dict[str, Any]:
+    """The case with the variants of ``a+b`` applied. Each replaces whole devices (or load shares) on every
+    generator (load); two that replace the same one are refused, as the result would depend on their order."""
     variants = raw.get("variants", {})
     raw = json.loads(json.dumps(raw))  # deep copy of plain data
-    for name in variant_expr.split("+"):
-        name = name.strip()
+    names = [name.strip() for name in variant_expr.split("+")]
+    if any(not n for n in names):
+        raise CaseError(source, [f"variant '{variant_expr}': an empty name; combine defined variants with '+', "
+                                 f"e.g. st1a-pss+governors"])
+    set_by: dict[str, str] = {}
+    for name in names:
         if name not in variants:
             raise CaseError(source, [f"variant '{name}': not defined; defined variants: "
                                      f"{', '.join(sorted(variants)) or '(none)'}"])
         var = variants[name]
+        for f in (f for f in VARIANT_FIELDS if var.get(f) is not None):
+            if f in set_by:
+                raise CaseError(source, [f"variants '{set_by[f]}' and '{name}' both set '{f}': combine only "
+                                         f"variants that change different devices"])
+            set_by[f] = name
         for device in ("exciter", "pss", "governor"):
             if device in var and var[device] is not None:
                 for gen in raw.get("generator", []):
@@ -227,10 +261,25 @@ def _apply_variant(raw: dict[str, Any], variant_expr: str, source: str) -> dict[
                     else:
                         gen[device] = dict(var[device])
         for key, field in (("load_p_zip", "p_zip"), ("load_q_zip", "q_zip")):
-            if key in var:
+            if var.get(key) is not None:
                 for ld in raw.get("load", []):
                     ld[field] = dict(var[key])
     return raw
+
+
+def case_label(source: str, variant: str | None, variants: dict | None = None) -> str:
+    """How errors name a case: its file, and the variant applied, with what it replaces (``variants``: the
+    case's definitions), so that a problem in a device the variant set points at the variant."""
+    if not variant:
+        return source
+    sets = []
+    for name in variant.split("+"):
+        var = (variants or {}).get(name.strip())
+        var = var.model_dump() if hasattr(var, "model_dump") else (var or {})
+        fields = [f for f in VARIANT_FIELDS if var.get(f) is not None]
+        if fields:
+            sets.append(f"[variants.{name.strip()}] sets {', '.join(fields)}")
+    return f"{source} with variant '{variant}' applied" + (f" ({'; '.join(sets)})" if sets else "")
 
 
 def case_from_dict(raw: dict[str, Any], source: str = "<memory>", variant: str | None = None) -> Case:
@@ -241,16 +290,20 @@ def case_from_dict(raw: dict[str, Any], source: str = "<memory>", variant: str |
     if bad:
         raise CaseError(source, [f"{p}: value is not a finite number" for p in bad])
     if variant:
+        try:                       # the file as written first: a malformed variant is named where it stands
+            Case.model_validate(raw)
+        except ValidationError as exc:
+            raise CaseError(source, _pydantic_problems(raw, exc)) from None
         raw = _apply_variant(raw, variant, source)
     try:
         case = Case.model_validate(raw)
     except ValidationError as exc:
-        raise CaseError(source, _pydantic_problems(raw, exc)) from None
+        raise CaseError(case_label(source, variant, raw.get("variants")), _pydantic_problems(raw, exc)) from None
     case.source = source
     case.variant = variant
     problems = check_topology(case)
     if problems:
-        raise CaseError(source, problems)
+        raise CaseError(case_label(source, variant, case.variants), problems)
     return case
 
 

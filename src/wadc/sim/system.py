@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wadc.case.schema import Case
+from wadc.case.loader import case_label
 from wadc.errors import CaseError, InitializationError
 from wadc.models.base import COL_IN, Instance, ModelType
 from wadc.models.loads import ZIPLOAD
@@ -271,7 +272,7 @@ def validate_case_devices(case: Case) -> None:
     """Raise CaseError if any device table is invalid (model names, parameters, combinations)."""
     _, problems = _validate_devices(case)
     if problems:
-        raise CaseError(case.source, problems)
+        raise CaseError(case_label(case.source, case.variant, case.variants), problems)
 
 
 def _wind_power_flow(case: Case, devices) -> tuple[PowerFlowResult, dict[str, complex]]:
@@ -305,7 +306,7 @@ def _wind_power_flow(case: Case, devices) -> tuple[PowerFlowResult, dict[str, co
 def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
     devices, problems = _validate_devices(case)
     if problems:
-        raise CaseError(case.source, problems)
+        raise CaseError(case_label(case.source, case.variant, case.variants), problems)
     farm_power: dict[str, complex] = {}
     if case.wind_farm:
         pf, farm_power = _wind_power_flow(case, devices)
