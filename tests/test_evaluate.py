@@ -228,7 +228,9 @@ def test_reproduce_report_links_the_evaluation(tmp_path):
 
 @pytest.mark.parametrize("args, message", [
     (["--controllers", "pss,conv-wca"], "unknown controller 'conv-wca'"),
-    (["--controllers", "wac", "--weights", "{empty}"], "none of the controllers can be built"),
+    (["--controllers", "wac", "--weights", "{empty}"], "has no wac.npz (for 'wac')"),
+    (["--controllers", "pss,wac,wac-frozen,sb3", "--weights", "{empty}"],
+     "has no wac.npz (for 'wac'), wac.npz (for 'wac-frozen'), sb3.npz (for 'sb3')"),
     (["--serial", "--workers", "2"], "--serial"),
     (["--workers", "0"], "--workers must be >= 1"),
     (["--weights", "{missing}"], "not a folder"),

@@ -136,7 +136,7 @@ def _check_teacher_gains(gains: tuple[float, float] | None) -> None:
 
 
 TEACHER_GAINS_HELP = ("gains of the warm start's teacher law on the exciters and on the farms' P (default 20 20; "
-                      "sessions 1-10 used 10 10); saved with the weights")
+                      "weights saved before the option existed used 10 10); saved with the weights")
 
 
 def _seed(value: int | None) -> None:

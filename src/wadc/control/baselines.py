@@ -66,7 +66,7 @@ class Baselines:
             return LQGController(self.lqg)
         if key == "sb3":
             if self._sb3 is None:
-                raise KeyError("no SB3 policy loaded for 'sb3': train one (wadc.control.sb3_baseline.train_sb3) "
-                               "and load it (Study.baselines.load_sb3(path))")
+                raise KeyError("no SB3 policy loaded for 'sb3': train one with 'wadc train --sb3' (the 'rl' extra) "
+                               "and pass its folder as --weights (in Python: Study.baselines.load_sb3(path))")
             return self._sb3.fresh()
         raise KeyError(f"unknown baseline '{key}'; one of {', '.join(BASELINES)}")

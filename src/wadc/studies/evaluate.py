@@ -806,6 +806,16 @@ def _have_sb3() -> bool:
     return True
 
 
+def weights_file(key: str) -> str | None:
+    """The file in a weights folder that controller ``key`` runs on (None: it needs none)."""
+    from wadc.studies.paper import ACD_KEYS, FROZEN, INIT
+    if key in ACD_KEYS or key in INIT:
+        return f"{key}.npz"
+    if key in FROZEN:
+        return f"{FROZEN[key]}.npz"
+    return "sb3.npz" if key == "sb3" else None
+
+
 def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: int, quick: bool,
                         scratch: Path, note: Callable[[str], None]) -> tuple[list[str], Path | None]:
     """Give the study the trained weights the requested controllers need: from ``weights_dir``
@@ -871,12 +881,13 @@ def run_evaluation(out: str | Path, controllers: list[str] | None = None, quick:
         if unknown or not controllers:
             raise WadcError("--controllers: give a comma-separated list of controller keys, e.g. pss,conv-wac")
     keys = list(controllers or registered_controllers())
-    from wadc.studies.paper import INIT
-    for key in (k for k in controllers or () if k in INIT):
-        if weights_dir is not None and not (Path(weights_dir) / f"{key}.npz").exists():
-            raise WadcError(f"--controllers {key}: --weights {weights_dir} has no {key}.npz (the initial weights of "
-                            f"'{INIT[key]}', which wadc train writes since session 5); retrain with wadc train, "
-                            f"or drop {key} from --controllers")
+    if weights_dir is not None and controllers is not None:
+        # a controller asked for by name whose file is not there is an error, not a skip
+        absent = [(k, f) for k in controllers if (f := weights_file(k)) and not (Path(weights_dir) / f).exists()]
+        if absent:
+            raise WadcError(f"--weights {weights_dir} has no " + ", ".join(f"{f} (for '{k}')" for k, f in absent)
+                            + ": give a folder written by 'wadc train' ('wadc train --sb3' for sb3.npz; wac-init.npz "
+                            "is written with wac.npz by current versions), or drop them from --controllers")
     note("building the study system")
     study = Study()
     with tempfile.TemporaryDirectory(prefix="wadc-evaluate-weights-") as scratch:
