@@ -621,6 +621,10 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
     if ctrl is not None:
         study.weights[controller] = ctrl
     run = study.run(scenario, controller, t_end=horizon)
+    for t, label in run.results.events:
+        err_console.plain(f"  t = {t:.4f} s: {label}")
+    for w in run.extra["not_applied"]:
+        _warn(w)
     for k, v in run.metrics.items():
         err_console.print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
     for t, reason in run.log.fallbacks:

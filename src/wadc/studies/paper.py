@@ -190,7 +190,8 @@ class Study:
             disturbance_end = max(ends) if ends else 1.0
         metrics = metrics_of(res, log, disturbance_end)
         J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
-        return Run(case, key, res, log, metrics, J, {"measurements": meas, "disturbance_end": disturbance_end})
+        return Run(case, key, res, log, metrics, J, {"measurements": meas, "disturbance_end": disturbance_end,
+                                                     "not_applied": sim.note_pending()})
 
     def energy(self, run: Run) -> tuple[EnergyTrace, EnergyTrace]:
         """(actual, estimated) energy function of a run (Fig. 9c): the estimate from the PMU frames the
