@@ -214,3 +214,21 @@ def test_wind_time_series_moves_the_turbine():
     lull = np.searchsorted(t, 17.9)
     assert res["WF.P"][lull] < 0.7 * res["WF.P"][0]              # heading for (9/12)^3 ~ 0.42 of rated
     assert res["WF.omega_r"][lull] < res["WF.omega_r"][0] - 0.05  # MPPT slows the rotor
+
+
+def test_the_pf_command_reports_the_operating_point_simulations_start_from(wind):
+    """`wadc pf kundur-wind` injects the farm at what its model gives at 12 m/s (it used to solve the network
+    without it, G3 carrying the farm's 208 MW: 902 MW instead of 675), and lists the farm."""
+    import json
+    from typer.testing import CliRunner
+    from wadc.cli import app
+    r = CliRunner().invoke(app, ["pf", "kundur-wind", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output)
+    p = {g["id"]: g["p_mw"] for g in out["generators"]}
+    assert p["G3"] == pytest.approx(wind.pf.gen_p[2] * 100, abs=1e-6)
+    w = dict(zip(wind.signal_names, wind.w0))
+    (farm,) = out["wind_farms"]
+    assert farm["id"] == "WF" and farm["p_mw"] == pytest.approx(w["WF.P"] * 210, rel=1e-9)
+    v = {b["bus"]: b["v_pu"] for b in out["buses"]}
+    assert v[14] == pytest.approx(abs(wind.pf.V[wind.case.bus_index()[14]]), abs=1e-9)

@@ -241,15 +241,18 @@ def cases() -> None:
 def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
        variant: Optional[str] = typer.Option(None, help="variant(s), e.g. st1a-pss or st1a-pss+governors"),
        as_json: bool = typer.Option(False, "--json", help="print JSON only")) -> None:
-    """Solve the power flow and print bus voltages and generator outputs."""
-    from wadc.network.powerflow import solve_power_flow
+    """Solve the power flow and print bus voltages, generator and wind-farm outputs (the farms at what their
+    model gives at their wind speed: the operating point simulations start from)."""
+    from wadc.sim.system import case_power_flow
     c = _load(case, variant)
-    res = solve_power_flow(c)
+    res, farm_power = case_power_flow(c)
     buses = [{"bus": b, "v_pu": float(v), "angle_deg": float(a)} for b, v, a in zip(res.bus_ids, res.vm, res.va_deg)]
     gens = [{"id": g.id, "p_mw": float(p * res.base_mva), "q_mvar": float(q * res.base_mva)}
             for g, p, q in zip(c.generator, res.gen_p, res.gen_q)]
+    farms = [{"id": f.id, "bus": f.bus, "wind_ms": f.wind_speed, "p_mw": float(farm_power[f.id].real * f.mva_base),
+              "q_mvar": float(farm_power[f.id].imag * f.mva_base)} for f in c.wind_farm]
     if as_json:
-        print(json.dumps({"buses": buses, "generators": gens, "iterations": res.iterations}))
+        print(json.dumps({"buses": buses, "generators": gens, "wind_farms": farms, "iterations": res.iterations}))
         return
     from rich.table import Table
     t = Table(title=escape(f"power flow: {c.system.name} ({res.iterations} iterations)"))
@@ -264,6 +267,13 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
     for x in gens:
         g.add_row(escape(x["id"]), f"{x['p_mw']:.1f}", f"{x['q_mvar']:.1f}")
     console.print(g)
+    if farms:
+        w = Table(title="wind farms")
+        for col in ("id", "bus", "wind (m/s)", "P (MW)", "Q (Mvar)"):
+            w.add_column(col, justify="right")
+        for x in farms:
+            w.add_row(escape(x["id"]), str(x["bus"]), f"{x['wind_ms']:g}", f"{x['p_mw']:.1f}", f"{x['q_mvar']:.1f}")
+        console.print(w)
 
 
 @app.command()

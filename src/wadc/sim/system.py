@@ -303,10 +303,25 @@ def _wind_power_flow(case: Case, devices) -> tuple[PowerFlowResult, dict[str, co
     return pf, S
 
 
-def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
+def _checked_devices(case: Case):
     devices, problems = _validate_devices(case)
     if problems:
         raise CaseError(case_label(case.source, case.variant, case.variants), problems)
+    return devices
+
+
+def case_power_flow(case: Case) -> tuple[PowerFlowResult, dict[str, complex]]:
+    """The power flow the simulator starts from, and each wind farm's output S (pu on the farm's base): a farm
+    injects what its model gives at its wind speed, so a case with farms needs its device models (the
+    network's power flow alone would leave the farms out and the swing machine carrying their power)."""
+    devices = _checked_devices(case)
+    if case.wind_farm:
+        return _wind_power_flow(case, devices)
+    return solve_power_flow(case), {}
+
+
+def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
+    devices = _checked_devices(case)
     farm_power: dict[str, complex] = {}
     if case.wind_farm:
         pf, farm_power = _wind_power_flow(case, devices)
