@@ -68,11 +68,11 @@ def test_bad_input_is_a_message_not_a_traceback(tmp_path):
 
 
 def test_a_bug_is_one_line_and_debug_shows_the_traceback(monkeypatch):
-    import wadc.network.powerflow as powerflow
+    import wadc.sim.system as system
 
     def broken(*args, **kwargs):
         raise RuntimeError("[red]deliberate[/red] bug")
-    monkeypatch.setattr(powerflow, "solve_power_flow", broken)
+    monkeypatch.setattr(system, "solve_power_flow", broken)         # where the pf command's power flow runs
     r = runner.invoke(app, ["pf", "kundur-textbook"])
     assert isinstance(r.exception, SystemExit) and r.exit_code == 1
     assert "internal error (RuntimeError: [red]deliberate[/red] bug)" in r.output and "--debug" in r.output
