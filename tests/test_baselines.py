@@ -480,3 +480,33 @@ def test_policies_saved_without_the_frame_age_still_load_and_act(tmp_path):
     bad.save(tmp_path / "bad.npz")
     with pytest.raises(WeightsError, match="frame_age"):
         SB3Controller.load(tmp_path / "bad.npz")
+
+
+def test_a_policy_file_carries_a_checksum_and_an_edited_one_is_refused(tmp_path):
+    """Like the critics' weights, a saved SB3 policy is verified on load: an array edited after saving (every
+    value of layer0.W set to 1, which used to run) is refused; a version-1 file (before checksums) still loads;
+    a version-2 file without its checksum does not."""
+    import json as _json
+    from wadc.control.acd import AdaptiveCriticWAC
+    from wadc.control.sb3_baseline import FORMAT, SB3Controller
+    rng = np.random.default_rng(3)
+    cfg = {"format": FORMAT, "version": 1, "hidden": [8], "activation": "tanh", "u_max": 0.1,
+           "channels": AdaptiveCriticWAC().channels, "speed_scale": 0.004, "edot_scale": 0.5, "frame_age": True}
+    pol = SB3Controller([(rng.normal(0, 0.5, (8, 13)), np.zeros(8))], (rng.normal(0, 0.5, (6, 8)), np.zeros(6)), cfg)
+    pol.save(tmp_path / "p.npz")
+    loaded = SB3Controller.load(tmp_path / "p.npz")
+    assert loaded.config["version"] == 2 and "checksum" not in loaded.config
+    with np.load(tmp_path / "p.npz", allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    edited = dict(arrays, **{"layer0.W": np.ones_like(arrays["layer0.W"])})
+    np.savez(tmp_path / "edited.npz", **edited)
+    with pytest.raises(WeightsError, match="checksum mismatch"):
+        SB3Controller.load(tmp_path / "edited.npz")
+    stored = _json.loads(str(arrays["config_json"]))
+    v1 = {k: v for k, v in stored.items() if k != "checksum"} | {"version": 1}
+    np.savez(tmp_path / "v1.npz", **dict(arrays, config_json=np.array(_json.dumps(v1))))
+    assert np.array_equal(SB3Controller.load(tmp_path / "v1.npz").layers[0][0], arrays["layer0.W"])
+    v2 = {k: v for k, v in stored.items() if k != "checksum"}
+    np.savez(tmp_path / "v2.npz", **dict(arrays, config_json=np.array(_json.dumps(v2))))
+    with pytest.raises(WeightsError, match="'checksum' missing"):
+        SB3Controller.load(tmp_path / "v2.npz")

@@ -33,7 +33,7 @@ from wadc.errors import WeightsError
 from wadc.measurements.pmu import PMUConfig, WideAreaState
 
 FORMAT = "wadc-sb3-policy"
-VERSION = 1
+VERSION = 2              # 2: the configuration carries a checksum of itself and the arrays (1: none, still read)
 ACTIVATIONS = {"tanh": np.tanh, "relu": lambda v: np.maximum(v, 0.0)}
 
 
@@ -81,12 +81,20 @@ class SB3Controller:
         return self.policy(obs) * self.u_max
 
     # -- weights ---------------------------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
-        from wadc.sim.results import atomic_write
-        arrays = {"config_json": np.array(json.dumps(self.config))}
+    def _arrays(self) -> dict[str, np.ndarray]:
+        arrays = {}
         for i, (W, b) in enumerate(self.layers):
             arrays[f"layer{i}.W"], arrays[f"layer{i}.b"] = W, b
         arrays["head.W"], arrays["head.b"] = self.head
+        return arrays
+
+    def save(self, path: str | Path) -> Path:
+        from wadc.io.weights import checksum_of
+        from wadc.sim.results import atomic_write
+        arrays = self._arrays()
+        config = {**self.config, "version": VERSION}
+        config["checksum"] = checksum_of(config, arrays)
+        arrays["config_json"] = np.array(json.dumps(config))
 
         def write(tmp):
             with open(tmp, "wb") as fh:
@@ -115,8 +123,11 @@ class SB3Controller:
             if not isinstance(cfg, dict) or cfg.get("format") != FORMAT:
                 raise WeightsError(f"{path}: config format is {cfg.get('format') if isinstance(cfg, dict) else cfg!r},"
                                    f" expected '{FORMAT}'")
-            if cfg.get("version") != VERSION:
-                raise WeightsError(f"{path}: policy format version {cfg.get('version')!r}, this wadc reads {VERSION}")
+            if cfg.get("version") not in (1, VERSION):
+                raise WeightsError(f"{path}: policy format version {cfg.get('version')!r}, this wadc reads 1 and "
+                                   f"{VERSION}")
+            if cfg["version"] >= 2 and not isinstance(cfg.get("checksum"), str):
+                raise WeightsError(f"{path}: config field 'checksum' missing or of the wrong type")
             for key, kind in (("hidden", list), ("activation", str), ("u_max", (int, float)),
                               ("channels", list), ("speed_scale", (int, float)), ("edot_scale", (int, float))):
                 if not isinstance(cfg.get(key), kind):
@@ -149,7 +160,12 @@ class SB3Controller:
             layers = [(array(f"layer{i}.W", (sizes[i + 1], sizes[i])), array(f"layer{i}.b", (sizes[i + 1],)))
                       for i in range(len(sizes) - 1)]
             head = (array("head.W", (N_U, sizes[-1])), array("head.b", (N_U,)))
-        return cls(layers, head, cfg)
+        policy = cls(layers, head, {k: v for k, v in cfg.items() if k != "checksum"})
+        if cfg["version"] >= 2:
+            from wadc.io.weights import checksum_of
+            if checksum_of(cfg, policy._arrays()) != cfg["checksum"]:
+                raise WeightsError(f"{path}: checksum mismatch (the file was damaged or edited after it was saved)")
+        return policy
 
 
 def export_policy(model, env, meta: dict | None = None) -> SB3Controller:

@@ -58,7 +58,8 @@ def case_fingerprint(case) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
 
-def _checksum(header: dict, arrays: dict[str, np.ndarray]) -> str:
+def checksum_of(header: dict, arrays: dict[str, np.ndarray]) -> str:
+    """sha256 over a JSON header (its own "checksum" field left out) and the named arrays' shapes and bytes."""
     h = hashlib.sha256(json.dumps({k: v for k, v in header.items() if k != "checksum"}, sort_keys=True).encode())
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name], dtype=np.float64)
@@ -81,7 +82,7 @@ def save_weights(path: str | Path, w: Weights) -> Path:
               "channels": list(w.channels), "fingerprint": w.fingerprint, "config": w.config, "meta": w.meta,
               "arrays": {k: list(a.shape) for k, a in arrays.items()}}
     try:
-        header["checksum"] = _checksum(header, arrays)
+        header["checksum"] = checksum_of(header, arrays)
         blob = json.dumps(header, allow_nan=False).encode()
     except (TypeError, ValueError) as exc:
         raise WeightsError(f"{path}: configuration is not plain finite JSON ({exc})") from None
@@ -153,7 +154,7 @@ def load_weights(path: str | Path, kind: str | None = None) -> Weights:
             raise WeightsError(f"{path}: array '{name}' has shape {a.shape}, header says {tuple(declared[name])}")
         if not np.all(np.isfinite(a)):
             raise WeightsError(f"{path}: array '{name}' holds non-finite values")
-    if _checksum(header, raw) != header["checksum"]:
+    if checksum_of(header, raw) != header["checksum"]:
         raise WeightsError(f"{path}: checksum mismatch (the file was damaged or edited after it was saved)")
     if kind is not None and header["kind"] != kind:
         raise WeightsError(f"{path}: weights of a '{header['kind']}' controller, not '{kind}'")
