@@ -44,6 +44,15 @@ def test_reproduce_quick_writes_everything(tmp_path):
     m2 = json.loads((out2 / "metrics.json").read_text())
     assert m2["case2-fault"]["wac"] == metrics["case2-fault"]["wac"]
     assert not (out2 / "weights").exists()
+    # every image either report links exists inside its folder; the second names where its weights came from
+    import re
+    for folder in (out, out2):
+        links = re.findall(r"!\[[^]]*\]\(([^)]+)\)", (folder / "report.md").read_text())
+        assert any("training_curves" in link for link in links)
+        assert all((folder / link).is_file() for link in links), links
+    again = (out2 / "report.md").read_text()
+    assert f"Weights loaded from {out / 'weights'} (budget quick, seed 0, run_id " in again
+    assert "Weights trained in this run" in report
 
 
 def test_simulate_with_a_controller(tmp_path):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import time
 import uuid
 from pathlib import Path
@@ -296,11 +297,27 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
     figs = _figures(runs, study, out / "figures")
     write_json(out / "metrics.json", metrics)
     training = training_report(out, weights, ctrls)
-    report = _report(metrics, figs, pod_text, training, study, trained_here, t_train,
-                     time.perf_counter() - t0)
+    curves = None
+    if training:
+        curves = "weights/training_curves.png"
+        if weights is not None:       # the loaded folder's figure, copied: the report links inside OUT only
+            source = Path(weights) / "training_curves.png"
+            curves = f"figures/{source.name}" if source.exists() else None
+            if curves:
+                shutil.copyfile(source, out / curves)
+    provenance = "trained in this run" if trained_here else _provenance(Path(weights), ctrls)
+    report = _report(metrics, figs, pod_text, training, study, provenance, t_train,
+                     time.perf_counter() - t0, curves)
     report += _evaluation_link(out, Path(evaluation) if evaluation is not None else out.parent / "evaluate")
     atomic_write(out / "report.md", lambda tmp: Path(tmp).write_text(report))
     return {"metrics": metrics, "figures": figs, "wall_s": time.perf_counter() - t0, "train_s": t_train}
+
+
+def _provenance(folder: Path, ctrls: dict[str, AdaptiveCriticWAC]) -> str:
+    """Where loaded weights come from: the folder, and the training's budget, seed and run id."""
+    meta = next(iter(ctrls.values())).meta if ctrls else {}
+    about = ", ".join(f"{k} {meta[k]}" for k in ("budget", "seed", "run_id") if meta.get(k) is not None)
+    return f"loaded from {folder}" + (f" ({about})" if about else "")
 
 
 def training_report(out: Path, weights: str | Path | None, ctrls: dict[str, AdaptiveCriticWAC]) -> dict:
@@ -333,7 +350,8 @@ def _evaluation_link(out: Path, folder: Path) -> str:
     return "\n".join(lines + ["", s["definition"], ""])
 
 
-def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool, t_train: float, wall: float) -> str:
+def _report(metrics, figs, pod_text, training, study: Study, provenance: str, t_train: float, wall: float,
+            curves: str | None = None) -> str:
     lines = ["# wadc reproduction: Yousefian, Bhattarai & Kamalasadan, wide-area damping with a DFIG farm", ""]
     lines += [f"System: `{study.case_name}` (docs/wind.md). PMU: {study.pmu.rate:g} frames/s, latency "
               f"{study.pmu.latency * 1e3:g} ms, jitter {study.pmu.jitter * 1e3:g} ms, loss {study.pmu.loss:g}. "
@@ -356,8 +374,7 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
     lines += ["## Figures", ""] + [f"![{f}](figures/{f})" for f in figs] + [""]
     lines += ["## Conventional WAC design", "", "```", pod_text, "```", ""]
     lines += ["## Adaptive critic training", ""]
-    lines.append(f"{'Trained in this run' if trained_here else 'Weights loaded'}; training wall time "
-                 f"{t_train:.1f} s; total run {wall:.1f} s.")
+    lines.append(f"Weights {provenance}; training wall time {t_train:.1f} s; total run {wall:.1f} s.")
     for key, rep in training.items():
         change = (rep["heldout_cost_trained"] / rep["heldout_cost_init"] - 1) * 100
         lines += ["", f"- `{key}` (init: {rep['init']}, {rep['mode'].upper()}): identifier held-out RMSE "
@@ -372,7 +389,7 @@ def _report(metrics, figs, pod_text, training, study: Study, trained_here: bool,
                      else "") +
                   f"{rep['episodes']} training episodes, weights kept from iteration {rep['kept_iteration']}, "
                   f"{len(rep.get('skipped', []))} skipped (lost stability)."]
-    if training:
-        lines += ["", "![training curves](weights/training_curves.png)"]
+    if curves:
+        lines += ["", f"![training curves]({curves})"]
     lines.append("")
     return "\n".join(lines)
