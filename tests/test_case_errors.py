@@ -196,3 +196,21 @@ def test_improper_pss_filter_is_rejected(raw):
         d["generator"][0]["pss"] = {"model": "IEEEST", "KS": 20.0, "T5": 10.0, "T6": 10.0, "A6": 0.1}
     msg = _err(raw, bad, devices=True)
     assert "generator G1, pss, field 'A6'" in msg and "higher order" in msg
+
+
+def test_a_path_is_never_taken_for_a_bundled_name_and_empty_names_are_errors(tmp_path):
+    with pytest.raises(CaseError) as err:
+        load_case("./kundur-textbook")              # no such file here: not silently the bundled case
+    assert "./kundur-textbook" in str(err.value) and "file not found" in str(err.value)
+    for bad in ("", " "):
+        with pytest.raises(CaseError, match="an empty case name"):
+            load_case(bad)
+    with pytest.raises(CaseError, match="an empty name"):
+        load_case("kundur-textbook", variant="")
+
+
+def test_a_case_file_with_a_byte_order_mark_loads(tmp_path):
+    from importlib import resources
+    text = (resources.files("wadc.case") / "data" / "kundur-textbook.toml").read_text(encoding="utf-8")
+    (tmp_path / "bom.toml").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert load_case(tmp_path / "bom.toml").system.name == load_case("kundur-textbook").system.name

@@ -365,7 +365,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     step = step if step is not None else 0.005
     sim = Simulator(system, step=step, max_angle_deg=max_angle, max_step=max_step)
     horizon = 10.0
-    if scenario:
+    if scenario is not None:
         horizon = add_scenario(sim, c, scenario).t_end
     horizon = t_end if t_end is not None else horizon
     if step > horizon:

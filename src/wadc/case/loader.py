@@ -31,14 +31,17 @@ def bundled_cases() -> list[str]:
 def _resolve(name_or_path: str | Path) -> tuple[str, str]:
     """Return (text, source label) for a bundled case name or a file path."""
     path = Path(name_or_path)
-    bundled = (resources.files("wadc.case") / _BUNDLED_DIR / f"{name_or_path}.toml").is_file()
+    if not str(name_or_path).strip():
+        raise CaseError("''", [f"an empty case name; bundled cases: {', '.join(bundled_cases())}"])
+    as_name = path.name == str(name_or_path)          # './kundur-textbook' is a path, never the bundled case
+    bundled = as_name and (resources.files("wadc.case") / _BUNDLED_DIR / f"{name_or_path}.toml").is_file()
     if path.exists() and (path.suffix or not bundled):
         if path.is_dir():
             raise CaseError(str(path), ["is a folder, not a case file"])
         if path.suffix not in (".toml", ".json"):
             raise CaseError(str(path), [f"unknown case file type '{path.suffix}': use .toml or .json"])
         try:
-            return path.read_text(encoding="utf-8"), str(path)
+            return path.read_text(encoding="utf-8-sig"), str(path)     # a byte-order mark is not TOML
         except UnicodeDecodeError as exc:
             raise CaseError(str(path), [f"not a UTF-8 text file ({exc.reason} at byte {exc.start})"]) from None
         except OSError as exc:
@@ -46,10 +49,11 @@ def _resolve(name_or_path: str | Path) -> tuple[str, str]:
     name = str(name_or_path)
     root = resources.files("wadc.case") / _BUNDLED_DIR
     candidate = root / f"{name}.toml"
-    if candidate.is_file():
+    if bundled:
         return candidate.read_text(encoding="utf-8"), f"{name} (bundled)"
-    if path.suffix:
-        raise CaseError(str(path), ["file not found"])
+    if path.suffix or not as_name:
+        raise CaseError(str(name_or_path), ["file not found" + (
+            "" if path.suffix else f" (a bundled case is named without a folder, e.g. {bundled_cases()[0]})")])
     raise CaseError(name, [f"no such file and no bundled case of that name; bundled cases: "
                            f"{', '.join(bundled_cases())}"])
 
@@ -289,7 +293,7 @@ def case_from_dict(raw: dict[str, Any], source: str = "<memory>", variant: str |
     bad = _non_finite(raw)
     if bad:
         raise CaseError(source, [f"{p}: value is not a finite number" for p in bad])
-    if variant:
+    if variant is not None:        # '' too: an empty variant name is a mistake, not "no variant"
         try:                       # the file as written first: a malformed variant is named where it stands
             Case.model_validate(raw)
         except ValidationError as exc:
