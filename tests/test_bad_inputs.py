@@ -69,6 +69,7 @@ def files(tmp_path_factory):
     data = wac.read_bytes()
     (d / "truncated.npz").write_bytes(data[: len(data) // 2])
     (d / "empty.npz").write_bytes(b"")
+    (d / "text.npz").write_text("hello, not weights")       # numpy would call it pickled data, loadable unsafely
     np.savez(d / "object.npz", **{"__header__": np.frombuffer(b"{}", dtype=np.uint8)},
              x=np.array([{"a": 1}], dtype=object))
     _rewrite(wac, d / "int.npz", edit_arrays=lambda a: a.__setitem__("action.W1", a["action.W1"].astype(np.int64)))
@@ -183,6 +184,8 @@ CLI = [
     ("weights hidden", f"simulate {W} --controller wac --weights {{dir}}/hidden.npz", 2, "field 'hidden'"),
     ("weights old format", f"simulate {W} --controller wac --weights {{dir}}/old.npz", 2, "older wadc"),
     ("weights .npy", f"simulate {W} --controller wac --weights {{dir}}/single.npz", 2, "single .npy"),
+    ("weights a text file", f"simulate {W} --controller wac --weights {{dir}}/text.npz", 2,
+     "not an .npz archive (it starts with b'hell')"),
     ("reproduce swapped weights", "reproduce --weights {swapped} --out {dir}/r1", 2, "'wac-no-wind' weights"),
     ("reproduce mixed weights", "reproduce --weights {mixed} --out {dir}/r2", 2, "different training runs"),
     # cases and events

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import zipfile
 from pathlib import Path
 from typing import Callable
 
@@ -104,13 +103,11 @@ class SB3Controller:
     @classmethod
     def load(cls, path: str | Path) -> "SB3Controller":
         """Load a policy saved by :meth:`save` / :func:`train_sb3`; never executes code from the file."""
+        from wadc.io.weights import open_npz
         path = Path(path)
-        try:
-            data = np.load(path, allow_pickle=False)
-        except FileNotFoundError:
-            raise WeightsError(f"{path}: no such policy file") from None
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-            raise WeightsError(f"{path}: not a readable .npz of plain arrays ({exc})") from None
+        if not path.is_file():
+            raise WeightsError(f"{path}: {'is a folder, not' if path.is_dir() else 'no such'} policy file")
+        data = open_npz(path)
         if not hasattr(data, "files"):
             raise WeightsError(f"{path}: a single array, not an .npz policy archive")
         with data:

@@ -93,6 +93,21 @@ def save_weights(path: str | Path, w: Weights) -> Path:
     return atomic_write(Path(path), write)
 
 
+def open_npz(path: Path):
+    """``np.load`` of a file that must be an .npz archive of plain arrays, never unpickled. A file that is not a
+    zip archive is refused by its first bytes, before numpy reads it (numpy would guess 'pickled data' for any
+    unknown file and suggest loading it unsafely)."""
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    if head[:2] != b"PK":
+        what = "a single .npy array" if head == b"\x93NUM" else f"it starts with {head!r}"
+        raise WeightsError(f"{path}: not an .npz archive ({what})")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise WeightsError(f"{path}: not a readable .npz of plain arrays ({exc})") from None
+
+
 def load_weights(path: str | Path, kind: str | None = None) -> Weights:
     """Read and verify a weights file; ``kind`` (if given) must match."""
     path = Path(path)
@@ -102,10 +117,7 @@ def load_weights(path: str | Path, kind: str | None = None) -> Weights:
         raise WeightsError(f"{path}: is a folder, not a weights file (.npz)")
     if path.stat().st_size == 0:
         raise WeightsError(f"{path}: empty file, not a weights file")
-    try:
-        data = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise WeightsError(f"{path}: not a readable .npz of plain arrays ({exc})") from None
+    data = open_npz(path)
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise WeightsError(f"{path}: a single .npy array, not a weights container (.npz)")
     raw: dict[str, np.ndarray] = {}
