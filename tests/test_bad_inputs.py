@@ -469,9 +469,21 @@ def test_result_files_follow_the_umask_and_carry_a_manifest(tmp_path):
         assert man["options"]["t_end"] == 0.1
         r = runner.invoke(app, ["simulate", "kundur-textbook", "--t-end", "0.2", "--out", str(out), "--force"])
         assert r.exit_code == 0, r.output
-        assert json.loads((tmp_path / "run.csv.manifest.json").read_text())["options"]["t_end"] == 0.2
+        man = json.loads((tmp_path / "run.csv.manifest.json").read_text())
+        assert man["options"]["t_end"] == 0.2 and man["complete"] is True and "stopped" not in man
     finally:
         os.umask(old)
+
+
+def test_a_run_that_stops_early_saves_its_results_with_a_manifest_that_says_so(tmp_path):
+    out = tmp_path / "los.parquet"
+    r = runner.invoke(app, ["simulate", "kundur-textbook", "--variant", "st1a-pss", "--scenario", "fault-bus8",
+                            "--t-end", "1.5", "--max-angle", "20", "--out", str(out)])
+    assert r.exit_code == 2 and "saved to" in r.output, r.output
+    man = json.loads((tmp_path / "los.parquet.manifest.json").read_text())
+    assert man["complete"] is False and man["stopped"].startswith("loss of synchronism at t = 1."), man
+    import pandas as pd
+    assert pd.read_parquet(out)["t"].iloc[-1] < 1.5
 
 
 def test_loss_of_synchronism_is_judged_within_each_island(pss):

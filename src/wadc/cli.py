@@ -385,7 +385,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
                 res = run_with_progress(sim, horizon, lambda t: prog.update(task, completed=t))
     except SimulationDiverged as exc:
         if out is not None and exc.results is not None and len(exc.results):
-            _save_results(exc.results, out, options, inputs, partial=True)
+            _save_results(exc.results, out, options, inputs, stopped=str(exc).split(" (results")[0])
             err_console.plain(f"results up to t = {exc.results.t[-1]:.4f} s saved to {out}")
         raise
     err_console.plain(f"simulated {horizon:g} s in {sim.stats['steps']} steps "
@@ -399,9 +399,9 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
         err_console.plain(f"saved {len(res)} rows x {len(res.columns())} columns to {out}")
 
 
-def _save_results(res, out: Path, options: dict, inputs: list, partial: bool = False) -> None:
+def _save_results(res, out: Path, options: dict, inputs: list, stopped: str | None = None) -> None:
     from wadc.io.output import write_file_with_manifest
-    write_file_with_manifest(out, res.save, "simulate", {**options, "partial": partial}, inputs=inputs)
+    write_file_with_manifest(out, res.save, "simulate", options, inputs=inputs, stopped=stopped)
 
 
 @app.command()

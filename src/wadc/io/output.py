@@ -204,12 +204,15 @@ class OutputFolder:
 
 
 def write_file_with_manifest(path: str | Path, save, command: str, options: dict, seed: int | None = None,
-                             inputs: Iterable[str | Path] = ()) -> Path:
-    """Write one result file with ``save(path)`` (atomic itself) and its sidecar manifest."""
+                             inputs: Iterable[str | Path] = (), stopped: str | None = None) -> Path:
+    """Write one result file with ``save(path)`` (atomic itself) and its sidecar manifest. ``stopped``: why
+    the run ended early (a diverged run's results so far): the manifest then says ``complete`` false and why."""
     started = time.time()
     path = Path(path)
     save(path)
     info = manifest(command, options, seed, inputs, started)
+    if stopped is not None:
+        info["complete"], info["stopped"] = False, stopped
     info["files"] = {path.name: sha256_file(path)}
     atomic_write(Path(f"{path}.{MANIFEST}"), lambda t: Path(t).write_text(json.dumps(info, indent=1)))
     return path
