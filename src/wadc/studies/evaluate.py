@@ -719,7 +719,12 @@ def _figures(df, controllers, folder: Path) -> list[str]:
         for a in ax:
             a.set_xlabel(label)
             a.grid(alpha=0.3)
-        ax[1].legend(fontsize=7)
+        if ax[1].lines:
+            ax[1].legend(fontsize=7)
+        else:                   # the ratio needs PSS alone's runs
+            ax[1].text(0.5, 0.5, "PSS alone not evaluated: no ratio", ha="center", va="center",
+                       transform=ax[1].transAxes)
+            ax[0].legend(fontsize=7)
         fig.suptitle(f"representative disturbances, {fixed[0]} = {fixed[1]:g}, no jitter or noise")
         fig.tight_layout()
         fig.savefig(folder / fname, dpi=100)
