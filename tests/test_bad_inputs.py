@@ -165,6 +165,8 @@ CLI = [
      "not a folder wadc wrote"),
     ("import-andes bad suffix", "import-andes x.xlsx --out {dir}/c.yaml", 2, "unknown suffix '.yaml'"),
     ("import-andes missing", "import-andes {dir}/nope.xlsx --out {dir}/c.toml", 2, "no such file"),
+    ("import-andes dyr without raw", "import-andes {dir}/late.json --dyr {dir}/late.json --out {dir}/c.toml", 2,
+     "--dyr goes with a PSS/E .raw file"),
     # weights identity and integrity
     ("wac with no-wind weights", f"simulate {W} --controller wac --weights {{good}}/wac-no-wind.npz", 2,
      "'wac-no-wind' weights, but --controller wac needs 'wac'"),

@@ -665,6 +665,9 @@ def import_andes(path: Path = typer.Argument(..., help="a case ANDES reads (xlsx
     for name, p in (("case", path), ("--dyr", dyr)):
         if p is not None and not p.is_file():
             raise UsageError(f"{name} '{p}': no such file")
+    if dyr is not None and path.suffix.lower() != ".raw":
+        raise UsageError(f"--dyr goes with a PSS/E .raw file; '{path.name}' is a {path.suffix or 'suffixless'} case, "
+                         f"which holds its dynamic data itself")
     from wadc.io.andes_import import import_andes as do_import, write_case
     from wadc.io.output import write_file_with_manifest
     raw = do_import(path, dyr=dyr, skip_unsupported=skip_unsupported, andes_q_split=andes_q_split)
