@@ -85,3 +85,30 @@ def test_pf_json():
     assert r.exit_code == 0
     data = json.loads(r.stdout)
     assert len(data["buses"]) == 11
+
+
+def test_eig_never_leaves_out_an_unstable_mode(monkeypatch):
+    """An aperiodic growing mode (no frequency, so not in the oscillatory table) and one above --fmax are listed
+    apart, with a warning and under 'unstable_not_listed' in --json; a negative damping ratio is marked."""
+    import wadc.analysis.linear as linear
+    from wadc.analysis.linear import Mode
+    fake = [Mode(complex(0.5, 0.0), {"G1.e1q": 1.0}), Mode(complex(0.02, 3.8), {"G3.delta": 1.0}),
+            Mode(complex(-0.6, 7.1), {"G2.delta": 1.0}), Mode(complex(0.3, 40.0), {"G1.psi2d": 1.0}),
+            Mode(complex(1e-8, 0.0), {"G1.delta": 1.0})]
+
+    class Fake:
+        states = ["x"] * 5
+
+        def modes(self):
+            return fake
+    monkeypatch.setattr(linear, "linearize", lambda system: Fake())
+    r = runner.invoke(app, ["eig", "kundur-textbook", "--json"])
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert [m["real"] for m in data["modes"]] == [0.02, -0.6]
+    assert sorted(m["real"] for m in data["unstable_not_listed"]) == [0.3, 0.5]      # not the rigid-body 1e-8
+    r = runner.invoke(app, ["eig", "kundur-textbook"])
+    text = " ".join(r.output.split())
+    assert "unstable mode +0.5000+0.0000j (aperiodic): G1.e1q 1.00" in text
+    assert "unstable mode +0.3000+40.0000j (6.366 Hz, above --fmax)" in text
+    assert "-0.0053 unstable" in text and "0.0842 unstable" not in text

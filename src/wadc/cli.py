@@ -276,6 +276,10 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
         console.print(w)
 
 
+UNSTABLE_REAL = 1e-4    # 1/s: a real part above this is a growing mode (time constant under 3 h; the rigid-body
+#                         modes sit at 0 within 1e-7 on the bundled cases)
+
+
 @app.command()
 @_friendly
 def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
@@ -293,11 +297,15 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
     system = build_system(c)
     _announce_compile(system, entries=("dae_rhs",))
     lm = linearize(system)
+    everything = lm.modes()
     # oscillatory: a complex pair that is not a numerically split real pair (the rigid-body zero modes)
-    modes = [m for m in lm.modes() if m.frequency_hz >= 0.005 and m.damping_ratio < 0.999 and m.frequency_hz <= fmax]
+    modes = [m for m in everything if m.frequency_hz >= 0.005 and m.damping_ratio < 0.999 and m.frequency_hz <= fmax]
+    # an unstable mode is never left out: aperiodic ones (and any above --fmax) are listed apart
+    unstable = [m for m in everything if m.eigenvalue.real > UNSTABLE_REAL and m not in modes]
     if as_json:
         print(json.dumps({"case": c.system.name, "variant": variant, "n_states": len(lm.states),
-                          "modes": [m.to_dict(n_dominant) for m in modes]}))
+                          "modes": [m.to_dict(n_dominant) for m in modes],
+                          "unstable_not_listed": [m.to_dict(n_dominant) for m in unstable]}))
         return
     from rich.table import Table
     t = Table(title=escape(f"oscillatory modes: {c.system.name}" + (f" [{variant}]" if variant else "")))
@@ -305,9 +313,13 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
         t.add_column(col, justify="right" if col != "dominant states" else "left")
     for m in modes:
         dom = ", ".join(f"{k} {v:.2f}" for k, v in m.dominant(3))
-        t.add_row(f"{m.eigenvalue.real:.4f}", f"{m.eigenvalue.imag:.4f}", f"{m.frequency_hz:.3f}",
-                  f"{m.damping_ratio:.4f}", escape(dom))
+        zeta = f"{m.damping_ratio:.4f}" + (" [bold red]unstable[/]" if m.eigenvalue.real > UNSTABLE_REAL else "")
+        t.add_row(f"{m.eigenvalue.real:.4f}", f"{m.eigenvalue.imag:.4f}", f"{m.frequency_hz:.3f}", zeta, escape(dom))
     console.print(t)
+    for m in unstable:
+        dom = ", ".join(f"{k} {v:.2f}" for k, v in m.dominant(3))
+        kind = "aperiodic" if m.frequency_hz < 0.005 else f"{m.frequency_hz:.3f} Hz, above --fmax"
+        _warn(f"unstable mode {m.eigenvalue.real:+.4f}{m.eigenvalue.imag:+.4f}j ({kind}): {dom}")
 
 
 @app.command()
