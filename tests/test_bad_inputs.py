@@ -135,7 +135,9 @@ CLI = [
     ("controller + variant", f"simulate {W} --controller pss --variant no-pss", 2, "--variant cannot be combined"),
     ("controller + step", f"simulate {W} --controller pss --step 0.05", 2, "--step cannot be changed"),
     ("controller + max-angle", f"simulate {W} --controller pss --max-angle 90", 2, "--max-angle is not used"),
-    ("controller unknown", f"simulate {W} --controller lqr", 2, "unknown; one of none"),
+    ("controller unknown", f"simulate {W} --controller lqg", 2, "unknown; one of none"),
+    ("sb3 without weights", f"simulate {W} --controller sb3", 2, "needs --weights (train them with: wadc train --sb3)"),
+    ("sb3 with critic weights", f"simulate {W} --controller sb3 --weights {{good}}/wac.npz", 2, "policy"),
     ("controller on other case", "simulate kundur-textbook --controller pss --scenario fault-bus8", 2,
      "use the case kundur-wind"),
     ("controller without scenario", "simulate kundur-wind --controller pss", 2, "needs a --scenario"),
@@ -208,6 +210,8 @@ CLI = [
     ("controller run too short", f"simulate {W} --controller pss", 2, "run to at least 2.3 s"),
     ("matching weights", "simulate kundur-wind --scenario case2-fault --t-end 2.4 --controller wac --weights "
      "{good}/wac.npz", 0, "peak_control_pu"),
+    ("the LQG baseline", "simulate kundur-wind --scenario case2-fault --t-end 2.4 --controller lqr", 0,
+     "peak_control_pu"),
 ]
 
 

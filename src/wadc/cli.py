@@ -62,7 +62,8 @@ err_console = _Console(stderr=True, soft_wrap=True)   # messages unbroken, whate
 console = _Console()
 _options = {"debug": False}
 
-CONTROLLERS = ("none", "pss", "conv-wac", "wac", "wac-no-wind")
+CONTROLLERS = ("none", "pss", "conv-wac", "conv-wac-mc", "lqr", "teacher", "sb3", "wac", "wac-no-wind")
+WEIGHTED = ("wac", "wac-no-wind", "sb3")     # --controller keys that run on a --weights file
 RESULT_SUFFIXES = (".parquet", ".csv")
 MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is refused up front
 # measured, docs/benchmarks.md
@@ -335,8 +336,9 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
              out: Optional[Path] = typer.Option(None, help="save the time series (.parquet or .csv)"),
              force: bool = typer.Option(False, "--force", help="replace an existing --out file"),
              controller: Optional[str] = typer.Option(
-                 None, help="wide-area controller on kundur-wind: none, pss, conv-wac, wac, wac-no-wind"),
-             weights: Optional[Path] = typer.Option(None, help="weights (.npz) for --controller wac / wac-no-wind"),
+                 None, help="wide-area controller on kundur-wind: " + ", ".join(CONTROLLERS)),
+             weights: Optional[Path] = typer.Option(None, help="weights (.npz) for --controller wac / wac-no-wind "
+                                                    "(wadc train's wac.npz, wac-no-wind.npz) or sb3 (sb3.npz)"),
              max_angle: float = typer.Option(180.0, help="loss-of-synchronism limit: rotor angle against the "
                                                          "centre of inertia, deg"),
              quiet: bool = typer.Option(False, help="no progress display")) -> None:
@@ -354,8 +356,8 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
                          "frames at a fixed step)")
     if max_step is not None and max_step < (step if step is not None else 0.005):
         raise UsageError(f"--max-step {max_step:g} s is below the step ({step if step is not None else 0.005:g} s)")
-    if weights is not None and controller not in ("wac", "wac-no-wind"):
-        raise UsageError("--weights is used only with --controller wac or wac-no-wind")
+    if weights is not None and controller not in WEIGHTED:
+        raise UsageError(f"--weights is used only with --controller {', '.join(WEIGHTED)}")
     if out is not None:
         from wadc.io.output import check_file_target
         check_file_target(out, RESULT_SUFFIXES, force)
@@ -618,8 +620,9 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
         raise UsageError("--max-angle is not used with --controller (the study keeps the default 180 deg)")
     if scenario is None:
         raise UsageError("--controller needs a --scenario (case1-vref or case2-fault)")
-    if controller in ("wac", "wac-no-wind") and weights is None:
-        raise UsageError(f"--controller {controller} needs --weights (train them with: wadc train)")
+    if controller in WEIGHTED and weights is None:
+        raise UsageError(f"--controller {controller} needs --weights (train them with: wadc train"
+                         f"{' --sb3' if controller == 'sb3' else ''})")
     from wadc.case.loader import load_case
     from wadc.control.acd import AdaptiveCriticWAC
     from wadc.io.weights import case_fingerprint
@@ -627,7 +630,10 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
     from wadc.studies.paper import Study, acd_config
     scenario_of(load_case(STUDY_CASE), scenario)      # a bad name fails before anything is built
     ctrl = None
-    if weights is not None:       # identity checked before the study systems are built
+    if controller == "sb3":       # the policy file checked before the study systems are built
+        from wadc.control.sb3_baseline import SB3Controller
+        SB3Controller.load(weights)
+    elif weights is not None:     # identity checked before the study systems are built
         expected = AdaptiveCriticWAC(acd_config(controller)[0]).active_channels
         ctrl = AdaptiveCriticWAC.load(weights, label=controller, channels=expected,
                                       fingerprint=case_fingerprint(load_case(STUDY_CASE)))
@@ -642,6 +648,8 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
     _check_record_size(study.system, horizon, STEP)
     if ctrl is not None:
         study.weights[controller] = ctrl
+    if controller == "sb3":
+        study.baselines.load_sb3(weights)
     run = study.run(scenario, controller, t_end=horizon)
     for t, label in run.results.events:
         err_console.plain(f"  t = {t:.4f} s: {label}")
