@@ -112,3 +112,19 @@ def test_eig_never_leaves_out_an_unstable_mode(monkeypatch):
     assert "unstable mode +0.5000+0.0000j (aperiodic): G1.e1q 1.00" in text
     assert "unstable mode +0.3000+40.0000j (6.366 Hz, above --fmax)" in text
     assert "-0.0053 unstable" in text and "0.0842 unstable" not in text
+
+
+def test_long_runs_log_their_progress_when_stderr_is_not_a_terminal(monkeypatch, capsys):
+    """In a log file a status line cannot redraw: a time-stamped line at each new phase (first word) and at
+    most one every 15 s within a phase; counts such as '12/1540 simulations' are one phase."""
+    import wadc.cli as cli
+    clock = iter([0.0, 1.0, 2.0, 20.0, 21.0, 22.0, 40.0])
+    monkeypatch.setattr(cli.time, "monotonic", lambda: next(clock))
+    printed = []
+    monkeypatch.setattr(cli.err_console, "plain", printed.append)
+    lines = cli._LogLines()                                      # t0 = 0
+    for msg in ("training wac: identify 1/4", "training wac: identify 2/4", "training wac: iteration 1",
+                "1/10 simulations", "2/10 simulations", "3/10 simulations"):
+        lines(msg)
+    assert printed == ["[     1 s] training wac: identify 1/4", "[    20 s] training wac: iteration 1",
+                       "[    21 s] 1/10 simulations", "[    40 s] 3/10 simulations"]

@@ -13,6 +13,7 @@ import functools
 import json
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Optional, Tuple
 
@@ -561,14 +562,19 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
                   TimeElapsedColumn(), console=err_console._console(), transient=True,
                   disable=not sys.stderr.isatty()) as prog:
         bar = prog.add_task("starting", total=None)
+        lines = None if sys.stderr.isatty() else _LogLines()
+
+        def note(msg):
+            prog.update(bar, description=msg)
+            if lines:
+                lines(msg)
 
         def step(done, total, row):
-            prog.update(bar, completed=done, total=total,
-                        description=f"{done}/{total} simulations, last: {row['controller']} {row['scenario']}")
+            note(f"{done}/{total} simulations, last: {row['controller']} {row['scenario']}")
+            prog.update(bar, completed=done, total=total)
         summary = run_evaluation(out, keys, quick=quick, workers=workers, scheduler=scheduler,
                                  weights_dir=weights, seed=seed, serial=serial, progress=step,
-                                 note=lambda msg: prog.update(bar, description=msg), force=force,
-                                 schedule=latency_schedule)
+                                 note=note, force=force, schedule=latency_schedule)
     from rich.table import Table
     t = Table(title=f"evaluation headline ({summary['suite']['runs']} runs; see {out}/summary.md)")
     for col in ("controller", "runs", "better than PSS", "better than best baseline", "unstable"):
@@ -585,11 +591,31 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
 # ---- end of wadc evaluate ------------------------------------------------------------------------------
 
 
+class _LogLines:
+    """Progress for a log file (stderr not a terminal, e.g. nohup or CI): a time-stamped line when the phase
+    changes (the message's first word) and otherwise at most one every ``every`` seconds."""
+
+    def __init__(self, every: float = 15.0):
+        self.t0 = time.monotonic()
+        self.last = -math.inf
+        self.phase = None
+        self.every = every
+
+    def __call__(self, message: str) -> None:
+        now = time.monotonic()
+        word = message.split(" ", 1)[0]
+        phase = word if word.isalpha() else ""        # "12/1540 simulations ..." is one phase
+        if phase != self.phase or now - self.last >= self.every:
+            err_console.plain(f"[{now - self.t0:6.0f} s] {message}")
+            self.last, self.phase = now, phase
+
+
 class _status:
-    """A rich status line for long runs (silent when stderr is not a terminal)."""
+    """A rich status line for long runs; in a log (stderr not a terminal), :class:`_LogLines`."""
 
     def __enter__(self):
         self._live = err_console.status("starting") if sys.stderr.isatty() else None
+        self._lines = None if self._live else _LogLines()
         if self._live:
             self._live.__enter__()
         return self
@@ -597,6 +623,8 @@ class _status:
     def __call__(self, message: str) -> None:
         if self._live:
             self._live.update(escape(message))
+        else:
+            self._lines(message)
 
     def __exit__(self, *exc):
         if self._live:
