@@ -1,9 +1,12 @@
 """Simulation results as named time series, saved as a file pandas opens (Parquet or CSV).
 
-Columns: every state (``G1.omega``), every signal (``G1.Pe`` pu machine base, ``G1.exc.efd``), bus voltage
-magnitude and angle (``bus7.v`` pu, ``bus7.angle_deg``), and the from-end flow of every branch
-(``L7-8a.p_mw``, ``L7-8a.q_mvar``). Time is the index, ``t`` in seconds; at an event time two rows
-share the time (before and after the event).
+Saved columns: ``t`` (s; at an event time two rows share it, before and after the event), every state
+(``G1.omega`` pu, ``G1.delta`` rad), every signal (a machine's ``G1.Pe``, ``G1.Qe`` in pu on its own
+``mva_base``; a load's ``L7.P``, ``L7.Q`` and a farm's ``WF.P`` on the system / farm base as the model's
+docstring says; ``G1.exc.efd`` pu), bus voltage magnitude and angle (``bus7.v`` pu, ``bus7.angle_deg``), and
+the from-end flow of every branch in MW / Mvar (``L7-8a.p_mw``, ``L7-8a.q_mvar``). In memory
+(:class:`Results`, ``res["bus7.angle_deg"]``) the same names; the simulator's own ``get`` / ``set`` take
+its variable names (``bus7.angle`` in rad, ``branch:L7-8a.p`` in pu on the system base).
 """
 
 from __future__ import annotations
