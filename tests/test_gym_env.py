@@ -92,3 +92,14 @@ def test_env_randomises_communication_as_the_critics_pretraining():
     fixed = WideAreaDampingEnv(t_end=0.2, seed=3, randomize_comms=False)
     fixed.reset()
     assert fixed.pmu.latency == 0.05 and fixed.supervisor.stale_after != TRAIN_STALE_AFTER
+
+
+def test_the_environment_is_registered_with_gymnasium():
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+    from wadc.control.gym_env import ENV_ID
+    env = gym.make(ENV_ID, t_end=0.2, seed=1, randomize_comms=False)
+    assert env.spec.id == ENV_ID
+    obs, _ = env.reset(seed=1)
+    assert obs.shape == (13,)
+    check_env(env.unwrapped)

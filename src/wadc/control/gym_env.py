@@ -5,6 +5,8 @@
     obs, info = env.reset()
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
+or ``gymnasium.make("wadc/WideAreaDamping-v0", seed=0)`` after importing this module (:data:`ENV_ID`).
+
 One step is one PMU frame (60 frames/s by default). Observation: the wide-area state the adaptive critic
 sees, [x(t), x(t-1)] scaled (12 values: COI speeds of G1..G4, the farm's frequency against the COI and
 its Edot/E, two taps), and with ``frame_age`` (default) the newest frame's age / 0.3 s as the 13th, as in the
@@ -115,3 +117,9 @@ class WideAreaDampingEnv(gym.Env):
 def make_env(**kwargs) -> WideAreaDampingEnv:
     return WideAreaDampingEnv(**kwargs)
 
+
+
+#: ``gymnasium.make(ENV_ID, **kwargs)`` once this module is imported (kwargs as for the class)
+ENV_ID = "wadc/WideAreaDamping-v0"
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="wadc.control.gym_env:WideAreaDampingEnv")
