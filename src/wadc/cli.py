@@ -64,7 +64,8 @@ console = _Console()
 _options = {"debug": False}
 
 CONTROLLERS = ("none", "pss", "conv-wac", "conv-wac-mc", "lqr", "teacher", "sb3", "wac", "wac-no-wind")
-WEIGHTED = ("wac", "wac-no-wind", "sb3")     # --controller keys that run on a --weights file
+WEIGHTED = ("wac", "wac-no-wind", "sb3")
+NOT_SAVED = "time series not saved (give --out run.parquet or run.csv to keep them)"     # --controller keys that run on a --weights file
 RESULT_SUFFIXES = (".parquet", ".csv")
 MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is refused up front
 # measured, docs/benchmarks.md
@@ -412,6 +413,8 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     if out is not None:
         _save_results(res, out, options, inputs)
         err_console.plain(f"saved {len(res)} rows x {len(res.columns())} columns to {out}")
+    else:
+        err_console.plain(NOT_SAVED)
 
 
 def _save_results(res, out: Path, options: dict, inputs: list, stopped: str | None = None) -> None:
@@ -691,6 +694,8 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
         options = {"case": case, "scenario": scenario, "controller": controller, "t_end": horizon}
         _save_results(run.results, out, options, [weights] if weights else [])
         err_console.print(f"saved {len(run.results)} rows to {escape(str(out))}")
+    else:
+        err_console.plain(NOT_SAVED)
 
 
 @app.command("import-andes")
