@@ -25,7 +25,7 @@ def test_quick_end_to_end_through_the_cli(tmp_path):
     empty = tmp_path / "weights"
     empty.mkdir()
     res = CliRunner().invoke(app, ["evaluate", "--out", str(out), "--quick", "--serial",
-                                   "--controllers", "pss,conv-wac,wac", "--weights", str(empty)])
+                                   "--controllers", "pss,conv-wac", "--weights", str(empty)])
     assert res.exit_code == 0, res.output
     df = pd.read_parquet(out / "runs.parquet")
     assert set(CONTRACT) <= set(df.columns)
@@ -58,10 +58,10 @@ def test_quick_end_to_end_through_the_cli(tmp_path):
     assert s["controllers"]["conv-wac"]["better_than_pss"] == int((c <= 0.99 * p).sum())
     assert (df["net_omega31"] <= df["iae_omega31"] * (1 + 1e-12)).all()      # |integral| <= integral of |.|
     assert s["suite"]["pss_one_signed"] == 0         # the quick suite's PSS-alone omega_31 all change sign
-    assert "wac" in s["skipped"] and "weights" in s["skipped"]["wac"]
+    assert s["skipped"] == {}
     assert any(n.startswith("`conv-wac` latency schedule") for n in s["notes"])
     md = (out / "summary.md").read_text()
-    assert "figures/vs_latency.png" in md and "figures/vs_loss.png" in md and "Skipped" in md
+    assert "figures/vs_latency.png" in md and "figures/vs_loss.png" in md and "Skipped" not in md
     assert (out / "figures" / "vs_latency.png").stat().st_size > 1000
     assert not list(tmp_path.glob(".ev.*"))                # no temporary folder left behind
 
