@@ -61,8 +61,9 @@ def test_held_decisions_are_the_lifted_loop():
     assert z.size == 1 and abs(z[0] - (a * a - (a + 1) * b * alpha * K)) < 1e-9
 
 
-def _drive(ctrl, delay, n=120, amp=2e-5, seed=1, machines=("G1", "G2", "G3", "G4")):
-    """Random small wide-area states with frames ``delay`` old; returns (x sequence, outputs)."""
+def _drive(ctrl, delay, n=120, amp=2e-5, seed=1, machines=("G1", "G2", "G3", "G4"), alpha=1.0):
+    """Random small wide-area states with frames ``delay`` old; returns (x sequence, outputs). ``alpha``: the
+    supervisor's gain, reported to a controller that remembers what was applied, as the closed loop does."""
     rng = np.random.default_rng(seed)
     X = amp * rng.standard_normal((n, 6)).cumsum(axis=0) / 3
     X[:, 5] *= 50.0                                            # Edot/E in 1/s
@@ -72,6 +73,8 @@ def _drive(ctrl, delay, n=120, amp=2e-5, seed=1, machines=("G1", "G2", "G3", "G4
         raw = {f"{m}.omega": 1.0 + X[k, i] for i, m in enumerate(machines)}
         st = WideAreaState(k * T, (k - delay) * T, X[k, :4].copy(), X[k, 4:].copy(), raw)
         U.append(np.asarray(ctrl.act(st), dtype=float))
+        if getattr(ctrl, "remembers_applied", False):
+            ctrl.observe_applied(alpha * U[-1], U[-1])
     return X, np.array(U)
 
 
@@ -126,6 +129,25 @@ def test_linear_realisation_acts_as_the_controller_runs(system, wa, kind, delay)
         X4, U4 = _drive(ctrl, delay, amp=5e-6)
         err4 = np.abs(U4 - _simulate(lc, X4)).max() / np.abs(U4).max()
         assert err4 < 0.5 * err
+
+
+@pytest.mark.parametrize("delay", [0, 4, 9])
+def test_the_lqgs_realisation_remembers_the_scaled_signal_it_is_told_was_applied(wa, delay):
+    """At a supervisor gain below 1 the LQG's prediction over the delay runs on what the plant got (it is told
+    through observe_applied); the certification's realisation at that gain does the same, exactly, and differs
+    from the unscaled one (so the gain matters to it), at zero delay too (the filter's time update from the
+    last frame runs on the last applied input)."""
+    ctrl = LQGController(design_lqg(pmu=PMUConfig(rate=60, latency=0.05), model=wa))
+    X, U = _drive(ctrl, delay, alpha=0.6)
+    scale = np.abs(U).max()
+    assert np.abs(U - _simulate(realise(ctrl, wa, T, delay, alpha=0.6), X)).max() / scale < 1e-9
+    gap = np.abs(U - _simulate(realise(ctrl, wa, T, delay), X)).max() / scale
+    assert gap > 1e-3
+    k = ctrl.k
+    ctrl.observe_applied(np.full(6, 0.01), None)          # no decision this frame: the memory is left alone
+    assert not np.allclose(ctrl.u_hist[k], 0.01)
+    ctrl.observe_applied(np.full(6, 0.01), U[-1])
+    assert np.allclose(ctrl.u_hist[k], 0.01)
 
 
 def test_local_reference_is_the_plants_own_inter_area_mode(wa):

@@ -12,8 +12,9 @@ prediction over the delay); a controller that is a static map of an information 
 critic's action network, the SB3 policy) is linearised at rest by central finite differences of its own
 policy function. The loop is then closed around the full linear plant (``pod.linearize_wide_area``, ZOH at
 T) with the latency as a delay of ``d`` whole frames on the measurements and the supervisor's gain
-``alpha`` on the applied signal (the controller still remembers its own unscaled output, as it does at run
-time), and the product over one period of P frames gives the eigenvalues.
+``alpha`` on the applied signal (a controller remembers what it does at run time: the LQG, which is told
+what was applied (``remembers_applied``), the scaled signal; the others their own unscaled output), and
+the product over one period of P frames gives the eigenvalues.
 
 Certified at (d, alpha) when the closed loop is stable and, compared with local control alone (the plant
 with alpha = 0, i.e. PSS alone):
@@ -110,8 +111,9 @@ def _finite_difference(fn: Callable[[np.ndarray], np.ndarray], s0: np.ndarray, h
     return np.column_stack(cols)
 
 
-def realise(ctrl, wa: WideAreaLinearModel, period: float, delay: int) -> LinearController:
-    """The linear realisation of ``ctrl`` at PMU period ``period`` when its frames are ``delay`` frames old."""
+def realise(ctrl, wa: WideAreaLinearModel, period: float, delay: int, alpha: float = 1.0) -> LinearController:
+    """The linear realisation of ``ctrl`` at PMU period ``period`` when its frames are ``delay`` frames old
+    (``alpha``: the supervisor's gain, which a controller that ``remembers_applied`` keeps in its memory)."""
     from wadc.control.acd import AdaptiveCriticWAC, TeacherLaw
     from wadc.control.lqr import LQGController
     from wadc.control.sb3_baseline import SB3Controller
@@ -135,7 +137,7 @@ def realise(ctrl, wa: WideAreaLinearModel, period: float, delay: int) -> LinearC
         return LinearController([np.zeros((0, 0))], [np.zeros((0, n_x))], [np.zeros((D.shape[0], 0))], [D],
                                 "proportional law, exact")
     if isinstance(ctrl, LQGController):
-        return _lqg(ctrl, n_x, len(machines), delay)
+        return _lqg(ctrl, n_x, len(machines), delay, alpha)
     if isinstance(ctrl, AdaptiveCriticWAC):
         if ctrl.prior is not None:
             raise TypeError(f"cannot certify an adaptive critic with a prior ({type(ctrl.prior).__name__}): only "
@@ -185,9 +187,10 @@ def _information_state_policy(n_x, n_u, taps, phases, scale, u_max, age, policy,
     return _from_step(step, n_c, n_x, phases, how)
 
 
-def _lqg(ctrl, n_x: int, n_m: int, delay: int) -> LinearController:
+def _lqg(ctrl, n_x: int, n_m: int, delay: int, alpha: float = 1.0) -> LinearController:
     """The LQG as it runs (``LQGController.act``): filter on the newest frame, predicted over the delay with
-    its own past outputs. State [z(m-1 | m-1), u_{k-1} ... u_{k-delay-1}]."""
+    the inputs the plant got, alpha times its past outputs. State [z(m-1 | m-1), applied u_{k-1} ...
+    u_{k-delay-1}]."""
     d = ctrl.design
     r, nu = d.Ad.shape[0], d.Bd.shape[1]
     ny = d.Cy.shape[0]
@@ -203,8 +206,8 @@ def _lqg(ctrl, n_x: int, n_m: int, delay: int) -> LinearController:
         z = predict(zf, [ub[delay]])
         zf = z + d.M @ (y - d.Cy @ z)
         u = -d.K @ predict(zf, ub[:delay][::-1])
-        return np.concatenate([zf, np.vstack([u, ub[:-1]]).ravel()]), u
-    return _from_step(step, r + nu * (delay + 1), n_x, 1, "LQG filter and predictor, exact")
+        return np.concatenate([zf, np.vstack([alpha * u, ub[:-1]]).ravel()]), u
+    return _from_step(step, r + nu * (delay + 1), n_x, 1, "LQG filter and predictor on the applied inputs, exact")
 
 
 # ---- the closed loop with delay ------------------------------------------------------------------------------
@@ -395,13 +398,15 @@ class LatencySchedule:
             return cert
         lc = realise(self.controller, self.wa, self.T, delay)
         self.how = lc.how
+        per_gain = getattr(self.controller, "remembers_applied", False)     # its memory holds alpha u
         cache: dict[float, tuple[bool, LoopModes, str]] = {}
 
         loc = self.local
 
         def ok(a):
             if a not in cache:
-                m = loop_modes(closed_loop(self.plant, lc, delay, a), self.T * lc.period, self.plant.rotor)
+                la = realise(self.controller, self.wa, self.T, delay, a) if per_gain else lc
+                m = loop_modes(closed_loop(self.plant, la, delay, a), self.T * la.period, self.plant.rotor)
                 why = ""
                 if m.radius >= 1.0:
                     why = f"unstable (|z| = {m.radius:.4f})"

@@ -206,12 +206,21 @@ class LQGController:
         self.u_hist: dict[int, np.ndarray] = {}
         self.k: int | None = None                     # the frame index of the last call
 
+    #: the prediction over the latency uses what the plant got (the supervisor's scaled, ramped or zeroed
+    #: signal), not what this controller asked for; the latency certification models it so (certify._lqg)
+    remembers_applied = True
+
     def applied(self, u: np.ndarray) -> None:
         """The input the plant is asked for at the last call, when it is not this controller's own output
         (the LQG as the prior of a residual policy): the prediction over the latency uses it."""
         if self.k is None:
             raise RuntimeError("LQGController.applied() before its first act(): there is no decision to replace")
         self.u_hist[self.k] = np.asarray(u, dtype=float).copy()
+
+    def observe_applied(self, applied: np.ndarray, commanded: np.ndarray | None) -> None:
+        """What the supervisor let through this frame (the closed loop calls it after every decision)."""
+        if commanded is not None and self.k is not None:
+            self.applied(applied)
 
     def _u(self, j: int) -> np.ndarray:
         return self.u_hist.get(j, np.zeros(len(self.channels)))
