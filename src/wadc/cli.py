@@ -64,8 +64,8 @@ console = _Console()
 _options = {"debug": False}
 
 CONTROLLERS = ("none", "pss", "conv-wac", "conv-wac-mc", "lqr", "teacher", "sb3", "wac", "wac-no-wind")
-WEIGHTED = ("wac", "wac-no-wind", "sb3")
-NOT_SAVED = "time series not saved (give --out run.parquet or run.csv to keep them)"     # --controller keys that run on a --weights file
+WEIGHTED = ("wac", "wac-no-wind", "sb3")     # --controller keys that run on a --weights file
+NOT_SAVED = "time series not saved (give --out run.parquet or run.csv to keep them)"
 RESULT_SUFFIXES = (".parquet", ".csv")
 MAX_RECORD_BYTES = 2 * 1024 ** 3      # a run whose record would exceed this is refused up front
 # measured, docs/benchmarks.md
