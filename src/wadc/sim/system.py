@@ -270,9 +270,7 @@ def _device_links(case: Case, found) -> tuple[dict[str, tuple[str, str]], list[s
 
 def validate_case_devices(case: Case) -> None:
     """Raise CaseError if any device table is invalid (model names, parameters, combinations)."""
-    _, problems = _validate_devices(case)
-    if problems:
-        raise CaseError(case_label(case.source, case.variant, case.variants), problems)
+    _checked_devices(case)
 
 
 def _wind_power_flow(case: Case, devices) -> tuple[PowerFlowResult, dict[str, complex]]:
@@ -304,6 +302,7 @@ def _wind_power_flow(case: Case, devices) -> tuple[PowerFlowResult, dict[str, co
 
 
 def _checked_devices(case: Case):
+    """The validated device tables, or a CaseError naming the case (and the variant applied)."""
     devices, problems = _validate_devices(case)
     if problems:
         raise CaseError(case_label(case.source, case.variant, case.variants), problems)
