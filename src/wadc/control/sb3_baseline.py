@@ -108,8 +108,6 @@ class SB3Controller:
         if not path.is_file():
             raise WeightsError(f"{path}: {'is a folder, not' if path.is_dir() else 'no such'} policy file")
         data = open_npz(path)
-        if not hasattr(data, "files"):
-            raise WeightsError(f"{path}: a single array, not an .npz policy archive")
         with data:
             if "config_json" not in data.files:
                 raise WeightsError(f"{path}: missing 'config_json' (not a policy saved by wadc)")

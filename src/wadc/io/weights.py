@@ -118,8 +118,6 @@ def load_weights(path: str | Path, kind: str | None = None) -> Weights:
     if path.stat().st_size == 0:
         raise WeightsError(f"{path}: empty file, not a weights file")
     data = open_npz(path)
-    if not isinstance(data, np.lib.npyio.NpzFile):
-        raise WeightsError(f"{path}: a single .npy array, not a weights container (.npz)")
     raw: dict[str, np.ndarray] = {}
     with data:
         for name in data.files:
