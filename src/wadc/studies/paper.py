@@ -145,8 +145,8 @@ class Study:
         if key in ACD_KEYS or key in FROZEN or key in INIT:
             base = self.weights.get(FROZEN.get(key, key))
             if base is None:
-                hint = (f" (the initial weights of '{INIT[key]}', {key}.npz, which current versions of wadc train write beside {INIT[key]}.npz)"
-                        if key in INIT else "")
+                hint = (f" (the initial weights of '{INIT[key]}', {key}.npz, which current versions of wadc train "
+                        f"write beside {INIT[key]}.npz)" if key in INIT else "")
                 raise KeyError(f"no trained weights for '{key}'{hint}: train first (wadc train) or pass --weights")
             ctrl = copy.deepcopy(base)        # each run starts from the pre-trained weights, learns online
             ctrl.learning = key not in FROZEN
