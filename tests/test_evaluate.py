@@ -371,3 +371,31 @@ def test_a_growing_oscillation_is_unstable_even_when_the_machines_stay_in_step()
     assert none["stable"] is False and none["instability"].startswith("growing oscillation"), none["instability"]
     assert -0.02 < none["damping_ratio"] < 0
     assert pss["stable"] is True and pss["damping_ratio"] > 0.05
+
+
+def test_two_evaluations_compare_run_by_run(tmp_path, capsys):
+    """benchmarks/compare_evaluations.py on two small folders with known differences: one controller's IAE
+    moved in one of its two runs (by -20 %), the other's did not; the proposed controller's counts against it."""
+    import importlib.util
+    import re
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location(
+        "compare_evaluations", Path(__file__).parents[1] / "benchmarks" / "compare_evaluations.py")
+    cmp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cmp)
+
+    def folder(name, lqr_b):
+        rows = []
+        for key, a, b in (("lqr", 1.0, lqr_b), ("wac", 0.9, 0.9)):
+            for scen, iae, lat in (("a", a, 0.05), ("b", b, 0.15)):
+                rows.append({"controller": key, "scenario": scen, "wind_ms": 12.0, "load_scale": 1.0,
+                             "latency_s": lat, "loss": 0.0, "jitter_s": 0.0, "noise": 0.0, "iae_omega31": iae,
+                             "stable": True, "latency_gain": 1.0})
+        (tmp_path / name).mkdir()
+        pd.DataFrame(rows).to_parquet(tmp_path / name / "runs.parquet")
+        return tmp_path / name
+    old, new = folder("old", 1.0), folder("new", 0.8)
+    assert cmp.main([str(old), str(new), "--controller", "lqr"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"lqr\s+2\s+1\s+0\.9000", out) and re.search(r"wac\s+2\s+2\s+1\.0000", out), out
+    assert "old: better 2, worse 0 of 2" in out and "new: better 1, worse 1 of 2" in out, out
