@@ -118,10 +118,9 @@ def _pydantic_problems(raw: dict[str, Any], exc: ValidationError) -> list[str]:
                 msg = msg.removeprefix("Value error, ")
             if msg not in msgs:
                 msgs.append(msg)
-        msg = msgs[0] if len(msgs) == 1 else "; or ".join(msgs)
-        got = errs[0].get("input", None)
+        msg = "; or ".join(msgs)
         if errs[0]["type"] not in ("missing", "extra_forbidden", "value_error") and "input" in errs[0]:
-            msg = f"{msg} (got {got!r})"
+            msg = f"{msg} (got {errs[0]['input']!r})"
         problems.append(f"{_component_label(raw, loc)}: {msg}")
     return problems
 

@@ -405,7 +405,7 @@ class LatencySchedule:
 
         def ok(a):
             if a not in cache:
-                la = realise(self.controller, self.wa, self.T, delay, a) if per_gain else lc
+                la = realise(self.controller, self.wa, self.T, delay, a) if per_gain and a != 1.0 else lc
                 m = loop_modes(closed_loop(self.plant, la, delay, a), self.T * la.period, self.plant.rotor)
                 why = ""
                 if m.radius >= 1.0:
