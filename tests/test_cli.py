@@ -36,6 +36,19 @@ def test_simulate_writes_parquet(tmp_path):
     assert df["t"].iloc[-1] == 2.0 and "G3.omega" in df
 
 
+def test_simulate_json_summary_names_events_unapplied_events_and_the_file(tmp_path):
+    out = tmp_path / "run.csv"
+    # fault-bus8: fault at 1.0 s, cleared at 1.1 s; a run to 1.05 s applies the first and not the second
+    r = runner.invoke(app, ["simulate", "kundur-textbook", "--variant", "st1a-pss", "--scenario", "fault-bus8",
+                            "--t-end", "1.05", "--out", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    assert data["events"] == [{"t": 1.0, "event": "fault on bus 8"}]
+    assert len(data["warnings"]) == 1 and "1.1" in data["warnings"][0]
+    assert data["saved"] == str(out) and data["t_end"] == 1.05
+    assert data["rows"] == len(pd.read_csv(out)) and data["steps"] == 210
+
+
 def test_simulate_adaptive_step_takes_fewer_steps_and_lands_on_the_fixed_step_run(tmp_path):
     args = ["simulate", "kundur-textbook", "--variant", "st1a-pss", "--scenario", "fault-bus8", "--t-end", "5", "--quiet"]
     fixed, adaptive = tmp_path / "fixed.parquet", tmp_path / "adaptive.parquet"
@@ -85,6 +98,24 @@ def test_pf_json():
     assert r.exit_code == 0
     data = json.loads(r.stdout)
     assert len(data["buses"]) == 11
+
+
+def test_pf_marks_a_generator_at_its_reactive_limit_and_can_ignore_limits(tmp_path):
+    from wadc.case.loader import load_case
+    raw = load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})
+    raw["generator"][0]["q_max_mvar"] = 100.0   # G1 needs 185 Mvar (Kundur, Example 12.6)
+    path = tmp_path / "limited.json"
+    path.write_text(json.dumps(raw))
+    held = json.loads(runner.invoke(app, ["pf", str(path), "--json"]).stdout)
+    free = json.loads(runner.invoke(app, ["pf", str(path), "--json", "--no-q-limits"]).stdout)
+    g1, g1_free = held["generators"][0], free["generators"][0]
+    assert g1["id"] == "G1" and g1["at_q_limit"] and abs(g1["q_mvar"] - 100.0) < 1e-6
+    assert not g1_free["at_q_limit"] and abs(g1_free["q_mvar"] - 185) < 1.5
+    assert held["buses"][0]["type"] == "PQ (Q limit)" and free["buses"][0]["type"] == "PV"
+    assert [b["type"] for b in held["buses"]].count("slack") == 1
+    assert not any(g["at_q_limit"] for g in held["generators"][1:])
+    table = runner.invoke(app, ["pf", str(path)]).stdout
+    assert "at limit" in table and "-inf .. 100" in table
 
 
 def test_eig_never_leaves_out_an_unstable_mode(monkeypatch):

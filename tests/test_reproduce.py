@@ -7,7 +7,7 @@ import pandas as pd
 from typer.testing import CliRunner
 
 from wadc.cli import app
-from wadc.studies.paper import CASES, METRIC_KEYS
+from wadc.studies.paper import CASES, METRIC_KEYS, Study
 
 
 def test_reproduce_quick_writes_everything(tmp_path):
@@ -61,5 +61,14 @@ def test_simulate_with_a_controller(tmp_path):
                                  "--t-end", "3", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert pd.read_parquet(out)["t"].iloc[-1] == 3.0
+    r = CliRunner().invoke(app, ["simulate", "kundur-wind", "--scenario", "case2-fault", "--controller", "conv-wac",
+                                 "--t-end", "3", "--json"])
+    assert r.exit_code == 0, r.output
+    data = json.loads(r.stdout)
+    expected = Study().run("case2-fault", "conv-wac", t_end=3.0).metrics
+    assert data["metrics"]["iae_omega31"] == expected["iae_omega31"] > 0
+    assert data["metrics"]["peak_delta31_deg"] == expected["peak_delta31_deg"]
+    assert [e["event"] for e in data["events"]] == ["fault on bus 13", "fault cleared at bus 13"]
+    assert data["saved"] is None and isinstance(data["supervisor"], list)
     r = CliRunner().invoke(app, ["simulate", "kundur-wind", "--scenario", "case2-fault", "--controller", "wac"])
     assert r.exit_code == 2 and "--weights" in r.output

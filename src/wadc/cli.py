@@ -243,14 +243,23 @@ def cases() -> None:
 @_friendly
 def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
        variant: Optional[str] = typer.Option(None, help="variant(s), e.g. st1a-pss or st1a-pss+governors"),
-       as_json: bool = typer.Option(False, "--json", help="print JSON only")) -> None:
+       as_json: bool = typer.Option(False, "--json", help="print JSON only"),
+       q_limits: bool = typer.Option(True, "--q-limits/--no-q-limits",
+                                     help="hold generators within q_min_mvar..q_max_mvar, switching a bus that "
+                                          "reaches one to PQ (the simulations always do)")) -> None:
     """Solve the power flow and print bus voltages, generator and wind-farm outputs (the farms at what their
     model gives at their wind speed: the operating point simulations start from)."""
+    from wadc.network.powerflow import bus_type_names
     from wadc.sim.system import case_power_flow
     c = _load(case, variant)
-    res, farm_power = case_power_flow(c)
-    buses = [{"bus": b, "v_pu": float(v), "angle_deg": float(a)} for b, v, a in zip(res.bus_ids, res.vm, res.va_deg)]
-    gens = [{"id": g.id, "p_mw": float(p * res.base_mva), "q_mvar": float(q * res.base_mva)}
+    res, farm_power = case_power_flow(c, enforce_q_limits=q_limits)
+    types = bus_type_names(c, res)
+    buses = [{"bus": b, "type": k, "v_pu": float(v), "angle_deg": float(a)}
+             for b, k, v, a in zip(res.bus_ids, types, res.vm, res.va_deg)]
+    bidx = c.bus_index()
+    gens = [{"id": g.id, "bus": g.bus, "p_mw": float(p * res.base_mva), "q_mvar": float(q * res.base_mva),
+             "q_min_mvar": g.q_min_mvar, "q_max_mvar": g.q_max_mvar,
+             "at_q_limit": types[bidx[g.bus]] == "PQ (Q limit)"}
             for g, p, q in zip(c.generator, res.gen_p, res.gen_q)]
     farms = [{"id": f.id, "bus": f.bus, "wind_ms": f.wind_speed, "p_mw": float(farm_power[f.id].real * f.mva_base),
               "q_mvar": float(farm_power[f.id].imag * f.mva_base)} for f in c.wind_farm]
@@ -258,17 +267,22 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
         print(json.dumps({"buses": buses, "generators": gens, "wind_farms": farms, "iterations": res.iterations}))
         return
     from rich.table import Table
-    t = Table(title=escape(f"power flow: {c.system.name} ({res.iterations} iterations)"))
-    for col in ("bus", "V (pu)", "angle (deg)"):
+    limits = "" if q_limits else ", reactive limits ignored"
+    t = Table(title=escape(f"power flow: {c.system.name} ({res.iterations} iterations{limits})"))
+    for col in ("bus", "type", "V (pu)", "angle (deg)"):
         t.add_column(col, justify="right")
     for b in buses:
-        t.add_row(str(b["bus"]), f"{b['v_pu']:.4f}", f"{b['angle_deg']:.2f}")
+        t.add_row(str(b["bus"]), b["type"], f"{b['v_pu']:.4f}", f"{b['angle_deg']:.2f}")
     console.print(t)
     g = Table(title="generators")
-    for col in ("id", "P (MW)", "Q (Mvar)"):
+    for col in ("id", "bus", "P (MW)", "Q (Mvar)", "Q range (Mvar)"):
         g.add_column(col, justify="right")
     for x in gens:
-        g.add_row(escape(x["id"]), f"{x['p_mw']:.1f}", f"{x['q_mvar']:.1f}")
+        lo, hi = x["q_min_mvar"], x["q_max_mvar"]
+        span = "" if lo is None and hi is None else f"{'-inf' if lo is None else f'{lo:g}'} .. " \
+                                                     f"{'inf' if hi is None else f'{hi:g}'}"
+        g.add_row(escape(x["id"]), str(x["bus"]), f"{x['p_mw']:.1f}", f"{x['q_mvar']:.1f}",
+                  span + (" [bold yellow]at limit[/]" if x["at_q_limit"] else ""))
     console.print(g)
     if farms:
         w = Table(title="wind farms")
@@ -343,7 +357,10 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
                                                     "(wadc train's wac.npz, wac-no-wind.npz) or sb3 (sb3.npz)"),
              max_angle: float = typer.Option(180.0, help="loss-of-synchronism limit: rotor angle against the "
                                                          "centre of inertia, deg"),
-             quiet: bool = typer.Option(False, help="no progress display")) -> None:
+             quiet: bool = typer.Option(False, help="no progress display"),
+             as_json: bool = typer.Option(False, "--json", help="print a JSON summary on stdout (the run's "
+                                          "counts, events, warnings, and with --controller its metrics and "
+                                          "supervisor log); no progress display")) -> None:
     """Run a time-domain simulation and save its time series.
 
     Events of the scenario after --t-end are not applied and are listed as warnings."""
@@ -364,7 +381,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
         from wadc.io.output import check_file_target
         check_file_target(out, RESULT_SUFFIXES, force)
     if controller is not None:
-        _simulate_controlled(case, variant, scenario, t_end, step, out, controller, weights, max_angle)
+        _simulate_controlled(case, variant, scenario, t_end, step, out, controller, weights, max_angle, as_json)
         return
     from wadc import _jit
     from wadc.sim.scenario import add_scenario, run_with_progress
@@ -391,7 +408,7 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
                "max_step": max_step, "max_angle": max_angle}
     inputs = [case] if Path(case).suffix else []
     try:
-        if quiet or not sys.stderr.isatty():
+        if quiet or as_json or not sys.stderr.isatty():
             res = run_with_progress(sim, horizon)
         else:
             from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -404,17 +421,32 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
             _save_results(exc.results, out, options, inputs, stopped=str(exc).split(" (results")[0])
             err_console.plain(f"results up to t = {exc.results.t[-1]:.4f} s saved to {out}")
         raise
+    pending = sim.note_pending()
+    if out is not None:
+        _save_results(res, out, options, inputs)
+    summary = {"case": case, "variant": variant, "scenario": scenario, "t_end": horizon, "step": step,
+               "steps": sim.stats["steps"], "newton_iterations": sim.stats["iterations"],
+               "jacobians": sim.stats["jacobians"], "events": _event_rows(sim.log), "warnings": pending,
+               "saved": str(out) if out is not None else None, "rows": len(res), "columns": len(res.columns())}
+    if as_json:
+        for w in pending:
+            _warn(w)
+        print(json.dumps(summary))
+        return
     err_console.plain(f"simulated {horizon:g} s in {sim.stats['steps']} steps "
                       f"({sim.stats['iterations']} Newton iterations, {sim.stats['jacobians']} Jacobians)")
     for t, label in sim.log:
         err_console.plain(f"  t = {t:.4f} s: {label}")
-    for w in sim.note_pending():
+    for w in pending:
         _warn(w)
     if out is not None:
-        _save_results(res, out, options, inputs)
         err_console.plain(f"saved {len(res)} rows x {len(res.columns())} columns to {out}")
     else:
         err_console.plain(NOT_SAVED)
+
+
+def _event_rows(log) -> list[dict]:
+    return [{"t": float(t), "event": label} for t, label in log]
 
 
 def _save_results(res, out: Path, options: dict, inputs: list, stopped: str | None = None) -> None:
@@ -635,7 +667,8 @@ class _status:
         return False
 
 
-def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, weights, max_angle) -> None:
+def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, weights, max_angle,
+                         as_json: bool = False) -> None:
     from wadc.studies.paper import STEP, STUDY_CASE, T_END
     if controller not in CONTROLLERS:
         raise UsageError(f"--controller '{controller}': unknown; one of {', '.join(CONTROLLERS)}")
@@ -682,20 +715,38 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
     if controller == "sb3":
         study.baselines.load_sb3(weights)
     run = study.run(scenario, controller, t_end=horizon)
-    for t, label in run.results.events:
-        err_console.plain(f"  t = {t:.4f} s: {label}")
     for w in run.extra["not_applied"]:
         _warn(w)
+    if out is not None:
+        options = {"case": case, "scenario": scenario, "controller": controller, "t_end": horizon}
+        _save_results(run.results, out, options, [weights] if weights else [])
+    if as_json:
+        print(json.dumps({"case": case, "scenario": scenario, "controller": controller, "t_end": horizon,
+                          "metrics": {k: _json_number(v) for k, v in run.metrics.items()},
+                          "events": _event_rows(run.results.events), "warnings": list(run.extra["not_applied"]),
+                          "supervisor": [{"t": float(t), "reason": r} for t, r in run.log.fallbacks],
+                          "saved": str(out) if out is not None else None, "rows": len(run.results)}))
+        return
+    for t, label in run.results.events:
+        err_console.plain(f"  t = {t:.4f} s: {label}")
     for k, v in run.metrics.items():
         err_console.print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
     for t, reason in run.log.fallbacks:
         err_console.print(f"  supervisor at t = {t:.3f} s: {escape(reason)}")
     if out is not None:
-        options = {"case": case, "scenario": scenario, "controller": controller, "t_end": horizon}
-        _save_results(run.results, out, options, [weights] if weights else [])
         err_console.print(f"saved {len(run.results)} rows to {escape(str(out))}")
     else:
         err_console.plain(NOT_SAVED)
+
+
+def _json_number(v):
+    """A metric as JSON has it: NaN and infinities (a run with no swing to fit, a lost machine) become null."""
+    import numpy as np
+    if isinstance(v, (float, np.floating)):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, (np.integer, np.bool_)):
+        return v.item()
+    return v
 
 
 @app.command("import-andes")

@@ -50,6 +50,14 @@ class PowerFlowResult:
         return pd.DataFrame({"bus": self.bus_ids, "v_pu": self.vm, "angle_deg": self.va_deg}).set_index("bus")
 
 
+def bus_type_names(case: Case, result: PowerFlowResult) -> list[str]:
+    """Each bus's role in the solution: "slack", "PV", "PQ", or "PQ (Q limit)" for a generator bus that
+    reached a reactive limit and was switched to PQ."""
+    gen_buses = {case.bus_index()[g.bus] for g in case.generator}
+    names = {SLACK: "slack", PV: "PV", PQ: "PQ"}
+    return [("PQ (Q limit)" if k == PQ and i in gen_buses else names[int(k)]) for i, k in enumerate(result.bus_type)]
+
+
 def _jacobian(Y, V: np.ndarray):
     """dS/dVa and dS/dVm (MATPOWER's dSbus_dV): dense if Y is, else sparse (Y a scipy CSR matrix)."""
     Ibus = Y @ V

@@ -273,7 +273,7 @@ def validate_case_devices(case: Case) -> None:
     _checked_devices(case)
 
 
-def _wind_power_flow(case: Case, devices) -> tuple[PowerFlowResult, dict[str, complex]]:
+def _wind_power_flow(case: Case, devices, enforce_q_limits: bool = True) -> tuple[PowerFlowResult, dict[str, complex]]:
     """Power flow with each wind farm at the output its wind speed gives (fixed point on P, ~3 passes)."""
     sbase = case.system.base_mva
     bidx = case.bus_index()
@@ -285,7 +285,7 @@ def _wind_power_flow(case: Case, devices) -> tuple[PowerFlowResult, dict[str, co
         inj = np.zeros(len(case.bus), dtype=complex)
         for fid, f in farms.items():
             inj[bidx[f.bus]] += S[fid] * f.mva_base / sbase
-        pf = solve_power_flow(case, injections=inj)
+        pf = solve_power_flow(case, injections=inj, enforce_q_limits=enforce_q_limits)
         change = 0.0
         for fid, f in farms.items():
             cls, values = models[fid]
@@ -309,14 +309,15 @@ def _checked_devices(case: Case):
     return devices
 
 
-def case_power_flow(case: Case) -> tuple[PowerFlowResult, dict[str, complex]]:
+def case_power_flow(case: Case, enforce_q_limits: bool = True) -> tuple[PowerFlowResult, dict[str, complex]]:
     """The power flow the simulator starts from, and each wind farm's output S (pu on the farm's base): a farm
     injects what its model gives at its wind speed, so a case with farms needs its device models (the
-    network's power flow alone would leave the farms out and the swing machine carrying their power)."""
+    network's power flow alone would leave the farms out and the swing machine carrying their power).
+    ``enforce_q_limits=False`` ignores the generators' reactive limits (the simulator always keeps them)."""
     devices = _checked_devices(case)
     if case.wind_farm:
-        return _wind_power_flow(case, devices)
-    return solve_power_flow(case), {}
+        return _wind_power_flow(case, devices, enforce_q_limits)
+    return solve_power_flow(case, enforce_q_limits=enforce_q_limits), {}
 
 
 def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
