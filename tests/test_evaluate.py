@@ -179,7 +179,13 @@ def test_headline_counts_on_known_rows():
     summary = E.summarise(E.Evaluation(rows, {}, ["pss", "conv-wac", "wac"], 1.0, 1, 40.0))
     assert summary["suite"]["pss_one_signed"] == 1 and summary["suite"]["pss_one_signed_scenarios"] == ["a"]
     assert "1 run(s) (a) PSS alone's omega_31 never changes sign" in E._markdown(summary, [])
+    # on a both beat PSS alone (synthetic rows: their IAE is not held to the net change)
+    assert "Better than PSS alone by the margin in them: `conv-wac` 1, `wac` 1." in E._markdown(summary, [])
     s = summary["controllers"]
+    assert (s["wac"]["better_than_pss_one_signed"], s["pss"]["better_than_pss_one_signed"]) == (1, None)
+    tied = E.summarise(E.Evaluation([dict(r, iae_omega31=1.0) if r["scenario"] == "a" else r for r in rows], {},
+                                    ["pss", "conv-wac", "wac"], 1.0, 1, 40.0))
+    assert "No controller is better than PSS alone by the margin in any of them." in E._markdown(tied, [])
     assert s["wac"]["better_than_pss"] == 2 and s["wac"]["better_than_best_baseline"] == 1
     assert s["wac"]["unstable"] == 1
     assert s["conv-wac"]["better_than_pss"] == 3 and s["conv-wac"]["better_than_best_baseline"] == 3

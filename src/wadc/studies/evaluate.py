@@ -595,12 +595,13 @@ def summarise(ev: Evaluation) -> dict:
     per = {}
     for key in ev.controllers:
         rows = [r for r in ev.rows if r["controller"] == key]
-        n_pss = n_best = n_cmp_best = n_energy_best = 0
+        n_pss = n_best = n_cmp_best = n_energy_best = n_pss_one_signed = 0
         iae_ratio, energy_ratio = [], []
         for r in rows:
             peers = by_run[tuple(r[k] for k in RUN_KEY)]
             if key != "pss" and "pss" in peers:
                 n_pss += _better(r, peers["pss"])
+                n_pss_one_signed += _one_signed(peers["pss"]) and _better(r, peers["pss"])
                 p = peers["pss"]["iae_omega31"]
                 if r["stable"] and peers["pss"]["stable"] and p > 0:
                     iae_ratio.append(r["iae_omega31"] / p)
@@ -615,6 +616,8 @@ def summarise(ev: Evaluation) -> dict:
         per[key] = {
             "runs": len(rows),
             "better_than_pss": n_pss if key != "pss" and "pss" in ev.controllers else None,
+            # of those, runs where PSS alone's omega_31 never changes sign (the suite's pss_one_signed)
+            "better_than_pss_one_signed": n_pss_one_signed if key != "pss" and "pss" in ev.controllers else None,
             "better_than_best_baseline": n_best if n_cmp_best else None,
             "compared_with_baselines": n_cmp_best,
             "unstable": sum(not r["stable"] for r in rows),
@@ -648,6 +651,15 @@ def summarise(ev: Evaluation) -> dict:
                   "pss_one_signed": len(one) if "pss" in ev.controllers else None,
                   "pss_one_signed_scenarios": sorted({r["scenario"] for r in one})},
     }
+
+
+def _one_signed_winners(per: dict) -> str:
+    """Who beats PSS alone by the margin where its swing never reverses: no controller (a wide-area damper
+    leaves the post-disturbance angle, so the net change, where it is) is the expected answer."""
+    wins = {k: p["better_than_pss_one_signed"] for k, p in per.items() if p.get("better_than_pss_one_signed")}
+    if not wins:
+        return "No controller is better than PSS alone by the margin in any of them."
+    return "Better than PSS alone by the margin in them: " + ", ".join(f"`{k}` {n}" for k, n in wins.items()) + "."
 
 
 def _t_end(ev: Evaluation) -> float:
@@ -774,7 +786,8 @@ def _markdown(summary: dict, figs: list[str]) -> str:
         lines += [f"In {s['pss_one_signed']} run(s) ({', '.join(s['pss_one_signed_scenarios'])}) PSS alone's "
                   "omega_31 never changes sign (its IAE is within the "
                   "margin of the net angle change |integral of omega_31|, column `net_omega31`): there the IAE cannot "
-                  "see the damping of the swing riding on the drift; compare `damping_ratio` for those runs.", ""]
+                  "see the damping of the swing riding on the drift; compare `damping_ratio` for those runs. "
+                  + _one_signed_winners(summary["controllers"]), ""]
     if summary.get("by_disturbance"):
         lines += [f"## `{PROPOSED}` against the best other baseline, by disturbance", "",
                   "Over each disturbance's operating points and communication conditions; most runs first.", "",
