@@ -201,8 +201,9 @@ CLI = [
     ("parameter change H < 0", "simulate {dir}/hneg.json --scenario bad", 2, "field 'H': must be > 0"),
     ("event after scenario end", "pf {dir}/late.json", 2, "after the scenario's t_end"),
     ("event after --t-end", "simulate kundur-textbook --scenario fault-bus8 --t-end 0.2", 0, "not applied"),
-    ("event after --t-end, controlled", "simulate kundur-wind --controller pss --scenario wind-gust --t-end 3", 0,
-     "'WF.wind = 14' at t = 4 s is after the end of the run (t = 3 s): not applied"),
+    # the gust's wind series ends at 18 s: a controlled run's metrics need its end (a series counts by its last time)
+    ("run ends before the disturbance, controlled", "simulate kundur-wind --controller pss --scenario wind-gust "
+     "--t-end 3", 2, "disturbance ends (18 s); run to at least 19 s"),
     # numerics
     ("loss of synchronism", "simulate kundur-textbook --variant st1a-pss --scenario fault-bus8 --t-end 1.5 "
      "--max-angle 20", 2, "loss of synchronism at t = 1."),

@@ -100,6 +100,19 @@ def test_pf_json():
     assert len(data["buses"]) == 11
 
 
+def test_eig_table_lists_as_many_dominant_states_as_asked(monkeypatch):
+    from rich.console import Console
+
+    import wadc.cli as cli
+    monkeypatch.setattr(cli, "console", cli._Console())
+    monkeypatch.setattr(cli.console, "_real", Console(width=400))     # one row a mode, however many states
+
+    def widest(n):
+        out = runner.invoke(app, ["eig", "kundur-textbook", "--variant", "manual", "--n-dominant", str(n)]).stdout
+        return max(line.count(", ") + 1 for line in out.splitlines() if "omega" in line or "delta" in line)
+    assert widest(1) == 1 and widest(5) == 5
+
+
 def test_pf_marks_a_generator_at_its_reactive_limit_and_can_ignore_limits(tmp_path):
     from wadc.case.loader import load_case
     raw = load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})

@@ -57,3 +57,16 @@ def test_non_convergence_names_the_bus():
         solve_power_flow(case_from_dict(raw))
     assert "bus" in str(err.value) and "iterations" in str(err.value)
     assert np.isfinite(err.value.iterations)
+
+
+def test_a_case_with_wind_farms_is_not_solved_without_them():
+    """The network power flow alone would leave the farm out (G3 902 MW instead of 675 MW): refused."""
+    from wadc.errors import CaseError
+    from wadc.sim.system import build_system, case_power_flow
+    case = load_case("kundur-wind")
+    with pytest.raises(CaseError, match="case_power_flow"):
+        solve_power_flow(case)
+    pf, farms = case_power_flow(case)
+    assert abs(pf.gen_p[2] * 100 - 675) < 1.0 and abs(farms["WF"].real * case.wind_farm[0].mva_base - 208) < 1.0
+    with pytest.raises(ValueError, match="wind farms"):
+        build_system(case, pf)

@@ -6,8 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from wadc.errors import SimulationDiverged
-from wadc.sim.events import BranchTrip, BusFault, InputPulse, InputStep, ParameterChange
+from wadc.errors import LossOfSynchronism, SimulationDiverged
+from wadc.sim.events import BranchTrip, BusFault, InputPulse, InputSeries, InputStep, ParameterChange, \
+    disturbance_end
 from wadc.sim.simulator import Simulator
 
 
@@ -50,8 +51,73 @@ def test_set_input_in_the_loop_moves_the_plant(textbook):
     assert sim.get("G1.Qe") > q0 + 0.05
     with pytest.raises(KeyError, match="not a settable input"):
         sim.set("G1.omega", 1.0)
-    with pytest.raises(KeyError, match="unknown variable"):
+    with pytest.raises(KeyError, match="unknown quantity"):
         sim.get("G9.omega")
+    with pytest.raises(KeyError, match="with spaces"):
+        sim.get("G1.omega-G3.omega")
+    with pytest.raises(KeyError, match="integer id"):
+        s.bus_position("8")
+    with pytest.raises(ValueError, match="at t = 1.5 s already"):
+        sim.advance(1.0)
+
+
+def test_one_name_for_a_quantity_in_get_results_and_linearize(textbook):
+    """bus<ID>.angle (rad) / .angle_deg and branch:<name>.p (pu) / <name>.p_mw name the same quantity in
+    Simulator.get, Results[...] and linearize's outputs, each in its own unit."""
+    from wadc.analysis.linear import linearize
+    s = textbook("st1a-pss")
+    sim = Simulator(s)
+    sim.add(BusFault(bus=8, t_on=0.5, t_off=0.6))
+    r = sim.run(1.0)
+    base = s.case.system.base_mva
+    pairs = (("bus8.angle", "bus8.angle_deg", np.rad2deg(1.0)), ("branch:L7-8a.p", "L7-8a.p_mw", base),
+             ("branch:L7-8a.q", "L7-8a.q_mvar", base))
+    for pu, unit, scale in pairs:
+        assert sim.get(unit) == pytest.approx(sim.get(pu) * scale, rel=1e-12)
+        assert r[unit][-1] == pytest.approx(sim.get(unit), rel=1e-9)
+        assert np.allclose(r[pu] * scale, r[unit], rtol=1e-12, atol=1e-12)
+    lm = linearize(s, inputs=["G1.exc.vref"], outputs=["branch:L7-8a.p", "L7-8a.p_mw"])
+    C = np.asarray(lm.C.todense() if hasattr(lm.C, "todense") else lm.C)
+    assert np.allclose(C[1], base * C[0], rtol=1e-6, atol=1e-9) and np.abs(C[0]).max() > 0
+    with pytest.raises(KeyError, match="did you mean 'G1.omega'"):
+        r.state("G1.omegaa")
+
+
+def test_whole_number_times_run_the_float_kernel_and_loss_of_synchronism_cuts_the_results(textbook):
+    s = textbook("st1a-pss")
+    a, b = Simulator(s), Simulator(s)
+    seen = []
+    kernels, integrate = a._kernels, a._kernels.integrate
+
+    class Recording:        # the compiled kernels are chosen by argument type: every time must reach them a float
+        def __getattr__(self, name):
+            return getattr(kernels, name)
+
+        def integrate(self, t, t_end, *rest):
+            seen.append((type(t), type(t_end)))
+            return integrate(t, t_end, *rest)
+    a._kernels = Recording()
+    a.add(BusFault(bus=8, t_on=1, t_off=2 - 0.9))
+    b.add(BusFault(bus=8, t_on=1.0, t_off=1.1))
+    ra, rb = a.run(2), b.run(2.0)
+    assert seen and set(seen) == {(float, float)}
+    assert np.array_equal(ra.t, rb.t) and np.array_equal(ra.Z, rb.Z)
+    sim = Simulator(s)
+    sim.add(BusFault(bus=7, t_on=1.0, t_off=1.8, x=1e-4))      # held far past the critical clearing time
+    with pytest.raises(LossOfSynchronism) as err:
+        sim.run(10.0)
+    res = err.value.results
+    assert res.t[-1] == pytest.approx(err.value.time) and res.t[-1] < 2.5
+
+
+def test_to_pandas_hands_out_the_callers_own_frame(textbook, tmp_path):
+    r = Simulator(textbook("st1a-pss")).run(0.1)
+    df = r.to_pandas()
+    df["G1.omega"] = 0.0
+    df["extra"] = 1.0
+    assert "extra" not in r.to_pandas() and r.to_pandas()["G1.omega"].iloc[-1] == pytest.approx(1.0, abs=1e-3)
+    r.save(tmp_path / "r.csv")
+    assert "extra" not in pd.read_csv(tmp_path / "r.csv")
 
 
 def test_reference_pulse_and_step(textbook):
@@ -127,3 +193,14 @@ def test_results_save_parquet_and_csv(textbook, tmp_path):
     assert not list(tmp_path.glob(".*tmp"))
     with pytest.raises(ValueError, match="parquet or .csv"):
         res.save(tmp_path / "r.xlsx")
+
+
+def test_disturbance_end_of_each_event_type():
+    assert BusFault(8, 1.0, 1.1).end == 1.1 and BusFault(8, 1.0).end == 1.0      # permanent: from its start
+    assert BranchTrip("L7-8a", 1.0, 1.5).end == 1.5 and BranchTrip("L7-8a", 1.0).end == 1.0
+    assert InputPulse("G1.exc.vref", 0.1, 1.0, 0.2).end == pytest.approx(1.2)
+    assert InputStep("G1.exc.vref", 0.1, 2.0).end == 2.0
+    assert InputSeries("WF.wind", [1.0, 3.0, 4.5], [12, 9, 12]).end == 4.5
+    assert ParameterChange("G1.exc", "KA", 100.0, 2.5).end == 2.5
+    assert disturbance_end([BusFault(8, 1.0, 1.1), BranchTrip("L7-8a", 1.1, 1.6)]) == 1.6
+    assert disturbance_end([]) == 1.0

@@ -679,9 +679,11 @@ def test_dense_power_flow_is_the_sparse_one(monkeypatch):
     for name in bundled_cases():
         c = load_case(name)
         assert len(c.bus) <= pf.DENSE_MAX_BUSES
-        dense = pf.solve_power_flow(c)
+        # a farm's output is the caller's to give (case_power_flow); any will do to compare the two solvers
+        inj = np.full(len(c.bus), 0.01 + 0.0j) if c.wind_farm else None
+        dense = pf.solve_power_flow(c, injections=inj)
         monkeypatch.setattr(pf, "DENSE_MAX_BUSES", 0)
-        ref = pf.solve_power_flow(c)
+        ref = pf.solve_power_flow(c, injections=inj)
         monkeypatch.undo()
         assert dense.iterations == ref.iterations and np.array_equal(dense.bus_type, ref.bus_type)
         assert np.abs(dense.V - ref.V).max() < 1e-13 and np.abs(dense.gen_q - ref.gen_q).max() < 1e-12, name

@@ -329,12 +329,12 @@ def eig(case: str = typer.Argument(..., help="bundled case name or case file"),
     for col in ("real", "imag", "f (Hz)", "zeta", "dominant states"):
         t.add_column(col, justify="right" if col != "dominant states" else "left")
     for m in modes:
-        dom = ", ".join(f"{k} {v:.2f}" for k, v in m.dominant(3))
+        dom = ", ".join(f"{k} {v:.2f}" for k, v in m.dominant(n_dominant))
         zeta = f"{m.damping_ratio:.4f}" + (" [bold red]unstable[/]" if m.eigenvalue.real > UNSTABLE_REAL else "")
         t.add_row(f"{m.eigenvalue.real:.4f}", f"{m.eigenvalue.imag:.4f}", f"{m.frequency_hz:.3f}", zeta, escape(dom))
     console.print(t)
     for m in unstable:
-        dom = ", ".join(f"{k} {v:.2f}" for k, v in m.dominant(3))
+        dom = ", ".join(f"{k} {v:.2f}" for k, v in m.dominant(n_dominant))
         kind = "aperiodic" if m.frequency_hz < 0.005 else f"{m.frequency_hz:.3f} Hz, above --fmax"
         _warn(f"unstable mode {m.eigenvalue.real:+.4f}{m.eigenvalue.imag:+.4f}j ({kind}): {dom}")
 
@@ -702,11 +702,13 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
         ctrl = AdaptiveCriticWAC.load(weights, label=controller, channels=expected,
                                       fingerprint=case_fingerprint(load_case(STUDY_CASE)))
     horizon = t_end if t_end is not None else T_END
-    events = scenario_of(load_case(STUDY_CASE), scenario).events
-    ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in events]
-    if ends and horizon < max(ends) + 1.0:
+    from wadc.sim.events import disturbance_end
+    from wadc.sim.scenario import to_events
+    events = to_events(scenario_of(load_case(STUDY_CASE), scenario))
+    end = disturbance_end(events, default=0.0)
+    if events and horizon < end + 1.0:
         raise UsageError(f"--t-end {horizon:g} s: the metrics of '{scenario}' are measured from 0.5 s after its "
-                         f"disturbance ends ({max(ends):g} s); run to at least {max(ends) + 1.0:g} s")
+                         f"disturbance ends ({end:g} s); run to at least {end + 1.0:g} s")
     study = Study()
     _announce_compile(study.system, study.system_no_pss)
     _check_record_size(study.system, horizon, STEP)

@@ -133,41 +133,30 @@ def dae_jacobian(system: System, z: np.ndarray | None = None, w: np.ndarray | No
 
 
 def _output_fn(system: System, spec: str):
-    """A function (z, w) -> value for an output name.
-
-    Names: a state ('G1.omega' as state), a signal ('G1.Pe'), 'bus<ID>.v', 'bus<ID>.angle' (rad),
-    'branch:<name>.p' / '.q' (from-end flow, pu system base); 'A - B' for differences.
-    """
+    """A function (z, w) -> value for an output name (:meth:`System.quantity`: a state, a signal, bus<ID>.v,
+    bus<ID>.angle (rad), branch:<name>.p / .q (pu), their unit forms); 'A - B' for differences."""
     if " - " in spec:
         a, b = spec.split(" - ", 1)
         fa, fb = _output_fn(system, a.strip()), _output_fn(system, b.strip())
         return lambda z, w: fa(z, w) - fb(z, w)
     nx, nb = system.nx, system.nb
-    if spec in system.state_names:
-        i = system.state_names.index(spec)
-        return lambda z, w: z[i]
-    if spec in system.signal_names:
-        i = system.signal_names.index(spec)
-        return lambda z, w: w[i]
-    if spec.startswith("bus") and "." in spec:
-        ident, kind = spec[3:].split(".", 1)
-        k = system.bus_position(int(ident))
-        if kind == "v":
-            return lambda z, w: math.hypot(z[nx + k], z[nx + nb + k])
-        if kind == "angle":
-            return lambda z, w: math.atan2(z[nx + nb + k], z[nx + k])
-    if spec.startswith("branch:"):
-        name, kind = spec[len("branch:"):].rsplit(".", 1)
-        br = system.branches
-        k = br.index(name)
+    q = system.quantity(spec)
+    k, scale = q.index, q.scale
+    if q.kind == "z":
+        return lambda z, w: z[k]
+    if q.kind == "w":
+        return lambda z, w: w[k]
+    if q.kind == "bus_v":
+        return lambda z, w: math.hypot(z[nx + k], z[nx + nb + k])
+    if q.kind == "bus_angle":
+        return lambda z, w: math.atan2(z[nx + nb + k], z[nx + k]) * scale
+    br = system.branches
 
-        def flow(z, w):
-            V = z[nx:nx + nb] + 1j * z[nx + nb:]
-            sf, _ = br.flows(V)
-            return sf[k].real if kind == "p" else sf[k].imag
-        return flow
-    raise KeyError(f"unknown output '{spec}': use a state, a signal, bus<ID>.v, bus<ID>.angle or "
-                   f"branch:<name>.p/.q (differences as 'A - B')")
+    def flow(z, w):
+        V = z[nx:nx + nb] + 1j * z[nx + nb:]
+        sf, _ = br.flows(V)
+        return (sf[k].real if q.kind == "branch_p" else sf[k].imag) * scale
+    return flow
 
 
 @_one_blas_thread

@@ -79,8 +79,14 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
     """Solve the case's power flow; raises :class:`PowerFlowError` on non-convergence.
 
     ``injections``: extra complex power injected at each bus (pu system base), e.g. wind farms whose
-    output follows from their wind speed.
+    output follows from their wind speed. A case with wind farms needs them: the network alone does not know
+    a farm's output (``wadc.sim.system.case_power_flow`` finds it from the farm's model).
     """
+    if case.wind_farm and injections is None:
+        raise CaseError(case.source, [f"wind_farm {', '.join(f.id for f in case.wind_farm)}: a farm's output "
+                                      f"follows from its model at its wind speed, which the network power flow "
+                                      f"does not have; solve with wadc.sim.system.case_power_flow(case) (what "
+                                      f"'wadc pf' and the simulator use), or pass the farms' injections"])
     bidx = case.bus_index()
     nb = len(case.bus)
     sbase = case.system.base_mva

@@ -38,6 +38,11 @@ class BusFault:
     r: float = 0.0
     x: float = 1e-5
 
+    @property
+    def end(self) -> float:
+        """When the disturbance is over: cleared, or (a permanent fault) when the faulted system begins."""
+        return self.t_on if self.t_off is None else self.t_off
+
     def actions(self, sim: Simulator) -> list[Action]:
         _positive_time("t_on", self.t_on)
         _positive_time("t_off", self.t_off)
@@ -61,6 +66,10 @@ class BranchTrip:
     t: float
     t_reclose: float | None = None
 
+    @property
+    def end(self) -> float:
+        return self.t if self.t_reclose is None else self.t_reclose
+
     def actions(self, sim: Simulator) -> list[Action]:
         _positive_time("t", self.t)
         _positive_time("t_reclose", self.t_reclose)
@@ -82,6 +91,10 @@ class InputStep:
     t: float
     relative: bool = False
 
+    @property
+    def end(self) -> float:
+        return self.t
+
     def actions(self, sim: Simulator) -> list[Action]:
         _positive_time("t", self.t)
         _finite_value(self.name, self.value)
@@ -101,6 +114,10 @@ class InputPulse:
     t: float
     duration: float
 
+    @property
+    def end(self) -> float:
+        return self.t + self.duration
+
     def actions(self, sim: Simulator) -> list[Action]:
         _positive_time("t", self.t)
         _finite_value(self.name, self.value)
@@ -119,6 +136,10 @@ class InputSeries:
     name: str
     times: list[float]
     values: list[float]
+
+    @property
+    def end(self) -> float:
+        return max(self.times)
 
     def actions(self, sim: Simulator) -> list[Action]:
         sim.input_slot(self.name)
@@ -143,6 +164,10 @@ class ParameterChange:
     value: float
     t: float
 
+    @property
+    def end(self) -> float:
+        return self.t
+
     def actions(self, sim: Simulator) -> list[Action]:
         _positive_time("t", self.t)
         sim.check_parameter(self.device, self.param, self.value)   # same rules as the case file, up front
@@ -151,3 +176,8 @@ class ParameterChange:
 
 
 Event = BusFault | BranchTrip | InputStep | InputPulse | InputSeries | ParameterChange
+
+
+def disturbance_end(events, default: float = 1.0) -> float:
+    """When the last of ``events`` is over (their ``end``): where a ringdown's damping window can start."""
+    return max((float(e.end) for e in events), default=default)

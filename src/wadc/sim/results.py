@@ -100,7 +100,6 @@ class Results:
         self.Z = Z
         self.W = W
         self.events = events
-        self._df = None
         self._cols = None
 
     def __len__(self) -> int:
@@ -113,10 +112,18 @@ class Results:
         return self.Z[:, nx:nx + nb] + 1j * self.Z[:, nx + nb:nx + 2 * nb]
 
     def state(self, name: str) -> np.ndarray:
-        return self.Z[:, self.system.state_names.index(name)]
+        """The time series of a state (e.g. 'G1.omega'); ``results[name]`` takes any column's name."""
+        try:
+            return self.Z[:, self.system.state_names.index(name)]
+        except ValueError:
+            raise KeyError(_unknown(name, "state", self.system.state_names)) from None
 
     def signal(self, name: str) -> np.ndarray:
-        return self.W[:, self.system.signal_names.index(name)]
+        """The time series of an algebraic signal (e.g. 'G1.Pe')."""
+        try:
+            return self.W[:, self.system.signal_names.index(name)]
+        except ValueError:
+            raise KeyError(_unknown(name, "signal", self.system.signal_names)) from None
 
     def __getitem__(self, name: str) -> np.ndarray:
         s = self.system
@@ -125,9 +132,17 @@ class Results:
         if name in s.state_names:
             return self.state(name)
         cols = self.columns()
-        if name not in cols:
-            raise KeyError(name)
-        return cols[name]
+        if name in cols:
+            return cols[name]
+        try:        # the names Simulator.get and linearize take (bus<ID>.angle in rad, branch:<name>.p in pu)
+            q = s.quantity(name)
+        except KeyError:
+            raise KeyError(_unknown(name, "column", list(cols))) from None
+        if q.kind == "bus_angle":
+            return np.angle(self.V[:, q.index]) * q.scale
+        sf, _ = s.branches.flows(self.V)
+        sf = sf[:, q.index] * self.branch_on[:, q.index]
+        return (sf.real if q.kind == "branch_p" else sf.imag) * q.scale
 
     def columns(self) -> dict[str, np.ndarray]:
         """Every recorded quantity by name: states, signals, bus voltages, branch flows (built once)."""
@@ -154,10 +169,10 @@ class Results:
         return cols
 
     def to_pandas(self):
+        """Every column (:meth:`columns`) against the time index ``t``: a new frame at each call, the caller's
+        to change."""
         import pandas as pd
-        if self._df is None:
-            self._df = pd.DataFrame(self.columns(), index=pd.Index(self.t, name="t"))
-        return self._df
+        return pd.DataFrame(self.columns(), index=pd.Index(self.t, name="t"), copy=True)
 
     def save(self, path: str | Path) -> Path:
         """Save as Parquet (.parquet) or CSV (.csv), atomically."""
@@ -175,3 +190,10 @@ class Results:
             df = self.to_pandas().reset_index()
             return atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
         raise ValueError(f"cannot save results as '{path.suffix}': use .parquet or .csv")
+
+
+def _unknown(name: str, kind: str, names: list[str]) -> str:
+    import difflib
+    close = difflib.get_close_matches(name, names, n=3, cutoff=0.75)
+    hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    return f"no {kind} named '{name}' in the results{hint}"

@@ -133,6 +133,7 @@ class Simulator:
     def add(self, *events: Event) -> "Simulator":
         for ev in events:
             for t, label, fn in ev.actions(self):
+                t = float(t)        # an int or float32 time would reach the compiled integrator as another type
                 if t < self.t - 1e-12:
                     raise ValueError(f"event '{label}' at t = {t} s is in the past (now {self.t} s)")
                 self._actions.append((t, label, fn))
@@ -263,45 +264,33 @@ class Simulator:
             raise ValueError(f"cannot set '{name}' to {value}: inputs must be finite")
         self.w[slot] = value
 
-    def _locate(self, name: str) -> tuple[str, int]:
+    def _locate(self, name: str):
         hit = self._name_cache.get(name)
-        if hit is not None:
-            return hit
-        s = self.system
-        if name in s.signal_names:
-            hit = ("w", s.signal_names.index(name))
-        elif name in s.state_names:
-            hit = ("z", s.state_names.index(name))
-        elif name.startswith("bus") and name.endswith((".v", ".angle")):
-            ident, kind = name[3:].split(".", 1)
-            hit = ("bus_" + kind, s.bus_position(int(ident)))
-        elif name.startswith("branch:") and name.endswith((".p", ".q")):
-            hit = ("branch_" + name[-1], s.branches.index(name[len("branch:"):-2]))
-        else:
-            raise KeyError(f"unknown variable '{name}': use a state, a signal, bus<ID>.v, bus<ID>.angle or "
-                           f"branch:<name>.p / .q")
-        self._name_cache[name] = hit
+        if hit is None:
+            hit = self._name_cache[name] = self.system.quantity(name)
         return hit
 
     def get(self, name: str) -> float:
-        """Current value of a state, signal, bus quantity (bus<ID>.v pu, bus<ID>.angle rad) or branch flow
-        (branch:<name>.p / .q, from end, pu system base)."""
-        kind, i = self._locate(name)
-        if kind == "w":
-            return float(self.w[i])
-        if kind == "z":
-            return float(self.z[i])
+        """Current value of a named quantity (:meth:`System.quantity`): a state, a signal, bus<ID>.v (pu),
+        bus<ID>.angle (rad) or .angle_deg, a branch's from-end flow branch:<name>.p / .q (pu system base) or
+        <name>.p_mw / .q_mvar."""
+        q = self._locate(name)
+        if q.kind == "w":
+            return float(self.w[q.index])
+        if q.kind == "z":
+            return float(self.z[q.index])
         nx, nb = self.system.nx, self.system.nb
-        if kind.startswith("branch"):
+        i = q.index
+        if q.kind.startswith("branch"):
             if not self._branch_on[i]:
                 return 0.0
             br = self.system.branches
             V = self.z[nx:nx + nb] + 1j * self.z[nx + nb:nx + 2 * nb]
             f, t = br.f[i], br.t[i]
             sf = V[f] * np.conj(br.yff[i] * V[f] + br.yft[i] * V[t])
-            return float(sf.real if kind == "branch_p" else sf.imag)
+            return float(sf.real if q.kind == "branch_p" else sf.imag) * q.scale
         vr, vi = self.z[nx + i], self.z[nx + nb + i]
-        return math.hypot(vr, vi) if kind == "bus_v" else math.atan2(vi, vr)
+        return math.hypot(vr, vi) if q.kind == "bus_v" else math.atan2(vi, vr) * q.scale
 
     # ---- stepping -----------------------------------------------------------------------------------
     def _ensure_capacity(self, extra: int) -> None:
@@ -486,6 +475,9 @@ class Simulator:
             dev = self._coi_deviation(Z[:, self._delta])
             k = int(np.argmax(np.abs(dev).max(axis=1) > limit))
             j = int(np.argmax(np.abs(dev[k])))
+            if self.record:        # the results end at the first point past the limit, as the run's report does
+                self._rec_pos[0] = start + k + 1
+                self._checked = start + k + 1
             raise LossOfSynchronism(float(T[k]), self._machines[j], math.degrees(dev[k, j]), self.max_angle_deg,
                                     results=self.results())
 
@@ -497,8 +489,12 @@ class Simulator:
 
     def advance(self, t_target: float) -> None:
         """Integrate to t_target, applying every event due on the way at its exact time."""
+        t_target = float(t_target)      # an int (run(10)) would select another, uncompiled integrator variant
         if not math.isfinite(t_target):
             raise ValueError(f"cannot advance to t = {t_target}: the target time must be finite")
+        if t_target < self.t - 1e-9:
+            raise ValueError(f"cannot advance to t = {t_target:g} s: the simulation is at t = {self.t:g} s already "
+                             f"(time only moves forward; its results so far: results())")
         while self._actions and self._actions[0][0] <= t_target + 1e-12:
             t_ev = self._actions[0][0]
             self._integrate(t_ev)

@@ -34,6 +34,15 @@ ROLE_ORDER = ("machine", "pss", "exciter", "governor")
 ROLE_SUFFIX = {"machine": "", "pss": ".pss", "exciter": ".exc", "governor": ".gov"}
 
 
+@dataclass(frozen=True)
+class Quantity:
+    """A named quantity's place: ``kind`` "z" (a state), "w" (a signal), "bus_v", "bus_angle", "branch_p" or
+    "branch_q"; ``index`` into z, w, the buses or the branches; ``scale`` from pu / rad to the name's unit."""
+    kind: str
+    index: int
+    scale: float = 1.0
+
+
 @dataclass
 class System:
     """Everything the integrator needs, plus the names that make its vectors readable."""
@@ -185,10 +194,36 @@ class System:
         return f"network current balance ({part} part) at bus {self.bus_ids[k]}"
 
     def bus_position(self, bus_id: int) -> int:
+        if isinstance(bus_id, bool) or not isinstance(bus_id, (int, np.integer)):
+            raise KeyError(f"bus {bus_id!r}: a bus is named by its integer id (e.g. 8), got a "
+                           f"{type(bus_id).__name__}")
         try:
-            return self.bus_ids.index(bus_id)
+            return self.bus_ids.index(int(bus_id))
         except ValueError:
             raise KeyError(f"no bus {bus_id} in case {self.case.system.name}") from None
+
+    def quantity(self, name: str) -> "Quantity":
+        """Where a named quantity lives, for ``Simulator.get``, ``linearize(outputs=...)`` and ``Results[...]``
+        alike. Names: a state ('G1.omega') or signal ('G1.Pe'); 'bus<ID>.v' (pu), 'bus<ID>.angle' (rad) or
+        'bus<ID>.angle_deg' (deg); a branch's from-end flow as 'branch:<name>.p' / '.q' (pu system base) or
+        '<name>.p_mw' / '<name>.q_mvar' (MW, Mvar: the results' column names)."""
+        if name in self.signal_names:
+            return Quantity("w", self.signal_names.index(name))
+        if name in self.state_names:
+            return Quantity("z", self.state_names.index(name))
+        head, _, kind = name.rpartition(".")
+        if head.startswith("bus") and head[3:].isdigit() and kind in ("v", "angle", "angle_deg"):
+            k = self.bus_position(int(head[3:]))
+            return Quantity("bus_v", k) if kind == "v" else \
+                Quantity("bus_angle", k, 1.0 if kind == "angle" else float(np.rad2deg(1.0)))
+        if head.startswith("branch:") and kind in ("p", "q"):
+            return Quantity("branch_" + kind, self.branches.index(head[len("branch:"):]))
+        if kind in ("p_mw", "q_mvar") and head in self.branches.names:
+            return Quantity("branch_" + kind[0], self.branches.index(head), self.case.system.base_mva)
+        hint = (" (a difference is written 'A - B', with spaces: branch names may hold '-')"
+                if "-" in name and " - " not in name else "")
+        raise KeyError(f"unknown quantity '{name}': use a state, a signal, bus<ID>.v, bus<ID>.angle (rad), "
+                       f"bus<ID>.angle_deg, branch:<name>.p / .q (pu) or <name>.p_mw / .q_mvar{hint}")
 
     def rhs(self, z: np.ndarray, w: np.ndarray | None = None, Y: np.ndarray | None = None) -> np.ndarray:
         """[f; g] at z (w defaults to the initial signals and is updated in place)."""
@@ -321,9 +356,15 @@ def case_power_flow(case: Case, enforce_q_limits: bool = True) -> tuple[PowerFlo
 
 
 def build_system(case: Case, pf: PowerFlowResult | None = None) -> System:
+    """The simulator's system for a case: its devices validated and initialised at the power flow (``pf``,
+    else solved here; a case with wind farms is always solved here, with the farms at their model's output,
+    :func:`case_power_flow`)."""
     devices = _checked_devices(case)
     farm_power: dict[str, complex] = {}
     if case.wind_farm:
+        if pf is not None:
+            raise ValueError(f"case {case.system.name} has wind farms: their output follows from their model at "
+                             f"the wind speed, so the system solves its own power flow (do not pass pf)")
         pf, farm_power = _wind_power_flow(case, devices)
     pf = pf or solve_power_flow(case)
     sbase = case.system.base_mva

@@ -48,8 +48,9 @@ from wadc.control.baselines import BASELINES, Baselines
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
 from wadc.control.training import SystemCache
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
+from wadc.sim.events import disturbance_end as last_end
 from wadc.sim.results import Results
-from wadc.sim.scenario import add_scenario
+from wadc.sim.scenario import add_scenario, to_events
 from wadc.sim.simulator import Simulator
 from wadc.sim.system import build_system
 
@@ -178,7 +179,7 @@ class Study:
         system = self.system_for(key, operating_point)
         sim = Simulator(system, step=STEP)
         if events is None:
-            events = add_scenario(sim, system.case, case).events
+            events = to_events(add_scenario(sim, system.case, case))
         else:
             sim.add(*events)
         ctrl = self.controller(key)
@@ -186,8 +187,7 @@ class Study:
         log = run_closed_loop(sim, ctrl, t_end, measurements=meas, supervisor=supervisor, progress=progress)
         res = sim.results()
         if disturbance_end is None:
-            ends = [getattr(e, "t_off", None) or (getattr(e, "t", 0) + getattr(e, "duration", 0)) for e in events]
-            disturbance_end = max(ends) if ends else 1.0
+            disturbance_end = last_end(events)
         metrics = metrics_of(res, log, disturbance_end)
         J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
         return Run(case, key, res, log, metrics, J, {"measurements": meas, "disturbance_end": disturbance_end,
