@@ -42,6 +42,14 @@ def _save_pair(folder, run_ids=("r1", "r1"), swap=False):
     return folder
 
 
+def _as_wadcs(folder):
+    """Mark ``folder`` as a result folder wadc wrote: a manifest of its command, wadc's version and every file
+    in it (what `--force` may replace)."""
+    files = {str(f.relative_to(folder)): "0" * 64 for f in folder.rglob("*") if f.is_file()}
+    (folder / "manifest.json").write_text(json.dumps({"command": "train", "versions": {"wadc": "0"},
+                                                      "files": files}))
+
+
 def _rewrite(src, dst, edit_header=None, edit_arrays=None):
     """Copy a weights file, editing its header or arrays without fixing the checksum."""
     with np.load(src, allow_pickle=False) as d:
@@ -63,8 +71,8 @@ def files(tmp_path_factory):
     f["swapped"] = _save_pair(d / "swapped", swap=True)
     f["mixed"] = _save_pair(d / "mixed", run_ids=("r1", "r2"))
     (d / "holder").mkdir()                # a result folder of wadc's with weights inside it
-    (d / "holder" / "manifest.json").write_text("{}")
     f["held"] = _save_pair(d / "holder" / "weights")
+    _as_wadcs(d / "holder")
     wac = f["good"] / "wac.npz"
     data = wac.read_bytes()
     (d / "truncated.npz").write_bytes(data[: len(data) // 2])
@@ -108,9 +116,17 @@ def files(tmp_path_factory):
     (d / "folder.csv").mkdir()
     (d / "full").mkdir()                  # an earlier result of wadc's (its manifest)
     (d / "full" / "old.txt").write_text("old result")
-    (d / "full" / "manifest.json").write_text("{}")
+    _as_wadcs(d / "full")
     (d / "foreign").mkdir()               # the user's own folder
     (d / "foreign" / "notes.txt").write_text("the user's")
+    (d / "foreign-manifest").mkdir()      # the user's own folder with a manifest.json of another tool's
+    (d / "foreign-manifest" / "src").mkdir()
+    (d / "foreign-manifest" / "src" / "thesis.tex").write_text("the user's")
+    (d / "foreign-manifest" / "manifest.json").write_text('{"name": "my-web-app"}')
+    (d / "added").mkdir()                 # a result of wadc's to which the user added a file
+    (d / "added" / "wac.npz").write_text("old result")
+    _as_wadcs(d / "added")
+    (d / "added" / "my-notes.md").write_text("the user's")
     return f
 
 
@@ -165,6 +181,10 @@ CLI = [
     ("train out is the user's folder", "train --quick --out {dir}/foreign --force", 2, "not a folder wadc wrote"),
     ("reproduce out is the user's folder", "reproduce --quick --out {dir}/foreign --force", 2,
      "not a folder wadc wrote"),
+    ("train out holds another tool's manifest.json", "train --quick --out {dir}/foreign-manifest --force", 2,
+     "its manifest.json is not one wadc wrote"),
+    ("evaluate out is wadc's with a file the user added", "evaluate --quick --out {dir}/added --force", 2,
+     "it holds 1 file(s) wadc did not write there: my-notes.md"),
     ("import-andes bad suffix", "import-andes x.xlsx --out {dir}/c.yaml", 2, "unknown suffix '.yaml'"),
     ("import-andes missing", "import-andes {dir}/nope.xlsx --out {dir}/c.toml", 2, "no such file"),
     ("import-andes dyr without raw", "import-andes {dir}/late.json --dyr {dir}/late.json --out {dir}/c.toml", 2,
@@ -231,6 +251,8 @@ def test_existing_result_is_kept_without_force(files):
     assert (files["dir"] / "existing.parquet").read_bytes() == b"old result"
     assert (files["dir"] / "full" / "old.txt").read_text() == "old result"
     assert (files["dir"] / "foreign" / "notes.txt").read_text() == "the user's"     # --force or not
+    assert (files["dir"] / "foreign-manifest" / "src" / "thesis.tex").read_text() == "the user's"
+    assert (files["dir"] / "added" / "my-notes.md").read_text() == "the user's"
     assert [p.name for p in files["dir"].iterdir() if ".partial-" in p.name] == []
 
 
@@ -424,7 +446,7 @@ def test_an_interrupted_command_keeps_the_previous_result(tmp_path, monkeypatch)
     out = tmp_path / "weights"
     out.mkdir()
     (out / "wac.npz").write_text("previous run")
-    (out / "manifest.json").write_text("{}")
+    _as_wadcs(out)
 
     def interrupted(folder, **kwargs):
         (folder / "wac.npz").write_text("half of a new run")
@@ -461,6 +483,40 @@ def test_hints_with_brackets_print_as_written(monkeypatch, tmp_path):
     src.write_bytes(b"x")
     r = runner.invoke(app, ["import-andes", str(src), "--out", str(tmp_path / "c.toml")])
     assert r.exit_code == 2 and "pip install 'wadc[andes]'" in r.output
+
+
+def test_an_interrupt_while_the_manifest_is_made_keeps_the_old_file_and_manifest(tmp_path, monkeypatch):
+    """The new file and its manifest replace the old pair together: an interrupt after the data is written
+    but before its manifest is ready (git, checksums: seconds for a large file) leaves the old pair."""
+    import wadc.io.output as output
+    out = tmp_path / "run.csv"
+    assert runner.invoke(app, ["simulate", "kundur-textbook", "--t-end", "0.1", "--out", str(out)]).exit_code == 0
+    before = (out.read_bytes(), (tmp_path / "run.csv.manifest.json").read_bytes())
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(output, "manifest", interrupted)
+    r = runner.invoke(app, ["simulate", "kundur-textbook", "--t-end", "0.2", "--out", str(out), "--force"])
+    assert r.exit_code == 130 and "unchanged" in r.output
+    assert (out.read_bytes(), (tmp_path / "run.csv.manifest.json").read_bytes()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.csv", "run.csv.manifest.json"]
+
+
+def test_islands_and_dead_buses_are_warned_of_and_kept_in_the_manifest(tmp_path):
+    raw = load_case("kundur-textbook").model_dump(by_alias=True, exclude={"source", "variant"})
+    raw["scenarios"] = {"cut": {"t_end": 1.0, "events": [
+        {"type": "branch_trip", "branch": "T1", "t": 0.2},            # G1 alone in its island
+        {"type": "branch_trip", "branch": "L6-7", "t": 0.3},          # bus 7 (and its load) cut off from all
+        {"type": "branch_trip", "branch": "L7-8a", "t": 0.3}, {"type": "branch_trip", "branch": "L7-8b", "t": 0.3}]}}
+    path = tmp_path / "cut.json"
+    path.write_text(json.dumps(raw))
+    out = tmp_path / "cut.csv"
+    r = runner.invoke(app, ["simulate", str(path), "--scenario", "cut", "--out", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    warnings = json.loads(r.stdout)["warnings"]
+    assert any("islands with machines G1 | G2, G3, G4" in w for w in warnings), warnings
+    assert any("bus(es) 7 cut off from every synchronous machine" in w for w in warnings), warnings
+    assert json.loads((tmp_path / "cut.csv.manifest.json").read_text())["warnings"] == warnings
 
 
 def test_result_files_follow_the_umask_and_carry_a_manifest(tmp_path):

@@ -418,12 +418,14 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
                 res = run_with_progress(sim, horizon, lambda t: prog.update(task, completed=t))
     except SimulationDiverged as exc:
         if out is not None and exc.results is not None and len(exc.results):
-            _save_results(exc.results, out, options, inputs, stopped=str(exc).split(" (results")[0])
+            _save_results(exc.results, out, options, inputs, stopped=str(exc).split(" (results")[0],
+                          warnings=sim.warnings)
             err_console.plain(f"results up to t = {exc.results.t[-1]:.4f} s saved to {out}")
         raise
-    pending = sim.note_pending()
+    sim.note_pending()
+    pending = list(sim.warnings)        # events never applied, and islands formed (their machines unchecked)
     if out is not None:
-        _save_results(res, out, options, inputs)
+        _save_results(res, out, options, inputs, warnings=pending)
     summary = {"case": case, "variant": variant, "scenario": scenario, "t_end": horizon, "step": step,
                "steps": sim.stats["steps"], "newton_iterations": sim.stats["iterations"],
                "jacobians": sim.stats["jacobians"], "events": _event_rows(sim.log), "warnings": pending,
@@ -449,9 +451,11 @@ def _event_rows(log) -> list[dict]:
     return [{"t": float(t), "event": label} for t, label in log]
 
 
-def _save_results(res, out: Path, options: dict, inputs: list, stopped: str | None = None) -> None:
+def _save_results(res, out: Path, options: dict, inputs: list, stopped: str | None = None,
+                  warnings: list[str] = ()) -> None:
     from wadc.io.output import write_file_with_manifest
-    write_file_with_manifest(out, res.save, "simulate", options, inputs=inputs, stopped=stopped)
+    write_file_with_manifest(out, res.save, "simulate", options, inputs=inputs, stopped=stopped,
+                             warnings=list(warnings))
 
 
 @app.command()

@@ -130,8 +130,9 @@ def check_dir_target(path: str | Path, force: bool, what: str = "--out") -> Path
         raise OutputError(f"{what} '{path}' is the current folder or holds it; give a folder of its own, "
                           f"e.g. {what} out/run")
     if path.is_dir() and any(path.iterdir()):
-        if not (path / MANIFEST).is_file():
-            raise OutputError(f"{what} '{path}' is not empty and is not a folder wadc wrote (no {MANIFEST}); "
+        foreign = _not_wadcs(path)
+        if foreign:
+            raise OutputError(f"{what} '{path}' is not empty and is not a folder wadc wrote ({foreign}); "
                               f"wadc replaces only its own result folders, even with --force: choose another "
                               f"folder")
         if not force:
@@ -139,6 +140,28 @@ def check_dir_target(path: str | Path, force: bool, what: str = "--out") -> Path
                               f"(or choose another folder)")
     _probe_writable(path.parent if path.parent != Path("") else Path("."), what)
     return path
+
+
+def _not_wadcs(folder: Path) -> str:
+    """Why ``folder`` is not a result folder wadc wrote ("" when it is): its manifest must be wadc's (a
+    command, wadc's version, the files written) and every file in it one the manifest lists, so that
+    replacing it removes nothing the user put there."""
+    try:
+        info = json.loads((folder / MANIFEST).read_text())
+    except FileNotFoundError:
+        return f"no {MANIFEST}"
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return f"its {MANIFEST} is not one wadc wrote"
+    if not (isinstance(info, dict) and isinstance(info.get("command"), str) and isinstance(info.get("files"), dict)
+            and isinstance(info.get("versions"), dict) and "wadc" in info["versions"]):
+        return f"its {MANIFEST} is not one wadc wrote"
+    extra = sorted(str(f.relative_to(folder)) for f in folder.rglob("*")
+                   if (f.is_file() or f.is_symlink()) and f.name != MANIFEST
+                   and str(f.relative_to(folder)) not in info["files"])
+    if extra:
+        return (f"it holds {len(extra)} file(s) wadc did not write there: {', '.join(extra[:3])}"
+                + (", ..." if len(extra) > 3 else ""))
+    return ""
 
 
 def manifest(command: str, options: dict, seed: int | None, inputs: Iterable[str | Path] = (),
@@ -204,15 +227,35 @@ class OutputFolder:
 
 
 def write_file_with_manifest(path: str | Path, save, command: str, options: dict, seed: int | None = None,
-                             inputs: Iterable[str | Path] = (), stopped: str | None = None) -> Path:
+                             inputs: Iterable[str | Path] = (), stopped: str | None = None,
+                             warnings: list[str] = ()) -> Path:
     """Write one result file with ``save(path)`` (atomic itself) and its sidecar manifest. ``stopped``: why
-    the run ended early (a diverged run's results so far): the manifest then says ``complete`` false and why."""
+    the run ended early (a diverged run's results so far): the manifest then says ``complete`` false and why;
+    ``warnings``: what the run warned of (listed in the manifest)."""
     started = time.time()
     path = Path(path)
-    save(path)
-    info = manifest(command, options, seed, inputs, started)
-    if stopped is not None:
-        info["complete"], info["stopped"] = False, stopped
-    info["files"] = {path.name: sha256_file(path)}
-    atomic_write(Path(f"{path}.{MANIFEST}"), lambda t: Path(t).write_text(json.dumps(info, indent=1)))
+    sidecar = Path(f"{path}.{MANIFEST}")
+    # the file and its manifest are both complete before either replaces the old pair, so an interrupt
+    # leaves the old pair or the new one (or, within the two renames, the new file without a manifest),
+    # never the new file beside the old manifest
+    tmp = path.parent / f".{path.stem}.partial-{os.getpid()}{path.suffix}"
+    tmp_manifest = path.parent / f".{path.name}.partial-{os.getpid()}.{MANIFEST}"
+    try:
+        save(tmp)
+        info = manifest(command, options, seed, inputs, started)
+        if stopped is not None:
+            info["complete"], info["stopped"] = False, stopped
+        if warnings:
+            info["warnings"] = list(warnings)
+        info["files"] = {path.name: sha256_file(tmp)}
+        tmp_manifest.write_text(json.dumps(info, indent=1))
+        os.chmod(tmp_manifest, umask_mode(0o666))
+        if sidecar.exists():
+            os.unlink(sidecar)
+        os.replace(tmp, path)
+        os.replace(tmp_manifest, sidecar)
+    finally:
+        for t in (tmp, tmp_manifest):
+            if t.exists():
+                t.unlink()
     return path

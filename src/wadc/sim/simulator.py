@@ -156,13 +156,19 @@ class Simulator:
         their own island (a machine islanded alone drifts freely and is not checked), named in
         ``warnings``."""
         n = self._delta.size
-        if n < 2:
-            return
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import connected_components
         b, on, nb = self.system.branches, self._branch_on, self.system.nb
         graph = coo_matrix((np.ones(int(on.sum())), (b.f[on], b.t[on])), shape=(nb, nb))
         _, label = connected_components(graph, directed=False)
+        dead = [self.system.bus_ids[k] for k in np.flatnonzero(~np.isin(label, label[self._gen_bus]))]
+        if dead and n:
+            note = (f"t = {self.t:g} s: bus(es) {', '.join(map(str, dead[:10]))}{' ...' if len(dead) > 10 else ''} "
+                    f"cut off from every synchronous machine: de-energised, their loads and farms lost")
+            if note not in self.warnings:
+                self.warnings.append(note)
+        if n < 2:
+            return
         island = self._island = label[self._gen_bus]
         self._coi_weights_one_island()
         if np.unique(island).size > 1:
