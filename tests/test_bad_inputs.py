@@ -78,6 +78,12 @@ def files(tmp_path_factory):
     (d / "truncated.npz").write_bytes(data[: len(data) // 2])
     (d / "empty.npz").write_bytes(b"")
     (d / "text.npz").write_text("hello, not weights")       # numpy would call it pickled data, loadable unsafely
+    (d / "pk.npz").write_bytes(b"PK" + bytes(range(200)))    # a zip's two letters, then noise
+    import zipfile
+    with zipfile.ZipFile(d / "member.npz", "w") as z:        # numpy hands back a member that is not .npy as bytes
+        z.writestr("__header__.npy", b"garbage")
+    with zipfile.ZipFile(d / "member-sb3.npz", "w") as z:
+        z.writestr("config_json.npy", b"garbage")
     np.savez(d / "object.npz", **{"__header__": np.frombuffer(b"{}", dtype=np.uint8)},
              x=np.array([{"a": 1}], dtype=object))
     _rewrite(wac, d / "int.npz", edit_arrays=lambda a: a.__setitem__("action.W1", a["action.W1"].astype(np.int64)))
@@ -210,6 +216,11 @@ CLI = [
     ("weights .npy", f"simulate {W} --controller wac --weights {{dir}}/single.npz", 2, "single .npy"),
     ("weights a text file", f"simulate {W} --controller wac --weights {{dir}}/text.npz", 2,
      "not an .npz archive (it starts with b'hell')"),
+    ("weights PK then noise", f"simulate {W} --controller wac --weights {{dir}}/pk.npz", 2, "not an .npz archive"),
+    ("weights member not .npy", f"simulate {W} --controller wac --weights {{dir}}/member.npz", 2,
+     "member '__header__' is not a .npy array"),
+    ("sb3 policy member not .npy", "simulate kundur-wind --controller sb3 --scenario case1-vref --weights "
+     "{dir}/member-sb3.npz", 2, "member 'config_json' is not a .npy array"),
     ("reproduce swapped weights", "reproduce --weights {swapped} --out {dir}/r1", 2, "'wac-no-wind' weights"),
     ("reproduce mixed weights", "reproduce --weights {mixed} --out {dir}/r2", 2, "different training runs"),
     # cases and events
@@ -572,3 +583,12 @@ def test_loss_of_synchronism_is_judged_within_each_island(pss):
     again.add(BranchTrip("T1", 1.0, 1.1))
     assert again.run(2.0).t[-1] == 2.0 and not any("islands" in w for w in again.warnings[1:])
     assert again._coi_w is not None
+
+
+def test_import_andes_of_a_corrupt_file_names_the_file_and_the_reader_error(tmp_path):
+    pytest.importorskip("andes")
+    for name, content in (("bad.xlsx", b"garbage"), ("bad.json", b'{"x":')):
+        (tmp_path / name).write_bytes(content)
+        r = runner.invoke(app, ["import-andes", str(tmp_path / name), "--out", str(tmp_path / "c.toml")])
+        assert r.exit_code == 2 and f"invalid case {tmp_path / name}" in r.output, r.output
+        assert "ANDES could not read this file" in r.output and not (tmp_path / "c.toml").exists()

@@ -89,6 +89,33 @@ def test_unknown_field(raw):
     assert "line #1" in msg and "unknown field" in msg
 
 
+def test_a_transformer_from_a_bus_to_itself(raw):
+    msg = _err(raw, lambda d: d["transformer"][0].update({"to": d["transformer"][0]["from"]}))
+    assert "transformer #1 (T1): connects bus 1 to itself" in msg and "islanded" not in msg
+
+
+def test_empty_ids_and_a_load_named_as_a_generators_controller(raw):
+    def mutate(d):
+        d["generator"][1]["id"] = " "
+        d["load"][0]["id"] = "G1.exc"       # would shadow G1's exciter in events and results
+    msg = _err(raw, mutate)
+    assert "generator #2, field 'id': empty" in msg
+    assert "load G1.exc: id is the name of generator G1's controller" in msg
+
+
+def test_a_key_given_twice_in_a_json_case(raw, tmp_path):
+    text = json.dumps(raw)[:-1] + ', "system": {"frequency_hz": 50}}'      # json.loads would keep the last
+    path = tmp_path / "twice.json"
+    path.write_text(text)
+    with pytest.raises(CaseError, match="key 'system' is given twice"):
+        load_case(str(path))
+
+
+def test_a_model_name_that_is_not_a_string(raw):
+    msg = _err(raw, lambda d: d["generator"][0].update({"exciter": {"model": 5}}), devices=True)
+    assert "a model name is a string, got 5" in msg
+
+
 def test_unknown_device_model(raw):
     msg = _err(raw, lambda d: d["generator"][0].update({"exciter": {"model": "SEXS9"}}), devices=True)
     assert "generator G1, exciter" in msg and "unknown exciter model 'SEXS9'" in msg

@@ -129,6 +129,12 @@ def test_pf_marks_a_generator_at_its_reactive_limit_and_can_ignore_limits(tmp_pa
     assert not any(g["at_q_limit"] for g in held["generators"][1:])
     table = runner.invoke(app, ["pf", str(path)]).stdout
     assert "at limit" in table and "-inf .. 100" in table
+    assert not any(g["outside_q_range"] for g in held["generators"]) and free["generators"][0]["outside_q_range"]
+    raw["generator"][2].update(q_min_mvar=-10.0, q_max_mvar=10.0)    # G3, the slack, needs 176 Mvar
+    path.write_text(json.dumps(raw))
+    r = runner.invoke(app, ["pf", str(path), "--json"])
+    g3 = json.loads(r.stdout)["generators"][2]
+    assert g3["outside_q_range"] and "the slack bus holds its voltage regardless" in r.stderr
 
 
 def test_eig_never_leaves_out_an_unstable_mode(monkeypatch):

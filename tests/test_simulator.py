@@ -204,3 +204,10 @@ def test_disturbance_end_of_each_event_type():
     assert ParameterChange("G1.exc", "KA", 100.0, 2.5).end == 2.5
     assert disturbance_end([BusFault(8, 1.0, 1.1), BranchTrip("L7-8a", 1.1, 1.6)]) == 1.6
     assert disturbance_end([]) == 1.0
+
+
+def test_a_bus_left_with_nothing_connected_is_named_when_the_network_goes_singular(textbook):
+    sim = Simulator(textbook("st1a-pss"))
+    sim.add(BranchTrip("L5-6", 1.0), BranchTrip("T1", 1.0))      # bus 5 keeps no branch
+    with pytest.raises(SimulationDiverged, match=r"bus\(es\) 5 cut off from every synchronous machine"):
+        sim.run(2.0)

@@ -152,7 +152,7 @@ def _check_record_size(system, t_end: float, step: float) -> None:
     rows = t_end / step + 1
     size = 2 * rows * (system.n + system.w0.size + 1) * 8        # buffers grow by doubling
     if size > MAX_RECORD_BYTES:
-        raise UsageError(f"--t-end {t_end:g} s with --step {step:g} s records about {size / 1024 ** 3:.1f} GiB "
+        raise UsageError(f"--t-end {t_end:g} s with --step {step:g} s records about {size / 1024 ** 3:.3g} GiB "
                          f"(limit {MAX_RECORD_BYTES / 1024 ** 3:g} GiB); shorten the run or take a longer step")
 
 
@@ -261,8 +261,16 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
              "q_min_mvar": g.q_min_mvar, "q_max_mvar": g.q_max_mvar,
              "at_q_limit": types[bidx[g.bus]] == "PQ (Q limit)"}
             for g, p, q in zip(c.generator, res.gen_p, res.gen_q)]
+    for x in gens:      # a slack (or, without limits, any) generator is not held to its range: say so
+        lo, hi = x["q_min_mvar"], x["q_max_mvar"]
+        x["outside_q_range"] = bool((lo is not None and x["q_mvar"] < lo - 1e-6)
+                                    or (hi is not None and x["q_mvar"] > hi + 1e-6))
     farms = [{"id": f.id, "bus": f.bus, "wind_ms": f.wind_speed, "p_mw": float(farm_power[f.id].real * f.mva_base),
               "q_mvar": float(farm_power[f.id].imag * f.mva_base)} for f in c.wind_farm]
+    for x in gens:
+        if x["outside_q_range"]:
+            _warn(f"generator {x['id']}: Q {x['q_mvar']:.1f} Mvar is outside its range {x['q_min_mvar']} .. "
+                  f"{x['q_max_mvar']} Mvar ({'the slack bus holds its voltage regardless' if types[bidx[x['bus']]] == 'slack' else 'reactive limits ignored'})")
     if as_json:
         print(json.dumps({"buses": buses, "generators": gens, "wind_farms": farms, "iterations": res.iterations}))
         return
@@ -282,7 +290,8 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
         span = "" if lo is None and hi is None else f"{'-inf' if lo is None else f'{lo:g}'} .. " \
                                                      f"{'inf' if hi is None else f'{hi:g}'}"
         g.add_row(escape(x["id"]), str(x["bus"]), f"{x['p_mw']:.1f}", f"{x['q_mvar']:.1f}",
-                  span + (" [bold yellow]at limit[/]" if x["at_q_limit"] else ""))
+                  span + (" [bold yellow]at limit[/]" if x["at_q_limit"] else "")
+                  + (" [bold red]outside[/]" if x["outside_q_range"] else ""))
     console.print(g)
     if farms:
         w = Table(title="wind farms")

@@ -58,11 +58,27 @@ def _resolve(name_or_path: str | Path) -> tuple[str, str]:
                            f"{', '.join(bundled_cases())}"])
 
 
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """JSON objects as TOML tables are: a key given twice is an error (json keeps the last, silently)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
 def _parse(text: str, source: str) -> dict[str, Any]:
     try:
         if source.endswith(".json"):
-            return json.loads(text)
+            return json.loads(text, object_pairs_hook=_no_duplicate_keys)
         return tomllib.loads(text)
+    except _DuplicateKey as exc:
+        raise CaseError(source, [f"not valid as a case: key '{exc}' is given twice in one object"]) from None
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
         raise CaseError(source, [f"not valid {'JSON' if source.endswith('.json') else 'TOML'}: {exc}"]) from None
 
@@ -148,6 +164,8 @@ def check_topology(case: Case) -> list[str]:
         label = f"transformer #{k + 1} ({tr.id or f'{tr.from_bus}-{tr.to_bus}'})"
         ref(label, "from", tr.from_bus)
         ref(label, "to", tr.to_bus)
+        if tr.from_bus == tr.to_bus:
+            problems.append(f"{label}: connects bus {tr.from_bus} to itself")
     for k, sh in enumerate(case.shunt):
         ref(f"shunt #{k + 1}", "bus", sh.bus)
     for k, ld in enumerate(case.load):
@@ -165,9 +183,20 @@ def check_topology(case: Case) -> list[str]:
         for ident, n in Counter(x.id for x in items if x.id is not None).items():
             if n > 1:
                 problems.append(f"{kind} {ident}: duplicate {kind} id ({n} share it)")
+    for kind, items in (("generator", case.generator), ("wind_farm", case.wind_farm), ("load", case.load),
+                        ("shunt", case.shunt), ("line", case.line), ("transformer", case.transformer)):
+        for k, x in enumerate(items):
+            if x.id is not None and not x.id.strip():
+                problems.append(f"{kind} #{k + 1}, field 'id': empty (give it a name, or leave it out where an id "
+                                f"is optional)")
     machines = {g.id for g in case.generator} | {f.id for f in case.wind_farm}
     for ident in sorted({ld.id for ld in case.load if ld.id is not None} & machines):
         problems.append(f"load {ident}: id also used by a generator or wind farm (device names must be unique)")
+    # a generator's controllers are devices '<id>.exc', '<id>.pss', '<id>.gov' (events and results name them so)
+    controllers = {g.id + suffix for g in case.generator for suffix in (".exc", ".pss", ".gov")}
+    for ident in sorted({ld.id for ld in case.load if ld.id is not None} & controllers):
+        problems.append(f"load {ident}: id is the name of generator {ident.rsplit('.', 1)[0]}'s controller "
+                        f"(device names must be unique)")
     gen_ids = Counter(g.id for g in case.generator)
     for gid, n in gen_ids.items():
         if n > 1:

@@ -96,7 +96,10 @@ def load_andes_system(path: str | Path, dyr: str | Path | None = None):
     kwargs: dict[str, Any] = {"no_output": True, "default_config": True}
     if dyr is not None:
         kwargs["addfile"] = str(dyr)
-    ss = andes.load(path, setup=True, **kwargs)
+    try:
+        ss = andes.load(path, setup=True, **kwargs)
+    except Exception as exc:        # ANDES's parsers raise what their readers raise (zip, json, xlsx, raw)
+        raise CaseError(path, [f"ANDES could not read this file ({type(exc).__name__}: {exc})"]) from None
     if ss is None:
         raise CaseError(path, ["ANDES could not parse this file"])
     return ss

@@ -99,13 +99,33 @@ def open_npz(path: Path):
     unknown file and suggest loading it unsafely)."""
     with open(path, "rb") as fh:
         head = fh.read(4)
-    if head[:2] != b"PK":
+    if head not in (b"PK\x03\x04", b"PK\x05\x06"):       # a zip's first member, or an empty zip
         what = "a single .npy array" if head == b"\x93NUM" else f"it starts with {head!r}"
         raise WeightsError(f"{path}: not an .npz archive ({what})")
     try:
-        return np.load(path, allow_pickle=False)
+        return _PlainArrays(np.load(path, allow_pickle=False), path)
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
         raise WeightsError(f"{path}: not a readable .npz of plain arrays ({exc})") from None
+
+
+class _PlainArrays:
+    """An open .npz whose members must be .npy arrays: numpy hands back the raw bytes of any other member."""
+
+    def __init__(self, npz, path: Path):
+        self._npz, self._path = npz, path
+        self.files = npz.files
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        value = self._npz[name]
+        if not isinstance(value, np.ndarray):
+            raise WeightsError(f"{self._path}: member '{name}' is not a .npy array (not a wadc weights file)")
+        return value
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._npz.close()
 
 
 def load_weights(path: str | Path, kind: str | None = None) -> Weights:

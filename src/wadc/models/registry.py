@@ -54,7 +54,8 @@ def lookup(role: str, table: dict, where: str) -> tuple[type[ModelType] | None, 
     """The model class named by a device table, or a problem message."""
     name = table.get("model")
     if not isinstance(name, str):
-        return None, [f"{where}, field 'model': missing model name (one of {', '.join(MODELS[role])})"]
+        what = "missing model name" if name is None else f"a model name is a string, got {name!r}"
+        return None, [f"{where}, field 'model': {what} (one of {', '.join(MODELS[role])})"]
     cls = MODELS[role].get(name.upper())
     if cls is None:
         return None, [f"{where}, field 'model': unknown {role} model '{name}' "

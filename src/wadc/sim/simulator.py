@@ -491,6 +491,9 @@ class Simulator:
         eq = self.system.equation_name(worst)
         if worst >= 0 and not math.isfinite(residual):
             eq += " (not finite)"      # a NaN or inf residual or derivative, named where it appeared
+        cut = [w for w in self.warnings if "cut off from every synchronous machine" in w]
+        if cut:                        # a bus with nothing left connected makes the network singular
+            eq += f"; {cut[-1]}"
         raise SimulationDiverged(float(t), eq, float(residual), results=self.results())
 
     def advance(self, t_target: float) -> None:
