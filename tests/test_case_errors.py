@@ -241,3 +241,12 @@ def test_a_case_file_with_a_byte_order_mark_loads(tmp_path):
     text = (resources.files("wadc.case") / "data" / "kundur-textbook.toml").read_text(encoding="utf-8")
     (tmp_path / "bom.toml").write_bytes(b"\xef\xbb\xbf" + text.encode())
     assert load_case(tmp_path / "bom.toml").system.name == load_case("kundur-textbook").system.name
+
+
+def test_a_scenario_naming_a_missing_bus_or_branch_is_refused_on_load(raw):
+    def mutate(d):
+        d["scenarios"]["trip-tie"]["events"][0]["branch"] = "L8-9z"
+        d["scenarios"]["fault-bus8"]["events"][0]["bus"] = 88
+    msg = _err(raw, mutate)
+    assert "scenario 'fault-bus8', event #1 (bus_fault), field 'bus': unknown bus 88" in msg
+    assert "scenario 'trip-tie', event #1 (branch_trip), field 'branch': no branch named 'L8-9z'" in msg

@@ -25,6 +25,8 @@ from wadc.sim.system import System
 
 @dataclass
 class Mode:
+    """One eigenvalue of the linearised system with its normalised participation factors (state -> |p|,
+    largest first) and its right eigenvector (``shape``, for mode shapes)."""
     eigenvalue: complex
     participation: dict[str, float]   # state -> normalised |p|, largest first
     shape: dict[str, complex] = field(default_factory=dict)  # right eigenvector, normalised
@@ -54,6 +56,8 @@ class Mode:
 
 @dataclass
 class LinearModel:
+    """dx/dt = A x + B u, y = C x + D u about an operating point, the algebraic network eliminated; rows
+    and columns named by ``states``, ``inputs`` and ``outputs`` (:func:`linearize`)."""
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
@@ -63,9 +67,11 @@ class LinearModel:
     outputs: list[str]
 
     def eigenvalues(self) -> np.ndarray:
+        """The eigenvalues of A (1/s), unordered."""
         return np.linalg.eigvals(self.A)
 
     def modes(self) -> list[Mode]:
+        """Every eigenvalue with its participation factors and mode shape, one per complex pair."""
         return modes_of(self.A, self.states)
 
     def transfer(self, s: complex | np.ndarray, out: int = 0, inp: int = 0):

@@ -219,6 +219,7 @@ def check_topology(case: Case) -> list[str]:
         problems.append(f"generator: more than one slack generator ({', '.join(g.id for g in slacks)})")
 
     problems += _scenario_times(case)
+    problems += _scenario_targets(case, ids, set(branch_names))
     if problems:
         return problems
 
@@ -247,6 +248,21 @@ def _event_times(ev) -> list[float]:
     if getattr(ev, "duration", None) is not None:
         times.append(ev.t + ev.duration)
     return times + list(getattr(ev, "times", []))
+
+
+def _scenario_targets(case: Case, bus_ids: set[int], branch_names: set[str]) -> list[str]:
+    """A scenario's faults and trips name buses and branches of the case (inputs and devices are checked
+    against the device models when the system is built)."""
+    problems = []
+    for name, sc in case.scenarios.items():
+        for k, ev in enumerate(sc.events):
+            where = f"scenario '{name}', event #{k + 1} ({ev.type})"
+            if ev.type == "bus_fault" and ev.bus not in bus_ids:
+                problems.append(f"{where}, field 'bus': unknown bus {ev.bus}")
+            if ev.type == "branch_trip" and ev.branch not in branch_names:
+                problems.append(f"{where}, field 'branch': no branch named '{ev.branch}'; branches: "
+                                f"{', '.join(sorted(branch_names))}")
+    return problems
 
 
 def _scenario_times(case: Case) -> list[str]:

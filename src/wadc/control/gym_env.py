@@ -71,6 +71,8 @@ class WideAreaDampingEnv(gym.Env):
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """A new episode: a random training disturbance, operating point and communication condition
+        (``seed`` makes the draw repeatable); returns (observation, info)."""
         super().reset(seed=seed)
         if seed is not None:
             self._seed, self._episode = seed, 0
@@ -94,6 +96,8 @@ class WideAreaDampingEnv(gym.Env):
         return self._observe(), {"disturbance": dist}
 
     def step(self, action):
+        """One PMU frame: ``action`` in [-1, 1] per channel (scaled by u_max, passed through the supervisor);
+        returns (observation, reward = minus the critic's utility, terminated, truncated, info)."""
         a = np.clip(np.asarray(action, dtype=float).reshape(N_U), -1.0, 1.0) * self._scaler.mask
         u = self.supervisor.filter(self.sim.t, self.channels, a * self.config.u_max, self._state)
         for c, v in zip(self.channels, u):

@@ -91,6 +91,11 @@ def atomic_write(path: str | Path, write) -> Path:
 
 
 class Results:
+    """A run's record: times ``t``, states ``Z``, signals ``W``, the events applied, the branches in service.
+    ``results[name]`` gives any quantity by name (states, signals, bus<ID>.v, bus<ID>.angle_deg,
+    <branch>.p_mw / .q_mvar, and the forms :meth:`System.quantity` takes); :meth:`to_pandas` a DataFrame
+    indexed by ``t``; :meth:`save` a Parquet or CSV file."""
+
     def __init__(self, system, t: np.ndarray, Z: np.ndarray, W: np.ndarray, events: list[tuple[float, str]],
                  branch_on: np.ndarray | None = None):
         self.system = system

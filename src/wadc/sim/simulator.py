@@ -62,6 +62,13 @@ STEP_TOL = 1e-5
 
 
 class Simulator:
+    """Time-domain simulation of a :class:`~wadc.sim.system.System` (the DAE by the trapezoidal rule with
+    Newton, ``step`` s; adaptive up to ``max_step`` if given). Add events (:meth:`add`), then :meth:`run` to
+    an end time, or step it with :meth:`advance`, :meth:`get` and :meth:`set` for control in the loop;
+    :meth:`results` holds every recorded point. A run that diverges or loses synchronism (a machine more than
+    ``max_angle_deg`` from its island's centre of inertia) raises with the time, the cause and the results so
+    far; ``warnings`` lists what the run noticed (islands, events never applied)."""
+
     def __init__(self, system: System, step: float = 0.005, tol: float = 1e-6, max_iter: int = 12,
                  record: bool = True, max_angle_deg: float | None = 180.0, sparse: bool | None = None,
                  rate_test: bool = True, max_step: float | None = None, step_tol: float = STEP_TOL):
@@ -131,6 +138,8 @@ class Simulator:
 
     # ---- events ------------------------------------------------------------------------------------
     def add(self, *events: Event) -> "Simulator":
+        """Schedule events (:mod:`wadc.sim.events`), checked now against this system; applied at their exact
+        times during :meth:`advance` / :meth:`run`."""
         for ev in events:
             for t, label, fn in ev.actions(self):
                 t = float(t)        # an int or float32 time would reach the compiled integrator as another type
@@ -516,6 +525,7 @@ class Simulator:
         self._integrate(t_target)
 
     def run(self, t_end: float) -> Results:
+        """Advance to ``t_end`` (s), note events left for after it in ``warnings``, return the results."""
         self.advance(t_end)
         self.note_pending()
         return self.results()
@@ -528,6 +538,7 @@ class Simulator:
         return new
 
     def results(self) -> Results:
+        """Every point recorded so far (two rows at an event time: before and after it)."""
         n = int(self._rec_pos[0])
         on = np.empty((n, self._branch_on.size), dtype=bool)
         for (start, mask), nxt in zip(self._branch_history, self._branch_history[1:] + [(n, None)]):

@@ -873,9 +873,14 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
         _, still, _ = controller_notes(study, need)       # frozen ablations share their base's weights
         notes += [f"`{key}`: no {Path(weights_dir) / (key + '.npz')}" for key in still]
         return notes, None
-    from wadc.studies.reproduce import TRAINING, train_controllers
+    from wadc.studies.reproduce import TRAINED, TRAINING, train_controllers
     budget = "quick" if quick else "full"
-    note(f"training {', '.join(need)} ({budget} budget)")
+    # what the budget trains (with the initial weights of each), and which asked-for critics it leaves out
+    made = [k for k in TRAINED[budget]] + [i for i, base in INIT.items() if base in TRAINED[budget]]
+    served = [k for k in need if FROZEN.get(k, k) in made]
+    left = [k for k in need if k not in served and k != "sb3"]
+    note(f"training {', '.join(TRAINED[budget])} ({budget} budget) for {', '.join(served) or 'none'}"
+         + (f"; not trained by this budget: {', '.join(left)}" if left else ""))
     t0 = time.perf_counter()
     trained = train_controllers(scratch, seed=seed, budget=budget, progress=note)
     study.weights.update({k: v for k, v in trained.items() if k in weight_keys})

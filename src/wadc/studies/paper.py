@@ -134,6 +134,8 @@ class Study:
         return TeacherLaw.from_config(loaded.config, loaded.spec)
 
     def controller(self, key: str):
+        """A fresh wide-area controller for a study key (``none``, ``pss``, ``conv-wac``, the baselines, the
+        trained critics and their ablations); a trained one needs its weights in ``weights``."""
         if key in ("none", "pss"):
             return NoWideArea()
         if key == "conv-wac":
