@@ -133,6 +133,7 @@ def files(tmp_path_factory):
     (d / "added" / "wac.npz").write_text("old result")
     _as_wadcs(d / "added")
     (d / "added" / "my-notes.md").write_text("the user's")
+    (d / "added" / ".DS_Store").write_text("a file browser's")     # not counted: only my-notes.md is named
     return f
 
 

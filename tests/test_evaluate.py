@@ -256,7 +256,8 @@ def test_bad_options_are_clear_errors(tmp_path, args, message):
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "precious.txt").write_text("keep me")
     (tmp_path / "earlier").mkdir()          # an earlier result (its manifest)
-    (tmp_path / "earlier" / "manifest.json").write_text("{}")
+    (tmp_path / "earlier" / "manifest.json").write_text(json.dumps({"command": "evaluate", "files": {},
+                                                                   "versions": {"wadc": "0"}}))
     args = [a.format(empty=tmp_path / "empty", missing=tmp_path / "missing", other=tmp_path / "other",
                      swapped=tmp_path / "swapped", earlier=tmp_path / "earlier") for a in args]
     res = CliRunner().invoke(app, ["evaluate", "--out", str(tmp_path / "ev"), "--quick", *args])

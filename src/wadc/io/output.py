@@ -29,6 +29,8 @@ from wadc.errors import OutputError
 from wadc.sim.results import atomic_write, umask_mode
 
 MANIFEST = "manifest.json"
+#: what file browsers leave in a folder they showed: no reason to keep a wadc result from being replaced
+FILE_BROWSER_LITTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini"})
 
 
 def _finite_or_null(obj):
@@ -156,7 +158,7 @@ def _not_wadcs(folder: Path) -> str:
             and isinstance(info.get("versions"), dict) and "wadc" in info["versions"]):
         return f"its {MANIFEST} is not one wadc wrote"
     extra = sorted(str(f.relative_to(folder)) for f in folder.rglob("*")
-                   if (f.is_file() or f.is_symlink()) and f.name != MANIFEST
+                   if (f.is_file() or f.is_symlink()) and f.name != MANIFEST and f.name not in FILE_BROWSER_LITTER
                    and str(f.relative_to(folder)) not in info["files"])
     if extra:
         return (f"it holds {len(extra)} file(s) wadc did not write there: {', '.join(extra[:3])}"
