@@ -211,3 +211,15 @@ def test_a_bus_left_with_nothing_connected_is_named_when_the_network_goes_singul
     sim.add(BranchTrip("L5-6", 1.0), BranchTrip("T1", 1.0))      # bus 5 keeps no branch
     with pytest.raises(SimulationDiverged, match=r"bus\(es\) 5 cut off from every synchronous machine"):
         sim.run(2.0)
+
+
+def test_recorded_times_are_the_grid_points_not_a_running_sum(textbook):
+    """1000 steps of 5 ms summed reach 5 - 8e-14 s; the record holds 5.0, so results index by their times."""
+    sim = Simulator(textbook("st1a-pss"), step=0.005)
+    sim.add(BusFault(bus=8, t_on=1.0023, t_off=1.1))          # off the grid, then back on it
+    r = sim.run(10.0)
+    on_grid = r.t[(r.t < 1.0023) | (r.t >= 1.1)]
+    assert np.array_equal(on_grid, np.round(on_grid * 200) / 200)
+    assert r.to_pandas().loc[5.0].shape == (len(r.columns()),)
+    off = r.t[(r.t > 1.0023) & (r.t < 1.1)]
+    assert np.allclose(off - 1.0023, np.round((off - 1.0023) / 0.005) * 0.005, atol=1e-12)   # steps from the event

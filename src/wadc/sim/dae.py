@@ -399,6 +399,20 @@ def solve_algebraic(z, nx, w, tabs, Y, lin, f_out, tol, max_iter):
     return max_abs(f_out, nx, n)[0]
 
 
+@njit(cache=True, inline="always")
+def _on_grid(t, h):
+    """``t`` as the grid point k h it is within rounding of (summing h drifts: 1000 steps of 5 ms reach
+    5 - 8e-14 s), else as it is (steps anchored at an event off the grid). For h = 1/n the point is k / n,
+    the double nearest the decimal time (k * 0.005 misses it for a tenth of k)."""
+    k = np.floor(t / h + 0.5)
+    if abs(t / h - k) > 1e-6:
+        return t
+    n = np.floor(1.0 / h + 0.5)
+    if abs(1.0 / h - n) < 1e-9 * n:
+        return k / n
+    return k * h
+
+
 @njit(cache=True)
 def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp_idx, clamp_lo, clamp_hi,
               tol, max_iter, rec_t, rec_z, rec_w, rec_pos, info):
@@ -662,7 +676,7 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                 good = 0
         if it > 2 and not 0.0 <= jac_state[3] < THETA_KEEP:
             jac_state[0] = 0.0   # slow convergence: refresh the iteration matrix for the next step
-        t = t + hs
+        t = _on_grid(t + hs, h)
         if t_end - t < 1e-9 * h:
             t = t_end
         p = rec_pos[0]
