@@ -134,6 +134,11 @@ def files(tmp_path_factory):
     _as_wadcs(d / "added")
     (d / "added" / "my-notes.md").write_text("the user's")
     (d / "added" / ".DS_Store").write_text("a file browser's")     # not counted: only my-notes.md is named
+    (d / "nested").mkdir()                # a result of wadc's holding a folder of the user's with its own manifest
+    (d / "nested" / "wac.npz").write_text("old result")
+    _as_wadcs(d / "nested")
+    (d / "nested" / "mine").mkdir()
+    (d / "nested" / "mine" / "manifest.json").write_text("{}")
     return f
 
 
@@ -192,6 +197,8 @@ CLI = [
      "its manifest.json is not one wadc wrote"),
     ("evaluate out is wadc's with a file the user added", "evaluate --quick --out {dir}/added --force", 2,
      "it holds 1 file(s) wadc did not write there: my-notes.md"),
+    ("evaluate out is wadc's with the user's folder in it", "evaluate --quick --out {dir}/nested --force", 2,
+     "it holds 1 file(s) wadc did not write there: mine/manifest.json"),
     ("import-andes bad suffix", "import-andes x.xlsx --out {dir}/c.yaml", 2, "unknown suffix '.yaml'"),
     ("import-andes missing", "import-andes {dir}/nope.xlsx --out {dir}/c.toml", 2, "no such file"),
     ("import-andes dyr without raw", "import-andes {dir}/late.json --dyr {dir}/late.json --out {dir}/c.toml", 2,
@@ -219,7 +226,7 @@ CLI = [
      "not an .npz archive (it starts with b'hell')"),
     ("weights PK then noise", f"simulate {W} --controller wac --weights {{dir}}/pk.npz", 2, "not an .npz archive"),
     ("weights member not .npy", f"simulate {W} --controller wac --weights {{dir}}/member.npz", 2,
-     "member '__header__' is not a .npy array"),
+     "member.npz: member '__header__' is not a .npy array (not a wadc weights file)\n"),
     ("sb3 policy member not .npy", "simulate kundur-wind --controller sb3 --scenario case1-vref --weights "
      "{dir}/member-sb3.npz", 2, "member 'config_json' is not a .npy array"),
     ("reproduce swapped weights", "reproduce --weights {swapped} --out {dir}/r1", 2, "'wac-no-wind' weights"),

@@ -69,6 +69,10 @@ def test_simulate_with_a_controller(tmp_path):
     assert data["metrics"]["iae_omega31"] == expected["iae_omega31"] > 0
     assert data["metrics"]["peak_delta31_deg"] == expected["peak_delta31_deg"]
     assert [e["event"] for e in data["events"]] == ["fault on bus 13", "fault cleared at bus 13"]
-    assert data["saved"] is None and isinstance(data["supervisor"], list)
+    assert data["saved"] is None and isinstance(data["supervisor"], list) and data["warnings"] == []
+    # the gust's wind series runs to 18 s: without --t-end the run takes the scenario's 30 s, not the study's 10
+    r = CliRunner().invoke(app, ["simulate", "kundur-wind", "--scenario", "wind-gust", "--controller", "pss", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["t_end"] == 30.0
     r = CliRunner().invoke(app, ["simulate", "kundur-wind", "--scenario", "case2-fault", "--controller", "wac"])
     assert r.exit_code == 2 and "--weights" in r.output

@@ -81,6 +81,12 @@ def test_one_name_for_a_quantity_in_get_results_and_linearize(textbook):
     assert np.allclose(C[1], base * C[0], rtol=1e-6, atol=1e-9) and np.abs(C[0]).max() > 0
     with pytest.raises(KeyError, match="did you mean 'G1.omega'"):
         r.state("G1.omegaa")
+    assert np.array_equal(r["bus8.v"], np.abs(r.V[:, s.bus_position(8)]))
+    for name in ("bus08.v", "bus+8.v"):         # an id spelled otherwise is no bus (it read a branch's Q)
+        with pytest.raises(KeyError):
+            r[name]
+        with pytest.raises(KeyError):
+            sim.get(name)
 
 
 def test_whole_number_times_run_the_float_kernel_and_loss_of_synchronism_cuts_the_results(textbook):
@@ -223,3 +229,29 @@ def test_recorded_times_are_the_grid_points_not_a_running_sum(textbook):
     assert r.to_pandas().loc[5.0].shape == (len(r.columns()),)
     off = r.t[(r.t > 1.0023) & (r.t < 1.1)]
     assert np.allclose(off - 1.0023, np.round((off - 1.0023) / 0.005) * 0.005, atol=1e-12)   # steps from the event
+
+
+def test_an_end_just_past_a_grid_point_is_reached_not_snapped_back_forever():
+    """A step cut to end on t_end (or an event time) ends there: snapping it back to the grid point 2e-9 s
+    before made the integrator repeat that step forever (run in a child process: a hang fails, not blocks)."""
+    import subprocess
+    import sys
+    code = """
+import numpy as np
+from wadc.case.loader import load_case
+from wadc.sim.events import BusFault, InputStep
+from wadc.sim.simulator import Simulator
+from wadc.sim.system import build_system
+s = build_system(load_case('kundur-textbook', variant='st1a-pss'))
+for record in (False, True):
+    sim = Simulator(s, step=0.005, record=record)
+    sim.advance(0.1 + 2e-9)
+    assert sim.t == 0.1 + 2e-9, sim.t
+sim = Simulator(s, step=0.005)
+sim.add(BusFault(bus=8, t_on=0.1 + 3e-9, t_off=0.2), InputStep('G1.tm', 0.01, np.float32(0.25), True))
+r = sim.run(0.3)
+assert r.t[-1] == 0.3 and len(r) < 80, len(r)
+print('ok')
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "ok" in done.stdout, done.stderr[-2000:]

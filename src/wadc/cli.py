@@ -261,16 +261,27 @@ def pf(case: str = typer.Argument(..., help="bundled case name or case file"),
              "q_min_mvar": g.q_min_mvar, "q_max_mvar": g.q_max_mvar,
              "at_q_limit": types[bidx[g.bus]] == "PQ (Q limit)"}
             for g, p, q in zip(c.generator, res.gen_p, res.gen_q)]
-    for x in gens:      # a slack (or, without limits, any) generator is not held to its range: say so
-        lo, hi = x["q_min_mvar"], x["q_max_mvar"]
-        x["outside_q_range"] = bool((lo is not None and x["q_mvar"] < lo - 1e-6)
-                                    or (hi is not None and x["q_mvar"] > hi + 1e-6))
+    # the power flow holds a bus's total Q within its generators' summed range (and shares it by rating); a
+    # slack bus, or any bus with --no-q-limits, is not held: flagged where the bus total is outside
+    by_bus: dict[int, list[dict]] = {}
+    for x in gens:
+        by_bus.setdefault(x["bus"], []).append(x)
+    for group in by_bus.values():
+        q = sum(x["q_mvar"] for x in group)
+        lo = None if any(x["q_min_mvar"] is None for x in group) else sum(x["q_min_mvar"] for x in group)
+        hi = None if any(x["q_max_mvar"] is None for x in group) else sum(x["q_max_mvar"] for x in group)
+        outside = bool((lo is not None and q < lo - 1e-6) or (hi is not None and q > hi + 1e-6))
+        for x in group:
+            x["outside_q_range"] = outside
     farms = [{"id": f.id, "bus": f.bus, "wind_ms": f.wind_speed, "p_mw": float(farm_power[f.id].real * f.mva_base),
               "q_mvar": float(farm_power[f.id].imag * f.mva_base)} for f in c.wind_farm]
-    for x in gens:
-        if x["outside_q_range"]:
-            _warn(f"generator {x['id']}: Q {x['q_mvar']:.1f} Mvar is outside its range {x['q_min_mvar']} .. "
-                  f"{x['q_max_mvar']} Mvar ({'the slack bus holds its voltage regardless' if types[bidx[x['bus']]] == 'slack' else 'reactive limits ignored'})")
+    for bus, group in by_bus.items():
+        if group[0]["outside_q_range"]:
+            why = "the slack bus holds its voltage regardless" if types[bidx[bus]] == "slack" else \
+                "reactive limits ignored"
+            names = ", ".join(x["id"] for x in group)
+            _warn(f"bus {bus} ({names}): Q {sum(x['q_mvar'] for x in group):.1f} Mvar is outside the range of "
+                  f"its generator(s) ({why})")
     if as_json:
         print(json.dumps({"buses": buses, "generators": gens, "wind_farms": farms, "iterations": res.iterations}))
         return
@@ -426,6 +437,8 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
                 task = prog.add_task("sim", total=horizon)
                 res = run_with_progress(sim, horizon, lambda t: prog.update(task, completed=t))
     except SimulationDiverged as exc:
+        for w in sim.warnings:          # what the run noticed before it stopped (an island, a dead bus)
+            _warn(w)
         if out is not None and exc.results is not None and len(exc.results):
             _save_results(exc.results, out, options, inputs, stopped=str(exc).split(" (results")[0],
                           warnings=sim.warnings)
@@ -714,11 +727,13 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
         expected = AdaptiveCriticWAC(acd_config(controller)[0]).active_channels
         ctrl = AdaptiveCriticWAC.load(weights, label=controller, channels=expected,
                                       fingerprint=case_fingerprint(load_case(STUDY_CASE)))
-    horizon = t_end if t_end is not None else T_END
     from wadc.sim.events import disturbance_end
     from wadc.sim.scenario import to_events
-    events = to_events(scenario_of(load_case(STUDY_CASE), scenario))
+    spec = scenario_of(load_case(STUDY_CASE), scenario)
+    events = to_events(spec)
     end = disturbance_end(events, default=0.0)
+    # the study's 10 s, unless the disturbance lasts longer: then the scenario's own length
+    horizon = t_end if t_end is not None else (T_END if T_END >= end + 1.0 else spec.t_end)
     if events and horizon < end + 1.0:
         raise UsageError(f"--t-end {horizon:g} s: the metrics of '{scenario}' are measured from 0.5 s after its "
                          f"disturbance ends ({end:g} s); run to at least {end + 1.0:g} s")
@@ -730,15 +745,15 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
     if controller == "sb3":
         study.baselines.load_sb3(weights)
     run = study.run(scenario, controller, t_end=horizon)
-    for w in run.extra["not_applied"]:
+    for w in run.extra["warnings"]:      # events never applied, islands formed
         _warn(w)
     if out is not None:
         options = {"case": case, "scenario": scenario, "controller": controller, "t_end": horizon}
-        _save_results(run.results, out, options, [weights] if weights else [])
+        _save_results(run.results, out, options, [weights] if weights else [], warnings=run.extra["warnings"])
     if as_json:
         print(json.dumps({"case": case, "scenario": scenario, "controller": controller, "t_end": horizon,
                           "metrics": {k: _json_number(v) for k, v in run.metrics.items()},
-                          "events": _event_rows(run.results.events), "warnings": list(run.extra["not_applied"]),
+                          "events": _event_rows(run.results.events), "warnings": list(run.extra["warnings"]),
                           "supervisor": [{"t": float(t), "reason": r} for t, r in run.log.fallbacks],
                           "saved": str(out) if out is not None else None, "rows": len(run.results)}))
         return

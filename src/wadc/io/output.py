@@ -158,7 +158,7 @@ def _not_wadcs(folder: Path) -> str:
             and isinstance(info.get("versions"), dict) and "wadc" in info["versions"]):
         return f"its {MANIFEST} is not one wadc wrote"
     extra = sorted(str(f.relative_to(folder)) for f in folder.rglob("*")
-                   if (f.is_file() or f.is_symlink()) and f.name != MANIFEST and f.name not in FILE_BROWSER_LITTER
+                   if (f.is_file() or f.is_symlink()) and f != folder / MANIFEST and f.name not in FILE_BROWSER_LITTER
                    and str(f.relative_to(folder)) not in info["files"])
     if extra:
         return (f"it holds {len(extra)} file(s) wadc did not write there: {', '.join(extra[:3])}"
@@ -238,8 +238,8 @@ def write_file_with_manifest(path: str | Path, save, command: str, options: dict
     path = Path(path)
     sidecar = Path(f"{path}.{MANIFEST}")
     # the file and its manifest are both complete before either replaces the old pair, so an interrupt
-    # leaves the old pair or the new one (or, within the two renames, the new file without a manifest),
-    # never the new file beside the old manifest
+    # leaves the old pair or the new one (or, between the old manifest's removal and the new one's rename,
+    # a file without a manifest), never a file beside a manifest that is not its own
     tmp = path.parent / f".{path.stem}.partial-{os.getpid()}{path.suffix}"
     tmp_manifest = path.parent / f".{path.name}.partial-{os.getpid()}.{MANIFEST}"
     try:

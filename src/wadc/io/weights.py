@@ -121,11 +121,17 @@ class _PlainArrays:
             raise WeightsError(f"{self._path}: member '{name}' is not a .npy array (not a wadc weights file)")
         return value
 
+    def __contains__(self, name: str) -> bool:
+        return name in self.files
+
+    def close(self) -> None:
+        self._npz.close()
+
     def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
-        self._npz.close()
+        self.close()
 
 
 def load_weights(path: str | Path, kind: str | None = None) -> Weights:
@@ -143,6 +149,8 @@ def load_weights(path: str | Path, kind: str | None = None) -> Weights:
         for name in data.files:
             try:
                 raw[name] = data[name]
+            except WeightsError:
+                raise
             except ValueError as exc:          # object arrays need pickle, which is never allowed
                 raise WeightsError(f"{path}: array '{name}' cannot be read without executing code "
                                    f"(object array?): {exc}") from None

@@ -472,7 +472,8 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
             info[INFO_STATUS] = BUFFER_FULL      # the caller grows the record and calls again
             return t
         hs = hcur / (1 << shrink)
-        if t + hs > t_end - 1e-9 * h:
+        clipped = t + hs > t_end - 1e-9 * h
+        if clipped:
             hs = t_end - t
         if jac_state[0] == 0.0 or abs(hs - jac_state[1]) > 0.25 * jac_state[1]:
             r = _iteration_matrix(z, nx, hs, w, tabs, Y, lin, work)
@@ -676,9 +677,12 @@ def integrate(t, t_end, h, z, f0, dz_prev, nx, w, tabs, Y, lin, jac_state, clamp
                 good = 0
         if it > 2 and not 0.0 <= jac_state[3] < THETA_KEEP:
             jac_state[0] = 0.0   # slow convergence: refresh the iteration matrix for the next step
-        t = _on_grid(t + hs, h)
-        if t_end - t < 1e-9 * h:
+        if clipped:                 # the step was cut to end on t_end: it ends there, on the grid or not
             t = t_end
+        else:
+            t = _on_grid(t + hs, h)
+            if t_end - t < 1e-9 * h:
+                t = t_end
         p = rec_pos[0]
         if p < rec_t.shape[0]:
             rec_t[p] = t

@@ -143,6 +143,12 @@ class Results:
             q = s.quantity(name)
         except KeyError:
             raise KeyError(_unknown(name, "column", list(cols))) from None
+        if q.kind == "z":
+            return self.Z[:, q.index]
+        if q.kind == "w":
+            return self.W[:, q.index]
+        if q.kind == "bus_v":
+            return np.abs(self.V[:, q.index])
         if q.kind == "bus_angle":
             return np.angle(self.V[:, q.index]) * q.scale
         sf, _ = s.branches.flows(self.V)

@@ -212,7 +212,8 @@ class System:
         if name in self.state_names:
             return Quantity("z", self.state_names.index(name))
         head, _, kind = name.rpartition(".")
-        if head.startswith("bus") and head[3:].isdigit() and kind in ("v", "angle", "angle_deg"):
+        if head.startswith("bus") and head[3:].isdigit() and str(int(head[3:])) == head[3:] \
+                and kind in ("v", "angle", "angle_deg"):
             k = self.bus_position(int(head[3:]))
             return Quantity("bus_v", k) if kind == "v" else \
                 Quantity("bus_angle", k, 1.0 if kind == "angle" else float(np.rad2deg(1.0)))

@@ -192,8 +192,9 @@ class Study:
             disturbance_end = last_end(events)
         metrics = metrics_of(res, log, disturbance_end)
         J = np.array(ctrl.J_trace) if isinstance(ctrl, AdaptiveCriticWAC) and ctrl.J_trace else None
+        not_applied = sim.note_pending()
         return Run(case, key, res, log, metrics, J, {"measurements": meas, "disturbance_end": disturbance_end,
-                                                     "not_applied": sim.note_pending()})
+                                                     "not_applied": not_applied, "warnings": list(sim.warnings)})
 
     def energy(self, run: Run) -> tuple[EnergyTrace, EnergyTrace]:
         """(actual, estimated) energy function of a run (Fig. 9c): the estimate from the PMU frames the
