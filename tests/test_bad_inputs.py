@@ -282,6 +282,14 @@ def pss():
     return build_system(load_case("kundur-textbook", variant="st1a-pss"))
 
 
+def test_an_inertia_too_large_to_weigh_is_refused():
+    """2 H S overflowing to inf turned the loss-of-synchronism check into NaN (a runaway machine was missed)."""
+    raw = load_case("kundur-textbook", variant="st1a-pss").model_dump(by_alias=True, exclude={"source", "variant"})
+    raw["generator"][0]["machine"]["H"] = 1e308
+    with pytest.raises(ValueError, match="machine G1: its inertia 2 H S .* is not a finite number"):
+        Simulator(build_system(case_from_dict(raw)))
+
+
 def test_non_finite_inputs_are_refused(pss):
     sim = Simulator(pss)
     for v in (float("nan"), float("inf"), -float("inf")):

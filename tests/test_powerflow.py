@@ -56,7 +56,11 @@ def test_non_convergence_names_the_bus():
     with pytest.raises(PowerFlowError) as err:
         solve_power_flow(case_from_dict(raw))
     assert "bus" in str(err.value) and "iterations" in str(err.value)
-    assert np.isfinite(err.value.iterations)
+    assert np.isfinite(err.value.iterations) and "negative resistance" not in str(err.value)
+    raw["load"][1]["p_mw"] = 967.0
+    raw["line"][0]["r"] = -0.5                  # accepted (equivalent circuits have them), but named on failure
+    with pytest.raises(PowerFlowError, match=r"branches with negative resistance: L5-6\)"):
+        solve_power_flow(case_from_dict(raw))
 
 
 def test_a_case_with_wind_farms_is_not_solved_without_them():

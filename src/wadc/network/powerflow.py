@@ -136,8 +136,11 @@ def solve_power_flow(case: Case, tol: float = 1e-10, max_iter: int = 30,
         V, it, worst, worst_k = _newton(Y, V, btype, Pg - Pd, Qspec, tol, max_iter)
         total_iter += it
         if worst > tol:
+            # legal but unusual data a non-convergence may come from (series compensation has negative x)
+            odd = [br.id or f"{br.from_bus}-{br.to_bus}" for br in (*case.line, *case.transformer) if br.r < 0]
+            note = f" (branches with negative resistance: {', '.join(odd[:5])})" if odd else ""
             raise PowerFlowError("power flow did not converge", total_iter, worst,
-                                 f"bus {case.bus[worst_k].id}")
+                                 f"bus {case.bus[worst_k].id}{note}")
         if not enforce_q_limits:
             break
         S = V * np.conj(Y @ V)

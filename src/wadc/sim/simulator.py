@@ -556,6 +556,9 @@ def _coi_weights(system: System) -> tuple[np.ndarray, np.ndarray, list[str], np.
         if inst.model.role == "machine" and "delta" in inst.model.states and inst.name in gens:
             idx.append(inst.state("delta"))
             weights.append(2.0 * inst.values.get("H", 1.0) * gens[inst.name].mva_base)
+            if not math.isfinite(weights[-1]):      # the loss-of-synchronism check would divide by it
+                raise ValueError(f"machine {inst.name}: its inertia 2 H S = 2 x {inst.values.get('H')} s x "
+                                 f"{gens[inst.name].mva_base} MVA is not a finite number")
             names.append(inst.name)
             buses.append(system.bus_position(gens[inst.name].bus))
     return (np.array(idx, dtype=np.int64), np.array(weights, dtype=float), names,
