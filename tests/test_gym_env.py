@@ -15,6 +15,17 @@ def test_env_passes_the_gymnasium_checker():
     check_env(env, skip_render_check=True)
 
 
+def test_env_passes_the_stable_baselines3_checker_without_advice():
+    """SB3's checker warns of what its algorithms handle badly (a float64 action space, among others)."""
+    import warnings
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        sb3_checker.check_env(WideAreaDampingEnv(t_end=0.5, seed=1))
+    advice = [str(w.message) for w in caught if "stable_baselines3" in (w.filename or "")]
+    assert advice == [], advice
+
+
 def test_episode_runs_and_rewards_damping():
     """Reward = minus the cost of eq. 19: never positive without control, and higher for the energy-based
     damping law than for the same law with its sign flipped (which feeds the oscillation)."""

@@ -54,7 +54,8 @@ class WideAreaDampingEnv(gym.Env):
         self.cache = cache or SystemCache()
         self.channels = GEN_CHANNELS + WIND_CHANNELS
         self.observation_space = spaces.Box(-5.0, 5.0, shape=(2 * N_X + int(frame_age),), dtype=np.float64)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(N_U,), dtype=np.float64)
+        # float32, as Stable-Baselines3 advises: its policies act in float32
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(N_U,), dtype=np.float32)
         self._seed = seed
         self._episode = 0
         self.sim = None
