@@ -276,6 +276,8 @@ def test_sizes_follow_the_case_and_bad_states_are_named():
         ctrl.act(WideAreaState(0.0, 0.0, np.zeros(4), np.zeros(2), {}))
     with pytest.raises(ValueError, match="gamma"):
         ACDConfig(gamma=1.0).validate()
+    with pytest.raises(ValueError, match="case 'kundur-textbook' has no wide-area actuator"):
+        ACDSpec.from_case(load_case("kundur-textbook"))        # manual excitation: no exciter to drive
 
 
 def test_disturbances_exclude_the_test_scenarios():

@@ -197,7 +197,8 @@ class ACDSpec:
         if wind:
             channels += [f"{f}.{c}" for f in farms for c in ("dp_wac", "dq_wac")]
         if not channels:
-            raise ValueError(f"case '{case.name}' has no wide-area actuator (no exciter{' or farm' if wind else ''})")
+            raise ValueError(f"case '{case.system.name}' has no wide-area actuator (no exciter"
+                             f"{' or farm' if wind else ''})")
         return cls(machines, inertia, farms, tuple(channels), areas)
 
     def as_dict(self) -> dict:

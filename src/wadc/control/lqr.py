@@ -19,8 +19,9 @@ Design, all at the PMU rate T (60 frames/s in the studies):
    the farm's frequency against the COI (x_w[0]); process noise through the inputs and on every modal
    state, measurement noise ``meas_noise`` pu.
 5. Latency compensation: the filter runs on the measurement timeline (frame timestamps) and the estimate
-   is predicted forward to the control instant with the inputs the controller itself applied (clipped at
-   the supervisor's limit, so its memory matches the plant). A lost frame is a predict-only step.
+   is predicted forward to the control instant with the inputs the plant got (``observe_applied``: what
+   the supervisor let through, scaled by the latency schedule and clipped at its limit, so its memory
+   matches the plant). A lost frame is a predict-only step.
 
 :func:`closed_loop_check` closes this controller around the *full* linear plant (ZOH at T, the
 latency as a delay of whole frames) and reports the damping of the inter-area mode; the design refuses
