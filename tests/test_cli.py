@@ -49,6 +49,18 @@ def test_simulate_json_summary_names_events_unapplied_events_and_the_file(tmp_pa
     assert data["rows"] == len(pd.read_csv(out)) and data["steps"] == 210
 
 
+def test_simulate_json_of_a_run_that_stops_early_says_so_and_where_its_results_are(tmp_path):
+    out = tmp_path / "run.csv"
+    r = runner.invoke(app, ["simulate", "kundur-textbook", "--variant", "st1a-pss", "--scenario", "fault-bus8",
+                            "--t-end", "1.5", "--max-angle", "20", "--out", str(out), "--json"])
+    assert r.exit_code == 2 and "loss of synchronism at t = 1." in r.stderr
+    data = json.loads(r.stdout)
+    assert data["complete"] is False and data["stopped"].startswith("loss of synchronism at t = 1.")
+    assert 1.0 < data["t_stopped"] < 1.5 and data["saved"] == str(out) and data["rows"] == len(pd.read_csv(out))
+    ok = json.loads(runner.invoke(app, ["simulate", "kundur-textbook", "--t-end", "0.1", "--json"]).stdout)
+    assert ok["complete"] is True and "stopped" not in ok
+
+
 def test_simulate_adaptive_step_takes_fewer_steps_and_lands_on_the_fixed_step_run(tmp_path):
     args = ["simulate", "kundur-textbook", "--variant", "st1a-pss", "--scenario", "fault-bus8", "--t-end", "5", "--quiet"]
     fixed, adaptive = tmp_path / "fixed.parquet", tmp_path / "adaptive.parquet"

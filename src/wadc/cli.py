@@ -439,19 +439,21 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
     except SimulationDiverged as exc:
         for w in sim.warnings:          # what the run noticed before it stopped (an island, a dead bus)
             _warn(w)
-        if out is not None and exc.results is not None and len(exc.results):
+        kept = out is not None and exc.results is not None and len(exc.results) > 0
+        if kept:
             _save_results(exc.results, out, options, inputs, stopped=str(exc).split(" (results")[0],
                           warnings=sim.warnings)
             err_console.plain(f"results up to t = {exc.results.t[-1]:.4f} s saved to {out}")
+        if as_json:         # a script gets the summary of what ran on stdout; the message and exit 2 follow
+            print(json.dumps(_json_number_tree(_run_summary(sim, case, variant, scenario, horizon, step,
+                                                            out if kept else None, exc.results) | {
+                "complete": False, "stopped": str(exc).split(" (results")[0], "t_stopped": exc.time})))
         raise
     sim.note_pending()
     pending = list(sim.warnings)        # events never applied, and islands formed (their machines unchecked)
     if out is not None:
         _save_results(res, out, options, inputs, warnings=pending)
-    summary = {"case": case, "variant": variant, "scenario": scenario, "t_end": horizon, "step": step,
-               "steps": sim.stats["steps"], "newton_iterations": sim.stats["iterations"],
-               "jacobians": sim.stats["jacobians"], "events": _event_rows(sim.log), "warnings": pending,
-               "saved": str(out) if out is not None else None, "rows": len(res), "columns": len(res.columns())}
+    summary = _run_summary(sim, case, variant, scenario, horizon, step, out, res) | {"complete": True}
     if as_json:
         for w in pending:
             _warn(w)
@@ -467,6 +469,23 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
         err_console.plain(f"saved {len(res)} rows x {len(res.columns())} columns to {out}")
     else:
         err_console.plain(NOT_SAVED)
+
+
+def _run_summary(sim, case, variant, scenario, horizon, step, saved, res) -> dict:
+    """``simulate --json``'s fields of a run, complete or stopped early (``res``: what it recorded)."""
+    return {"case": case, "variant": variant, "scenario": scenario, "t_end": horizon, "step": step,
+            "steps": sim.stats["steps"], "newton_iterations": sim.stats["iterations"],
+            "jacobians": sim.stats["jacobians"], "events": _event_rows(sim.log), "warnings": list(sim.warnings),
+            "saved": str(saved) if saved is not None else None, "rows": 0 if res is None else len(res),
+            "columns": 0 if res is None else len(res.columns())}
+
+
+def _json_number_tree(obj):
+    if isinstance(obj, dict):
+        return {k: _json_number_tree(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_json_number_tree(v) for v in obj]
+    return _json_number(obj)
 
 
 def _event_rows(log) -> list[dict]:
