@@ -420,6 +420,28 @@ def test_pretraining_on_dask_gives_the_serial_weights():
         assert np.array_equal(v, dist.state_dict()[k]), k
 
 
+def test_train_on_an_existing_scheduler_gives_the_weights_of_a_run_in_process(tmp_path):
+    """`wadc train --scheduler ADDRESS` (a cluster someone else started; here one of a worker process) gives
+    the same weights as the same training in the calling process."""
+    from distributed import LocalCluster
+    from typer.testing import CliRunner
+
+    from wadc.cli import app
+    from wadc.io.weights import load_weights
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        r = CliRunner().invoke(app, ["train", "--quick", "--out", str(tmp_path / "remote"),
+                                     "--scheduler", cluster.scheduler_address])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["train", "--quick", "--out", str(tmp_path / "here")])
+    assert r.exit_code == 0, r.output
+    for name in ("wac.npz", "wac-no-wind.npz"):
+        a, b = load_weights(tmp_path / "remote" / name), load_weights(tmp_path / "here" / name)
+        assert a.arrays.keys() == b.arrays.keys() and all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays)
+    r = CliRunner().invoke(app, ["train", "--quick", "--out", str(tmp_path / "gone"), "--scheduler",
+                                 "tcp://127.0.0.1:9"])
+    assert r.exit_code == 2 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in r.output
+
+
 def test_train_command_refuses_contradictory_runner_options(tmp_path):
     from typer.testing import CliRunner
     from wadc.cli import app
