@@ -445,7 +445,8 @@ def simulate(case: str = typer.Argument(..., help="bundled case name or case fil
                           warnings=sim.warnings)
             err_console.plain(f"results up to t = {exc.results.t[-1]:.4f} s saved to {out}")
         if as_json:         # a script gets the summary of what ran on stdout; the message and exit 2 follow
-            print(json.dumps(_json_number_tree(_run_summary(sim, case, variant, scenario, horizon, step,
+            from wadc.io.output import finite_or_null
+            print(json.dumps(finite_or_null(_run_summary(sim, case, variant, scenario, horizon, step,
                                                             out if kept else None, exc.results) | {
                 "complete": False, "stopped": str(exc).split(" (results")[0], "t_stopped": exc.time})))
         raise
@@ -478,14 +479,6 @@ def _run_summary(sim, case, variant, scenario, horizon, step, saved, res) -> dic
             "jacobians": sim.stats["jacobians"], "events": _event_rows(sim.log), "warnings": list(sim.warnings),
             "saved": str(saved) if saved is not None else None, "rows": 0 if res is None else len(res),
             "columns": 0 if res is None else len(res.columns())}
-
-
-def _json_number_tree(obj):
-    if isinstance(obj, dict):
-        return {k: _json_number_tree(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_json_number_tree(v) for v in obj]
-    return _json_number(obj)
 
 
 def _event_rows(log) -> list[dict]:
@@ -770,8 +763,9 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
         options = {"case": case, "scenario": scenario, "controller": controller, "t_end": horizon}
         _save_results(run.results, out, options, [weights] if weights else [], warnings=run.extra["warnings"])
     if as_json:
+        from wadc.io.output import finite_or_null
         print(json.dumps({"case": case, "scenario": scenario, "controller": controller, "t_end": horizon,
-                          "metrics": {k: _json_number(v) for k, v in run.metrics.items()},
+                          "metrics": finite_or_null(run.metrics),
                           "events": _event_rows(run.results.events), "warnings": list(run.extra["warnings"]),
                           "supervisor": [{"t": float(t), "reason": r} for t, r in run.log.fallbacks],
                           "saved": str(out) if out is not None else None, "rows": len(run.results)}))
@@ -788,14 +782,6 @@ def _simulate_controlled(case, variant, scenario, t_end, step, out, controller, 
         err_console.plain(NOT_SAVED)
 
 
-def _json_number(v):
-    """A metric as JSON has it: NaN and infinities (a run with no swing to fit, a lost machine) become null."""
-    import numpy as np
-    if isinstance(v, (float, np.floating)):
-        return float(v) if math.isfinite(v) else None
-    if isinstance(v, (np.integer, np.bool_)):
-        return v.item()
-    return v
 
 
 @app.command("import-andes")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import shutil
@@ -33,20 +34,25 @@ MANIFEST = "manifest.json"
 FILE_BROWSER_LITTER = frozenset({".DS_Store", "Thumbs.db", "desktop.ini"})
 
 
-def _finite_or_null(obj):
-    if isinstance(obj, float):
-        return obj if obj == obj and abs(obj) != float("inf") else None
+def finite_or_null(obj):
+    """``obj`` as strict JSON has it: a NaN or infinite number becomes None, numpy scalars Python's, through
+    dicts, lists and tuples."""
+    import numpy as np
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
     if isinstance(obj, dict):
-        return {k: _finite_or_null(v) for k, v in obj.items()}
+        return {k: finite_or_null(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_finite_or_null(v) for v in obj]
+        return [finite_or_null(v) for v in obj]
     return obj
 
 
 def write_json(path: str | Path, obj) -> Path:
     """Strict JSON (any reader parses it), written atomically: a NaN or infinite number becomes null, its
     meaning carried by the fields beside it (e.g. ``settled: false`` next to ``settling_time_s: null``)."""
-    text = json.dumps(_finite_or_null(obj), indent=1, allow_nan=False)
+    text = json.dumps(finite_or_null(obj), indent=1, allow_nan=False)
     return atomic_write(Path(path), lambda tmp: Path(tmp).write_text(text))
 
 
