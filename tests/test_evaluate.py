@@ -194,7 +194,12 @@ def test_headline_counts_on_known_rows():
     # 0.7 / 1.333 / 0.995
     assert s["wac"]["lower_energy_cost_than_best_baseline"] == 1 and s["conv-wac"]["lower_energy_cost_than_best_baseline"] == 2
     assert math.isclose(s["wac"]["median_energy_cost_ratio_to_pss"], 0.995)
-    assert "| wac | 4 | 2/4 | 1/4 | 1 | 0 | 0.700 | 0.100 | 0.995 | 1/4 |" in E._markdown(summary, [])
+    # geometric means over the three runs where both are stable (PSS alone is unstable on c, so is wac)
+    gm_pss, gm_best = (0.7 * 0.6 * 0.995) ** (1 / 3), (0.7 / 0.8 * 0.6 / 0.5 * 0.995) ** (1 / 3)
+    assert s["wac"]["geomean_iae_ratio_to_pss"] == pytest.approx(gm_pss, rel=1e-12)
+    assert s["wac"]["geomean_iae_ratio_to_best_baseline"] == pytest.approx(gm_best, rel=1e-12)
+    assert (f"| wac | 4 | 2/4 | 1/4 | 1 | 0 | 0.700 | {gm_pss:.3f} (3) | {gm_best:.3f} (3) | 0.100 | 0.995 | 1/4 |"
+            in E._markdown(summary, []))
     # by disturbance: a second run of b (another latency) that wac wins; d is a tie within the margin
     rows.append(dict(row("pss", "b", 1.0), latency_s=0.15))
     rows.append(dict(row("conv-wac", "b", 0.5), latency_s=0.15))
@@ -229,7 +234,7 @@ def test_reproduce_report_links_the_evaluation(tmp_path):
     (tmp_path / "evaluate").mkdir()
     (tmp_path / "evaluate" / "summary.json").write_text(json.dumps(E.summarise(ev)))
     text = _evaluation_link(tmp_path / "reproduce", tmp_path / "evaluate")
-    assert "](../evaluate/summary.md)" in text and "`pss`: n/a / n/a of 1, 0 unstable" in text
+    assert "](../evaluate/summary.md)" in text and "`pss`: n/a / n/a of 1, geomean n/a, 0 unstable" in text
 
 
 @pytest.mark.parametrize("args, message", [
@@ -406,3 +411,41 @@ def test_two_evaluations_compare_run_by_run(tmp_path, capsys):
     out = capsys.readouterr().out
     assert re.search(r"lqr\s+2\s+1\s+0\.9000", out) and re.search(r"wac\s+2\s+2\s+1\.0000", out), out
     assert "old: better 2, worse 0 of 2" in out and "new: better 1, worse 1 of 2" in out, out
+
+
+def test_geometric_mean_orders_what_the_counts_cannot():
+    # three controllers whose run-by-run wins form a cycle (A beats B in 2 of 3 runs, B beats C, C beats A), while
+    # the geometric mean of their IAE over PSS alone's is a consistent order: known answers by hand
+    iae = {"r1": {"A": 1.0, "B": 1.1, "C": 1.2}, "r2": {"A": 5.0, "B": 1.0, "C": 1.1},
+           "r3": {"A": 1.1, "B": 1.3, "C": 1.0}}
+
+    def row(ctrl, scen, value, stable=True):
+        return {"controller": ctrl, "scenario": scen, "wind_ms": 12.0, "load_scale": 1.0, "latency_s": 0.05,
+                "loss": 0.0, "jitter_s": 0.0, "noise": 0.0, "iae_omega31": value, "stable": stable, "fallbacks": 0,
+                "energy_cost": value, "damping_ratio": 0.1, "group": "nominal", "t_end_s": 10.0,
+                "shared_run": False, "net_omega31": 0.3 * value}
+    rows = [row("pss", s, 2.0) for s in iae] + [row(c, s, v) for s, by in iae.items() for c, v in by.items()]
+    by_run = {s: {r["controller"]: r for r in rows if r["scenario"] == s} for s in iae}
+    wins = {(a, b): sum(E._better(by_run[s][a], by_run[s][b]) for s in iae) for a in "ABC" for b in "ABC" if a != b}
+    assert wins[("A", "B")] == wins[("B", "C")] == wins[("C", "A")] == 2          # a cycle of "most runs"
+    summary = E.summarise(E.Evaluation(rows, {}, ["pss", "A", "B", "C"], 1.0, 1, 40.0))
+    s = summary["controllers"]
+    gm = {c: math.prod(iae[r][c] / 2.0 for r in iae) ** (1 / 3) for c in "ABC"}
+    for c in "ABC":
+        assert s[c]["geomean_iae_ratio_to_pss"] == pytest.approx(gm[c], rel=1e-12)
+        assert s[c]["geomean_runs_pss"] == 3
+    assert s["A"]["geomean_iae_ratio_to_pss"] > s["B"]["geomean_iae_ratio_to_pss"] > s["C"]["geomean_iae_ratio_to_pss"]
+    # A / C over the runs = (A / B) (B / C): the ratio of the scores is the geometric mean of the run ratios
+    ac = math.prod(iae[r]["A"] / iae[r]["C"] for r in iae) ** (1 / 3)
+    assert s["A"]["geomean_iae_ratio_to_pss"] / s["C"]["geomean_iae_ratio_to_pss"] == pytest.approx(ac, rel=1e-12)
+    # no baseline but PSS alone here: its IAE 2.0 is every run's best other baseline
+    assert s["B"]["geomean_iae_ratio_to_best_baseline"] == pytest.approx(gm["B"], rel=1e-12)
+    assert s["pss"]["geomean_iae_ratio_to_pss"] is None
+    text = E._markdown(summary, [])
+    assert f"| A | 3 | 2/3 | 2/3 | 0 | 0 | 0.550 | {gm['A']:.3f} | {gm['A']:.3f} |" in text
+    # an unstable run leaves the mean, and the cell says over how many runs it is
+    rows[-1] = row("C", "r3", 1.0, stable=False)
+    s = E.summarise(E.Evaluation(rows, {}, ["pss", "A", "B", "C"], 1.0, 1, 40.0))["controllers"]
+    assert s["C"]["geomean_runs_pss"] == 2
+    assert s["C"]["geomean_iae_ratio_to_pss"] == pytest.approx((0.6 * 0.55) ** 0.5, rel=1e-12)
+    assert E._geomean_cell(s["C"]["geomean_iae_ratio_to_pss"], 2, 3) == f"{(0.6 * 0.55) ** 0.5:.3f} (2)"

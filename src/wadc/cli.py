@@ -650,12 +650,15 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
                                  note=note, force=force, schedule=latency_schedule)
     from rich.table import Table
     t = Table(title=f"evaluation headline ({summary['suite']['runs']} runs; see {out}/summary.md)")
-    for col in ("controller", "runs", "better than PSS", "better than best baseline", "unstable"):
+    for col in ("controller", "runs", "better than PSS", "better than best baseline", "geomean IAE / best",
+                "unstable"):
         t.add_column(col)
     for key, p in summary["controllers"].items():
+        gm = p.get("geomean_iae_ratio_to_best_baseline")
         t.add_row(key, str(p["runs"]), str(p["better_than_pss"] if p["better_than_pss"] is not None else "n/a"),
                   f"{p['better_than_best_baseline']}/{p['compared_with_baselines']}"
-                  if p["better_than_best_baseline"] is not None else "n/a", str(p["unstable"]))
+                  if p["better_than_best_baseline"] is not None else "n/a",
+                  "n/a" if gm is None else f"{gm:.3f}", str(p["unstable"]))
     console.print(t)
     for key, why in summary["skipped"].items():
         err_console.print(f"skipped {key}: {why}")

@@ -596,7 +596,7 @@ def summarise(ev: Evaluation) -> dict:
     for key in ev.controllers:
         rows = [r for r in ev.rows if r["controller"] == key]
         n_pss = n_best = n_cmp_best = n_energy_best = n_pss_one_signed = 0
-        iae_ratio, energy_ratio = [], []
+        iae_ratio, energy_ratio, best_ratio = [], [], []
         for r in rows:
             peers = by_run[tuple(r[k] for k in RUN_KEY)]
             if key != "pss" and "pss" in peers:
@@ -612,6 +612,8 @@ def summarise(ev: Evaluation) -> dict:
             if best is not None:
                 n_cmp_best += 1
                 n_best += _better(r, best)
+                if r["stable"] and best["stable"] and best["iae_omega31"] > 0:
+                    best_ratio.append(r["iae_omega31"] / best["iae_omega31"])
                 n_energy_best += _better(r, _best_other(peers, baselines, key, "energy_cost"), "energy_cost")
         per[key] = {
             "runs": len(rows),
@@ -623,6 +625,12 @@ def summarise(ev: Evaluation) -> dict:
             "unstable": sum(not r["stable"] for r in rows),
             "fallbacks": int(sum(max(r["fallbacks"], 0) for r in rows)),
             "median_iae_ratio_to_pss": float(np.median(iae_ratio)) if iae_ratio else None,
+            # the suite's score that orders controllers consistently (the counts above do not: docs/evaluate.md,
+            # "Counts and the geometric mean"), over the runs where both are stable and the ratio is finite
+            "geomean_iae_ratio_to_pss": _geomean(iae_ratio),
+            "geomean_runs_pss": len(_positive(iae_ratio)),
+            "geomean_iae_ratio_to_best_baseline": _geomean(best_ratio),
+            "geomean_runs_best_baseline": len(_positive(best_ratio)),
             # on the adaptive critic's own objective (row energy_cost): its median over PSS alone's, and the runs
             # where it is lower by the margin than every other baseline's
             "median_energy_cost_ratio_to_pss": _median(energy_ratio),
@@ -664,6 +672,18 @@ def _one_signed_winners(per: dict) -> str:
 
 def _t_end(ev: Evaluation) -> float:
     return ev.rows[0]["t_end_s"] if ev.rows else T_END
+
+
+def _positive(v) -> list[float]:
+    return [x for x in v if isinstance(x, float) and math.isfinite(x) and x > 0]
+
+
+def _geomean(v) -> float | None:
+    """exp(mean log v) over the positive finite ratios. Over a common set of runs the geometric mean of a / c
+    is that of a / b times that of b / c, so it ranks controllers transitively, which a count of runs won by a
+    margin does not (A can win most runs against B, B against C and C against A)."""
+    v = _positive(v)
+    return float(np.exp(np.mean(np.log(v)))) if v else None
 
 
 def _median(v) -> float | None:
@@ -761,8 +781,9 @@ def _markdown(summary: dict, figs: list[str]) -> str:
              f"{s['workers']} worker(s); no disturbance of the suite is in the training domain "
              "(docs/evaluate.md).", "", "## Headline", "", summary["definition"], "",
              "| controller | runs | better than PSS | better than best other baseline | unstable | fallbacks "
-             "| median IAE / PSS | median damping | median energy cost / PSS | lower energy cost than best other |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| median IAE / PSS | geomean IAE / PSS | geomean IAE / best other | median damping "
+             "| median energy cost / PSS | lower energy cost than best other |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def frac(n, d):
         return "n/a" if n is None else f"{n}/{d}"
@@ -773,13 +794,20 @@ def _markdown(summary: dict, figs: list[str]) -> str:
         energy = "n/a" if energy is None else f"{energy:.3f}"
         lines.append(f"| {key} | {p['runs']} | {frac(p['better_than_pss'], p['runs'])} | "
                      f"{frac(p['better_than_best_baseline'], p['compared_with_baselines'])} | {p['unstable']} | "
-                     f"{p['fallbacks']} | {ratio} | {zeta} | {energy} | "
+                     f"{p['fallbacks']} | {ratio} | "
+                     f"{_geomean_cell(p.get('geomean_iae_ratio_to_pss'), p.get('geomean_runs_pss'), p['runs'])} | "
+                     f"{_geomean_cell(p.get('geomean_iae_ratio_to_best_baseline'), p.get('geomean_runs_best_baseline'), p['compared_with_baselines'])} | "
+                     f"{zeta} | {energy} | "
                      f"{frac(p.get('lower_energy_cost_than_best_baseline'), p['compared_with_baselines'])} |")
     lines.append("")
     lines += ["'energy cost': the adaptive critic's own objective (column `energy_cost`: the stage cost of "
               "training.json's held-out yardstick, the kinetic energy about the COI and the farm's frequency in "
               "speed units plus 0.05 x the squared scaled signals, on the true state, integrated over the run); "
-              "'lower' by the same margin as 'better'. The headline counts stay on the IAE of omega_31.", ""]
+              "'lower' by the same margin as 'better'. The headline counts stay on the IAE of omega_31.", "",
+              "'geomean': the geometric mean of the run-by-run IAE ratio, over the runs where both are stable "
+              "(their number in brackets where it is not every run). Counts of runs won by a margin need not order "
+              "controllers consistently (A may beat B in most runs, B beat C and C beat A); the geometric mean does, "
+              "since over the same runs its ratio for A / C is its ratio for A / B times B / C. Lower is better.", ""]
     if PROPOSED in summary["controllers"]:
         lines += [f"Not a clean held-out estimate for `{PROPOSED}`: {SELECTED_ON_SUITE}", ""]
     if s.get("pss_one_signed"):
@@ -807,6 +835,12 @@ def _markdown(summary: dict, figs: list[str]) -> str:
         lines.append("")
     lines += ["Every run: `runs.parquet` / `runs.csv`.", ""]
     return "\n".join(lines)
+
+
+def _geomean_cell(g: float | None, n: int | None, runs: int) -> str:
+    if g is None:
+        return "n/a"
+    return f"{g:.3f}" if n == runs else f"{g:.3f} ({n})"
 
 
 def _per_run(summary: dict) -> str:

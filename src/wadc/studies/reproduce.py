@@ -342,11 +342,13 @@ def _evaluation_link(out: Path, folder: Path) -> str:
     rel = os.path.relpath(folder / "summary.md", out)
     lines = ["## Generalisation benchmark", "",
              f"Beyond the paper's two cases: [{rel}]({rel}) ({s['suite']['runs']} runs on held-out disturbances "
-             "and communication conditions). Runs better than PSS alone / than the best other baseline:", ""]
+             "and communication conditions). Runs better than PSS alone / than the best other baseline, and the "
+             "geometric mean of the IAE over the best other baseline's:", ""]
     for key, p in s["controllers"].items():
+        gm = p.get("geomean_iae_ratio_to_best_baseline")
         lines.append(f"- `{key}`: {p['better_than_pss'] if p['better_than_pss'] is not None else 'n/a'} / "
                      f"{p['better_than_best_baseline'] if p['better_than_best_baseline'] is not None else 'n/a'} "
-                     f"of {p['runs']}, {p['unstable']} unstable")
+                     f"of {p['runs']}, geomean {'n/a' if gm is None else f'{gm:.3f}'}, {p['unstable']} unstable")
     return "\n".join(lines + ["", s["definition"], ""])
 
 
