@@ -1229,3 +1229,23 @@ def test_a_multi_step_fit_predicts_a_known_linear_plant_further_ahead_than_the_o
     single = kstep_rmse(one, test_rows, 8)[0]
     assert single[-1] < 0.3 * persist[-1]          # both fits model the plant; the comparison is on their errors
     assert multi[-1] < 0.93 * single[-1]
+
+
+def test_training_draws_latency_up_to_max_latency(monkeypatch):
+    """train(max_latency=...) is the top of the training episodes' latency draw (sample_comms)."""
+    from wadc.control import training as T
+    rng = np.random.default_rng(3)
+    for top in (0.05, 0.55):
+        drawn = [T.sample_comms(rng, top).latency for _ in range(200)]
+        assert max(drawn) <= top and max(drawn) > 0.95 * top and min(drawn) < 0.05 * top
+    asked = []
+    real = T.sample_comms
+    monkeypatch.setattr(T, "sample_comms", lambda r, top=0.3: asked.append(top) or real(r, top))
+    budget = dict(n_identify=2, n_iter=0, episodes_per_iter=1, n_eval=1, n_val=1, actor_steps=1, t_end=2.0)
+    train(ACDConfig(seed=1), seed=1, cache=SystemCache(), max_latency=0.55, **budget)
+    assert asked and set(asked) == {0.55}
+    asked.clear()
+    train(ACDConfig(seed=1), seed=1, cache=SystemCache(), **budget)
+    assert set(asked) == {0.3}                      # the default: 0-300 ms
+    with pytest.raises(ValueError, match="max_latency"):
+        train(ACDConfig(seed=1), seed=1, cache=SystemCache(), max_latency=-0.1, **budget)

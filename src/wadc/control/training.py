@@ -548,7 +548,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           n_imitate: int = 0, dagger: int = 0,
           reject_lr_factor: float = 0.5, prior=None, observe_prior: bool = False,
           step_scales: tuple[float, ...] = (1.0,),
-          validation: str = "absolute") -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          validation: str = "absolute", max_latency: float = 0.3) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
@@ -561,6 +561,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     ``"relative"`` (the mean over its episodes of the cost relative to local control alone on the same
     episode, so that each disturbance counts alike, as runs do in ``wadc evaluate``, and a large fault does
     not decide every step).
+
+    ``max_latency`` (s): the training episodes' latency is drawn from 0 to it (:func:`sample_comms`).
 
     ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
     :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
@@ -577,6 +579,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         raise ValueError(f"step_scales must be distinct positive multiples of the action step (e.g. (1, 2, 4)), got "
                          f"{step_scales!r}")
     scales = tuple(float(m) for m in scales)
+    if not (isinstance(max_latency, numbers.Real) and math.isfinite(max_latency) and max_latency >= 0):
+        raise ValueError(f"max_latency must be a latency in s, >= 0, got {max_latency!r}")
     if init not in INITS:
         raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
     if prior is not None and init in ("teacher", "lqg"):
@@ -616,7 +620,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         """Rows (S, U, S1, potential cost) of the episodes; a diverged episode's are dropped. ``labels``: U is
         the behaviour's decision at the states the critic's policy visited (not a transition under U)."""
         ctrl.learning = False
-        tasks = [EpisodeTask(d, copy.deepcopy(ctrl), sample_comms(rng), t_end, record=True,
+        tasks = [EpisodeTask(d, copy.deepcopy(ctrl), sample_comms(rng, max_latency), t_end, record=True,
                              exploration=ctrl.exploration, explore_seed=int(rng.integers(1 << 31)),
                              behaviour=behaviour(k), labels=labels)
                  for k, d in enumerate(disturbances)]
