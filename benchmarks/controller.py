@@ -2,12 +2,12 @@
 
     python benchmarks/controller.py --json
 
-Feeds a controller of kundur-wind's size (Table I hidden sizes, information state with 6 delay taps) with
+Feeds a controller of kundur-wind's size (Table I hidden sizes, information state with the default 11 delay taps) with
 wide-area states of a fixed frame age and times ``act`` with online learning on (identifier, critic and action
 updates at every decision, the action step through the ``online_horizon``-decision identifier rollout that
 predicts to the present at every step; one compiled kernel), HDP (its default: no online action step), HDP with
 the action step, and DHP. The cost grows with the frame age (the prediction to the present rolls the identifier
-age / 50 ms steps, up to 6), so every age of the critic's reach is measured: 0-350 ms, every 50 ms by default.
+age / 50 ms steps, up to 11), so every age of the critic's reach is measured: 0-600 ms, every 50 ms by default.
 The first 30 frames of each run (numba's cache load or compilation) are not timed. Reports, per controller and
 age, the median per decision (every ``decide_every`` = 3 frames: the call that learns and decides) and the mean
 per frame (all calls), the worst median over the ages, and the load average (2 cores shared: times are noisy,
@@ -117,8 +117,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--frames", type=int, default=1500, help="timed frames per controller and age")
-    ap.add_argument("--ages", type=float, nargs="+", default=[0.05 * i for i in range(8)],
-                    help="frame ages in s (default 0, 0.05, ..., 0.35: the critic's reach)")
+    ap.add_argument("--ages", type=float, nargs="+", default=[0.05 * i for i in range(13)],
+                    help="frame ages in s (default 0, 0.05, ..., 0.6: the critic's reach with 11 taps)")
     ap.add_argument("--digest", action="store_true", help="digest of fixed online episodes instead of timings")
     ap.add_argument("--closed-loop", action="store_true", help="time act inside closed-loop runs of case2-fault")
     ap.add_argument("--t-end", type=float, default=20.0, help="closed-loop run length, s")

@@ -94,7 +94,7 @@ def test_decisions_and_delay_taps():
     ctrl.action.W2 *= 100
     rng = np.random.default_rng(0)
     decided = []
-    for k in range(30):
+    for k in range(3 * (ctrl.config.u_taps + 2)):       # every tap filled, and one decision more
         st = WideAreaState(k / 60, k / 60 - 0.1, rng.normal(size=4) * 1e-3, rng.normal(size=2) * 1e-3, {})
         u = ctrl.act(st)
         assert np.all(np.abs(u) <= 0.1 + 1e-12)
@@ -180,7 +180,9 @@ def test_compiled_update_reuses_predictions_only_where_they_are_the_same(mode, l
     (a lost frame or jitter: predicted again), whole steps, zero, and s1 beyond the reach (no action step, a
     silent decision) or s beyond it; with and without the online action step (without it nothing is reused
     from it). Same weights and decision to 1e-13."""
-    ctrl = AdaptiveCriticWAC(ACDConfig(seed=4, mode=mode, online_horizon=3, lr_action=lr_action))
+    # six taps: the reach 0.35 s that the ages straddle (the default's is 0.6 s; the mechanism is the same)
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=4, mode=mode, online_horizon=3, lr_action=lr_action, u_taps=6))
+    assert ctrl.reach * 0.3 == pytest.approx(0.35)
     for net in (ctrl.identifier, ctrl.critic, ctrl.action):
         net.W2 *= 30.0
     rng = np.random.default_rng(1)
@@ -291,7 +293,7 @@ TINY = dict(n_identify=6, n_iter=2, episodes_per_iter=3, n_eval=3, n_val=2, acto
 
 @pytest.fixture(scope="module")
 def trained():
-    return train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), **TINY)
+    return train(ACDConfig(seed=0), init="teacher", seed=0, cache=SystemCache(), **TINY)
 
 
 def test_identifier_predicts_better_than_persistence(trained):
@@ -309,13 +311,13 @@ def test_training_report_and_reproducibility(trained):
     assert rep.heldout_ratio_init < 1.0 and np.isfinite(rep.heldout_ratio_trained)
     assert np.isfinite(rep.heldout_cost_trained)
     # the kept iteration is one the validation set preferred to the initial weights (the acceptance rule;
-    # seed 2 of this budget accepts a step)
+    # seed 0 of this budget accepts a step with the default 11 taps and 8-step identifier; seed 2 did with 6 and 1)
     assert rep.kept_iteration >= 1
     kept = rep.curve[rep.kept_iteration]
     assert kept["episodes"] > 0 and kept["validation_cost"] < rep.curve[0]["validation_cost"]
     for it, point in enumerate(rep.curve[1:], start=1):
         assert point["accepted"] == (it not in rep.rejected)
-    again, rep2 = train(ACDConfig(seed=2), init="teacher", seed=2, cache=SystemCache(), **TINY)
+    again, rep2 = train(ACDConfig(seed=0), init="teacher", seed=0, cache=SystemCache(), **TINY)
     assert rep2.heldout_cost_trained == rep.heldout_cost_trained
     for k, v in ctrl.state_dict().items():
         assert np.array_equal(v, again.state_dict()[k])
@@ -622,7 +624,7 @@ def test_prediction_to_the_present_rolls_the_identifier_over_the_frame_age():
         prev = s[:nx] + (n - 1) * c if n >= 1 else (1 - n) * s[nx:2 * nx] + n * s[:nx]
         assert np.allclose(p[nx:2 * nx], prev, atol=1e-12), n
         assert np.array_equal(p[2 * nx:-1], s[2 * nx:-1]) and p[-1] == 0.0
-    s[-1] = 9 * ctrl.step_s / 0.3                    # beyond the actions in flight known (u_taps): capped
+    s[-1] = (ctrl.config.u_taps + 3) * ctrl.step_s / 0.3   # beyond the actions in flight known (u_taps): capped
     assert np.allclose(ctrl.predict_present(s)[:nx], s[:nx] + ctrl.config.u_taps * c)
     off = AdaptiveCriticWAC(ACDConfig(seed=0, predict=False))
     assert np.array_equal(off.predict_present(s), s)
@@ -674,7 +676,8 @@ def test_the_prediction_to_the_present_is_what_certifies_the_critic_at_300_ms(id
         return latency_schedule(c, wa, 1 / 60, delays=[18]).certify(18)
     on = cert(ctrl)
     assert on.alpha >= 0.5 and on.modes.zeta_inter_area >= 0.10, on.reason
-    beyond = latency_schedule(ctrl, wa, 1 / 60, delays=[24]).certify(24)    # 400 ms: beyond the reach, silent
+    d = int(round(ctrl.reach * 0.3 * 60)) + 6      # 100 ms beyond the reach (0.6 s with the default 11 taps): silent
+    beyond = latency_schedule(ctrl, wa, 1 / 60, delays=[d]).certify(d)
     assert beyond.alpha == 0.0 and "less than 0.01 above" in beyond.reason, beyond.reason
     ctrl.config.predict = False
     assert cert(ctrl).alpha == 0.0
@@ -712,16 +715,18 @@ def test_weights_record_the_prediction_and_older_files_act_on_the_received_frame
 
 
 def test_the_critic_is_silent_beyond_the_reach_of_its_prediction():
-    """Frames older than one decision beyond the actions in flight (0.35 s) cannot be predicted to the present:
+    """Frames older than one decision beyond the actions in flight ((11 + 1) x 50 ms = 0.6 s by default) cannot be
+    predicted to the present:
     the policy is 0 there (numpy and compiled) and the online action step does nothing; within the reach it
     acts. Without ``predict`` there is no such limit."""
     ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode="dhp", online_horizon=3))
     for net in (ctrl.identifier, ctrl.critic, ctrl.action):
         net.W2 *= 30.0
-    assert ctrl.reach * 0.3 == pytest.approx(0.35)
+    reach = (ctrl.config.u_taps + 1) * 0.05
+    assert ctrl.reach * 0.3 == pytest.approx(reach) and reach == pytest.approx(0.6)
     rng = np.random.default_rng(0)
     s = rng.normal(size=(3, ctrl.n_s)) * 0.5
-    s[:, -1] = np.array([0.34, 0.36, 0.5]) / 0.3
+    s[:, -1] = np.array([reach - 0.01, reach + 0.01, reach + 0.15]) / 0.3
     us = ctrl.policy(s)[0]
     assert np.abs(us[0]).max() > 1e-3 and not us[1:].any()
     assert not np.any(ctrl.rollout_gradient(s[1:], 3)[0]["W1"])
@@ -749,8 +754,8 @@ def test_initial_weights_are_kept_saved_and_run_as_wac_init(trained, tmp_path):
     init = AdaptiveCriticWAC.load(tmp_path / "wac-init.npz", label="wac-init")
     assert any(not np.array_equal(v, ctrl.state_dict()[k]) for k, v in init.state_dict().items())
     cache = SystemCache()
-    d_eval = sample_disturbances(TINY["n_eval"], 2 + 104729, TRAIN_FAULT_BUSES, TRAIN_PULSE_GENS)
-    costs = [run_episode_task(EpisodeTask(d, copy.deepcopy(init), PMUConfig(latency=0.05, seed=2), TINY["t_end"],
+    d_eval = sample_disturbances(TINY["n_eval"], 0 + 104729, TRAIN_FAULT_BUSES, TRAIN_PULSE_GENS)   # the fixture's seed 0
+    costs = [run_episode_task(EpisodeTask(d, copy.deepcopy(init), PMUConfig(latency=0.05, seed=0), TINY["t_end"],
                                           yardstick=init), cache).cost for d in d_eval]
     assert np.mean(costs) == pytest.approx(rep.heldout_cost_init, rel=1e-12)
     study = Study()
@@ -849,9 +854,10 @@ def test_line_search_keeps_the_step_multiple_the_validation_prefers():
             tried_weights.append({k: getattr(tasks[0].controller.action, k).copy() for k in MLP.PARAMS})
         return serial_map(fn, tasks, progress, context)
     order = ["4", "2", "1"]                   # the step as the actor took it last: the kept one must be set again
-    # the teacher of sessions 1-10 (gains 10): this seed and budget then take a longer step and keep it
-    ctrl, rep = train(ACDConfig(seed=2, teacher_K_G=10.0, teacher_K_P=10.0), init="teacher", seed=2,
-                      cache=SystemCache(), step_scales=(4, 2, 1), mapper=mapper, **TINY)
+    # the teacher of sessions 1-10 (gains 10) and the information state, identifier and training latency of
+    # sessions 1-14 (6 taps, one-step fit, 0-0.3 s): this seed and budget then take a longer step and keep it
+    ctrl, rep = train(ACDConfig(seed=2, teacher_K_G=10.0, teacher_K_P=10.0, u_taps=6, id_horizon=1), init="teacher",
+                      seed=2, cache=SystemCache(), step_scales=(4, 2, 1), mapper=mapper, max_latency=0.3, **TINY)
     assert rep.step_scales == [4.0, 2.0, 1.0] and len(tried_weights) == 1 + 3 * TINY["n_iter"]
     w0, (w4, w2, w1) = tried_weights[0], tried_weights[1:4]       # iteration 1 starts from the initial policy
     for k in MLP.PARAMS:                      # the multiples lie on one line through the start, at 1 : 2 : 4
@@ -952,7 +958,7 @@ def test_heldout_cost_scores_any_controller_on_the_training_yardstick(trained):
     from wadc.control.training import heldout_cost
     ctrl, rep = trained
     cache = SystemCache()
-    kw = dict(seed=2, n_eval=TINY["n_eval"], t_end=TINY["t_end"], cache=cache)
+    kw = dict(seed=0, n_eval=TINY["n_eval"], t_end=TINY["t_end"], cache=cache)          # the fixture's seed
     assert heldout_cost(rep.initial, ctrl, **kw) == pytest.approx(rep.heldout_cost_init, rel=1e-12)
     assert heldout_cost(NoWideArea(), ctrl, **kw) == pytest.approx(rep.heldout_cost_none, rel=1e-12)
     assert heldout_cost(ctrl, ctrl, **kw) == pytest.approx(rep.heldout_cost_trained, rel=1e-12)
@@ -969,7 +975,7 @@ def test_heldout_cost_counts_a_diverged_episode_as_infinite(trained):
     def one_diverges(fn, tasks, context=None):
         out = list(serial_map(fn, tasks, context=context))
         return [EpisodeResult(skipped="diverged")] + out[1:]
-    kw = dict(seed=2, n_eval=TINY["n_eval"], t_end=TINY["t_end"], cache=SystemCache())
+    kw = dict(seed=0, n_eval=TINY["n_eval"], t_end=TINY["t_end"], cache=SystemCache())
     assert heldout_cost(ctrl, ctrl, mapper=one_diverges, **kw) == math.inf
     assert np.isfinite(heldout_cost(ctrl, ctrl, **kw))
 
@@ -1240,12 +1246,12 @@ def test_training_draws_latency_up_to_max_latency(monkeypatch):
         assert max(drawn) <= top and max(drawn) > 0.95 * top and min(drawn) < 0.05 * top
     asked = []
     real = T.sample_comms
-    monkeypatch.setattr(T, "sample_comms", lambda r, top=0.3: asked.append(top) or real(r, top))
+    monkeypatch.setattr(T, "sample_comms", lambda r, top=T.TRAIN_MAX_LATENCY: asked.append(top) or real(r, top))
     budget = dict(n_identify=2, n_iter=0, episodes_per_iter=1, n_eval=1, n_val=1, actor_steps=1, t_end=2.0)
     train(ACDConfig(seed=1), seed=1, cache=SystemCache(), max_latency=0.55, **budget)
     assert asked and set(asked) == {0.55}
     asked.clear()
     train(ACDConfig(seed=1), seed=1, cache=SystemCache(), **budget)
-    assert set(asked) == {0.3}                      # the default: 0-300 ms
+    assert set(asked) == {0.55}                     # the default: 0-550 ms (0-300 ms until session 14)
     with pytest.raises(ValueError, match="max_latency"):
         train(ACDConfig(seed=1), seed=1, cache=SystemCache(), max_latency=-0.1, **budget)

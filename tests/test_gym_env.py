@@ -91,13 +91,13 @@ def test_env_and_closed_loop_present_the_same_problem():
 def test_env_randomises_communication_as_the_critics_pretraining():
     """Each episode draws latency, jitter and loss like training.sample_comms, with the pre-training
     supervisor (stale limit above every latency drawn, no harm detector); off, the nominal PMU stays."""
-    from wadc.control.training import TRAIN_STALE_AFTER
+    from wadc.control.training import TRAIN_MAX_LATENCY, TRAIN_STALE_AFTER
     env = WideAreaDampingEnv(t_end=0.2, seed=3)
     latencies = set()
     for _ in range(4):
         env.reset()
         latencies.add(env.pmu.latency)
-        assert 0.0 <= env.pmu.latency <= 0.3 and env.supervisor.stale_after == TRAIN_STALE_AFTER
+        assert 0.0 <= env.pmu.latency <= TRAIN_MAX_LATENCY and env.supervisor.stale_after == TRAIN_STALE_AFTER
         assert env.supervisor.harm is None
     assert len(latencies) == 4
     fixed = WideAreaDampingEnv(t_end=0.2, seed=3, randomize_comms=False)

@@ -241,7 +241,10 @@ class ACDConfig:
     speed_scale: float = 0.004        # pu speed that maps to 1 in the networks
     edot_scale: float = 0.5           # 1/s of Edot/E that maps to 1
     hidden: tuple[int, int, int] = (35, 25, 25)
-    u_taps: int = 6                   # past decisions in the information state (actions in flight)
+    # past decisions in the information state (actions in flight): 11 x 50 ms, so that the prediction to the
+    # present reaches 550 ms and the reach gate 0.6 s (6 until session 14: reach 0.35 s, the critic fell back at
+    # 500 ms while the LQG acted; docs/critic-experiments.md, session 15)
+    u_taps: int = 11
     # the action network acts on the information state predicted to the present by the identifier rolled over
     # the frame's age with the actions in flight (:meth:`AdaptiveCriticWAC.predict_present`); False: on the
     # received frame (weights saved before the field existed)
@@ -257,10 +260,11 @@ class ACDConfig:
     teacher_K_P: float = 20.0
     # decisions the identifier is fitted over in pre-training: the mean of its k-step errors, k = 1..id_horizon,
     # rolled with the recorded actions (:meth:`AdaptiveCriticWAC.identifier_rollout`); 1: the one-step fit.
-    # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon; H = 8
-    # predicts better and improves the warm start at long latency, but the trained critic was worse
-    # (docs/critic-experiments.md, session 7), so the default stays 1
-    id_horizon: int = 1
+    # It is used over up to u_taps decisions (the prediction to the present) and the rollout's horizon. H = 8
+    # predicts better and improves the warm start at long latency; with 6 taps and training latency to 0.3 s the
+    # trained critic was worse at 50 ms (session 7), with 11 taps and latency to 0.55 s it is within 1 % there and
+    # better at 300 and 500 ms on three seeds (session 15; docs/critic-experiments.md)
+    id_horizon: int = 8
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
     # online action step (gradient norm clipped to 1: at most this per step); None: the mode's default, DHP 0.002,

@@ -13,7 +13,7 @@ its Edot/E, two taps), and with ``frame_age`` (default) the newest frame's age /
 critic's information state (without it the agent cannot tell a 50 ms from a 300 ms link). Action: six values in [-1, 1], scaled by 0.1 pu onto the exciters' dVt and the
 farm's dP, dQ (the supervisor still applies). Reward: minus the utility of eq. 19. Each episode draws a
 training disturbance (never the paper's two test scenarios) and, with ``randomize_comms`` (default), the
-same randomised communication as the adaptive critic's pre-training (latency 0-300 ms, jitter, frame loss;
+same randomised communication as the adaptive critic's pre-training (latency 0-550 ms, jitter, frame loss;
 `training.sample_comms`) under the same supervisor settings (stale limit above every latency drawn, no harm
 detector), so an agent trained here gets the critic's conditions; ``randomize_comms=False`` keeps ``pmu``.
 An episode that loses stability terminates with a penalty. Needs the optional dependency ``gymnasium`` (``pip install wadc[rl]``).

@@ -3,7 +3,8 @@
 Disturbances are drawn from a seeded generator and never include the paper's two test scenarios:
 faults at buses other than 13 (and not a Vref pulse on G2), with random duration and impedance;
 exciter reference pulses on G1, G3 or G4; wind speed and load level varied per episode. Every episode
-also draws its communication: latency 0-300 ms, jitter 0-20 ms, frame loss 0-20 % (:func:`sample_comms`).
+also draws its communication: latency 0-550 ms (``train(max_latency=...)``; 0-300 ms until session 14),
+jitter 0-20 ms, frame loss 0-20 % (:func:`sample_comms`).
 
 Schedule (:func:`train`):
 
@@ -67,6 +68,7 @@ from wadc.sim.system import System, build_system
 TRAIN_FAULT_BUSES = (5, 6, 7, 8, 10, 11, 12)      # bus 13 is the test scenario's
 TRAIN_PULSE_GENS = ("G1", "G3", "G4")             # G2's pulse is the test scenario's
 TRAIN_STALE_AFTER = 1.0                           # s: the supervisor lets the controller act at every latency drawn
+TRAIN_MAX_LATENCY = 0.55                          # s: training episodes' latency is drawn from 0 to this
 
 
 @dataclass(frozen=True)
@@ -103,7 +105,7 @@ def sample_disturbances(n: int, seed: int, buses: tuple[int, ...] = TRAIN_FAULT_
     return out
 
 
-def sample_comms(rng: np.random.Generator, max_latency: float = 0.3) -> PMUConfig:
+def sample_comms(rng: np.random.Generator, max_latency: float = TRAIN_MAX_LATENCY) -> PMUConfig:
     """Randomised communication for one training episode (60 frames/s)."""
     return PMUConfig(rate=60.0, latency=float(rng.uniform(0.0, max_latency)), jitter=float(rng.uniform(0.0, 0.02)),
                      loss=float(rng.choice([0.0, 0.0, 0.05, 0.1, 0.2])), seed=int(rng.integers(1 << 31)))
@@ -449,6 +451,7 @@ class TrainingReport:
     # disturbance counts alike (the mean cost above is mostly its largest faults' on some seeds)
     heldout_ratio_init: float = math.nan
     heldout_ratio_trained: float = math.nan
+    max_latency: float = 0.55                    # s: the training episodes' latency was drawn from 0 to this
     validation: str = "absolute"                 # what validation_cost is: a mean cost, or a mean ratio to local control
     step_scales: list[float] = field(default_factory=lambda: [1.0])   # the line search's multiples of the actor step
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
@@ -548,7 +551,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           n_imitate: int = 0, dagger: int = 0,
           reject_lr_factor: float = 0.5, prior=None, observe_prior: bool = False,
           step_scales: tuple[float, ...] = (1.0,),
-          validation: str = "absolute", max_latency: float = 0.3) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          validation: str = "absolute", max_latency: float = TRAIN_MAX_LATENCY) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
@@ -562,7 +565,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     episode, so that each disturbance counts alike, as runs do in ``wadc evaluate``, and a large fault does
     not decide every step).
 
-    ``max_latency`` (s): the training episodes' latency is drawn from 0 to it (:func:`sample_comms`).
+    ``max_latency`` (s): the training episodes' latency is drawn from 0 to it (:func:`sample_comms`); the
+    default 0.55 s covers the reach of the default 11 action taps (up to session 14: 0.3 s with 6 taps).
 
     ``mapper(fn, tasks, progress=..., context=...)`` runs the independent episodes of each stage (default
     :func:`serial_map`; ``studies.runner.Runner.map`` runs them on Dask). Every task carries its controller,
@@ -595,7 +599,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if spec is None:
         spec = ACDSpec.from_case(cache.get(10.5, 1.0).case, config.wind)
     ctrl = AdaptiveCriticWAC(config, spec, prior=prior, observe_prior=observe_prior)
-    report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales))
+    report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales),
+                            max_latency=float(max_latency))
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
     nominal = heldout_pmu(0.05, seed)
