@@ -451,7 +451,7 @@ class TrainingReport:
     # disturbance counts alike (the mean cost above is mostly its largest faults' on some seeds)
     heldout_ratio_init: float = math.nan
     heldout_ratio_trained: float = math.nan
-    max_latency: float = 0.55                    # s: the training episodes' latency was drawn from 0 to this
+    max_latency: float = TRAIN_MAX_LATENCY       # s: the training episodes' latency was drawn from 0 to this
     validation: str = "absolute"                 # what validation_cost is: a mean cost, or a mean ratio to local control
     step_scales: list[float] = field(default_factory=lambda: [1.0])   # the line search's multiples of the actor step
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"

@@ -767,7 +767,9 @@ def _figures(df, controllers, folder: Path) -> list[str]:
 
 #: settings of the proposed controller that were chosen, or kept, with this suite's results in view (the
 #: baselines' were not: the LQG's weights and the residue dampers' target are fixed by their designs)
-SELECTED_ON_SUITE = ("its reach gate (frames older than the prediction's reach get no action), its online action "
+SELECTED_ON_SUITE = ("its reach gate (frames older than the prediction's reach get no action; since session 15 at "
+                     "0.6 s, to reach the suite's 500 ms rows, which a session-15 analysis of this suite singled "
+                     "out; the adoption rule itself was on training's held-out costs), its online action "
                      "step (off for HDP) and its teacher gains (20 / 20, first reversed on the full suite, then "
                      "restored) were chosen or kept with this suite's results in view (docs/control.md, "
                      "docs/critic-experiments.md); its training disturbances are disjoint from the suite's.")
