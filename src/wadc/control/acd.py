@@ -19,18 +19,20 @@ Departures from the paper, and why (docs/control.md, "Adaptive critic"):
   are ``latency`` old (3 frames at 50 ms, 18 at 300 ms), so the action decided now shows up in the received
   frames only after the latency: a one-step identifier sees no effect of u(t) on x(t+1) and the action
   gradient through it is zero. The information state therefore carries the actions still "in flight"
-  (L = ``u_taps`` past decisions, 6 x 50 ms = 300 ms by default) and the age of the newest frame; with it the
+  (L = ``u_taps`` past decisions, 11 x 50 ms = 550 ms by default; 6 until session 14) and the age of the newest
+  frame; with it the
   plant is Markov again and the critic learns what an action in flight costs.
 * **Prediction to the present** (``predict``, the paper's WANNID used as a predictor, like the LQG's
   prediction over the delay but with the learned model): the action network acts on P(s_k), the information
   state predicted toward frame age 0 by rolling the identifier forward over the frame's age (age / 50 ms
   steps, interpolated between whole steps) with the actions in flight from the taps. The identifier and the
-  critic keep the received state s_k. The taps cover 0.30 s: from 0.30 to 0.35 s the prediction is capped at
-  6 steps (the state handed on is up to 50 ms stale though its age is set to 0). Without it the critic was
+  critic keep the received state s_k. The taps cover 0.55 s: from 0.55 to 0.6 s the prediction is capped at
+  11 steps (the state handed on is up to 50 ms stale though its age is set to 0). Without it the critic was
   certified only up to 0.23 s of frame age (the inter-area mode's damping fell with the phase lag of the
-  delay). With it the range ends at 0.35 s, but that end is the reach gate (:attr:`AdaptiveCriticWAC.reach`:
-  beyond, it is silent), not a finding of the certification: without the gate the unchanged certification
-  passed policies far beyond the prediction's reach that were worse than PSS alone (docs/control.md).
+  delay). With it the range ends at the reach gate (:attr:`AdaptiveCriticWAC.reach`: beyond, it is silent;
+  0.6 s, 0.35 s with the six taps of sessions 5-14), not at a finding of the certification: without the gate
+  the unchanged certification passed six-tap policies far beyond the prediction's reach that were worse than
+  PSS alone (docs/control.md).
 * **Decision rate and discount.** The paper decides every frame with an unstated discount; gamma = 0.9 per
   1/60 s frame is a 0.17 s horizon against a 1.5-1.9 s inter-area period. Here the controller decides every
   ``decide_every`` frames (3: 20 Hz at 60 frames/s) with gamma = 0.97 per decision: a horizon of
@@ -496,7 +498,8 @@ class AdaptiveCriticWAC:
     @property
     def reach(self) -> float:
         """Largest frame age (in units of the scaled age s[-1]) at which the critic acts: with ``predict``,
-        one decision beyond the actions in flight its taps hold ((u_taps + 1) decisions, 0.35 s by default;
+        one decision beyond the actions in flight its taps hold ((u_taps + 1) decisions, 0.6 s by default, 0.35 s
+        with the six taps of sessions 5-14;
         the last decision is slack for jitter and lost frames, acting on a capped prediction; chosen with the
         evaluation suite in view). Older frames cannot be predicted to the present (the actions that shaped
         them are not in the state). This gate, not the certification, ends the certified range: without it
