@@ -744,8 +744,8 @@ def test_initial_weights_are_kept_saved_and_run_as_wac_init(trained, tmp_path):
     """`wac-init`: the weights train() started the critic iterations from. Their held-out cost, re-run from
     the saved file, is training's heldout_cost_init; the key resolves (learning online, as `wac` does); the
     held-out cost at the report latencies is there for both weights."""
-    from wadc.control.training import (TRAIN_FAULT_BUSES, TRAIN_PULSE_GENS, EpisodeTask, REPORT_LATENCIES,
-                                       run_episode_task)
+    from wadc.control.training import (HELDOUT_SEED_OFFSET, TRAIN_FAULT_BUSES, TRAIN_PULSE_GENS, EpisodeTask,
+                                       REPORT_LATENCIES, run_episode_task)
     from wadc.measurements.pmu import PMUConfig
     from wadc.studies.paper import Study
     ctrl, rep = trained
@@ -754,7 +754,7 @@ def test_initial_weights_are_kept_saved_and_run_as_wac_init(trained, tmp_path):
     init = AdaptiveCriticWAC.load(tmp_path / "wac-init.npz", label="wac-init")
     assert any(not np.array_equal(v, ctrl.state_dict()[k]) for k, v in init.state_dict().items())
     cache = SystemCache()
-    d_eval = sample_disturbances(TINY["n_eval"], 0 + 104729, TRAIN_FAULT_BUSES, TRAIN_PULSE_GENS)   # the fixture's seed 0
+    d_eval = sample_disturbances(TINY["n_eval"], 0 + HELDOUT_SEED_OFFSET, TRAIN_FAULT_BUSES, TRAIN_PULSE_GENS)  # seed 0's
     costs = [run_episode_task(EpisodeTask(d, copy.deepcopy(init), PMUConfig(latency=0.05, seed=0), TINY["t_end"],
                                           yardstick=init), cache).cost for d in d_eval]
     assert np.mean(costs) == pytest.approx(rep.heldout_cost_init, rel=1e-12)
@@ -1248,8 +1248,8 @@ def test_training_draws_latency_up_to_max_latency(monkeypatch):
     real = T.sample_comms
     monkeypatch.setattr(T, "sample_comms", lambda r, top=T.TRAIN_MAX_LATENCY: asked.append(top) or real(r, top))
     budget = dict(n_identify=2, n_iter=0, episodes_per_iter=1, n_eval=1, n_val=1, actor_steps=1, t_end=2.0)
-    train(ACDConfig(seed=1), seed=1, cache=SystemCache(), max_latency=0.55, **budget)
-    assert asked and set(asked) == {0.55}
+    train(ACDConfig(seed=1), seed=1, cache=SystemCache(), max_latency=0.4, **budget)   # not the default: it is passed on
+    assert asked and set(asked) == {0.4}
     asked.clear()
     train(ACDConfig(seed=1), seed=1, cache=SystemCache(), **budget)
     assert set(asked) == {0.55}                     # the default: 0-550 ms (0-300 ms until session 14)
