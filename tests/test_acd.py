@@ -513,6 +513,42 @@ def test_reproduce_command_passes_the_teacher_gains_to_its_training(tmp_path, mo
     assert r.exit_code == 2 and "--teacher-gains must be two finite numbers" in r.output and len(seen) == 1
 
 
+def test_each_critic_is_trained_with_its_recipe(tmp_path, monkeypatch):
+    """`wadc train` / `reproduce` train `wac-scratch` with its own recipe at the full budget (ACD_RECIPES) and
+    every other critic, and every critic at the quick budget, with the budget alone; training.json says which."""
+    import json
+    import wadc.studies.reproduce as rep
+    from wadc.control.training import BUDGETS, TrainingReport
+    from wadc.studies.paper import ACD_RECIPES, acd_training
+    seen = {}
+
+    def fake_train(config, init, seed, cache, progress, mapper, **kwargs):
+        key = ("wac-scratch" if init == "scratch" else "wac-dhp" if config.mode == "dhp"
+               else "wac" if config.wind else "wac-no-wind")
+        seen[key] = kwargs
+        ctrl = AdaptiveCriticWAC(config)
+        report = TrainingReport(init=init, mode=config.mode, curve=[{"episodes": 0, "heldout_cost": 1.0}])
+        report.initial = ctrl
+        return ctrl, report
+    monkeypatch.setattr(rep, "train", fake_train)
+    rep.train_controllers(tmp_path / "full", budget="full")
+    assert set(seen) == {"wac", "wac-no-wind", "wac-scratch", "wac-dhp"}
+    assert seen["wac-scratch"] == {**BUDGETS["full"], **ACD_RECIPES["wac-scratch"]} != BUDGETS["full"]
+    assert seen["wac-scratch"]["n_iter"] == 30 and seen["wac-scratch"]["horizon"] == 16
+    assert all(seen[k] == BUDGETS["full"] for k in ("wac", "wac-no-wind", "wac-dhp"))
+    written = json.loads((tmp_path / "full" / "training.json").read_text())
+    assert written["wac-scratch"]["recipe"]["step_scales"] == [0.25, 0.5, 1.0, 2.0]
+    assert written["wac"]["recipe"] == BUDGETS["full"]
+    seen.clear()
+    rep.train_controllers(tmp_path / "quick", budget="quick")
+    assert set(seen) == {"wac", "wac-no-wind"} and all(v == BUDGETS["quick"] for v in seen.values())
+    assert acd_training("wac-scratch", "quick") == BUDGETS["quick"]
+    with pytest.raises(KeyError, match="no training budget 'huge'"):
+        acd_training("wac", "huge")
+    with pytest.raises(KeyError, match="no adaptive-critic configuration for 'lqr'"):
+        acd_training("lqr")
+
+
 def test_frozen_ablations_run_their_base_weights_with_learning_off(trained):
     from wadc.studies.paper import FROZEN, Study
     ctrl, _ = trained

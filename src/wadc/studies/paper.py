@@ -12,7 +12,8 @@ Controllers, by key (the keys of metrics.json):
     wac-no-wind  PSS + the adaptive-critic WAC on the exciters only
     wac-frozen   the `wac` weights with online learning off (ablation)
     wac-dhp-frozen  the `wac-dhp` weights with online learning off (ablation: DHP learns online by default)
-    wac-scratch  PSS + the adaptive critic trained from a random initialisation, no imitation (ablation)
+    wac-scratch  PSS + the adaptive critic trained from a random initialisation, no imitation (ablation;
+                 with its own recipe at the full budget, :data:`ACD_RECIPES`)
     wac-dhp      PSS + the adaptive critic trained with DHP instead of HDP (ablation)
     wac-init     the `wac` weights as training initialised them (the warm start: the teacher imitated on the
                  state predicted to the present), before the critic iterations; learning online as `wac`
@@ -46,7 +47,7 @@ from wadc.control.acd import ACDConfig, AdaptiveCriticWAC, TeacherLaw
 from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
 from wadc.control.baselines import BASELINES, Baselines
 from wadc.control.pod import ConventionalWAC, PODDesign, design_pod
-from wadc.control.training import SystemCache
+from wadc.control.training import BUDGETS, SystemCache
 from wadc.measurements.pmu import PMUConfig, wide_area_measurements
 from wadc.sim.events import disturbance_end as last_end
 from wadc.sim.results import Results
@@ -216,6 +217,27 @@ class Study:
 ACD_KEYS = ("wac", "wac-no-wind", "wac-scratch", "wac-dhp")     # controllers with trained weights
 FROZEN = {"wac-frozen": "wac", "wac-dhp-frozen": "wac-dhp"}     # ablations: these weights, online learning off
 INIT = {"wac-init": "wac"}     # ablation: the initial weights of this trained critic (its own file, wac-init.npz)
+
+
+# training recipes that differ from the budget's, at the full budget only (`wadc train`, `wadc reproduce`). From a
+# random initialisation the policy has far to travel: the budget's 10 iterations of 30 actor steps, the step
+# size halved after every rejected one, left it where it started (held-out cost 1.209 -> 1.194 on seed 0, local
+# control alone 1.210). With 30 iterations of 60 steps at 1e-3, no cut, a line search along each step and
+# the rollout over 16 decisions (0.8 s: the training latency's reach) it goes 78-83 % of the way from local
+# control alone to the teacher law on three seeds; chosen on seeds 1 and 2 among three recipes by a rule
+# fixed before they ran (docs/critic-experiments.md, "Session 16")
+ACD_RECIPES = {"wac-scratch": dict(n_iter=30, actor_steps=60, actor_lr=1e-3, reject_lr_factor=1.0,
+                                   step_scales=(0.25, 0.5, 1.0, 2.0), horizon=16)}
+
+
+def acd_training(key: str, budget: str = "full") -> dict:
+    """The keyword arguments of :func:`wadc.control.training.train` for this critic at this budget
+    (:data:`~wadc.control.training.BUDGETS`, with the key's :data:`ACD_RECIPES` at the full budget)."""
+    if key not in ACD_KEYS:
+        raise KeyError(f"no adaptive-critic configuration for '{key}'; one of {', '.join(ACD_KEYS)}")
+    if budget not in BUDGETS:
+        raise KeyError(f"no training budget '{budget}'; one of {', '.join(BUDGETS)}")
+    return {**BUDGETS[budget], **(ACD_RECIPES.get(key, {}) if budget == "full" else {})}
 
 
 def acd_config(key: str, seed: int = 0, teacher_gains: tuple[float, float] | None = None) -> tuple[ACDConfig, str]:

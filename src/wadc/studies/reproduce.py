@@ -28,7 +28,7 @@ from wadc.io.output import write_json
 from wadc.io.weights import case_fingerprint
 from wadc.control.training import BUDGETS, SystemCache, train
 from wadc.sim.results import atomic_write
-from wadc.studies.paper import ACD_KEYS, CASES, INIT, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config
+from wadc.studies.paper import ACD_KEYS, CASES, INIT, METRIC_KEYS, STUDY_CASE, Run, Study, acd_config, acd_training
 
 LABELS = {"none": "No control", "pss": "PSS", "conv-wac": "Conv. WAC", "wac": "Prop. WAC (with wind)",
           "wac-no-wind": "Prop. WAC (no wind)"}
@@ -54,13 +54,15 @@ def train_controllers(out: Path, seed: int = 0, budget: str = "full",
     for key in TRAINED[budget]:
         t0 = time.perf_counter()
         config, init = acd_config(key, seed, teacher_gains)
+        recipe = acd_training(key, budget)
         ctrl, rep = train(config, init=init, seed=seed, cache=cache,
                           progress=lambda stage, k, n, key=key: note(f"training {key}: {stage} {k}/{n}"),
-                          mapper=mapper, **TRAINING[budget])
+                          mapper=mapper, **recipe)
         meta = {"seed": seed, "budget": budget, "run_id": run_id}
         ctrl.save(out / f"{key}.npz", meta=meta, label=key, fingerprint=fingerprint)
         ctrls[key] = ctrl
         reports[key] = {**rep.as_dict(), "wall_s": time.perf_counter() - t0, "run_id": run_id,
+                        "recipe": {k: list(v) if isinstance(v, tuple) else v for k, v in recipe.items()},
                         "beats_init": bool(rep.heldout_cost_trained < rep.heldout_cost_init)}
         for init_key, base in INIT.items():
             if base == key:       # the initial weights, so that the critic training is judged against them
