@@ -221,8 +221,8 @@ INIT = {"wac-init": "wac"}     # ablation: the initial weights of this trained c
 
 # training recipes that differ from the budget's, at the full budget only (`wadc train`, `wadc reproduce`). From a
 # random initialisation the policy has far to travel: the budget's 10 iterations of 30 actor steps, the step
-# size halved after every rejected one, left it where it started (held-out cost 1.209 -> 1.194 on seed 0, local
-# control alone 1.210). With 30 iterations of 60 steps at 1e-3, no cut, a line search along each step and
+# size halved after every rejected one, left it where it started (held-out cost 1.2096 -> 1.1940 on seed 0, local
+# control alone 1.2100). With 30 iterations of 60 steps at 1e-3, no cut, a line search along each step and
 # the rollout over 16 decisions (0.8 s, beyond the 0.55 s of training's latency) it goes 78-83 % of the way from local
 # control alone to the teacher law on three seeds; chosen on seeds 1 and 2 among three recipes by a rule
 # fixed before they ran (docs/critic-experiments.md, "Session 16")
