@@ -513,6 +513,47 @@ def test_reproduce_command_passes_the_teacher_gains_to_its_training(tmp_path, mo
     assert r.exit_code == 2 and "--teacher-gains must be two finite numbers" in r.output and len(seen) == 1
 
 
+def test_reproduce_command_trains_on_the_workers_it_is_given(tmp_path, monkeypatch):
+    """`wadc reproduce --workers N` trains on a local cluster of N workers (the Runner's map reaches the
+    training); without it in this process; --workers with --weights, or below 1, is refused."""
+    from typer.testing import CliRunner
+    import wadc.studies.reproduce as rep
+    import wadc.studies.runner as runner_module
+    from wadc.cli import app
+    made, seen = [], []
+
+    class FakeRunner:
+        def __init__(self, n_workers=None, scheduler=None, serial=False):
+            made.append((n_workers, scheduler, serial))
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def map(self, fn, tasks, progress=None, context=None):
+            return [fn(t) for t in tasks]
+
+    def fake_train_controllers(out, **kwargs):
+        seen.append(kwargs.get("mapper"))
+        raise RuntimeError("stop after the training's arguments")
+    monkeypatch.setattr(runner_module, "Runner", FakeRunner)
+    monkeypatch.setattr(rep, "train_controllers", fake_train_controllers)
+    out = tmp_path / "r"
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--workers", "3"])
+    assert "stop after the training's arguments" in r.output and made == [(3, None, False)]
+    assert seen and getattr(seen[0], "__self__", None).__class__ is FakeRunner
+    made.clear()
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out)])
+    assert made == [(None, None, True)]
+    (tmp_path / "w").mkdir()
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--weights", str(tmp_path / "w"), "--workers", "2"])
+    assert r.exit_code == 2 and "--workers sets the training" in r.output.replace("\n", " ")
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(out), "--workers", "0"])
+    assert r.exit_code != 0 and "--workers must be >= 1" in r.output and not out.exists()
+
+
 def test_each_critic_is_trained_with_its_recipe(tmp_path, monkeypatch):
     """`wadc train` / `reproduce` train `wac-scratch` with its own recipe at the full budget (ACD_RECIPES) and
     every other critic, and every critic at the quick budget, with the budget alone; training.json says which."""

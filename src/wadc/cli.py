@@ -555,16 +555,25 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
               quick: bool = typer.Option(False, help="reduced training budget (for smoke tests)"),
               force: bool = typer.Option(False, "--force", help="replace an existing --out folder"),
               teacher_gains: Optional[Tuple[float, float]] = typer.Option(
-                  None, "--teacher-gains", metavar="K_G K_P", help=TEACHER_GAINS_HELP + " (when training here)")) -> None:
+                  None, "--teacher-gains", metavar="K_G K_P", help=TEACHER_GAINS_HELP + " (when training here)"),
+              workers: Optional[int] = typer.Option(None, help="train on a local Dask cluster of this many worker "
+                                                    "processes (default: in this process; the weights are the same)"),
+              scheduler: Optional[str] = typer.Option(None, help="train on an existing Dask scheduler, tcp://...")) -> None:
     """Reproduce the paper's case studies end to end: figures, metrics.json, time series and report.md."""
     _seed(seed)
     _check_teacher_gains(teacher_gains)
+    if workers is not None and workers < 1:
+        raise WadcError(f"--workers must be >= 1, got {workers}")
+    if workers is not None and scheduler is not None:
+        raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
     from wadc.io.output import check_dir_target
     check_dir_target(out, force)
     inputs = []
     if weights is not None:
         given = [name for name, value in (("--seed", seed is not None), ("--quick", quick),
-                                          ("--teacher-gains", teacher_gains is not None)) if value]
+                                          ("--teacher-gains", teacher_gains is not None),
+                                          ("--workers", workers is not None), ("--scheduler", scheduler is not None))
+                 if value]
         if given:
             one = len(given) == 1
             raise UsageError(f"{' and '.join(given)} {'sets' if one else 'set'} the training, which --weights skips; "
@@ -582,11 +591,15 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
     from wadc.studies.reproduce import reproduce as run
     seed = 0 if seed is None else seed
     budget = "quick" if quick else "full"
-    options = {"out": out, "weights": weights, "seed": seed, "budget": budget, "teacher_gains": teacher_gains}
+    options = {"out": out, "weights": weights, "seed": seed, "budget": budget, "teacher_gains": teacher_gains,
+               "workers": workers, "scheduler": scheduler}
     _announce_compile(None)
     with OutputFolder(out, "reproduce", options, seed=None if weights else seed, inputs=inputs, force=force) as tmp:
-        with _status() as status:
-            summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status, teacher_gains=teacher_gains)
+        from wadc.studies.runner import Runner
+        with _status() as status, Runner(n_workers=workers, scheduler=scheduler,
+                                         serial=workers is None and scheduler is None) as runner:
+            summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status, teacher_gains=teacher_gains,
+                          mapper=runner.map)
     from rich.table import Table
     t = Table(title="metrics (see report.md)")
     for col in ("case", "controller", "zeta", "f (Hz)", "settling (s)", "peak d31 (deg)", "IAE w31"):

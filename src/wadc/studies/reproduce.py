@@ -262,7 +262,9 @@ def _fmt(v) -> str:
 
 def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0, budget: str = "full",
               progress: Callable[[str], None] | None = None, evaluation: str | Path | None = None,
-              teacher_gains: tuple[float, float] | None = None) -> dict:
+              teacher_gains: tuple[float, float] | None = None, mapper: Callable | None = None) -> dict:
+    """The paper's cases end to end into ``out``; without ``weights`` the critics are trained first
+    (:func:`train_controllers`, its episodes on ``mapper``, e.g. ``Runner.map``: the weights do not depend on it)."""
     out = Path(out)
     note = progress or (lambda msg: None)
     t0 = time.perf_counter()
@@ -272,7 +274,7 @@ def reproduce(out: str | Path, weights: str | Path | None = None, seed: int = 0,
         trained_here = False
     else:
         ctrls = train_controllers(out / "weights", seed=seed, budget=budget, progress=note,
-                                  teacher_gains=teacher_gains)
+                                  teacher_gains=teacher_gains, mapper=mapper)
         trained_here = True
     t_train = time.perf_counter() - t0
     study.weights.update(ctrls)
