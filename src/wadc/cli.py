@@ -492,6 +492,22 @@ def _save_results(res, out: Path, options: dict, inputs: list, stopped: str | No
                              warnings=list(warnings))
 
 
+def _check_cluster(workers: int | None, scheduler: str | None, serial: bool = False) -> None:
+    """--workers / --scheduler (/ --serial) of the commands that run episodes on Dask."""
+    if workers is not None and workers < 1:
+        raise WadcError(f"--workers must be >= 1, got {workers}")
+    if serial and (workers is not None or scheduler is not None):
+        raise WadcError("--serial runs in this process: it does not take --workers or --scheduler")
+    if workers is not None and scheduler is not None:
+        raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
+
+
+def _cluster(workers: int | None, scheduler: str | None):
+    """Where a training's episodes run: in this process unless --workers or --scheduler is given."""
+    from wadc.studies.runner import Runner
+    return Runner(n_workers=workers, scheduler=scheduler, serial=workers is None and scheduler is None)
+
+
 @app.command()
 @_friendly
 def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wac-no-wind.npz, training.json"),
@@ -512,12 +528,8 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
     _seed(seed)
     from wadc.io.output import OutputFolder, check_dir_target
     from wadc.studies.reproduce import train_controllers
-    from wadc.studies.runner import Runner
-    if workers is not None and workers < 1:
-        raise WadcError(f"--workers must be >= 1, got {workers}")
+    _check_cluster(workers, scheduler)
     _check_teacher_gains(teacher_gains)
-    if workers is not None and scheduler is not None:
-        raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
     check_dir_target(out, force)
     if sb3:
         try:
@@ -529,8 +541,7 @@ def train(out: Path = typer.Option(Path("weights"), help="folder for wac.npz, wa
     with OutputFolder(out, "train", {"out": out, "seed": seed, "budget": budget, "sb3": sb3, "workers": workers,
                                      "scheduler": scheduler, "teacher_gains": teacher_gains},
                       seed=seed, force=force) as tmp:
-        with _status() as status, Runner(n_workers=workers, scheduler=scheduler,
-                                         serial=workers is None and scheduler is None) as runner:
+        with _status() as status, _cluster(workers, scheduler) as runner:
             train_controllers(tmp, seed=seed, budget=budget, progress=status, sb3=sb3, mapper=runner.map,
                               teacher_gains=teacher_gains)
     report = json.loads((out / "training.json").read_text())
@@ -562,10 +573,7 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
     """Reproduce the paper's case studies end to end: figures, metrics.json, time series and report.md."""
     _seed(seed)
     _check_teacher_gains(teacher_gains)
-    if workers is not None and workers < 1:
-        raise WadcError(f"--workers must be >= 1, got {workers}")
-    if workers is not None and scheduler is not None:
-        raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
+    _check_cluster(workers, scheduler)
     from wadc.io.output import check_dir_target
     check_dir_target(out, force)
     inputs = []
@@ -595,9 +603,7 @@ def reproduce(out: Path = typer.Option(Path("out/reproduce"), help="output folde
                "workers": workers, "scheduler": scheduler}
     _announce_compile(None)
     with OutputFolder(out, "reproduce", options, seed=None if weights else seed, inputs=inputs, force=force) as tmp:
-        from wadc.studies.runner import Runner
-        with _status() as status, Runner(n_workers=workers, scheduler=scheduler,
-                                         serial=workers is None and scheduler is None) as runner:
+        with _status() as status, _cluster(workers, scheduler) as runner:
             summary = run(tmp, weights=weights, seed=seed, budget=budget, progress=status, teacher_gains=teacher_gains,
                           mapper=runner.map)
     from rich.table import Table
@@ -632,12 +638,7 @@ def evaluate(out: Path = typer.Option(..., help="output folder: runs.parquet, ru
     latency, frame loss, jitter and noise."""
     from wadc.studies.evaluate import run_evaluation
     _seed(seed)
-    if workers is not None and workers < 1:
-        raise WadcError(f"--workers must be >= 1, got {workers}")
-    if serial and (workers is not None or scheduler is not None):
-        raise WadcError("--serial runs in this process: it does not take --workers or --scheduler")
-    if workers is not None and scheduler is not None:
-        raise WadcError("--workers starts a local cluster; with --scheduler the cluster's own workers are used")
+    _check_cluster(workers, scheduler, serial)
     if weights is not None and not weights.is_dir():
         raise WadcError(f"--weights {weights}: not a folder")
     keys = [k.strip() for k in controllers.split(",")] if controllers is not None else None

@@ -920,8 +920,10 @@ def prepare_controllers(study, keys: list[str], weights_dir: Path | None, seed: 
     t0 = time.perf_counter()
     trained = train_controllers(scratch, seed=seed, budget=budget, progress=note)
     study.weights.update({k: v for k, v in trained.items() if k in weight_keys})
-    from wadc.studies.paper import ACD_RECIPES
-    own = [f"{k} with its recipe {ACD_RECIPES[k]}" for k in TRAINED[budget] if k in ACD_RECIPES and budget == "full"]
+    from wadc.studies.paper import acd_training
+    differs = {k: {n: v for n, v in acd_training(k, budget).items() if TRAINING[budget].get(n) != v}
+               for k in TRAINED[budget]}
+    own = [f"{k} with its recipe {d}" for k, d in differs.items() if d]
     notes.append(f"no --weights: {', '.join(sorted(trained))} trained here (budget '{budget}': "
                  f"{TRAINING[budget]}{'; ' + '; '.join(own) if own else ''}, seed {seed}) in "
                  f"{time.perf_counter() - t0:.0f} s; weights in weights/")
