@@ -366,12 +366,13 @@ def _count_episodes(monkeypatch) -> list:
     return seen
 
 
-def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch):
+@pytest.mark.parametrize("extra", [{}, {"validation_latencies": (0.05, 0.3), "validation": "relative"}])
+def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch, extra):
     """pretraining_simulated_seconds = every episode train() runs except the held-out evaluations it reports
     (initial weights, teacher, PSS alone, after each accepted step, final, the latency report)."""
     import wadc.control.training as training
     seen = _count_episodes(monkeypatch)
-    budget = dict(n_identify=2, n_iter=2, episodes_per_iter=1, n_eval=1, n_val=1, t_end=1.5, actor_steps=2)
+    budget = dict(n_identify=2, n_iter=2, episodes_per_iter=1, n_eval=1, n_val=1, t_end=1.5, actor_steps=2, **extra)
     _, rep = training.train(ACDConfig(seed=3), seed=3, cache=SystemCache(), **budget)
     accepted = budget["n_iter"] - len(rep.rejected)
     held_out = (3 + accepted + 1) * budget["n_eval"] * budget["t_end"]
@@ -1005,6 +1006,37 @@ def test_relative_validation_weighs_each_episode_by_local_controls_cost():
     assert rep.curve[1]["step_validation"]["1"] == pytest.approx(np.mean(seen[2][1] / c_local), rel=1e-12)
     with pytest.raises(ValueError, match="validation"):
         train(ACDConfig(seed=4), seed=4, cache=SystemCache(), validation="median")
+
+
+@pytest.mark.parametrize("validation", ["absolute", "relative"])
+def test_validation_at_several_latencies_is_the_mean_over_them(validation):
+    """validation_latencies: the validation set runs at each latency given (fixed-latency PMUs, heldout_pmu), and
+    the validation cost is the mean over the latencies of what one latency's would be; 50 ms alone is the default."""
+    seen = []
+
+    def mapper(fn, tasks, progress=None, context=None):
+        out = serial_map(fn, tasks, progress, context)
+        if tasks and tasks[0].learn_cost:
+            seen.append((type(tasks[0].controller).__name__, tasks[0].pmu.latency, np.array([r.cost for r in out])))
+        return out
+    budget = dict(n_identify=3, n_iter=1, episodes_per_iter=2, n_eval=1, n_val=2, actor_steps=5, t_end=4.0)
+    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, validation=validation,
+                   validation_latencies=(0.05, 0.3), **budget)
+    assert rep.validation_latencies == [0.05, 0.3]
+    local = {lat: c for name, lat, c in seen if name == "NoWideArea"}
+    policy = [(lat, c) for name, lat, c in seen if name == "AdaptiveCriticWAC"]
+    assert sorted(local) == ([0.05, 0.3] if validation == "relative" else [])
+    assert [lat for lat, _ in policy] == [0.05, 0.3, 0.05, 0.3]        # the initial policy, then the step
+    init = {lat: c for lat, c in policy[:2]}
+    assert not np.allclose(init[0.05], init[0.3])                      # the latency reaches the episodes
+
+    def score(costs):
+        return np.mean([np.mean(c / local[lat]) if validation == "relative" else np.mean(c) for lat, c in costs])
+    assert rep.curve[0]["validation_cost"] == pytest.approx(score(policy[:2]), rel=1e-12)
+    assert rep.curve[1]["step_validation"]["1"] == pytest.approx(score(policy[2:]), rel=1e-12)
+    for bad in ((), (0.05, 0.05), (-0.1,), (math.nan,), (True,), 0.05):
+        with pytest.raises(ValueError, match="validation_latencies"):
+            train(ACDConfig(seed=4), seed=4, cache=SystemCache(), validation_latencies=bad)
 
 
 def test_heldout_ratio_is_the_mean_of_per_episode_ratios_to_local_control():

@@ -453,6 +453,7 @@ class TrainingReport:
     heldout_ratio_trained: float = math.nan
     max_latency: float = TRAIN_MAX_LATENCY       # s: the training episodes' latency was drawn from 0 to this
     validation: str = "absolute"                 # what validation_cost is: a mean cost, or a mean ratio to local control
+    validation_latencies: list[float] = field(default_factory=lambda: [0.05])   # s: its mean is over these
     step_scales: list[float] = field(default_factory=lambda: [1.0])   # the line search's multiples of the actor step
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
@@ -532,14 +533,16 @@ def _mean_ratio(costs: np.ndarray, local: np.ndarray) -> float:
 
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
                                   n_val: int = 6, t_end: float = 8.0, n_imitate: int = 0, dagger: int = 0,
-                                  step_scales: tuple = (1.0,), validation: str = "absolute", **_ignored) -> float:
+                                  step_scales: tuple = (1.0,), validation: str = "absolute",
+                                  validation_latencies: tuple = (0.05,), **_ignored) -> float:
     """Simulated seconds :func:`train` uses to learn (identification, training episodes and the validation
     runs that accept or reject each step), not counting the held-out evaluations it reports; the budget a
     fair comparison (e.g. the SB3 baseline) should get. Other keyword arguments of :func:`train` are
     accepted and ignored, so ``pretraining_simulated_seconds(**budget)`` works on a training budget."""
+    n_lat = len(tuple(validation_latencies))
     local = n_val if validation == "relative" else 0          # local control alone on the validation set, once
-    return t_end * (n_identify + n_imitate * (1 + dagger) + n_val + local
-                    + n_iter * (episodes_per_iter + n_val * len(tuple(step_scales))))
+    return t_end * (n_identify + n_imitate * (1 + dagger) + (n_val + local) * n_lat
+                    + n_iter * (episodes_per_iter + n_val * n_lat * len(tuple(step_scales))))
 
 
 def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: int = 16, n_iter: int = 10,
@@ -551,7 +554,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           n_imitate: int = 0, dagger: int = 0,
           reject_lr_factor: float = 0.5, prior=None, observe_prior: bool = False,
           step_scales: tuple[float, ...] = (1.0,),
-          validation: str = "absolute", max_latency: float = TRAIN_MAX_LATENCY) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          validation: str = "absolute", max_latency: float = TRAIN_MAX_LATENCY,
+          validation_latencies: tuple[float, ...] = (0.05,)) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
@@ -564,6 +568,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     ``"relative"`` (the mean over its episodes of the cost relative to local control alone on the same
     episode, so that each disturbance counts alike, as runs do in ``wadc evaluate``, and a large fault does
     not decide every step).
+
+    ``validation_latencies`` (s): the fixed latencies the validation set is run at (:func:`heldout_pmu`); the
+    validation cost is the mean over them, and a diverged episode at any makes it infinite. The default, 50 ms
+    alone, judges a step only where the held-out yardstick does, although training draws 0-``max_latency``.
 
     ``max_latency`` (s): the training episodes' latency is drawn from 0 to it (:func:`sample_comms`); the
     default 0.55 s covers the reach of the default 11 action taps (up to session 14: 0.3 s with 6 taps).
@@ -585,6 +593,12 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     scales = tuple(float(m) for m in scales)
     if not (isinstance(max_latency, numbers.Real) and math.isfinite(max_latency) and max_latency >= 0):
         raise ValueError(f"max_latency must be a latency in s, >= 0, got {max_latency!r}")
+    val_lats = tuple(validation_latencies) if isinstance(validation_latencies, (tuple, list)) else ()
+    if (not val_lats or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+                                for v in val_lats) or len({float(v) for v in val_lats}) < len(val_lats)):
+        raise ValueError(f"validation_latencies must be distinct latencies in s, >= 0 (e.g. (0.05, 0.3)), got "
+                         f"{validation_latencies!r}")
+    val_lats = tuple(float(v) for v in val_lats)
     if init not in INITS:
         raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
     if prior is not None and init in ("teacher", "lqg"):
@@ -600,7 +614,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         spec = ACDSpec.from_case(cache.get(10.5, 1.0).case, config.wind)
     ctrl = AdaptiveCriticWAC(config, spec, prior=prior, observe_prior=observe_prior)
     report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales),
-                            max_latency=float(max_latency))
+                            max_latency=float(max_latency), validation_latencies=list(val_lats))
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
     nominal = heldout_pmu(0.05, seed)
@@ -642,20 +656,24 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         """The reported held-out mean: over the episodes that completed (the others are in report.skipped)."""
         return _mean_completed(episode_costs(controller, disturbances, pmu))
 
+    val_pmus = [heldout_pmu(lat, seed) for lat in val_lats]
     local_val = None
     if validation == "relative":
-        local_val = episode_costs(NoWideArea(), d_val, learn=True)
-        if not np.any(np.isfinite(local_val) & (local_val > 0)):
+        local_val = [episode_costs(NoWideArea(), d_val, pmu, learn=True) for pmu in val_pmus]
+        if not any(np.any(np.isfinite(c) & (c > 0)) for c in local_val):
             raise ValueError("validation='relative': local control alone has no finite positive cost on any "
                              "validation episode to be relative to; use validation='absolute'")
 
     def validation_cost(controller) -> float:
         """What accepts a step: a diverged validation episode makes the policy unacceptable (inf), it does not
         lower its mean."""
-        costs = episode_costs(controller, d_val, learn=True)
-        if not costs.size or not np.all(np.isfinite(costs)):
-            return math.inf
-        return float(np.mean(costs)) if local_val is None else _mean_ratio(costs, local_val)
+        scores = []
+        for k, pmu in enumerate(val_pmus):
+            costs = episode_costs(controller, d_val, pmu, learn=True)
+            if not costs.size or not np.all(np.isfinite(costs)):
+                return math.inf
+            scores.append(float(np.mean(costs)) if local_val is None else _mean_ratio(costs, local_val[k]))
+        return float(np.mean(scores))
 
     # 1. identification under PRBS excitation (half the episodes held out for the check)
     rows = collect(d_id, lambda k: PRBSController(ctrl.channels, seed=seed + k), "identify")
