@@ -109,19 +109,30 @@ def test_decisions_and_delay_taps():
     assert ctrl.s[-1] == pytest.approx(0.1 / 0.3)
 
 
-@pytest.mark.parametrize("horizon", [1, 4])
-def test_rollout_gradient_matches_finite_differences(horizon):
-    """The action network's gradient through the identifier's rollout and the critic (HDP)."""
+@pytest.mark.parametrize("horizon, weighted", [(1, False), (4, False), (4, True)])
+def test_rollout_gradient_matches_finite_differences(horizon, weighted):
+    """The action network's gradient through the identifier's rollout and the critic (HDP); with row weights,
+    of the weighted mean."""
     ctrl = AdaptiveCriticWAC(ACDConfig(seed=1))
     for net in (ctrl.identifier, ctrl.critic, ctrl.action):
         net.W2 *= 30.0
     rng = np.random.default_rng(2)
     S = rng.normal(size=(5, ctrl.n_s)) * 0.5
     anchor = rng.normal(size=(5, ctrl.n_u)) * 0.2
-    grads, _ = ctrl.rollout_gradient(S, horizon, anchor, rho=0.7)
+    w = rng.uniform(0.1, 3.0, 5) if weighted else None
+    grads, _ = ctrl.rollout_gradient(S, horizon, anchor, rho=0.7, weights=w)
+    ww = np.ones(5) if w is None else w
 
     def objective():
-        return ctrl.rollout_gradient(S, horizon)[1] + 0.7 * np.sum((ctrl.policy(S)[0] - anchor) ** 2) / len(S)
+        return (ctrl.rollout_gradient(S, horizon, weights=w)[1]
+                + 0.7 * np.sum(ww * np.sum((ctrl.policy(S)[0] - anchor) ** 2, axis=1)) / len(S))
+    if weighted:      # one row's weight alone: that row's gradient, scaled
+        one = ctrl.rollout_gradient(S[2:3], horizon, anchor[2:3], rho=0.7)[0]
+        pick = ctrl.rollout_gradient(S, horizon, anchor, rho=0.7, weights=np.eye(5)[2] * 5)[0]
+        for k in one:
+            np.testing.assert_allclose(pick[k], one[k], rtol=1e-9, atol=1e-14)
+        with pytest.raises(ValueError, match="weights"):
+            ctrl.rollout_gradient(S, horizon, weights=np.ones(4))
     for name in ("W1", "b1", "W2", "b2"):
         P = getattr(ctrl.action, name)
         idx = rng.choice(P.size, min(P.size, 12), replace=False)
@@ -1037,6 +1048,53 @@ def test_validation_at_several_latencies_is_the_mean_over_them(validation):
     for bad in ((), (0.05, 0.05), (-0.1,), (math.nan,), (True,), 0.05):
         with pytest.raises(ValueError, match="validation_latencies"):
             train(ACDConfig(seed=4), seed=4, cache=SystemCache(), validation_latencies=bad)
+
+
+def test_row_weights_count_each_episode_alike():
+    """actor_weighting="episode": a decision's weight is 1 / its episode's mean learning stage cost, normalised
+    to a mean of 1; an episode 100x as costly gets 1/100 of the weight per decision."""
+    from wadc.control.training import row_weights
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1))
+    rng = np.random.default_rng(0)
+
+    def episode(n, amp):
+        S = rng.normal(size=(n, ctrl.n_s)) * amp
+        return (S, rng.normal(size=(n, ctrl.n_u)) * amp, S, np.zeros(n))
+    small, big = episode(30, 0.01), episode(10, 0.1)
+    w = row_weights(ctrl, [small, big])
+    assert w.shape == (40,) and w.mean() == pytest.approx(1.0)
+    assert np.all(w[:30] == w[0]) and np.all(w[30:] == w[30])
+    c = [np.mean(ctrl.utility(e[0][:, :ctrl.n_x], e[1], learn=True)) for e in (small, big)]
+    assert w[0] / w[30] == pytest.approx(c[1] / c[0], rel=1e-12) and c[1] / c[0] > 50
+    silent = (small[0] * 0, small[1] * 0, small[2], np.zeros(30))          # floored, not infinite
+    w = row_weights(ctrl, [silent, small, big])
+    assert np.all(np.isfinite(w)) and w[0] / w[30] == pytest.approx(1e3, rel=1e-9)
+
+
+def test_episode_weighting_reaches_the_actor_step(monkeypatch):
+    """train(actor_weighting="episode") passes each sampled row's weight (row_weights of the recent episodes)
+    to the rollout gradient; "uniform" passes none. The weights change the step."""
+    seen = []
+    original = AdaptiveCriticWAC.rollout_gradient
+
+    def recording(self, S, horizon, anchor=None, rho=0.0, weights=None):
+        seen.append(None if weights is None else np.array(weights))
+        return original(self, S, horizon, anchor, rho, weights)
+    monkeypatch.setattr(AdaptiveCriticWAC, "rollout_gradient", recording)
+    budget = dict(n_identify=3, n_iter=1, episodes_per_iter=3, n_eval=1, n_val=1, actor_steps=3, t_end=4.0)
+    runs = {}
+    for weighting in ("uniform", "episode"):
+        seen.clear()
+        _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), actor_weighting=weighting, **budget)
+        assert rep.actor_weighting == weighting and len(seen) == 3
+        runs[weighting] = (rep.curve[1]["step_validation"]["1"], list(seen))
+    assert all(w is None for w in runs["uniform"][1])
+    ws = runs["episode"][1]
+    assert all(w is not None and np.all(w > 0) and w.std() > 0.1 for w in ws)
+    # the same data, critic and samples in both: the step tried differs only through the weights
+    assert runs["uniform"][0] != pytest.approx(runs["episode"][0], rel=1e-6)
+    with pytest.raises(ValueError, match="actor_weighting"):
+        train(ACDConfig(seed=4), seed=4, cache=SystemCache(), actor_weighting="amplitude")
 
 
 def test_heldout_ratio_is_the_mean_of_per_episode_ratios_to_local_control():

@@ -674,14 +674,19 @@ class AdaptiveCriticWAC:
         return loss / n, g
 
     def rollout_gradient(self, S: np.ndarray, horizon: int, anchor: np.ndarray | None = None,
-                         rho: float = 0.0) -> tuple[dict[str, np.ndarray], float]:
+                         rho: float = 0.0, weights: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], float]:
         """Gradient of the mean of Q_H(s) = sum_{j<H} gamma^j c(x^_j, u_j) + gamma^H J(s^_H) over rows of S
         with respect to the action network's weights, the policy acting at every step of the identifier's
         rollout (backpropagation through time, the action-network training of Prokhorov & Wunsch's
         model-based ACDs). H = 1 is the one-step HDP gradient. With the actions in flight in the taps, an
-        action shows up in the predicted frames only after the latency: H must span it."""
+        action shows up in the predicted frames only after the latency: H must span it. ``weights``: one per
+        row, the mean of w_b Q_H(s_b) instead (None: all 1)."""
         cfg, nx, nu, ns, L = self.config, self.n_x, self.n_u, self.n_s, self.config.u_taps
         g, B = cfg.gamma, len(S)
+        w = np.ones(B) if weights is None else np.asarray(weights, dtype=float)
+        if w.shape != (B,):
+            raise ValueError(f"weights: one per row of S ({B}), got shape {w.shape}")
+        wc = w[:, None]
         S0 = np.zeros_like(S)                        # the rest state; the age is constant along the rollout
         S0[:, -1] = S[:, -1]
         S0 = self.predict_present(S0)
@@ -696,15 +701,15 @@ class AdaptiveCriticWAC:
             z = np.concatenate([s, u], axis=1)
             d, hm = self.identifier.forward(z)
             tape.append((s, y, ha, u, z, hm, sp, ptape))
-            total += g ** j * float(np.sum(self.utility(s[:, :nx], u, learn=True)))
+            total += g ** j * float(w @ self.utility(s[:, :nx], u, learn=True))
             s = self.shift(s, s[:, :nx] + d, u)
         if cfg.mode == "hdp":
             JH, hc = self.J(s)
-            total += g ** horizon * float(np.sum(JH))
-            a = g ** horizon * self.critic.input_grad(hc, np.ones((B, 1)))
+            total += g ** horizon * float(w @ JH)
+            a = g ** horizon * self.critic.input_grad(hc, wc)
         else:
             lam, _ = self.J(s)
-            a = g ** horizon * lam
+            a = g ** horizon * wc * lam
         grads = {k: np.zeros_like(getattr(self.action, k)) for k in MLP.PARAMS}
         gy0 = np.zeros((B, nu))
         for j in range(horizon - 1, -1, -1):
@@ -716,10 +721,10 @@ class AdaptiveCriticWAC:
             a_s[:, 2 * nx:2 * nx + (L - 1) * nu] += a[:, 2 * nx + nu:2 * nx + L * nu]
             a_s[:, -1] += a[:, -1]
             dc_dx, dc_du = self.utility_grads(s[:, :nx], u)
-            a_s[:, :nx] += g ** j * dc_dx
-            a_u = a_z[:, ns:] + a[:, 2 * nx:2 * nx + nu] + g ** j * dc_du
+            a_s[:, :nx] += g ** j * wc * dc_dx
+            a_u = a_z[:, ns:] + a[:, 2 * nx:2 * nx + nu] + g ** j * wc * dc_du
             if j == 0 and anchor is not None:
-                a_u = a_u + 2.0 * rho * (u - anchor)
+                a_u = a_u + 2.0 * rho * wc * (u - anchor)
             a_y = gate * a_u * (1 - np.tanh(y) ** 2)
             for k, v in self.action.param_grads(sp, ha, a_y).items():
                 grads[k] += v

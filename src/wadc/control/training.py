@@ -454,6 +454,7 @@ class TrainingReport:
     max_latency: float = TRAIN_MAX_LATENCY       # s: the training episodes' latency was drawn from 0 to this
     validation: str = "absolute"                 # what validation_cost is: a mean cost, or a mean ratio to local control
     validation_latencies: list[float] = field(default_factory=lambda: [0.05])   # s: its mean is over these
+    actor_weighting: str = "uniform"             # the actor's batch: each decision alike, or each episode alike
     step_scales: list[float] = field(default_factory=lambda: [1.0])   # the line search's multiples of the actor step
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
@@ -531,6 +532,17 @@ def _mean_ratio(costs: np.ndarray, local: np.ndarray) -> float:
     return float(np.mean(costs[ok] / local[ok])) if ok.any() else math.nan
 
 
+def row_weights(ctrl: AdaptiveCriticWAC, rows: list, floor: float = 1e-3) -> np.ndarray:
+    """Per decision of ``rows`` (one tuple per episode, :func:`episodes_to_rows`): 1 / the mean learning stage
+    cost of its episode (that cost floored at ``floor`` x the episodes' median, so a near-silent episode does not
+    take the batch), normalised to a mean of 1 over all decisions."""
+    nx = ctrl.n_x
+    scale = np.array([float(np.mean(ctrl.utility(S[:, :nx], U, learn=True) + pot)) for S, U, _, pot in rows])
+    scale = np.maximum(scale, floor * float(np.median(scale)))
+    w = np.concatenate([np.full(len(r[0]), 1.0 / c) for r, c in zip(rows, scale)])
+    return w / w.mean()
+
+
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
                                   n_val: int = 6, t_end: float = 8.0, n_imitate: int = 0, dagger: int = 0,
                                   step_scales: tuple = (1.0,), validation: str = "absolute",
@@ -555,7 +567,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           reject_lr_factor: float = 0.5, prior=None, observe_prior: bool = False,
           step_scales: tuple[float, ...] = (1.0,),
           validation: str = "absolute", max_latency: float = TRAIN_MAX_LATENCY,
-          validation_latencies: tuple[float, ...] = (0.05,)) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          validation_latencies: tuple[float, ...] = (0.05,),
+          actor_weighting: str = "uniform") -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
@@ -568,6 +581,11 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     ``"relative"`` (the mean over its episodes of the cost relative to local control alone on the same
     episode, so that each disturbance counts alike, as runs do in ``wadc evaluate``, and a large fault does
     not decide every step).
+
+    ``actor_weighting``: how the actor's rollout objective weighs the rows of its batch, ``"uniform"`` (each
+    decision alike) or ``"episode"`` (each row by 1 / the mean stage cost of its episode, normalised to a mean
+    of 1, so that every disturbance counts alike, as the relative validation and the suite count them: with
+    uniform weights the quadratic cost lets the few largest faults decide the step).
 
     ``validation_latencies`` (s): the fixed latencies the validation set is run at (:func:`heldout_pmu`); the
     validation cost is the mean over them, and a diverged episode at any makes it infinite. The default, 50 ms
@@ -583,6 +601,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if not 0.0 < reject_lr_factor <= 1.0:
         raise ValueError(f"reject_lr_factor must be in (0, 1] (the actor's step kept or shrunk after a rejected "
                          f"step), got {reject_lr_factor!r}")
+    if actor_weighting not in ("uniform", "episode"):
+        raise ValueError(f"actor_weighting must be 'uniform' or 'episode', got {actor_weighting!r}")
     if validation not in ("absolute", "relative"):
         raise ValueError(f"validation must be 'absolute' or 'relative', got {validation!r}")
     scales = tuple(step_scales) if isinstance(step_scales, (tuple, list)) else ()
@@ -614,7 +634,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         spec = ACDSpec.from_case(cache.get(10.5, 1.0).case, config.wind)
     ctrl = AdaptiveCriticWAC(config, spec, prior=prior, observe_prior=observe_prior)
     report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales),
-                            max_latency=float(max_latency), validation_latencies=list(val_lats))
+                            max_latency=float(max_latency), validation_latencies=list(val_lats),
+                            actor_weighting=actor_weighting)
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
     nominal = heldout_pmu(0.05, seed)
@@ -783,12 +804,13 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             else:
                 target = ctrl.critic_targets(S, U, S1)
             fit(ctrl.critic, S, target, 3, 2e-3, seed + 100 * it + sweep, opt=critic_opt)
+        W = row_weights(ctrl, recent) if actor_weighting == "episode" else None
         rng_a = np.random.default_rng(seed + it)
         anchor = ctrl.policy(S)[0]
         before = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
         for _ in range(actor_steps):
             idx = rng_a.integers(0, len(S), min(256, len(S)))
-            grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho)
+            grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho, None if W is None else W[idx])
             actor_opt.step(grads)
         after = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
 
