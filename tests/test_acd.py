@@ -1078,16 +1078,20 @@ def test_episode_weighting_reaches_the_actor_step(monkeypatch):
     original = AdaptiveCriticWAC.rollout_gradient
 
     def recording(self, S, horizon, anchor=None, rho=0.0, weights=None):
-        seen.append(None if weights is None else np.array(weights))
-        return original(self, S, horizon, anchor, rho, weights)
+        out = original(self, S, horizon, anchor, rho, weights)
+        seen.append((None if weights is None else np.array(weights), len(S), out[1]))
+        return out
     monkeypatch.setattr(AdaptiveCriticWAC, "rollout_gradient", recording)
     budget = dict(n_identify=3, n_iter=1, episodes_per_iter=3, n_eval=1, n_val=1, actor_steps=3, t_end=4.0)
     runs = {}
     for weighting in ("uniform", "episode"):
         seen.clear()
         _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), actor_weighting=weighting, **budget)
-        assert rep.actor_weighting == weighting and len(seen) == 3
-        runs[weighting] = (rep.curve[1]["step_validation"]["1"], list(seen))
+        # the model's objective on all the iteration's rows before and after the step, the 3 actor steps between
+        assert rep.actor_weighting == weighting and len(seen) == 2 + 3
+        assert rep.curve[1]["model_objective"] == [seen[0][2], seen[-1][2]]
+        assert seen[0][1] == seen[-1][1] and all(n == min(256, seen[0][1]) for _, n, _ in seen[1:-1])
+        runs[weighting] = (rep.curve[1]["step_validation"]["1"], [w for w, _, _ in seen])
     assert all(w is None for w in runs["uniform"][1])
     ws = runs["episode"][1]
     assert all(w is not None and np.all(w > 0) and w.std() > 0.1 for w in ws)

@@ -459,8 +459,9 @@ class TrainingReport:
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
     rejected: list[int] = field(default_factory=list)   # iterations whose action step was undone
-    # per iteration: episodes, heldout_cost, validation_cost, accepted, actor_lr, step_scale (0: rejected) and
-    # step_validation (the validation cost at each multiple tried)
+    # per iteration: episodes, heldout_cost, validation_cost, accepted, actor_lr, step_scale (0: rejected),
+    # step_validation (the validation cost at each multiple tried) and model_objective (the actor's objective,
+    # the mean H-step rollout cost plus the critic's tail on the iteration's rows, before and after its step)
     curve: list[dict] = field(default_factory=list)
     episodes: int = 0
     skipped: list[str] = field(default_factory=list)
@@ -808,11 +809,15 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         rng_a = np.random.default_rng(seed + it)
         anchor = ctrl.policy(S)[0]
         before = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
+        # what the step is expected to do on the model it is taken on (the identifier's rollout and the critic,
+        # over this iteration's rows): beside the validation, where the plant says what it did
+        model_before = ctrl.rollout_gradient(S, horizon, weights=W)[1]
         for _ in range(actor_steps):
             idx = rng_a.integers(0, len(S), min(256, len(S)))
             grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho, None if W is None else W[idx])
             actor_opt.step(grads)
         after = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
+        model_after = ctrl.rollout_gradient(S, horizon, weights=W)[1]
 
         def along(m):        # the action network m steps along this iteration's (1: exactly as taken)
             for k in MLP.PARAMS:
@@ -837,7 +842,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         report.curve.append({"episodes": episodes, "heldout_cost": current[1], "validation_cost": current[0],
                              "accepted": it + 1 not in report.rejected, "actor_lr": actor_opt.lr,
                              "step_scale": scale if it + 1 not in report.rejected else 0.0,
-                             "step_validation": {f"{m:g}": v for m, v in tried.items()}})
+                             "step_validation": {f"{m:g}": v for m, v in tried.items()},
+                             "model_objective": [model_before, model_after]})
     if best[1] is not None:
         ctrl.load_state(best[1])
     report.kept_iteration = best[2]
