@@ -146,6 +146,67 @@ def test_rollout_gradient_matches_finite_differences(horizon, weighted):
             assert grads[name].flat[i] == pytest.approx((fp - fm) / 2e-6, abs=1e-7, rel=1e-5), name
 
 
+def test_pessimistic_tail_is_the_largest_critic_and_its_gradient():
+    """rollout_gradient(tail_critics=...): the tail is the largest of the critics' estimates at each row, and the
+    gradient is that objective's (finite differences); a copy of the controller's critic changes nothing."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1))
+    for net in (ctrl.identifier, ctrl.critic, ctrl.action):
+        net.W2 *= 30.0
+    other = copy.deepcopy(ctrl.critic)
+    rng = np.random.default_rng(5)
+    other.W2 += rng.normal(size=other.W2.shape) * 0.3
+    S = rng.normal(size=(6, ctrl.n_s)) * 0.5
+    g0, q0 = ctrl.rollout_gradient(S, 3)
+    g1, q1 = ctrl.rollout_gradient(S, 3, tail_critics=[copy.deepcopy(ctrl.critic)])
+    assert q1 == q0 and all(np.array_equal(g0[k], g1[k]) for k in g0)
+    grads, q = ctrl.rollout_gradient(S, 3, tail_critics=[other])
+    # the rows where the other critic is the larger one are charged its estimate
+    ctrl_other = copy.deepcopy(ctrl)
+    ctrl_other.critic = other
+    per_row = [max(ctrl.rollout_gradient(S[b:b + 1], 3)[1], ctrl_other.rollout_gradient(S[b:b + 1], 3)[1])
+               for b in range(6)]
+    assert q == pytest.approx(np.mean(per_row), rel=1e-12)
+    assert q > q0 and any(ctrl_other.rollout_gradient(S[b:b + 1], 3)[1] > ctrl.rollout_gradient(S[b:b + 1], 3)[1]
+                          for b in range(6))
+    for name in ("W1", "b2"):
+        P = getattr(ctrl.action, name)
+        for i in rng.choice(P.size, min(P.size, 8), replace=False):
+            old = P.flat[i]
+            P.flat[i] = old + 1e-6
+            fp = ctrl.rollout_gradient(S, 3, tail_critics=[other])[1]
+            P.flat[i] = old - 1e-6
+            fm = ctrl.rollout_gradient(S, 3, tail_critics=[other])[1]
+            P.flat[i] = old
+            assert grads[name].flat[i] == pytest.approx((fp - fm) / 2e-6, abs=1e-7, rel=1e-5), name
+    dhp = AdaptiveCriticWAC(ACDConfig(seed=1, mode="dhp"))
+    with pytest.raises(ValueError, match="tail_critics"):
+        dhp.rollout_gradient(S, 2, tail_critics=[copy.deepcopy(dhp.critic)])
+
+
+def test_critic_ensemble_ends_the_actors_rollout_on_its_fitted_critics(monkeypatch):
+    """train(critic_ensemble=K): K - 1 more critics, fitted on the same targets from their own initialisations,
+    reach every rollout of the actor's objective; the kept controller has one critic."""
+    seen = []
+    original = AdaptiveCriticWAC.rollout_gradient
+
+    def recording(self, S, horizon, anchor=None, rho=0.0, weights=None, tail_critics=None):
+        seen.append([copy.deepcopy(c) for c in (tail_critics or [])])
+        return original(self, S, horizon, anchor, rho, weights, tail_critics)
+    monkeypatch.setattr(AdaptiveCriticWAC, "rollout_gradient", recording)
+    budget = dict(n_identify=3, n_iter=1, episodes_per_iter=2, n_eval=1, n_val=1, actor_steps=2, t_end=4.0)
+    ctrl, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), critic_ensemble=3, **budget)
+    assert rep.critic_ensemble == 3 and len(seen) == 2 + 2 and all(len(t) == 2 for t in seen)
+    fresh = MLP(ctrl.n_s, ctrl.critic.W1.shape[0], 1, np.random.default_rng(4 + 424242), out_scale=0.01)
+    a, b = seen[0]
+    assert not np.allclose(a.W1, fresh.W1) and not np.allclose(a.W1, b.W1)     # fitted, and not one another
+    assert not np.allclose(a.W1, ctrl.critic.W1)
+    for bad in (0, 1.5, True, -2):
+        with pytest.raises(ValueError, match="critic_ensemble"):
+            train(ACDConfig(seed=4), seed=4, cache=SystemCache(), critic_ensemble=bad)
+    with pytest.raises(ValueError, match="critic_ensemble"):
+        train(ACDConfig(seed=4, mode="dhp"), seed=4, cache=SystemCache(), critic_ensemble=2)
+
+
 @pytest.mark.parametrize("mode", ["hdp", "dhp"])
 @pytest.mark.parametrize("size, clipped", [(2.0, True), (0.01, False)])
 def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, monkeypatch):
@@ -1077,8 +1138,8 @@ def test_episode_weighting_reaches_the_actor_step(monkeypatch):
     seen = []
     original = AdaptiveCriticWAC.rollout_gradient
 
-    def recording(self, S, horizon, anchor=None, rho=0.0, weights=None):
-        out = original(self, S, horizon, anchor, rho, weights)
+    def recording(self, S, horizon, anchor=None, rho=0.0, weights=None, tail_critics=None):
+        out = original(self, S, horizon, anchor, rho, weights, tail_critics)
         seen.append((None if weights is None else np.array(weights), len(S), out[1]))
         return out
     monkeypatch.setattr(AdaptiveCriticWAC, "rollout_gradient", recording)

@@ -674,13 +674,16 @@ class AdaptiveCriticWAC:
         return loss / n, g
 
     def rollout_gradient(self, S: np.ndarray, horizon: int, anchor: np.ndarray | None = None,
-                         rho: float = 0.0, weights: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], float]:
+                         rho: float = 0.0, weights: np.ndarray | None = None,
+                         tail_critics: list[MLP] | None = None) -> tuple[dict[str, np.ndarray], float]:
         """Gradient of the mean of Q_H(s) = sum_{j<H} gamma^j c(x^_j, u_j) + gamma^H J(s^_H) over rows of S
         with respect to the action network's weights, the policy acting at every step of the identifier's
         rollout (backpropagation through time, the action-network training of Prokhorov & Wunsch's
         model-based ACDs). H = 1 is the one-step HDP gradient. With the actions in flight in the taps, an
         action shows up in the predicted frames only after the latency: H must span it. ``weights``: one per
-        row, the mean of w_b Q_H(s_b) instead (None: all 1)."""
+        row, the mean of w_b Q_H(s_b) instead (None: all 1). ``tail_critics`` (HDP): more critics of the same
+        cost-to-go; the tail is then the largest of J and theirs at each row (a pessimistic tail: the actor can
+        lower it only where the critics agree, as clipped double-Q learning does for the same reason)."""
         cfg, nx, nu, ns, L = self.config, self.n_x, self.n_u, self.n_s, self.config.u_taps
         g, B = cfg.gamma, len(S)
         w = np.ones(B) if weights is None else np.asarray(weights, dtype=float)
@@ -703,11 +706,20 @@ class AdaptiveCriticWAC:
             tape.append((s, y, ha, u, z, hm, sp, ptape))
             total += g ** j * float(w @ self.utility(s[:, :nx], u, learn=True))
             s = self.shift(s, s[:, :nx] + d, u)
-        if cfg.mode == "hdp":
+        if cfg.mode == "hdp" and tail_critics:
+            critics = [self.critic, *tail_critics]
+            outs = [c.forward(s) for c in critics]
+            Js = np.stack([y[:, 0] for y, _ in outs])
+            top = np.argmax(Js, axis=0)
+            total += g ** horizon * float(w @ Js[top, np.arange(B)])
+            a = sum(g ** horizon * c.input_grad(h, wc * (top == i)[:, None]) for i, (c, (_, h)) in enumerate(zip(critics, outs)))
+        elif cfg.mode == "hdp":
             JH, hc = self.J(s)
             total += g ** horizon * float(w @ JH)
             a = g ** horizon * self.critic.input_grad(hc, wc)
         else:
+            if tail_critics:
+                raise ValueError("tail_critics: a pessimistic tail is defined for HDP's scalar J, not DHP's costate")
             lam, _ = self.J(s)
             a = g ** horizon * wc * lam
         grads = {k: np.zeros_like(getattr(self.action, k)) for k in MLP.PARAMS}

@@ -455,6 +455,7 @@ class TrainingReport:
     validation: str = "absolute"                 # what validation_cost is: a mean cost, or a mean ratio to local control
     validation_latencies: list[float] = field(default_factory=lambda: [0.05])   # s: its mean is over these
     actor_weighting: str = "uniform"             # the actor's batch: each decision alike, or each episode alike
+    critic_ensemble: int = 1                     # critics whose largest estimate ends the actor's rollout
     step_scales: list[float] = field(default_factory=lambda: [1.0])   # the line search's multiples of the actor step
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
@@ -569,7 +570,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           step_scales: tuple[float, ...] = (1.0,),
           validation: str = "absolute", max_latency: float = TRAIN_MAX_LATENCY,
           validation_latencies: tuple[float, ...] = (0.05,),
-          actor_weighting: str = "uniform") -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          actor_weighting: str = "uniform", critic_ensemble: int = 1) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
@@ -588,6 +589,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     of 1, so that every disturbance counts alike, as the relative validation and the suite count them: with
     uniform weights the quadratic cost lets the few largest faults decide the step).
 
+    ``critic_ensemble`` (HDP): critics fitted on the same targets from their own initialisations; the actor's
+    rollout ends on the largest of their estimates (``rollout_gradient(tail_critics=...)``), so that it cannot
+    lower its objective by moving where one critic alone is wrong. Only the first is kept (the controller's).
+
     ``validation_latencies`` (s): the fixed latencies the validation set is run at (:func:`heldout_pmu`); the
     validation cost is the mean over them, and a diverged episode at any makes it infinite. The default, 50 ms
     alone, judges a step only where the held-out yardstick does, although training draws 0-``max_latency``.
@@ -602,6 +607,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if not 0.0 < reject_lr_factor <= 1.0:
         raise ValueError(f"reject_lr_factor must be in (0, 1] (the actor's step kept or shrunk after a rejected "
                          f"step), got {reject_lr_factor!r}")
+    if isinstance(critic_ensemble, bool) or not isinstance(critic_ensemble, numbers.Integral) or critic_ensemble < 1:
+        raise ValueError(f"critic_ensemble must be a number of critics >= 1, got {critic_ensemble!r}")
+    if critic_ensemble > 1 and (config or ACDConfig()).mode != "hdp":
+        raise ValueError("critic_ensemble > 1 is for HDP (a pessimistic tail on the scalar cost-to-go)")
     if actor_weighting not in ("uniform", "episode"):
         raise ValueError(f"actor_weighting must be 'uniform' or 'episode', got {actor_weighting!r}")
     if validation not in ("absolute", "relative"):
@@ -636,7 +645,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     ctrl = AdaptiveCriticWAC(config, spec, prior=prior, observe_prior=observe_prior)
     report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales),
                             max_latency=float(max_latency), validation_latencies=list(val_lats),
-                            actor_weighting=actor_weighting)
+                            actor_weighting=actor_weighting, critic_ensemble=int(critic_ensemble))
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
     nominal = heldout_pmu(0.05, seed)
@@ -779,6 +788,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
 
     # 3. critic iterations
     critic_opt = Adam(ctrl.critic, 2e-3)
+    crng = np.random.default_rng(seed + 424242)
+    tail_critics = [MLP(ctrl.n_s, ctrl.critic.W1.shape[0], 1, crng, out_scale=0.01) for _ in range(critic_ensemble - 1)]
+    tail_opts = [Adam(c, 2e-3) for c in tail_critics]
     actor_opt = Adam(ctrl.action, actor_lr)
     best = (math.inf, None, 0)
     current = (report.curve[0]["validation_cost"], report.heldout_cost_init)   # validation, held-out of the policy
@@ -805,19 +817,22 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             else:
                 target = ctrl.critic_targets(S, U, S1)
             fit(ctrl.critic, S, target, 3, 2e-3, seed + 100 * it + sweep, opt=critic_opt)
+            for i, (c, o) in enumerate(zip(tail_critics, tail_opts)):
+                fit(c, S, target, 3, 2e-3, seed + 100 * it + sweep + 50 * (i + 1), opt=o)
         W = row_weights(ctrl, recent) if actor_weighting == "episode" else None
         rng_a = np.random.default_rng(seed + it)
         anchor = ctrl.policy(S)[0]
         before = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
         # what the step is expected to do on the model it is taken on (the identifier's rollout and the critic,
         # over this iteration's rows): beside the validation, where the plant says what it did
-        model_before = ctrl.rollout_gradient(S, horizon, weights=W)[1]
+        model_before = ctrl.rollout_gradient(S, horizon, weights=W, tail_critics=tail_critics)[1]
         for _ in range(actor_steps):
             idx = rng_a.integers(0, len(S), min(256, len(S)))
-            grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho, None if W is None else W[idx])
+            grads, _ = ctrl.rollout_gradient(S[idx], horizon, anchor[idx], rho, None if W is None else W[idx],
+                                             tail_critics)
             actor_opt.step(grads)
         after = {k: getattr(ctrl.action, k).copy() for k in MLP.PARAMS}
-        model_after = ctrl.rollout_gradient(S, horizon, weights=W)[1]
+        model_after = ctrl.rollout_gradient(S, horizon, weights=W, tail_critics=tail_critics)[1]
 
         def along(m):        # the action network m steps along this iteration's (1: exactly as taken)
             for k in MLP.PARAMS:
