@@ -447,7 +447,8 @@ def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch, extra):
     budget = dict(n_identify=2, n_iter=2, episodes_per_iter=1, n_eval=1, n_val=1, t_end=1.5, actor_steps=2, **extra)
     _, rep = training.train(ACDConfig(seed=3), seed=3, cache=SystemCache(), **budget)
     accepted = budget["n_iter"] - len(rep.rejected)
-    held_out = (3 + accepted + 1) * budget["n_eval"] * budget["t_end"]
+    # initial weights, teacher, PSS alone, after each accepted step, final, and the critic check's recorded runs
+    held_out = (3 + accepted + 1 + 1) * budget["n_eval"] * budget["t_end"]
     # and the report-only held-out costs at longer latencies (initial and kept weights)
     held_out += len(training.REPORT_LATENCIES) * 2 * min(budget["n_eval"], training.LATENCY_EPISODES) * budget["t_end"]
     assert sum(seen) - held_out == pytest.approx(training.pretraining_simulated_seconds(**budget))
@@ -1109,6 +1110,43 @@ def test_validation_at_several_latencies_is_the_mean_over_them(validation):
     for bad in ((), (0.05, 0.05), (-0.1,), (math.nan,), (True,), 0.05):
         with pytest.raises(ValueError, match="validation_latencies"):
             train(ACDConfig(seed=4), seed=4, cache=SystemCache(), validation_latencies=bad)
+
+
+def test_critic_check_scores_the_critic_against_realised_returns(monkeypatch):
+    """critic_return_check: R^2 of J(s_k) against the discounted return the episode realised from s_k; a critic
+    equal to the return scores 1, the returns' mean 0, twice the return 1 - sum(G^2) / sum((G - mean)^2)."""
+    from wadc.control import training as T
+    assert np.allclose(T.discounted_returns(np.ones(4), 0.5), [1.875, 1.75, 1.5, 1.0])
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1))
+    rng = np.random.default_rng(3)
+    n = T.CRITIC_CHECK_TAIL + 70
+    rows = []
+    for amp in (0.2, 1.0):
+        S = rng.normal(size=(n, ctrl.n_s)) * amp
+        rows.append((S, rng.normal(size=(n, ctrl.n_u)) * amp * 0.1, S, np.zeros(n)))
+    exact = {}
+    for S, U, _, pot in rows:
+        G = T.discounted_returns(ctrl.utility(S[:, :ctrl.n_x], U, learn=True) + pot, ctrl.config.gamma)
+        for k in range(len(S)):
+            exact[S[k].tobytes()] = G[k]
+    monkeypatch.setattr(AdaptiveCriticWAC, "J", lambda self, s: (np.array([exact[r.tobytes()] for r in s]), None))
+    out = T.critic_return_check(ctrl, rows)
+    assert out["decisions"] == 2 * 70 and out["r2"] == pytest.approx(1.0) and out["r2_after"] == pytest.approx(1.0)
+    assert out["mean_critic_after"] == pytest.approx(out["mean_return_after"])
+    G = np.concatenate([[exact[r.tobytes()] for r in S[:70]] for S, *_ in rows])
+    monkeypatch.setattr(AdaptiveCriticWAC, "J", lambda self, s: (np.full(len(s), G.mean()), None))
+    assert T.critic_return_check(ctrl, rows)["r2"] == pytest.approx(0.0, abs=1e-12)
+    monkeypatch.setattr(AdaptiveCriticWAC, "J", lambda self, s: (2 * np.array([exact[r.tobytes()] for r in s]), None))
+    assert T.critic_return_check(ctrl, rows)["r2"] == pytest.approx(1 - np.sum(G ** 2) / np.sum((G - G.mean()) ** 2))
+    assert T.critic_return_check(ctrl, [r[:] for r in rows if False]) == {}
+
+
+def test_training_reports_the_critic_check(trained):
+    """training.json's critic_check: the kept HDP critic on its own held-out episodes at 50 ms."""
+    _, rep = trained
+    c = rep.critic_check
+    assert set(c) == {"decisions", "r2", "r2_after", "mean_return_after", "mean_critic_after"}
+    assert c["decisions"] > 0 and math.isfinite(c["r2"]) and c["mean_return_after"] > 0
 
 
 def test_row_weights_count_each_episode_alike():

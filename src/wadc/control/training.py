@@ -466,6 +466,9 @@ class TrainingReport:
     curve: list[dict] = field(default_factory=list)
     episodes: int = 0
     skipped: list[str] = field(default_factory=list)
+    # report only: the kept critic against the plant's realised returns on the held-out episodes at 50 ms
+    # (critic_return_check; HDP only)
+    critic_check: dict = field(default_factory=dict)
     # report only (never used for selection): the held-out cost at longer latencies, on the first
     # LATENCY_EPISODES held-out disturbances, {"0.15": cost, "0.3": cost}; the costs above are at 50 ms
     heldout_cost_init_latency: dict[str, float] = field(default_factory=dict)
@@ -543,6 +546,46 @@ def row_weights(ctrl: AdaptiveCriticWAC, rows: list, floor: float = 1e-3) -> np.
     scale = np.maximum(scale, floor * float(np.median(scale)))
     w = np.concatenate([np.full(len(r[0]), 1.0 / c) for r, c in zip(rows, scale)])
     return w / w.mean()
+
+
+CRITIC_CHECK_TAIL = 60    # decisions at an episode's end left out of the critic check: gamma^60 = 0.16 of the return is cut off there
+CRITIC_CHECK_AFTER = 40   # decisions (2 s) after which training's disturbances (at 1 s, at most 0.3 s long) and their first swing are over
+
+
+def discounted_returns(c: np.ndarray, gamma: float) -> np.ndarray:
+    """G_k = sum_{j >= 0} gamma^j c_{k+j} up to the end of the episode (no bootstrap)."""
+    G = np.empty(len(c))
+    acc = 0.0
+    for k in range(len(c) - 1, -1, -1):
+        acc = c[k] + gamma * acc
+        G[k] = acc
+    return G
+
+
+def critic_return_check(ctrl: AdaptiveCriticWAC, rows: list) -> dict:
+    """The HDP critic's J(s_k) against the return the plant realised from s_k (the learning stage cost,
+    discounted, :func:`discounted_returns`) along episodes of the critic's own policy (``rows`` as
+    :func:`run_episode_task` records them): R^2 over every decision and over those after CRITIC_CHECK_AFTER,
+    and the means there. A critic the actor can trust has R^2 near 1; below 0 it is worse than a constant."""
+    nx, g = ctrl.n_x, ctrl.config.gamma
+    J, G, late = [], [], []
+    for S, U, _, pot in rows:
+        n = len(S) - CRITIC_CHECK_TAIL
+        if n < 1:
+            continue
+        G.append(discounted_returns(ctrl.utility(S[:, :nx], U, learn=True) + pot, g)[:n])
+        J.append(np.asarray(ctrl.J(S[:n])[0], dtype=float))
+        late.append(np.arange(n) >= CRITIC_CHECK_AFTER)
+    if not G:
+        return {}
+    J, G, late = np.concatenate(J), np.concatenate(G), np.concatenate(late)
+
+    def r2(j, y):
+        v = float(np.sum((y - y.mean()) ** 2))
+        return float(1.0 - np.sum((j - y) ** 2) / v) if len(y) > 1 and v > 0 else math.nan
+    return {"decisions": int(len(G)), "r2": r2(J, G), "r2_after": r2(J[late], G[late]) if late.any() else math.nan,
+            "mean_return_after": float(G[late].mean()) if late.any() else math.nan,
+            "mean_critic_after": float(J[late].mean()) if late.any() else math.nan}
 
 
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
@@ -867,6 +910,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report.heldout_cost_trained = _mean_completed(trained_costs)
     report.heldout_ratio_trained = _mean_ratio(trained_costs, local_costs)
     report.identifier_rmse_kstep, report.persistence_rmse_kstep = kstep_rmse(ctrl, check_rows, KSTEP_REPORT)
+    if config.mode == "hdp":      # DHP's critic is a costate, not a cost-to-go to compare with a return
+        tasks = [EpisodeTask(d, copy.deepcopy(ctrl), nominal, t_end, record=True) for d in d_eval]
+        report.critic_check = critic_return_check(ctrl, [row for r in run_tasks(tasks, "evaluate") for row in r.rows])
     # after the training, so that it cannot change the trajectory: no draw from rng, fixed-latency PMUs
     # with their own seed; the delay compensation's effect on the training distribution's disturbances
     for lat in REPORT_LATENCIES:
