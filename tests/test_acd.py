@@ -1349,7 +1349,7 @@ def test_lqg_warm_start_imitates_the_lqg_and_counts_its_episodes(monkeypatch):
     assert rep.init == "lqg" and rep.teacher_law == "lqg"
     assert rep.heldout_cost_init < 0.9 * rep.heldout_cost_none
     assert rep.heldout_cost_teacher < rep.heldout_cost_none
-    held_out = 4 * budget["n_eval"] * budget["t_end"]      # initial, teacher, PSS alone, final
+    held_out = 5 * budget["n_eval"] * budget["t_end"]      # initial, teacher, PSS alone, final, the critic check
     held_out += len(training.REPORT_LATENCIES) * 2 * min(budget["n_eval"], training.LATENCY_EPISODES) * budget["t_end"]
     assert sum(seen) - held_out == pytest.approx(training.pretraining_simulated_seconds(**budget))
     with pytest.raises(ValueError, match="n_imitate"):
