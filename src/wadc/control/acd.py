@@ -706,17 +706,13 @@ class AdaptiveCriticWAC:
             tape.append((s, y, ha, u, z, hm, sp, ptape))
             total += g ** j * float(w @ self.utility(s[:, :nx], u, learn=True))
             s = self.shift(s, s[:, :nx] + d, u)
-        if cfg.mode == "hdp" and tail_critics:
-            critics = [self.critic, *tail_critics]
+        if cfg.mode == "hdp":       # the tail: J, or the largest of the critics' estimates at each row
+            critics = [self.critic, *(tail_critics or [])]
             outs = [c.forward(s) for c in critics]
             Js = np.stack([y[:, 0] for y, _ in outs])
             top = np.argmax(Js, axis=0)
             total += g ** horizon * float(w @ Js[top, np.arange(B)])
             a = sum(g ** horizon * c.input_grad(h, wc * (top == i)[:, None]) for i, (c, (_, h)) in enumerate(zip(critics, outs)))
-        elif cfg.mode == "hdp":
-            JH, hc = self.J(s)
-            total += g ** horizon * float(w @ JH)
-            a = g ** horizon * self.critic.input_grad(hc, wc)
         else:
             if tail_critics:
                 raise ValueError("tail_critics: a pessimistic tail is defined for HDP's scalar J, not DHP's costate")

@@ -602,6 +602,16 @@ def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episod
                     + n_iter * (episodes_per_iter + n_val * n_lat * len(tuple(step_scales))))
 
 
+def _distinct_reals(values, positive: bool) -> tuple[float, ...] | None:
+    """A non-empty tuple or list of distinct finite reals (> 0, or >= 0), as floats; None if it is not one."""
+    vals = tuple(values) if isinstance(values, (tuple, list)) else ()
+    ok = vals and all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+                      and (v > 0 if positive else v >= 0) for v in vals)
+    if not ok or len({f"{float(v):g}" for v in vals}) < len(vals):
+        return None
+    return tuple(float(v) for v in vals)
+
+
 def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: int = 16, n_iter: int = 10,
           episodes_per_iter: int = 6, n_eval: int = 8, n_val: int = 6, seed: int = 0, t_end: float = 8.0,
           progress: Callable[[str, int, int], None] | None = None, cache: SystemCache | None = None,
@@ -658,20 +668,16 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         raise ValueError(f"actor_weighting must be 'uniform' or 'episode', got {actor_weighting!r}")
     if validation not in ("absolute", "relative"):
         raise ValueError(f"validation must be 'absolute' or 'relative', got {validation!r}")
-    scales = tuple(step_scales) if isinstance(step_scales, (tuple, list)) else ()
-    if (not scales or not all(isinstance(m, numbers.Real) and not isinstance(m, bool) and math.isfinite(m) and m > 0
-                              for m in scales) or len({f"{float(m):g}" for m in scales}) < len(scales)):
+    scales = _distinct_reals(step_scales, positive=True)
+    if scales is None:
         raise ValueError(f"step_scales must be distinct positive multiples of the action step (e.g. (1, 2, 4)), got "
                          f"{step_scales!r}")
-    scales = tuple(float(m) for m in scales)
     if not (isinstance(max_latency, numbers.Real) and math.isfinite(max_latency) and max_latency >= 0):
         raise ValueError(f"max_latency must be a latency in s, >= 0, got {max_latency!r}")
-    val_lats = tuple(validation_latencies) if isinstance(validation_latencies, (tuple, list)) else ()
-    if (not val_lats or not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
-                                for v in val_lats) or len({float(v) for v in val_lats}) < len(val_lats)):
+    val_lats = _distinct_reals(validation_latencies, positive=False)
+    if val_lats is None:
         raise ValueError(f"validation_latencies must be distinct latencies in s, >= 0 (e.g. (0.05, 0.3)), got "
                          f"{validation_latencies!r}")
-    val_lats = tuple(float(v) for v in val_lats)
     if init not in INITS:
         raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
     if prior is not None and init in ("teacher", "lqg"):
