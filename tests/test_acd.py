@@ -451,6 +451,8 @@ def test_budget_counts_the_simulated_seconds_of_pretraining(monkeypatch, extra):
     held_out = (3 + accepted + 1 + 1) * budget["n_eval"] * budget["t_end"]
     # and the report-only held-out costs at longer latencies (initial and kept weights)
     held_out += len(training.REPORT_LATENCIES) * 2 * min(budget["n_eval"], training.LATENCY_EPISODES) * budget["t_end"]
+    # and the identifier check's pulse runs (their own length)
+    held_out += sum(t.t_end for t in training.pulse_tasks(AdaptiveCriticWAC(ACDConfig(seed=3))))
     assert sum(seen) - held_out == pytest.approx(training.pretraining_simulated_seconds(**budget))
     from wadc.studies.reproduce import TRAINING
     assert training.pretraining_simulated_seconds(**TRAINING["full"]) == 1248.0
@@ -1149,6 +1151,93 @@ def test_training_reports_the_critic_check(trained):
     assert c["decisions"] > 0 and math.isfinite(c["r2"]) and c["mean_return_after"] > 0
 
 
+def test_response_match_known_answers():
+    """response_match: the cosine of the predicted and measured responses and the least-squares gain of the
+    predicted on the measured."""
+    from wadc.control.training import response_match
+    p = np.array([[0.0, 1.0], [2.0, -1.0], [0.5, 0.0]])
+    assert response_match(p, p) == pytest.approx((1.0, 1.0))
+    assert response_match(p, -p) == pytest.approx((-1.0, -1.0))
+    assert response_match(p, 2 * p) == pytest.approx((1.0, 2.0))
+    q = np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])           # orthogonal to p
+    assert response_match(np.array([[0.0, 1.0], [0.0, 0.0], [0.0, 0.0]]), q) == pytest.approx((0.0, 0.0))
+    assert response_match(p, np.zeros_like(p)) == (0.0, 0.0)
+    assert all(math.isnan(v) for v in response_match(np.zeros_like(p), p))
+
+
+def test_identifier_check_compares_the_identifiers_pulse_response_with_the_plants(monkeypatch):
+    """identifier_response_check on known answers: runs whose frames differ by M^(j-1) g(s_k) G u at the j-th
+    decision after the pulse, and an identifier x' = M x + g(s) G u (that response, as the difference of its two
+    rollouts from s_k) score correlation 1 and gain 1; the identifier with 2 G gain 2; one blind to u
+    correlation 0. M rotates, so that a response compared one decision off does not match; g(s) = 1 + s_0^2,
+    so that a rollout from another state than the pulse's decision does not either."""
+    from wadc.control import training as T
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1))
+    nx, nu = ctrl.n_x, ctrl.n_u
+    rng = np.random.default_rng(4)
+    G = rng.normal(size=(nx, nu))
+    M = 0.95 * np.linalg.qr(rng.normal(size=(nx, nx)))[0]
+    n, k = 60, 7                               # decisions per run; the pulse's decision
+    amp = T.RESPONSE_CHECK_AMPLITUDE / ctrl.config.u_max
+    results = []
+    for _ in T.RESPONSE_CHECK_CASES:
+        S0 = rng.normal(size=(n, ctrl.n_s))
+        results.append(T.EpisodeResult(rows=[(S0, np.zeros((n, nu)), S0, np.zeros(n))]))
+        for c in range(nu):
+            U = np.zeros((n, nu))
+            U[k, c] = amp
+            S = S0.copy()
+            r = (1 + S0[k, 0] ** 2) * G @ U[k]
+            for j in range(k + 1, n):
+                S[j, :nx] += r
+                r = M @ r
+            results.append(T.EpisodeResult(rows=[(S, U, S, np.zeros(n))]))
+
+    def linear(gain):
+        return lambda s, u: (s[..., :nx] @ M.T + gain * (1 + s[..., :1] ** 2) * (u @ G.T), None, None)
+    monkeypatch.setattr(ctrl, "predict", linear(1.0))
+    out = T.identifier_response_check(ctrl, results)
+    assert set(out["cases"]) == {name for name, *_ in T.RESPONSE_CHECK_CASES}
+    for case in out["cases"].values():
+        assert set(case) == set(ctrl.channels)
+        for v in case.values():
+            assert v["corr"] == pytest.approx(1.0) and v["gain"] == pytest.approx(1.0)
+    assert out["mean_corr"] == pytest.approx(1.0)
+    monkeypatch.setattr(ctrl, "predict", linear(2.0))
+    assert all(v["gain"] == pytest.approx(2.0) for case in T.identifier_response_check(ctrl, results)["cases"].values()
+               for v in case.values())
+    monkeypatch.setattr(ctrl, "predict", linear(0.0))
+    assert T.identifier_response_check(ctrl, results)["mean_corr"] == 0.0
+
+
+def test_identifier_check_pulse_runs_differ_by_the_pulse_only():
+    """pulse_tasks: per case a reference run and one per channel, the same disturbance and communication; the
+    pulse law fires once, at the first decision at or after its time, on its channel."""
+    from wadc.control import training as T
+    from wadc.measurements.pmu import WideAreaState
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1))
+    tasks = T.pulse_tasks(ctrl)
+    assert len(tasks) == len(T.RESPONSE_CHECK_CASES) * (1 + ctrl.n_u)
+    for i in range(len(T.RESPONSE_CHECK_CASES)):
+        group = tasks[i * (1 + ctrl.n_u):(i + 1) * (1 + ctrl.n_u)]
+        assert len({(repr(t.disturbance), repr(t.pmu), t.t_end) for t in group}) == 1
+        assert [t.behaviour.channel for t in group] == [None, *range(ctrl.n_u)]
+    law = T.OneDecisionPulse(3, 1, 0.01, 4.0)
+    st = lambda t: WideAreaState(t=t, timestamp=t, x_G=np.zeros(4), x_w=np.zeros(2), raw={})
+    outs = [law.act(st(t)) for t in (3.95, 4.0, 4.05, 4.1)]
+    assert [list(o) for o in outs] == [[0, 0, 0], [0, 0.01, 0], [0, 0, 0], [0, 0, 0]]
+
+
+def test_training_reports_the_identifier_check(trained):
+    """training.json's identifier_check: the kept identifier's pulse responses, every case and channel."""
+    _, rep = trained
+    c = rep.identifier_check
+    from wadc.control.training import RESPONSE_CHECK_CASES
+    assert c["amplitude"] == 0.01 and set(c["cases"]) == {name for name, *_ in RESPONSE_CHECK_CASES}
+    assert all(math.isfinite(v["corr"]) for case in c["cases"].values() for v in case.values())
+    assert -1.0 <= c["mean_corr"] <= 1.0
+
+
 def test_row_weights_count_each_episode_alike():
     """actor_weighting="episode": a decision's weight is 1 / its episode's mean learning stage cost, normalised
     to a mean of 1; an episode 100x as costly gets 1/100 of the weight per decision."""
@@ -1351,6 +1440,8 @@ def test_lqg_warm_start_imitates_the_lqg_and_counts_its_episodes(monkeypatch):
     assert rep.heldout_cost_teacher < rep.heldout_cost_none
     held_out = 5 * budget["n_eval"] * budget["t_end"]      # initial, teacher, PSS alone, final, the critic check
     held_out += len(training.REPORT_LATENCIES) * 2 * min(budget["n_eval"], training.LATENCY_EPISODES) * budget["t_end"]
+    # and the identifier check's pulse runs (their own length)
+    held_out += sum(t.t_end for t in training.pulse_tasks(AdaptiveCriticWAC(ACDConfig(seed=3))))
     assert sum(seen) - held_out == pytest.approx(training.pretraining_simulated_seconds(**budget))
     with pytest.raises(ValueError, match="n_imitate"):
         train(ACDConfig(seed=3), init="lqg", seed=3, n_imitate=0)

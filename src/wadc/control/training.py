@@ -469,6 +469,9 @@ class TrainingReport:
     # report only: the kept critic against the plant's realised returns on the held-out episodes at 50 ms
     # (critic_return_check; HDP only)
     critic_check: dict = field(default_factory=dict)
+    # report only: the kept identifier's response to one-decision control pulses against the plant's
+    # (identifier_response_check)
+    identifier_check: dict = field(default_factory=dict)
     # report only (never used for selection): the held-out cost at longer latencies, on the first
     # LATENCY_EPISODES held-out disturbances, {"0.15": cost, "0.3": cost}; the costs above are at 50 ms
     heldout_cost_init_latency: dict[str, float] = field(default_factory=dict)
@@ -586,6 +589,97 @@ def critic_return_check(ctrl: AdaptiveCriticWAC, rows: list) -> dict:
     return {"decisions": int(len(G)), "r2": r2(J, G), "r2_after": r2(J[late], G[late]) if late.any() else math.nan,
             "mean_return_after": float(G[late].mean()) if late.any() else math.nan,
             "mean_critic_after": float(J[late].mean()) if late.any() else math.nan}
+
+
+# the identifier's response to a control pulse against the plant's (identifier_response_check): one decision on
+# one channel, inside the exciters' linear range (at 0.05 pu their ceiling cuts the response to about a quarter of
+# the linearised plant's), and the frames of 2 s after it
+RESPONSE_CHECK_AMPLITUDE = 0.01   # pu
+RESPONSE_CHECK_DECISIONS = 40
+# (name, disturbance or None for the operating point at rest, time of the pulse in s, PMU latency in s)
+RESPONSE_CHECK_CASES = (("rest", None, 4.0, 0.05), ("rest, 250 ms", None, 4.0, 0.25),
+                        ("0.4 s after a bus-8 fault", Disturbance("fault", "8", 1.0, 0.08, 0.01, 10.5, 1.0), 1.5, 0.05))
+
+
+class OneDecisionPulse:
+    """A behaviour law: ``amplitude`` pu on channel ``channel`` at the first decision at or after ``t_pulse``, 0
+    otherwise (channel None: 0 throughout, the reference run)."""
+
+    def __init__(self, n_u: int, channel: int | None, amplitude: float, t_pulse: float):
+        self.n_u, self.channel, self.amplitude, self.t_pulse = n_u, channel, amplitude, t_pulse
+        self.done = False
+
+    def reset(self) -> None:
+        self.done = False
+
+    def act(self, state: WideAreaState) -> np.ndarray:
+        u = np.zeros(self.n_u)
+        if self.channel is not None and not self.done and state.t >= self.t_pulse - 1e-9:
+            u[self.channel], self.done = self.amplitude, True
+        return u
+
+
+def response_match(measured: np.ndarray, predicted: np.ndarray) -> tuple[float, float]:
+    """(correlation, gain) of a predicted response against a measured one, over all their entries: the cosine
+    of the two (1: the same shape, 0: unrelated, -1: the opposite) and the least-squares gain of the predicted on
+    the measured (1: the same size)."""
+    p, q = np.ravel(measured), np.ravel(predicted)
+    pp, qq = float(p @ p), float(q @ q)
+    if pp == 0.0:
+        return math.nan, math.nan
+    return (float(p @ q) / math.sqrt(pp * qq) if qq > 0 else 0.0), float(p @ q) / pp
+
+
+def pulse_tasks(ctrl: AdaptiveCriticWAC) -> list[EpisodeTask]:
+    """The episodes :func:`identifier_response_check` compares: per case, the reference run and one run per
+    channel with the pulse (the same disturbance and communication: the difference is the pulse's effect)."""
+    tasks = []
+    for _, d, t_pulse, latency in RESPONSE_CHECK_CASES:
+        d = d or Disturbance("pulse", ctrl.spec.machines[0], 1.0, 0.05, 0.0, 12.0, 1.0)    # a pulse of height 0
+        pmu = PMUConfig(rate=ctrl.config.frame_rate, latency=latency, seed=1)
+        t_end = t_pulse + (RESPONSE_CHECK_DECISIONS + 2) * ctrl.step_s
+        for c in [None, *range(ctrl.n_u)]:
+            tasks.append(EpisodeTask(d, copy.deepcopy(ctrl), pmu, t_end, record=True,
+                                     behaviour=OneDecisionPulse(ctrl.n_u, c, RESPONSE_CHECK_AMPLITUDE, t_pulse)))
+    return tasks
+
+
+def identifier_response_check(ctrl: AdaptiveCriticWAC, results: list) -> dict:
+    """The identifier's response to a one-decision pulse on each channel against the plant's: the plant's as the
+    difference of the frames of two runs that differ only by the pulse (``results`` of :func:`pulse_tasks`' episodes
+    in their order), the identifier's as the difference of two of its rollouts from the state at the pulse's
+    decision, the pulse in one (the rollout the actor's gradient goes through). Per case and channel
+    :func:`response_match` over the RESPONSE_CHECK_DECISIONS frames after it and every entry of x; an identifier
+    that has not learnt what the actions do scores near 0 whatever its prediction error."""
+    nx, nu, H = ctrl.n_x, ctrl.n_u, RESPONSE_CHECK_DECISIONS
+    out, corrs, it = {}, [], iter(results)
+    for name, *_ in RESPONSE_CHECK_CASES:
+        ref = next(it)
+        case = {}
+        for c in range(nu):
+            res = next(it)
+            if ref.skipped or res.skipped or not ref.rows or not res.rows:
+                case[ctrl.channels[c]] = {"corr": math.nan, "gain": math.nan}
+                continue
+            (S0, _, _, _), (S1, U1, _, _) = ref.rows[0], res.rows[0]
+            k = int(np.argmax(np.abs(U1[:, c])))
+            m = min(H, len(S1) - k - 1, len(S0) - k - 1)
+            measured = S1[k + 1:k + 1 + m, :nx] - S0[k + 1:k + 1 + m, :nx]
+            r = np.stack([S0[k], S0[k]])
+            u = np.zeros((2, nu))
+            u[0, c] = U1[k, c]
+            predicted = []
+            for _ in range(m):
+                xn = ctrl.predict(r, u)[0]
+                predicted.append(xn[0] - xn[1])
+                r, u = ctrl.shift(r, xn, u), np.zeros((2, nu))
+            corr, gain = response_match(measured, np.array(predicted))
+            case[ctrl.channels[c]] = {"corr": corr, "gain": gain}
+            corrs.append(corr)
+        out[name] = case
+    finite = [c for c in corrs if math.isfinite(c)]
+    return {"amplitude": RESPONSE_CHECK_AMPLITUDE, "decisions": H, "cases": out,
+            "mean_corr": float(np.mean(finite)) if finite else math.nan}
 
 
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
@@ -919,6 +1013,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if config.mode == "hdp":      # DHP's critic is a costate, not a cost-to-go to compare with a return
         tasks = [EpisodeTask(d, copy.deepcopy(ctrl), nominal, t_end, record=True) for d in d_eval]
         report.critic_check = critic_return_check(ctrl, [row for r in run_tasks(tasks, "evaluate") for row in r.rows])
+    report.identifier_check = identifier_response_check(ctrl, run_tasks(pulse_tasks(ctrl), "evaluate"))
     # after the training, so that it cannot change the trajectory: no draw from rng, fixed-latency PMUs
     # with their own seed; the delay compensation's effect on the training distribution's disturbances
     for lat in REPORT_LATENCIES:
