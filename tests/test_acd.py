@@ -1616,3 +1616,101 @@ def test_training_draws_latency_up_to_max_latency(monkeypatch):
     assert set(asked) == {0.55}                     # the default: 0-550 ms (0-300 ms until session 14)
     with pytest.raises(ValueError, match="max_latency"):
         train(ACDConfig(seed=1), seed=1, cache=SystemCache(), max_latency=-0.1, **budget)
+
+
+def test_aligned_identifier_gradients_match_finite_differences():
+    """id_align: the aligned identifier's input gradient, weight gradients and input Jacobian against central
+    differences, at frame ages on and between whole decisions and past the taps (the age entry excepted: its
+    derivative through the alignment is left out by design)."""
+    from wadc.control.acd import AGE_SCALE
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, id_align=6, learn_online=False))
+    I = ctrl.identifier
+    rng = np.random.default_rng(0)
+    I.Lam[...] = rng.normal(size=I.Lam.shape) * 0.3
+    I.W2[...] = rng.normal(size=I.W2.shape) * 0.3
+    z = rng.normal(size=(5, ctrl.n_s + ctrl.n_u))
+    z[:, ctrl.n_s - 1] = np.array([0.0, 0.05, 0.13, 0.31, 0.58]) / AGE_SCALE
+    dy = rng.normal(size=(5, ctrl.n_x))
+    _, hh = I.forward(z)
+    g = I.input_grad(hh, dy)
+    eps = 1e-6
+    for i in range(z.shape[1]):
+        if i == ctrl.n_s - 1:
+            continue
+        zp, zm = z.copy(), z.copy()
+        zp[:, i] += eps
+        zm[:, i] -= eps
+        num = np.sum(dy * (I.forward(zp)[0] - I.forward(zm)[0]), axis=1) / (2 * eps)
+        assert np.allclose(num, g[:, i], atol=1e-7)
+    grads = I.param_grads(z, hh, dy)
+    for k in I.PARAMS:
+        W = getattr(I, k).reshape(-1)
+        for j in range(0, W.size, max(1, W.size // 25)):
+            o = W[j]
+            W[j] = o + eps
+            yp = I.forward(z)[0]
+            W[j] = o - eps
+            ym = I.forward(z)[0]
+            W[j] = o
+            assert np.sum(dy * (yp - ym)) / (2 * eps) == pytest.approx(grads[k].reshape(-1)[j], abs=1e-7)
+    assert np.allclose(np.einsum("bi,bij->bj", dy, I.input_jacobian(hh)), g, atol=1e-12)
+
+
+def test_aligned_identifier_feeds_the_decision_the_plant_got():
+    """The aligned input a_0 is the decision applied over the frame interval the identifier predicts: u_k for a
+    fresh frame, the previous decision for a frame one decision old, a mix in between, 0 once it has left the
+    taps; a_1 the one before."""
+    from wadc.control.acd import AGE_SCALE
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, id_align=2, learn_online=False))
+    nx, nu, ns, L = ctrl.n_x, ctrl.n_u, ctrl.n_s, ctrl.config.u_taps
+    z = np.zeros((4, ns + nu))
+    z[:, ns:] = 1.0                                   # u_k
+    for i in range(L):                                # tap i: u_{k-1-i}
+        z[:, 2 * nx + i * nu:2 * nx + (i + 1) * nu] = i + 2.0
+    T = ctrl.step_s
+    z[:, ns - 1] = np.array([0.0, T, 4 / 3 * T, L * T]) / AGE_SCALE
+    F = ctrl.identifier.features(z)[0]
+    a0, a1 = F[:, 2 * nx], F[:, 2 * nx + nu]
+    assert list(a0) == pytest.approx([1.0, 2.0, 7 / 3, L + 1.0])
+    assert list(a1) == pytest.approx([2.0, 3.0, 10 / 3, 0.0])
+    assert np.array_equal(F[:, :2 * nx], z[:, :2 * nx])
+
+
+def test_aligned_identifier_controller_decides_saves_and_loads(tmp_path):
+    """A critic with id_align decides by its numpy policy, saves its linear part and loads it back; online
+    learning and bad id_align values are refused with the field named."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=2, id_align=3, learn_online=False))
+    rng = np.random.default_rng(1)
+    ctrl.identifier.Lam[...] = rng.normal(size=ctrl.identifier.Lam.shape) * 0.1
+    ctrl.action.W2[...] = rng.normal(size=ctrl.action.W2.shape) * 0.3
+    ref = copy.deepcopy(ctrl)
+    for k in range(12):
+        st = WideAreaState(k / 60, k / 60 - 0.1, rng.normal(size=4) * 2e-3, rng.normal(size=2) * 2e-3, {})
+        before = ctrl.s.copy()
+        u = ctrl.act(st)
+        if k % ctrl.config.decide_every == 0:
+            s = ctrl.info_state(ctrl.scale_x(st), before, ref.last_u, st.age)
+            assert np.allclose(u, ref.policy(s[None])[0][0] * ctrl.config.u_max)
+            ref.last_u = u / ctrl.config.u_max
+    ctrl.save(tmp_path / "al.npz", label="wac")
+    back = AdaptiveCriticWAC.load(tmp_path / "al.npz")
+    assert back.config.id_align == 3
+    assert np.array_equal(back.identifier.Lam, ctrl.identifier.Lam)
+    assert set(back.state_dict()) == set(ctrl.state_dict()) and "identifier.Lam" in ctrl.state_dict()
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="id_align"):
+            ACDConfig(id_align=bad, learn_online=False).validate()
+    with pytest.raises(ValueError, match="learn_online=False"):
+        ACDConfig(id_align=2).validate()
+
+
+def test_aligned_identifier_learns_what_the_actions_do():
+    """identifier_check after a small training: the plain identifier's pulse responses are uncorrelated with the
+    plant's, the aligned one's are (session 18 on the full budget: -0.02 / 0.08 / -0.01 against 0.67-0.78; here,
+    4 identification episodes: about -0.05 against 0.45)."""
+    out = {}
+    for al in (0, 6):
+        _, rep = train(ACDConfig(seed=3, id_align=al, learn_online=False), seed=3, cache=SystemCache(),
+                       n_identify=4, n_iter=1, episodes_per_iter=2, n_eval=2, n_val=1, actor_steps=2)
+        out[al] = rep.identifier_check["mean_corr"]
+    assert out[6] > 0.3 and out[6] > out[0] + 0.3

@@ -150,8 +150,8 @@ class Adam:
 
     def __init__(self, net: MLP, lr: float):
         self.net, self.lr, self.t = net, lr, 0
-        self.m = {k: np.zeros_like(getattr(net, k)) for k in MLP.PARAMS}
-        self.v = {k: np.zeros_like(getattr(net, k)) for k in MLP.PARAMS}
+        self.m = {k: np.zeros_like(getattr(net, k)) for k in net.PARAMS}
+        self.v = {k: np.zeros_like(getattr(net, k)) for k in net.PARAMS}
 
     def step(self, grads: dict[str, np.ndarray]) -> None:
         self.t += 1
@@ -161,6 +161,115 @@ class Adam:
             mh = self.m[k] / (1 - 0.9 ** self.t)
             vh = self.v[k] / (1 - 0.999 ** self.t)
             getattr(self.net, k)[...] -= self.lr * mh / (np.sqrt(vh) + 1e-8)
+
+
+class AlignedIdentifier:
+    """The identifier on age-aligned inputs (``ACDConfig.id_align`` = P > 0):
+
+        d = Lam [F; 1] + W2 tanh(W1 [x, x_prev] + b1) + b2,   F = [x, x_prev, a_0 .. a_{P-1}]
+
+    The frames are ``age`` old, so the decision the plant got while it went from x_k to x_{k+1} is not u_k but the
+    one made ``age`` earlier. a_j, the decision applied over the j-th frame interval before that one, is
+    (1 - f) U[d + j] + f U[d + j + 1], with age / step = d + f and U = [u_k, the taps]; 0 past the taps. The
+    actions enter through the linear part only, which least squares finds from the identification rows
+    (:meth:`fit_linear`; docs/critic-experiments.md, session 18: on the plain identifier's inputs it does not).
+    The same interface as :class:`MLP` on z = [s, u]. The derivative through the alignment's dependence on the
+    age is left out: the age is held along every rollout."""
+
+    PARAMS = ("W1", "b1", "W2", "b2", "Lam")
+
+    def __init__(self, nx: int, nu: int, L: int, P: int, n_hidden: int, spa: float, rng: np.random.Generator):
+        self.nx, self.nu, self.L, self.P, self.spa = nx, nu, L, P, spa
+        self.ns = 2 * nx + L * nu + 1
+        self.nf = 2 * nx + P * nu
+        self.W1 = rng.normal(0.0, 1.0 / math.sqrt(2 * nx), (n_hidden, 2 * nx))
+        self.b1 = np.zeros(n_hidden)
+        self.W2 = rng.normal(0.0, 0.01 / math.sqrt(n_hidden), (nx, n_hidden))
+        self.b2 = np.zeros(nx)
+        self.Lam = np.zeros((nx, self.nf + 1))
+
+    def _index(self, z):
+        a = z[:, self.ns - 1] * self.spa
+        d = np.floor(a + 1e-9).astype(int)
+        return d, a - d
+
+    def _col(self, i):
+        """Column slice of U[i] in z (i = 0: u_k; i >= 1: tap i - 1); None past the taps."""
+        nx, nu, ns = self.nx, self.nu, self.ns
+        if i == 0:
+            return slice(ns, ns + nu)
+        if i <= self.L:
+            return slice(2 * nx + (i - 1) * nu, 2 * nx + i * nu)
+        return None
+
+    def features(self, z):
+        B, nx, nu = len(z), self.nx, self.nu
+        d, f = self._index(z)
+        F = np.zeros((B, self.nf))
+        F[:, :2 * nx] = z[:, :2 * nx]
+        for j in range(self.P):
+            for shift, w in ((0, 1 - f), (1, f)):
+                idx = d + j + shift
+                for i in np.unique(idx):
+                    col = self._col(int(i))
+                    if col is None:
+                        continue
+                    rows = idx == i
+                    F[rows, 2 * nx + j * nu:2 * nx + (j + 1) * nu] += w[rows, None] * z[rows, col]
+        return F, d, f
+
+    def forward(self, z):
+        z2 = np.atleast_2d(z)
+        F, d, f = self.features(z2)
+        h = np.tanh(z2[:, :2 * self.nx] @ self.W1.T + self.b1)
+        y = h @ self.W2.T + self.b2 + F @ self.Lam[:, :-1].T + self.Lam[:, -1]
+        return (y if z.ndim > 1 else y[0]), (h, F, d, f, z.ndim)
+
+    def input_grad(self, hh, dy):
+        h, F, d, f, nd = hh
+        dy2 = np.atleast_2d(dy)
+        nx, nu = self.nx, self.nu
+        g = np.zeros((len(dy2), self.ns + nu))
+        g[:, :2 * nx] = ((dy2 @ self.W2) * (1.0 - h * h)) @ self.W1
+        gF = dy2 @ self.Lam[:, :-1]
+        g[:, :2 * nx] += gF[:, :2 * nx]
+        for j in range(self.P):
+            gl = gF[:, 2 * nx + j * nu:2 * nx + (j + 1) * nu]
+            for shift, w in ((0, 1 - f), (1, f)):
+                idx = d + j + shift
+                for i in np.unique(idx):
+                    col = self._col(int(i))
+                    if col is None:
+                        continue
+                    rows = idx == i
+                    g[rows, col] += w[rows, None] * gl[rows]
+        return g if nd > 1 else g[0]
+
+    def param_grads(self, z, hh, dy):
+        h, F, d, f, nd = hh
+        z2, dy2 = np.atleast_2d(z), np.atleast_2d(dy)
+        x2 = z2[:, :2 * self.nx]
+        da = (dy2 @ self.W2) * (1.0 - h * h)
+        Fe = np.concatenate([F, np.ones((len(F), 1))], axis=1)
+        return {"W2": dy2.T @ h, "b2": dy2.sum(0), "W1": da.T @ x2, "b1": da.sum(0), "Lam": dy2.T @ Fe}
+
+    def input_jacobian(self, hh):
+        B = len(hh[0])
+        return np.stack([self.input_grad(hh, np.tile(np.eye(self.nx)[i], (B, 1))) for i in range(self.nx)], axis=1)
+
+    def step(self, grads, lr, clip=1.0):
+        norm = math.sqrt(sum(float(np.vdot(g, g)) for g in grads.values()))
+        scale = lr * (clip / norm if norm > clip else 1.0)
+        for k, g in grads.items():
+            getattr(self, k)[...] -= scale * g
+
+    def fit_linear(self, z, target):
+        """Least squares of the linear part on (z, target) rows, with the MLP's output taken off the target."""
+        F = self.features(z)[0]
+        Fe = np.concatenate([F, np.ones((len(F), 1))], axis=1)
+        h = np.tanh(z[:, :2 * self.nx] @ self.W1.T + self.b1)
+        r = target - (h @ self.W2.T + self.b2)
+        self.Lam[...] = np.linalg.lstsq(Fe, r, rcond=None)[0].T
 
 
 @dataclass(frozen=True)
@@ -267,6 +376,11 @@ class ACDConfig:
     # trained critic was worse at 50 ms (session 7), with 11 taps and latency to 0.55 s it is within 1 % there and
     # better at 300 and 500 ms on three seeds (session 15; docs/critic-experiments.md)
     id_horizon: int = 8
+    # > 0: the identifier is an AlignedIdentifier with this many age-aligned decision lags, a linear map that knows
+    # which decision the plant got over each frame interval (session 18: the shipped identifier's response to an
+    # action is uncorrelated with the plant's, training.json identifier_check; aligned it scores 0.67-0.78). An
+    # option: decisions take the numpy path (not compiled) and online learning is not built for it
+    id_align: int = 0
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
     # online action step (gradient norm clipped to 1: at most this per step); None: the mode's default, DHP 0.002,
@@ -297,6 +411,12 @@ class ACDConfig:
         if not self.teacher_local_age >= 0:
             raise ValueError(f"teacher_local_age must be >= 0 s (0: area signals at every age), got "
                              f"{self.teacher_local_age!r}")
+        if not _whole(self.id_align) or self.id_align < 0:
+            raise ValueError(f"id_align must be a whole number >= 0 (decision lags; 0: the plain identifier), got "
+                             f"{self.id_align!r}")
+        if self.id_align and self.learn_online:
+            raise ValueError("id_align > 0: online learning with the aligned identifier is not built (the compiled "
+                             "update has the plain identifier's form); set learn_online=False")
         if self.R <= 0 or self.q_wind < 0 or self.q_potential < 0:
             raise ValueError("R must be positive, q_wind and q_potential >= 0 (the stage cost is bounded below by 0)")
         if not _whole(self.decide_every) or self.decide_every < 1:
@@ -361,6 +481,8 @@ class AdaptiveCriticWAC:
         rng = np.random.default_rng(cfg.seed)
         hi, ha, hc = cfg.hidden
         self.identifier = MLP(self.n_s + nu, hi, nx, rng, out_scale=0.01)
+        if cfg.id_align:
+            self.identifier = AlignedIdentifier(nx, nu, cfg.u_taps, cfg.id_align, hi, AGE_SCALE / self.step_s, rng)
         self.action = MLP(self.n_s, ha, nu, rng, out_scale=0.01)
         self.critic = MLP(self.n_s, hc, self.n_s if cfg.mode == "dhp" else 1, rng, out_scale=0.01)
         self.channels = list(self.spec.channels)
@@ -589,7 +711,13 @@ class AdaptiveCriticWAC:
         us = np.empty(self.n_u)
         hdp = self.config.mode == "hdp"
         a, c = self.action, self.critic
-        if self.learning and self.decisions >= 1 and self.applied_as_decided:
+        if isinstance(self.identifier, AlignedIdentifier):     # the numpy reference (the kernels are the MLP's)
+            if self.learning:
+                raise ValueError("online learning with the aligned identifier (id_align > 0) is not built; run it "
+                                 "with learning off")
+            us[:] = self.policy(s[None])[0][0]
+            J = float(self.J(s[None])[0][0]) if hdp else 0.0
+        elif self.learning and self.decisions >= 1 and self.applied_as_decided:
             J = self._learn_compiled(self.s, self.last_u, s, us)
         else:
             self.skipped_updates += self.learning and self.decisions >= 1
@@ -658,7 +786,7 @@ class AdaptiveCriticWAC:
             r = self.shift(r, xhat, U[:, j])
         if not grads:
             return loss / n, None
-        g = {k: np.zeros_like(getattr(self.identifier, k)) for k in MLP.PARAMS}
+        g = {k: np.zeros_like(getattr(self.identifier, k)) for k in self.identifier.PARAMS}
         a = np.zeros((W, ns))                       # d loss / d r_{j+1}
         for j in range(H - 1, -1, -1):
             z, h, e = tape[j]
@@ -815,7 +943,7 @@ class AdaptiveCriticWAC:
     # -- weights ---------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
         return {f"{net}.{k}": getattr(getattr(self, net), k)
-                for net in ("identifier", "action", "critic") for k in MLP.PARAMS}
+                for net in ("identifier", "action", "critic") for k in getattr(self, net).PARAMS}
 
     def load_state(self, arrays: dict[str, np.ndarray]) -> None:
         for name, arr in arrays.items():

@@ -867,6 +867,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         fits[0] += 1
         if config.id_horizon == 1 or fits[0] == 1:
             S, U, S1, _ = stack(data)
+            if hasattr(ctrl.identifier, "fit_linear"):
+                ctrl.identifier.fit_linear(np.hstack([S, U]), S1[:, :nx] - S[:, :nx])
             mse = fit(ctrl.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], epochs, 3e-3, seed, opt=id_opt)
             if config.id_horizon == 1:
                 return mse
@@ -951,7 +953,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         recent = (recent + new)[-3 * episodes_per_iter:]
         # with the prediction to the present the identifier is part of the policy: its refit is part of the
         # step that the validation accepts or undoes
-        id_before = {k: getattr(ctrl.identifier, k).copy() for k in MLP.PARAMS} if config.predict else {}
+        id_before = {k: getattr(ctrl.identifier, k).copy() for k in ctrl.identifier.PARAMS} if config.predict else {}
         fit_identifier(5)
         S, U, S1, _ = stack(recent)
         for sweep in range(4):
