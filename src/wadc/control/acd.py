@@ -202,20 +202,25 @@ class AlignedIdentifier:
             return slice(2 * nx + (i - 1) * nu, 2 * nx + i * nu)
         return None
 
-    def features(self, z):
-        B, nx, nu = len(z), self.nx, self.nu
-        d, f = self._index(z)
-        F = np.zeros((B, self.nf))
-        F[:, :2 * nx] = z[:, :2 * nx]
+    def _alignment(self, d, f):
+        """The terms of the alignment: (F's columns of lag j, rows, z's columns of the decision, weights)."""
+        nx, nu = self.nx, self.nu
         for j in range(self.P):
+            lag = slice(2 * nx + j * nu, 2 * nx + (j + 1) * nu)
             for shift, w in ((0, 1 - f), (1, f)):
                 idx = d + j + shift
                 for i in np.unique(idx):
                     col = self._col(int(i))
-                    if col is None:
-                        continue
-                    rows = idx == i
-                    F[rows, 2 * nx + j * nu:2 * nx + (j + 1) * nu] += w[rows, None] * z[rows, col]
+                    if col is not None:
+                        rows = idx == i
+                        yield lag, rows, col, w[rows, None]
+
+    def features(self, z):
+        d, f = self._index(z)
+        F = np.zeros((len(z), self.nf))
+        F[:, :2 * self.nx] = z[:, :2 * self.nx]
+        for lag, rows, col, w in self._alignment(d, f):
+            F[rows, lag] += w * z[rows, col]
         return F, d, f
 
     def forward(self, z):
@@ -233,16 +238,8 @@ class AlignedIdentifier:
         g[:, :2 * nx] = ((dy2 @ self.W2) * (1.0 - h * h)) @ self.W1
         gF = dy2 @ self.Lam[:, :-1]
         g[:, :2 * nx] += gF[:, :2 * nx]
-        for j in range(self.P):
-            gl = gF[:, 2 * nx + j * nu:2 * nx + (j + 1) * nu]
-            for shift, w in ((0, 1 - f), (1, f)):
-                idx = d + j + shift
-                for i in np.unique(idx):
-                    col = self._col(int(i))
-                    if col is None:
-                        continue
-                    rows = idx == i
-                    g[rows, col] += w[rows, None] * gl[rows]
+        for lag, rows, col, w in self._alignment(d, f):
+            g[rows, col] += w * gF[rows, lag]
         return g if nd > 1 else g[0]
 
     def param_grads(self, z, hh, dy):
