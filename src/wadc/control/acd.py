@@ -375,7 +375,7 @@ class ACDConfig:
     id_horizon: int = 8
     # > 0: the identifier is an AlignedIdentifier with this many age-aligned decision lags, a linear map that knows
     # which decision the plant got over each frame interval (session 18: the shipped identifier's response to an
-    # action is uncorrelated with the plant's, training.json identifier_check; aligned it scores 0.67-0.78). An
+    # action is uncorrelated with the plant's, training.json identifier_check; aligned it scores 0.67-0.79). An
     # option: decisions take the numpy path (not compiled) and online learning is not built for it
     id_align: int = 0
     lr_identifier: float = 0.002
