@@ -1714,3 +1714,40 @@ def test_aligned_identifier_learns_what_the_actions_do():
                        n_identify=4, n_iter=1, episodes_per_iter=2, n_eval=2, n_val=1, actor_steps=2)
         out[al] = rep.identifier_check["mean_corr"]
     assert out[6] > 0.3 and out[6] > out[0] + 0.3
+
+
+def test_weighted_fit_and_the_relative_critic_weights():
+    """fit(weights=...): all ones is the unweighted fit bit for bit; rows of weight 0 do not count (their targets
+    can be anything). critic_fit_weights: 1 / (max(target, 0) + 1)^2."""
+    from wadc.control.training import critic_fit_weights, fit
+    rng = np.random.default_rng(0)
+    X, Y = rng.normal(size=(300, 5)), rng.normal(size=(300, 2))
+
+    def fitted(weights, targets):
+        net = MLP(5, 7, 2, np.random.default_rng(1))
+        fit(net, X, targets, 3, 1e-2, 4, batch=64, weights=weights)
+        return np.concatenate([getattr(net, k).ravel() for k in MLP.PARAMS])
+    plain = MLP(5, 7, 2, np.random.default_rng(1))
+    fit(plain, X, Y, 3, 1e-2, 4, batch=64)
+    assert np.array_equal(fitted(np.ones(300), Y), np.concatenate([getattr(plain, k).ravel() for k in MLP.PARAMS]))
+    w = (np.arange(300) % 3 != 0).astype(float)
+    Y2 = Y.copy()
+    Y2[w == 0] = 1e6
+    assert np.array_equal(fitted(w, Y), fitted(w, Y2))
+    assert not np.array_equal(fitted(np.ones(300), Y), fitted(np.ones(300), Y2))
+    assert critic_fit_weights(np.array([-2.0, 0.0, 1.0, 9.0])) == pytest.approx([1.0, 1.0, 0.25, 0.01])
+
+
+def test_relative_critic_fit_is_an_hdp_option_that_changes_the_critic():
+    """train(critic_fit="relative"): reported, refused for DHP and for unknown values, and the critic it keeps
+    differs from the squared fit's on the same seed."""
+    budget = dict(n_identify=2, n_iter=1, episodes_per_iter=2, n_eval=1, n_val=1, t_end=2.0, actor_steps=1)
+    sq, rep_sq = train(ACDConfig(seed=3), seed=3, cache=SystemCache(), **budget)
+    rel, rep_rel = train(ACDConfig(seed=3), seed=3, cache=SystemCache(), critic_fit="relative", **budget)
+    assert rep_sq.critic_fit == "squared" and rep_rel.critic_fit == "relative"
+    assert not np.array_equal(sq.critic.W2, rel.critic.W2)
+    assert np.array_equal(sq.identifier.W1, rel.identifier.W1)        # the identifier's fit comes before
+    with pytest.raises(ValueError, match="critic_fit"):
+        train(ACDConfig(seed=3), seed=3, critic_fit="huber", **budget)
+    with pytest.raises(ValueError, match="HDP"):
+        train(ACDConfig(seed=3, mode="dhp"), seed=3, critic_fit="relative", **budget)

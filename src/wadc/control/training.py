@@ -336,8 +336,11 @@ def fit_identifier_rollout(ctrl: AdaptiveCriticWAC, windows: tuple, epochs: int,
 
 
 def fit(net: MLP, inputs: np.ndarray, targets: np.ndarray, epochs: int, lr: float, seed: int,
-        out_fn: str = "linear", batch: int = 256, opt: Adam | None = None) -> float:
-    """Mean-squared fit of a network on a data set (mini-batches, Adam); returns the final training MSE."""
+        out_fn: str = "linear", batch: int = 256, opt: Adam | None = None,
+        weights: np.ndarray | None = None) -> float:
+    """Mean-squared fit of a network on a data set (mini-batches, Adam); returns the final training MSE.
+    ``weights``: one per row, each mini-batch's squared error weighted by them (normalised to their sum in the
+    batch); None: every row alike."""
     rng = np.random.default_rng(seed)
     opt = opt or Adam(net, lr)
     n = inputs.shape[0]
@@ -347,7 +350,11 @@ def fit(net: MLP, inputs: np.ndarray, targets: np.ndarray, epochs: int, lr: floa
             idx = order[start:start + batch]
             Y, H = net.forward(inputs[idx])
             out = np.tanh(Y) if out_fn == "tanh" else Y
-            dY = 2 * (out - targets[idx]) / len(idx)
+            if weights is None:
+                dY = 2 * (out - targets[idx]) / len(idx)
+            else:
+                w = weights[idx, None]
+                dY = 2 * w * (out - targets[idx]) / max(float(w.sum()), 1e-300)
             if out_fn == "tanh":
                 dY = dY * (1 - out ** 2)
             opt.step(net.param_grads(inputs[idx], H, dY))
@@ -456,6 +463,7 @@ class TrainingReport:
     validation_latencies: list[float] = field(default_factory=lambda: [0.05])   # s: its mean is over these
     actor_weighting: str = "uniform"             # the actor's batch: each decision alike, or each episode alike
     critic_ensemble: int = 1                     # critics whose largest estimate ends the actor's rollout
+    critic_fit: str = "squared"                  # the critic's loss: squared error, or relative (critic_fit_weights)
     step_scales: list[float] = field(default_factory=lambda: [1.0])   # the line search's multiples of the actor step
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
@@ -682,6 +690,17 @@ def identifier_response_check(ctrl: AdaptiveCriticWAC, results: list) -> dict:
             "mean_corr": float(np.mean(finite)) if finite else math.nan}
 
 
+CRITIC_FITS = ("squared", "relative")
+CRITIC_FIT_FLOOR = 1.0      # the relative fit's weights 1 / (target + this)^2: about relative above it, squared below
+
+
+def critic_fit_weights(target: np.ndarray) -> np.ndarray:
+    """Per-row weights of the relative critic fit (``train(critic_fit="relative")``): 1 / (max(target, 0) +
+    CRITIC_FIT_FLOOR)^2, so that a row's weighted squared error is about its relative error where the target is
+    large and its squared error where it is small."""
+    return 1.0 / (np.maximum(np.asarray(target, dtype=float), 0.0) + CRITIC_FIT_FLOOR) ** 2
+
+
 def pretraining_simulated_seconds(n_identify: int = 16, n_iter: int = 10, episodes_per_iter: int = 6,
                                   n_val: int = 6, t_end: float = 8.0, n_imitate: int = 0, dagger: int = 0,
                                   step_scales: tuple = (1.0,), validation: str = "absolute",
@@ -717,7 +736,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           step_scales: tuple[float, ...] = (1.0,),
           validation: str = "absolute", max_latency: float = TRAIN_MAX_LATENCY,
           validation_latencies: tuple[float, ...] = (0.05,),
-          actor_weighting: str = "uniform", critic_ensemble: int = 1) -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          actor_weighting: str = "uniform", critic_ensemble: int = 1,
+          critic_fit: str = "squared") -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
@@ -740,6 +760,11 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     rollout ends on the largest of their estimates (``rollout_gradient(tail_critics=...)``), so that it cannot
     lower its objective by moving where one critic alone is wrong. Only the first is kept (the controller's).
 
+    ``critic_fit`` (HDP): the critic's loss on its targets, ``"squared"`` (the squared error) or ``"relative"``
+    (each row's squared error weighted by :func:`critic_fit_weights`, about the squared relative error). The
+    cost-to-go spans orders of magnitude, and the squared error is decided by the fault-on decisions; after the
+    disturbance it left the critic 12-43x too high (session 17, ``critic_check``).
+
     ``validation_latencies`` (s): the fixed latencies the validation set is run at (:func:`heldout_pmu`); the
     validation cost is the mean over them, and a diverged episode at any makes it infinite. The default, 50 ms
     alone, judges a step only where the held-out yardstick does, although training draws 0-``max_latency``.
@@ -758,6 +783,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         raise ValueError(f"critic_ensemble must be a number of critics >= 1, got {critic_ensemble!r}")
     if critic_ensemble > 1 and (config or ACDConfig()).mode != "hdp":
         raise ValueError("critic_ensemble > 1 is for HDP (a pessimistic tail on the scalar cost-to-go)")
+    if critic_fit not in CRITIC_FITS:
+        raise ValueError(f"critic_fit must be one of {', '.join(map(repr, CRITIC_FITS))}, got {critic_fit!r}")
+    if critic_fit != "squared" and (config or ACDConfig()).mode != "hdp":
+        raise ValueError("critic_fit 'relative' is for HDP (it weighs a scalar cost-to-go by its size)")
     if actor_weighting not in ("uniform", "episode"):
         raise ValueError(f"actor_weighting must be 'uniform' or 'episode', got {actor_weighting!r}")
     if validation not in ("absolute", "relative"):
@@ -788,7 +817,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     ctrl = AdaptiveCriticWAC(config, spec, prior=prior, observe_prior=observe_prior)
     report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales),
                             max_latency=float(max_latency), validation_latencies=list(val_lats),
-                            actor_weighting=actor_weighting, critic_ensemble=int(critic_ensemble))
+                            actor_weighting=actor_weighting, critic_ensemble=int(critic_ensemble),
+                            critic_fit=critic_fit)
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
     nominal = heldout_pmu(0.05, seed)
@@ -961,9 +991,10 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
                 target = np.concatenate([lambda_returns(ctrl, *r, lam=lam) for r in recent])[:, None]
             else:
                 target = ctrl.critic_targets(S, U, S1)
-            fit(ctrl.critic, S, target, 3, 2e-3, seed + 100 * it + sweep, opt=critic_opt)
+            cw = critic_fit_weights(target[:, 0]) if critic_fit == "relative" else None
+            fit(ctrl.critic, S, target, 3, 2e-3, seed + 100 * it + sweep, opt=critic_opt, weights=cw)
             for i, (c, o) in enumerate(zip(tail_critics, tail_opts)):
-                fit(c, S, target, 3, 2e-3, seed + 100 * it + sweep + 50 * (i + 1), opt=o)
+                fit(c, S, target, 3, 2e-3, seed + 100 * it + sweep + 50 * (i + 1), opt=o, weights=cw)
         W = row_weights(ctrl, recent) if actor_weighting == "episode" else None
         rng_a = np.random.default_rng(seed + it)
         anchor = ctrl.policy(S)[0]
