@@ -402,6 +402,7 @@ def test_the_same_code_trains_on_a_second_system():
                       buses=(5, 6, 7, 8, 9, 10, 11), **{**TINY, "n_identify": 8, "n_iter": 1})
     assert (ctrl.n_x, ctrl.n_u) == (4, 4)
     assert rep.identifier_rmse_heldout < rep.persistence_rmse_heldout
+    assert len(rep.identifier_check["cases"]["0.4 s after a bus-8 fault"]) == 4
     assert np.isfinite(rep.heldout_cost_trained) and rep.heldout_cost_trained > 0
 
 
@@ -1180,7 +1181,7 @@ def test_identifier_check_compares_the_identifiers_pulse_response_with_the_plant
     n, k = 60, 7                               # decisions per run; the pulse's decision
     amp = T.RESPONSE_CHECK_AMPLITUDE / ctrl.config.u_max
     results = []
-    for _ in T.RESPONSE_CHECK_CASES:
+    for _ in T.response_check_cases():
         S0 = rng.normal(size=(n, ctrl.n_s))
         results.append(T.EpisodeResult(rows=[(S0, np.zeros((n, nu)), S0, np.zeros(n))]))
         for c in range(nu):
@@ -1197,7 +1198,7 @@ def test_identifier_check_compares_the_identifiers_pulse_response_with_the_plant
         return lambda s, u: (s[..., :nx] @ M.T + gain * (1 + s[..., :1] ** 2) * (u @ G.T), None, None)
     monkeypatch.setattr(ctrl, "predict", linear(1.0))
     out = T.identifier_response_check(ctrl, results)
-    assert set(out["cases"]) == {name for name, *_ in T.RESPONSE_CHECK_CASES}
+    assert set(out["cases"]) == {name for name, *_ in T.response_check_cases()}
     for case in out["cases"].values():
         assert set(case) == set(ctrl.channels)
         for v in case.values():
@@ -1217,8 +1218,8 @@ def test_identifier_check_pulse_runs_differ_by_the_pulse_only():
     from wadc.measurements.pmu import WideAreaState
     ctrl = AdaptiveCriticWAC(ACDConfig(seed=1))
     tasks = T.pulse_tasks(ctrl)
-    assert len(tasks) == len(T.RESPONSE_CHECK_CASES) * (1 + ctrl.n_u)
-    for i in range(len(T.RESPONSE_CHECK_CASES)):
+    assert len(tasks) == len(T.response_check_cases()) * (1 + ctrl.n_u)
+    for i in range(len(T.response_check_cases())):
         group = tasks[i * (1 + ctrl.n_u):(i + 1) * (1 + ctrl.n_u)]
         assert len({(repr(t.disturbance), repr(t.pmu), t.t_end) for t in group}) == 1
         assert [t.behaviour.channel for t in group] == [None, *range(ctrl.n_u)]
@@ -1232,8 +1233,8 @@ def test_training_reports_the_identifier_check(trained):
     """training.json's identifier_check: the kept identifier's pulse responses, every case and channel."""
     _, rep = trained
     c = rep.identifier_check
-    from wadc.control.training import RESPONSE_CHECK_CASES
-    assert c["amplitude"] == 0.01 and set(c["cases"]) == {name for name, *_ in RESPONSE_CHECK_CASES}
+    from wadc.control.training import response_check_cases
+    assert c["amplitude"] == 0.01 and set(c["cases"]) == {name for name, *_ in response_check_cases()}
     assert all(math.isfinite(v["corr"]) for case in c["cases"].values() for v in case.values())
     assert -1.0 <= c["mean_corr"] <= 1.0
 
@@ -1751,3 +1752,13 @@ def test_relative_critic_fit_is_an_hdp_option_that_changes_the_critic():
         train(ACDConfig(seed=3), seed=3, critic_fit="huber", **budget)
     with pytest.raises(ValueError, match="HDP"):
         train(ACDConfig(seed=3, mode="dhp"), seed=3, critic_fit="relative", **budget)
+
+
+def test_identifier_check_faults_a_bus_the_training_faults():
+    """The check's mid-transient case faults bus 8 when training faults it, else training's first bus (a case
+    without a bus 8 must not fail at the end of its training)."""
+    from wadc.control.training import response_check_cases
+    _, rep = train(ACDConfig(seed=1), seed=1, cache=SystemCache(), buses=(7,), n_identify=2, n_iter=0,
+                   episodes_per_iter=1, n_eval=1, n_val=1, t_end=2.0)
+    assert set(rep.identifier_check["cases"]) == {name for name, *_ in response_check_cases(7)}
+    assert "0.4 s after a bus-7 fault" in rep.identifier_check["cases"]

@@ -604,9 +604,15 @@ def critic_return_check(ctrl: AdaptiveCriticWAC, rows: list) -> dict:
 # the linearised plant's), and the frames of 2 s after it
 RESPONSE_CHECK_AMPLITUDE = 0.01   # pu
 RESPONSE_CHECK_DECISIONS = 40
-# (name, disturbance or None for the operating point at rest, time of the pulse in s, PMU latency in s)
-RESPONSE_CHECK_CASES = (("rest", None, 4.0, 0.05), ("rest, 250 ms", None, 4.0, 0.25),
-                        ("0.4 s after a bus-8 fault", Disturbance("fault", "8", 1.0, 0.08, 0.01, 10.5, 1.0), 1.5, 0.05))
+RESPONSE_CHECK_FAULT_BUS = 8     # the mid-transient case's fault, when training faults this bus (else its first)
+
+
+def response_check_cases(fault_bus: int = RESPONSE_CHECK_FAULT_BUS) -> tuple:
+    """(name, disturbance or None for the operating point at rest, time of the pulse in s, PMU latency in s) of
+    :func:`identifier_response_check`: at rest at 50 and 250 ms, and 0.4 s after an 80 ms fault at ``fault_bus``."""
+    return (("rest", None, 4.0, 0.05), ("rest, 250 ms", None, 4.0, 0.25),
+            (f"0.4 s after a bus-{fault_bus} fault", Disturbance("fault", str(fault_bus), 1.0, 0.08, 0.01, 10.5, 1.0),
+             1.5, 0.05))
 
 
 class OneDecisionPulse:
@@ -638,11 +644,11 @@ def response_match(measured: np.ndarray, predicted: np.ndarray) -> tuple[float, 
     return (float(p @ q) / math.sqrt(pp * qq) if qq > 0 else 0.0), float(p @ q) / pp
 
 
-def pulse_tasks(ctrl: AdaptiveCriticWAC) -> list[EpisodeTask]:
+def pulse_tasks(ctrl: AdaptiveCriticWAC, fault_bus: int = RESPONSE_CHECK_FAULT_BUS) -> list[EpisodeTask]:
     """The episodes :func:`identifier_response_check` compares: per case, the reference run and one run per
     channel with the pulse (the same disturbance and communication: the difference is the pulse's effect)."""
     tasks = []
-    for _, d, t_pulse, latency in RESPONSE_CHECK_CASES:
+    for _, d, t_pulse, latency in response_check_cases(fault_bus):
         d = d or Disturbance("pulse", ctrl.spec.machines[0], 1.0, 0.05, 0.0, 12.0, 1.0)    # a pulse of height 0
         pmu = PMUConfig(rate=ctrl.config.frame_rate, latency=latency, seed=1)
         t_end = t_pulse + (RESPONSE_CHECK_DECISIONS + 2) * ctrl.step_s
@@ -652,7 +658,8 @@ def pulse_tasks(ctrl: AdaptiveCriticWAC) -> list[EpisodeTask]:
     return tasks
 
 
-def identifier_response_check(ctrl: AdaptiveCriticWAC, results: list) -> dict:
+def identifier_response_check(ctrl: AdaptiveCriticWAC, results: list,
+                              fault_bus: int = RESPONSE_CHECK_FAULT_BUS) -> dict:
     """The identifier's response to a one-decision pulse on each channel against the plant's: the plant's as the
     difference of the frames of two runs that differ only by the pulse (``results`` of :func:`pulse_tasks`' episodes
     in their order), the identifier's as the difference of two of its rollouts from the state at the pulse's
@@ -661,7 +668,7 @@ def identifier_response_check(ctrl: AdaptiveCriticWAC, results: list) -> dict:
     that has not learnt what the actions do scores near 0 whatever its prediction error."""
     nx, nu, H = ctrl.n_x, ctrl.n_u, RESPONSE_CHECK_DECISIONS
     out, corrs, it = {}, [], iter(results)
-    for name, *_ in RESPONSE_CHECK_CASES:
+    for name, *_ in response_check_cases(fault_bus):
         ref = next(it)
         case = {}
         for c in range(nu):
@@ -1046,7 +1053,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if config.mode == "hdp":      # DHP's critic is a costate, not a cost-to-go to compare with a return
         tasks = [EpisodeTask(d, copy.deepcopy(ctrl), nominal, t_end, record=True) for d in d_eval]
         report.critic_check = critic_return_check(ctrl, [row for r in run_tasks(tasks, "evaluate") for row in r.rows])
-    report.identifier_check = identifier_response_check(ctrl, run_tasks(pulse_tasks(ctrl), "evaluate"))
+    bus = RESPONSE_CHECK_FAULT_BUS if RESPONSE_CHECK_FAULT_BUS in buses else buses[0]
+    report.identifier_check = identifier_response_check(ctrl, run_tasks(pulse_tasks(ctrl, bus), "evaluate"), bus)
     # after the training, so that it cannot change the trajectory: no draw from rng, fixed-latency PMUs
     # with their own seed; the delay compensation's effect on the training distribution's disturbances
     for lat in REPORT_LATENCIES:
