@@ -223,11 +223,16 @@ class AlignedIdentifier:
             F[rows, lag] += w * z[rows, col]
         return F, d, f
 
+    def _network(self, z):
+        """The MLP part on [x, x_prev]: (hidden layer, output)."""
+        h = np.tanh(z[:, :2 * self.nx] @ self.W1.T + self.b1)
+        return h, h @ self.W2.T + self.b2
+
     def forward(self, z):
         z2 = np.atleast_2d(z)
         F, d, f = self.features(z2)
-        h = np.tanh(z2[:, :2 * self.nx] @ self.W1.T + self.b1)
-        y = h @ self.W2.T + self.b2 + F @ self.Lam[:, :-1].T + self.Lam[:, -1]
+        h, y = self._network(z2)
+        y = y + F @ self.Lam[:, :-1].T + self.Lam[:, -1]
         return (y if z.ndim > 1 else y[0]), (h, F, d, f, z.ndim)
 
     def input_grad(self, hh, dy):
@@ -254,18 +259,13 @@ class AlignedIdentifier:
         B = len(hh[0])
         return np.stack([self.input_grad(hh, np.tile(np.eye(self.nx)[i], (B, 1))) for i in range(self.nx)], axis=1)
 
-    def step(self, grads, lr, clip=1.0):
-        norm = math.sqrt(sum(float(np.vdot(g, g)) for g in grads.values()))
-        scale = lr * (clip / norm if norm > clip else 1.0)
-        for k, g in grads.items():
-            getattr(self, k)[...] -= scale * g
+    step = MLP.step
 
     def fit_linear(self, z, target):
         """Least squares of the linear part on (z, target) rows, with the MLP's output taken off the target."""
         F = self.features(z)[0]
         Fe = np.concatenate([F, np.ones((len(F), 1))], axis=1)
-        h = np.tanh(z[:, :2 * self.nx] @ self.W1.T + self.b1)
-        r = target - (h @ self.W2.T + self.b2)
+        r = target - self._network(z)[1]
         self.Lam[...] = np.linalg.lstsq(Fe, r, rcond=None)[0].T
 
 

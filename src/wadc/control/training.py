@@ -56,7 +56,7 @@ from typing import Callable
 import numpy as np
 
 from wadc.case.loader import case_from_dict, load_case
-from wadc.control.acd import AGE_SCALE, ACDConfig, ACDSpec, Adam, AdaptiveCriticWAC, MLP, TeacherLaw
+from wadc.control.acd import AGE_SCALE, ACDConfig, ACDSpec, Adam, AdaptiveCriticWAC, AlignedIdentifier, MLP, TeacherLaw
 from wadc.control.loop import EpisodeLog, NoWideArea, Supervisor, run_closed_loop
 from wadc.errors import SimulationDiverged
 from wadc.measurements.pmu import PMUConfig, WideAreaState
@@ -904,7 +904,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         fits[0] += 1
         if config.id_horizon == 1 or fits[0] == 1:
             S, U, S1, _ = stack(data)
-            if hasattr(ctrl.identifier, "fit_linear"):
+            if isinstance(ctrl.identifier, AlignedIdentifier):     # its linear part: least squares first
                 ctrl.identifier.fit_linear(np.hstack([S, U]), S1[:, :nx] - S[:, :nx])
             mse = fit(ctrl.identifier, np.hstack([S, U]), S1[:, :nx] - S[:, :nx], epochs, 3e-3, seed, opt=id_opt)
             if config.id_horizon == 1:
