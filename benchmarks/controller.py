@@ -6,8 +6,9 @@ Feeds a controller of kundur-wind's size (Table I hidden sizes, information stat
 wide-area states of a fixed frame age and times ``act`` with online learning on (identifier, critic and action
 updates at every decision, the action step through the ``online_horizon``-decision identifier rollout that
 predicts to the present at every step; one compiled kernel), HDP (its default: no online action step), HDP with
-the action step, and DHP. The cost grows with the frame age (the prediction to the present rolls the identifier
-age / 50 ms steps, up to 11), so every age of the critic's reach is measured: 0-600 ms, every 50 ms by default.
+the action step, DHP, and HDP with the aligned identifier (``id_align`` 6, 16 taps: session 18's recipe). The cost grows with the frame age (the prediction to the present rolls the identifier
+age / 50 ms steps, up to the taps: 11, or 16), so every age of the critics' reach is measured: 0-850 ms, every
+50 ms by default (with 11 taps the reach is 0.6 s and older frames are silent).
 The first 30 frames of each run (numba's cache load or compilation) are not timed. Reports, per controller and
 age, the median per decision (every ``decide_every`` = 3 frames: the call that learns and decides) and the mean
 per frame (all calls), the worst median over the ages, and the load average (2 cores shared: times are noisy,
@@ -38,14 +39,17 @@ import numpy as np
 from wadc.control.acd import ACDConfig, AdaptiveCriticWAC
 from wadc.measurements.pmu import WideAreaState
 
-CONTROLLERS = (("hdp", "hdp", None), ("hdp_action_step", "hdp", 0.002), ("dhp", "dhp", None))
+# name: ACDConfig fields besides seed 0. hdp_aligned: the aligned identifier of session 18 (id_align 6) with the 16
+# taps it was trained with (the prediction to the present rolls up to 16 steps, its reach 0.85 s)
+CONTROLLERS = (("hdp", dict(mode="hdp")), ("hdp_action_step", dict(mode="hdp", lr_action=0.002)),
+               ("dhp", dict(mode="dhp")), ("hdp_aligned", dict(mode="hdp", id_align=6, u_taps=16)))
 TARGET_MS = 0.2
 
 
-def timings(mode: str, frames: int, lr_action: float | None = None, age: float = 0.05) -> tuple[float, float]:
+def timings(config: dict, frames: int, age: float = 0.05) -> tuple[float, float]:
     """(median s per decision, mean s per frame) of ``act`` with online learning on, frames ``age`` s old
-    (``lr_action`` None: the mode's default, which for HDP has no online action step)."""
-    ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action))
+    (``config``: ACDConfig fields; without lr_action the mode's default, which for HDP has no online action step)."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=0, **config))
     rng = np.random.default_rng(0)
     decide, every = [], []
     for k in range(frames + 30):
@@ -64,13 +68,13 @@ EPISODE_AGES = {"sweep": lambda k: 0.36 * (k % 300) / 300 + 0.0123 * (k % 7) / 7
                 "133ms": lambda k: 0.1333, "300ms": lambda k: 0.3, "347ms": lambda k: 0.347}
 
 
-def episode_digest(mode: str, lr_action: float | None, frames: int = 900) -> str:
+def episode_digest(config: dict, frames: int = 900) -> str:
     """SHA-256 of the weights and the outputs after the online episodes of ``--digest``. Learning on R itself
     (``R_train`` None), so that the digest compares the arithmetic of codes from before and after session 6's
     learning weight (whose default changes what is learnt, not how it is computed)."""
     h = hashlib.sha256()
     for name, age_of in EPISODE_AGES.items():
-        ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action,
+        ctrl = AdaptiveCriticWAC(ACDConfig(seed=0, **config,
                                            **({"R_train": None} if "R_train" in ACDConfig.__dataclass_fields__ else {})))
         for net in (ctrl.identifier, ctrl.action, ctrl.critic):
             net.W2 *= 10.0
@@ -84,7 +88,7 @@ def episode_digest(mode: str, lr_action: float | None, frames: int = 900) -> str
     return h.hexdigest()
 
 
-def closed_loop_timing(mode: str, lr_action: float | None, age: float, t_end: float = 20.0) -> float:
+def closed_loop_timing(config: dict, age: float, t_end: float = 20.0) -> float:
     """Median s per decision of ``act`` inside a closed-loop run of case2-fault with frames ``age`` s old."""
     from wadc.case.loader import load_case
     from wadc.control.loop import Supervisor, run_closed_loop
@@ -94,7 +98,7 @@ def closed_loop_timing(mode: str, lr_action: float | None, age: float, t_end: fl
     from wadc.sim.system import build_system
 
     system = build_system(load_case("kundur-wind"))
-    ctrl = AdaptiveCriticWAC(ACDConfig(mode=mode, seed=0, lr_action=lr_action))
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=0, **config))
     times: list[float] = []
     act = ctrl.act
 
@@ -117,32 +121,33 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--frames", type=int, default=1500, help="timed frames per controller and age")
-    ap.add_argument("--ages", type=float, nargs="+", default=[0.05 * i for i in range(13)],
-                    help="frame ages in s (default 0, 0.05, ..., 0.6: the critic's reach with 11 taps)")
+    ap.add_argument("--ages", type=float, nargs="+", default=[0.05 * i for i in range(18)],
+                    help="frame ages in s (default 0, 0.05, ..., 0.85: the critic's reach with 16 taps; with 11 "
+                         "it is 0.6 s, and older frames cost it nothing)")
     ap.add_argument("--digest", action="store_true", help="digest of fixed online episodes instead of timings")
     ap.add_argument("--closed-loop", action="store_true", help="time act inside closed-loop runs of case2-fault")
     ap.add_argument("--t-end", type=float, default=20.0, help="closed-loop run length, s")
     args = ap.parse_args()
     if args.digest:
-        digests = {name: episode_digest(mode, lr) for name, mode, lr in CONTROLLERS}
+        digests = {name: episode_digest(config) for name, config in CONTROLLERS}
         print(json.dumps(digests) if args.json else "\n".join(f"{k:16s} {v}" for k, v in digests.items()))
         return
     if args.frames < 3 or not args.ages or min(args.ages) < 0 or not args.t_end > 2.0:
         ap.error("--frames must be at least 3, --ages non-negative and --t-end above 2 s (the fault is at 1 s)")
     load = os.getloadavg()[0]
     out: dict = {"ages_ms": [round(a * 1e3, 3) for a in args.ages], "target_ms_per_decision": TARGET_MS}
-    for name, _, _ in CONTROLLERS:
+    for name, _ in CONTROLLERS:
         out[name] = {"ms_per_decision": [], "ms_per_frame": []}
     out["closed_loop"] = args.closed_loop
     for age in args.ages:               # controllers alternate within each age: same load for all
-        for name, mode, lr in CONTROLLERS:
+        for name, config in CONTROLLERS:
             if args.closed_loop:            # only the decisions are timed there
-                d, f = closed_loop_timing(mode, lr, age, args.t_end), None
+                d, f = closed_loop_timing(config, age, args.t_end), None
             else:
-                d, f = timings(mode, args.frames, lr, age)
+                d, f = timings(config, args.frames, age)
             out[name]["ms_per_decision"].append(d * 1e3)
             out[name]["ms_per_frame"].append(None if f is None else f * 1e3)
-    for name, _, _ in CONTROLLERS:
+    for name, _ in CONTROLLERS:
         out[name]["worst_ms_per_decision"] = max(out[name]["ms_per_decision"])
     out["load_average"] = [round(load, 2), round(os.getloadavg()[0], 2)]       # at the start and the end
     if args.json:
@@ -151,7 +156,7 @@ def main() -> None:
     print(f"median ms per decision by frame age{' in closed-loop runs' if args.closed_loop else ''} (load average {out['load_average'][0]} -> "
           f"{out['load_average'][1]}; target {TARGET_MS} ms)")
     print(f"{'age ms':>16s} " + " ".join(f"{a:7.0f}" for a in out["ages_ms"]) + "   worst")
-    for name, _, _ in CONTROLLERS:
+    for name, _ in CONTROLLERS:
         row = out[name]["ms_per_decision"]
         print(f"{name:>16s} " + " ".join(f"{v:7.4f}" for v in row) + f"  {max(row):7.4f}")
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from wadc.case.loader import load_case
-from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC, _decide, centred_policy
+from wadc.control.acd import MLP, ACDConfig, ACDSpec, AdaptiveCriticWAC, AlignedIdentifier, _decide, centred_policy
 from wadc.control.training import EpisodeResult, SystemCache, sample_disturbances, serial_map, train
 from wadc.errors import WeightsError
 from wadc.measurements.pmu import WideAreaState
@@ -207,16 +207,25 @@ def test_critic_ensemble_ends_the_actors_rollout_on_its_fitted_critics(monkeypat
         train(ACDConfig(seed=4, mode="dhp"), seed=4, cache=SystemCache(), critic_ensemble=2)
 
 
+def _random_linear_part(ctrl, rng, size=0.3):
+    """The aligned identifier's linear part made large enough to matter (fit_linear's job in training)."""
+    if ctrl.config.id_align:
+        ctrl.identifier.Lam[...] = rng.normal(size=ctrl.identifier.Lam.shape) * size
+
+
 @pytest.mark.parametrize("mode", ["hdp", "dhp"])
 @pytest.mark.parametrize("size, clipped", [(2.0, True), (0.01, False)])
-def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, monkeypatch):
+@pytest.mark.parametrize("align", [0, 6])
+def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, align, monkeypatch):
     """The per-decision update (identifier, critic, rollout action step proximal to the run's anchor) in
     compiled code does the arithmetic of the batched numpy `learn`, and it moves every network; both
-    branches of the gradient-norm clip (large states and actions: every network's step clipped; small: none)."""
-    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode=mode, online_horizon=3, lr_action=0.002))
+    branches of the gradient-norm clip (large states and actions: every network's step clipped; small: none);
+    the plain identifier and the aligned one (id_align: its linear part a skip per frame age in the kernels)."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, mode=mode, online_horizon=3, lr_action=0.002, id_align=align))
     for net in (ctrl.identifier, ctrl.critic, ctrl.action):
         net.W2 *= 30.0
     rng = np.random.default_rng(0)
+    _random_linear_part(ctrl, rng, 0.3 if size > 1 else 0.03)
     ctrl.anchor.W2 += rng.normal(size=ctrl.anchor.W2.shape) * 0.1     # the anchor term must count
     s, s1 = rng.normal(size=ctrl.n_s) * size, rng.normal(size=ctrl.n_s) * size
     s[-1], s1[-1] = 0.16 / 0.3, 0.17 / 0.3           # frame ages within the critic's reach (acting)
@@ -231,6 +240,7 @@ def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, 
         regimes.append(math.sqrt(sum(float(np.vdot(g, g)) for g in grads.values())) > clip)
         plain_step(self, grads, lr, clip)
     monkeypatch.setattr(MLP, "step", recording_step)
+    monkeypatch.setattr(AlignedIdentifier, "step", recording_step)
     ref.learn(s[None], u[None], s1[None])
     assert len(regimes) == 3 and all(r == clipped for r in regimes), regimes
     for k, v in ctrl.state_dict().items():
@@ -245,7 +255,8 @@ def test_compiled_online_update_equals_the_numpy_reference(mode, size, clipped, 
 @pytest.mark.parametrize("lr_action", [0.002, 0.0])
 @pytest.mark.parametrize("ages", [(0.2333, 0.2333), (0.2333, 0.25), (0.13, 0.13 + 1 / 60), (0.3, 0.3),
                                   (0.0, 0.0), (0.31, 0.37), (0.37, 0.34)])
-def test_compiled_update_reuses_predictions_only_where_they_are_the_same(mode, lr_action, ages):
+@pytest.mark.parametrize("align", [0, 4])
+def test_compiled_update_reuses_predictions_only_where_they_are_the_same(mode, lr_action, ages, align):
     """The compiled update predicts the rest state at a frame age once and reuses it for every centre at that
     age (DHP's target, the action step, the decision), and the action step's P(s1) for the decision. Against
     the numpy reference, which predicts afresh every time: equal off-grid ages (reused), ages one frame apart
@@ -253,11 +264,14 @@ def test_compiled_update_reuses_predictions_only_where_they_are_the_same(mode, l
     silent decision) or s beyond it; with and without the online action step (without it nothing is reused
     from it). Same weights and decision to 1e-13."""
     # six taps: the reach 0.35 s that the ages straddle (the default's is 0.6 s; the mechanism is the same)
-    ctrl = AdaptiveCriticWAC(ACDConfig(seed=4, mode=mode, online_horizon=3, lr_action=lr_action, u_taps=6))
+    # (align: the aligned identifier, whose lags at these ages reach past the taps)
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=4, mode=mode, online_horizon=3, lr_action=lr_action, u_taps=6,
+                                       id_align=align))
     assert ctrl.reach * 0.3 == pytest.approx(0.35)
     for net in (ctrl.identifier, ctrl.critic, ctrl.action):
         net.W2 *= 30.0
     rng = np.random.default_rng(1)
+    _random_linear_part(ctrl, rng)
     ctrl.anchor.W2 += rng.normal(size=ctrl.anchor.W2.shape) * 0.1
     s, s1 = rng.normal(size=ctrl.n_s) * 0.3, rng.normal(size=ctrl.n_s) * 0.3
     s[-1], s1[-1] = ages[0] / 0.3, ages[1] / 0.3
@@ -748,9 +762,8 @@ def test_the_policy_is_silent_at_rest_at_every_frame_age(trained):
         s[-1] = age / 0.3
         assert np.array_equal(ctrl.policy(s[None])[0][0], np.zeros(ctrl.n_u)), age
         u = np.empty(ctrl.n_u)
-        i = ctrl.identifier
-        _decide(ctrl.config.predict, 0.3 / ctrl.step_s, ctrl.reach, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1,
-                i.b1, i.W2, i.b2, ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1,
+        _decide(ctrl.config.predict, 0.3 / ctrl.step_s, ctrl.reach, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps,
+                *ctrl._identifier_weights(), ctrl.action.W1, ctrl.action.b1, ctrl.action.W2, ctrl.action.b2, ctrl.critic.W1,
                 ctrl.critic.b1, ctrl.critic.W2, ctrl.critic.b2, s, u, False)
         assert np.abs(u).max() < 1e-14, age          # compiled: the same sums in another order
     s = np.zeros((2, ctrl.n_s))
@@ -784,23 +797,29 @@ def test_prediction_to_the_present_rolls_the_identifier_over_the_frame_age():
     assert np.array_equal(off.predict_present(s), s)
 
 
-def test_prediction_gradient_and_compiled_decision_match_the_reference():
+@pytest.mark.parametrize("align", [0, 6])
+def test_prediction_gradient_and_compiled_decision_match_the_reference(align):
     """present_vjp is the transpose of the prediction's Jacobian (finite differences, the frame age's column
-    included); the compiled decision equals the numpy policy through the prediction at every age."""
-    ctrl = AdaptiveCriticWAC(ACDConfig(seed=3))
+    included); the compiled decision equals the numpy policy through the prediction at every age; with the plain
+    and the aligned identifier (whose derivative through the alignment's dependence on the age is left out, so
+    its age column is not compared)."""
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=3, id_align=align))
     for net in (ctrl.identifier, ctrl.action):
         net.W2 *= 30.0
     rng = np.random.default_rng(4)
-    i, a, c = ctrl.identifier, ctrl.action, ctrl.critic
+    _random_linear_part(ctrl, rng, 0.1)
+    a, c = ctrl.action, ctrl.critic
     for age in (0.01, 0.07, 0.16, 0.23, 0.29):          # off the whole steps (kinks of the interpolation)
         s = rng.normal(size=ctrl.n_s) * 0.5
         s[-1] = age / 0.3
         g = rng.normal(size=ctrl.n_s)
         _, tape = ctrl.predict_present(s[None], tape=True)
         vjp = ctrl.present_vjp(tape, g[None])[0]
-        assert np.allclose(vjp, _fd(lambda v: float(g @ ctrl.predict_present(v)), s.copy()), atol=1e-6), age
+        fd = _fd(lambda v: float(g @ ctrl.predict_present(v)), s.copy())
+        cols = slice(None, -1) if align else slice(None)
+        assert np.allclose(vjp[cols], fd[cols], atol=1e-6), age
         u = np.empty(ctrl.n_u)
-        _decide(True, 0.3 / ctrl.step_s, ctrl.reach, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, i.W1, i.b1, i.W2, i.b2,
+        _decide(True, 0.3 / ctrl.step_s, ctrl.reach, ctrl.n_x, ctrl.n_u, ctrl.config.u_taps, *ctrl._identifier_weights(),
                 a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2, s, u, False)
         assert np.allclose(u, ctrl.policy(s[None])[0][0], atol=1e-13), age
         if age >= 0.15:                              # the prediction matters there
@@ -952,9 +971,9 @@ def test_prediction_carries_the_actions_in_flight():
         if n:
             assert abs(move1) > 1e-3, n
         # the compiled decision sees the same prediction (the action network on it)
-        i, a, c = ctrl.identifier, ctrl.action, ctrl.critic
+        a, c = ctrl.action, ctrl.critic
         u = np.empty(nu)
-        _decide(True, 0.3 / ctrl.step_s, ctrl.reach, nx, nu, L, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2,
+        _decide(True, 0.3 / ctrl.step_s, ctrl.reach, nx, nu, L, *ctrl._identifier_weights(), a.W1, a.b1, a.W2, a.b2,
                 c.W1, c.b1, c.W2, c.b2, s.copy(), u, False)
         assert np.allclose(u, ctrl.policy(s[None])[0][0], atol=1e-13), n
         _, tape = ctrl.predict_present(s[None], tape=True)
@@ -1678,8 +1697,8 @@ def test_aligned_identifier_feeds_the_decision_the_plant_got():
 
 
 def test_aligned_identifier_controller_decides_saves_and_loads(tmp_path):
-    """A critic with id_align decides by its numpy policy, saves its linear part and loads it back; online
-    learning and bad id_align values are refused with the field named."""
+    """A critic with id_align decides (compiled) as its numpy policy does, saves its linear part and loads it back;
+    learning online it moves the linear part; bad id_align values are refused with the field named."""
     ctrl = AdaptiveCriticWAC(ACDConfig(seed=2, id_align=3, learn_online=False))
     rng = np.random.default_rng(1)
     ctrl.identifier.Lam[...] = rng.normal(size=ctrl.identifier.Lam.shape) * 0.1
@@ -1691,7 +1710,7 @@ def test_aligned_identifier_controller_decides_saves_and_loads(tmp_path):
         u = ctrl.act(st)
         if k % ctrl.config.decide_every == 0:
             s = ctrl.info_state(ctrl.scale_x(st), before, ref.last_u, st.age)
-            assert np.allclose(u, ref.policy(s[None])[0][0] * ctrl.config.u_max)
+            assert np.allclose(u, ref.policy(s[None])[0][0] * ctrl.config.u_max, rtol=0, atol=1e-14)
             ref.last_u = u / ctrl.config.u_max
     ctrl.save(tmp_path / "al.npz", label="wac")
     back = AdaptiveCriticWAC.load(tmp_path / "al.npz")
@@ -1701,8 +1720,13 @@ def test_aligned_identifier_controller_decides_saves_and_loads(tmp_path):
     for bad in (-1, 1.5):
         with pytest.raises(ValueError, match="id_align"):
             ACDConfig(id_align=bad, learn_online=False).validate()
-    with pytest.raises(ValueError, match="learn_online=False"):
-        ACDConfig(id_align=2).validate()
+    online = AdaptiveCriticWAC(ACDConfig(seed=2, id_align=3))
+    online.load_state(ctrl.state_dict())
+    before = online.identifier.Lam.copy()
+    for k in range(12):
+        online.act(WideAreaState(k / 60, k / 60 - 0.1, rng.normal(size=4) * 2e-3, rng.normal(size=2) * 2e-3, {}))
+    assert online.decisions == 4 and online.skipped_updates == 0
+    assert np.abs(online.identifier.Lam - before).max() > 1e-8
 
 
 def test_aligned_identifier_learns_what_the_actions_do():

@@ -174,7 +174,9 @@ class AlignedIdentifier:
     actions enter through the linear part only, which least squares finds from the identification rows
     (:meth:`fit_linear`; docs/critic-experiments.md, session 18: on the plain identifier's inputs it does not).
     The same interface as :class:`MLP` on z = [s, u]. The derivative through the alignment's dependence on the
-    age is left out: the age is held along every rollout."""
+    age is left out: the age is held along every rollout. The compiled kernels take the linear part, at one frame
+    age, as a single matrix on z (:func:`_skip`) and the network part as an MLP whose first layer sees the first
+    2 nx inputs."""
 
     PARAMS = ("W1", "b1", "W2", "b2", "Lam")
 
@@ -375,8 +377,8 @@ class ACDConfig:
     id_horizon: int = 8
     # > 0: the identifier is an AlignedIdentifier with this many age-aligned decision lags, a linear map that knows
     # which decision the plant got over each frame interval (session 18: the shipped identifier's response to an
-    # action is uncorrelated with the plant's, training.json identifier_check; aligned it scores 0.67-0.79). An
-    # option: decisions take the numpy path (not compiled) and online learning is not built for it
+    # action is uncorrelated with the plant's, training.json identifier_check; aligned it scores 0.67-0.79). The
+    # compiled decision and online update take it as a linear skip on [s, u] per frame age (_skip)
     id_align: int = 0
     lr_identifier: float = 0.002
     lr_critic: float = 0.002
@@ -411,9 +413,6 @@ class ACDConfig:
         if not _whole(self.id_align) or self.id_align < 0:
             raise ValueError(f"id_align must be a whole number >= 0 (decision lags; 0: the plain identifier), got "
                              f"{self.id_align!r}")
-        if self.id_align and self.learn_online:
-            raise ValueError("id_align > 0: online learning with the aligned identifier is not built (the compiled "
-                             "update has the plain identifier's form); set learn_online=False")
         if self.R <= 0 or self.q_wind < 0 or self.q_potential < 0:
             raise ValueError("R must be positive, q_wind and q_potential >= 0 (the stage cost is bounded below by 0)")
         if not _whole(self.decide_every) or self.decide_every < 1:
@@ -708,20 +707,13 @@ class AdaptiveCriticWAC:
         us = np.empty(self.n_u)
         hdp = self.config.mode == "hdp"
         a, c = self.action, self.critic
-        if isinstance(self.identifier, AlignedIdentifier):     # the numpy reference (the kernels are the MLP's)
-            if self.learning:
-                raise ValueError("online learning with the aligned identifier (id_align > 0) is not built; run it "
-                                 "with learning off")
-            us[:] = self.policy(s[None])[0][0]
-            J = float(self.J(s[None])[0][0]) if hdp else 0.0
-        elif self.learning and self.decisions >= 1 and self.applied_as_decided:
+        if self.learning and self.decisions >= 1 and self.applied_as_decided:
             J = self._learn_compiled(self.s, self.last_u, s, us)
         else:
             self.skipped_updates += self.learning and self.decisions >= 1
-            i = self.identifier
             J = _decide(self.config.predict, AGE_SCALE / self.step_s, self.reach, self.n_x, self.n_u,
-                        self.config.u_taps, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2,
-                        s, us, hdp)
+                        self.config.u_taps, *self._identifier_weights(), a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2,
+                        c.b2, s, us, hdp)
         label = None
         if self.behaviour is not None:     # pre-training: another law drives the plant, the taps record it
             ub = np.clip(np.asarray(self.behaviour.act(state), dtype=float) / self.config.u_max, -1.0, 1.0)
@@ -928,14 +920,23 @@ class AdaptiveCriticWAC:
         self.action.step(grads, cfg.lr_action)
         return {"identifier": float(np.vdot(e_m, e_m)) / e_m.size, "critic": float(np.vdot(e_c, e_c)) / e_c.size}
 
+    def _identifier_weights(self) -> tuple:
+        """The identifier as the compiled kernels take it: W1, b1, W2, b2, the aligned identifier's linear part
+        Lam and its lags P (_NO_SKIP and 0 for the plain identifier)."""
+        i = self.identifier
+        if isinstance(i, AlignedIdentifier):
+            return i.W1, i.b1, i.W2, i.b2, i.Lam, i.P
+        return i.W1, i.b1, i.W2, i.b2, _NO_SKIP, 0
+
     def _learn_compiled(self, s: np.ndarray, u: np.ndarray, s1: np.ndarray, u_out: np.ndarray) -> float:
         """:meth:`learn` for one transition in compiled code; u_out = the updated policy at s1; returns J(s1)
         (HDP) after the update."""
-        cfg, i, a, c, p = self.config, self.identifier, self.action, self.critic, self.anchor
+        cfg, a, c, p = self.config, self.action, self.critic, self.anchor
         return _online_update(cfg.mode == "dhp", s, u, s1, self.n_x, self.n_u, cfg.u_taps, cfg.gamma, self.q,
                               self.R_learn, cfg.lr_identifier, cfg.lr_critic, cfg.lr_action, cfg.online_horizon,
-                              cfg.online_rho, cfg.predict, AGE_SCALE / self.step_s, self.reach, i.W1, i.b1, i.W2, i.b2, a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2,
-                              c.b2, p.W1, p.b1, p.W2, p.b2, u_out)
+                              cfg.online_rho, cfg.predict, AGE_SCALE / self.step_s, self.reach,
+                              *self._identifier_weights(), a.W1, a.b1, a.W2, a.b2, c.W1, c.b1, c.W2, c.b2,
+                              p.W1, p.b1, p.W2, p.b2, u_out)
 
     # -- weights ---------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -1125,7 +1126,7 @@ def _back(W1, W2, h, dy, da, dx):
             da[i] += W2[k, i] * dk
     for i in range(nh):
         da[i] = da[i] * (1.0 - h[i] * h[i])
-    for j in range(ni):
+    for j in range(dx.size):          # inputs beyond W1's columns (a narrower first layer) have no gradient here
         dx[j] = 0.0
     for i in range(nh):
         di = da[i]
@@ -1146,16 +1147,18 @@ def _accumulate(gW1, gb1, gW2, gb2, x, h, da, dy, sign):
 
 
 @njit(cache=True)
-def _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip):
+def _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip, Lam, gLam):
     """MLP.step: a gradient step with the norm of the whole gradient clipped (loops in the order of
-    numba's np.sum and of the array expressions they replace, without their temporaries)."""
-    n = _sumsq(gW1) + _sumsq(gb1.reshape(1, -1)) + _sumsq(gW2) + _sumsq(gb2.reshape(1, -1))
+    numba's np.sum and of the array expressions they replace, without their temporaries). Lam, gLam: a further
+    weight in the same clipped step (the aligned identifier's linear part; _NO_SKIP for none)."""
+    n = _sumsq(gW1) + _sumsq(gb1.reshape(1, -1)) + _sumsq(gW2) + _sumsq(gb2.reshape(1, -1)) + _sumsq(gLam)
     n = math.sqrt(n)
     scale = lr * (clip / n if n > clip else 1.0)
     _descend(W1, gW1, scale)
     _descend(b1.reshape(1, -1), gb1.reshape(1, -1), scale)
     _descend(W2, gW2, scale)
     _descend(b2.reshape(1, -1), gb2.reshape(1, -1), scale)
+    _descend(Lam, gLam, scale)
 
 
 @njit(cache=True)
@@ -1183,7 +1186,100 @@ def _param_step(W1, b1, W2, b2, x, h, dy, lr, clip):
     gW1, gb1 = np.zeros_like(W1), np.zeros_like(b1)
     gW2, gb2 = np.zeros_like(W2), np.zeros_like(b2)
     _accumulate(gW1, gb1, gW2, gb2, x, h, da, dy, 1.0)
-    _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip)
+    _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip, np.zeros((0, 1)), np.zeros((0, 1)))
+
+
+_NO_SKIP = np.zeros((0, 1))      # the plain identifier's (absent) linear part, for the kernels' Lam argument
+
+
+@njit(cache=True)
+def _alignment(age, spa, P, L, nx, nu, ns):
+    """AlignedIdentifier._alignment for one scaled frame age: for lag j the two terms 2j (weight 1 - f) and
+    2j + 1 (weight f), each the first column in z of the decision it reads (-1: past the taps) and its weight."""
+    a = age * spa
+    d = int(math.floor(a + 1e-9))
+    f = a - d
+    cols, wts = np.empty(2 * P, np.int64), np.empty(2 * P)
+    for j in range(P):
+        for shift in range(2):
+            i = d + j + shift
+            m = 2 * j + shift
+            wts[m] = f if shift else 1.0 - f
+            cols[m] = ns if i == 0 else (2 * nx + (i - 1) * nu if i <= L else -1)
+    return cols, wts
+
+
+@njit(cache=True)
+def _skip(Lam, P, age, spa, nx, nu, L, ns):
+    """The aligned identifier's linear part as one matrix on z = [s, u] at a frame age (held along a rollout):
+    Le z = Lam[:, :-1] F(z) (nx x (ns + nu))."""
+    Le = np.zeros((nx, ns + nu))
+    if P == 0:
+        return Le
+    for i in range(nx):
+        for j in range(2 * nx):
+            Le[i, j] = Lam[i, j]
+    cols, wts = _alignment(age, spa, P, L, nx, nu, ns)
+    for m in range(2 * P):
+        if cols[m] >= 0:
+            lag = 2 * nx + (m // 2) * nu
+            for i in range(nx):
+                for c in range(nu):
+                    Le[i, cols[m] + c] += wts[m] * Lam[i, lag + c]
+    return Le
+
+
+@njit(cache=True)
+def _skip_fwd(Le, Lam, z, y):
+    """y += Le z + the linear part's constant (z may be a prefix of [s, u]: the rest zero)."""
+    m = min(Le.shape[1], z.size)
+    last = Lam.shape[1] - 1
+    for i in range(y.size):
+        acc = 0.0
+        for j in range(m):
+            acc += Le[i, j] * z[j]
+        y[i] = (y[i] + acc) + Lam[i, last]
+    return
+
+
+@njit(cache=True)
+def _skip_back(Le, a, dx):
+    """dx += Le' a (the linear part's input gradient; dx may be a prefix of z's)."""
+    m = min(Le.shape[1], dx.size)
+    for i in range(a.size):
+        ai = a[i]
+        for j in range(m):
+            dx[j] += Le[i, j] * ai
+
+
+@njit(cache=True)
+def _identifier_step(iW1, ib1, iW2, ib2, Lam, P, spa, nx, nu, L, z, h, e, lr, clip):
+    """One clipped step of the identifier on e . d(z) (:func:`_param_step` with the aligned identifier's linear
+    part, gradient e [F(z); 1]', in the same clipped step)."""
+    if P == 0:
+        _param_step(iW1, ib1, iW2, ib2, z, h, e, lr, clip)
+        return
+    ns = z.size - nu
+    da = np.empty(iW1.shape[0])
+    _back(iW1, iW2, h, e, da, np.empty(0))
+    gW1, gb1 = np.zeros_like(iW1), np.zeros_like(ib1)
+    gW2, gb2 = np.zeros_like(iW2), np.zeros_like(ib2)
+    _accumulate(gW1, gb1, gW2, gb2, z, h, da, e, 1.0)
+    nf = Lam.shape[1] - 1
+    F = np.zeros(nf + 1)
+    F[:2 * nx] = z[:2 * nx]
+    cols, wts = _alignment(z[ns - 1], spa, P, L, nx, nu, ns)
+    for m in range(2 * P):
+        if cols[m] >= 0:
+            lag = 2 * nx + (m // 2) * nu
+            for c in range(nu):
+                F[lag + c] += wts[m] * z[cols[m] + c]
+    F[nf] = 1.0
+    gLam = np.empty_like(Lam)
+    for i in range(nx):
+        for j in range(nf + 1):
+            gLam[i, j] = e[i] * F[j]
+    _sgd(iW1, ib1, iW2, ib2, gW1, gb1, gW2, gb2, lr, clip, Lam, gLam)
 
 
 @njit(cache=True)
@@ -1194,9 +1290,10 @@ def _policy(aW1, ab1, aW2, ab2, s, ha, ya, t0, u):
 
 
 @njit(cache=True)
-def _present(predict, iW1T, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, out):
+def _present(predict, iW1T, ib1, iW2, ib2, Lam, P, s, nx, nu, L, spa, St, Hm, out):
     """AdaptiveCriticWAC.predict_present for one row (spa: identifier steps per unit of the scaled age; iW1T
-    the identifier's first layer transposed, :func:`_fwd_t`); out = P(s), St[0..K] and Hm[0..K-1] its tape.
+    the identifier's first layer transposed, :func:`_fwd_t`; Lam, P: the aligned identifier's linear part and
+    lags, _NO_SKIP and 0 for the plain one); out = P(s), St[0..K] and Hm[0..K-1] its tape.
     Returns (k, w, K, inside) for :func:`_present_vjp`."""
     ns = s.size
     out[:] = s
@@ -1208,11 +1305,14 @@ def _present(predict, iW1T, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, out):
     K = int(math.ceil(n - 1e-9))
     w = 0.0 if k >= K else min(max(n - k, 0.0), 1.0)
     St[0] = s
+    Le = _skip(Lam, P, s[ns - 1], spa, nx, nu, L, ns)
     for j in range(K):
         r, nxt = St[j], St[j + 1]
         # the identifier at [r, 0] (the decisions not made yet are zero inputs: only r's columns), its
         # increment written where x' goes
         _fwd_t(iW1T, ib1, iW2, ib2, r, Hm[j], nxt[:nx])
+        if P:
+            _skip_fwd(Le, Lam, r, nxt[:nx])
         for i in range(nx):
             nxt[i] = r[i] + nxt[i]
         nxt[nx:2 * nx] = r[:nx]
@@ -1227,18 +1327,21 @@ def _present(predict, iW1T, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, out):
 
 
 @njit(cache=True)
-def _present_vjp(predict, iW1, iW2, St, Hm, k, w, K, inside, spa, g, nx, nu, L, out):
+def _present_vjp(predict, iW1, iW2, Lam, P, St, Hm, k, w, K, inside, spa, g, nx, nu, L, out):
     """AdaptiveCriticWAC.present_vjp for one row: out = g' dP/ds."""
     ns = g.size
     if not predict:
         out[:] = g
         return
     hi = min(k + 1, K)
+    Le = _skip(Lam, P, St[0, ns - 1], spa, nx, nu, L, ns)
     a, b = np.zeros(ns), np.empty(ns)
     da = np.empty(iW1.shape[0])
     for j in range(K, -1, -1):
         if j < K:                   # back through x' = x + f(s, 0) and the shift of the taps
             _back(iW1, iW2, Hm[j], a[:nx], da, b)       # s's columns only: the zero actions need no gradient
+            if P:
+                _skip_back(Le, a[:nx], b)
             for i in range(nx):
                 b[i] += a[i] + a[nx + i]
             for i in range((L - 1) * nu):
@@ -1262,12 +1365,12 @@ def _present_vjp(predict, iW1, iW2, St, Hm, k, w, K, inside, spa, g, nx, nu, L, 
 
 
 @njit(cache=True)
-def _centre(predict, iW1T, ib1, iW2, ib2, aW1, ab1, aW2, ab2, age, nx, nu, L, spa, St, Hm, p0):
+def _centre(predict, iW1T, ib1, iW2, ib2, Lam, P, aW1, ab1, aW2, ab2, age, nx, nu, L, spa, St, Hm, p0):
     """The policy's centre: (h0, y0) of the action network at p0 = P(s0), s0 the rest state at the scaled
     frame age ``age``; St, Hm: the prediction's tape. Returns (h0, y0, k, w, K, inside)."""
     s0 = np.zeros(p0.size)
     s0[p0.size - 1] = age
-    k, w, K, inside = _present(predict, iW1T, ib1, iW2, ib2, s0, nx, nu, L, spa, St, Hm, p0)
+    k, w, K, inside = _present(predict, iW1T, ib1, iW2, ib2, Lam, P, s0, nx, nu, L, spa, St, Hm, p0)
     h0, y0 = np.empty(aW1.shape[0]), np.empty(aW2.shape[0])
     _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
     return h0, y0, k, w, K, inside
@@ -1275,7 +1378,7 @@ def _centre(predict, iW1T, ib1, iW2, ib2, aW1, ab1, aW2, ab2, age, nx, nu, L, sp
 
 @njit(cache=True)
 def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, rho, predict, spa, reach,
-                   iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, u_out):
+                   iW1, ib1, iW2, ib2, iLam, P, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, u_out):
     """AdaptiveCriticWAC.learn for one transition (s, u) -> s1, in place; u_out = the updated policy at s1.
     Returns J(s1) after the update (HDP; 0 for DHP).
 
@@ -1299,8 +1402,10 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     hm = np.empty(hi)
     d = np.empty(nx)
     _fwd(iW1, ib1, iW2, ib2, z, hm, d)
+    if P:
+        _skip_fwd(_skip(iLam, P, s[ns - 1], spa, nx, nu, L, ns), iLam, z, d)
     e = s[:nx] + d - s1[:nx]
-    _param_step(iW1, ib1, iW2, ib2, z, hm, e, lr_i, 1.0)
+    _identifier_step(iW1, ib1, iW2, ib2, iLam, P, spa, nx, nu, L, z, hm, e, lr_i, 1.0)
     iW1T = _transposed(iW1)          # the identifier is fixed from here on
     # 2. critic: TD(0) (HDP) or the costate recursion (DHP)
     x = s[:nx]
@@ -1313,18 +1418,21 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         target[0] = c + gamma * out1[0]
     else:
         lam1 = out1
-        h0, y0, k0, w0, K0, in0 = _centre(predict, iW1T, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L,
+        h0, y0, k0, w0, K0, in0 = _centre(predict, iW1T, ib1, iW2, ib2, iLam, P, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L,
                                           spa, St0, Hm0, p0)
         have_p0 = s1[ns - 1] == s[ns - 1]
         t0 = np.tanh(y0)
-        k1, w1, K1, in1 = _present(predict, iW1T, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, ps)
+        k1, w1, K1, in1 = _present(predict, iW1T, ib1, iW2, ib2, iLam, P, s, nx, nu, L, spa, St, Hm, ps)
         hav, yav, up = np.empty(ha_n), np.empty(nu), np.empty(nu)
         _policy(aW1, ab1, aW2, ab2, ps, hav, yav, t0, up)
         # du/ds = diag(1 - tanh(y)^2) W2 diag(1 - h^2) W1 dP/ds, less the centre's dependence on the age
         dup = ((aW2 * (1.0 - hav * hav)) @ aW1) * (1.0 - np.tanh(yav) ** 2).reshape(nu, 1)
         dc0 = ((aW2 * (1.0 - h0 * h0)) @ aW1) * (1.0 - t0 * t0).reshape(nu, 1)
         _fwd_t(iW1T, ib1, iW2, ib2, z, hm, d)                    # the identifier after its step
-        dm = (iW2 * (1.0 - hm * hm)) @ iW1                      # nx x (ns + nu)
+        dm = np.zeros((nx, ns + nu))                             # the identifier's Jacobian at z
+        dm[:, :iW1.shape[1]] = (iW2 * (1.0 - hm * hm)) @ iW1
+        if P:
+            dm += _skip(iLam, P, s[ns - 1], spa, nx, nu, L, ns)
         lx = lam1[:nx]
         ld = lx @ dm
         r = ld[:ns].copy()                                       # lam1' ds'/ds
@@ -1337,8 +1445,8 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         # (and one through the centre's) instead of one per channel
         vds = np.empty(ns)
         row = np.empty(ns)
-        _present_vjp(predict, iW1, iW2, St, Hm, k1, w1, K1, in1, spa, v @ dup, nx, nu, L, vds)
-        _present_vjp(predict, iW1, iW2, St0, Hm0, k0, w0, K0, in0, spa, v @ dc0, nx, nu, L, row)
+        _present_vjp(predict, iW1, iW2, iLam, P, St, Hm, k1, w1, K1, in1, spa, v @ dup, nx, nu, L, vds)
+        _present_vjp(predict, iW1, iW2, iLam, P, St0, Hm0, k0, w0, K0, in0, spa, v @ dc0, nx, nu, L, row)
         vds[ns - 1] -= row[ns - 1]
         if s[ns - 1] > reach:                                   # beyond the reach: silent
             vds[:] = 0.0
@@ -1349,7 +1457,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
     _param_step(cW1, cb1, cW2, cb2, s, hcv, out - target, lr_c, 1.0)
     # 3. action: the H-step rollout gradient at s1, proximal to the anchor policy (pW) at s1
     if lr_a > 0.0 and s1[ns - 1] <= reach:                     # beyond the reach the gradient is 0
-        _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2, iW1T,
+        _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2, iLam, P, iW1T,
                      aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, p0, have_p0, ps)
         have_p0 = have_ps = True
     # the decision at s1 with the updated weights, and J(s1) for the trace
@@ -1359,9 +1467,9 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         if not have_p0:
             s0 = np.zeros(ns)
             s0[ns - 1] = s1[ns - 1]
-            _present(predict, iW1T, ib1, iW2, ib2, s0, nx, nu, L, spa, St0, Hm0, p0)
+            _present(predict, iW1T, ib1, iW2, ib2, iLam, P, s0, nx, nu, L, spa, St0, Hm0, p0)
         if not have_ps:
-            _present(predict, iW1T, ib1, iW2, ib2, s1, nx, nu, L, spa, St, Hm, ps)
+            _present(predict, iW1T, ib1, iW2, ib2, iLam, P, s1, nx, nu, L, spa, St, Hm, ps)
         h0, y0 = np.empty(ha_n), np.empty(nu)
         _fwd(aW1, ab1, aW2, ab2, p0, h0, y0)
         _policy(aW1, ab1, aW2, ab2, ps, np.empty(ha_n), np.empty(nu), np.tanh(y0), u_out)
@@ -1372,7 +1480,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
 
 
 @njit(cache=True)
-def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2, iW1T,
+def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2, iLam, P, iW1T,
                  aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, pW1, pb1, pW2, pb2, p0, have_p0, ps1):
     """One clipped step of the action network down the H-step rollout objective at s1 (rollout_gradient for
     one row), with the proximal term towards the anchor policy (pW); iW1T = iW1 transposed. p0 = P(s0) at
@@ -1385,7 +1493,7 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
     if not have_p0:
         s0 = np.zeros(ns)
         s0[ns - 1] = s1[ns - 1]
-        _present(predict, iW1T, ib1, iW2, ib2, s0, nx, nu, L, spa, np.empty((L + 1, ns)),
+        _present(predict, iW1T, ib1, iW2, ib2, iLam, P, s0, nx, nu, L, spa, np.empty((L + 1, ns)),
                  np.empty((max(L, 1), hi)), p0)
     # the age is constant along the rollout: one centre for the anchor and one for the policy, both at p0
     ph0, py0 = np.empty(ha_n), np.empty(nu)
@@ -1400,14 +1508,17 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
     Ys, Hs, Us = np.empty((H, nu)), np.empty((H, ha_n)), np.empty((H, nu))
     Zs, Ms = np.empty((H, ns + nu)), np.empty((H, hi))
     Ss[0] = s1
+    Le = _skip(iLam, P, s1[ns - 1], spa, nx, nu, L, ns)        # the age is held along the rollout
     for j in range(H):
         sj = Ss[j]
-        Pk[j], Pw[j], PK[j], Pin[j] = _present(predict, iW1T, ib1, iW2, ib2, sj, nx, nu, L, spa, PSt[j], PHm[j],
+        Pk[j], Pw[j], PK[j], Pin[j] = _present(predict, iW1T, ib1, iW2, ib2, iLam, P, sj, nx, nu, L, spa, PSt[j], PHm[j],
                                                Ps[j])
         _policy(aW1, ab1, aW2, ab2, Ps[j], Hs[j], Ys[j], t0, Us[j])
         Zs[j, :ns] = sj
         Zs[j, ns:] = Us[j]
         _fwd_t(iW1T, ib1, iW2, ib2, Zs[j], Ms[j], d)
+        if P:
+            _skip_fwd(Le, iLam, Zs[j], d)
         nxt = Ss[j + 1]
         for i in range(nx):
             nxt[i] = sj[i] + d[i]
@@ -1436,6 +1547,8 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
         sj, uj = Ss[j], Us[j]
         cj = gamma ** j * 2.0
         _back(iW1, iW2, Ms[j], a[:nx], dam, a_z)
+        if P:
+            _skip_back(Le, a[:nx], a_z)
         # a_s: the gradient at s_j (x^ = x + f; x moves one tap; the stage cost's dc/dx)
         for i in range(ns):
             a_s[i] = a_z[i]
@@ -1456,7 +1569,7 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
             a_y[i] = a_u[i] * (1.0 - th * th)
         _back(aW1, aW2, Hs[j], a_y, daa, a_sa)
         _accumulate(gW1, gb1, gW2, gb2, Ps[j], Hs[j], daa, a_y, 1.0)
-        _present_vjp(predict, iW1, iW2, PSt[j], PHm[j], Pk[j], Pw[j], PK[j], Pin[j], spa, a_sa, nx, nu, L, a_sp)
+        _present_vjp(predict, iW1, iW2, iLam, P, PSt[j], PHm[j], Pk[j], Pw[j], PK[j], Pin[j], spa, a_sa, nx, nu, L, a_sp)
         for i in range(nu):
             gy0[i] += a_u[i]
         for i in range(ns):
@@ -1465,11 +1578,11 @@ def _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW
     da0 = np.empty(ha_n)
     _back(aW1, aW2, h0, dy0, da0, a_sa)
     _accumulate(gW1, gb1, gW2, gb2, p0, h0, da0, dy0, -1.0)
-    _sgd(aW1, ab1, aW2, ab2, gW1, gb1, gW2, gb2, lr_a, 1.0)
+    _sgd(aW1, ab1, aW2, ab2, gW1, gb1, gW2, gb2, lr_a, 1.0, np.zeros((0, 1)), np.zeros((0, 1)))
 
 
 @njit(cache=True)
-def _decide(predict, spa, reach, nx, nu, L, iW1, ib1, iW2, ib2, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, s, u_out,
+def _decide(predict, spa, reach, nx, nu, L, iW1, ib1, iW2, ib2, iLam, P, aW1, ab1, aW2, ab2, cW1, cb1, cW2, cb2, s, u_out,
             want_J):
     """The policy at s (and J(s) when want_J): a decision without learning."""
     ns, hi = s.size, iW1.shape[0]
@@ -1478,9 +1591,9 @@ def _decide(predict, spa, reach, nx, nu, L, iW1, ib1, iW2, ib2, aW1, ab1, aW2, a
     else:
         St, Hm, p = np.empty((L + 1, ns)), np.empty((max(L, 1), hi)), np.empty(ns)
         iW1T = _transposed(iW1)
-        h0, y0, _, _, _, _ = _centre(predict, iW1T, ib1, iW2, ib2, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L, spa,
+        h0, y0, _, _, _, _ = _centre(predict, iW1T, ib1, iW2, ib2, iLam, P, aW1, ab1, aW2, ab2, s[ns - 1], nx, nu, L, spa,
                                      St, Hm, p)
-        _present(predict, iW1T, ib1, iW2, ib2, s, nx, nu, L, spa, St, Hm, p)
+        _present(predict, iW1T, ib1, iW2, ib2, iLam, P, s, nx, nu, L, spa, St, Hm, p)
         _policy(aW1, ab1, aW2, ab2, p, np.empty(aW1.shape[0]), np.empty(u_out.size), np.tanh(y0), u_out)
     if not want_J:
         return 0.0
