@@ -1212,10 +1212,10 @@ def _alignment(age, spa, P, L, nx, nu, ns):
 @njit(cache=True)
 def _skip(Lam, P, age, spa, nx, nu, L, ns):
     """The aligned identifier's linear part as one matrix on z = [s, u] at a frame age (held along a rollout):
-    Le z = Lam[:, :-1] F(z) (nx x (ns + nu))."""
-    Le = np.zeros((nx, ns + nu))
+    Le z = Lam[:, :-1] F(z) (nx x (ns + nu)); empty for the plain identifier (P = 0), whose kernels skip it."""
     if P == 0:
-        return Le
+        return np.empty((0, 0))
+    Le = np.zeros((nx, ns + nu))
     for i in range(nx):
         for j in range(2 * nx):
             Le[i, j] = Lam[i, j]
