@@ -190,6 +190,29 @@ def test_shipped_schedule_interpolates_conservatively(system, wa):
     assert math.isclose(shipped.alpha(3 * T), a3)
 
 
+def test_the_supervisors_lookup_of_a_made_certificate_does_not_limit_threads(wa, monkeypatch):
+    """The supervisor asks the schedule every frame; a certificate already made (or, shipped to a worker, the
+    smaller of its neighbours') is looked up without entering threadpoolctl's limit, which reads the process's
+    libraries each time (3 ms a frame: the suite's runs took 20x longer); a new certification still enters it."""
+    import pickle
+    import wadc.analysis.linear as linear
+    sched = latency_schedule(TeacherLaw(), wa, T, delays=[3, 9])
+    entered = []
+    real = linear.threadpool_limits
+
+    def counting(*args, **kwargs):
+        entered.append(args)
+        return real(*args, **kwargs)
+    monkeypatch.setattr(linear, "threadpool_limits", counting)
+    shipped = pickle.loads(pickle.dumps(sched))
+    for k in range(50):
+        sched.alpha(3 * T)
+        shipped.alpha((3 + k % 6) * T)
+    assert entered == []
+    sched.certify(5)
+    assert len(entered) == 1 and 5 in sched.certificates
+
+
 def test_teacher_on_area_signals_leaves_the_local_modes_to_the_pss(wa):
     """The teacher law on area signals: a swing of the machines of one area against each other (a local mode)
     gives no exciter signal, an inter-area swing the area's speed; through 150 ms of latency that law keeps

@@ -381,8 +381,10 @@ class LatencySchedule:
         state["controller"] = None
         return state
 
-    @_one_blas_thread
     def certify(self, delay: int) -> Certificate:
+        # the supervisor asks every frame: a certificate already made, or the smaller of its neighbours', is
+        # looked up without the thread limit of a new certification (threadpoolctl reads the process's libraries
+        # each time it is entered: 3 ms, more than the frame's simulation)
         if delay in self.certificates:
             return self.certificates[delay]
         if self.controller is None:
@@ -392,6 +394,10 @@ class LatencySchedule:
                 return Certificate(delay, 0.0, None, "outside the certified delays")
             a, b = self.certificates[max(lo)], self.certificates[min(hi)]
             return min(a, b, key=lambda c: c.alpha)
+        return self._certify_new(delay)
+
+    @_one_blas_thread
+    def _certify_new(self, delay: int) -> Certificate:
         if delay > self.max_delay:
             cert = Certificate(delay, 0.0, None, f"beyond the {self.max_delay * self.T:.2f} s analysed")
             self.certificates[delay] = cert
