@@ -1134,6 +1134,79 @@ def test_validation_at_several_latencies_is_the_mean_over_them(validation):
             train(ACDConfig(seed=4), seed=4, cache=SystemCache(), validation_latencies=bad)
 
 
+class _ConstantSchedule:
+    """A latency schedule with one gain at every frame age (the Supervisor's interface)."""
+
+    def __init__(self, alpha):
+        self.value = alpha
+
+    def alpha(self, age):
+        return self.value
+
+    def certified_range(self):
+        return 1.0 if self.value > 0 else -1.0
+
+
+def test_an_episode_under_a_schedule_is_scaled_by_its_gain():
+    """EpisodeTask.schedule: the supervisor scales the critic's signals by the schedule's gain. Known answers: at
+    gain 0 the episode is local control alone's (its cost that of NoWideArea on the same disturbance), at gain 1
+    the ungoverned episode's, and between them neither."""
+    from wadc.control.loop import NoWideArea
+    from wadc.control.training import EpisodeTask, heldout_pmu, run_episode_task, sample_disturbances
+    ctrl = AdaptiveCriticWAC(ACDConfig(seed=1, learn_online=False))
+    ctrl.action.W2 *= 30.0               # a policy that acts (the untrained output layer is near silent)
+    d = sample_disturbances(1, 7)[0]
+    pmu = heldout_pmu(0.05, 7)
+    cache = SystemCache()
+
+    def cost(controller, schedule):
+        task = EpisodeTask(d, copy.deepcopy(controller), pmu, 4.0, yardstick=ctrl, learn_cost=True, schedule=schedule)
+        return run_episode_task(task, cache).cost
+    free, one, zero, half = (cost(ctrl, s) for s in (None, _ConstantSchedule(1.0), _ConstantSchedule(0.0),
+                                                      _ConstantSchedule(0.5)))
+    local = cost(NoWideArea(), None)
+    assert one == free
+    assert zero == pytest.approx(local, rel=1e-12)
+    assert abs(free - local) > 1e-6 * local                 # the policy acts: the gain has something to scale
+    assert abs(half - free) > 1e-9 * local and abs(half - local) > 1e-9 * local
+
+
+def test_validation_schedule_certifies_each_judged_policy_at_the_validation_latencies(monkeypatch):
+    """train(validation_schedule=True): every validation episode runs under the schedule certified for the policy
+    it judges, at the validation latencies' delays (and the next frame's), from the certifier itself; held-out
+    and training episodes are ungoverned; the report says so. Off (the default): no schedule anywhere."""
+    import wadc.control.certify as certify
+    made = []
+    real = certify.latency_schedule
+
+    def recording(controller, wa, period, label="", delays=None):
+        made.append((controller, list(delays)))
+        return real(controller, wa, period, label, delays)
+    monkeypatch.setattr(certify, "latency_schedule", recording)
+    seen = []
+
+    def mapper(fn, tasks, progress=None, context=None):
+        seen.extend((t.learn_cost, t.schedule, t.controller) for t in tasks)
+        return serial_map(fn, tasks, progress, context)
+    budget = dict(n_identify=3, n_iter=1, episodes_per_iter=2, n_eval=1, n_val=1, actor_steps=5, t_end=4.0)
+    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, validation_schedule=True,
+                   validation_latencies=(0.05, 0.3), **budget)
+    assert rep.validation_schedule is True
+    assert len(made) == 2 and all(d == [3, 4, 18, 19] for _, d in made)       # the initial policy, then the step
+    val = [(s, c) for learn, s, c in seen if learn]
+    assert val and all(s is not None and s.controller is None and sorted(s.certificates) == [3, 4, 18, 19]
+                       for s, _ in val)
+    # each schedule is the certificate of the policy its episodes run (the policy's own weights)
+    for s, c in val:
+        mine = [m for m, _ in made if np.array_equal(m.action.W2, c.action.W2)]
+        assert mine and real(mine[0], s.wa, s.T, delays=[3]).certify(3).alpha == s.certify(3).alpha
+    assert all(s is None for learn, s, _ in seen if not learn)
+    seen.clear()
+    made.clear()
+    _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, **budget)
+    assert rep.validation_schedule is False and not made and all(s is None for _, s, _ in seen)
+
+
 def test_critic_check_scores_the_critic_against_realised_returns(monkeypatch):
     """critic_return_check: R^2 of J(s_k) against the discounted return the episode realised from s_k; a critic
     equal to the return scores 1, the returns' mean 0, twice the return 1 - sum(G^2) / sum((G - mean)^2)."""

@@ -392,6 +392,7 @@ class EpisodeTask:
     behaviour: object = None             # a law that drives the plant while the critic records
     labels: bool = False                 # the behaviour only labels the states the critic's policy visits
     learn_cost: bool = False             # the cost with the yardstick's learning weight R_learn (validation)
+    schedule: object = None              # a LatencySchedule the supervisor applies (control/certify.py); None: none
 
 
 @dataclass
@@ -412,7 +413,7 @@ def run_episode_task(task: EpisodeTask, cache: SystemCache) -> EpisodeResult:
         ctrl.behaviour = task.behaviour
         ctrl.behaviour_labels = task.labels
         ctrl.record = [] if task.record else None
-    sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None)
+    sup = Supervisor(stale_after=TRAIN_STALE_AFTER, harm=None, schedule=task.schedule)
     try:
         sim, log = run_episode(cache.get(d.wind, d.load), d, ctrl, task.t_end, task.pmu, supervisor=sup)
     except SimulationDiverged as exc:
@@ -464,6 +465,7 @@ class TrainingReport:
     actor_weighting: str = "uniform"             # the actor's batch: each decision alike, or each episode alike
     critic_ensemble: int = 1                     # critics whose largest estimate ends the actor's rollout
     critic_fit: str = "squared"                  # the critic's loss: squared error, or relative (critic_fit_weights)
+    validation_schedule: bool = False            # the validation episodes ran under the step's latency schedule
     step_scales: list[float] = field(default_factory=lambda: [1.0])   # the line search's multiples of the actor step
     teacher_law: str = ""                        # the teacher's exciter signals: "area signals" or "own speeds"
     kept_iteration: int = 0                      # 1-based iteration whose weights were kept (0: none accepted)
@@ -744,7 +746,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
           validation: str = "absolute", max_latency: float = TRAIN_MAX_LATENCY,
           validation_latencies: tuple[float, ...] = (0.05,),
           actor_weighting: str = "uniform", critic_ensemble: int = 1,
-          critic_fit: str = "squared") -> tuple[AdaptiveCriticWAC, TrainingReport]:
+          critic_fit: str = "squared",
+          validation_schedule: bool = False) -> tuple[AdaptiveCriticWAC, TrainingReport]:
     """Pre-train an adaptive critic; reproducible from ``seed``. ``init``: one of :data:`INITS` (module
     docstring). ``prior``: a controller in the loop whose output the critic's is added to (a residual critic,
     :attr:`AdaptiveCriticWAC.prior`; with ``init="zero"`` or ``"scratch"``); the critic's stage cost charges
@@ -775,6 +778,13 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     ``validation_latencies`` (s): the fixed latencies the validation set is run at (:func:`heldout_pmu`); the
     validation cost is the mean over them, and a diverged episode at any makes it infinite. The default, 50 ms
     alone, judges a step only where the held-out yardstick does, although training draws 0-``max_latency``.
+
+    ``validation_schedule``: the validation episodes run under the latency schedule certified for the policy
+    being judged (control/certify.py, at the validation latencies, on the linear plant at
+    :data:`LQG_OPERATING_POINT`), as `wadc evaluate` runs every wide-area controller; otherwise ungoverned. The
+    certification keeps the gain that damps the linearised inter-area mode most, which for session 18's aligned
+    critics was below 1 at short latency (0.55 on seed 2), and the suite then ranked them as training had not
+    (docs/critic-experiments.md, "Session 19"). The held-out yardstick stays ungoverned.
 
     ``max_latency`` (s): the training episodes' latency is drawn from 0 to it (:func:`sample_comms`); the
     default 0.55 s covers the reach of the default 11 action taps (up to session 14: 0.3 s with 6 taps).
@@ -825,7 +835,7 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     report = TrainingReport(init=init, mode=config.mode, validation=validation, step_scales=list(scales),
                             max_latency=float(max_latency), validation_latencies=list(val_lats),
                             actor_weighting=actor_weighting, critic_ensemble=int(critic_ensemble),
-                            critic_fit=critic_fit)
+                            critic_fit=critic_fit, validation_schedule=bool(validation_schedule))
     note = progress or (lambda stage, k, n: None)
     rng = np.random.default_rng(seed + 12345)
     nominal = heldout_pmu(0.05, seed)
@@ -856,11 +866,11 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
                  for k, d in enumerate(disturbances)]
         return [row for r in run_tasks(tasks, stage) for row in r.rows]
 
-    def episode_costs(controller, disturbances, pmu=nominal, learn=False) -> np.ndarray:
+    def episode_costs(controller, disturbances, pmu=nominal, learn=False, schedule=None) -> np.ndarray:
         """Held-out: on the objective (R); the validation that accepts steps: on what is learnt (R_learn).
         A diverged episode costs inf."""
-        tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl, learn_cost=learn)
-                 for d in disturbances]
+        tasks = [EpisodeTask(d, copy.deepcopy(controller), pmu, t_end, yardstick=ctrl, learn_cost=learn,
+                             schedule=schedule) for d in disturbances]
         return np.array([math.inf if r.skipped else r.cost for r in run_tasks(tasks, "evaluate")])
 
     def mean_cost(controller, disturbances, pmu=nominal) -> float:
@@ -875,12 +885,31 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
             raise ValueError("validation='relative': local control alone has no finite positive cost on any "
                              "validation episode to be relative to; use validation='absolute'")
 
+    linear_plant = []        # the wide-area linear model the schedules are certified on (made once, when needed)
+
+    def schedule_for(controller):
+        """The latency schedule of ``controller`` at the validation latencies (None without validation_schedule)."""
+        if not validation_schedule:
+            return None
+        from wadc.control.certify import latency_schedule
+        from wadc.control.pod import linearize_wide_area
+        if not linear_plant:
+            linear_plant.append(linearize_wide_area(cache.get(*LQG_OPERATING_POINT)))
+        period = 1.0 / config.frame_rate
+        # each validation latency's delay and the next (the supervisor's median frame age may round up to it)
+        delays = sorted({int(math.ceil(lat / period - 1e-6)) + k for lat in val_lats for k in (0, 1)})
+        sched = latency_schedule(copy.deepcopy(controller), linear_plant[0], period, label="validation",
+                                 delays=delays)
+        sched.controller = None          # its certificates only, as `wadc evaluate` ships them to its workers
+        return sched
+
     def validation_cost(controller) -> float:
         """What accepts a step: a diverged validation episode makes the policy unacceptable (inf), it does not
         lower its mean."""
         scores = []
+        schedule = schedule_for(controller)
         for k, pmu in enumerate(val_pmus):
-            costs = episode_costs(controller, d_val, pmu, learn=True)
+            costs = episode_costs(controller, d_val, pmu, learn=True, schedule=schedule)
             if not costs.size or not np.all(np.isfinite(costs)):
                 return math.inf
             scores.append(float(np.mean(costs)) if local_val is None else _mean_ratio(costs, local_val[k]))
