@@ -1239,7 +1239,6 @@ def _skip_fwd(Le, Lam, z, y):
         for j in range(m):
             acc += Le[i, j] * z[j]
         y[i] = (y[i] + acc) + Lam[i, last]
-    return
 
 
 @njit(cache=True)
