@@ -1180,8 +1180,9 @@ def test_validation_schedule_certifies_each_judged_policy_at_the_validation_late
     real = certify.latency_schedule
 
     def recording(controller, wa, period, label="", delays=None):
-        made.append((controller, list(delays)))
-        return real(controller, wa, period, label, delays)
+        sched = real(controller, wa, period, label, delays)
+        made.append((controller, list(delays), sched))
+        return sched
     monkeypatch.setattr(certify, "latency_schedule", recording)
     seen = []
 
@@ -1192,19 +1193,24 @@ def test_validation_schedule_certifies_each_judged_policy_at_the_validation_late
     _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, validation_schedule=True,
                    validation_latencies=(0.05, 0.3), **budget)
     assert rep.validation_schedule is True
-    assert len(made) == 2 and all(d == [3, 4, 18, 19] for _, d in made)       # the initial policy, then the step
+    assert len(made) == 2 and all(d == [3, 18] for _, d, _ in made)         # the initial policy, then the step
+    assert not np.array_equal(made[0][0].action.W2, made[1][0].action.W2)
     val = [(s, c) for learn, s, c in seen if learn]
-    assert val and all(s is not None and s.controller is None and sorted(s.certificates) == [3, 4, 18, 19]
+    assert val and all(s is not None and s.controller is None and sorted(s.certificates) == [3, 18]
                        for s, _ in val)
-    # each schedule is the certificate of the policy its episodes run (the policy's own weights)
+    # each validation episode runs under the schedule certified for the policy it runs (its own weights)
     for s, c in val:
-        mine = [m for m, _ in made if np.array_equal(m.action.W2, c.action.W2)]
-        assert mine and real(mine[0], s.wa, s.T, delays=[3]).certify(3).alpha == s.certify(3).alpha
+        mine = [sched for m, _, sched in made if np.array_equal(m.action.W2, c.action.W2)]
+        assert len(mine) == 1 and s is mine[0]
+    assert {id(s) for s, _ in val} == {id(sched) for _, _, sched in made}
     assert all(s is None for learn, s, _ in seen if not learn)
     seen.clear()
     made.clear()
     _, rep = train(ACDConfig(seed=4), seed=4, cache=SystemCache(), mapper=mapper, **budget)
     assert rep.validation_schedule is False and not made and all(s is None for _, s, _ in seen)
+    with pytest.raises(ValueError, match="validation_schedule"):
+        train(ACDConfig(seed=4, learn_online=False), init="zero", prior=object(), seed=4, cache=SystemCache(),
+              validation_schedule=True)
 
 
 def test_critic_check_scores_the_critic_against_realised_returns(monkeypatch):

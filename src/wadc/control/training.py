@@ -782,7 +782,8 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     ``validation_schedule``: the validation episodes run under the latency schedule certified for the policy
     being judged (control/certify.py, at the validation latencies, on the linear plant at
     :data:`LQG_OPERATING_POINT`), as `wadc evaluate` runs every wide-area controller; otherwise ungoverned. The
-    certification keeps the gain that damps the linearised inter-area mode most, which for session 18's aligned
+    certification keeps the gain that damps the linearised inter-area mode most (the episodes, as all of
+    training's, run without the harm detector), which for session 18's aligned
     critics was below 1 at short latency (0.55 on seed 2), and the suite then ranked them as training had not
     (docs/critic-experiments.md, "Session 19"). The held-out yardstick stays ungoverned.
 
@@ -818,6 +819,9 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
     if val_lats is None:
         raise ValueError(f"validation_latencies must be distinct latencies in s, >= 0 (e.g. (0.05, 0.3)), got "
                          f"{validation_latencies!r}")
+    if validation_schedule and prior is not None:
+        raise ValueError("validation_schedule: a correction on a prior has no linear realisation to certify "
+                         "(control/certify.py); validate it ungoverned")
     if init not in INITS:
         raise ValueError(f"init must be one of {', '.join(map(repr, INITS))}, got {init!r}")
     if prior is not None and init in ("teacher", "lqg"):
@@ -895,9 +899,11 @@ def train(config: ACDConfig | None = None, init: str = "teacher", n_identify: in
         from wadc.control.pod import linearize_wide_area
         if not linear_plant:
             linear_plant.append(linearize_wide_area(cache.get(*LQG_OPERATING_POINT)))
-        period = 1.0 / config.frame_rate
-        # each validation latency's delay and the next (the supervisor's median frame age may round up to it)
-        delays = sorted({int(math.ceil(lat / period - 1e-6)) + k for lat in val_lats for k in (0, 1)})
+        period = 1.0 / val_pmus[0].rate
+        # the validation PMUs have fixed latencies and no jitter or loss: the supervisor's median frame age is the
+        # latency itself (measured at 50, 300 and 500 ms), whose delays `wadc evaluate` certifies too, so these
+        # are the gains the suite gives at those latencies
+        delays = sorted({int(math.ceil(lat / period - 1e-6)) for lat in val_lats})
         sched = latency_schedule(copy.deepcopy(controller), linear_plant[0], period, label="validation",
                                  delays=delays)
         sched.controller = None          # its certificates only, as `wadc evaluate` ships them to its workers
