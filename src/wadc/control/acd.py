@@ -1179,14 +1179,15 @@ def _descend(w, g, scale):
 
 
 @njit(cache=True)
-def _param_step(W1, b1, W2, b2, x, h, dy, lr, clip):
-    """One clipped step on dy . y(x) (a single row: dy is the output error)."""
+def _param_step(W1, b1, W2, b2, x, h, dy, lr, clip, Lam, gLam):
+    """One clipped step on dy . y(x) (a single row: dy is the output error); Lam, gLam: a further weight and its
+    gradient in the same clipped step (:func:`_sgd`)."""
     da = np.empty(W1.shape[0])
     _back(W1, W2, h, dy, da, np.empty(0))              # the input's gradient is not needed
     gW1, gb1 = np.zeros_like(W1), np.zeros_like(b1)
     gW2, gb2 = np.zeros_like(W2), np.zeros_like(b2)
     _accumulate(gW1, gb1, gW2, gb2, x, h, da, dy, 1.0)
-    _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip, np.zeros((0, 1)), np.zeros((0, 1)))
+    _sgd(W1, b1, W2, b2, gW1, gb1, gW2, gb2, lr, clip, Lam, gLam)
 
 
 _NO_SKIP = np.zeros((0, 1))      # the plain identifier's (absent) linear part, for the kernels' Lam argument
@@ -1256,14 +1257,9 @@ def _identifier_step(iW1, ib1, iW2, ib2, Lam, P, spa, nx, nu, L, z, h, e, lr, cl
     """One clipped step of the identifier on e . d(z) (:func:`_param_step` with the aligned identifier's linear
     part, gradient e [F(z); 1]', in the same clipped step)."""
     if P == 0:
-        _param_step(iW1, ib1, iW2, ib2, z, h, e, lr, clip)
+        _param_step(iW1, ib1, iW2, ib2, z, h, e, lr, clip, np.zeros((0, 1)), np.zeros((0, 1)))
         return
     ns = z.size - nu
-    da = np.empty(iW1.shape[0])
-    _back(iW1, iW2, h, e, da, np.empty(0))
-    gW1, gb1 = np.zeros_like(iW1), np.zeros_like(ib1)
-    gW2, gb2 = np.zeros_like(iW2), np.zeros_like(ib2)
-    _accumulate(gW1, gb1, gW2, gb2, z, h, da, e, 1.0)
     nf = Lam.shape[1] - 1
     F = np.zeros(nf + 1)
     F[:2 * nx] = z[:2 * nx]
@@ -1278,7 +1274,7 @@ def _identifier_step(iW1, ib1, iW2, ib2, Lam, P, spa, nx, nu, L, z, h, e, lr, cl
     for i in range(nx):
         for j in range(nf + 1):
             gLam[i, j] = e[i] * F[j]
-    _sgd(iW1, ib1, iW2, ib2, gW1, gb1, gW2, gb2, lr, clip, Lam, gLam)
+    _param_step(iW1, ib1, iW2, ib2, z, h, e, lr, clip, Lam, gLam)
 
 
 @njit(cache=True)
@@ -1453,7 +1449,7 @@ def _online_update(dhp, s, u, s1, nx, nu, L, gamma, q, R, lr_i, lr_c, lr_a, H, r
         target[:nx] += 2.0 * q * x
     out = np.empty(nc)
     _fwd(cW1, cb1, cW2, cb2, s, hcv, out)
-    _param_step(cW1, cb1, cW2, cb2, s, hcv, out - target, lr_c, 1.0)
+    _param_step(cW1, cb1, cW2, cb2, s, hcv, out - target, lr_c, 1.0, np.zeros((0, 1)), np.zeros((0, 1)))
     # 3. action: the H-step rollout gradient at s1, proximal to the anchor policy (pW) at s1
     if lr_a > 0.0 and s1[ns - 1] <= reach:                     # beyond the reach the gradient is 0
         _action_step(dhp, s1, nx, nu, L, gamma, q, R, lr_a, H, rho, predict, spa, iW1, ib1, iW2, ib2, iLam, P, iW1T,
